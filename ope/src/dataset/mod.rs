@@ -1,0 +1,84 @@
+//! Episodes of (state, action, reward): the data model every estimator, the simulator and the
+//! API share.
+//!
+//! # Semantics
+//!
+//! An [`Episode`] is a sequence of [`Step`]s. Step `t` observes a state (a feature vector of
+//! the dataset's declared dimension and, optionally, a discrete state index), takes an action
+//! and receives `reward` at time `t`, so the discounted return is `Σ_t γ^t r_t`.
+//!
+//! Only the **last** step of an episode may have no action. Such an *exit step* is the final
+//! observation:
+//! - in a [`EpisodeEnd::Terminated`] episode it is the terminal state and may carry the exit
+//!   reward (the sepsis benchmark records its ±1 that way: the patient enters a death- or
+//!   discharge-type state and collects the reward there, discounted by γ^L);
+//! - in a [`EpisodeEnd::Truncated`] episode it is the state the data stopped at, kept so that
+//!   the last transition still has a successor to bootstrap from; its reward must be 0.
+//!
+//! An episode whose last step has an action simply has no recorded successor for it.
+
+use serde::{Deserialize, Serialize};
+
+/// The version of the canonical JSON format written by this crate. Readers reject others so
+/// that a future change of meaning can never be silently misread.
+pub const SCHEMA_VERSION: u32 = 1;
+
+/// A set of episodes with the facts every estimator needs to interpret them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Dataset {
+    /// Format version; must equal [`SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// Length of every step's `features` vector.
+    pub feature_dim: usize,
+    /// Actions are integers in `0..n_actions`.
+    pub n_actions: usize,
+    /// Discount factor γ in `[0, 1]` used to define returns.
+    pub gamma: f64,
+    /// Number of discrete states when steps carry a `state` index (tabular methods need it);
+    /// `None` when the state is only known through its features.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub n_states: Option<usize>,
+    /// The episodes, in their recorded order (order matters to reference-compatible fitting,
+    /// which holds out the last rows).
+    pub episodes: Vec<Episode>,
+}
+
+/// One trajectory from an initial state to termination or truncation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Episode {
+    /// Caller-chosen identifier (e.g. the simulator's patient id), kept for error messages and
+    /// provenance.
+    pub id: u64,
+    /// Why the episode ended.
+    pub end: EpisodeEnd,
+    /// The steps in time order; never empty in a valid dataset.
+    pub steps: Vec<Step>,
+}
+
+/// How an episode ended: the distinction decides whether its last state may be bootstrapped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EpisodeEnd {
+    /// Reached a terminal state: nothing follows, its value is 0 after the exit reward.
+    Terminated,
+    /// Stopped by a time limit or the end of the record: the process would have continued.
+    Truncated,
+}
+
+/// One time step of an episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Step {
+    /// State features, `feature_dim` finite values.
+    pub features: Vec<f32>,
+    /// Discrete state index, when the environment has one (`< n_states`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state: Option<u32>,
+    /// Action taken, `< n_actions`; `None` only on the exit step (see the module docs).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action: Option<u32>,
+    /// Reward received at this step, finite.
+    pub reward: f64,
+}
+
+mod transitions;
+pub use transitions::{Convention, TabularRow, Transitions};

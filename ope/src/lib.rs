@@ -1,0 +1,14 @@
+//! `ope`: the mathematics of off-policy evaluation and model selection.
+//!
+//! This crate knows nothing of HTTP, SQL or async: every function is a pure computation over
+//! in-memory data so that the coordinator, the worker and the CLI can share one tested
+//! implementation of each estimator.
+//!
+//! Where to look:
+//! - [`dataset`]: episodes, validation, the canonical JSON/CSV formats, transition views;
+//! - [`sepsis`]: the sepsis ICU simulator, its exact MDP and ground-truth policy values;
+//! - [`metrics`]: Spearman ρ, regret, regret@n and the selection rules (two-stage, …).
+
+pub mod dataset;
+pub mod metrics;
+pub mod sepsis;

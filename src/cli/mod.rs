@@ -1,0 +1,29 @@
+//! Argument parsing and dispatch for the `opesel` binary.
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// opesel: pick the best offline-RL policy by off-policy evaluation, without running any.
+#[derive(Debug, Parser)]
+#[command(name = "opesel", version, about, long_about = None)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Every subcommand of the binary.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Check a dataset file (canonical JSON or CSV) and print a summary.
+    Dataset(dataset::DatasetArgs),
+}
+
+mod dataset;
+
+/// Runs the parsed command; the returned exit code lets commands report usage errors (2).
+pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    match cli.command {
+        Command::Dataset(args) => dataset::run(args),
+    }
+}

@@ -1,0 +1,1 @@
+//! The opesel worker: claims jobs from the coordinator, runs `ope` kernels, reports results.
