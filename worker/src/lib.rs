@@ -1,1 +1,21 @@
 //! The opesel worker: claims jobs from the coordinator, runs `ope` kernels, reports results.
+//!
+//! The worker owns execution and nothing else: it never touches the database, it talks to the
+//! coordinator over HTTP only. Its building blocks:
+//!
+//! - [`cache`]: content-addressed artifacts on local disk, verified on every read and write;
+//! - [`outbox`]: computed results kept on disk until the coordinator acknowledges them;
+//! - [`cputime`]: the thread CPU time each result reports;
+//! - [`backoff`]: exponential backoff with jitter for network faults;
+//! - [`cancel`]: the cooperative cancel flag job code polls;
+//! - [`error`]: job failures classified as retryable or not.
+
+pub mod backoff;
+pub mod cache;
+pub mod cancel;
+pub mod cputime;
+pub mod error;
+pub mod outbox;
+
+pub use cancel::CancelFlag;
+pub use error::JobError;
