@@ -11,4 +11,5 @@
 
 pub mod dataset;
 pub mod metrics;
+pub mod policy;
 pub mod sepsis;

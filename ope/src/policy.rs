@@ -1,0 +1,214 @@
+//! Tabular policies: a probability table over (discrete state, action).
+//!
+//! Candidate policies of the benchmark are greedy action tables; estimators need them as
+//! stochastic tables (softened for importance weights, §4.1) and the ground truth evaluates any
+//! stochastic table exactly. One type serves all of them.
+
+use thiserror::Error;
+
+/// Why a policy table could not be built.
+#[derive(Debug, Error, PartialEq)]
+pub enum PolicyError {
+    /// A greedy action is not below `n_actions`.
+    #[error("action {action} of state {state} is out of range (n_actions = {n_actions})")]
+    ActionOutOfRange {
+        /// State whose action is bad.
+        state: usize,
+        /// The offending action.
+        action: u32,
+        /// Number of actions.
+        n_actions: usize,
+    },
+    /// The table has the wrong number of entries.
+    #[error("policy table has {got} entries, expected {n_states} × {n_actions}")]
+    Shape {
+        /// Entries supplied.
+        got: usize,
+        /// Expected number of states.
+        n_states: usize,
+        /// Expected number of actions.
+        n_actions: usize,
+    },
+    /// A row is not a probability distribution.
+    #[error("row {state} is not a probability distribution (sum {sum})")]
+    NotADistribution {
+        /// The bad row.
+        state: usize,
+        /// Its sum (or NaN when an entry is negative or not finite).
+        sum: f64,
+    },
+    /// ε outside `[0, 1]` or the policy has fewer than two actions.
+    #[error("softening ε = {0} must be in [0, 1] and needs at least two actions")]
+    BadEpsilon(f64),
+    /// There must be at least one action.
+    #[error("a policy needs at least one action")]
+    NoActions,
+}
+
+/// A stochastic policy `π(a | s)` over `n_states × n_actions`, row-major f64.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TabularPolicy {
+    n_states: usize,
+    n_actions: usize,
+    probs: Vec<f64>,
+}
+
+impl TabularPolicy {
+    /// A deterministic policy taking `actions[s]` in state `s`.
+    pub fn from_greedy_actions(actions: &[u32], n_actions: usize) -> Result<Self, PolicyError> {
+        if n_actions == 0 {
+            return Err(PolicyError::NoActions);
+        }
+        let mut probs = vec![0.0; actions.len() * n_actions];
+        for (s, &a) in actions.iter().enumerate() {
+            if a as usize >= n_actions {
+                return Err(PolicyError::ActionOutOfRange {
+                    state: s,
+                    action: a,
+                    n_actions,
+                });
+            }
+            probs[s * n_actions + a as usize] = 1.0;
+        }
+        Ok(TabularPolicy {
+            n_states: actions.len(),
+            n_actions,
+            probs,
+        })
+    }
+
+    /// Every action with probability `1 / n_actions` in every state.
+    pub fn uniform(n_states: usize, n_actions: usize) -> Result<Self, PolicyError> {
+        if n_actions == 0 {
+            return Err(PolicyError::NoActions);
+        }
+        Ok(TabularPolicy {
+            n_states,
+            n_actions,
+            probs: vec![1.0 / n_actions as f64; n_states * n_actions],
+        })
+    }
+
+    /// A table given row-major; every row must be a distribution (sum 1 within 1e-9).
+    pub fn from_table(
+        n_states: usize,
+        n_actions: usize,
+        probs: Vec<f64>,
+    ) -> Result<Self, PolicyError> {
+        if n_actions == 0 {
+            return Err(PolicyError::NoActions);
+        }
+        if probs.len() != n_states * n_actions {
+            return Err(PolicyError::Shape {
+                got: probs.len(),
+                n_states,
+                n_actions,
+            });
+        }
+        for (s, row) in probs.chunks_exact(n_actions).enumerate() {
+            let ok = row.iter().all(|p| p.is_finite() && *p >= 0.0);
+            let sum: f64 = row.iter().sum();
+            if !ok || (sum - 1.0).abs() > 1e-9 {
+                return Err(PolicyError::NotADistribution {
+                    state: s,
+                    sum: if ok { sum } else { f64::NAN },
+                });
+            }
+        }
+        Ok(TabularPolicy {
+            n_states,
+            n_actions,
+            probs,
+        })
+    }
+
+    /// The greedy policy of this table softened as in §4.1: `1 − ε` on the most probable
+    /// action (first maximum) and `ε / (A − 1)` on each other one.
+    pub fn softened(&self, eps: f64) -> Result<Self, PolicyError> {
+        if !(0.0..=1.0).contains(&eps) || self.n_actions < 2 {
+            return Err(PolicyError::BadEpsilon(eps));
+        }
+        let other = eps / (self.n_actions - 1) as f64;
+        let mut probs = vec![other; self.probs.len()];
+        for s in 0..self.n_states {
+            probs[s * self.n_actions + self.greedy_action(s) as usize] = 1.0 - eps;
+        }
+        Ok(TabularPolicy {
+            n_states: self.n_states,
+            n_actions: self.n_actions,
+            probs,
+        })
+    }
+
+    /// Number of states (rows).
+    pub fn n_states(&self) -> usize {
+        self.n_states
+    }
+
+    /// Number of actions (columns).
+    pub fn n_actions(&self) -> usize {
+        self.n_actions
+    }
+
+    /// The action distribution in state `s`. Panics if `s >= n_states` (a programming error).
+    pub fn row(&self, s: usize) -> &[f64] {
+        &self.probs[s * self.n_actions..(s + 1) * self.n_actions]
+    }
+
+    /// `π(a | s)`.
+    pub fn prob(&self, s: usize, a: usize) -> f64 {
+        self.probs[s * self.n_actions + a]
+    }
+
+    /// The most probable action in `s` (first maximum on ties).
+    pub fn greedy_action(&self, s: usize) -> u32 {
+        first_argmax(self.row(s)) as u32
+    }
+
+    /// The greedy action of every state.
+    pub fn greedy_actions(&self) -> Vec<u32> {
+        (0..self.n_states).map(|s| self.greedy_action(s)).collect()
+    }
+
+    /// The whole table, row-major.
+    pub fn as_slice(&self) -> &[f64] {
+        &self.probs
+    }
+}
+
+/// Index of the first maximum (the reference's `argmax` tie rule); 0 for an empty slice.
+pub fn first_argmax(values: &[f64]) -> usize {
+    let mut best = 0;
+    for (i, &v) in values.iter().enumerate() {
+        if v > values[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn greedy_uniform_and_softened_tables() {
+        let p = TabularPolicy::from_greedy_actions(&[2, 0], 4).unwrap();
+        assert_eq!(p.row(0), &[0.0, 0.0, 1.0, 0.0]);
+        assert_eq!(p.greedy_actions(), vec![2, 0]);
+        let s = p.softened(0.03).unwrap();
+        assert!((s.prob(0, 2) - 0.97).abs() < 1e-15);
+        assert!((s.prob(0, 1) - 0.01).abs() < 1e-15);
+        assert!((s.row(1).iter().sum::<f64>() - 1.0).abs() < 1e-15);
+        assert_eq!(s.greedy_action(1), 0);
+        let u = TabularPolicy::uniform(3, 8).unwrap();
+        assert_eq!(u.prob(2, 7), 0.125);
+        assert!(matches!(
+            TabularPolicy::from_greedy_actions(&[8], 8),
+            Err(PolicyError::ActionOutOfRange { action: 8, .. })
+        ));
+        assert!(p.softened(1.5).is_err());
+        assert!(TabularPolicy::from_table(1, 2, vec![0.5, 0.6]).is_err());
+        assert_eq!(first_argmax(&[1.0, 3.0, 3.0]), 1);
+    }
+}
