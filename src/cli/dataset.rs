@@ -25,9 +25,9 @@ pub enum DatasetCommand {
 pub fn run(args: DatasetArgs) -> anyhow::Result<ExitCode> {
     match args.command {
         DatasetCommand::Check { file } => {
-            let text = std::fs::read_to_string(&file)
+            let bytes = std::fs::read(&file)
                 .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", file.display()))?;
-            let dataset: ope::dataset::Dataset = serde_json::from_str(&text)
+            let dataset = ope::dataset::Dataset::from_json_slice(&bytes)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
             println!(
                 "{} episodes, feature_dim {}, n_actions {}",

@@ -80,5 +80,17 @@ pub struct Step {
     pub reward: f64,
 }
 
+mod error;
+mod json;
 mod transitions;
+mod validate;
+
+pub use error::DatasetError;
 pub use transitions::{Convention, TabularRow, Transitions};
+
+impl Dataset {
+    /// Total number of steps over all episodes.
+    pub fn n_steps(&self) -> usize {
+        self.episodes.iter().map(|e| e.steps.len()).sum()
+    }
+}

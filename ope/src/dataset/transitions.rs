@@ -8,6 +8,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::{Dataset, EpisodeEnd};
+
 /// Which data and estimator conventions to follow.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -23,10 +25,16 @@ pub enum Convention {
 /// Feature transitions `(x, a, r, x', done)` stored row-major in flat buffers, the layout the
 /// neural fitters train on without further copies.
 ///
-/// Target of row `i`: `rewards[i] + γ · (1 − done[i]) · V(x_next[i])`. Under the native
-/// convention a transition into a terminal exit step has its exit reward folded in
-/// (`r_t + γ r_exit`) and `done = true`; under the reference convention terminal rows are
-/// replicated once per action with `x' = 0` and `done = false` (no masking), as it did.
+/// Target of row `i`: `rewards[i] + γ · (1 − done[i]) · V(x_next[i])`.
+///
+/// Under the native convention ([`Dataset::transitions`]) there is one row per step that has
+/// an action and a successor step, in episode then time order: `(x_t, a_t, r_t, x_{t+1})`.
+/// A transition into the exit step of a terminated episode has the exit reward folded in
+/// (`r_t + γ r_exit`) and `done = true` (its `x'` is the exit step's features, never used for
+/// bootstrapping); every other row, including one into the final observation of a truncated
+/// episode, has `done = false`. A last step that has an action has no recorded successor and
+/// gives no row. Under the reference convention terminal rows are replicated once per action
+/// with `x' = 0` and `done = false` (no masking), as it did.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Transitions {
     /// Columns of every feature row.
@@ -45,7 +53,8 @@ pub struct Transitions {
     pub weights: Vec<f64>,
     /// `n_episodes × feature_dim` features of each episode's first state.
     pub x_init: Vec<f32>,
-    /// Offset of each episode's first row in the row buffers.
+    /// Offset of each episode's first row in the row buffers (an episode without rows has
+    /// the offset of the next one, so `episode_starts[e]..episode_starts[e + 1]` are its rows).
     pub episode_starts: Vec<usize>,
 }
 
@@ -58,6 +67,94 @@ impl Transitions {
     /// True when there are no rows.
     pub fn is_empty(&self) -> bool {
         self.actions.is_empty()
+    }
+
+    /// Number of episodes the rows came from (`x_init` has one row per episode).
+    pub fn n_episodes(&self) -> usize {
+        self.episode_starts.len()
+    }
+
+    /// The state features of row `i` (panics if `i >= len()`, like slice indexing).
+    pub fn x_row(&self, i: usize) -> &[f32] {
+        &self.x[i * self.feature_dim..(i + 1) * self.feature_dim]
+    }
+
+    /// The successor features of row `i` (panics if `i >= len()`, like slice indexing).
+    pub fn x_next_row(&self, i: usize) -> &[f32] {
+        &self.x_next[i * self.feature_dim..(i + 1) * self.feature_dim]
+    }
+
+    /// The weight of row `i`: 1 unless `weights` is filled.
+    pub fn weight(&self, i: usize) -> f64 {
+        self.weights.get(i).copied().unwrap_or(1.0)
+    }
+}
+
+impl Dataset {
+    /// The feature transitions under the native convention (see [`Transitions`]).
+    ///
+    /// Linear time, with every buffer allocated once at its final size. The dataset should be
+    /// valid ([`Dataset::validate`]); on an invalid one nothing panics, a feature vector of the
+    /// wrong length is cut or zero-padded to `feature_dim` and a non-final step without an
+    /// action gives no row.
+    pub fn transitions(&self) -> Transitions {
+        let d = self.feature_dim;
+        let n_rows: usize = self
+            .episodes
+            .iter()
+            .map(|ep| {
+                let n = ep.steps.len().saturating_sub(1);
+                ep.steps[..n].iter().filter(|s| s.action.is_some()).count()
+            })
+            .sum();
+        let n_episodes = self.episodes.len();
+        let mut out = Transitions {
+            feature_dim: d,
+            x: Vec::with_capacity(n_rows * d),
+            actions: Vec::with_capacity(n_rows),
+            rewards: Vec::with_capacity(n_rows),
+            x_next: Vec::with_capacity(n_rows * d),
+            done: Vec::with_capacity(n_rows),
+            weights: Vec::new(),
+            x_init: Vec::with_capacity(n_episodes * d),
+            episode_starts: Vec::with_capacity(n_episodes),
+        };
+        for episode in &self.episodes {
+            out.episode_starts.push(out.actions.len());
+            match episode.steps.first() {
+                Some(first) => push_features(&mut out.x_init, &first.features, d),
+                None => out.x_init.resize(out.x_init.len() + d, 0.0),
+            }
+            let terminated = episode.end == EpisodeEnd::Terminated;
+            let len = episode.steps.len();
+            for (t, pair) in episode.steps.windows(2).enumerate() {
+                let (step, next) = (&pair[0], &pair[1]);
+                let Some(action) = step.action else { continue };
+                let into_exit = terminated && t + 2 == len && next.action.is_none();
+                let (reward, done) = if into_exit {
+                    (step.reward + self.gamma * next.reward, true)
+                } else {
+                    (step.reward, false)
+                };
+                push_features(&mut out.x, &step.features, d);
+                push_features(&mut out.x_next, &next.features, d);
+                out.actions.push(action);
+                out.rewards.push(reward);
+                out.done.push(done);
+            }
+        }
+        out
+    }
+}
+
+/// Appends exactly `d` values: the row itself when it has the declared length.
+fn push_features(buf: &mut Vec<f32>, row: &[f32], d: usize) {
+    if row.len() == d {
+        buf.extend_from_slice(row);
+    } else {
+        let keep = row.len().min(d);
+        buf.extend_from_slice(&row[..keep]);
+        buf.resize(buf.len() + d - keep, 0.0);
     }
 }
 
@@ -80,4 +177,122 @@ pub struct TabularRow {
     pub reward: f64,
     /// Successor state, or `None` after truncation.
     pub next_state: Option<u32>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{Episode, Step, SCHEMA_VERSION};
+    use super::*;
+
+    fn step(x: f32, action: Option<u32>, reward: f64) -> Step {
+        Step {
+            features: vec![x, -x],
+            state: None,
+            action,
+            reward,
+        }
+    }
+
+    fn dataset(episodes: Vec<Episode>) -> Dataset {
+        let d = Dataset {
+            schema_version: SCHEMA_VERSION,
+            feature_dim: 2,
+            n_actions: 3,
+            gamma: 0.5,
+            n_states: None,
+            episodes,
+        };
+        d.validate().unwrap();
+        d
+    }
+
+    #[test]
+    fn terminated_episode_folds_the_exit_reward_into_its_last_transition() {
+        let d = dataset(vec![Episode {
+            id: 1,
+            end: EpisodeEnd::Terminated,
+            steps: vec![
+                step(1.0, Some(0), 0.25),
+                step(2.0, Some(2), 0.5),
+                step(3.0, None, -1.0),
+            ],
+        }]);
+        let tr = d.transitions();
+        assert_eq!(tr.len(), 2);
+        assert_eq!(tr.feature_dim, 2);
+        assert_eq!(tr.x, vec![1.0, -1.0, 2.0, -2.0]);
+        assert_eq!(tr.x_next, vec![2.0, -2.0, 3.0, -3.0]);
+        assert_eq!(tr.actions, vec![0, 2]);
+        // 0.5 + γ·(−1) with γ = 0.5.
+        assert_eq!(tr.rewards, vec![0.25, 0.0]);
+        assert_eq!(tr.done, vec![false, true]);
+        assert_eq!(tr.x_init, vec![1.0, -1.0]);
+        assert_eq!(tr.episode_starts, vec![0]);
+        assert!(tr.weights.is_empty());
+        assert_eq!(tr.weight(1), 1.0);
+        // The discounted return is preserved: Σ γ^t r_t = 0.25 + 0.5·0.5 + 0.25·(−1) = 0.25.
+        let ret: f64 = tr.rewards.iter().zip([1.0, 0.5]).map(|(r, g)| r * g).sum();
+        assert_eq!(ret, 0.25);
+    }
+
+    #[test]
+    fn truncated_episode_bootstraps_from_its_final_observation() {
+        let d = dataset(vec![
+            Episode {
+                id: 1,
+                end: EpisodeEnd::Truncated,
+                steps: vec![step(1.0, Some(1), 0.0), step(2.0, None, 0.0)],
+            },
+            // A last step with an action has no successor: one row, not two.
+            Episode {
+                id: 2,
+                end: EpisodeEnd::Truncated,
+                steps: vec![step(5.0, Some(0), 1.0), step(6.0, Some(1), 2.0)],
+            },
+            // A single action-less step (a terminal start state) gives no row at all.
+            Episode {
+                id: 3,
+                end: EpisodeEnd::Terminated,
+                steps: vec![step(7.0, None, 1.0)],
+            },
+            // A terminated episode cut before its exit step has no terminal row.
+            Episode {
+                id: 4,
+                end: EpisodeEnd::Terminated,
+                steps: vec![step(8.0, Some(2), 0.0), step(9.0, Some(2), 0.0)],
+            },
+        ]);
+        let tr = d.transitions();
+        assert_eq!(tr.len(), 3);
+        assert_eq!(tr.actions, vec![1, 0, 2]);
+        assert_eq!(tr.rewards, vec![0.0, 1.0, 0.0]);
+        assert_eq!(tr.done, vec![false, false, false]);
+        assert_eq!(tr.x, vec![1.0, -1.0, 5.0, -5.0, 8.0, -8.0]);
+        assert_eq!(tr.x_next, vec![2.0, -2.0, 6.0, -6.0, 9.0, -9.0]);
+        assert_eq!(tr.episode_starts, vec![0, 1, 2, 2]);
+        assert_eq!(tr.n_episodes(), 4);
+        assert_eq!(tr.x_init, vec![1.0, -1.0, 5.0, -5.0, 7.0, -7.0, 8.0, -8.0]);
+        assert_eq!(tr.x_row(2), &[8.0, -8.0]);
+        assert_eq!(tr.x_next_row(0), &[2.0, -2.0]);
+    }
+
+    #[test]
+    fn invalid_input_does_not_panic_and_keeps_rows_aligned() {
+        let mut d = dataset(vec![Episode {
+            id: 1,
+            end: EpisodeEnd::Truncated,
+            steps: vec![step(1.0, Some(1), 0.0), step(2.0, Some(0), 0.0)],
+        }]);
+        d.episodes[0].steps[0].features.push(4.0);
+        d.episodes[0].steps[1].features.pop();
+        d.episodes.push(Episode {
+            id: 2,
+            end: EpisodeEnd::Truncated,
+            steps: vec![],
+        });
+        let tr = d.transitions();
+        assert_eq!(tr.x, vec![1.0, -1.0]);
+        assert_eq!(tr.x_next, vec![2.0, 0.0]);
+        assert_eq!(tr.x_init.len(), 4);
+    }
 }
