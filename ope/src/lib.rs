@@ -7,9 +7,11 @@
 //! Where to look:
 //! - [`dataset`]: episodes, validation, the canonical JSON/CSV formats, transition views;
 //! - [`sepsis`]: the sepsis ICU simulator, its exact MDP and ground-truth policy values;
+//! - [`nn`]: small MLPs trained on one core (the function approximators of FQI/FQE/WIS/AM);
 //! - [`metrics`]: Spearman ρ, regret, regret@n and the selection rules (two-stage, …).
 
 pub mod dataset;
 pub mod metrics;
+pub mod nn;
 pub mod policy;
 pub mod sepsis;

@@ -1,0 +1,602 @@
+//! Fitting an [`Mlp`]: the losses the OPE models need, Adam, shuffled minibatches and Keras-style
+//! early stopping.
+//!
+//! The settings reproduce the reference study's `model.fit(batch_size=64, epochs=100,
+//! validation_split=0.1, callbacks=[EarlyStopping(patience=10, restore_best_weights=True)])`
+//! on TF 2.4 (sepsis spec §3.1):
+//! - the hold-out is the **last** 10 % of rows in dataset order (`split = ⌊n · 0.9⌋`), never
+//!   shuffled into training;
+//! - the training rows are reshuffled every epoch and visited in batches of 64 (the last batch
+//!   may be smaller); each batch's loss is the sum of per-row losses divided by the batch size;
+//! - early stopping monitors the hold-out loss with `min_delta = 0` (strict improvement) and
+//!   patience 10; the best weights are restored **only when the stop triggers** (TF 2.4); a fit
+//!   that runs all epochs keeps its last weights. [`RestoreBest`] also offers the other two
+//!   behaviours.
+//!
+//! Adam is TF's: `lr_t = lr · √(1 − β2^t) / (1 − β1^t)`, `w −= lr_t · m / (√v + ε)` with
+//! β1 = 0.9, β2 = 0.999, ε = 1e-7 pinned. Moments below the smallest normal `f32` are flushed
+//! to zero: a dead unit's first moment decays by 0.9 per step and would otherwise go subnormal
+//! after about one epoch, making every later step ~10 % slower (changing the CPU's
+//! flush-to-zero mode would need `unsafe`; this explicit flush is portable and deterministic).
+
+use super::mlp::{Mlp, MlpShape, Tape};
+use super::rng::{derive_seed, Rng};
+
+/// What a network is fitted to.
+#[derive(Debug, Clone, Copy)]
+pub enum Targets<'a> {
+    /// Squared error on one block of `block` outputs per row, averaged over the block.
+    ///
+    /// - Q-networks: `block = 1`, `select` = the taken actions (the selected-output MSE);
+    /// - AM's dynamics net: `block = 21`, `select` = actions (the Δx block of the action);
+    /// - plain regression: `select = None`, the whole output is the block.
+    ///
+    /// `y` holds `rows × block` targets.
+    BlockMse {
+        /// Outputs per block.
+        block: usize,
+        /// Block index per row, or `None` for a single block.
+        select: Option<&'a [u32]>,
+        /// Targets, `rows × block`.
+        y: &'a [f64],
+    },
+    /// Softmax cross-entropy against class labels (the behaviour classifier).
+    Classes {
+        /// Label of each row, `< outputs`.
+        labels: &'a [u32],
+    },
+}
+
+/// Which weights a fit ends with when early stopping is on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum RestoreBest {
+    /// TF 2.4: restore the best epoch's weights only if the stop triggered (the reference).
+    #[default]
+    OnStop,
+    /// Always end with the best epoch's weights (Keras ≥ 3.x behaviour).
+    Always,
+    /// Keep the last weights.
+    Never,
+}
+
+/// Hyperparameters of one fit. Every Adam constant is pinned here rather than inherited.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FitConfig {
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Adam β1.
+    pub beta1: f64,
+    /// Adam β2.
+    pub beta2: f64,
+    /// Adam ε (TF form: added to √v).
+    pub epsilon: f64,
+    /// Rows per minibatch.
+    pub batch_size: usize,
+    /// Maximum number of epochs.
+    pub max_epochs: usize,
+    /// Fraction of rows, taken from the end, held out for early stopping (0 disables it).
+    pub validation_split: f64,
+    /// Epochs without strict improvement before stopping.
+    pub patience: usize,
+    /// What to restore when stopping.
+    pub restore_best: RestoreBest,
+    /// Seed of the per-epoch shuffles.
+    pub shuffle_seed: u64,
+}
+
+impl Default for FitConfig {
+    /// The reference study's common fit settings with Adam lr 1e-3.
+    fn default() -> Self {
+        FitConfig {
+            learning_rate: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            epsilon: 1e-7,
+            batch_size: 64,
+            max_epochs: 100,
+            validation_split: 0.1,
+            patience: 10,
+            restore_best: RestoreBest::OnStop,
+            shuffle_seed: 0,
+        }
+    }
+}
+
+/// What happened during a fit.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FitReport {
+    /// Epochs actually run.
+    pub epochs: usize,
+    /// Mean training loss of each epoch (mean over batches' losses, like Keras' `loss`).
+    pub train_loss: Vec<f64>,
+    /// Hold-out loss after each epoch (empty without a hold-out).
+    pub val_loss: Vec<f64>,
+    /// Index of the epoch with the lowest hold-out loss, if any.
+    pub best_epoch: Option<usize>,
+    /// True when early stopping ended the fit.
+    pub stopped_early: bool,
+    /// True when the best epoch's weights were restored.
+    pub restored: bool,
+}
+
+/// Why a fit could not start. Only shape and label errors: the numerics themselves cannot fail.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FitError {
+    /// The feature buffer is not `rows × inputs`.
+    #[error("features hold {len} values, not a multiple of the network's {inputs} inputs")]
+    FeatureShape {
+        /// Values supplied.
+        len: usize,
+        /// Network input width.
+        inputs: usize,
+    },
+    /// A target buffer does not match the rows.
+    #[error("{what} holds {len} values, expected {expected}")]
+    TargetShape {
+        /// Which buffer.
+        what: &'static str,
+        /// Values supplied.
+        len: usize,
+        /// Values expected.
+        expected: usize,
+    },
+    /// A selected block or class index is out of range.
+    #[error("row {row}: index {index} is outside 0..{limit}")]
+    IndexOutOfRange {
+        /// Offending row.
+        row: usize,
+        /// Its index.
+        index: u32,
+        /// Exclusive bound.
+        limit: usize,
+    },
+    /// A target is NaN or infinite.
+    #[error("row {row}: target is not finite")]
+    NonFiniteTarget {
+        /// Offending row.
+        row: usize,
+    },
+    /// A hyperparameter is unusable.
+    #[error("invalid fit setting: {0}")]
+    Config(&'static str),
+}
+
+/// The loss of one row and its gradient with respect to the row's outputs.
+struct RowLoss<'a> {
+    targets: Targets<'a>,
+    weights: Option<&'a [f64]>,
+    outputs: usize,
+}
+
+impl RowLoss<'_> {
+    fn weight(&self, row: usize) -> f64 {
+        self.weights.map_or(1.0, |w| w[row])
+    }
+
+    /// Loss of `row` given its outputs `out`; when `grad` is given, adds `scale ·
+    /// ∂loss/∂out` into it.
+    fn eval(&self, row: usize, out: &[f32], grad: Option<(&mut [f32], f64)>) -> f64 {
+        let w = self.weight(row);
+        match self.targets {
+            Targets::BlockMse { block, select, y } => {
+                let b = select.map_or(0, |s| s[row] as usize);
+                let o = &out[b * block..(b + 1) * block];
+                let t = &y[row * block..(row + 1) * block];
+                let mut loss = 0.0;
+                for (p, q) in o.iter().zip(t) {
+                    let d = *p as f64 - q;
+                    loss += d * d;
+                }
+                if let Some((g, scale)) = grad {
+                    let c = 2.0 * w * scale / block as f64;
+                    for ((gi, p), q) in g[b * block..(b + 1) * block].iter_mut().zip(o).zip(t) {
+                        *gi += (c * (*p as f64 - q)) as f32;
+                    }
+                }
+                w * loss / block as f64
+            }
+            Targets::Classes { labels } => {
+                let label = labels[row] as usize;
+                let max = out.iter().fold(f32::NEG_INFINITY, |m, v| m.max(*v)) as f64;
+                let sum: f64 = out.iter().map(|v| (*v as f64 - max).exp()).sum();
+                let log_z = max + sum.ln();
+                if let Some((g, scale)) = grad {
+                    for (j, (gi, v)) in g.iter_mut().zip(out).enumerate() {
+                        let p = (*v as f64 - log_z).exp();
+                        let onehot = if j == label { 1.0 } else { 0.0 };
+                        *gi += (w * scale * (p - onehot)) as f32;
+                    }
+                }
+                w * (log_z - out[label] as f64)
+            }
+        }
+    }
+
+    fn validate(&self, rows: usize) -> Result<(), FitError> {
+        if let Some(w) = self.weights {
+            if w.len() != rows {
+                return Err(FitError::TargetShape {
+                    what: "weights",
+                    len: w.len(),
+                    expected: rows,
+                });
+            }
+            if let Some(row) = w.iter().position(|v| !v.is_finite() || *v < 0.0) {
+                return Err(FitError::NonFiniteTarget { row });
+            }
+        }
+        match self.targets {
+            Targets::BlockMse { block, select, y } => {
+                if block == 0 || !self.outputs.is_multiple_of(block) {
+                    return Err(FitError::Config("block must divide the output width"));
+                }
+                if y.len() != rows * block {
+                    return Err(FitError::TargetShape {
+                        what: "targets",
+                        len: y.len(),
+                        expected: rows * block,
+                    });
+                }
+                if let Some(row) = y.iter().position(|v| !v.is_finite()) {
+                    return Err(FitError::NonFiniteTarget { row: row / block });
+                }
+                let n_blocks = self.outputs / block;
+                match select {
+                    Some(s) => {
+                        if s.len() != rows {
+                            return Err(FitError::TargetShape {
+                                what: "selected blocks",
+                                len: s.len(),
+                                expected: rows,
+                            });
+                        }
+                        check_indices(s, n_blocks)?;
+                    }
+                    None if n_blocks != 1 => {
+                        return Err(FitError::Config(
+                            "without a selection the block is the whole output",
+                        ))
+                    }
+                    None => {}
+                }
+            }
+            Targets::Classes { labels } => {
+                if labels.len() != rows {
+                    return Err(FitError::TargetShape {
+                        what: "labels",
+                        len: labels.len(),
+                        expected: rows,
+                    });
+                }
+                check_indices(labels, self.outputs)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+fn check_indices(idx: &[u32], limit: usize) -> Result<(), FitError> {
+    match idx.iter().position(|a| *a as usize >= limit) {
+        Some(row) => Err(FitError::IndexOutOfRange {
+            row,
+            index: idx[row],
+            limit,
+        }),
+        None => Ok(()),
+    }
+}
+
+/// The verdict of [`EarlyStopping`] on one epoch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Epoch {
+    /// Strictly better than every earlier epoch: remember these weights.
+    Improved,
+    /// Not better, patience left.
+    Worse,
+    /// Patience exhausted: stop now.
+    Stop,
+}
+
+/// TF 2.4's `EarlyStopping(monitor="val_loss", min_delta=0, patience)` decision rule.
+#[derive(Debug, Clone)]
+pub struct EarlyStopping {
+    best: f64,
+    wait: usize,
+    patience: usize,
+}
+
+impl EarlyStopping {
+    /// A fresh monitor (best = +∞).
+    pub fn new(patience: usize) -> Self {
+        EarlyStopping {
+            best: f64::INFINITY,
+            wait: 0,
+            patience,
+        }
+    }
+
+    /// Feeds one epoch's monitored loss. Improvement is strict (`min_delta = 0`); a NaN never
+    /// improves.
+    pub fn on_epoch_end(&mut self, loss: f64) -> Epoch {
+        if loss < self.best {
+            self.best = loss;
+            self.wait = 0;
+            Epoch::Improved
+        } else {
+            self.wait += 1;
+            if self.wait >= self.patience {
+                Epoch::Stop
+            } else {
+                Epoch::Worse
+            }
+        }
+    }
+}
+
+/// Adam state for one parameter buffer.
+struct Adam {
+    m: Vec<f32>,
+    v: Vec<f32>,
+    t: u64,
+    lr: f64,
+    beta1: f64,
+    beta2: f64,
+    epsilon: f64,
+}
+
+impl Adam {
+    fn new(n: usize, cfg: &FitConfig) -> Self {
+        Adam {
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+            t: 0,
+            lr: cfg.learning_rate,
+            beta1: cfg.beta1,
+            beta2: cfg.beta2,
+            epsilon: cfg.epsilon,
+        }
+    }
+
+    fn step(&mut self, params: &mut [f32], grad: &[f32]) {
+        self.t += 1;
+        let t = self.t as i32;
+        let lr_t =
+            (self.lr * (1.0 - self.beta2.powi(t)).sqrt() / (1.0 - self.beta1.powi(t))) as f32;
+        let (b1, b2, eps) = (self.beta1 as f32, self.beta2 as f32, self.epsilon as f32);
+        let (c1, c2) = (1.0 - b1, 1.0 - b2);
+        for (((p, g), m), v) in params
+            .iter_mut()
+            .zip(grad)
+            .zip(self.m.iter_mut())
+            .zip(self.v.iter_mut())
+        {
+            let mi = b1 * *m + c1 * g;
+            let vi = b2 * *v + c2 * g * g;
+            // Flush would-be subnormal moments to zero (see the module docs).
+            *m = if mi.abs() < f32::MIN_POSITIVE {
+                0.0
+            } else {
+                mi
+            };
+            *v = if vi < f32::MIN_POSITIVE { 0.0 } else { vi };
+            *p -= lr_t * *m / (v.sqrt() + eps);
+        }
+    }
+}
+
+/// A fit's inputs: `x` is `rows × inputs` row-major.
+#[derive(Debug, Clone, Copy)]
+pub struct TrainSet<'a> {
+    /// Features.
+    pub x: &'a [f32],
+    /// What to fit.
+    pub targets: Targets<'a>,
+    /// Optional per-row loss weights (merged duplicate rows); `None` means 1.
+    pub weights: Option<&'a [f64]>,
+}
+
+/// Fits `model` in place and reports the loss curves.
+pub fn fit(model: &mut Mlp, data: TrainSet<'_>, cfg: &FitConfig) -> Result<FitReport, FitError> {
+    let shape: MlpShape = model.shape().clone();
+    let inputs = shape.inputs;
+    if inputs == 0 || !data.x.len().is_multiple_of(inputs) {
+        return Err(FitError::FeatureShape {
+            len: data.x.len(),
+            inputs,
+        });
+    }
+    if cfg.batch_size == 0 {
+        return Err(FitError::Config("batch size must be positive"));
+    }
+    if !(0.0..1.0).contains(&cfg.validation_split) {
+        return Err(FitError::Config("validation split must be in [0, 1)"));
+    }
+    if !(cfg.learning_rate.is_finite() && cfg.learning_rate > 0.0) {
+        return Err(FitError::Config("learning rate must be positive"));
+    }
+    let rows = data.x.len() / inputs;
+    let loss = RowLoss {
+        targets: data.targets,
+        weights: data.weights,
+        outputs: shape.outputs,
+    };
+    loss.validate(rows)?;
+
+    // Keras: split_at = int(n · (1 − validation_split)); the hold-out is rows[split_at..].
+    let split = if cfg.validation_split > 0.0 {
+        (rows as f64 * (1.0 - cfg.validation_split)) as usize
+    } else {
+        rows
+    };
+    let has_val = split < rows;
+    let batch = cfg.batch_size;
+    let outputs = shape.outputs;
+
+    let mut tape = Tape::new(&shape, batch);
+    let mut val_tape = Tape::new(&shape, 0);
+    let mut xb = vec![0.0f32; batch * inputs];
+    let mut grad = vec![0.0f32; shape.n_params()];
+    let mut adam = Adam::new(shape.n_params(), cfg);
+    let mut order: Vec<usize> = (0..split).collect();
+    let mut rng = Rng::new(derive_seed(cfg.shuffle_seed, 0x5348_5546));
+
+    let mut report = FitReport {
+        epochs: 0,
+        train_loss: Vec::new(),
+        val_loss: Vec::new(),
+        best_epoch: None,
+        stopped_early: false,
+        restored: false,
+    };
+    let mut stopper = EarlyStopping::new(cfg.patience);
+    let mut best_params: Option<Vec<f32>> = None;
+
+    for epoch in 0..cfg.max_epochs {
+        rng.shuffle(&mut order);
+        let mut loss_sum = 0.0;
+        let mut n_batches = 0usize;
+        for idx in order.chunks(batch) {
+            let n = idx.len();
+            for (dst, &r) in xb.chunks_exact_mut(inputs).zip(idx) {
+                dst.copy_from_slice(&data.x[r * inputs..(r + 1) * inputs]);
+            }
+            model.forward(&xb[..n * inputs], n, &mut tape);
+            let (out, delta) = tape.output_and_delta(n);
+            delta.fill(0.0);
+            let scale = 1.0 / n as f64;
+            let mut batch_loss = 0.0;
+            for (k, &r) in idx.iter().enumerate() {
+                let o = &out[k * outputs..(k + 1) * outputs];
+                let g = &mut delta[k * outputs..(k + 1) * outputs];
+                batch_loss += loss.eval(r, o, Some((g, scale)));
+            }
+            loss_sum += batch_loss * scale;
+            n_batches += 1;
+            model.backward(&xb[..n * inputs], n, &mut tape, &mut grad);
+            adam.step(model.params_mut(), &grad);
+        }
+        report.epochs = epoch + 1;
+        report.train_loss.push(if n_batches > 0 {
+            loss_sum / n_batches as f64
+        } else {
+            0.0
+        });
+
+        if !has_val {
+            continue;
+        }
+        let val = holdout_loss(model, &data, &loss, split, rows, &mut val_tape);
+        report.val_loss.push(val);
+        match stopper.on_epoch_end(val) {
+            Epoch::Improved => {
+                report.best_epoch = Some(epoch);
+                if cfg.restore_best != RestoreBest::Never {
+                    match &mut best_params {
+                        Some(b) => b.copy_from_slice(model.params()),
+                        None => best_params = Some(model.params().to_vec()),
+                    }
+                }
+            }
+            Epoch::Worse => {}
+            Epoch::Stop => {
+                report.stopped_early = true;
+                break;
+            }
+        }
+    }
+    let restore = match cfg.restore_best {
+        RestoreBest::OnStop => report.stopped_early,
+        RestoreBest::Always => true,
+        RestoreBest::Never => false,
+    };
+    if restore {
+        if let Some(b) = best_params {
+            model.params_mut().copy_from_slice(&b);
+            report.restored = true;
+        }
+    }
+    Ok(report)
+}
+
+/// Mean loss over the hold-out rows `split..rows` (weighted rows count with their weight, the
+/// sum divided by the number of rows, as Keras' evaluation does).
+fn holdout_loss(
+    model: &Mlp,
+    data: &TrainSet<'_>,
+    loss: &RowLoss<'_>,
+    split: usize,
+    rows: usize,
+    tape: &mut Tape,
+) -> f64 {
+    const BLOCK: usize = 1024;
+    let inputs = model.shape().inputs;
+    let outputs = model.shape().outputs;
+    let mut total = 0.0;
+    let mut start = split;
+    while start < rows {
+        let end = (start + BLOCK).min(rows);
+        let n = end - start;
+        model.forward(&data.x[start * inputs..end * inputs], n, tape);
+        let out = tape.output(n);
+        for k in 0..n {
+            total += loss.eval(start + k, &out[k * outputs..(k + 1) * outputs], None);
+        }
+        start = end;
+    }
+    total / (rows - split) as f64
+}
+
+/// The loss of `model` on every row of `data` (mean per row), for tests and diagnostics.
+pub fn mean_loss(model: &Mlp, data: TrainSet<'_>) -> Result<f64, FitError> {
+    let inputs = model.shape().inputs;
+    if inputs == 0 || !data.x.len().is_multiple_of(inputs) {
+        return Err(FitError::FeatureShape {
+            len: data.x.len(),
+            inputs,
+        });
+    }
+    let rows = data.x.len() / inputs;
+    let loss = RowLoss {
+        targets: data.targets,
+        weights: data.weights,
+        outputs: model.shape().outputs,
+    };
+    loss.validate(rows)?;
+    if rows == 0 {
+        return Ok(0.0);
+    }
+    let mut tape = Tape::new(model.shape(), 0);
+    Ok(holdout_loss(model, &data, &loss, 0, rows, &mut tape))
+}
+
+/// ∂(mean loss)/∂params over all rows of `data` in one batch: exposed for gradient checks.
+pub fn full_gradient(model: &Mlp, data: TrainSet<'_>) -> Result<Vec<f32>, FitError> {
+    let shape = model.shape().clone();
+    let inputs = shape.inputs;
+    if inputs == 0 || !data.x.len().is_multiple_of(inputs) {
+        return Err(FitError::FeatureShape {
+            len: data.x.len(),
+            inputs,
+        });
+    }
+    let rows = data.x.len() / inputs;
+    let loss = RowLoss {
+        targets: data.targets,
+        weights: data.weights,
+        outputs: shape.outputs,
+    };
+    loss.validate(rows)?;
+    let mut tape = Tape::new(&shape, rows);
+    model.forward(data.x, rows, &mut tape);
+    let (out, delta) = tape.output_and_delta(rows);
+    delta.fill(0.0);
+    let scale = 1.0 / rows.max(1) as f64;
+    for r in 0..rows {
+        let o = &out[r * shape.outputs..(r + 1) * shape.outputs];
+        let g = &mut delta[r * shape.outputs..(r + 1) * shape.outputs];
+        loss.eval(r, o, Some((g, scale)));
+    }
+    let mut grad = vec![0.0f32; shape.n_params()];
+    model.backward(data.x, rows, &mut tape, &mut grad);
+    Ok(grad)
+}
