@@ -9,13 +9,16 @@
 //! - [`Mlp`], [`MlpShape`]: the network (Glorot-uniform weights, zero biases, ReLU hidden
 //!   layers, linear output);
 //! - [`fit`], [`FitConfig`], [`Targets`]: training with the reference study's Keras settings;
+//! - [`Mlp::to_bytes`], [`Mlp::from_bytes`]: compact versioned bytes for storage and shipping;
 //! - [`rng`]: the seeded generator used for initialisation and shuffles.
 
+mod bytes;
 pub mod gemm;
 mod mlp;
 pub mod rng;
 mod train;
 
+pub use bytes::{ModelBytesError, MODEL_FORMAT_VERSION};
 pub use mlp::{Mlp, MlpShape};
 pub use train::{
     fit, full_gradient, mean_loss, EarlyStopping, Epoch, FitConfig, FitError, FitReport,
