@@ -9,20 +9,20 @@
 //! - **Verified reads.** Every read re-hashes the bytes. A file whose hash no longer matches
 //!   its name (bit rot, a truncated copy made by hand) is deleted and reported as a miss, so
 //!   the caller fetches a good copy instead of computing on corrupt input.
+//!
+//! Names are [`ArtifactHash`]es, which can only hold 64 lowercase hex digits, so no caller can
+//! build a path out of an arbitrary string.
 
 use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use opesel_protocol::ArtifactHash;
 use sha2::{Digest, Sha256};
 
 /// Failure of a cache operation.
 #[derive(Debug, thiserror::Error)]
 pub enum CacheError {
-    /// A name that is not 64 lowercase hex digits: refusing it keeps callers from building
-    /// paths out of arbitrary strings.
-    #[error("invalid artifact hash {0:?}: expected 64 lowercase hex digits")]
-    InvalidHash(String),
     /// Bytes offered under a hash they do not have.
     #[error("artifact bytes hash to {actual}, not the expected {expected}")]
     HashMismatch {
@@ -46,14 +46,10 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     hex::encode(Sha256::digest(bytes))
 }
 
-/// Checks that `hash` is a well-formed artifact name (64 lowercase hex digits).
-pub fn validate_hash(hash: &str) -> Result<(), CacheError> {
-    let ok = hash.len() == 64 && hash.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f'));
-    if ok {
-        Ok(())
-    } else {
-        Err(CacheError::InvalidHash(hash.to_owned()))
-    }
+/// The [`ArtifactHash`] of `bytes`.
+pub fn artifact_hash(bytes: &[u8]) -> ArtifactHash {
+    ArtifactHash::parse(&sha256_hex(bytes))
+        .unwrap_or_else(|_| unreachable!("lowercase hex SHA-256 is a canonical artifact hash"))
 }
 
 /// The artifact cache rooted at one directory.
@@ -80,16 +76,15 @@ impl ArtifactCache {
 
     /// Returns the verified bytes of `hash`, or `None` when it is not cached (a corrupt copy
     /// is removed and counts as not cached).
-    pub fn get(&self, hash: &str) -> Result<Option<Vec<u8>>, CacheError> {
-        validate_hash(hash)?;
-        let path = self.artifacts.join(hash);
+    pub fn get(&self, hash: &ArtifactHash) -> Result<Option<Vec<u8>>, CacheError> {
+        let path = self.artifacts.join(hash.as_str());
         let bytes = match fs::read(&path) {
             Ok(bytes) => bytes,
             Err(err) if err.kind() == std::io::ErrorKind::NotFound => return Ok(None),
             Err(source) => return Err(io_error(&path, source)),
         };
         let actual = sha256_hex(&bytes);
-        if actual != hash {
+        if actual != hash.as_str() {
             tracing::warn!(%hash, %actual, "removing corrupt cached artifact");
             match fs::remove_file(&path) {
                 Ok(()) => {}
@@ -102,28 +97,27 @@ impl ArtifactCache {
     }
 
     /// Stores `bytes` under their hash and returns it.
-    pub fn put(&self, bytes: &[u8]) -> Result<String, CacheError> {
-        let hash = sha256_hex(bytes);
+    pub fn put(&self, bytes: &[u8]) -> Result<ArtifactHash, CacheError> {
+        let hash = artifact_hash(bytes);
         self.write_atomically(&hash, bytes)?;
         Ok(hash)
     }
 
     /// Stores `bytes` that must hash to `expected` (e.g. bytes just downloaded under that
     /// name); a mismatch stores nothing.
-    pub fn put_verified(&self, expected: &str, bytes: &[u8]) -> Result<(), CacheError> {
-        validate_hash(expected)?;
+    pub fn put_verified(&self, expected: &ArtifactHash, bytes: &[u8]) -> Result<(), CacheError> {
         let actual = sha256_hex(bytes);
-        if actual != expected {
+        if actual != expected.as_str() {
             return Err(CacheError::HashMismatch {
-                expected: expected.to_owned(),
+                expected: expected.to_string(),
                 actual,
             });
         }
         self.write_atomically(expected, bytes)
     }
 
-    fn write_atomically(&self, hash: &str, bytes: &[u8]) -> Result<(), CacheError> {
-        let dest = self.artifacts.join(hash);
+    fn write_atomically(&self, hash: &ArtifactHash, bytes: &[u8]) -> Result<(), CacheError> {
+        let dest = self.artifacts.join(hash.as_str());
         if dest.exists() {
             // Content addressing: an existing file with this name is either these very bytes
             // or corrupt, and `get` detects and removes the latter.
@@ -180,7 +174,7 @@ mod tests {
         let hash = cache.put(b"abc").unwrap();
         // The standard SHA-256 test vector of "abc".
         assert_eq!(
-            hash,
+            hash.as_str(),
             "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
         );
         assert_eq!(cache.get(&hash).unwrap().as_deref(), Some(&b"abc"[..]));
@@ -192,7 +186,7 @@ mod tests {
     fn missing_artifact_is_a_miss() {
         let dir = tempfile::tempdir().unwrap();
         let cache = ArtifactCache::open(dir.path()).unwrap();
-        assert_eq!(cache.get(&sha256_hex(b"never stored")).unwrap(), None);
+        assert_eq!(cache.get(&artifact_hash(b"never stored")).unwrap(), None);
     }
 
     #[test]
@@ -200,7 +194,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let cache = ArtifactCache::open(dir.path()).unwrap();
         let hash = cache.put(b"original bytes").unwrap();
-        let path = dir.path().join("artifacts").join(&hash);
+        let path = dir.path().join("artifacts").join(hash.as_str());
         fs::write(&path, b"flipped bytes").unwrap();
         assert_eq!(cache.get(&hash).unwrap(), None);
         assert!(!path.exists());
@@ -216,22 +210,9 @@ mod tests {
     fn put_verified_rejects_bytes_under_the_wrong_name() {
         let dir = tempfile::tempdir().unwrap();
         let cache = ArtifactCache::open(dir.path()).unwrap();
-        let wrong = sha256_hex(b"other");
+        let wrong = artifact_hash(b"other");
         let err = cache.put_verified(&wrong, b"payload").unwrap_err();
         assert!(matches!(err, CacheError::HashMismatch { .. }), "{err}");
         assert_eq!(cache.get(&wrong).unwrap(), None);
-    }
-
-    #[test]
-    fn malformed_hashes_never_become_paths() {
-        let dir = tempfile::tempdir().unwrap();
-        let cache = ArtifactCache::open(dir.path()).unwrap();
-        for bad in ["../etc/passwd", "ABC", "", &"g".repeat(64), &"A".repeat(64)] {
-            assert!(matches!(cache.get(bad), Err(CacheError::InvalidHash(_))));
-            assert!(matches!(
-                cache.put_verified(bad, b"x"),
-                Err(CacheError::InvalidHash(_))
-            ));
-        }
     }
 }

@@ -8,14 +8,22 @@
 //! - [`cputime`]: the thread CPU time each result reports;
 //! - [`backoff`]: exponential backoff with jitter for network faults;
 //! - [`cancel`]: the cooperative cancel flag job code polls;
-//! - [`error`]: job failures classified as retryable or not.
+//! - [`error`]: job failures classified as retryable or not;
+//! - [`client`]: the coordinator's worker API over HTTP, errors classified for retrying;
+//! - [`runner`]: the [`JobRunner`] seam between the claim loop and the kernels;
+//! - [`worker`]: the claim loop, heartbeats, delivery and graceful shutdown.
 
 pub mod backoff;
 pub mod cache;
 pub mod cancel;
+pub mod client;
 pub mod cputime;
 pub mod error;
 pub mod outbox;
+pub mod runner;
+pub mod worker;
 
 pub use cancel::CancelFlag;
 pub use error::JobError;
+pub use runner::{JobInputs, JobOutput, JobRunner, OutputArtifacts};
+pub use worker::{StatsSnapshot, Worker, WorkerConfig, WorkerError, WorkerStats};

@@ -1,0 +1,239 @@
+//! The HTTP client of the coordinator's worker API, with errors classified for retrying.
+//!
+//! Every call maps the response to one of three outcomes the worker acts on differently:
+//! success; a **transient** fault (connection refused or reset, timeout, 5xx, 429, a body that
+//! does not decode) that is retried with backoff; or a **definite** answer (409 stale lease or
+//! cancelled, another 4xx) that retrying cannot change.
+
+use std::time::Duration;
+
+use opesel_protocol::jobs::{
+    ArtifactInfo, ClaimRequest, ClaimResponse, CompleteRequest, CompleteResponse, FailRequest,
+    FailResponse, HeartbeatRequest, HeartbeatResponse, ReleaseRequest, ReleaseResponse,
+};
+use opesel_protocol::{ArtifactHash, ErrorBody, JobId};
+use reqwest::StatusCode;
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+
+/// Why a coordinator call did not succeed.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// The request did not get an HTTP answer (refused, reset, timed out).
+    #[error("coordinator unreachable: {0}")]
+    Network(String),
+    /// The coordinator answered with a status that means "try again later" (5xx, 429).
+    #[error("coordinator unavailable ({status}): {message}")]
+    Unavailable {
+        /// The HTTP status.
+        status: u16,
+        /// The error message, when the body had one.
+        message: String,
+    },
+    /// 409: the lease is stale or the job cancelled; the worker must drop the job.
+    #[error("conflict ({code}): {message}")]
+    Conflict {
+        /// `stale_lease`, `job_cancelled` or `conflict`.
+        code: String,
+        /// The coordinator's explanation.
+        message: String,
+    },
+    /// Any other 4xx: the request itself is wrong and will be wrong again.
+    #[error("coordinator rejected the request ({status} {code}): {message}")]
+    Rejected {
+        /// The HTTP status.
+        status: u16,
+        /// The error code of the body.
+        code: String,
+        /// The coordinator's explanation.
+        message: String,
+    },
+    /// A 2xx whose body is not what the protocol says (e.g. a proxy page, or a truncated
+    /// body); treated as transient.
+    #[error("cannot decode the coordinator's response: {0}")]
+    Decode(String),
+}
+
+impl ClientError {
+    /// Whether the same request may succeed later.
+    pub fn is_transient(&self) -> bool {
+        matches!(
+            self,
+            ClientError::Network(_) | ClientError::Unavailable { .. } | ClientError::Decode(_)
+        )
+    }
+}
+
+/// How long a request may take beyond the long-poll wait before it counts as a network fault.
+const REQUEST_TIMEOUT: Duration = Duration::from_secs(30);
+/// Artifact transfers can be large (datasets of tens of MB).
+const ARTIFACT_TIMEOUT: Duration = Duration::from_secs(300);
+
+/// A client of one coordinator, authenticated by one bearer token. Cheap to clone.
+#[derive(Debug, Clone)]
+pub struct CoordinatorClient {
+    http: reqwest::Client,
+    base: String,
+    token: String,
+}
+
+impl CoordinatorClient {
+    /// A client of the coordinator at `base_url` (e.g. `http://127.0.0.1:8080`).
+    pub fn new(base_url: &str, token: &str) -> Result<Self, ClientError> {
+        let http = reqwest::Client::builder()
+            .connect_timeout(Duration::from_secs(5))
+            .build()
+            .map_err(|e| ClientError::Network(format!("cannot build HTTP client: {e}")))?;
+        Ok(Self {
+            http,
+            base: base_url.trim_end_matches('/').to_owned(),
+            token: token.to_owned(),
+        })
+    }
+
+    /// `POST /v1/jobs/claim`, long-polling up to `request.wait_ms`.
+    pub async fn claim(&self, request: &ClaimRequest) -> Result<ClaimResponse, ClientError> {
+        let timeout = REQUEST_TIMEOUT + Duration::from_millis(request.wait_ms);
+        self.post_json("/v1/jobs/claim", request, timeout).await
+    }
+
+    /// `POST /v1/jobs/{id}/heartbeat`.
+    pub async fn heartbeat(
+        &self,
+        job: JobId,
+        request: &HeartbeatRequest,
+    ) -> Result<HeartbeatResponse, ClientError> {
+        let path = format!("/v1/jobs/{job}/heartbeat");
+        self.post_json(&path, request, REQUEST_TIMEOUT).await
+    }
+
+    /// `POST /v1/jobs/{id}/complete`.
+    pub async fn complete(
+        &self,
+        job: JobId,
+        request: &CompleteRequest,
+    ) -> Result<CompleteResponse, ClientError> {
+        let path = format!("/v1/jobs/{job}/complete");
+        self.post_json(&path, request, REQUEST_TIMEOUT).await
+    }
+
+    /// `POST /v1/jobs/{id}/fail`.
+    pub async fn fail(
+        &self,
+        job: JobId,
+        request: &FailRequest,
+    ) -> Result<FailResponse, ClientError> {
+        let path = format!("/v1/jobs/{job}/fail");
+        self.post_json(&path, request, REQUEST_TIMEOUT).await
+    }
+
+    /// `POST /v1/jobs/{id}/release`.
+    pub async fn release(
+        &self,
+        job: JobId,
+        request: &ReleaseRequest,
+    ) -> Result<ReleaseResponse, ClientError> {
+        let path = format!("/v1/jobs/{job}/release");
+        self.post_json(&path, request, REQUEST_TIMEOUT).await
+    }
+
+    /// `GET /v1/artifacts/{sha256}`: the raw bytes (the caller verifies the hash).
+    pub async fn get_artifact(&self, hash: &ArtifactHash) -> Result<Vec<u8>, ClientError> {
+        let url = format!("{}/v1/artifacts/{hash}", self.base);
+        let response = self
+            .http
+            .get(url)
+            .bearer_auth(&self.token)
+            .timeout(ARTIFACT_TIMEOUT)
+            .send()
+            .await
+            .map_err(network)?;
+        let response = check_status(response).await?;
+        let bytes = response.bytes().await.map_err(network)?;
+        Ok(bytes.to_vec())
+    }
+
+    /// `PUT /v1/artifacts/{sha256}` of `bytes` (idempotent on the coordinator).
+    pub async fn put_artifact(
+        &self,
+        hash: &ArtifactHash,
+        bytes: Vec<u8>,
+    ) -> Result<ArtifactInfo, ClientError> {
+        let url = format!("{}/v1/artifacts/{hash}", self.base);
+        let response = self
+            .http
+            .put(url)
+            .bearer_auth(&self.token)
+            .header(reqwest::header::CONTENT_TYPE, "application/octet-stream")
+            .timeout(ARTIFACT_TIMEOUT)
+            .body(bytes)
+            .send()
+            .await
+            .map_err(network)?;
+        decode(check_status(response).await?).await
+    }
+
+    async fn post_json<B: Serialize, R: DeserializeOwned>(
+        &self,
+        path: &str,
+        body: &B,
+        timeout: Duration,
+    ) -> Result<R, ClientError> {
+        let response = self
+            .http
+            .post(format!("{}{path}", self.base))
+            .bearer_auth(&self.token)
+            .timeout(timeout)
+            .json(body)
+            .send()
+            .await
+            .map_err(network)?;
+        decode(check_status(response).await?).await
+    }
+}
+
+fn network(err: reqwest::Error) -> ClientError {
+    // `reqwest` folds the cause chain into Display only partly; include it for diagnosis.
+    let mut message = err.to_string();
+    let mut source = std::error::Error::source(&err);
+    while let Some(cause) = source {
+        message.push_str(": ");
+        message.push_str(&cause.to_string());
+        source = cause.source();
+    }
+    ClientError::Network(message)
+}
+
+async fn decode<R: DeserializeOwned>(response: reqwest::Response) -> Result<R, ClientError> {
+    let bytes = response.bytes().await.map_err(network)?;
+    serde_json::from_slice(&bytes).map_err(|e| ClientError::Decode(e.to_string()))
+}
+
+/// Passes a 2xx through and turns anything else into a classified [`ClientError`].
+async fn check_status(response: reqwest::Response) -> Result<reqwest::Response, ClientError> {
+    let status = response.status();
+    if status.is_success() {
+        return Ok(response);
+    }
+    let text = response.text().await.unwrap_or_default();
+    let (code, message) = match serde_json::from_str::<ErrorBody>(&text) {
+        Ok(body) => (body.error.code, body.error.message),
+        Err(_) => (String::new(), text.chars().take(500).collect()),
+    };
+    Err(
+        if status.is_server_error() || status == StatusCode::TOO_MANY_REQUESTS {
+            ClientError::Unavailable {
+                status: status.as_u16(),
+                message,
+            }
+        } else if status == StatusCode::CONFLICT {
+            ClientError::Conflict { code, message }
+        } else {
+            ClientError::Rejected {
+                status: status.as_u16(),
+                code,
+                message,
+            }
+        },
+    )
+}
