@@ -80,11 +80,15 @@ pub struct Step {
     pub reward: f64,
 }
 
+mod csv;
 mod error;
 mod json;
+#[cfg(test)]
+mod testutil;
 mod transitions;
 mod validate;
 
+pub use csv::CsvOptions;
 pub use error::DatasetError;
 pub use transitions::{Convention, TabularRow, Transitions};
 
