@@ -7,14 +7,24 @@
 //!
 //! - [`state`]: encoding, classes, features, actions;
 //! - [`dynamics`]: the §1.5 transition rules, shared by the sampler and the exact tensor;
-//! - [`mdp`]: the exact MDP, policy evaluation and policy iteration.
+//! - [`mdp`]: the exact MDP, policy evaluation and policy iteration;
+//! - [`rng`] and [`sampler`]: the reference's MT19937 stream and episode sampler;
+//! - [`convert`]: datasets in both conventions and the reference's row views.
 
+pub mod convert;
 pub mod dynamics;
 mod linalg;
 pub mod mdp;
+pub mod rng;
+pub mod sampler;
 pub mod state;
 
+pub use convert::{
+    generate, nn_transitions, simulate, summarize, tabular_rows, to_dataset, GenerateOptions,
+    GenerationSummary,
+};
 pub use mdp::SepsisMdp;
+pub use sampler::{Behavior, RawEpisode, Sampler};
 pub use state::{
     features, state_class, Action, State, StateClass, DEATH, DISCHARGE, FEATURE_DIM, GAMMA,
     MAX_STEPS, N_ACTIONS, N_REAL_STATES, N_STATES,
@@ -45,6 +55,15 @@ pub enum SepsisError {
     /// A policy table could not be built.
     #[error(transparent)]
     Policy(#[from] crate::policy::PolicyError),
+    /// A policy name that is not `random`, `optimal`, `epsilon-greedy:EPS` or `constant:A`.
+    #[error("unknown policy {0:?} (expected random, optimal, epsilon-greedy:EPS or constant:A)")]
+    UnknownPolicy(String),
+    /// ε outside `[0, 1]`.
+    #[error("epsilon {0} must be in [0, 1]")]
+    BadEpsilon(f64),
+    /// Datasets with different headers cannot be concatenated.
+    #[error("datasets to concatenate have different headers")]
+    IncompatibleDatasets,
     /// Policy iteration did not settle (cannot happen on this MDP; guards the loop).
     #[error("policy iteration did not converge")]
     NoConvergence,
