@@ -12,6 +12,7 @@
 
 pub mod dataset;
 pub mod metrics;
+pub mod neural;
 pub mod nn;
 pub mod policy;
 pub mod sepsis;

@@ -1,0 +1,295 @@
+//! Neural FQE (spec §4.3), WDR-FQE (§4.4) and the FQI-value and RMS-TDE baselines (§4.5).
+
+use super::fqi::{fit_q_net, split_at};
+use super::rows::{predict_rows, row_max, DistinctRows, EpisodeSlots, MergedRows};
+use super::wis::slot_ratios;
+use super::{check_transitions, clip, NetSettings, NeuralError, Speedups};
+use crate::dataset::{Convention, Transitions};
+use crate::nn::rng::derive_seed;
+use crate::nn::Mlp;
+
+/// Settings of FQE.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FqeConfig {
+    /// Network and fit settings (the paper: 1 × 1000, lr 1e-3, whatever the candidate).
+    pub net: NetSettings,
+    /// Iterations after the zero fit (the paper: H = 20).
+    pub iterations: usize,
+    /// Discount.
+    pub gamma: f64,
+    /// Target clipping bound.
+    pub clip: Option<f64>,
+    /// Data and scoring convention.
+    pub convention: Convention,
+    /// Actions.
+    pub n_actions: usize,
+    /// Base seed of the shuffles.
+    pub seed: u64,
+    /// Optional speed-ups.
+    pub speedups: Speedups,
+}
+
+impl FqeConfig {
+    /// The paper's FQE settings.
+    pub fn paper(convention: Convention) -> Self {
+        FqeConfig {
+            net: NetSettings::one_layer(1000, 1e-3),
+            iterations: 20,
+            gamma: 0.99,
+            clip: Some(1.0),
+            convention,
+            n_actions: 8,
+            seed: 0,
+            speedups: Speedups::exact(),
+        }
+    }
+}
+
+/// The candidate-independent part of FQE on one dataset, computed once and shared by every
+/// candidate: the iteration-0 network (a fit to zeros with the same seed for everybody) and
+/// its predictions on the successors, plus the distinct-row and merged-row indexes.
+#[derive(Debug, Clone)]
+pub struct FqeShared {
+    q0_next: Vec<f32>,
+    distinct_next: Option<DistinctRows>,
+    merged: Option<MergedRows>,
+    /// Epochs of the zero fit.
+    pub q0_epochs: usize,
+}
+
+impl FqeShared {
+    /// Fits the zero network and indexes the rows.
+    pub fn new(tr: &Transitions, cfg: &FqeConfig) -> Result<Self, NeuralError> {
+        check_transitions(tr, cfg.n_actions)?;
+        let distinct_next = cfg
+            .speedups
+            .distinct_rows
+            .then(|| DistinctRows::new(&tr.x_next, tr.feature_dim));
+        let merged = cfg
+            .speedups
+            .merge_rows
+            .then(|| MergedRows::new(tr, split_at(tr.len(), cfg.net.fit.validation_split)));
+        let zeros = vec![0.0; tr.len()];
+        let (q0, report) = fit_q_net(
+            tr,
+            &zeros,
+            cfg.n_actions,
+            &cfg.net,
+            derive_seed(cfg.seed, 0),
+            merged.as_ref(),
+        )?;
+        let q0_next = predict_rows(&q0, &tr.x_next, distinct_next.as_ref());
+        Ok(FqeShared {
+            q0_next,
+            distinct_next,
+            merged,
+            q0_epochs: report.epochs,
+        })
+    }
+}
+
+/// The fitted `Q_H` of one candidate and its score.
+#[derive(Debug, Clone)]
+pub struct FqeResult {
+    /// `Q_H`.
+    pub q: Mlp,
+    /// FQE's estimate of the candidate's value (see [`state_value_score`]).
+    pub score: f64,
+    /// Epochs of each fit, iteration 1 first (iteration 0 is shared).
+    pub epochs: Vec<usize>,
+}
+
+/// FQE of the deterministic policy whose action on row `i`'s successor is `next_actions[i]`
+/// and on episode `j`'s initial state is `init_actions[j]`:
+/// `Q_h` fits `clip(r + γ·[1 − done]·Q_{h−1}(x', π(x')))` (done-masking under the native
+/// convention only) with a fresh network each iteration.
+pub fn fqe(
+    tr: &Transitions,
+    shared: &FqeShared,
+    next_actions: &[u32],
+    init_actions: &[u32],
+    cfg: &FqeConfig,
+) -> Result<FqeResult, NeuralError> {
+    if next_actions.len() != tr.len() {
+        return Err(NeuralError::Length {
+            what: "successor actions",
+            got: next_actions.len(),
+            expected: tr.len(),
+        });
+    }
+    if init_actions.len() != tr.n_episodes() {
+        return Err(NeuralError::Length {
+            what: "initial actions",
+            got: init_actions.len(),
+            expected: tr.n_episodes(),
+        });
+    }
+    if cfg.iterations == 0 {
+        return Err(NeuralError::Config("FQE needs at least one iteration"));
+    }
+    let a = cfg.n_actions;
+    let mut q_next = shared.q0_next.clone();
+    let mut y = vec![0.0; tr.len()];
+    let mut epochs = Vec::with_capacity(cfg.iterations);
+    let mut q = None;
+    for h in 1..=cfg.iterations {
+        for i in 0..tr.len() {
+            let mask = cfg.convention == Convention::Native && tr.done[i];
+            let v = q_next[i * a + next_actions[i] as usize] as f64;
+            let boot = if mask { 0.0 } else { cfg.gamma * v };
+            y[i] = clip(tr.rewards[i] + boot, cfg.clip);
+        }
+        let (model, report) = fit_q_net(
+            tr,
+            &y,
+            a,
+            &cfg.net,
+            derive_seed(cfg.seed, h as u64),
+            shared.merged.as_ref(),
+        )?;
+        epochs.push(report.epochs);
+        if h < cfg.iterations {
+            q_next = predict_rows(&model, &tr.x_next, shared.distinct_next.as_ref());
+        }
+        q = Some(model);
+    }
+    let q = q.ok_or(NeuralError::Config("FQE needs at least one iteration"))?;
+    let score = state_value_score(&q, &tr.x_init, init_actions, cfg.convention);
+    Ok(FqeResult { q, score, epochs })
+}
+
+/// Mean value of `q` over the initial states: `Q(x, π(x))` under the native convention, the
+/// reference's `max_a Q(x, a)` under `tang-wiens-2021`. This is FQE's score and, with the FQI
+/// network itself, the FQI-value baseline (where both rules agree, π being greedy in `q`).
+pub fn state_value_score(
+    q: &Mlp,
+    x_init: &[f32],
+    init_actions: &[u32],
+    convention: Convention,
+) -> f64 {
+    let a = q.shape().outputs;
+    let out = q.predict(x_init);
+    let n = out.len() / a;
+    if n == 0 {
+        return 0.0;
+    }
+    let total: f64 = match convention {
+        Convention::Native => out
+            .chunks_exact(a)
+            .zip(init_actions)
+            .map(|(r, act)| r[*act as usize] as f64)
+            .sum(),
+        Convention::TangWiens2021 => row_max(&out, a).iter().sum(),
+    };
+    total / n as f64
+}
+
+/// RMS-TDE of a Q-network: `√(mean_i w_i (Q(x_i, a_i) − [r_i + γ·[1 − done]·max_a Q(x'_i, a)])²)`
+/// with an unclipped target (done-masking under native only). The selection score is its
+/// negative.
+pub fn rms_tde(q: &Mlp, tr: &Transitions, gamma: f64, convention: Convention) -> f64 {
+    let a = q.shape().outputs;
+    let cur = q.predict(&tr.x);
+    let next = row_max(&q.predict(&tr.x_next), a);
+    let (mut sum, mut wsum) = (0.0, 0.0);
+    for i in 0..tr.len() {
+        let mask = convention == Convention::Native && tr.done[i];
+        let target = tr.rewards[i] + if mask { 0.0 } else { gamma * next[i] };
+        let d = cur[i * a + tr.actions[i] as usize] as f64 - target;
+        let w = tr.weight(i);
+        sum += w * d * d;
+        wsum += w;
+    }
+    if wsum > 0.0 {
+        (sum / wsum).sqrt()
+    } else {
+        0.0
+    }
+}
+
+/// WDR with FQE's network as the model (spec §4.4):
+/// `mean_j Σ_t γ^t [W_{t−1} V̂(s_t) + W_t r_t − W_t Q̂(s_t, a_t)]`, `W_t = ρ_{1:t} / mean_j ρ_{1:t}`
+/// (episodes that have ended carry their last ρ, the reference's ratio-1 padding, and
+/// contribute nothing).
+///
+/// Native: `V̂(s) = Q̂(s, π(s))`. `tang-wiens-2021`: `V̂ = max_a Q̂` and the terminal slot reads
+/// `Q̂(s, A − 1)` (the reference indexed action −1, the last column).
+#[allow(clippy::too_many_arguments)]
+pub fn wdr(
+    q: &Mlp,
+    tr: &Transitions,
+    slots: &EpisodeSlots,
+    behaviour_probs: &[f64],
+    greedy: &[u32],
+    eps: f64,
+    gamma: f64,
+    convention: Convention,
+) -> Result<f64, NeuralError> {
+    let a = q.shape().outputs;
+    if behaviour_probs.len() != tr.len() * a || greedy.len() != tr.len() {
+        return Err(NeuralError::Length {
+            what: "behaviour probabilities or greedy actions",
+            got: greedy.len(),
+            expected: tr.len(),
+        });
+    }
+    let qx = q.predict(&tr.x);
+    let ratios = slot_ratios(slots, tr, behaviour_probs, greedy, eps, a);
+    let n = slots.episodes.len();
+    let horizon = slots.horizon();
+    if n == 0 {
+        return Ok(0.0);
+    }
+    // Cumulative ρ_{1:t}, carried past each episode's end.
+    let mut cum = vec![0.0; n * horizon];
+    for (j, r) in ratios.iter().enumerate() {
+        let mut rho = 1.0;
+        for t in 0..horizon {
+            if let Some(x) = r.get(t) {
+                rho *= x;
+            }
+            cum[j * horizon + t] = rho;
+        }
+    }
+    let mut w_mean = vec![0.0; horizon];
+    for j in 0..n {
+        for t in 0..horizon {
+            w_mean[t] += cum[j * horizon + t];
+        }
+    }
+    for w in &mut w_mean {
+        *w /= n as f64;
+    }
+    let big_w = |j: usize, t: usize| -> f64 {
+        if w_mean[t] > 0.0 {
+            cum[j * horizon + t] / w_mean[t]
+        } else {
+            0.0
+        }
+    };
+    let mut total = 0.0;
+    for (j, ep) in slots.episodes.iter().enumerate() {
+        for (t, s) in ep.iter().enumerate() {
+            let row = &qx[s.row * a..(s.row + 1) * a];
+            let (v_hat, q_hat) = match convention {
+                Convention::Native => (
+                    row[greedy[s.row] as usize] as f64,
+                    row[tr.actions[s.row] as usize] as f64,
+                ),
+                Convention::TangWiens2021 => {
+                    let v = row.iter().fold(f32::NEG_INFINITY, |m, v| m.max(*v)) as f64;
+                    let qa = if s.decision {
+                        row[tr.actions[s.row] as usize]
+                    } else {
+                        row[a - 1]
+                    };
+                    (v, qa as f64)
+                }
+            };
+            let w_prev = if t == 0 { 1.0 } else { big_w(j, t - 1) };
+            let w_t = big_w(j, t);
+            total += gamma.powi(t as i32) * (w_prev * v_hat + w_t * s.reward - w_t * q_hat);
+        }
+    }
+    Ok(total / n as f64)
+}

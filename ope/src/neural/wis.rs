@@ -1,0 +1,153 @@
+//! The neural behaviour model and weighted importance sampling (spec §4.1).
+
+use super::rows::EpisodeSlots;
+use super::{check_transitions, NetSettings, NeuralError};
+use crate::dataset::Transitions;
+use crate::nn::{fit, FitReport, Mlp, MlpShape, Targets, TrainSet};
+
+/// π̂_b: a softmax classifier of the logged action given the state features.
+#[derive(Debug, Clone)]
+pub struct BehaviourModel {
+    /// The logits network (`features → hidden → n_actions`).
+    pub net: Mlp,
+    /// How its fit went.
+    pub report: FitReport,
+}
+
+impl BehaviourModel {
+    /// Action probabilities for each row of `x`, `rows × n_actions`, in f64.
+    pub fn probs(&self, x: &[f32]) -> Vec<f64> {
+        let a = self.net.shape().outputs;
+        let logits = self.net.predict(x);
+        let mut p = Vec::with_capacity(logits.len());
+        for row in logits.chunks_exact(a) {
+            let max = row.iter().fold(f32::NEG_INFINITY, |m, v| m.max(*v)) as f64;
+            let z: f64 = row.iter().map(|v| (*v as f64 - max).exp()).sum();
+            p.extend(row.iter().map(|v| (*v as f64 - max).exp() / z));
+        }
+        p
+    }
+}
+
+/// Fits π̂_b on `(x, a)` over all rows (the reference includes its replicated terminal rows,
+/// which teach "uniform" at terminal states): sparse categorical cross-entropy, Adam.
+pub fn fit_behaviour(
+    tr: &Transitions,
+    n_actions: usize,
+    net: &NetSettings,
+) -> Result<BehaviourModel, NeuralError> {
+    check_transitions(tr, n_actions)?;
+    let mut model = Mlp::glorot(
+        MlpShape::new(tr.feature_dim, &net.hidden, n_actions),
+        net.init_seed,
+    );
+    let report = fit(
+        &mut model,
+        TrainSet {
+            x: &tr.x,
+            targets: Targets::Classes {
+                labels: &tr.actions,
+            },
+            weights: None,
+        },
+        &net.fit,
+    )?;
+    Ok(BehaviourModel { net: model, report })
+}
+
+/// π̃(a|s) of the softened greedy policy: 1 − ε on the greedy action, ε/(A − 1) elsewhere.
+pub fn softened_prob(a: u32, greedy: u32, eps: f64, n_actions: usize) -> f64 {
+    if a == greedy {
+        1.0 - eps
+    } else {
+        eps / (n_actions - 1) as f64
+    }
+}
+
+/// A WIS estimate and its diagnostics.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WisEstimate {
+    /// `Σ ρ_j G_j / Σ ρ_j` (0 when every ρ is 0).
+    pub value: f64,
+    /// Episodes with ρ > 0.
+    pub n_positive: usize,
+    /// `Σ ρ_j` (the reference's "ESS").
+    pub sum_rho: f64,
+}
+
+/// Per-step ratios π̃/π̂_b of every decision slot, `1` on non-decision slots.
+pub(crate) fn slot_ratios(
+    slots: &EpisodeSlots,
+    tr: &Transitions,
+    behaviour_probs: &[f64],
+    greedy: &[u32],
+    eps: f64,
+    n_actions: usize,
+) -> Vec<Vec<f64>> {
+    slots
+        .episodes
+        .iter()
+        .map(|ep| {
+            ep.iter()
+                .map(|s| {
+                    if !s.decision {
+                        return 1.0;
+                    }
+                    let a = tr.actions[s.row];
+                    let pb = behaviour_probs[s.row * n_actions + a as usize];
+                    softened_prob(a, greedy[s.row], eps, n_actions) / pb
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// WIS of the ε-softened greedy policy whose greedy action on row `i`'s state is `greedy[i]`,
+/// with π̂_b's probabilities `behaviour_probs` (`rows × n_actions`).
+pub fn wis(
+    tr: &Transitions,
+    slots: &EpisodeSlots,
+    behaviour_probs: &[f64],
+    greedy: &[u32],
+    eps: f64,
+    gamma: f64,
+    n_actions: usize,
+) -> Result<WisEstimate, NeuralError> {
+    if behaviour_probs.len() != tr.len() * n_actions {
+        return Err(NeuralError::Length {
+            what: "behaviour probabilities",
+            got: behaviour_probs.len(),
+            expected: tr.len() * n_actions,
+        });
+    }
+    if greedy.len() != tr.len() {
+        return Err(NeuralError::Length {
+            what: "greedy actions",
+            got: greedy.len(),
+            expected: tr.len(),
+        });
+    }
+    if !(0.0..=1.0).contains(&eps) {
+        return Err(NeuralError::Config("ε must be in [0, 1]"));
+    }
+    let ratios = slot_ratios(slots, tr, behaviour_probs, greedy, eps, n_actions);
+    let (mut num, mut den, mut n_positive) = (0.0, 0.0, 0);
+    for (ep, r) in slots.episodes.iter().zip(&ratios) {
+        let rho: f64 = r.iter().product();
+        let g: f64 = ep
+            .iter()
+            .enumerate()
+            .map(|(t, s)| gamma.powi(t as i32) * s.reward)
+            .sum();
+        num += rho * g;
+        den += rho;
+        if rho > 0.0 {
+            n_positive += 1;
+        }
+    }
+    Ok(WisEstimate {
+        value: if den > 0.0 { num / den } else { 0.0 },
+        n_positive,
+        sum_rho: den,
+    })
+}
