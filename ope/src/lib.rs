@@ -9,6 +9,7 @@
 //! - [`sepsis`]: the sepsis ICU simulator, its exact MDP and ground-truth policy values;
 //! - [`nn`]: small MLPs trained on one core (the function approximators of FQI/FQE/WIS/AM);
 //! - [`metrics`]: Spearman ρ, regret, regret@n and the selection rules (two-stage, …).
+//! - [`tabular`]: the discrete-state OPE pipeline (tabular FQI, WIS, AM, FQE, WDR).
 
 pub mod dataset;
 pub mod metrics;
@@ -16,3 +17,4 @@ pub mod neural;
 pub mod nn;
 pub mod policy;
 pub mod sepsis;
+pub mod tabular;
