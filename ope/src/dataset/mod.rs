@@ -82,6 +82,7 @@ pub struct Step {
 
 mod csv;
 mod error;
+mod grouping;
 mod json;
 #[cfg(test)]
 mod testutil;
@@ -90,6 +91,7 @@ mod validate;
 
 pub use csv::CsvOptions;
 pub use error::DatasetError;
+pub use grouping::{DistinctRows, RowGroups};
 pub use transitions::{Convention, TabularRow, Transitions};
 
 impl Dataset {
