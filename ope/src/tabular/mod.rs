@@ -8,6 +8,7 @@
 //! - [`model`]: a sparse finite MDP and exact evaluation of deterministic policies;
 //! - [`baselines`]: the FQI value and RMS-TDE;
 //! - [`experiment`]: FQI iterates scored by every estimator, with metrics against true values.
+//! - [`sepsis_study`]: that experiment on the sepsis simulator, for a replication run.
 //!
 //! # Conventions
 //!
@@ -35,6 +36,7 @@ pub mod fitted;
 pub mod importance;
 pub mod model;
 pub mod numeric;
+pub mod sepsis_study;
 
 pub use data::TabularData;
 pub use model::TabularModel;
