@@ -135,18 +135,23 @@ mod tests {
     #[test]
     fn busy_thread_accrues_cpu_time_and_sleeping_does_not() {
         let watch = Stopwatch::start();
-        // Spin for about 150 ms of wall time on this thread.
-        let spin_until = Instant::now() + Duration::from_millis(150);
+        // Spin until this thread has used 50 ms of CPU. Waiting on CPU time rather than wall
+        // time keeps the test meaningful on a loaded box, where the thread may be descheduled
+        // for most of any fixed wall interval; the wall bound only stops a broken clock.
+        let give_up = Instant::now() + Duration::from_secs(20);
         let mut x = 0u64;
-        while Instant::now() < spin_until {
-            x = x.wrapping_mul(6364136223846793005).wrapping_add(1);
+        loop {
+            for _ in 0..100_000 {
+                x = x.wrapping_mul(6364136223846793005).wrapping_add(1);
+            }
+            if watch.stop().cpu_seconds >= 0.05 || Instant::now() > give_up {
+                break;
+            }
         }
         std::hint::black_box(x);
         let busy = watch.stop();
-        assert!(busy.wall_seconds >= 0.15);
-        // On a loaded 2-core box the thread may be descheduled part of the time, but a
-        // spinning thread gets a sizeable share of the CPU.
-        assert!(busy.cpu_seconds > 0.02, "{busy:?}");
+        assert!(busy.cpu_seconds >= 0.05, "{busy:?}");
+        // CPU time of one thread never exceeds the wall time it spanned (up to tick rounding).
         assert!(busy.cpu_seconds <= busy.wall_seconds + 0.02, "{busy:?}");
 
         let watch = Stopwatch::start();
