@@ -17,13 +17,17 @@ pub struct Cli {
 pub enum Command {
     /// Check a dataset file (canonical JSON or CSV) and print a summary.
     Dataset(dataset::DatasetArgs),
+    /// Run a worker: claim jobs from a coordinator and run them until SIGTERM/SIGINT.
+    Worker(worker::WorkerArgs),
 }
 
 mod dataset;
+mod worker;
 
 /// Runs the parsed command; the returned exit code lets commands report usage errors (2).
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Dataset(args) => dataset::run(args),
+        Command::Worker(args) => worker::run(args),
     }
 }

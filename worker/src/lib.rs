@@ -11,14 +11,18 @@
 //! - [`error`]: job failures classified as retryable or not;
 //! - [`client`]: the coordinator's worker API over HTTP, errors classified for retrying;
 //! - [`runner`]: the [`JobRunner`] seam between the claim loop and the kernels;
-//! - [`worker`]: the claim loop, heartbeats, delivery and graceful shutdown.
+//! - [`worker`]: the claim loop, heartbeats, delivery and graceful shutdown;
+//! - [`kinds`]: every job kind dispatched to its `ope` kernel ([`kinds::OpeRunner`]);
+//! - [`artifacts`]: the byte formats of policies and models.
 
+pub mod artifacts;
 pub mod backoff;
 pub mod cache;
 pub mod cancel;
 pub mod client;
 pub mod cputime;
 pub mod error;
+pub mod kinds;
 pub mod outbox;
 pub mod runner;
 pub mod worker;
