@@ -19,9 +19,12 @@ pub enum Command {
     Dataset(dataset::DatasetArgs),
     /// Run a worker: claim jobs from a coordinator and run them until SIGTERM/SIGINT.
     Worker(worker::WorkerArgs),
+    /// The sepsis simulator: exact MDP, ground-truth values, reference-exact data generation.
+    Sim(sim::SimArgs),
 }
 
 mod dataset;
+mod sim;
 mod worker;
 
 /// Runs the parsed command; the returned exit code lets commands report usage errors (2).
@@ -29,5 +32,6 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Dataset(args) => dataset::run(args),
         Command::Worker(args) => worker::run(args),
+        Command::Sim(args) => sim::run(args),
     }
 }
