@@ -10,11 +10,20 @@
 //!   and one output per action; the policy is the greedy action `argmax_a Q(x, a)` (first
 //!   maximum on ties, as everywhere in `ope`).
 //!
+//! Auxiliary models (fitted once per dataset and shared by every candidate):
+//!
+//! - tabular: JSON [`TabularBehaviorArtifact`] (π̂_b), [`TabularAmArtifact`] (P̂, R̂, μ̂0) and
+//!   [`TabularQArtifact`] (FQE's Q̂);
+//! - neural: `ope::nn` bytes of π̂_b's logits network and of FQE's Q̂, and the two AM networks
+//!   in a small container ([`encode_neural_am`]).
+//!
 //! Decoding failures are invalid input: the bytes have the right hash, so they are exactly
 //! what the spec named, and no retry can change them.
 
 use ope::nn::Mlp;
-use ope::policy::{first_argmax, TabularPolicy};
+use ope::policy::TabularPolicy;
+use ope::tabular::am::ApproximateModel;
+use ope::tabular::TabularModel;
 use opesel_protocol::Approximator;
 use serde::{Deserialize, Serialize};
 
@@ -164,16 +173,227 @@ impl Policy {
                         net.shape().inputs
                     )));
                 }
-                let q = net.predict(features);
-                Ok(q.chunks(outputs.max(1))
-                    .map(|row| {
-                        let row64: Vec<f64> = row.iter().map(|&v| v as f64).collect();
-                        first_argmax(&row64) as u32
-                    })
-                    .collect())
+                Ok(ope::neural::greedy_actions(&net.predict(features), outputs))
             }
         }
     }
+}
+
+/// The `format` tag of [`TabularBehaviorArtifact`].
+pub const TABULAR_BEHAVIOR_FORMAT: &str = "opesel.tabular_behavior.v1";
+/// The `format` tag of [`TabularAmArtifact`].
+pub const TABULAR_AM_FORMAT: &str = "opesel.tabular_am.v1";
+/// The `format` tag of [`TabularQArtifact`].
+pub const TABULAR_Q_FORMAT: &str = "opesel.tabular_q.v1";
+
+/// π̂_b by counts: `probs[s · n_actions + a]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TabularBehaviorArtifact {
+    /// Always [`TABULAR_BEHAVIOR_FORMAT`].
+    pub format: String,
+    /// States.
+    pub n_states: usize,
+    /// Actions.
+    pub n_actions: usize,
+    /// Row-major probabilities.
+    pub probs: Vec<f64>,
+}
+
+impl TabularBehaviorArtifact {
+    /// The artifact of `policy`.
+    pub fn new(policy: &TabularPolicy) -> Self {
+        Self {
+            format: TABULAR_BEHAVIOR_FORMAT.to_owned(),
+            n_states: policy.n_states(),
+            n_actions: policy.n_actions(),
+            probs: policy.as_slice().to_vec(),
+        }
+    }
+
+    /// The policy back, validated.
+    pub fn decode(bytes: &[u8]) -> Result<TabularPolicy, JobError> {
+        let a: Self = decode_json(bytes, TABULAR_BEHAVIOR_FORMAT, |a: &Self| &a.format)?;
+        TabularPolicy::from_table(a.n_states, a.n_actions, a.probs)
+            .map_err(|e| JobError::InvalidInput(format!("invalid behaviour model: {e}")))
+    }
+}
+
+/// AM's maximum-likelihood MDP: for each `(s, a)` (row-major) its successors with
+/// probabilities and its reward, and the empirical initial distribution.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TabularAmArtifact {
+    /// Always [`TABULAR_AM_FORMAT`].
+    pub format: String,
+    /// States.
+    pub n_states: usize,
+    /// Actions.
+    pub n_actions: usize,
+    /// `(s', p)` lists, one per `(s, a)`.
+    pub transitions: Vec<Vec<(u32, f64)>>,
+    /// `R̂(s, a)`, row-major.
+    pub rewards: Vec<f64>,
+    /// μ̂0.
+    pub initial: Vec<f64>,
+}
+
+impl TabularAmArtifact {
+    /// The artifact of a fitted model.
+    pub fn new(am: &ApproximateModel) -> Self {
+        let (ns, na) = (am.model.n_states(), am.model.n_actions());
+        let mut transitions = Vec::with_capacity(ns * na);
+        let mut rewards = Vec::with_capacity(ns * na);
+        for s in 0..ns {
+            for a in 0..na {
+                transitions.push(am.model.row(s, a).to_vec());
+                rewards.push(am.model.reward(s, a));
+            }
+        }
+        Self {
+            format: TABULAR_AM_FORMAT.to_owned(),
+            n_states: ns,
+            n_actions: na,
+            transitions,
+            rewards,
+            initial: am.initial.clone(),
+        }
+    }
+
+    /// The model back, validated.
+    pub fn decode(bytes: &[u8]) -> Result<ApproximateModel, JobError> {
+        let a: Self = decode_json(bytes, TABULAR_AM_FORMAT, |a: &Self| &a.format)?;
+        if a.initial.len() != a.n_states {
+            return Err(JobError::InvalidInput(format!(
+                "AM model has {} initial probabilities for {} states",
+                a.initial.len(),
+                a.n_states
+            )));
+        }
+        let model = TabularModel::new(a.n_states, a.n_actions, a.transitions, a.rewards)
+            .map_err(|e| JobError::InvalidInput(format!("invalid AM model: {e}")))?;
+        Ok(ApproximateModel {
+            model,
+            initial: a.initial,
+        })
+    }
+}
+
+/// FQE's Q̂ table, row-major `n_states × n_actions`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TabularQArtifact {
+    /// Always [`TABULAR_Q_FORMAT`].
+    pub format: String,
+    /// States.
+    pub n_states: usize,
+    /// Actions.
+    pub n_actions: usize,
+    /// `Q̂(s, a)`.
+    pub q: Vec<f64>,
+}
+
+impl TabularQArtifact {
+    /// The artifact of a Q table.
+    pub fn new(q: Vec<f64>, n_states: usize, n_actions: usize) -> Self {
+        Self {
+            format: TABULAR_Q_FORMAT.to_owned(),
+            n_states,
+            n_actions,
+            q,
+        }
+    }
+
+    /// The table back, checked against the expected shape.
+    pub fn decode(bytes: &[u8], n_states: usize, n_actions: usize) -> Result<Vec<f64>, JobError> {
+        let a: Self = decode_json(bytes, TABULAR_Q_FORMAT, |a: &Self| &a.format)?;
+        if a.n_states != n_states || a.n_actions != n_actions || a.q.len() != n_states * n_actions {
+            return Err(JobError::InvalidInput(format!(
+                "Q table of {} values ({} × {}), expected {n_states} × {n_actions}",
+                a.q.len(),
+                a.n_states,
+                a.n_actions
+            )));
+        }
+        if a.q.iter().any(|v| !v.is_finite()) {
+            return Err(JobError::InvalidInput(
+                "Q table has a non-finite value".into(),
+            ));
+        }
+        Ok(a.q)
+    }
+}
+
+fn decode_json<T: serde::de::DeserializeOwned>(
+    bytes: &[u8],
+    format: &str,
+    tag: impl Fn(&T) -> &String,
+) -> Result<T, JobError> {
+    let value: T = serde_json::from_slice(bytes)
+        .map_err(|e| JobError::InvalidInput(format!("not a {format} artifact: {e}")))?;
+    if tag(&value) != format {
+        return Err(JobError::InvalidInput(format!(
+            "artifact format {:?}, expected {format:?}",
+            tag(&value)
+        )));
+    }
+    Ok(value)
+}
+
+/// Magic of the neural AM container.
+const NEURAL_AM_MAGIC: &[u8; 4] = b"OPAM";
+
+/// The neural AM models as bytes: magic `OPAM`, a convention byte (0 native, 1
+/// tang-wiens-2021), then the dynamics and reward networks, each as a little-endian `u64`
+/// length followed by its `ope::nn` bytes.
+pub fn encode_neural_am(models: &ope::neural::AmModels) -> Vec<u8> {
+    let mut out = NEURAL_AM_MAGIC.to_vec();
+    out.push(match models.convention {
+        ope::dataset::Convention::Native => 0,
+        ope::dataset::Convention::TangWiens2021 => 1,
+    });
+    for net in [&models.dynamics, &models.reward] {
+        let bytes = net.to_bytes();
+        out.extend_from_slice(&(bytes.len() as u64).to_le_bytes());
+        out.extend_from_slice(&bytes);
+    }
+    out
+}
+
+/// Reads [`encode_neural_am`]'s bytes.
+pub fn decode_neural_am(bytes: &[u8]) -> Result<ope::neural::AmModels, JobError> {
+    let bad = |m: &str| JobError::InvalidInput(format!("not a neural AM artifact: {m}"));
+    let rest = bytes
+        .strip_prefix(NEURAL_AM_MAGIC.as_slice())
+        .ok_or_else(|| bad("missing magic"))?;
+    let (&conv, mut rest) = rest.split_first().ok_or_else(|| bad("truncated"))?;
+    let convention = match conv {
+        0 => ope::dataset::Convention::Native,
+        1 => ope::dataset::Convention::TangWiens2021,
+        _ => return Err(bad("unknown convention")),
+    };
+    let mut nets = Vec::with_capacity(2);
+    for _ in 0..2 {
+        if rest.len() < 8 {
+            return Err(bad("truncated"));
+        }
+        let (len, tail) = rest.split_at(8);
+        let len = u64::from_le_bytes(len.try_into().map_err(|_| bad("truncated"))?);
+        let len = usize::try_from(len).map_err(|_| bad("length overflows"))?;
+        if tail.len() < len {
+            return Err(bad("truncated"));
+        }
+        let (net, tail) = tail.split_at(len);
+        nets.push(Mlp::from_bytes(net).map_err(|e| bad(&e.to_string()))?);
+        rest = tail;
+    }
+    if !rest.is_empty() {
+        return Err(bad("trailing bytes"));
+    }
+    let reward = nets.pop().ok_or_else(|| bad("truncated"))?;
+    let dynamics = nets.pop().ok_or_else(|| bad("truncated"))?;
+    Ok(ope::neural::AmModels {
+        dynamics,
+        reward,
+        convention,
+    })
 }
 
 #[cfg(test)]
@@ -215,5 +435,35 @@ mod tests {
         }
         assert!(Policy::decode(Approximator::Neural, &bytes, 8, 3, None).is_err());
         assert!(Policy::decode(Approximator::Neural, b"OPNNjunk", 4, 3, None).is_err());
+    }
+
+    #[test]
+    fn model_artifacts_round_trip_and_reject_other_formats() {
+        let pi = TabularPolicy::uniform(3, 2).unwrap();
+        let bytes = serde_json::to_vec(&TabularBehaviorArtifact::new(&pi)).unwrap();
+        assert_eq!(TabularBehaviorArtifact::decode(&bytes).unwrap(), pi);
+        assert!(TabularQArtifact::decode(&bytes, 3, 2).is_err());
+
+        let q = TabularQArtifact::new(vec![0.5; 6], 3, 2);
+        let bytes = serde_json::to_vec(&q).unwrap();
+        assert_eq!(
+            TabularQArtifact::decode(&bytes, 3, 2).unwrap(),
+            vec![0.5; 6]
+        );
+        assert!(TabularQArtifact::decode(&bytes, 2, 3).is_err());
+
+        let models = ope::neural::AmModels {
+            dynamics: Mlp::glorot(MlpShape::new(3, &[4], 6), 1),
+            reward: Mlp::glorot(MlpShape::new(3, &[4], 1), 2),
+            convention: ope::dataset::Convention::TangWiens2021,
+        };
+        let bytes = encode_neural_am(&models);
+        let back = decode_neural_am(&bytes).unwrap();
+        assert_eq!(back.dynamics, models.dynamics);
+        assert_eq!(back.reward, models.reward);
+        assert_eq!(back.convention, models.convention);
+        for cut in [0, 4, 5, 12, bytes.len() - 1] {
+            assert!(decode_neural_am(&bytes[..cut]).is_err(), "cut {cut}");
+        }
     }
 }

@@ -35,3 +35,61 @@ pub(crate) fn policy(
         other => other,
     })
 }
+
+/// Checks a `train_candidates` snapshot list: one candidate per snapshot, ascending, within
+/// the iterations run.
+pub(crate) fn check_snapshots(
+    snapshots: &[u32],
+    candidates: &[u32],
+    iterations: u32,
+) -> Result<(), JobError> {
+    if snapshots.len() != candidates.len() {
+        return Err(JobError::InvalidInput(format!(
+            "{} snapshots but {} candidate indices",
+            snapshots.len(),
+            candidates.len()
+        )));
+    }
+    if snapshots.windows(2).any(|w| w[0] >= w[1]) {
+        return Err(JobError::InvalidInput(
+            "snapshots must be strictly ascending".into(),
+        ));
+    }
+    if let Some(&last) = snapshots.last() {
+        if last > iterations {
+            return Err(JobError::InvalidInput(format!(
+                "snapshot {last} lies beyond the {iterations} iterations"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Checks a softening ε.
+pub(crate) fn check_epsilon(epsilon: f64) -> Result<(), JobError> {
+    if (0.0..=1.0).contains(&epsilon) {
+        Ok(())
+    } else {
+        Err(JobError::InvalidInput(format!(
+            "epsilon {epsilon} must be in [0, 1]"
+        )))
+    }
+}
+
+/// Which approximator fitted the behaviour model `hash`: `ope::nn` bytes are neural, the
+/// tabular JSON artifact is tabular.
+pub(crate) fn behavior_approximator(
+    inputs: &JobInputs,
+    hash: &ArtifactHash,
+) -> Result<Approximator, JobError> {
+    let bytes = inputs.bytes(hash)?;
+    if bytes.starts_with(b"OPNN") {
+        Ok(Approximator::Neural)
+    } else if bytes.starts_with(b"{") {
+        Ok(Approximator::Tabular)
+    } else {
+        Err(JobError::InvalidInput(format!(
+            "behaviour model {hash} is neither a neural network nor a tabular model"
+        )))
+    }
+}

@@ -4,12 +4,16 @@
 //! have fails with the non-retryable [`JobError::Unsupported`]: never a made-up result.
 
 use opesel_protocol::jobs::JobSpec;
+use opesel_protocol::Approximator;
 
 use crate::runner::{JobInputs, JobOutput, JobRunner};
 use crate::{CancelFlag, JobError};
 
 mod common;
+mod generate;
 mod ground_truth;
+mod neural;
+mod tabular;
 
 /// Runs every job kind on the `ope` kernels.
 #[derive(Debug, Default, Clone)]
@@ -32,16 +36,43 @@ impl JobRunner for OpeRunner {
         cancel: &CancelFlag,
     ) -> Result<JobOutput, JobError> {
         cancel.check()?;
+        use Approximator::{Neural, Tabular};
+        // A WIS spec names no approximator: the behaviour model's format says which one the
+        // study uses (one approximator per study), and the candidates follow it.
         match spec {
+            JobSpec::GenerateDataset(s) => generate::run(s),
             JobSpec::GroundTruth(s) => ground_truth::run(s, inputs, cancel),
-            JobSpec::GenerateDataset(_)
-            | JobSpec::TrainCandidates(_)
-            | JobSpec::FitBehavior(_)
-            | JobSpec::Wis(_)
-            | JobSpec::FitAmModels(_)
-            | JobSpec::Am(_)
-            | JobSpec::Fqe(_)
-            | JobSpec::WdrFqe(_) => Err(JobError::Unsupported(spec.kind().to_string())),
+            JobSpec::TrainCandidates(s) => match s.approximator {
+                Tabular => tabular::train_candidates(s, inputs, cancel),
+                Neural => neural::train_candidates(s, inputs, cancel),
+            },
+            JobSpec::FitBehavior(s) => match s.approximator {
+                Tabular => tabular::fit_behavior(s, inputs),
+                Neural => neural::fit_behavior(s, inputs),
+            },
+            JobSpec::FitAmModels(s) => match s.approximator {
+                Tabular => tabular::fit_am_models(s, inputs),
+                Neural => neural::fit_am_models(s, inputs),
+            },
+            JobSpec::Am(s) => match s.approximator {
+                Tabular => tabular::am(s, inputs),
+                Neural => neural::am(s, inputs),
+            },
+            JobSpec::Fqe(s) => match s.approximator {
+                Tabular => tabular::fqe_one(s, inputs),
+                Neural => neural::fqe_one(s, inputs, cancel),
+            },
+            JobSpec::WdrFqe(s) => match s.approximator {
+                Tabular => tabular::wdr_fqe(s, inputs),
+                Neural => neural::wdr_fqe(s, inputs),
+            },
+            JobSpec::Wis(s) => match common::behavior_approximator(inputs, &s.behavior_model)? {
+                Tabular => tabular::wis_all(s, inputs, cancel),
+                Neural => neural::wis_all(s, inputs, cancel),
+            },
         }
     }
 }
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,332 @@
+//! The neural approximator's kinds, on `ope::neural` with the reference study's network
+//! settings (spec §3.1 and §4): FQI candidates of the requested architecture; π̂_b, AM's models
+//! and FQE's Q̂ as one hidden layer of 1000 units with Adam 1e-3, whatever the candidate.
+//!
+//! Each job's seed drives its shuffles; the Glorot initialisation uses seed 0 for every fit,
+//! as the reference reset its seed before building each network.
+
+use ope::dataset::{Convention, Dataset, Transitions};
+use ope::neural::{
+    am_score, fit_am, fit_behaviour, fqe, fqi, wdr, wis, BehaviourModel, EpisodeSlots, FqeConfig,
+    FqeShared, FqiConfig, NetSettings, NeuralError,
+};
+use ope::nn::{FitReport, Mlp, MlpShape};
+use opesel_protocol::jobs::{
+    AmSpec, CandidatePolicy, CandidateScore, FitModelSpec, FqeSpec, JobResult, TrainCandidatesSpec,
+    TrainedPolicy, WdrFqeSpec, WisSpec,
+};
+use opesel_protocol::{Approximator, ArtifactHash};
+
+use super::common;
+use crate::artifacts::{decode_neural_am, encode_neural_am, Policy};
+use crate::runner::{JobInputs, JobOutput, OutputArtifacts};
+use crate::{CancelFlag, JobError};
+
+/// Units of the one hidden layer of every auxiliary network (π̂_b, AM, FQE).
+const AUX_UNITS: usize = 1000;
+/// Adam learning rate of every auxiliary network.
+const AUX_LEARNING_RATE: f64 = 1e-3;
+
+fn convention(c: opesel_protocol::Convention) -> Convention {
+    match c {
+        opesel_protocol::Convention::Native => Convention::Native,
+        opesel_protocol::Convention::TangWiens2021 => Convention::TangWiens2021,
+    }
+}
+
+fn invalid(what: &'static str) -> impl Fn(NeuralError) -> JobError {
+    move |e| JobError::InvalidInput(format!("{what}: {e}"))
+}
+
+fn aux_net(seed: u64) -> NetSettings {
+    let mut net = NetSettings::one_layer(AUX_UNITS, AUX_LEARNING_RATE);
+    net.fit.shuffle_seed = seed;
+    net
+}
+
+struct Prepared {
+    dataset: Dataset,
+    tr: Transitions,
+    convention: Convention,
+}
+
+fn prepare(
+    inputs: &JobInputs,
+    hash: &ArtifactHash,
+    conv: opesel_protocol::Convention,
+) -> Result<Prepared, JobError> {
+    let dataset = common::dataset(inputs, hash)?;
+    let convention = convention(conv);
+    let tr = ope::sepsis::nn_transitions(&dataset, convention);
+    ope::neural::check_transitions(&tr, dataset.n_actions).map_err(invalid("dataset"))?;
+    Ok(Prepared {
+        dataset,
+        tr,
+        convention,
+    })
+}
+
+fn q_network(
+    inputs: &JobInputs,
+    candidate: &CandidatePolicy,
+    p: &Prepared,
+) -> Result<Mlp, JobError> {
+    match common::policy(inputs, candidate, Approximator::Neural, &p.dataset)? {
+        Policy::Neural(net) => Ok(net),
+        Policy::Tabular(_) => Err(JobError::Internal(
+            "neural policy decoded as tabular".into(),
+        )),
+    }
+}
+
+fn greedy(net: &Mlp, x: &[f32]) -> Vec<u32> {
+    ope::neural::greedy_actions(&net.predict(x), net.shape().outputs)
+}
+
+fn behaviour(
+    inputs: &JobInputs,
+    hash: &ArtifactHash,
+    p: &Prepared,
+) -> Result<BehaviourModel, JobError> {
+    let widths = MlpShape::new(p.dataset.feature_dim, &[AUX_UNITS], p.dataset.n_actions);
+    let net = Mlp::from_bytes(inputs.bytes(hash)?)
+        .map_err(|e| JobError::InvalidInput(format!("behaviour model: {e}")))?;
+    if net.shape().inputs != widths.inputs || net.shape().outputs != widths.outputs {
+        return Err(JobError::InvalidInput(
+            "behaviour model does not fit the data's features and actions".into(),
+        ));
+    }
+    Ok(BehaviourModel {
+        net,
+        // The report of the fit is not part of the artifact; only the network is used here.
+        report: FitReport {
+            epochs: 0,
+            train_loss: Vec::new(),
+            val_loss: Vec::new(),
+            best_epoch: None,
+            stopped_early: false,
+            restored: false,
+        },
+    })
+}
+
+/// `train_candidates`: one FQI run of the requested architecture, a Q network per snapshot.
+pub(crate) fn train_candidates(
+    spec: &TrainCandidatesSpec,
+    inputs: &JobInputs,
+    cancel: &CancelFlag,
+) -> Result<JobOutput, JobError> {
+    common::check_snapshots(&spec.snapshots, &spec.candidates, spec.iterations)?;
+    if spec.layers == 0 || spec.units == 0 {
+        return Err(JobError::InvalidInput(
+            "a neural candidate needs layers and units ≥ 1".into(),
+        ));
+    }
+    if !(spec.learning_rate.is_finite() && spec.learning_rate > 0.0) {
+        return Err(JobError::InvalidInput(format!(
+            "learning rate {} must be positive",
+            spec.learning_rate
+        )));
+    }
+    let p = prepare(inputs, &spec.dataset, spec.convention)?;
+    cancel.check()?;
+    let mut cfg = FqiConfig::paper(
+        vec![spec.units as usize; spec.layers as usize],
+        spec.learning_rate,
+        p.convention,
+    );
+    cfg.iterations = spec.iterations as usize;
+    cfg.snapshots = spec.snapshots.iter().map(|&k| k as usize).collect();
+    cfg.gamma = p.dataset.gamma;
+    cfg.n_actions = p.dataset.n_actions;
+    cfg.seed = spec.seed;
+    let run = fqi(&p.tr, &cfg).map_err(invalid("FQI"))?;
+    let mut artifacts = OutputArtifacts::new();
+    let mut policies = Vec::with_capacity(spec.snapshots.len());
+    for (&k, &candidate) in spec.snapshots.iter().zip(&spec.candidates) {
+        let net = run
+            .snapshots
+            .iter()
+            .find(|(it, _)| *it == k as usize)
+            .map(|(_, net)| net)
+            .ok_or_else(|| JobError::Internal(format!("FQI kept no snapshot {k}")))?;
+        let policy = artifacts.add(net.to_bytes());
+        policies.push(TrainedPolicy { candidate, policy });
+    }
+    Ok(JobOutput {
+        result: JobResult::TrainCandidates { policies },
+        artifacts,
+    })
+}
+
+/// `fit_behavior`: the softmax classifier π̂_b.
+pub(crate) fn fit_behavior(spec: &FitModelSpec, inputs: &JobInputs) -> Result<JobOutput, JobError> {
+    let p = prepare(inputs, &spec.dataset, spec.convention)?;
+    let model = fit_behaviour(&p.tr, p.dataset.n_actions, &aux_net(spec.seed))
+        .map_err(invalid("behaviour model"))?;
+    let mut artifacts = OutputArtifacts::new();
+    let model = artifacts.add(model.net.to_bytes());
+    Ok(JobOutput {
+        result: JobResult::FitBehavior { model },
+        artifacts,
+    })
+}
+
+/// `wis`: every candidate against one π̂_b.
+pub(crate) fn wis_all(
+    spec: &WisSpec,
+    inputs: &JobInputs,
+    cancel: &CancelFlag,
+) -> Result<JobOutput, JobError> {
+    common::check_epsilon(spec.epsilon)?;
+    let p = prepare(inputs, &spec.dataset, spec.convention)?;
+    let pi_b = behaviour(inputs, &spec.behavior_model, &p)?;
+    let probs = pi_b.probs(&p.tr.x);
+    let slots = EpisodeSlots::new(&p.tr, p.convention);
+    let mut scores = Vec::with_capacity(spec.candidates.len());
+    for c in &spec.candidates {
+        cancel.check()?;
+        let net = q_network(inputs, c, &p)?;
+        let actions = greedy(&net, &p.tr.x);
+        let estimate = wis(
+            &p.tr,
+            &slots,
+            &probs,
+            &actions,
+            spec.epsilon,
+            p.dataset.gamma,
+            p.dataset.n_actions,
+        )
+        .map_err(invalid("WIS"))?;
+        scores.push(CandidateScore {
+            candidate: c.candidate,
+            score: estimate.value,
+        });
+    }
+    Ok(JobOutput {
+        result: JobResult::Wis { scores },
+        artifacts: OutputArtifacts::new(),
+    })
+}
+
+/// `fit_am_models`: AM's dynamics and reward networks.
+pub(crate) fn fit_am_models(
+    spec: &FitModelSpec,
+    inputs: &JobInputs,
+) -> Result<JobOutput, JobError> {
+    let p = prepare(inputs, &spec.dataset, spec.convention)?;
+    let models = fit_am(
+        &p.tr,
+        p.dataset.n_actions,
+        p.convention,
+        &aux_net(spec.seed),
+    )
+    .map_err(invalid("AM models"))?;
+    let mut artifacts = OutputArtifacts::new();
+    let model = artifacts.add(encode_neural_am(&models));
+    Ok(JobOutput {
+        result: JobResult::FitAmModels { model },
+        artifacts,
+    })
+}
+
+/// `am`: `horizon`-step rollouts of the candidate in the fitted models.
+pub(crate) fn am(spec: &AmSpec, inputs: &JobInputs) -> Result<JobOutput, JobError> {
+    let p = prepare(inputs, &spec.dataset, spec.convention)?;
+    let models = decode_neural_am(inputs.bytes(&spec.am_model)?)?;
+    let d = p.dataset.feature_dim;
+    if models.dynamics.shape().inputs != d || models.reward.shape().inputs != d {
+        return Err(JobError::InvalidInput(
+            "AM models do not fit the data's features".into(),
+        ));
+    }
+    let net = q_network(inputs, &spec.candidate, &p)?;
+    let score = am_score(
+        &models,
+        &net,
+        &p.tr.x_init,
+        spec.horizon as usize,
+        p.dataset.gamma,
+    );
+    if !score.is_finite() {
+        return Err(JobError::InvalidInput(
+            "AM rollouts diverged to a non-finite value".into(),
+        ));
+    }
+    Ok(JobOutput {
+        result: JobResult::Am { score },
+        artifacts: OutputArtifacts::new(),
+    })
+}
+
+/// `fqe`: `horizon` FQE iterations; Q̂ is kept for WDR.
+pub(crate) fn fqe_one(
+    spec: &FqeSpec,
+    inputs: &JobInputs,
+    cancel: &CancelFlag,
+) -> Result<JobOutput, JobError> {
+    if spec.horizon == 0 {
+        return Err(JobError::InvalidInput(
+            "FQE needs a horizon of at least 1".into(),
+        ));
+    }
+    let p = prepare(inputs, &spec.dataset, spec.convention)?;
+    let net = q_network(inputs, &spec.candidate, &p)?;
+    let mut cfg = FqeConfig::paper(p.convention);
+    cfg.iterations = spec.horizon as usize;
+    cfg.gamma = p.dataset.gamma;
+    cfg.n_actions = p.dataset.n_actions;
+    cfg.seed = spec.seed;
+    let shared = FqeShared::new(&p.tr, &cfg).map_err(invalid("FQE"))?;
+    cancel.check()?;
+    let next_actions = greedy(&net, &p.tr.x_next);
+    let init_actions = greedy(&net, &p.tr.x_init);
+    let result = fqe(&p.tr, &shared, &next_actions, &init_actions, &cfg).map_err(invalid("FQE"))?;
+    let mut artifacts = OutputArtifacts::new();
+    let q_model = artifacts.add(result.q.to_bytes());
+    Ok(JobOutput {
+        result: JobResult::Fqe {
+            score: result.score,
+            q_model,
+        },
+        artifacts,
+    })
+}
+
+/// `wdr_fqe`: WDR with the candidate's FQE network as the model.
+pub(crate) fn wdr_fqe(spec: &WdrFqeSpec, inputs: &JobInputs) -> Result<JobOutput, JobError> {
+    common::check_epsilon(spec.epsilon)?;
+    let p = prepare(inputs, &spec.dataset, spec.convention)?;
+    let pi_b = behaviour(inputs, &spec.behavior_model, &p)?;
+    let q = Mlp::from_bytes(inputs.bytes(&spec.q_model)?)
+        .map_err(|e| JobError::InvalidInput(format!("Q model: {e}")))?;
+    if q.shape().inputs != p.dataset.feature_dim || q.shape().outputs != p.dataset.n_actions {
+        return Err(JobError::InvalidInput(
+            "Q model does not fit the data".into(),
+        ));
+    }
+    let net = q_network(inputs, &spec.candidate, &p)?;
+    let probs = pi_b.probs(&p.tr.x);
+    let actions = greedy(&net, &p.tr.x);
+    let slots = EpisodeSlots::new(&p.tr, p.convention);
+    let score = wdr(
+        &q,
+        &p.tr,
+        &slots,
+        &probs,
+        &actions,
+        spec.epsilon,
+        p.dataset.gamma,
+        p.convention,
+    )
+    .map_err(invalid("WDR"))?;
+    if !score.is_finite() {
+        return Err(JobError::InvalidInput(
+            "WDR is not finite (zero importance weights)".into(),
+        ));
+    }
+    Ok(JobOutput {
+        result: JobResult::WdrFqe { score },
+        artifacts: OutputArtifacts::new(),
+    })
+}

@@ -1,0 +1,239 @@
+//! The tabular approximator's kinds, on `ope::tabular` (the reference study's appendix
+//! pipeline): FQI candidates, π̂_b by counts, WIS, the maximum-likelihood AM, FQE and WDR-FQE.
+//!
+//! The tabular estimators need the sepsis state space (1442 states with two absorbing ones,
+//! 8 actions), so a dataset of another shape is invalid input for them; γ is the dataset's.
+//!
+//! An estimate that is undefined (every importance weight zero) is scored `G_min`, the
+//! lowest possible return, so the candidate ranks last instead of failing the whole study.
+
+use ope::dataset::{Convention, Dataset};
+use ope::policy::TabularPolicy;
+use ope::tabular::am::ApproximateModel;
+use ope::tabular::behavior::{behaviour_policy, softened_policy};
+use ope::tabular::fitted::{fqe, fqe_value, fqi, policy_values};
+use ope::tabular::importance::{wdr, wis};
+use ope::tabular::{greedy_policy, TabularData, TabularError, TabularOptions};
+use opesel_protocol::jobs::{
+    AmSpec, CandidatePolicy, CandidateScore, FitModelSpec, FqeSpec, JobResult, TrainCandidatesSpec,
+    TrainedPolicy, WdrFqeSpec, WisSpec,
+};
+use opesel_protocol::{Approximator, ArtifactHash};
+
+use super::common;
+use crate::artifacts::{
+    Policy, TabularAmArtifact, TabularBehaviorArtifact, TabularGreedyPolicy, TabularQArtifact,
+};
+use crate::runner::{JobInputs, JobOutput, OutputArtifacts};
+use crate::{CancelFlag, JobError};
+
+fn convention(c: opesel_protocol::Convention) -> Convention {
+    match c {
+        opesel_protocol::Convention::Native => Convention::Native,
+        opesel_protocol::Convention::TangWiens2021 => Convention::TangWiens2021,
+    }
+}
+
+fn invalid(what: &str) -> impl Fn(TabularError) -> JobError + '_ {
+    move |e| JobError::InvalidInput(format!("{what}: {e}"))
+}
+
+/// The dataset, its options and its grouped rows.
+struct Prepared {
+    opts: TabularOptions,
+    data: TabularData,
+    dataset: Dataset,
+}
+
+fn prepare(
+    inputs: &JobInputs,
+    hash: &ArtifactHash,
+    conv: opesel_protocol::Convention,
+) -> Result<Prepared, JobError> {
+    let dataset = common::dataset(inputs, hash)?;
+    let convention = convention(conv);
+    let mut opts = TabularOptions::sepsis(convention);
+    if dataset.n_states != Some(opts.n_states) || dataset.n_actions != opts.n_actions {
+        return Err(JobError::InvalidInput(format!(
+            "the tabular estimators need the sepsis state space ({} states, {} actions); \
+             the dataset has {:?} states and {} actions",
+            opts.n_states, opts.n_actions, dataset.n_states, dataset.n_actions
+        )));
+    }
+    opts.gamma = dataset.gamma;
+    let rows = ope::sepsis::tabular_rows(&dataset, convention);
+    let data = TabularData::new(&rows, &opts).map_err(invalid("dataset rows"))?;
+    Ok(Prepared {
+        opts,
+        data,
+        dataset,
+    })
+}
+
+fn candidate_actions(
+    inputs: &JobInputs,
+    candidate: &CandidatePolicy,
+    prepared: &Prepared,
+) -> Result<Vec<u32>, JobError> {
+    match common::policy(inputs, candidate, Approximator::Tabular, &prepared.dataset)? {
+        Policy::Tabular(table) => Ok(table.greedy_actions()),
+        Policy::Neural(_) => Err(JobError::Internal(
+            "tabular policy decoded as neural".into(),
+        )),
+    }
+}
+
+fn undefined_as_lowest(
+    r: Result<f64, TabularError>,
+    opts: &TabularOptions,
+) -> Result<f64, JobError> {
+    match r {
+        Ok(v) => Ok(v),
+        Err(TabularError::ZeroWeights) => Ok(opts.g_min),
+        Err(e) => Err(JobError::InvalidInput(e.to_string())),
+    }
+}
+
+fn output(result: JobResult, artifacts: OutputArtifacts) -> Result<JobOutput, JobError> {
+    Ok(JobOutput { result, artifacts })
+}
+
+/// `train_candidates`: tabular FQI, one greedy policy per requested snapshot.
+pub(crate) fn train_candidates(
+    spec: &TrainCandidatesSpec,
+    inputs: &JobInputs,
+    cancel: &CancelFlag,
+) -> Result<JobOutput, JobError> {
+    common::check_snapshots(&spec.snapshots, &spec.candidates, spec.iterations)?;
+    let p = prepare(inputs, &spec.dataset, spec.convention)?;
+    cancel.check()?;
+    let tables = fqi(&p.data, &p.opts, spec.iterations as usize);
+    let mut artifacts = OutputArtifacts::new();
+    let mut policies = Vec::with_capacity(spec.snapshots.len());
+    for (&k, &candidate) in spec.snapshots.iter().zip(&spec.candidates) {
+        let table = tables
+            .get(k as usize)
+            .ok_or_else(|| JobError::Internal(format!("FQI returned no table {k}")))?;
+        let actions = greedy_policy(table, &p.opts);
+        let policy = artifacts.add(TabularGreedyPolicy::new(actions, p.opts.n_actions).to_bytes());
+        policies.push(TrainedPolicy { candidate, policy });
+    }
+    output(JobResult::TrainCandidates { policies }, artifacts)
+}
+
+/// `fit_behavior`: π̂_b by counts.
+pub(crate) fn fit_behavior(spec: &FitModelSpec, inputs: &JobInputs) -> Result<JobOutput, JobError> {
+    let p = prepare(inputs, &spec.dataset, spec.convention)?;
+    let pi_b = behaviour_policy(&p.data, &p.opts).map_err(invalid("behaviour policy"))?;
+    let mut artifacts = OutputArtifacts::new();
+    let model = artifacts.add_json(&TabularBehaviorArtifact::new(&pi_b))?;
+    output(JobResult::FitBehavior { model }, artifacts)
+}
+
+fn behaviour(
+    inputs: &JobInputs,
+    hash: &ArtifactHash,
+    opts: &TabularOptions,
+) -> Result<TabularPolicy, JobError> {
+    let pi_b = TabularBehaviorArtifact::decode(inputs.bytes(hash)?)?;
+    if pi_b.n_states() != opts.n_states || pi_b.n_actions() != opts.n_actions {
+        return Err(JobError::InvalidInput(format!(
+            "behaviour model is {} × {}, the data {} × {}",
+            pi_b.n_states(),
+            pi_b.n_actions(),
+            opts.n_states,
+            opts.n_actions
+        )));
+    }
+    Ok(pi_b)
+}
+
+/// `wis`: every candidate against one π̂_b.
+pub(crate) fn wis_all(
+    spec: &WisSpec,
+    inputs: &JobInputs,
+    cancel: &CancelFlag,
+) -> Result<JobOutput, JobError> {
+    let mut p = prepare(inputs, &spec.dataset, spec.convention)?;
+    common::check_epsilon(spec.epsilon)?;
+    p.opts.epsilon = spec.epsilon;
+    let pi_b = behaviour(inputs, &spec.behavior_model, &p.opts)?;
+    let mut scores = Vec::with_capacity(spec.candidates.len());
+    for c in &spec.candidates {
+        cancel.check()?;
+        let actions = candidate_actions(inputs, c, &p)?;
+        let pi_e = softened_policy(&actions, &p.opts).map_err(invalid("evaluation policy"))?;
+        let value = wis(&p.data, &pi_b, &pi_e, &p.opts).map(|w| w.value);
+        scores.push(CandidateScore {
+            candidate: c.candidate,
+            score: undefined_as_lowest(value, &p.opts)?,
+        });
+    }
+    output(JobResult::Wis { scores }, OutputArtifacts::new())
+}
+
+/// `fit_am_models`: the maximum-likelihood MDP of the data.
+pub(crate) fn fit_am_models(
+    spec: &FitModelSpec,
+    inputs: &JobInputs,
+) -> Result<JobOutput, JobError> {
+    let p = prepare(inputs, &spec.dataset, spec.convention)?;
+    let am = ApproximateModel::fit(&p.data, &p.opts).map_err(invalid("approximate model"))?;
+    let mut artifacts = OutputArtifacts::new();
+    let model = artifacts.add_json(&TabularAmArtifact::new(&am))?;
+    output(JobResult::FitAmModels { model }, artifacts)
+}
+
+/// `am`: the candidate's exact value in the fitted MDP (infinite horizon: the tabular AM is
+/// solved exactly, so the spec's rollout horizon does not apply).
+pub(crate) fn am(spec: &AmSpec, inputs: &JobInputs) -> Result<JobOutput, JobError> {
+    let p = prepare(inputs, &spec.dataset, spec.convention)?;
+    let model = TabularAmArtifact::decode(inputs.bytes(&spec.am_model)?)?;
+    if model.model.n_states() != p.opts.n_states || model.model.n_actions() != p.opts.n_actions {
+        return Err(JobError::InvalidInput(
+            "AM model does not fit the data".into(),
+        ));
+    }
+    let actions = candidate_actions(inputs, &spec.candidate, &p)?;
+    let score = model
+        .value(&actions, p.opts.gamma)
+        .map_err(invalid("AM value"))?;
+    output(JobResult::Am { score }, OutputArtifacts::new())
+}
+
+/// `fqe`: tabular FQE with `horizon` iterations; Q̂ is kept for WDR.
+pub(crate) fn fqe_one(spec: &FqeSpec, inputs: &JobInputs) -> Result<JobOutput, JobError> {
+    let mut p = prepare(inputs, &spec.dataset, spec.convention)?;
+    if spec.horizon == 0 {
+        return Err(JobError::InvalidInput(
+            "FQE needs a horizon of at least 1".into(),
+        ));
+    }
+    p.opts.fqe_iterations = spec.horizon as usize;
+    let actions = candidate_actions(inputs, &spec.candidate, &p)?;
+    let q = fqe(&p.data, &p.opts, &actions).map_err(invalid("FQE"))?;
+    let mu_hat = p.data.initial_distribution(p.opts.n_states);
+    let score = fqe_value(&q, &actions, &mu_hat, p.opts.n_actions);
+    let mut artifacts = OutputArtifacts::new();
+    let q_model =
+        artifacts.add_json(&TabularQArtifact::new(q, p.opts.n_states, p.opts.n_actions))?;
+    output(JobResult::Fqe { score, q_model }, artifacts)
+}
+
+/// `wdr_fqe`: WDR with the candidate's FQE Q̂ and `V̂ = Q̂(s, π(s))`.
+pub(crate) fn wdr_fqe(spec: &WdrFqeSpec, inputs: &JobInputs) -> Result<JobOutput, JobError> {
+    let mut p = prepare(inputs, &spec.dataset, spec.convention)?;
+    common::check_epsilon(spec.epsilon)?;
+    p.opts.epsilon = spec.epsilon;
+    let pi_b = behaviour(inputs, &spec.behavior_model, &p.opts)?;
+    let q = TabularQArtifact::decode(
+        inputs.bytes(&spec.q_model)?,
+        p.opts.n_states,
+        p.opts.n_actions,
+    )?;
+    let actions = candidate_actions(inputs, &spec.candidate, &p)?;
+    let pi_e = softened_policy(&actions, &p.opts).map_err(invalid("evaluation policy"))?;
+    let v = policy_values(&q, &actions, p.opts.n_actions);
+    let score = undefined_as_lowest(wdr(&p.data, &pi_b, &pi_e, &q, &v, &p.opts), &p.opts)?;
+    output(JobResult::WdrFqe { score }, OutputArtifacts::new())
+}

@@ -1,0 +1,269 @@
+//! The tabular job kinds chained as a study chains them, checked number for number against
+//! `ope::tabular::experiment`, which scores the same candidates in one process.
+
+use std::sync::Arc;
+
+use ope::sepsis::{tabular_rows, SepsisMdp};
+use ope::tabular::experiment::{run as experiment, ExperimentInputs};
+use ope::tabular::{TabularData, TabularError, TabularOptions};
+use opesel_protocol::datasets::{SimBehavior, SimulateRequest};
+use opesel_protocol::jobs::{
+    AmSpec, CandidatePolicy, FitModelSpec, FqeSpec, GenerateDatasetSpec, GroundTruthSpec,
+    JobResult, JobSpec, TrainCandidatesSpec, WdrFqeSpec, WisSpec,
+};
+use opesel_protocol::{Approximator, ArtifactHash, Convention};
+
+use super::OpeRunner;
+use crate::runner::{JobInputs, JobOutput, JobRunner};
+use crate::{CancelFlag, JobError};
+
+/// Runs `spec` with every artifact produced so far as its inputs, and stores its outputs.
+fn run(store: &mut JobInputs, spec: JobSpec) -> Result<JobResult, JobError> {
+    let JobOutput { result, artifacts } = OpeRunner::new().run(&spec, store, &CancelFlag::new())?;
+    for (hash, bytes) in artifacts.items() {
+        store.insert(hash.clone(), Arc::new(bytes.clone()));
+    }
+    Ok(result)
+}
+
+fn simulate(store: &mut JobInputs, seed: u32, episodes: u32) -> ArtifactHash {
+    let spec = JobSpec::GenerateDataset(GenerateDatasetSpec {
+        simulate: SimulateRequest {
+            behavior: SimBehavior::Uniform,
+            episodes,
+            seed,
+            skip: 0,
+            convention: Convention::Native,
+        },
+    });
+    match run(store, spec).unwrap() {
+        JobResult::GenerateDataset { dataset } => dataset,
+        other => panic!("unexpected {other:?}"),
+    }
+}
+
+#[test]
+fn tabular_kinds_reproduce_the_in_process_experiment() {
+    let mut store = JobInputs::new();
+    let train = simulate(&mut store, 1, 300);
+    let val = simulate(&mut store, 2, 300);
+    let snapshots = vec![0u32, 2, 5, 10];
+    let candidates: Vec<u32> = (0..snapshots.len() as u32).collect();
+
+    let JobResult::TrainCandidates { policies } = run(
+        &mut store,
+        JobSpec::TrainCandidates(TrainCandidatesSpec {
+            dataset: train.clone(),
+            convention: Convention::Native,
+            approximator: Approximator::Tabular,
+            layers: 0,
+            units: 0,
+            learning_rate: 0.0,
+            iterations: 10,
+            snapshots: snapshots.clone(),
+            candidates: candidates.clone(),
+            seed: 0,
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+    let cands: Vec<CandidatePolicy> = policies
+        .iter()
+        .map(|p| CandidatePolicy {
+            candidate: p.candidate,
+            policy: p.policy.clone(),
+        })
+        .collect();
+    let fit = FitModelSpec {
+        dataset: val.clone(),
+        convention: Convention::Native,
+        approximator: Approximator::Tabular,
+        seed: 0,
+    };
+    let JobResult::FitBehavior { model: pi_b } =
+        run(&mut store, JobSpec::FitBehavior(fit.clone())).unwrap()
+    else {
+        panic!("wrong result")
+    };
+    let JobResult::FitAmModels { model: am_model } =
+        run(&mut store, JobSpec::FitAmModels(fit)).unwrap()
+    else {
+        panic!("wrong result")
+    };
+    let JobResult::Wis { scores: wis } = run(
+        &mut store,
+        JobSpec::Wis(WisSpec {
+            dataset: val.clone(),
+            convention: Convention::Native,
+            behavior_model: pi_b.clone(),
+            epsilon: 0.01,
+            candidates: cands.clone(),
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+    let JobResult::GroundTruth { values: truth } = run(
+        &mut store,
+        JobSpec::GroundTruth(GroundTruthSpec {
+            dataset: val.clone(),
+            approximator: Approximator::Tabular,
+            candidates: cands.clone(),
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+
+    // The same experiment in one process.
+    let mdp = SepsisMdp::new();
+    let opts = TabularOptions::sepsis(ope::dataset::Convention::Native);
+    let data_of = |hash: &ArtifactHash| {
+        let ds = ope::dataset::Dataset::from_json_slice(store.bytes(hash).unwrap()).unwrap();
+        TabularData::new(&tabular_rows(&ds, ope::dataset::Convention::Native), &opts).unwrap()
+    };
+    let true_value = |a: &[u32]| {
+        mdp.evaluate_greedy(a)
+            .map_err(|e| TabularError::InvalidOption(e.to_string()))
+    };
+    let report = experiment(
+        &data_of(&train),
+        &data_of(&val),
+        &ExperimentInputs {
+            options: &opts,
+            iterations: 10,
+            true_initial: mdp.initial_distribution(),
+            true_value: &true_value,
+            threads: 1,
+        },
+    )
+    .unwrap();
+
+    for (i, c) in cands.iter().enumerate() {
+        let expected = &report.candidates[snapshots[i] as usize];
+        assert_eq!(wis[i].candidate, c.candidate);
+        assert_eq!(
+            Some(wis[i].score),
+            expected.scores.wis,
+            "WIS of candidate {i}"
+        );
+        assert_eq!(
+            truth[i].score, expected.true_value,
+            "truth of candidate {i}"
+        );
+
+        let JobResult::Am { score: am } = run(
+            &mut store,
+            JobSpec::Am(AmSpec {
+                dataset: val.clone(),
+                convention: Convention::Native,
+                approximator: Approximator::Tabular,
+                am_model: am_model.clone(),
+                horizon: 20,
+                candidate: c.clone(),
+            }),
+        )
+        .unwrap() else {
+            panic!("wrong result")
+        };
+        assert_eq!(Some(am), expected.scores.am, "AM of candidate {i}");
+
+        let JobResult::Fqe {
+            score: fqe,
+            q_model,
+        } = run(
+            &mut store,
+            JobSpec::Fqe(FqeSpec {
+                dataset: val.clone(),
+                convention: Convention::Native,
+                approximator: Approximator::Tabular,
+                horizon: opts.fqe_iterations as u32,
+                seed: 0,
+                candidate: c.clone(),
+            }),
+        )
+        .unwrap()
+        else {
+            panic!("wrong result")
+        };
+        assert_eq!(Some(fqe), expected.scores.fqe, "FQE of candidate {i}");
+
+        let JobResult::WdrFqe { score: wdr } = run(
+            &mut store,
+            JobSpec::WdrFqe(WdrFqeSpec {
+                dataset: val.clone(),
+                convention: Convention::Native,
+                approximator: Approximator::Tabular,
+                behavior_model: pi_b.clone(),
+                q_model,
+                epsilon: 0.01,
+                candidate: c.clone(),
+            }),
+        )
+        .unwrap() else {
+            panic!("wrong result")
+        };
+        assert_eq!(
+            wdr,
+            expected.scores.wdr_fqe.unwrap_or(opts.g_min),
+            "WDR-FQE of candidate {i}"
+        );
+    }
+}
+
+#[test]
+fn bad_specs_are_invalid_input_not_panics() {
+    let mut store = JobInputs::new();
+    let val = simulate(&mut store, 2, 20);
+    let spec = |snapshots: Vec<u32>, candidates: Vec<u32>, iterations| {
+        JobSpec::TrainCandidates(TrainCandidatesSpec {
+            dataset: val.clone(),
+            convention: Convention::Native,
+            approximator: Approximator::Tabular,
+            layers: 0,
+            units: 0,
+            learning_rate: 0.0,
+            iterations,
+            snapshots,
+            candidates,
+            seed: 0,
+        })
+    };
+    for bad in [
+        spec(vec![1, 2], vec![0], 5),
+        spec(vec![3, 2], vec![0, 1], 5),
+        spec(vec![9], vec![0], 5),
+    ] {
+        let err = run(&mut store, bad).unwrap_err();
+        assert!(matches!(err, JobError::InvalidInput(_)), "{err}");
+    }
+    // A dataset that is not an artifact the worker holds is a worker fault (retryable).
+    let missing = ArtifactHash::parse(&"0".repeat(64)).unwrap();
+    let err = run(
+        &mut store,
+        JobSpec::FitBehavior(FitModelSpec {
+            dataset: missing,
+            convention: Convention::Native,
+            approximator: Approximator::Tabular,
+            seed: 0,
+        }),
+    )
+    .unwrap_err();
+    assert!(err.retryable(), "{err}");
+    // Zero generated episodes is invalid input.
+    let err = run(
+        &mut store,
+        JobSpec::GenerateDataset(GenerateDatasetSpec {
+            simulate: SimulateRequest {
+                behavior: SimBehavior::Uniform,
+                episodes: 0,
+                seed: 1,
+                skip: 0,
+                convention: Convention::Native,
+            },
+        }),
+    )
+    .unwrap_err();
+    assert!(matches!(err, JobError::InvalidInput(_)), "{err}");
+}
