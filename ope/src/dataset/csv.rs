@@ -83,6 +83,20 @@ impl Header {
                     "state" => &mut state,
                     "end" => &mut end,
                     _ => match feature_index(name) {
+                        // Every f_j with j <= k must be a column too, so k is below the
+                        // column count; checking that first also bounds the table below.
+                        Some(k) if k >= fields.len() => {
+                            return Err(csv_error(
+                                line_no,
+                                Some(name),
+                                format!(
+                                    "feature column {name} needs f0..f{} too, but the header \
+                                     has only {} columns",
+                                    k - 1,
+                                    fields.len()
+                                ),
+                            ))
+                        }
                         Some(k) => {
                             if features.len() <= k {
                                 features.resize(k + 1, None);
@@ -677,6 +691,10 @@ mod tests {
         );
         let (_, column, _) = csv_err("episode,step,action,reward,f0,f2\n");
         assert_eq!(column.as_deref(), Some("f1"));
+        // A huge index is rejected without allocating a table for it.
+        let (_, column, message) = csv_err("episode,step,action,reward,f0,f99999999999\n");
+        assert_eq!(column.as_deref(), Some("f99999999999"));
+        assert!(message.contains("only 6 columns"), "{message}");
         // "f01" is not a feature column name.
         let (_, column, _) = csv_err("episode,step,action,reward,f0,f01\n");
         assert_eq!(column.as_deref(), Some("f01"));
