@@ -21,9 +21,12 @@ pub enum Command {
     Worker(worker::WorkerArgs),
     /// The sepsis simulator: exact MDP, ground-truth values, reference-exact data generation.
     Sim(sim::SimArgs),
+    /// Reproduce the reference study's experiments.
+    Experiment(experiment::ExperimentArgs),
 }
 
 mod dataset;
+mod experiment;
 mod sim;
 mod worker;
 
@@ -33,5 +36,6 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Dataset(args) => dataset::run(args),
         Command::Worker(args) => worker::run(args),
         Command::Sim(args) => sim::run(args),
+        Command::Experiment(args) => experiment::run(args),
     }
 }
