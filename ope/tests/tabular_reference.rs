@@ -1,5 +1,7 @@
 //! The reference study's printed tables for the tabular early-stopping experiment (run 9, 101
-//! candidates, tang-wiens-2021): every cell to 6 decimals.
+//! candidates, tang-wiens-2021): every cell to 6 decimals. The separate-validation table is the
+//! spec's §5.1; the other two are the reference notebook's printed outputs for the same run
+//! (validation on the training data, and on training and validation pooled).
 
 use ope::dataset::Convention;
 use ope::tabular::experiment::{MethodMetrics, TabularReport};
@@ -61,6 +63,21 @@ fn run9_separate_validation_matches_the_spec_table() {
             [0.393291, -0.340165, 0.661318, 0.653887, 0.603490, 0.590845],
             [0.401115, 0.205780, 0.435968, 0.434260, 0.434260, 0.434260],
             [0.034916, 0.230251, 0.000063, 0.001771, 0.001771, 0.001771],
+        ],
+    );
+}
+
+#[test]
+fn run9_validation_on_the_training_data_matches_the_reference_notebook() {
+    let (report, _) =
+        run_experiment(9, Validation::Train, Convention::TangWiens2021, 100, 2).unwrap();
+    check(
+        &report,
+        &[
+            [0.073124, 0.092255, 0.092867, 0.104624, 0.075700, 0.093778],
+            [0.393291, 0.256160, 0.390974, 0.243262, 0.467479, 0.400855],
+            [0.401115, 0.413909, 0.401115, 0.407988, 0.413909, 0.388739],
+            [0.034916, 0.022122, 0.034916, 0.028043, 0.022122, 0.047292],
         ],
     );
 }
