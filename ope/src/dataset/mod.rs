@@ -16,6 +16,17 @@
 //!   the last transition still has a successor to bootstrap from; its reward must be 0.
 //!
 //! An episode whose last step has an action simply has no recorded successor for it.
+//!
+//! # Where to look
+//!
+//! - [`Dataset::validate`] and [`DatasetError`]: the invariants above, each violation located
+//!   (`episodes[3].steps[7].action`) and classified ([`DatasetError::code`]);
+//! - [`Dataset::from_json_slice`] / [`Dataset::to_json_vec`]: the canonical JSON format;
+//! - [`Dataset::from_csv_reader`] / [`Dataset::write_csv`]: one CSV row per step, with
+//!   line-numbered errors;
+//! - [`Dataset::transitions`]: the flat `(x, a, r, x', done)` rows fitters train on, and
+//!   [`Transitions::group_state_actions`] / [`Transitions::distinct_successors`] to work on
+//!   distinct rows only.
 
 use serde::{Deserialize, Serialize};
 
