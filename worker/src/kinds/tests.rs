@@ -267,3 +267,100 @@ fn bad_specs_are_invalid_input_not_panics() {
     .unwrap_err();
     assert!(matches!(err, JobError::InvalidInput(_)), "{err}");
 }
+
+#[test]
+fn neural_candidates_flow_through_behaviour_wis_and_ground_truth() {
+    let mut store = JobInputs::new();
+    let train = simulate(&mut store, 1, 40);
+    let val = simulate(&mut store, 2, 40);
+    let JobResult::TrainCandidates { policies } = run(
+        &mut store,
+        JobSpec::TrainCandidates(TrainCandidatesSpec {
+            dataset: train,
+            convention: Convention::Native,
+            approximator: Approximator::Neural,
+            layers: 1,
+            units: 16,
+            learning_rate: 1e-3,
+            iterations: 2,
+            snapshots: vec![1, 2],
+            candidates: vec![0, 1],
+            seed: 3,
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+    assert_eq!(policies.len(), 2);
+    let cands: Vec<CandidatePolicy> = policies
+        .iter()
+        .map(|p| CandidatePolicy {
+            candidate: p.candidate,
+            policy: p.policy.clone(),
+        })
+        .collect();
+    let JobResult::FitBehavior { model: pi_b } = run(
+        &mut store,
+        JobSpec::FitBehavior(FitModelSpec {
+            dataset: val.clone(),
+            convention: Convention::Native,
+            approximator: Approximator::Neural,
+            seed: 0,
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+    let JobResult::Wis { scores } = run(
+        &mut store,
+        JobSpec::Wis(WisSpec {
+            dataset: val.clone(),
+            convention: Convention::Native,
+            behavior_model: pi_b,
+            epsilon: 0.01,
+            candidates: cands.clone(),
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+    assert_eq!(scores.len(), 2);
+    assert!(
+        scores.iter().all(|s| (-1.0..=1.0).contains(&s.score)),
+        "{scores:?}"
+    );
+
+    let JobResult::GroundTruth { values } = run(
+        &mut store,
+        JobSpec::GroundTruth(GroundTruthSpec {
+            dataset: val.clone(),
+            approximator: Approximator::Neural,
+            candidates: cands.clone(),
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+    // The truth of a neural candidate is the exact value of its greedy policy on the 1442
+    // states' features.
+    let mdp = SepsisMdp::new();
+    for (c, v) in cands.iter().zip(&values) {
+        let net = ope::nn::Mlp::from_bytes(store.bytes(&c.policy).unwrap()).unwrap();
+        let x: Vec<f32> = (0..ope::sepsis::N_STATES as u32)
+            .flat_map(ope::sepsis::features)
+            .collect();
+        let actions = ope::neural::greedy_actions(&net.predict(&x), 8);
+        assert_eq!(v.score, mdp.evaluate_greedy(&actions).unwrap());
+    }
+    // A tabular reading of a neural policy is invalid input, not a crash.
+    let err = run(
+        &mut store,
+        JobSpec::GroundTruth(GroundTruthSpec {
+            dataset: val,
+            approximator: Approximator::Tabular,
+            candidates: cands,
+        }),
+    )
+    .unwrap_err();
+    assert!(!err.retryable(), "{err}");
+}
