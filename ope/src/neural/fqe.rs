@@ -55,6 +55,8 @@ pub struct FqeShared {
     merged: Option<MergedRows>,
     /// Epochs of the zero fit.
     pub q0_epochs: usize,
+    /// The zero fit itself (the warm start of iteration 1 when warm-starting).
+    q0: Mlp,
 }
 
 impl FqeShared {
@@ -77,13 +79,16 @@ impl FqeShared {
             &cfg.net,
             derive_seed(cfg.seed, 0),
             merged.as_ref(),
+            None,
         )?;
+        let q0_epochs = report.epochs;
         let q0_next = predict_rows(&q0, &tr.x_next, distinct_next.as_ref());
         Ok(FqeShared {
             q0_next,
             distinct_next,
             merged,
-            q0_epochs: report.epochs,
+            q0_epochs,
+            q0,
         })
     }
 }
@@ -131,7 +136,7 @@ pub fn fqe(
     let mut q_next = shared.q0_next.clone();
     let mut y = vec![0.0; tr.len()];
     let mut epochs = Vec::with_capacity(cfg.iterations);
-    let mut q = None;
+    let mut q: Option<Mlp> = None;
     for h in 1..=cfg.iterations {
         for i in 0..tr.len() {
             let mask = cfg.convention == Convention::Native && tr.done[i];
@@ -146,6 +151,11 @@ pub fn fqe(
             &cfg.net,
             derive_seed(cfg.seed, h as u64),
             shared.merged.as_ref(),
+            if cfg.speedups.warm_start {
+                Some(q.as_ref().unwrap_or(&shared.q0))
+            } else {
+                None
+            },
         )?;
         epochs.push(report.epochs);
         if h < cfg.iterations {

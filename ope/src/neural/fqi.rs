@@ -11,7 +11,8 @@ pub const PAPER_GRID_ITERATIONS: usize = 50;
 /// The iterations whose networks are the paper's candidates.
 pub const PAPER_SNAPSHOTS: [usize; 6] = [1, 2, 4, 8, 16, 32];
 
-/// Fits a fresh Q-network (`inputs → hidden → n_actions`) to targets `y` on the taken actions.
+/// Fits a Q-network (`inputs → hidden → n_actions`) to targets `y` on the taken actions,
+/// starting from Glorot weights or, when warm-starting, from a copy of `warm`.
 pub(crate) fn fit_q_net(
     tr: &Transitions,
     y: &[f64],
@@ -19,11 +20,15 @@ pub(crate) fn fit_q_net(
     net: &NetSettings,
     shuffle_seed: u64,
     merged: Option<&MergedRows>,
+    warm: Option<&Mlp>,
 ) -> Result<(Mlp, FitReport), NeuralError> {
-    let mut model = Mlp::glorot(
-        MlpShape::new(tr.feature_dim, &net.hidden, n_actions),
-        net.init_seed,
-    );
+    let mut model = match warm {
+        Some(m) => m.clone(),
+        None => Mlp::glorot(
+            MlpShape::new(tr.feature_dim, &net.hidden, n_actions),
+            net.init_seed,
+        ),
+    };
     let cfg = crate::nn::FitConfig {
         shuffle_seed,
         ..net.fit.clone()
@@ -185,6 +190,7 @@ pub fn fqi(tr: &Transitions, cfg: &FqiConfig) -> Result<FqiRun, NeuralError> {
             &cfg.net,
             derive_seed(cfg.seed, k as u64),
             merged.as_ref(),
+            q.as_ref().filter(|_| cfg.speedups.warm_start),
         )?;
         run.epochs.push(report.epochs);
         if cfg.snapshots.contains(&k) {

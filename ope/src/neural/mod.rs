@@ -17,18 +17,22 @@
 //!   feature vector and gathered (identical numbers, fewer forward passes);
 //! - `merge_rows`: identical `(x, a)` rows are merged into one row weighted by its count with
 //!   the mean target (the MSE is unchanged up to a constant; the minibatch dynamics change,
-//!   so its effect on rankings is measured, not assumed).
+//!   so its effect on rankings is measured, not assumed);
+//! - `warm_start`: each iteration starts from the previous iteration's network.
 
 mod am;
+pub mod experiment;
 mod fqe;
 mod fqi;
 mod rows;
+mod truth;
 mod wis;
 
 pub use am::{am_score, fit_am, AmModels};
 pub use fqe::{fqe, rms_tde, state_value_score, wdr, FqeConfig, FqeResult, FqeShared};
 pub use fqi::{fqi, CandidateSpec, FqiConfig, FqiRun, PAPER_GRID_ITERATIONS, PAPER_SNAPSHOTS};
 pub use rows::{greedy_actions, DistinctRows, EpisodeSlots, Slot};
+pub use truth::{sepsis_feature_rows, sepsis_greedy_policy, sepsis_true_value};
 pub use wis::{fit_behaviour, softened_prob, wis, BehaviourModel, WisEstimate};
 
 use crate::dataset::Transitions;
@@ -41,6 +45,9 @@ pub struct Speedups {
     pub distinct_rows: bool,
     /// Fit on merged, count-weighted `(x, a)` rows.
     pub merge_rows: bool,
+    /// Start each FQI/FQE iteration's network from the previous iteration's weights instead
+    /// of a fresh initialisation (changes the optimisation path, so it is measured).
+    pub warm_start: bool,
 }
 
 impl Speedups {
@@ -49,6 +56,7 @@ impl Speedups {
         Speedups {
             distinct_rows: true,
             merge_rows: false,
+            warm_start: false,
         }
     }
 }

@@ -342,3 +342,103 @@ fn bad_inputs_are_typed_errors() {
     let slots = EpisodeSlots::new(&tr, Convention::Native);
     assert!(wis(&tr, &slots, &[0.5], &vec![0; tr.len()], 0.01, G, 2).is_err());
 }
+
+#[test]
+fn a_network_fitted_to_pi_star_is_worth_j_star_on_the_simulator() {
+    use crate::nn::{fit, Mlp, MlpShape, Targets, TrainSet};
+    use crate::sepsis::{SepsisMdp, GAMMA, N_ACTIONS, N_REAL_STATES};
+    let mdp = SepsisMdp::new();
+    let pi_star = mdp.optimal_policy(GAMMA).unwrap();
+    let j_star = mdp.evaluate_greedy(&pi_star).unwrap();
+    // Every (state, action) of the real states once, 1 on π*'s action and 0 elsewhere (Q*'s
+    // own action gaps are as small as 1e-5, too fine for a quick fit to rank).
+    let rows = sepsis_feature_rows();
+    let mut x = Vec::new();
+    let mut actions = Vec::new();
+    let mut y = Vec::new();
+    for s in 0..N_REAL_STATES {
+        for a in 0..N_ACTIONS {
+            x.extend_from_slice(&rows[s * 21..(s + 1) * 21]);
+            actions.push(a as u32);
+            y.push(if pi_star[s] == a as u32 { 1.0 } else { 0.0 });
+        }
+    }
+    let mut q = Mlp::glorot(MlpShape::new(21, &[256], 8), 0);
+    let untrained = sepsis_true_value(&mdp, &q, &rows).unwrap();
+    let data = TrainSet {
+        x: &x,
+        targets: Targets::BlockMse {
+            block: 1,
+            select: Some(&actions),
+            y: &y,
+        },
+        weights: None,
+    };
+    fit(
+        &mut q,
+        data,
+        &FitConfig {
+            max_epochs: 60,
+            validation_split: 0.0,
+            ..FitConfig::default()
+        },
+    )
+    .unwrap();
+    let v = sepsis_true_value(&mdp, &q, &rows).unwrap();
+    let greedy = sepsis_greedy_policy(&q, &rows);
+    assert_eq!(greedy.len(), 1442);
+    assert_eq!(&greedy[1440..], &[0, 0]);
+    let agree = (0..N_REAL_STATES)
+        .filter(|s| greedy[*s] == pi_star[*s])
+        .count();
+    assert!(agree > 1400, "{agree} of 1440 states agree with π*");
+    assert!(
+        v > j_star - 0.02 && v <= j_star + 1e-9,
+        "J = {v}, J* = {j_star}"
+    );
+    assert!(untrained < j_star - 0.1, "untrained J = {untrained}");
+}
+
+#[test]
+fn main_experiment_runs_end_to_end_and_does_not_depend_on_the_thread_count() {
+    use super::experiment::{run_main, MainConfig, ScaleSizes, METHODS};
+    let sizes = ScaleSizes {
+        name: "test",
+        train_episodes: 150,
+        val_episodes: 150,
+        layers: vec![1],
+        units: vec![16],
+        learning_rates: vec![1e-3, 1e-4],
+        snapshots: vec![1, 2],
+        aux_units: 16,
+        fqe_iterations: 2,
+        am_horizon: 3,
+        max_epochs: 3,
+    };
+    let mut cfg = MainConfig {
+        sizes,
+        convention: Convention::TangWiens2021,
+        speedups: Speedups::exact(),
+        threads: 2,
+        eps: 0.01,
+    };
+    let a = run_main(1, &cfg).unwrap();
+    assert_eq!(a.k, 4);
+    assert_eq!(a.true_values.len(), 4);
+    assert!(a.true_values.iter().all(|v| (-1.0..=1.0).contains(v)));
+    assert_eq!(a.scores.len(), METHODS.len());
+    assert!(a.scores.iter().flatten().all(|s| s.is_finite()));
+    for m in &a.methods {
+        assert!(m.regret1 >= 0.0 && m.regret5 <= m.regret1 + 1e-12, "{m:?}");
+    }
+    assert_eq!(
+        a.two_stage.iter().map(|t| t.0).collect::<Vec<_>>(),
+        vec![1, 2, 4]
+    );
+    assert_eq!(ScaleSizes::paper().alphas(), vec![1, 6, 12, 24, 48, 96]);
+    assert_eq!(ScaleSizes::paper().grid().len(), 96);
+    cfg.threads = 1;
+    let b = run_main(1, &cfg).unwrap();
+    assert_eq!(a.scores, b.scores);
+    assert_eq!(a.true_values, b.true_values);
+}

@@ -1,0 +1,138 @@
+//! One FQE candidate at the paper's size on one core, and the cost of the 96-candidate FQI
+//! grid, printed as JSON.
+//!
+//! - Data: run 0's 10,000 uniform validation episodes (seed 2) in the reference's neural view
+//!   (≈147k rows) and its 10,000 training episodes (seed 1).
+//! - FQE: 1 × 1000, Adam 1e-3, H = 20, clipping, the common fit settings. The candidate is the
+//!   greedy policy of an FQI iteration-2 network (1 × 100).
+//! - `merged`: the whole candidate (20 fits after the shared zero fit) on count-weighted
+//!   distinct `(x, a)` rows. `per_row`: the zero fit and the first iteration on every row,
+//!   timed and extrapolated to 20 iterations (set `OPESEL_BENCH_FULL=1` to run all of them).
+//! - FQI grid: the first FQI iteration of each of the 16 grid points is fitted, and the grid
+//!   (33 fits per grid point: iterations 0..32, the last kept snapshot) is extrapolated from it.
+//!
+//! Run: `cargo bench -p ope --bench fqe`.
+
+use std::time::Instant;
+
+use ope::dataset::Convention;
+use ope::neural::{fqe, fqi, greedy_actions, FqeConfig, FqeShared, FqiConfig, Speedups};
+use ope::sepsis::{self, Behavior, GenerateOptions, SepsisMdp};
+
+fn block(mdp: &SepsisMdp, seed: u32, conv: Convention) -> ope::dataset::Transitions {
+    let ds = sepsis::convert::generate(
+        mdp,
+        &GenerateOptions {
+            behavior: Behavior::Uniform,
+            episodes: 10_000,
+            seed,
+            skip: 0,
+            convention: conv,
+        },
+    )
+    .expect("simulate");
+    sepsis::convert::nn_transitions(&ds, conv)
+}
+
+fn main() {
+    let conv = Convention::TangWiens2021;
+    let full = std::env::var("OPESEL_BENCH_FULL").is_ok_and(|v| v == "1");
+    let grid_only = std::env::var("OPESEL_BENCH_SKIP_FQE").is_ok_and(|v| v == "1");
+    let mdp = SepsisMdp::new();
+    let train = block(&mdp, 1, conv);
+    let val = block(&mdp, 2, conv);
+
+    // The candidate: FQI iteration 2 of a 1 × 100 network.
+    let mut c = FqiConfig::paper(vec![100], 1e-3, conv);
+    c.iterations = 2;
+    c.snapshots = vec![2];
+    let t = Instant::now();
+    let cand = fqi(&train, &c).expect("fqi").snapshots.remove(0).1;
+    let candidate_fqi_s = t.elapsed().as_secs_f64();
+    let next = greedy_actions(&cand.predict(&val.x_next), 8);
+    let init = greedy_actions(&cand.predict(&val.x_init), 8);
+
+    let mut report = serde_json::json!({
+        "bench": "fqe_candidate_and_fqi_grid",
+        "threads": 1,
+        "val_rows": val.len(),
+        "train_rows": train.len(),
+        "candidate_fqi_3_fits_s": candidate_fqi_s,
+    });
+
+    if !grid_only {
+        // Merged rows: a whole candidate.
+        let mut cfg = FqeConfig::paper(conv);
+        cfg.speedups = Speedups {
+            distinct_rows: true,
+            merge_rows: true,
+            warm_start: false,
+        };
+        let t = Instant::now();
+        let shared = FqeShared::new(&val, &cfg).expect("zero fit");
+        let zero_s = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let r = fqe(&val, &shared, &next, &init, &cfg).expect("fqe");
+        let cand_s = t.elapsed().as_secs_f64();
+        report["merged"] = serde_json::json!({
+            "shared_zero_fit_s": zero_s,
+            "candidate_s": cand_s,
+            "candidate_plus_zero_fit_s": cand_s + zero_s,
+            "epochs_per_fit": r.epochs,
+            "score": r.score,
+        });
+
+        // Per-row training.
+        let mut cfg = FqeConfig::paper(conv);
+        cfg.speedups = Speedups::exact();
+        if !full {
+            cfg.iterations = 1;
+        }
+        let t = Instant::now();
+        let shared = FqeShared::new(&val, &cfg).expect("zero fit");
+        let zero_s = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let r = fqe(&val, &shared, &next, &init, &cfg).expect("fqe");
+        let fits_s = t.elapsed().as_secs_f64();
+        let per_fit = fits_s / r.epochs.len() as f64;
+        let epochs: usize = r.epochs.iter().sum::<usize>() + shared.q0_epochs;
+        report["per_row"] = serde_json::json!({
+            "shared_zero_fit_s": zero_s,
+            "zero_fit_epochs": shared.q0_epochs,
+            "fits_timed": r.epochs.len(),
+            "epochs_per_fit": r.epochs,
+            "s_per_epoch": (fits_s + zero_s) / epochs as f64,
+            "candidate_s": if full { fits_s } else { per_fit * 20.0 },
+            "candidate_s_is_extrapolated": !full,
+            "score": if full { Some(r.score) } else { None },
+        });
+    }
+
+    // FQI grid: one fit per grid point, extrapolated to 33 fits each.
+    let mut grid = Vec::new();
+    let mut total = 0.0;
+    for layers in [1usize, 2] {
+        for units in [100usize, 200, 500, 1000] {
+            for lr in [1e-3, 1e-4] {
+                let mut c = FqiConfig::paper(vec![units; layers], lr, conv);
+                c.iterations = 1;
+                c.snapshots = vec![1];
+                let t = Instant::now();
+                let run = fqi(&train, &c).expect("fqi");
+                let s = t.elapsed().as_secs_f64();
+                let per_fit = s / run.epochs.len() as f64;
+                total += per_fit * 33.0;
+                grid.push(serde_json::json!({
+                    "layers": layers, "units": units, "lr": lr,
+                    "epochs": run.epochs, "s_per_fit": per_fit,
+                }));
+            }
+        }
+    }
+    report["fqi_grid"] = serde_json::json!({
+        "points": grid,
+        "grid_s_extrapolated": total,
+        "note": "33 fits per grid point (iterations 0..32) at the measured mean time per fit",
+    });
+    println!("{report}");
+}

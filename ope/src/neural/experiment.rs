@@ -1,0 +1,405 @@
+//! The reference study's main experiment (spec §3.1, §4, §5) as a library function: for one
+//! replication, train the neural FQI grid on the run's training block, score every candidate
+//! with every neural estimator on the validation block, compute the exact true values, and
+//! summarise ranking and selection quality.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use serde::Serialize;
+
+use super::fqi::{fqi, CandidateSpec, FqiConfig};
+use super::rows::{greedy_actions, EpisodeSlots};
+use super::{
+    am_score, fit_am, fit_behaviour, fqe, rms_tde, sepsis_feature_rows, sepsis_true_value,
+    state_value_score, wdr, wis, FqeConfig, FqeShared, NetSettings, NeuralError, Speedups,
+};
+use crate::dataset::Convention;
+use crate::metrics::{self, MetricError};
+use crate::nn::{FitConfig, Mlp};
+use crate::sepsis::{self, Behavior, GenerateOptions, SepsisError, SepsisMdp};
+
+/// Episodes per replication block (spec §2.2).
+pub const BLOCK_EPISODES: u64 = 10_000;
+
+/// The estimators of the main experiment, in report order. RMS-TDE's score is `−error`.
+pub const METHODS: [&str; 6] = ["FQE", "WIS", "AM", "WDR-FQE", "FQI", "RMS-TDE"];
+
+/// Sizes of one experiment scale.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ScaleSizes {
+    /// Scale name.
+    pub name: &'static str,
+    /// Training episodes (first ones of the run's block).
+    pub train_episodes: u64,
+    /// Validation episodes (first ones of the run's block).
+    pub val_episodes: u64,
+    /// FQI grid: hidden layers.
+    pub layers: Vec<usize>,
+    /// FQI grid: units per layer.
+    pub units: Vec<usize>,
+    /// FQI grid: learning rates.
+    pub learning_rates: Vec<f64>,
+    /// FQI iterations kept as candidates.
+    pub snapshots: Vec<usize>,
+    /// Hidden units of the FQE, behaviour and AM networks.
+    pub aux_units: usize,
+    /// FQE iterations H.
+    pub fqe_iterations: usize,
+    /// AM rollout horizon.
+    pub am_horizon: usize,
+    /// Maximum epochs of every fit.
+    pub max_epochs: usize,
+}
+
+impl ScaleSizes {
+    /// The paper's sizes: 10k/10k episodes, K = 96, 1 × 1000 auxiliaries, H = 20, 100 epochs.
+    pub fn paper() -> Self {
+        ScaleSizes {
+            name: "paper",
+            train_episodes: BLOCK_EPISODES,
+            val_episodes: BLOCK_EPISODES,
+            layers: vec![1, 2],
+            units: vec![100, 200, 500, 1000],
+            learning_rates: vec![1e-3, 1e-4],
+            snapshots: super::PAPER_SNAPSHOTS.to_vec(),
+            aux_units: 1000,
+            fqe_iterations: 20,
+            am_horizon: 20,
+            max_epochs: 100,
+        }
+    }
+
+    /// A reduced study that runs in minutes: 2k/2k episodes, K = 16 (layers {1, 2} × units
+    /// {100} × lr {1e-3, 1e-4} × k {1, 2, 4, 8}), 1 × 200 auxiliaries, H = 10, 30 epochs.
+    pub fn quick() -> Self {
+        ScaleSizes {
+            name: "quick",
+            train_episodes: 2_000,
+            val_episodes: 2_000,
+            layers: vec![1, 2],
+            units: vec![100],
+            learning_rates: vec![1e-3, 1e-4],
+            snapshots: vec![1, 2, 4, 8],
+            aux_units: 200,
+            fqe_iterations: 10,
+            am_horizon: 10,
+            max_epochs: 30,
+        }
+    }
+
+    /// The candidate grid in canonical order.
+    pub fn grid(&self) -> Vec<CandidateSpec> {
+        CandidateSpec::grid(
+            &self.layers,
+            &self.units,
+            &self.learning_rates,
+            &self.snapshots,
+        )
+    }
+
+    /// α values of the two-stage rule: the paper's {1, 6, 12, 24, 48, 96} scaled to K.
+    pub fn alphas(&self) -> Vec<usize> {
+        let k = self.grid().len();
+        let mut a: Vec<usize> = [96usize, 16, 8, 4, 2, 1]
+            .iter()
+            .map(|d| if *d == 96 { 1 } else { (k / d).max(1) })
+            .collect();
+        a.sort_unstable();
+        a.dedup();
+        a
+    }
+}
+
+/// Settings of one run of the main experiment.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MainConfig {
+    /// Sizes.
+    pub sizes: ScaleSizes,
+    /// Data and estimator convention.
+    pub convention: Convention,
+    /// Optional speed-ups.
+    pub speedups: Speedups,
+    /// Worker threads (one model per thread, every product single-threaded).
+    pub threads: usize,
+    /// ε of the softened evaluation policy (WIS, WDR).
+    pub eps: f64,
+}
+
+/// Why a run failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ExperimentError {
+    /// Simulation failed.
+    #[error(transparent)]
+    Sepsis(#[from] SepsisError),
+    /// A fit or estimator failed.
+    #[error(transparent)]
+    Neural(#[from] NeuralError),
+    /// A metric failed.
+    #[error(transparent)]
+    Metric(#[from] MetricError),
+}
+
+/// Ranking and selection quality of one estimator on one run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MethodMetrics {
+    /// Estimator name.
+    pub method: &'static str,
+    /// Spearman ρ with the true values (`None` for a constant score).
+    pub spearman: Option<f64>,
+    /// Regret@1 (the regret of the argmax).
+    pub regret1: f64,
+    /// Regret@5.
+    pub regret5: f64,
+    /// Regret@10.
+    pub regret10: f64,
+}
+
+/// One run's result.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RunReport {
+    /// Replication index.
+    pub run: usize,
+    /// Candidates K.
+    pub k: usize,
+    /// True value of each candidate, canonical order.
+    pub true_values: Vec<f64>,
+    /// Score of each candidate per method (same order as [`METHODS`]).
+    pub scores: Vec<Vec<f64>>,
+    /// Per-method metrics, [`METHODS`] order.
+    pub methods: Vec<MethodMetrics>,
+    /// `(α, regret)` of two-stage WIS → FQE.
+    pub two_stage: Vec<(usize, f64)>,
+    /// Regret of the argmax of (WIS + FQE)/2.
+    pub average_score_regret: f64,
+    /// Regret of the argmax of the summed WIS and FQE ranks.
+    pub average_rank_regret: f64,
+    /// Wall seconds per phase.
+    pub seconds: PhaseSeconds,
+}
+
+/// Wall-clock seconds of the phases of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct PhaseSeconds {
+    /// Simulation and views.
+    pub data: f64,
+    /// The FQI grid.
+    pub fqi: f64,
+    /// Behaviour model, AM models, FQE's zero fit.
+    pub shared_models: f64,
+    /// Every estimator on every candidate (FQE dominates).
+    pub estimators: f64,
+    /// Ground truth.
+    pub truth: f64,
+}
+
+/// Runs `f` on every item with `threads` workers; results keep the items' order, so the output
+/// does not depend on the thread count.
+pub fn par_map<T: Sync, R: Send>(
+    items: &[T],
+    threads: usize,
+    f: impl Fn(&T) -> R + Sync,
+) -> Vec<R> {
+    let next = AtomicUsize::new(0);
+    let out: Mutex<Vec<Option<R>>> = Mutex::new((0..items.len()).map(|_| None).collect());
+    std::thread::scope(|scope| {
+        for _ in 0..threads.max(1).min(items.len().max(1)) {
+            scope.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= items.len() {
+                    break;
+                }
+                let r = f(&items[i]);
+                out.lock().unwrap_or_else(|e| e.into_inner())[i] = Some(r);
+            });
+        }
+    });
+    out.into_inner()
+        .unwrap_or_else(|e| e.into_inner())
+        .into_iter()
+        .map(|r| r.expect("every item was processed"))
+        .collect()
+}
+
+fn net(units: usize, lr: f64, max_epochs: usize) -> NetSettings {
+    let mut n = NetSettings::one_layer(units, lr);
+    n.fit = FitConfig {
+        max_epochs,
+        ..n.fit
+    };
+    n
+}
+
+fn method_metrics(
+    method: &'static str,
+    truth: &[f64],
+    scores: &[f64],
+) -> Result<MethodMetrics, MetricError> {
+    let k = truth.len();
+    let spearman = match metrics::spearman(truth, scores) {
+        Ok(r) => Some(r),
+        Err(MetricError::Constant) => None,
+        Err(e) => return Err(e),
+    };
+    Ok(MethodMetrics {
+        method,
+        spearman,
+        regret1: metrics::regret_at(truth, scores, 1)?,
+        regret5: metrics::regret_at(truth, scores, 5.min(k))?,
+        regret10: metrics::regret_at(truth, scores, 10.min(k))?,
+    })
+}
+
+/// Runs replication `run` of the main experiment.
+pub fn run_main(run: usize, cfg: &MainConfig) -> Result<RunReport, ExperimentError> {
+    let sizes = &cfg.sizes;
+    let conv = cfg.convention;
+    let t0 = Instant::now();
+    let mdp = SepsisMdp::new();
+    let block = |seed: u32, episodes: u64| -> Result<_, SepsisError> {
+        let ds = sepsis::convert::generate(
+            &mdp,
+            &GenerateOptions {
+                behavior: Behavior::Uniform,
+                episodes,
+                seed,
+                skip: BLOCK_EPISODES * run as u64,
+                convention: conv,
+            },
+        )?;
+        Ok(sepsis::convert::nn_transitions(&ds, conv))
+    };
+    let train = block(1, sizes.train_episodes)?;
+    let val = block(2, sizes.val_episodes)?;
+    let mut seconds = PhaseSeconds {
+        data: t0.elapsed().as_secs_f64(),
+        ..Default::default()
+    };
+
+    // FQI: one run per (layers, units, lr), all snapshots are candidates.
+    let t = Instant::now();
+    let mut runs = Vec::new();
+    for &l in &sizes.layers {
+        for &u in &sizes.units {
+            for &lr in &sizes.learning_rates {
+                runs.push((l, u, lr));
+            }
+        }
+    }
+    let fitted = par_map(&runs, cfg.threads, |&(l, u, lr)| {
+        let mut c = FqiConfig::paper(vec![u; l], lr, conv);
+        c.net.fit.max_epochs = sizes.max_epochs;
+        c.iterations = sizes.snapshots.iter().copied().max().unwrap_or(0);
+        c.snapshots = sizes.snapshots.clone();
+        c.speedups = cfg.speedups;
+        fqi(&train, &c)
+    });
+    let mut candidates: Vec<Mlp> = Vec::new();
+    for r in fitted {
+        candidates.extend(r?.snapshots.into_iter().map(|(_, m)| m));
+    }
+    seconds.fqi = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    let rows = sepsis_feature_rows();
+    let truth: Vec<f64> = candidates
+        .iter()
+        .map(|q| sepsis_true_value(&mdp, q, &rows))
+        .collect::<Result<_, _>>()?;
+    seconds.truth = t.elapsed().as_secs_f64();
+
+    // Candidate-independent models on the validation data.
+    let t = Instant::now();
+    let aux = net(sizes.aux_units, 1e-3, sizes.max_epochs);
+    let mut fqe_cfg = FqeConfig::paper(conv);
+    fqe_cfg.net = aux.clone();
+    fqe_cfg.iterations = sizes.fqe_iterations;
+    fqe_cfg.speedups = cfg.speedups;
+    enum Shared {
+        B(Result<super::BehaviourModel, NeuralError>),
+        A(Result<super::AmModels, NeuralError>),
+        F(Result<FqeShared, NeuralError>),
+    }
+    let jobs = [0, 1, 2];
+    let mut shared = par_map(&jobs, cfg.threads, |j| match j {
+        0 => Shared::B(fit_behaviour(&val, 8, &aux)),
+        1 => Shared::A(fit_am(&val, 8, conv, &aux)),
+        _ => Shared::F(FqeShared::new(&val, &fqe_cfg)),
+    })
+    .into_iter();
+    let (Some(Shared::B(b)), Some(Shared::A(am)), Some(Shared::F(f0))) =
+        (shared.next(), shared.next(), shared.next())
+    else {
+        unreachable!("par_map keeps the job order")
+    };
+    let (behaviour, am, f0) = (b?, am?, f0?);
+    let probs = behaviour.probs(&val.x);
+    let slots = EpisodeSlots::new(&val, conv);
+    seconds.shared_models = t.elapsed().as_secs_f64();
+
+    // Every estimator on every candidate.
+    let t = Instant::now();
+    let scored = par_map(
+        &candidates,
+        cfg.threads,
+        |q| -> Result<[f64; 6], NeuralError> {
+            let greedy_x = greedy_actions(&q.predict(&val.x), 8);
+            let greedy_next = greedy_actions(&q.predict(&val.x_next), 8);
+            let greedy_init = greedy_actions(&q.predict(&val.x_init), 8);
+            let w = wis(&val, &slots, &probs, &greedy_x, cfg.eps, 0.99, 8)?.value;
+            let a = am_score(&am, q, &val.x_init, sizes.am_horizon, 0.99);
+            let f = fqe(&val, &f0, &greedy_next, &greedy_init, &fqe_cfg)?;
+            let d = wdr(&f.q, &val, &slots, &probs, &greedy_x, cfg.eps, 0.99, conv)?;
+            let v = state_value_score(q, &val.x_init, &greedy_init, conv);
+            let e = rms_tde(q, &val, 0.99, conv);
+            Ok([f.score, w, a, d, v, -e])
+        },
+    );
+    let mut scores = vec![Vec::with_capacity(candidates.len()); METHODS.len()];
+    for s in scored {
+        for (m, v) in s?.iter().enumerate() {
+            scores[m].push(*v);
+        }
+    }
+    seconds.estimators = t.elapsed().as_secs_f64();
+
+    let methods = METHODS
+        .iter()
+        .zip(&scores)
+        .map(|(m, s)| method_metrics(m, &truth, s))
+        .collect::<Result<Vec<_>, _>>()?;
+    let (fqe_s, wis_s) = (&scores[0], &scores[1]);
+    let two_stage = sizes
+        .alphas()
+        .into_iter()
+        .map(|a| {
+            Ok((
+                a,
+                metrics::regret_of(&truth, metrics::two_stage(wis_s, fqe_s, a)?)?,
+            ))
+        })
+        .collect::<Result<Vec<_>, MetricError>>()?;
+    Ok(RunReport {
+        run,
+        k: candidates.len(),
+        average_score_regret: metrics::regret_of(&truth, metrics::average_score(wis_s, fqe_s)?)?,
+        average_rank_regret: metrics::regret_of(&truth, metrics::average_rank(wis_s, fqe_s)?)?,
+        true_values: truth,
+        scores,
+        methods,
+        two_stage,
+        seconds,
+    })
+}
+
+/// Mean and population standard deviation (numpy's default, ddof = 0) of some values.
+pub fn mean_std(values: &[f64]) -> (f64, f64) {
+    if values.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let n = values.len() as f64;
+    let m = values.iter().sum::<f64>() / n;
+    let v = values.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n;
+    (m, v.sqrt())
+}
