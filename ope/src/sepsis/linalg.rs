@@ -41,7 +41,6 @@ pub fn solve_diagonally_dominant(a: &mut [f64], b: &mut [f64], n: usize) {
 
 /// Solves a general dense system with partial pivoting: the slow, obviously correct reference
 /// the fast path is checked against. Returns `None` for a singular matrix.
-#[cfg(test)]
 pub fn solve_partial_pivoting(a: &mut [f64], b: &mut [f64], n: usize) -> Option<()> {
     for k in 0..n {
         let p = (k..n).max_by(|&i, &j| a[i * n + k].abs().total_cmp(&a[j * n + k].abs()))?;

@@ -7,7 +7,7 @@
 //! non-terminating states of each half, solved directly.
 
 use super::dynamics::exact_outcomes;
-use super::linalg::solve_diagonally_dominant;
+use super::linalg::{solve_diagonally_dominant, solve_partial_pivoting};
 use super::state::{
     non_terminating_states, state_class, Action, State, StateClass, DEATH, DISCHARGE, GAMMA, HALF,
     N_ACTIONS, N_REAL_STATES, N_STATES,
@@ -218,6 +218,32 @@ impl SepsisMdp {
         Ok(v)
     }
 
+    /// `V^π` by one dense partial-pivoting solve over all 1442 states: the slow, obviously
+    /// correct reference that [`SepsisMdp::values`] is tested and benchmarked against.
+    pub fn values_dense_reference(
+        &self,
+        policy: &TabularPolicy,
+        gamma: f64,
+    ) -> Result<Vec<f64>, SepsisError> {
+        Self::check(policy, gamma)?;
+        let n = N_STATES;
+        let mut m = vec![0.0; n * n];
+        let mut b = vec![0.0; n];
+        for s in 0..n {
+            m[s * n + s] += 1.0;
+            for a in 0..N_ACTIONS {
+                let pa = policy.prob(s, a);
+                b[s] += pa * self.reward(s as u32, a as u32);
+                for &(t, p) in self.transition_row(s as u32, a as u32) {
+                    m[s * n + t as usize] -= gamma * pa * p;
+                }
+            }
+        }
+        // I − γ P_π is non-singular for γ < 1.
+        solve_partial_pivoting(&mut m, &mut b, n).ok_or(SepsisError::NoConvergence)?;
+        Ok(b)
+    }
+
     /// `J(π) = μ0 · V^π`.
     pub fn evaluate(&self, policy: &TabularPolicy, gamma: f64) -> Result<f64, SepsisError> {
         let v = self.values(policy, gamma)?;
@@ -294,25 +320,10 @@ impl SepsisMdp {
 
 #[cfg(test)]
 mod tests {
-    use super::super::linalg::solve_partial_pivoting;
     use super::*;
 
     fn dense_reference_values(mdp: &SepsisMdp, policy: &TabularPolicy, gamma: f64) -> Vec<f64> {
-        let n = N_STATES;
-        let mut m = vec![0.0; n * n];
-        let mut b = vec![0.0; n];
-        for s in 0..n {
-            m[s * n + s] += 1.0;
-            for a in 0..N_ACTIONS {
-                let pa = policy.prob(s, a);
-                b[s] += pa * mdp.reward(s as u32, a as u32);
-                for &(t, p) in mdp.transition_row(s as u32, a as u32) {
-                    m[s * n + t as usize] -= gamma * pa * p;
-                }
-            }
-        }
-        solve_partial_pivoting(&mut m, &mut b, n).unwrap();
-        b
+        mdp.values_dense_reference(policy, gamma).unwrap()
     }
 
     #[test]

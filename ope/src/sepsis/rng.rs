@@ -16,6 +16,7 @@ const LOWER_MASK: u32 = 0x7fff_ffff;
 pub struct Mt19937 {
     mt: [u32; N],
     mti: usize,
+    outputs: u64,
 }
 
 impl std::fmt::Debug for Mt19937 {
@@ -36,7 +37,11 @@ impl Mt19937 {
                 .wrapping_mul(mt[i - 1] ^ (mt[i - 1] >> 30))
                 .wrapping_add(i as u32);
         }
-        Mt19937 { mt, mti: N }
+        Mt19937 {
+            mt,
+            mti: N,
+            outputs: 0,
+        }
     }
 
     fn refill(&mut self) {
@@ -61,11 +66,18 @@ impl Mt19937 {
         }
         let mut y = self.mt[self.mti];
         self.mti += 1;
+        self.outputs += 1;
         y ^= y >> 11;
         y ^= (y << 7) & 0x9d2c_5680;
         y ^= (y << 15) & 0xefc6_0000;
         y ^= y >> 18;
         y
+    }
+
+    /// Number of 32-bit outputs drawn since seeding (two per double): lets tests and benches
+    /// account for the stream consumed.
+    pub fn outputs(&self) -> u64 {
+        self.outputs
     }
 
     /// `genrand_res53`: a double in `[0, 1)` with 53-bit resolution from two outputs

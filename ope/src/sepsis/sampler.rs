@@ -274,6 +274,11 @@ impl Sampler {
         }
     }
 
+    /// Number of doubles drawn from the stream so far (warm-up included).
+    pub fn doubles_drawn(&self) -> u64 {
+        self.rng.outputs() / 2
+    }
+
     /// Simulates and discards `k` episodes: draw counts vary per episode, so this is the only
     /// way to reach episode `k` of the stream.
     pub fn skip(&mut self, k: u64) {
