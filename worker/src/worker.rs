@@ -10,10 +10,11 @@
 //! 3. Inputs are fetched by hash through the local [`ArtifactCache`].
 //! 4. The kernel runs on a blocking thread (`spawn_blocking`) under `catch_unwind`; its thread
 //!    CPU time is measured there.
-//! 5. A result's artifacts are uploaded, then the completion is written to the [`Outbox`]
-//!    *before* it is posted, and posted until the coordinator answers 2xx or 409: a result is
+//! 5. A result is made durable first, without the coordinator: its artifacts go to the local
+//!    cache and the completion to the [`Outbox`]. Then the artifacts are uploaded and the
+//!    completion posted, retrying until the coordinator answers 2xx or 409: a result is
 //!    computed once per attempt and survives coordinator restarts (and worker restarts: a new
-//!    worker on the same cache directory re-posts what it finds in the outbox).
+//!    worker on the same cache directory re-sends what it finds in the outbox).
 //!    A failure is reported with its retryable classification.
 //!
 //! # Shutdown
@@ -250,7 +251,7 @@ impl Worker {
         for (key, pending) in shared.outbox.load_all::<PendingCompletion>()? {
             tracing::info!(job = %pending.job_id, attempt = pending.request.attempt, "re-posting a stored result");
             let shared = Arc::clone(&shared);
-            tasks.spawn(async move { deliver_completion(&shared, &key, &pending).await });
+            tasks.spawn(async move { deliver_completion(&shared, &key, &pending, None).await });
         }
 
         let outcome = claim_loop(&shared, &mut tasks, shutdown).await;
@@ -615,7 +616,9 @@ async fn compute(
     }
 }
 
-/// Uploads the output artifacts, stores the completion in the outbox and delivers it.
+/// Makes the result durable (artifacts in the local cache, the completion in the outbox),
+/// then delivers it. Nothing here needs the coordinator, so a result computed while the
+/// coordinator is down is kept.
 async fn complete(
     shared: &Arc<Shared>,
     job: &ClaimedJob,
@@ -624,40 +627,25 @@ async fn complete(
     wall_seconds: f64,
     watch: &LeaseWatch,
 ) {
-    let mut backoff = Backoff::new(shared.config.backoff, seed_from(&job.job_id.to_string()));
-    for (hash, bytes) in output.artifacts.items() {
-        // Keep a local copy: dependent jobs on this worker (wdr_fqe after fqe) reuse it.
-        let cache = shared.cache.clone();
-        let (key, copy) = (hash.clone(), bytes.clone());
-        if let Ok(Err(err)) =
-            tokio::task::spawn_blocking(move || cache.put_verified(&key, &copy)).await
-        {
-            tracing::warn!(%err, "cannot cache an output artifact");
-        }
-        loop {
-            if watch.dropped() || *shared.give_up.borrow() {
-                return;
-            }
-            match shared.client.put_artifact(hash, bytes.clone()).await {
-                Ok(_) => {
-                    backoff.reset();
-                    break;
-                }
-                Err(err) if err.is_transient() => {
-                    let delay = backoff.next_delay();
-                    tracing::warn!(%hash, %err, ?delay, "artifact upload failed; retrying");
-                    tokio::time::sleep(delay).await;
-                }
-                Err(err) => {
-                    // The coordinator refuses the artifact itself (too large, say): the result
-                    // cannot be recorded, and computing it again would give the same bytes.
-                    let error =
-                        JobError::InvalidInput(format!("output artifact {hash} refused: {err}"));
-                    fail(shared, job, &error, cpu_seconds, wall_seconds).await;
-                    return;
-                }
-            }
-        }
+    let cache = shared.cache.clone();
+    let items = output.artifacts.items().to_vec();
+    // The local copies are what delivery uploads; dependent jobs on this worker (wdr_fqe after
+    // fqe) reuse them too.
+    let cached = tokio::task::spawn_blocking(move || {
+        items
+            .iter()
+            .try_for_each(|(hash, bytes)| cache.put_verified(hash, bytes))
+    })
+    .await;
+    let cached = match cached {
+        Ok(result) => result.map_err(|e| e.to_string()),
+        Err(err) => Err(err.to_string()),
+    };
+    if let Err(err) = cached {
+        // Without a local copy the result cannot be kept safely; another attempt recomputes it.
+        let error = JobError::Internal(format!("cannot store the output artifacts: {err}"));
+        fail(shared, job, &error, cpu_seconds, wall_seconds).await;
+        return;
     }
     let pending = PendingCompletion {
         job_id: job.job_id,
@@ -681,18 +669,112 @@ async fn complete(
         }
         Err(err) => tracing::error!(%err, "outbox task failed; delivering from memory"),
     }
-    deliver_completion(shared, &key, &pending).await;
+    deliver_completion(shared, &key, &pending, Some(watch)).await;
 }
 
-/// Posts a stored completion until the coordinator acknowledges or rejects it, then removes
-/// it from the outbox. Gives up only when the worker's final shutdown deadline passes (the
-/// record then stays on disk for the next start).
-async fn deliver_completion(shared: &Arc<Shared>, key: &str, pending: &PendingCompletion) {
+/// How a delivery attempt ended.
+enum Delivery {
+    /// The coordinator recorded the result.
+    Recorded,
+    /// The result can never be recorded (stale lease, cancelled job, refused); forget it.
+    Refused,
+    /// The worker is stopping; the record stays in the outbox for the next start.
+    Postponed,
+}
+
+/// Uploads a stored completion's artifacts from the local cache, then posts it, until the
+/// coordinator acknowledges or rejects it; then removes it from the outbox. Gives up only when
+/// the job was dropped (`watch`) or the worker's final shutdown deadline passed.
+async fn deliver_completion(
+    shared: &Arc<Shared>,
+    key: &str,
+    pending: &PendingCompletion,
+    watch: Option<&LeaseWatch>,
+) {
     let mut backoff = Backoff::new(shared.config.backoff, seed_from(key));
+    let outcome = 'deliver: {
+        for hash in &pending.request.artifacts {
+            match upload_artifact(shared, hash, &mut backoff, watch).await {
+                Delivery::Recorded => backoff.reset(),
+                other => break 'deliver other,
+            }
+        }
+        post_completion(shared, pending, &mut backoff, watch).await
+    };
+    match outcome {
+        Delivery::Postponed => {}
+        Delivery::Recorded | Delivery::Refused => {
+            if let Err(err) = shared.outbox.remove(key) {
+                tracing::warn!(%err, "cannot remove a finished result from the outbox");
+            }
+        }
+    }
+}
+
+/// Whether delivery must stop: the job was dropped or the final deadline passed.
+fn stop_delivering(shared: &Shared, watch: Option<&LeaseWatch>) -> Option<Delivery> {
+    if watch.is_some_and(LeaseWatch::dropped) {
+        Some(Delivery::Refused)
+    } else if *shared.give_up.borrow() {
+        Some(Delivery::Postponed)
+    } else {
+        None
+    }
+}
+
+async fn backoff_sleep(shared: &Shared, backoff: &mut Backoff) {
     let mut give_up = shared.give_up.clone();
-    let delivered = loop {
-        if *give_up.borrow() {
-            return;
+    tokio::select! {
+        _ = give_up.changed() => {}
+        () = tokio::time::sleep(backoff.next_delay()) => {}
+    }
+}
+
+async fn upload_artifact(
+    shared: &Arc<Shared>,
+    hash: &ArtifactHash,
+    backoff: &mut Backoff,
+    watch: Option<&LeaseWatch>,
+) -> Delivery {
+    let cache = shared.cache.clone();
+    let key = hash.clone();
+    let bytes = match tokio::task::spawn_blocking(move || cache.get(&key)).await {
+        Ok(Ok(Some(bytes))) => bytes,
+        other => {
+            tracing::error!(%hash, ?other, "output artifact lost from the cache; dropping the result");
+            return Delivery::Refused;
+        }
+    };
+    loop {
+        if let Some(stop) = stop_delivering(shared, watch) {
+            return stop;
+        }
+        match shared.client.put_artifact(hash, bytes.clone()).await {
+            Ok(_) => return Delivery::Recorded,
+            Err(err) if err.is_transient() => {
+                tracing::warn!(%hash, %err, "artifact upload failed; retrying");
+                backoff_sleep(shared, backoff).await;
+            }
+            Err(err) => {
+                // The coordinator refuses the artifact itself (too large, say); computing it
+                // again would give the same bytes. The lease then expires and the job is
+                // retried up to its attempt limit, each failure recorded.
+                tracing::error!(%hash, %err, "output artifact refused; dropping the result");
+                return Delivery::Refused;
+            }
+        }
+    }
+}
+
+async fn post_completion(
+    shared: &Arc<Shared>,
+    pending: &PendingCompletion,
+    backoff: &mut Backoff,
+    watch: Option<&LeaseWatch>,
+) -> Delivery {
+    loop {
+        if let Some(stop) = stop_delivering(shared, watch) {
+            return stop;
         }
         match shared
             .client
@@ -702,7 +784,7 @@ async fn deliver_completion(shared: &Arc<Shared>, key: &str, pending: &PendingCo
             Ok(answer) => {
                 tracing::info!(job = %pending.job_id, promoted = answer.promoted, "result recorded");
                 shared.stats.completed.fetch_add(1, Ordering::Relaxed);
-                break true;
+                return Delivery::Recorded;
             }
             Err(ClientError::Conflict { code, message }) => {
                 tracing::warn!(job = %pending.job_id, %code, %message, "result refused; dropping it");
@@ -711,27 +793,19 @@ async fn deliver_completion(shared: &Arc<Shared>, key: &str, pending: &PendingCo
                 } else {
                     shared.stats.stale.fetch_add(1, Ordering::Relaxed);
                 }
-                break false;
+                return Delivery::Refused;
             }
             Err(err) if err.is_transient() => {
-                let delay = backoff.next_delay();
-                tracing::warn!(job = %pending.job_id, %err, ?delay, "cannot deliver the result yet");
-                tokio::select! {
-                    _ = give_up.changed() => {}
-                    () = tokio::time::sleep(delay) => {}
-                }
+                tracing::warn!(job = %pending.job_id, %err, "cannot deliver the result yet");
+                backoff_sleep(shared, backoff).await;
             }
             Err(err) => {
                 // A 4xx other than 409 means this worker built a result the coordinator cannot
                 // accept (a protocol mismatch): keeping it would retry forever.
                 tracing::error!(job = %pending.job_id, %err, "result rejected; dropping it");
-                break false;
+                return Delivery::Refused;
             }
         }
-    };
-    let _ = delivered;
-    if let Err(err) = shared.outbox.remove(key) {
-        tracing::warn!(%err, "cannot remove a delivered result from the outbox");
     }
 }
 
