@@ -15,8 +15,9 @@ use ope::policy::TabularPolicy;
 use ope::sepsis::{self, Behavior, SepsisMdp, GAMMA, N_ACTIONS, N_STATES};
 use serde_json::json;
 
-/// Largest `--episodes` accepted: bounds memory (about 1 KB per episode in the JSON file).
-const MAX_EPISODES: u64 = 5_000_000;
+/// Largest `--episodes` accepted: bounds memory and the file (about 1.2 KB per episode in
+/// the JSON file, a few KB in memory); the reference uses 100,000 per pool.
+const MAX_EPISODES: u64 = 1_000_000;
 
 /// Arguments of `opesel sim`.
 #[derive(Debug, Args)]
