@@ -2,6 +2,9 @@
 //! the experiments. Each subcommand lives in its own module under `cli/`.
 
 mod cli;
+mod client;
+mod presets;
+mod report;
 
 use std::process::ExitCode;
 

@@ -3,8 +3,13 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use ope::dataset::{CsvOptions, Dataset, EpisodeEnd};
+use opesel_protocol::datasets::{DatasetInfo, SimBehavior, SimulateRequest};
+use opesel_protocol::Convention;
+
+use crate::client::{Client, ConnectArgs};
 
 /// Arguments of `opesel dataset`.
 #[derive(Debug, Args)]
@@ -21,11 +26,28 @@ pub enum DatasetCommand {
     /// Exit status: 0 when valid, 1 when the file is unreadable or invalid (one-line error on
     /// stderr naming the place), 2 on a usage error.
     Check(CheckArgs),
+    /// Upload a dataset file (canonical JSON or CSV) to a coordinator; prints its id.
+    ///
+    /// The file is validated locally first, then sent in the canonical format; the
+    /// coordinator names it by the SHA-256 of those bytes (uploading it again is harmless).
+    Upload(UploadArgs),
+    /// Have a coordinator simulate a sepsis dataset; prints its id.
+    Simulate(SimulateArgs),
 }
 
 /// Arguments of `opesel dataset check`.
 #[derive(Debug, Args)]
 pub struct CheckArgs {
+    #[command(flatten)]
+    pub source: SourceArgs,
+    /// Print the summary as one JSON object instead of a sentence.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// A dataset file and what a CSV file cannot say about itself.
+#[derive(Debug, Args)]
+pub struct SourceArgs {
     /// Path to the dataset: `.json` (canonical format) or `.csv` (one row per step).
     pub file: PathBuf,
     /// File format, when the extension does not say it.
@@ -40,9 +62,77 @@ pub struct CheckArgs {
     /// Number of discrete states, when the CSV has a `state` column (CSV only).
     #[arg(long)]
     pub n_states: Option<usize>,
-    /// Print the summary as one JSON object instead of a sentence.
+}
+
+/// Arguments of `opesel dataset upload`.
+#[derive(Debug, Args)]
+pub struct UploadArgs {
+    #[command(flatten)]
+    pub source: SourceArgs,
+    #[command(flatten)]
+    pub connect: ConnectArgs,
+    /// Print the coordinator's dataset summary as JSON instead of the id.
     #[arg(long)]
     pub json: bool,
+}
+
+/// Arguments of `opesel dataset simulate`.
+#[derive(Debug, Args)]
+pub struct SimulateArgs {
+    /// Behaviour policy: `uniform`, `epsilon-greedy:EPS` (e.g. epsilon-greedy:0.1) or
+    /// `constant:ACTION`.
+    #[arg(long, default_value = "uniform", value_parser = parse_behavior)]
+    pub behavior: SimBehavior,
+    /// Number of episodes.
+    #[arg(long)]
+    pub episodes: u32,
+    /// Seed of the reference RNG stream (the reference uses 1 for training, 2 for validation).
+    #[arg(long)]
+    pub seed: u32,
+    /// Episodes of the stream to skip first (10000·r for replication r).
+    #[arg(long, default_value_t = 0)]
+    pub skip: u64,
+    /// How episodes become steps.
+    #[arg(long, value_enum, default_value = "native")]
+    pub convention: ConventionArg,
+    #[command(flatten)]
+    pub connect: ConnectArgs,
+    /// Print the coordinator's dataset summary as JSON instead of the id.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Data conventions (as in `opesel sim generate`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ConventionArg {
+    /// Nothing dropped, terminal steps masked.
+    Native,
+    /// The reference study's conventions.
+    #[value(name = "tang-wiens-2021")]
+    TangWiens2021,
+}
+
+fn parse_behavior(s: &str) -> Result<SimBehavior, String> {
+    let (name, arg) = match s.split_once(':') {
+        Some((n, a)) => (n, Some(a)),
+        None => (s, None),
+    };
+    match (name, arg) {
+        ("uniform", None) => Ok(SimBehavior::Uniform),
+        ("epsilon-greedy", Some(a)) => match a.parse::<f64>() {
+            Ok(epsilon) if (0.0..=1.0).contains(&epsilon) => {
+                Ok(SimBehavior::EpsilonGreedy { epsilon })
+            }
+            _ => Err(format!("epsilon {a:?} must be a number in [0, 1]")),
+        },
+        ("constant", Some(a)) => match a.parse::<u32>() {
+            Ok(action) if action < 8 => Ok(SimBehavior::Constant { action }),
+            _ => Err(format!("action {a:?} must be an integer in 0..8")),
+        },
+        _ => Err(format!(
+            "{s:?} is not uniform, epsilon-greedy:EPS or constant:ACTION"
+        )),
+    }
 }
 
 /// Dataset file formats.
@@ -58,6 +148,8 @@ pub enum Format {
 pub fn run(args: DatasetArgs) -> anyhow::Result<ExitCode> {
     match args.command {
         DatasetCommand::Check(args) => check(args),
+        DatasetCommand::Upload(args) => upload(args),
+        DatasetCommand::Simulate(args) => simulate(args),
     }
 }
 
@@ -76,40 +168,51 @@ fn format_of(path: &Path) -> Option<Format> {
     }
 }
 
-fn check(args: CheckArgs) -> anyhow::Result<ExitCode> {
-    let Some(format) = args.format.or_else(|| format_of(&args.file)) else {
-        return usage(&format!(
+/// Reads and validates a dataset file; `Ok(Err(message))` is a usage error (exit 2).
+fn load(source: &SourceArgs) -> anyhow::Result<Result<Dataset, String>> {
+    let Some(format) = source.format.or_else(|| format_of(&source.file)) else {
+        return Ok(Err(format!(
             "cannot tell the format of {}: name it .json or .csv, or pass --format",
-            args.file.display()
-        ));
+            source.file.display()
+        )));
     };
-    let file = args.file.display();
+    let file = source.file.display();
     let dataset = match format {
         Format::Json => {
-            if args.n_actions.is_some() || args.gamma.is_some() || args.n_states.is_some() {
-                return usage(
+            if source.n_actions.is_some() || source.gamma.is_some() || source.n_states.is_some() {
+                return Ok(Err(
                     "--n-actions, --gamma and --n-states are for CSV files: a JSON dataset \
-                     declares them itself",
-                );
+                     declares them itself"
+                        .into(),
+                ));
             }
-            let bytes = std::fs::read(&args.file)
+            let bytes = std::fs::read(&source.file)
                 .map_err(|e| anyhow::anyhow!("cannot read {file}: {e}"))?;
             Dataset::from_json_slice(&bytes).map_err(|e| anyhow::anyhow!("{file}: {e}"))?
         }
         Format::Csv => {
-            let (Some(n_actions), Some(gamma)) = (args.n_actions, args.gamma) else {
-                return usage("a CSV dataset needs --n-actions and --gamma");
+            let (Some(n_actions), Some(gamma)) = (source.n_actions, source.gamma) else {
+                return Ok(Err("a CSV dataset needs --n-actions and --gamma".into()));
             };
-            let reader = std::fs::File::open(&args.file)
+            let reader = std::fs::File::open(&source.file)
                 .map_err(|e| anyhow::anyhow!("cannot read {file}: {e}"))?;
             let options = CsvOptions {
                 n_actions,
                 gamma,
-                n_states: args.n_states,
+                n_states: source.n_states,
             };
             Dataset::from_csv_reader(reader, options).map_err(|e| anyhow::anyhow!("{file}: {e}"))?
         }
     };
+    Ok(Ok(dataset))
+}
+
+fn check(args: CheckArgs) -> anyhow::Result<ExitCode> {
+    let dataset = match load(&args.source)? {
+        Ok(d) => d,
+        Err(message) => return usage(&message),
+    };
+    let file = args.source.file.display();
     let terminated = dataset
         .episodes
         .iter()
@@ -143,5 +246,71 @@ fn check(args: CheckArgs) -> anyhow::Result<ExitCode> {
             dataset.gamma
         );
     }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn print_info(info: &DatasetInfo, json: bool) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(info)?);
+    } else {
+        // The id alone on stdout, so scripts can capture it; the summary on stderr.
+        println!("{}", info.id);
+        eprintln!(
+            "dataset {}: {} episodes, {} steps{}",
+            info.id,
+            info.episodes,
+            info.steps,
+            if info.created {
+                ""
+            } else {
+                " (already stored)"
+            }
+        );
+    }
+    Ok(())
+}
+
+fn block_on<T>(f: impl std::future::Future<Output = anyhow::Result<T>>) -> anyhow::Result<T> {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?
+        .block_on(f)
+}
+
+fn upload(args: UploadArgs) -> anyhow::Result<ExitCode> {
+    let client = match Client::new(&args.connect) {
+        Ok(c) => c,
+        Err(e) => return usage(&e.to_string()),
+    };
+    let dataset = match load(&args.source)? {
+        Ok(d) => d,
+        Err(message) => return usage(&message),
+    };
+    let info = block_on(async { Ok(client.upload_dataset(dataset.to_json_vec()).await?) })?;
+    print_info(&info, args.json)?;
+    Ok(ExitCode::SUCCESS)
+}
+
+fn simulate(args: SimulateArgs) -> anyhow::Result<ExitCode> {
+    let client = match Client::new(&args.connect) {
+        Ok(c) => c,
+        Err(e) => return usage(&e.to_string()),
+    };
+    if args.episodes == 0 {
+        return usage("--episodes must be at least 1");
+    }
+    let request = SimulateRequest {
+        behavior: args.behavior,
+        episodes: args.episodes,
+        seed: args.seed,
+        skip: args.skip,
+        convention: match args.convention {
+            ConventionArg::Native => Convention::Native,
+            ConventionArg::TangWiens2021 => Convention::TangWiens2021,
+        },
+    };
+    let info = block_on(async { Ok(client.simulate(&request).await?) })?;
+    print_info(&info, args.json)?;
     Ok(ExitCode::SUCCESS)
 }

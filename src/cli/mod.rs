@@ -15,7 +15,7 @@ pub struct Cli {
 /// Every subcommand of the binary.
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Check a dataset file (canonical JSON or CSV) and print a summary.
+    /// Check a dataset file (canonical JSON or CSV), or upload or simulate one on a coordinator.
     Dataset(dataset::DatasetArgs),
     /// Run a worker: claim jobs from a coordinator and run them until SIGTERM/SIGINT.
     Worker(worker::WorkerArgs),
@@ -23,11 +23,14 @@ pub enum Command {
     Sim(sim::SimArgs),
     /// Reproduce the reference study's experiments.
     Experiment(experiment::ExperimentArgs),
+    /// Submit, follow, report on and cancel studies on a running coordinator.
+    Study(study::StudyArgs),
 }
 
 mod dataset;
 mod experiment;
 mod sim;
+mod study;
 mod worker;
 
 /// Runs the parsed command; the returned exit code lets commands report usage errors (2).
@@ -37,5 +40,6 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Worker(args) => worker::run(args),
         Command::Sim(args) => sim::run(args),
         Command::Experiment(args) => experiment::run(args),
+        Command::Study(args) => study::run(args),
     }
 }

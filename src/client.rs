@@ -1,0 +1,253 @@
+//! The coordinator's client API (datasets and studies) over HTTP, for the CLI and the demo.
+//! Every failure becomes one [`ClientError`] whose message is a complete sentence for stderr:
+//! unreachable coordinator, rejected token, and the coordinator's own error body.
+
+use std::fmt;
+use std::time::Duration;
+
+use clap::Args;
+use opesel_protocol::datasets::{DatasetInfo, SimulateRequest};
+use opesel_protocol::studies::{StudyList, StudyReport, StudySpec, StudyStatus};
+use opesel_protocol::{ErrorBody, StudyId};
+use serde::de::DeserializeOwned;
+
+/// `--coordinator` and `--token`, shared by every subcommand that talks to a coordinator.
+#[derive(Debug, Clone, Args)]
+pub struct ConnectArgs {
+    /// Base URL of the coordinator.
+    #[arg(
+        long,
+        global = true,
+        env = "OPESEL_COORDINATOR",
+        default_value = "http://127.0.0.1:8080"
+    )]
+    pub coordinator: String,
+    /// Bearer token accepted by the coordinator.
+    #[arg(long, global = true, env = "OPESEL_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+}
+
+/// Why a request to the coordinator failed.
+#[derive(Debug)]
+pub enum ClientError {
+    /// No token was given.
+    NoToken,
+    /// The URL is unusable.
+    BadUrl(String),
+    /// Connecting or reading failed.
+    Unreachable {
+        /// The coordinator's base URL.
+        url: String,
+        /// The transport error.
+        reason: String,
+    },
+    /// 401: the token was refused.
+    Unauthorized {
+        /// The coordinator's base URL.
+        url: String,
+    },
+    /// Any other error status, with the coordinator's error body when it sent one.
+    Api {
+        /// HTTP status.
+        status: u16,
+        /// Error code (`invalid_input`, `not_found`…), or the status text.
+        code: String,
+        /// Explanation.
+        message: String,
+        /// The offending field.
+        field: Option<String>,
+    },
+    /// A 2xx whose body is not what the protocol says.
+    Decode(String),
+}
+
+impl fmt::Display for ClientError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ClientError::NoToken => {
+                write!(f, "no token: pass --token or set OPESEL_TOKEN")
+            }
+            ClientError::BadUrl(u) => write!(
+                f,
+                "--coordinator {u:?} is not a URL like http://127.0.0.1:8080"
+            ),
+            ClientError::Unreachable { url, reason } => {
+                write!(f, "cannot reach the coordinator at {url}: {reason}")
+            }
+            ClientError::Unauthorized { url } => write!(
+                f,
+                "the coordinator at {url} rejected the token (401 unauthorized)"
+            ),
+            ClientError::Api {
+                status,
+                code,
+                message,
+                field,
+            } => {
+                write!(f, "coordinator answered {status} {code}: {message}")?;
+                if let Some(field) = field {
+                    write!(f, " (field {field})")?;
+                }
+                Ok(())
+            }
+            ClientError::Decode(m) => write!(f, "unexpected answer from the coordinator: {m}"),
+        }
+    }
+}
+
+impl std::error::Error for ClientError {}
+
+/// A connection to one coordinator.
+#[derive(Debug, Clone)]
+pub struct Client {
+    base: String,
+    token: String,
+    http: reqwest::Client,
+}
+
+/// The innermost cause of a transport error, which says what actually happened ("connection
+/// refused") where the outer layers only say "error sending request".
+fn root_cause(e: &reqwest::Error) -> String {
+    let mut source: &dyn std::error::Error = e;
+    while let Some(s) = source.source() {
+        source = s;
+    }
+    let inner = source.to_string();
+    if e.is_timeout() {
+        format!("timed out ({inner})")
+    } else {
+        inner
+    }
+}
+
+impl Client {
+    /// A client for `args`; fails without a token or with a malformed URL.
+    pub fn new(args: &ConnectArgs) -> Result<Self, ClientError> {
+        let token = args.token.clone().filter(|t| !t.trim().is_empty());
+        let token = token.ok_or(ClientError::NoToken)?;
+        Self::with_token(&args.coordinator, token.trim())
+    }
+
+    /// A client for the coordinator at `base` with `token`.
+    pub fn with_token(base: &str, token: &str) -> Result<Self, ClientError> {
+        let base = base.trim_end_matches('/').to_owned();
+        let parsed = reqwest::Url::parse(&base).map_err(|_| ClientError::BadUrl(base.clone()))?;
+        if !matches!(parsed.scheme(), "http" | "https") || parsed.host().is_none() {
+            return Err(ClientError::BadUrl(base));
+        }
+        let http = reqwest::Client::builder()
+            .connect_timeout(Duration::from_secs(10))
+            .timeout(Duration::from_secs(600))
+            .build()
+            .map_err(|e| ClientError::Unreachable {
+                url: base.clone(),
+                reason: e.to_string(),
+            })?;
+        Ok(Client {
+            base,
+            token: token.to_owned(),
+            http,
+        })
+    }
+
+    async fn send<T: DeserializeOwned>(
+        &self,
+        req: reqwest::RequestBuilder,
+    ) -> Result<T, ClientError> {
+        let unreachable = |e: reqwest::Error| ClientError::Unreachable {
+            url: self.base.clone(),
+            reason: root_cause(&e),
+        };
+        let resp = req
+            .bearer_auth(&self.token)
+            .send()
+            .await
+            .map_err(unreachable)?;
+        let status = resp.status();
+        let bytes = resp.bytes().await.map_err(unreachable)?;
+        if status.is_success() {
+            return serde_json::from_slice(&bytes).map_err(|e| ClientError::Decode(e.to_string()));
+        }
+        if status == reqwest::StatusCode::UNAUTHORIZED {
+            return Err(ClientError::Unauthorized {
+                url: self.base.clone(),
+            });
+        }
+        Err(match serde_json::from_slice::<ErrorBody>(&bytes) {
+            Ok(body) => ClientError::Api {
+                status: status.as_u16(),
+                code: body.error.code,
+                message: body.error.message,
+                field: body.error.field,
+            },
+            Err(_) => ClientError::Api {
+                status: status.as_u16(),
+                code: status
+                    .canonical_reason()
+                    .unwrap_or("error")
+                    .to_ascii_lowercase(),
+                message: String::from_utf8_lossy(&bytes).chars().take(200).collect(),
+                field: None,
+            },
+        })
+    }
+
+    fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    /// `POST /v1/datasets` with canonical dataset JSON bytes.
+    pub async fn upload_dataset(
+        &self,
+        canonical_json: Vec<u8>,
+    ) -> Result<DatasetInfo, ClientError> {
+        let req = self
+            .http
+            .post(self.url("/v1/datasets"))
+            .header(reqwest::header::CONTENT_TYPE, "application/json")
+            .body(canonical_json);
+        self.send(req).await
+    }
+
+    /// `POST /v1/datasets/simulate`.
+    pub async fn simulate(&self, request: &SimulateRequest) -> Result<DatasetInfo, ClientError> {
+        self.send(
+            self.http
+                .post(self.url("/v1/datasets/simulate"))
+                .json(request),
+        )
+        .await
+    }
+
+    /// `POST /v1/studies`.
+    pub async fn submit(&self, spec: &StudySpec) -> Result<StudyStatus, ClientError> {
+        self.send(self.http.post(self.url("/v1/studies")).json(spec))
+            .await
+    }
+
+    /// `GET /v1/studies/{id}`.
+    pub async fn status(&self, id: StudyId) -> Result<StudyStatus, ClientError> {
+        self.send(self.http.get(self.url(&format!("/v1/studies/{id}"))))
+            .await
+    }
+
+    /// `GET /v1/studies/{id}/report`.
+    pub async fn report(&self, id: StudyId) -> Result<StudyReport, ClientError> {
+        self.send(self.http.get(self.url(&format!("/v1/studies/{id}/report"))))
+            .await
+    }
+
+    /// `POST /v1/studies/{id}/cancel`.
+    pub async fn cancel(&self, id: StudyId) -> Result<StudyStatus, ClientError> {
+        self.send(
+            self.http
+                .post(self.url(&format!("/v1/studies/{id}/cancel"))),
+        )
+        .await
+    }
+
+    /// `GET /v1/studies`.
+    pub async fn list(&self) -> Result<StudyList, ClientError> {
+        self.send(self.http.get(self.url("/v1/studies"))).await
+    }
+}

@@ -1,0 +1,124 @@
+//! A self-consistent report for the tests of the figures and the printer: the gate, the chosen
+//! policy, the regret and the metrics are derived from the candidates' scores the way the
+//! coordinator derives them, so a test that checks consistency checks something.
+
+use std::collections::BTreeMap;
+
+use opesel_protocol::jobs::JobKind;
+use opesel_protocol::studies::{
+    CandidateReport, ChosenPolicy, ComputeReport, Estimator, EstimatorMetrics, FqiCandidate,
+    GateDecision, Stage1, StudyReport, StudyState,
+};
+use opesel_protocol::StudyId;
+
+/// K candidates on a small grid, α kept, WIS on all, FQE on the kept, ground truth on.
+pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
+    // Deterministic "noise" so WIS and FQE disagree with the truth in a known way.
+    let truth: Vec<f64> = (0..k)
+        .map(|i| ((i * 37 % k) as f64) / k as f64 - 0.5)
+        .collect();
+    let wis: Vec<f64> = (0..k)
+        .map(|i| truth[i as usize] + 0.2 * (((i * 11) % 7) as f64 / 7.0 - 0.5))
+        .collect();
+    let mut order: Vec<u32> = (0..k).collect();
+    order.sort_by(|&a, &b| wis[b as usize].total_cmp(&wis[a as usize]).then(a.cmp(&b)));
+    let kept: Vec<u32> = order[..alpha as usize].to_vec();
+    let pruned: Vec<u32> = order[alpha as usize..].to_vec();
+    let fqe = |i: u32| truth[i as usize] + 0.05 * (((i * 5) % 3) as f64 - 1.0);
+
+    let mut candidates = Vec::new();
+    for i in 0..k {
+        let mut scores = BTreeMap::new();
+        scores.insert(Estimator::Wis, wis[i as usize]);
+        let is_kept = kept.contains(&i);
+        if is_kept {
+            scores.insert(Estimator::Fqe, fqe(i));
+        }
+        let true_rank = 1 + truth.iter().filter(|&&t| t > truth[i as usize]).count() as u32;
+        let wis_rank = 1 + order.iter().position(|&c| c == i).unwrap_or(0) as u32;
+        candidates.push(CandidateReport {
+            candidate: i,
+            name: format!("fqi-{i}"),
+            hyperparameters: Some(FqiCandidate {
+                layers: 1 + i / 6 % 2,
+                units: 100,
+                learning_rate: 1e-3,
+                iteration: 1 << (i % 6),
+            }),
+            policy: None,
+            scores,
+            ranks: BTreeMap::from([(Estimator::Wis, wis_rank)]),
+            kept: Some(is_kept),
+            true_value: Some(truth[i as usize]),
+            true_rank: Some(true_rank),
+        });
+    }
+    let chosen = kept
+        .iter()
+        .copied()
+        .reduce(|a, b| {
+            if fqe(b) > fqe(a) || (fqe(b) == fqe(a) && b < a) {
+                b
+            } else {
+                a
+            }
+        })
+        .unwrap_or(0);
+    let best = truth.iter().copied().fold(f64::MIN, f64::max);
+    let wis_metrics = EstimatorMetrics {
+        estimator: Estimator::Wis,
+        scored: k,
+        spearman: ope::metrics::spearman(&truth, &wis).ok(),
+        regret: Some(best - truth[order[0] as usize]),
+        regret_at: BTreeMap::new(),
+    };
+    let kept_truth: Vec<f64> = kept.iter().map(|&c| truth[c as usize]).collect();
+    let kept_fqe: Vec<f64> = kept.iter().map(|&c| fqe(c)).collect();
+    let fqe_metrics = EstimatorMetrics {
+        estimator: Estimator::Fqe,
+        scored: alpha,
+        spearman: ope::metrics::spearman(&kept_truth, &kept_fqe).ok(),
+        regret: Some(best - truth[chosen as usize]),
+        regret_at: BTreeMap::new(),
+    };
+    let fqe_cost = 2.5;
+    StudyReport {
+        study_id: "00000000-0000-0000-0000-000000000000"
+            .parse::<StudyId>()
+            .expect("a valid UUID"),
+        state: StudyState::Completed,
+        candidates,
+        gate: Some(GateDecision {
+            stage1: Stage1::Wis,
+            alpha,
+            kept,
+            pruned,
+            scores: wis.clone(),
+            decided_at: 0,
+        }),
+        chosen: Some(ChosenPolicy {
+            candidate: chosen,
+            name: format!("fqi-{chosen}"),
+            policy: None,
+            stage2_score: fqe(chosen),
+        }),
+        chosen_regret: Some(best - truth[chosen as usize]),
+        estimators: vec![wis_metrics, fqe_metrics],
+        compute: ComputeReport {
+            cpu_seconds_total: 10.0 + alpha as f64 * fqe_cost + 1.5,
+            cpu_seconds_by_kind: BTreeMap::from([
+                (JobKind::TrainCandidates, 10.0),
+                (JobKind::FitBehavior, 1.0),
+                (JobKind::Wis, 0.5),
+                (JobKind::Fqe, alpha as f64 * fqe_cost),
+            ]),
+            cpu_seconds_failed_attempts: 0.0,
+            stage2_candidates: alpha,
+            stage2_jobs_avoided: k - alpha,
+            stage2_mean_cpu_seconds_per_candidate: Some(fqe_cost),
+            stage2_cpu_seconds: alpha as f64 * fqe_cost,
+            stage2_all_k_estimated_cpu_seconds: Some(k as f64 * fqe_cost),
+            estimated_cpu_seconds_saved: Some((k - alpha) as f64 * fqe_cost),
+        },
+    }
+}

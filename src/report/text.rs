@@ -1,0 +1,235 @@
+//! The study report for people: the chosen policy and its hyperparameters, the ten best
+//! candidates by stage 2, each estimator's ranking quality, the selection's regret and what
+//! the gate saved.
+
+use std::fmt::Write;
+
+use opesel_protocol::jobs::JobKind;
+use opesel_protocol::studies::{CandidateReport, Estimator, FqiCandidate, StudyReport};
+
+use super::curves::{stage1_estimator, stage1_order};
+
+fn hyper(h: &Option<FqiCandidate>) -> String {
+    match h {
+        Some(h) if h.layers > 0 => format!(
+            "{} × {} units, lr {:e}, FQI iteration {}",
+            h.layers, h.units, h.learning_rate, h.iteration
+        ),
+        Some(h) => format!("tabular, FQI iteration {}", h.iteration),
+        None => "uploaded policy".into(),
+    }
+}
+
+fn num(v: Option<f64>) -> String {
+    v.map_or_else(|| "—".into(), |v| format!("{v:.4}"))
+}
+
+/// The candidates of the top table: those with a stage-2 score by that score (best first,
+/// ties → lower index), then the rest in stage-1 order, at most `n`.
+pub fn top_candidates(report: &StudyReport, stage2: Estimator, n: usize) -> Vec<&CandidateReport> {
+    let mut scored: Vec<&CandidateReport> = report
+        .candidates
+        .iter()
+        .filter(|c| c.scores.contains_key(&stage2))
+        .collect();
+    scored.sort_by(|a, b| {
+        b.scores[&stage2]
+            .total_cmp(&a.scores[&stage2])
+            .then(a.candidate.cmp(&b.candidate))
+    });
+    let rest = stage1_order(report)
+        .unwrap_or_else(|| report.candidates.iter().map(|c| c.candidate).collect())
+        .into_iter()
+        .filter_map(|i| report.candidates.get(i as usize))
+        .filter(|c| !c.scores.contains_key(&stage2));
+    scored.into_iter().chain(rest).take(n).collect()
+}
+
+/// Renders the report as aligned plain text.
+pub fn render(report: &StudyReport, stage2: Estimator) -> String {
+    let mut out = String::new();
+    let k = report.candidates.len();
+    let stage1 = report
+        .gate
+        .as_ref()
+        .map(|g| stage1_estimator(g.stage1))
+        .unwrap_or(Estimator::Wis);
+    let _ = writeln!(
+        out,
+        "Study {} — {:?}, {k} candidates",
+        report.study_id, report.state
+    );
+    let _ = writeln!(out);
+    match &report.chosen {
+        Some(ch) => {
+            let cand = report.candidates.get(ch.candidate as usize);
+            let _ = writeln!(
+                out,
+                "Chosen policy: candidate {} ({}): {}",
+                ch.candidate,
+                ch.name,
+                hyper(&cand.and_then(|c| c.hyperparameters.clone()))
+            );
+            let _ = writeln!(
+                out,
+                "  {} score {:.4}; true value {}; true rank {}",
+                stage2.as_str(),
+                ch.stage2_score,
+                num(cand.and_then(|c| c.true_value)),
+                cand.and_then(|c| c.true_rank)
+                    .map_or_else(|| "—".into(), |r| format!("{r} of {k}")),
+            );
+            if let Some(p) = &ch.policy {
+                let _ = writeln!(out, "  policy artifact {p}");
+            }
+        }
+        None => {
+            let _ = writeln!(out, "No policy chosen yet.");
+        }
+    }
+    let _ = writeln!(out);
+
+    let kept = report.gate.as_ref().map(|g| g.kept.len());
+    let _ = writeln!(
+        out,
+        "Top 10 by {} score{}:",
+        stage2.as_str(),
+        kept.map_or_else(String::new, |n| format!(
+            " (the {n} kept by {} of {k})",
+            stage1.as_str()
+        ))
+    );
+    let (s1, s2) = (stage1.as_str(), stage2.as_str());
+    let _ = writeln!(
+        out,
+        "  {:>4}  {:>5}  {:<38}  {:>9}  {:>9}  {:>9}  {:>9}",
+        "#", "cand", "hyperparameters", s1, s2, "true", "true rank"
+    );
+    for (i, c) in top_candidates(report, stage2, 10).into_iter().enumerate() {
+        let mark = if report.chosen.as_ref().map(|ch| ch.candidate) == Some(c.candidate) {
+            "*"
+        } else {
+            " "
+        };
+        let _ = writeln!(
+            out,
+            "{mark} {:>4}  {:>5}  {:<38}  {:>9}  {:>9}  {:>9}  {:>9}",
+            i + 1,
+            c.candidate,
+            hyper(&c.hyperparameters),
+            num(c.scores.get(&stage1).copied()),
+            num(c.scores.get(&stage2).copied()),
+            num(c.true_value),
+            c.true_rank.map_or_else(|| "—".into(), |r| r.to_string()),
+        );
+    }
+    let _ = writeln!(out);
+
+    if report.estimators.is_empty() {
+        let _ = writeln!(out, "Estimator metrics: none (no ground truth).");
+    } else {
+        let _ = writeln!(out, "Estimators against the true values:");
+        let _ = writeln!(
+            out,
+            "  {:<9}  {:>6}  {:>10}  {:>9}  {:>9}  {:>9}",
+            "estimator", "scored", "Spearman ρ", "regret", "regret@5", "regret@10"
+        );
+        for m in &report.estimators {
+            let _ = writeln!(
+                out,
+                "  {:<9}  {:>6}  {:>10}  {:>9}  {:>9}  {:>9}",
+                m.estimator.as_str(),
+                m.scored,
+                m.spearman.map_or_else(|| "—".into(), |r| format!("{r:.3}")),
+                num(m.regret),
+                num(m.regret_at.get("5").copied()),
+                num(m.regret_at.get("10").copied()),
+            );
+        }
+    }
+    let alpha = report.gate.as_ref().map(|g| g.alpha);
+    let _ = writeln!(
+        out,
+        "Selection regret ({} → {}{}): {}",
+        s1,
+        s2,
+        alpha.map_or_else(String::new, |a| format!(", α = {a}")),
+        num(report.chosen_regret)
+    );
+    let _ = writeln!(out);
+
+    let c = &report.compute;
+    let by = |kinds: &[JobKind]| -> f64 {
+        kinds
+            .iter()
+            .filter_map(|k| c.cpu_seconds_by_kind.get(k))
+            .sum()
+    };
+    let _ = writeln!(
+        out,
+        "Compute: {:.1} CPU-s in all (training {:.1}, auxiliary models {:.1}, estimators {:.1}, \
+         ground truth {:.1}; failed attempts {:.1})",
+        c.cpu_seconds_total,
+        by(&[JobKind::TrainCandidates]),
+        by(&[JobKind::FitBehavior, JobKind::FitAmModels]),
+        by(&[JobKind::Wis, JobKind::Am, JobKind::Fqe, JobKind::WdrFqe]),
+        by(&[JobKind::GroundTruth]),
+        c.cpu_seconds_failed_attempts,
+    );
+    let _ = writeln!(
+        out,
+        "  stage 2 on {} of {k} candidates: {:.1} CPU-s ({} stage-2 jobs avoided)",
+        c.stage2_candidates, c.stage2_cpu_seconds, c.stage2_jobs_avoided
+    );
+    match (
+        c.stage2_mean_cpu_seconds_per_candidate,
+        c.stage2_all_k_estimated_cpu_seconds,
+    ) {
+        (Some(mean), Some(all)) => {
+            let saved = c
+                .estimated_cpu_seconds_saved
+                .unwrap_or(all - c.stage2_cpu_seconds);
+            let pct = if all > 0.0 { 100.0 * saved / all } else { 0.0 };
+            let _ = writeln!(
+                out,
+                "  {s2} on all {k}: {all:.1} CPU-s estimated ({mean:.2} CPU-s measured per \
+                 candidate); saved {saved:.1} CPU-s ({pct:.0} %)"
+            );
+        }
+        _ => {
+            let _ = writeln!(out, "  no stage-2 job has completed yet");
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::report::sample::sample_report;
+
+    #[test]
+    fn report_names_the_chosen_policy_and_lists_the_kept_first() {
+        let report = sample_report(24, 6);
+        let text = render(&report, Estimator::Fqe);
+        let chosen = report.chosen.as_ref().unwrap();
+        assert!(
+            text.contains(&format!("Chosen policy: candidate {} ", chosen.candidate)),
+            "{text}"
+        );
+        // The ten rows: the 6 kept in FQE order, then 4 pruned in WIS order.
+        let top = top_candidates(&report, Estimator::Fqe, 10);
+        assert_eq!(top.len(), 10);
+        assert_eq!(top[0].candidate, chosen.candidate, "stage-2 argmax first");
+        assert!(top[..6].iter().all(|c| c.kept == Some(true)));
+        assert!(top[6..].iter().all(|c| c.kept == Some(false)));
+        let gate = report.gate.as_ref().unwrap();
+        let pruned: Vec<u32> = top[6..].iter().map(|c| c.candidate).collect();
+        assert_eq!(pruned, gate.pruned[..4]);
+        let rows = text.lines().filter(|l| l.contains("FQI iteration")).count();
+        assert_eq!(rows, 11, "chosen line + 10 table rows:\n{text}");
+        let rho = report.estimators[0].spearman.unwrap();
+        assert!(text.contains(&format!("{rho:.3}")), "{text}");
+        assert!(text.contains("saved 45.0 CPU-s (75 %)"), "{text}");
+    }
+}
