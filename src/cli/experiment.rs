@@ -23,6 +23,9 @@ pub enum ExperimentCommand {
     /// The tabular early-stopping experiment: tabular FQI on run R's training data, every
     /// iterate's greedy policy scored by FQI value, WIS, AM, WDR-AM, FQE and WDR-FQE.
     Tabular(TabularArgs),
+    /// The main experiment with neural candidates: the FQI grid on run R's training data,
+    /// FQE, WIS, AM, WDR-FQE, FQI value and RMS-TDE on its validation data, exact true values.
+    Main(super::experiment_main::MainArgs),
 }
 
 /// Which data the estimators see.
@@ -81,6 +84,7 @@ struct TabularOutput<'a> {
 pub fn run(args: ExperimentArgs) -> anyhow::Result<ExitCode> {
     match args.command {
         ExperimentCommand::Tabular(a) => tabular(a),
+        ExperimentCommand::Main(a) => super::experiment_main::run(a),
     }
 }
 

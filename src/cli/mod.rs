@@ -29,6 +29,7 @@ pub enum Command {
 
 mod dataset;
 mod experiment;
+mod experiment_main;
 mod sim;
 mod study;
 mod worker;

@@ -89,6 +89,45 @@ impl ScaleSizes {
         }
     }
 
+    /// A seconds-long plumbing check (150/150 episodes, K = 4, 1 × 16 networks, 3 epochs): for
+    /// tests of the pipeline and the CLI, not a study.
+    pub fn smoke() -> Self {
+        ScaleSizes {
+            name: "smoke",
+            train_episodes: 150,
+            val_episodes: 150,
+            layers: vec![1],
+            units: vec![16],
+            learning_rates: vec![1e-3, 1e-4],
+            snapshots: vec![1, 2],
+            aux_units: 16,
+            fqe_iterations: 2,
+            am_horizon: 3,
+            max_epochs: 3,
+        }
+    }
+
+    /// One line stating the sizes, for reports.
+    pub fn describe(&self) -> String {
+        format!(
+            "scale {}: {} training / {} validation episodes per run; K = {} candidates \
+             (layers {:?} × units {:?} × lr {:?} × FQI iteration {:?}); FQE/behaviour/AM nets \
+             1 × {}; FQE H = {}; AM horizon {}; at most {} epochs per fit",
+            self.name,
+            self.train_episodes,
+            self.val_episodes,
+            self.grid().len(),
+            self.layers,
+            self.units,
+            self.learning_rates,
+            self.snapshots,
+            self.aux_units,
+            self.fqe_iterations,
+            self.am_horizon,
+            self.max_epochs
+        )
+    }
+
     /// The candidate grid in canonical order.
     pub fn grid(&self) -> Vec<CandidateSpec> {
         CandidateSpec::grid(

@@ -402,19 +402,7 @@ fn a_network_fitted_to_pi_star_is_worth_j_star_on_the_simulator() {
 #[test]
 fn main_experiment_runs_end_to_end_and_does_not_depend_on_the_thread_count() {
     use super::experiment::{run_main, MainConfig, ScaleSizes, METHODS};
-    let sizes = ScaleSizes {
-        name: "test",
-        train_episodes: 150,
-        val_episodes: 150,
-        layers: vec![1],
-        units: vec![16],
-        learning_rates: vec![1e-3, 1e-4],
-        snapshots: vec![1, 2],
-        aux_units: 16,
-        fqe_iterations: 2,
-        am_horizon: 3,
-        max_epochs: 3,
-    };
+    let sizes = ScaleSizes::smoke();
     let mut cfg = MainConfig {
         sizes,
         convention: Convention::TangWiens2021,

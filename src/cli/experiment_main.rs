@@ -1,0 +1,273 @@
+//! `opesel experiment main`: the reference study's main experiment with neural candidates
+//! (spec §3.1, §4, §5): per run, the FQI grid, every neural estimator on every candidate, the
+//! exact true values, and ranking/selection metrics; across runs, mean ± std.
+
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use serde::Serialize;
+
+use ope::dataset::Convention;
+use ope::neural::experiment::{mean_std, run_main, MainConfig, RunReport, ScaleSizes, METHODS};
+use ope::neural::Speedups;
+
+use super::experiment::ConventionArg;
+
+/// Sizes of the study.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ScaleArg {
+    /// The paper's sizes (10k/10k episodes, K = 96, 1 × 1000 auxiliaries, H = 20): hours.
+    Paper,
+    /// Reduced sizes that finish a run in minutes (stated in the output).
+    Quick,
+    /// A seconds-long plumbing check.
+    Smoke,
+}
+
+/// Arguments of `opesel experiment main`.
+#[derive(Debug, Args)]
+pub struct MainArgs {
+    /// Replication runs `A..B` (half-open, within 0..10), or a single run `A`.
+    #[arg(long, value_parser = parse_runs)]
+    pub runs: (u32, u32),
+    /// Study sizes.
+    #[arg(long, value_enum, default_value = "paper")]
+    pub scale: ScaleArg,
+    /// Data and estimator conventions.
+    #[arg(long, value_enum, default_value = "native")]
+    pub convention: ConventionArg,
+    /// Worker threads (one network per thread); defaults to the available cores.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=256))]
+    pub threads: Option<u32>,
+    /// Fit on merged count-weighted (x, a) rows (faster; changes the minibatch dynamics).
+    #[arg(long)]
+    pub merge_rows: bool,
+    /// Start every FQI/FQE iteration from the previous network.
+    #[arg(long)]
+    pub warm_start: bool,
+    /// Print JSON instead of tables.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn parse_runs(s: &str) -> Result<(u32, u32), String> {
+    let bad = || format!("`{s}` is not a run range: expected A..B with 0 ≤ A < B ≤ 10, or A");
+    let (a, b) = match s.split_once("..") {
+        Some((a, b)) => (
+            a.parse::<u32>().map_err(|_| bad())?,
+            b.parse::<u32>().map_err(|_| bad())?,
+        ),
+        None => {
+            let a = s.parse::<u32>().map_err(|_| bad())?;
+            (a, a + 1)
+        }
+    };
+    if a >= b || b > 10 {
+        return Err(bad());
+    }
+    Ok((a, b))
+}
+
+#[derive(Debug, Serialize)]
+struct Summary {
+    method: &'static str,
+    spearman_mean: f64,
+    spearman_std: f64,
+    regret1_mean: f64,
+    regret1_std: f64,
+    regret5_mean: f64,
+    regret5_std: f64,
+    regret10_mean: f64,
+    regret10_std: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct Output<'a> {
+    sizes: &'a ScaleSizes,
+    description: String,
+    convention: Convention,
+    speedups: SpeedupsOut,
+    threads: usize,
+    runs: &'a [RunReport],
+    summary: Vec<Summary>,
+    two_stage: Vec<(usize, f64, f64)>,
+    average_score_regret: (f64, f64),
+    average_rank_regret: (f64, f64),
+}
+
+#[derive(Debug, Serialize)]
+struct SpeedupsOut {
+    distinct_rows: bool,
+    merge_rows: bool,
+    warm_start: bool,
+}
+
+/// Runs `opesel experiment main`.
+pub fn run(args: MainArgs) -> anyhow::Result<ExitCode> {
+    let sizes = match args.scale {
+        ScaleArg::Paper => ScaleSizes::paper(),
+        ScaleArg::Quick => ScaleSizes::quick(),
+        ScaleArg::Smoke => ScaleSizes::smoke(),
+    };
+    let convention = match args.convention {
+        ConventionArg::TangWiens2021 => Convention::TangWiens2021,
+        ConventionArg::Native => Convention::Native,
+    };
+    let threads = args
+        .threads
+        .map(|t| t as usize)
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let speedups = Speedups {
+        merge_rows: args.merge_rows,
+        warm_start: args.warm_start,
+        ..Speedups::exact()
+    };
+    let cfg = MainConfig {
+        sizes: sizes.clone(),
+        convention,
+        speedups,
+        threads,
+        eps: 0.01,
+    };
+    eprintln!("{}", sizes.describe());
+    let mut reports = Vec::new();
+    for r in args.runs.0..args.runs.1 {
+        let t = std::time::Instant::now();
+        let rep = run_main(r as usize, &cfg)
+            .with_context(|| format!("main experiment run {r} failed"))?;
+        eprintln!("run {r} done in {:.1} s", t.elapsed().as_secs_f64());
+        if !args.json {
+            print_run(&rep);
+        }
+        reports.push(rep);
+    }
+    let summary: Vec<Summary> = METHODS
+        .iter()
+        .enumerate()
+        .map(|(m, name)| {
+            let col = |f: &dyn Fn(&RunReport) -> f64| {
+                mean_std(&reports.iter().map(f).collect::<Vec<_>>())
+            };
+            let sp = col(&|r| r.methods[m].spearman.unwrap_or(f64::NAN));
+            let r1 = col(&|r| r.methods[m].regret1);
+            let r5 = col(&|r| r.methods[m].regret5);
+            let r10 = col(&|r| r.methods[m].regret10);
+            Summary {
+                method: name,
+                spearman_mean: sp.0,
+                spearman_std: sp.1,
+                regret1_mean: r1.0,
+                regret1_std: r1.1,
+                regret5_mean: r5.0,
+                regret5_std: r5.1,
+                regret10_mean: r10.0,
+                regret10_std: r10.1,
+            }
+        })
+        .collect();
+    let two_stage: Vec<(usize, f64, f64)> = sizes
+        .alphas()
+        .iter()
+        .enumerate()
+        .map(|(i, a)| {
+            let (m, s) = mean_std(&reports.iter().map(|r| r.two_stage[i].1).collect::<Vec<_>>());
+            (*a, m, s)
+        })
+        .collect();
+    let avg_score = mean_std(
+        &reports
+            .iter()
+            .map(|r| r.average_score_regret)
+            .collect::<Vec<_>>(),
+    );
+    let avg_rank = mean_std(
+        &reports
+            .iter()
+            .map(|r| r.average_rank_regret)
+            .collect::<Vec<_>>(),
+    );
+    if args.json {
+        let out = Output {
+            sizes: &sizes,
+            description: sizes.describe(),
+            convention,
+            speedups: SpeedupsOut {
+                distinct_rows: speedups.distinct_rows,
+                merge_rows: speedups.merge_rows,
+                warm_start: speedups.warm_start,
+            },
+            threads,
+            runs: &reports,
+            summary,
+            two_stage,
+            average_score_regret: avg_score,
+            average_rank_regret: avg_rank,
+        };
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!("{}", sizes.describe());
+        println!("across {} run(s), mean ± std (population):", reports.len());
+        println!(
+            "{:<9}{:>18}{:>18}{:>18}{:>18}",
+            "method", "spearman", "regret@1", "regret@5", "regret@10"
+        );
+        for s in &summary {
+            println!(
+                "{:<9}{:>18}{:>18}{:>18}{:>18}",
+                s.method,
+                format!("{:.3} ± {:.3}", s.spearman_mean, s.spearman_std),
+                format!("{:.4} ± {:.4}", s.regret1_mean, s.regret1_std),
+                format!("{:.4} ± {:.4}", s.regret5_mean, s.regret5_std),
+                format!("{:.4} ± {:.4}", s.regret10_mean, s.regret10_std),
+            );
+        }
+        for (a, m, s) in &two_stage {
+            println!("two-stage WIS→FQE α = {a:<3} regret {m:.4} ± {s:.4}");
+        }
+        println!(
+            "average score (WIS+FQE) regret {:.4} ± {:.4}",
+            avg_score.0, avg_score.1
+        );
+        println!(
+            "average rank  (WIS+FQE) regret {:.4} ± {:.4}",
+            avg_rank.0, avg_rank.1
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn print_run(r: &RunReport) {
+    println!("run {} (K = {}):", r.run, r.k);
+    println!(
+        "  {:<9}{:>10}{:>10}{:>10}{:>10}",
+        "method", "spearman", "regret@1", "regret@5", "regret@10"
+    );
+    for m in &r.methods {
+        let sp = m
+            .spearman
+            .map_or_else(|| "-".to_string(), |v| format!("{v:.3}"));
+        println!(
+            "  {:<9}{:>10}{:>10.4}{:>10.4}{:>10.4}",
+            m.method, sp, m.regret1, m.regret5, m.regret10
+        );
+    }
+    let ts: Vec<String> = r
+        .two_stage
+        .iter()
+        .map(|(a, g)| format!("α={a}: {g:.4}"))
+        .collect();
+    println!("  two-stage WIS→FQE regret {}", ts.join(", "));
+    println!(
+        "  average-score regret {:.4}, average-rank regret {:.4}",
+        r.average_score_regret, r.average_rank_regret
+    );
+    println!(
+        "  seconds: data {:.1}, FQI grid {:.1}, shared models {:.1}, estimators {:.1}, truth {:.1}",
+        r.seconds.data,
+        r.seconds.fqi,
+        r.seconds.shared_models,
+        r.seconds.estimators,
+        r.seconds.truth
+    );
+}
