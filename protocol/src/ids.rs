@@ -71,6 +71,17 @@ impl ArtifactHash {
         }
     }
 
+    /// The hash of a SHA-256 digest (the 32 raw bytes), spelled canonically.
+    pub fn from_digest(digest: &[u8; 32]) -> Self {
+        const HEX: &[u8; 16] = b"0123456789abcdef";
+        let mut s = String::with_capacity(64);
+        for b in digest {
+            s.push(HEX[(b >> 4) as usize] as char);
+            s.push(HEX[(b & 15) as usize] as char);
+        }
+        ArtifactHash(s)
+    }
+
     /// The hex string.
     pub fn as_str(&self) -> &str {
         &self.0
@@ -118,5 +129,11 @@ mod tests {
         let h: ArtifactHash = serde_json::from_str(&json).unwrap();
         assert_eq!(serde_json::to_string(&h).unwrap(), json);
         assert!(serde_json::from_str::<ArtifactHash>("\"xyz\"").is_err());
+        let mut d = [0u8; 32];
+        d[0] = 0xab;
+        d[31] = 0x0f;
+        let h = ArtifactHash::from_digest(&d);
+        assert!(ArtifactHash::parse(h.as_str()).is_ok());
+        assert!(h.as_str().starts_with("ab00") && h.as_str().ends_with("0f"));
     }
 }

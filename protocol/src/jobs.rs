@@ -345,6 +345,58 @@ pub struct ArtifactInfo {
     pub created: bool,
 }
 
+/// `GET /v1/jobs/{id}`: a job's state and history, for operators and tests.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JobInfo {
+    /// The job.
+    pub job_id: JobId,
+    /// Its study.
+    pub study_id: Option<StudyId>,
+    /// Its kind.
+    pub kind: JobKind,
+    /// Its key within the study (`train:3`, `wis`, `fqe:5`, …).
+    pub key: String,
+    /// Its candidate, for per-candidate jobs.
+    pub candidate: Option<u32>,
+    /// Current state.
+    pub state: JobState,
+    /// Leases granted so far.
+    pub attempt: u32,
+    /// Attempts allowed before it is dead.
+    pub max_attempts: u32,
+    /// Expiry of the current lease, while running (Unix ms).
+    pub lease_expires_at: Option<i64>,
+    /// When a retryable job may run again (Unix ms).
+    pub retry_at: Option<i64>,
+    /// The last error message.
+    pub last_error: Option<String>,
+    /// Every finished attempt, oldest first.
+    pub attempts: Vec<AttemptInfo>,
+    /// The stored result, once completed.
+    pub result: Option<JobResult>,
+}
+
+/// How one lease of a job ended.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AttemptInfo {
+    /// The attempt number.
+    pub attempt: u32,
+    /// The worker that held it.
+    pub worker_id: Option<String>,
+    /// `completed`, `failed`, `expired`, `cancelled` or `released`.
+    pub outcome: String,
+    /// The failure message.
+    pub error: Option<String>,
+    /// When it was claimed (Unix ms).
+    pub claimed_at: Option<i64>,
+    /// When it ended (Unix ms).
+    pub finished_at: i64,
+    /// Reported CPU-seconds.
+    pub cpu_seconds: Option<f64>,
+    /// Reported wall-seconds.
+    pub wall_seconds: Option<f64>,
+}
+
 // ---------------------------------------------------------------------------------------------
 // Job specs
 

@@ -36,6 +36,7 @@
 //! | `POST /v1/jobs/{id}/complete` | [`jobs::CompleteRequest`] | [`jobs::CompleteResponse`] |
 //! | `POST /v1/jobs/{id}/fail` | [`jobs::FailRequest`] | [`jobs::FailResponse`] |
 //! | `POST /v1/jobs/{id}/release` | [`jobs::ReleaseRequest`] | [`jobs::ReleaseResponse`] |
+//! | `GET /v1/jobs/{id}` | | [`jobs::JobInfo`] |
 //! | `PUT /v1/artifacts/{sha256}` | raw bytes | [`jobs::ArtifactInfo`] |
 //! | `GET /v1/artifacts/{sha256}` | | raw bytes |
 //! | `GET /healthz`, `GET /readyz`, `GET /metrics`, `GET /openapi.json` | | |

@@ -1,0 +1,279 @@
+//! Thin handlers: parse, call the coordinator, answer. No SQL and no scheduling logic here.
+
+use axum::extract::{Path, RawQuery, State};
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+
+use opesel_protocol::datasets::{DatasetInfo, SimulateRequest};
+use opesel_protocol::jobs::{
+    ArtifactInfo, ClaimRequest, ClaimResponse, CompleteRequest, CompleteResponse, FailRequest,
+    FailResponse, HeartbeatRequest, HeartbeatResponse, JobInfo, JobState, ReleaseRequest,
+    ReleaseResponse,
+};
+use opesel_protocol::studies::{StudyList, StudyReport, StudySpec, StudyStatus};
+use opesel_protocol::{ArtifactHash, JobId, StudyId};
+
+use super::error::ApiError;
+use super::extract::{AppBytes, AppJson};
+use super::{openapi, AppState};
+use crate::coordinator::sha256_hex;
+use crate::report;
+
+fn study_id(s: &str) -> Result<StudyId, ApiError> {
+    s.parse()
+        .map_err(|_| ApiError::bad_param("id", format!("{s:?} is not a study id (a UUID)")))
+}
+
+fn job_id(s: &str) -> Result<JobId, ApiError> {
+    s.parse::<i64>()
+        .ok()
+        .filter(|&n| n > 0)
+        .map(JobId)
+        .ok_or_else(|| ApiError::bad_param("id", format!("{s:?} is not a job id (a positive integer)")))
+}
+
+fn hash(field: &str, s: &str) -> Result<ArtifactHash, ApiError> {
+    ArtifactHash::parse(s).map_err(|e| ApiError::bad_param(field, e.to_string()))
+}
+
+pub(super) async fn healthz() -> Json<serde_json::Value> {
+    Json(serde_json::json!({ "status": "ok" }))
+}
+
+pub(super) async fn readyz(State(c): State<AppState>) -> Response {
+    match c.store.ready().await {
+        Ok(()) if !c.is_draining() => Json(serde_json::json!({ "status": "ready" })).into_response(),
+        Ok(()) => ApiError::Unavailable("shutting down".into()).into_response(),
+        Err(e) => ApiError::Unavailable(format!("database not ready: {e}")).into_response(),
+    }
+}
+
+pub(super) async fn openapi() -> Json<serde_json::Value> {
+    Json(openapi::document())
+}
+
+pub(super) async fn metrics(State(c): State<AppState>) -> Result<Response, ApiError> {
+    let counts = c.store.job_counts().await?;
+    let counts: Vec<(String, u64)> = counts
+        .into_iter()
+        .map(|(s, n)| (s.as_str().to_owned(), n))
+        .collect();
+    Ok((
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        c.metrics.render(&counts),
+    )
+        .into_response())
+}
+
+pub(super) async fn upload_dataset(
+    State(c): State<AppState>,
+    AppBytes(body): AppBytes,
+) -> Result<(StatusCode, Json<DatasetInfo>), ApiError> {
+    let info = c.upload_dataset(body.to_vec()).await?;
+    let status = if info.created { StatusCode::CREATED } else { StatusCode::OK };
+    Ok((status, Json(info)))
+}
+
+pub(super) async fn simulate_dataset(
+    State(c): State<AppState>,
+    AppJson(req): AppJson<SimulateRequest>,
+) -> Result<(StatusCode, Json<DatasetInfo>), ApiError> {
+    let info = c.simulate_dataset(req).await?;
+    let status = if info.created { StatusCode::CREATED } else { StatusCode::OK };
+    Ok((status, Json(info)))
+}
+
+pub(super) async fn get_dataset(
+    State(c): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<DatasetInfo>, ApiError> {
+    let id = hash("id", &id)?;
+    c.store
+        .get_dataset(id.clone())
+        .await?
+        .map(Json)
+        .ok_or_else(|| ApiError::NotFound(format!("dataset {id} not found")))
+}
+
+pub(super) async fn create_study(
+    State(c): State<AppState>,
+    AppJson(spec): AppJson<StudySpec>,
+) -> Result<(StatusCode, Json<StudyStatus>), ApiError> {
+    let id = c.store.create_study(spec, c.now()).await?;
+    c.notify_jobs();
+    let status = c
+        .store
+        .study_status(id)
+        .await?
+        .ok_or_else(|| ApiError::Internal(format!("study {id} vanished after creation")))?;
+    Ok((StatusCode::CREATED, Json(status)))
+}
+
+pub(super) async fn list_studies(
+    State(c): State<AppState>,
+    RawQuery(q): RawQuery,
+) -> Result<Json<StudyList>, ApiError> {
+    let mut limit = 100u32;
+    for pair in q.as_deref().unwrap_or("").split('&').filter(|p| !p.is_empty()) {
+        let (k, v) = pair.split_once('=').unwrap_or((pair, ""));
+        match k {
+            "limit" => {
+                limit = v
+                    .parse()
+                    .ok()
+                    .filter(|n| (1..=1000).contains(n))
+                    .ok_or_else(|| ApiError::bad_param("limit", "must be an integer in 1..=1000"))?;
+            }
+            other => return Err(ApiError::bad_param(other, "unknown query parameter")),
+        }
+    }
+    Ok(Json(StudyList {
+        studies: c.store.list_studies(limit).await?,
+    }))
+}
+
+pub(super) async fn get_study(
+    State(c): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<StudyStatus>, ApiError> {
+    let id = study_id(&id)?;
+    c.store
+        .study_status(id)
+        .await?
+        .map(Json)
+        .ok_or_else(|| ApiError::NotFound(format!("study {id} not found")))
+}
+
+pub(super) async fn study_report(
+    State(c): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<StudyReport>, ApiError> {
+    let id = study_id(&id)?;
+    let inputs = c
+        .store
+        .report_inputs(id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("study {id} not found")))?;
+    Ok(Json(report::build(&inputs)))
+}
+
+pub(super) async fn cancel_study(
+    State(c): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<StudyStatus>, ApiError> {
+    let id = study_id(&id)?;
+    if !c.store.cancel_study(id, c.now()).await? {
+        return Err(ApiError::NotFound(format!("study {id} not found")));
+    }
+    c.store
+        .study_status(id)
+        .await?
+        .map(Json)
+        .ok_or_else(|| ApiError::NotFound(format!("study {id} not found")))
+}
+
+pub(super) async fn claim(
+    State(c): State<AppState>,
+    AppJson(req): AppJson<ClaimRequest>,
+) -> Result<Json<ClaimResponse>, ApiError> {
+    let n = req.worker_id.chars().count();
+    if n == 0 || n > 200 {
+        return Err(ApiError::invalid("worker_id", "must have 1 to 200 characters"));
+    }
+    if c.is_draining() {
+        return Err(ApiError::Unavailable("the coordinator is shutting down".into()));
+    }
+    Ok(Json(ClaimResponse {
+        job: c.claim(req).await?,
+    }))
+}
+
+pub(super) async fn get_job(
+    State(c): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<JobInfo>, ApiError> {
+    let id = job_id(&id)?;
+    c.store
+        .job_info(id)
+        .await?
+        .map(Json)
+        .ok_or_else(|| ApiError::NotFound(format!("job {id} not found")))
+}
+
+pub(super) async fn heartbeat(
+    State(c): State<AppState>,
+    Path(id): Path<String>,
+    AppJson(req): AppJson<HeartbeatRequest>,
+) -> Result<Json<HeartbeatResponse>, ApiError> {
+    let id = job_id(&id)?;
+    Ok(Json(c.store.heartbeat(id, req, c.now()).await?))
+}
+
+pub(super) async fn complete(
+    State(c): State<AppState>,
+    Path(id): Path<String>,
+    AppJson(req): AppJson<CompleteRequest>,
+) -> Result<Json<CompleteResponse>, ApiError> {
+    let id = job_id(&id)?;
+    let resp = c.store.complete(id, req, c.now()).await?;
+    if resp.promoted > 0 {
+        c.notify_jobs();
+    }
+    Ok(Json(resp))
+}
+
+pub(super) async fn fail(
+    State(c): State<AppState>,
+    Path(id): Path<String>,
+    AppJson(req): AppJson<FailRequest>,
+) -> Result<Json<FailResponse>, ApiError> {
+    let id = job_id(&id)?;
+    let resp = c.store.fail(id, req, c.now()).await?;
+    if resp.state == JobState::Retryable {
+        c.notify_jobs();
+    }
+    Ok(Json(resp))
+}
+
+pub(super) async fn release(
+    State(c): State<AppState>,
+    Path(id): Path<String>,
+    AppJson(req): AppJson<ReleaseRequest>,
+) -> Result<Json<ReleaseResponse>, ApiError> {
+    let id = job_id(&id)?;
+    let resp = c.store.release(id, req, c.now()).await?;
+    c.notify_jobs();
+    Ok(Json(resp))
+}
+
+pub(super) async fn put_artifact(
+    State(c): State<AppState>,
+    Path(sha): Path<String>,
+    AppBytes(body): AppBytes,
+) -> Result<(StatusCode, Json<ArtifactInfo>), ApiError> {
+    let expected = hash("sha256", &sha)?;
+    let actual = sha256_hex(&body);
+    if actual != expected {
+        return Err(ApiError::HashMismatch {
+            expected: expected.to_string(),
+            actual: actual.to_string(),
+        });
+    }
+    let info = c.store.put_artifact(expected, body.to_vec(), c.now()).await?;
+    let status = if info.created { StatusCode::CREATED } else { StatusCode::OK };
+    Ok((status, Json(info)))
+}
+
+pub(super) async fn get_artifact(
+    State(c): State<AppState>,
+    Path(sha): Path<String>,
+) -> Result<Response, ApiError> {
+    let h = hash("sha256", &sha)?;
+    let bytes = c
+        .store
+        .get_artifact(h.clone())
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("artifact {h} not found")))?;
+    Ok(([(header::CONTENT_TYPE, "application/octet-stream")], bytes).into_response())
+}

@@ -1,0 +1,73 @@
+//! Tunables of the coordinator, passed explicitly (no globals) so tests can shrink them.
+
+/// Retry schedule: the delay before retry `k` (after the k-th failed attempt) is
+/// `base_ms · 2^(k−1)`, multiplied by a factor drawn uniformly from `[1 − jitter, 1 + jitter]`,
+/// then capped at `max_ms`. The draw is a hash of (seed, job, attempt), so it is reproducible.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Backoff {
+    /// Delay before the first retry.
+    pub base_ms: i64,
+    /// Upper bound on any delay.
+    pub max_ms: i64,
+    /// Relative jitter in `[0, 1)`; spreads retries of jobs that failed together.
+    pub jitter: f64,
+    /// Seed of the jitter draws.
+    pub seed: u64,
+}
+
+impl Default for Backoff {
+    fn default() -> Self {
+        Backoff {
+            base_ms: 1_000,
+            max_ms: 5 * 60_000,
+            jitter: 0.25,
+            seed: 0,
+        }
+    }
+}
+
+/// Everything the coordinator needs to know besides its database and clock.
+#[derive(Debug, Clone)]
+pub struct Config {
+    /// Bearer tokens accepted on every endpoint but health (several, for rotation).
+    pub tokens: Vec<String>,
+    /// How long a lease lasts without a heartbeat.
+    pub lease_ttl_ms: i64,
+    /// Heartbeat period suggested to workers (a fraction of the lease).
+    pub heartbeat_interval_ms: i64,
+    /// Attempts per job unless the study says otherwise.
+    pub default_max_attempts: u32,
+    /// Retry schedule.
+    pub backoff: Backoff,
+    /// How often the background reaper looks for expired leases (real time).
+    pub reaper_interval_ms: u64,
+    /// After a start, the reaper waits this long (coordinator clock) before reclaiming, so
+    /// workers that kept computing while the coordinator was down can still report.
+    pub startup_grace_ms: i64,
+    /// Longest long-poll a claim may ask for.
+    pub max_claim_wait_ms: u64,
+    /// Body limit of dataset and artifact uploads.
+    pub max_upload_bytes: usize,
+    /// Body limit of every other request.
+    pub max_body_bytes: usize,
+    /// Largest simulation a `POST /v1/datasets/simulate` may ask for.
+    pub max_simulated_episodes: u32,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            tokens: Vec::new(),
+            lease_ttl_ms: 60_000,
+            heartbeat_interval_ms: 15_000,
+            default_max_attempts: 3,
+            backoff: Backoff::default(),
+            reaper_interval_ms: 1_000,
+            startup_grace_ms: 60_000,
+            max_claim_wait_ms: 30_000,
+            max_upload_bytes: 1 << 30,
+            max_body_bytes: 4 << 20,
+            max_simulated_episodes: 1_000_000,
+        }
+    }
+}

@@ -1,0 +1,292 @@
+//! The coordinator service: the store plus the clock, configuration, counters and the
+//! wake-up signal for long-polling claimers. Handlers call into this; it owns no HTTP.
+
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use sha2::{Digest, Sha256};
+use tokio::sync::{watch, Notify};
+
+use opesel_protocol::datasets::{DatasetInfo, DatasetOrigin, SimBehavior, SimulateRequest};
+use opesel_protocol::jobs::{ClaimRequest, ClaimedJob};
+use opesel_protocol::{ArtifactHash, Convention};
+
+use crate::clock::Clock;
+use crate::config::Config;
+use crate::metrics::Metrics;
+use crate::store::sqlite::{SqliteStore, StoreSettings};
+use crate::store::{ClaimParams, NewDataset, ReapStats, Store, StoreError, StoreResult};
+
+/// Why a dataset upload or simulation was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetRejection {
+    /// The dataset is malformed or invalid (`code`/`field` from `ope`'s validation).
+    #[error("{message}")]
+    Invalid {
+        /// Stable code (`invalid_json`, `invalid_dataset`, …).
+        code: &'static str,
+        /// What is wrong.
+        message: String,
+        /// Where.
+        field: Option<String>,
+    },
+    /// Storing failed.
+    #[error(transparent)]
+    Store(#[from] StoreError),
+}
+
+/// Shared state of a running coordinator.
+pub struct Coordinator {
+    /// Durable state.
+    pub store: Arc<dyn Store>,
+    /// The time source of every lease and backoff decision.
+    pub clock: Arc<dyn Clock>,
+    /// Tunables.
+    pub config: Config,
+    /// Event counters.
+    pub metrics: Arc<Metrics>,
+    /// Woken whenever jobs may have become claimable.
+    jobs_ready: Notify,
+    /// Clock time at start; the reaper waits `startup_grace_ms` after it.
+    started_at: i64,
+    /// Set on shutdown: new claims are refused so in-flight work can drain.
+    draining: AtomicBool,
+    /// The sepsis MDP, built on first use (simulation needs π* for ε-greedy behaviour).
+    sepsis: OnceLock<Arc<ope::sepsis::SepsisMdp>>,
+}
+
+/// The content hash of bytes.
+pub fn sha256_hex(bytes: &[u8]) -> ArtifactHash {
+    let digest: [u8; 32] = Sha256::digest(bytes).into();
+    ArtifactHash::from_digest(&digest)
+}
+
+impl Coordinator {
+    /// Opens the SQLite store at `db` (applying migrations) and builds the service.
+    pub async fn open(db: &Path, config: Config, clock: Arc<dyn Clock>) -> StoreResult<Arc<Self>> {
+        let metrics = Arc::new(Metrics::default());
+        let settings = StoreSettings {
+            lease_ttl_ms: config.lease_ttl_ms,
+            heartbeat_interval_ms: config.heartbeat_interval_ms,
+            default_max_attempts: config.default_max_attempts,
+            backoff: config.backoff,
+        };
+        let store = SqliteStore::open(db, settings, metrics.clone()).await?;
+        Ok(Self::with_store(Arc::new(store), config, clock, metrics))
+    }
+
+    /// Builds the service over any store.
+    pub fn with_store(
+        store: Arc<dyn Store>,
+        config: Config,
+        clock: Arc<dyn Clock>,
+        metrics: Arc<Metrics>,
+    ) -> Arc<Self> {
+        let started_at = clock.now_ms();
+        Arc::new(Coordinator {
+            store,
+            clock,
+            config,
+            metrics,
+            jobs_ready: Notify::new(),
+            started_at,
+            draining: AtomicBool::new(false),
+            sepsis: OnceLock::new(),
+        })
+    }
+
+    /// Now, by the coordinator's clock.
+    pub fn now(&self) -> i64 {
+        self.clock.now_ms()
+    }
+
+    /// Wakes long-polling claimers.
+    pub fn notify_jobs(&self) {
+        self.jobs_ready.notify_waiters();
+    }
+
+    /// Stops granting new leases (shutdown); heartbeats and results are still accepted.
+    pub fn start_draining(&self) {
+        self.draining.store(true, Ordering::SeqCst);
+        self.notify_jobs();
+    }
+
+    /// Whether the coordinator is shutting down.
+    pub fn is_draining(&self) -> bool {
+        self.draining.load(Ordering::SeqCst)
+    }
+
+    /// Claims a job, waiting up to `wait_ms` (capped) for one to become available.
+    ///
+    /// The wait is in real time (it is a transport concern); which jobs are claimable and the
+    /// lease expiry use the coordinator's clock. Waiters wake on every event that can make a
+    /// job claimable, and re-check at least every 250 ms for retries whose time has come.
+    pub async fn claim(&self, req: ClaimRequest) -> StoreResult<Option<ClaimedJob>> {
+        let wait = Duration::from_millis(req.wait_ms.min(self.config.max_claim_wait_ms));
+        let deadline = tokio::time::Instant::now() + wait;
+        let params = ClaimParams {
+            worker_id: req.worker_id,
+            kinds: req.kinds,
+        };
+        loop {
+            if self.is_draining() {
+                return Ok(None);
+            }
+            // Register interest before looking, so a notification between the look and the
+            // wait is not lost.
+            let notified = self.jobs_ready.notified();
+            tokio::pin!(notified);
+            notified.as_mut().enable();
+            if let Some(job) = self.store.claim(params.clone(), self.now()).await? {
+                return Ok(Some(job));
+            }
+            let now = tokio::time::Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            let nap = (deadline - now).min(Duration::from_millis(250));
+            let _ = tokio::time::timeout(nap, notified).await;
+        }
+    }
+
+    /// One reaper pass, unless still within the startup grace period.
+    pub async fn reap(&self) -> StoreResult<ReapStats> {
+        let now = self.now();
+        if now < self.started_at + self.config.startup_grace_ms {
+            return Ok(ReapStats::default());
+        }
+        let stats = self.store.reap_expired(now).await?;
+        if stats.retried > 0 {
+            self.notify_jobs();
+        }
+        Ok(stats)
+    }
+
+    /// Runs the reaper every `reaper_interval_ms` until `shutdown` turns true.
+    pub fn spawn_reaper(self: &Arc<Self>, mut shutdown: watch::Receiver<bool>) -> tokio::task::JoinHandle<()> {
+        let this = self.clone();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_millis(this.config.reaper_interval_ms.max(1)));
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            loop {
+                tokio::select! {
+                    _ = tick.tick() => {
+                        if let Err(e) = this.reap().await {
+                            tracing::warn!(error = %e, "reaper pass failed");
+                        }
+                    }
+                    _ = shutdown.changed() => return,
+                }
+                if *shutdown.borrow() {
+                    return;
+                }
+            }
+        })
+    }
+
+    /// Validates an uploaded dataset (canonical JSON) and stores it under its content hash.
+    pub async fn upload_dataset(&self, bytes: Vec<u8>) -> Result<DatasetInfo, DatasetRejection> {
+        let parsed = tokio::task::spawn_blocking(move || {
+            ope::dataset::Dataset::from_json_slice(&bytes).map(|d| {
+                let canonical = d.to_json_vec();
+                (d, canonical)
+            })
+        })
+        .await
+        .map_err(|e| StoreError::Corrupt(format!("validation task failed: {e}")))?;
+        let (dataset, canonical) = parsed.map_err(|e| DatasetRejection::Invalid {
+            code: e.code(),
+            message: e.to_string(),
+            field: e.field(),
+        })?;
+        self.store_dataset(&dataset, canonical, DatasetOrigin::Uploaded).await
+    }
+
+    /// Generates a dataset with the sepsis simulator (on a blocking thread) and stores it.
+    ///
+    /// Simulation runs here rather than as a `generate_dataset` job because a client needs the
+    /// dataset id (its content hash) synchronously to reference it in a study, and generating
+    /// even 100,000 episodes takes well under a second.
+    pub async fn simulate_dataset(&self, req: SimulateRequest) -> Result<DatasetInfo, DatasetRejection> {
+        let invalid = |field: &str, message: String| DatasetRejection::Invalid {
+            code: opesel_protocol::error::codes::INVALID_INPUT,
+            message,
+            field: Some(field.to_owned()),
+        };
+        if req.episodes == 0 || req.episodes > self.config.max_simulated_episodes {
+            return Err(invalid(
+                "episodes",
+                format!("must be in 1..={}", self.config.max_simulated_episodes),
+            ));
+        }
+        if req.skip > 100_000_000 {
+            return Err(invalid("skip", "must be at most 100000000".into()));
+        }
+        let behavior = match req.behavior {
+            SimBehavior::Uniform => ope::sepsis::Behavior::Uniform,
+            SimBehavior::EpsilonGreedy { epsilon } => {
+                if !(epsilon.is_finite() && (0.0..=1.0).contains(&epsilon)) {
+                    return Err(invalid("behavior.epsilon", "must be a number in [0, 1]".into()));
+                }
+                ope::sepsis::Behavior::EpsilonGreedy(epsilon)
+            }
+            SimBehavior::Constant { action } => {
+                if action >= 8 {
+                    return Err(invalid("behavior.action", "must be in 0..8".into()));
+                }
+                ope::sepsis::Behavior::Constant(action)
+            }
+        };
+        let convention = match req.convention {
+            Convention::Native => ope::dataset::Convention::Native,
+            Convention::TangWiens2021 => ope::dataset::Convention::TangWiens2021,
+        };
+        let options = ope::sepsis::convert::GenerateOptions {
+            behavior,
+            episodes: req.episodes as u64,
+            seed: req.seed,
+            skip: req.skip,
+            convention,
+        };
+        let mdp = self.sepsis.get_or_init(|| Arc::new(ope::sepsis::SepsisMdp::new())).clone();
+        let generated = tokio::task::spawn_blocking(move || {
+            ope::sepsis::convert::generate(&mdp, &options).map(|d| {
+                let bytes = d.to_json_vec();
+                (d, bytes)
+            })
+        })
+        .await
+        .map_err(|e| StoreError::Corrupt(format!("simulation task failed: {e}")))?;
+        let (dataset, bytes) = generated.map_err(|e| invalid("behavior", e.to_string()))?;
+        self.store_dataset(&dataset, bytes, DatasetOrigin::Simulated { request: req })
+            .await
+    }
+
+    async fn store_dataset(
+        &self,
+        d: &ope::dataset::Dataset,
+        bytes: Vec<u8>,
+        origin: DatasetOrigin,
+    ) -> Result<DatasetInfo, DatasetRejection> {
+        let id = sha256_hex(&bytes);
+        let info = DatasetInfo {
+            id,
+            episodes: d.episodes.len() as u64,
+            steps: d.n_steps() as u64,
+            feature_dim: d.feature_dim as u32,
+            n_actions: d.n_actions as u32,
+            n_states: d.n_states.map(|n| n as u32),
+            gamma: d.gamma,
+            bytes: bytes.len() as u64,
+            origin,
+            created_at: 0,
+            created: false,
+        };
+        Ok(self
+            .store
+            .put_dataset(NewDataset { info, bytes }, self.now())
+            .await?)
+    }
+}

@@ -1,0 +1,767 @@
+//! The study planner: pure functions that expand a [`StudySpec`] into candidates and a job DAG,
+//! decide the two-stage gate, build each job's spec from its inputs, and pick the winner.
+//!
+//! Nothing here touches storage: the store calls these functions inside its transactions, so
+//! a second backend reuses exactly the same decisions.
+//!
+//! Job keys name a job within its study: `train:{config}`, `wis`, `am:{k}`, `fqe:{k}`,
+//! `wdr_fqe:{k}`, `ground_truth`. Auxiliary models are not keyed by study but by [`AuxKey`]
+//! (kind, dataset, settings), which is what lets later studies reuse them.
+
+use opesel_protocol::jobs::{
+    AmSpec, CandidatePolicy, FitModelSpec, FqeSpec, GroundTruthSpec, JobKind, JobSpec,
+    TrainCandidatesSpec, WdrFqeSpec, WisSpec,
+};
+use opesel_protocol::studies::{
+    CandidateSource, Estimator, FqiCandidate, Stage, Stage1, Stage2, StudySpec,
+};
+use opesel_protocol::{Approximator, ArtifactHash};
+
+/// Most candidates one study may have (keeps a single spec from planning millions of jobs).
+pub const MAX_CANDIDATES: usize = 10_000;
+/// Longest FQI run / horizon accepted.
+pub const MAX_ITERATIONS: u32 = 10_000;
+
+/// A spec the planner refuses, naming the field at fault.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct PlanError {
+    /// Path of the offending field in the study spec.
+    pub field: String,
+    /// What is wrong with it.
+    pub message: String,
+}
+
+fn bad(field: impl Into<String>, message: impl Into<String>) -> PlanError {
+    PlanError {
+        field: field.into(),
+        message: message.into(),
+    }
+}
+
+/// One candidate policy of a study.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CandidateDef {
+    /// Index in candidate order.
+    pub idx: u32,
+    /// Label.
+    pub name: String,
+    /// FQI hyperparameters, for trained candidates.
+    pub hyper: Option<FqiCandidate>,
+    /// Key of the training job that produces it.
+    pub train_key: Option<String>,
+    /// The policy, for uploaded candidates.
+    pub policy: Option<ArtifactHash>,
+}
+
+/// One FQI configuration (one `train_candidates` job).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainConfig {
+    /// Hidden layers (0 for tabular).
+    pub layers: u32,
+    /// Units per layer (0 for tabular).
+    pub units: u32,
+    /// Learning rate (0 for tabular).
+    pub learning_rate: f64,
+    /// Candidate indices of its snapshots, in snapshot order.
+    pub candidates: Vec<u32>,
+}
+
+/// The identity of an auxiliary model: same kind, dataset and settings ⇒ same model.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct AuxKey {
+    /// `fit_behavior` or `fit_am_models`.
+    pub kind: JobKind,
+    /// The dataset it is fitted on.
+    pub dataset: ArtifactHash,
+    /// Canonical JSON of the settings that change the fit.
+    pub settings: String,
+}
+
+impl AuxKey {
+    /// The model of `kind` a study with this spec needs (fitted on its validation data).
+    pub fn new(kind: JobKind, spec: &StudySpec) -> Self {
+        let settings = serde_json::json!({
+            "approximator": spec.approximator,
+            "convention": spec.convention,
+            "seed": spec.seed,
+        })
+        .to_string();
+        AuxKey {
+            kind,
+            dataset: spec.validation_dataset.clone(),
+            settings,
+        }
+    }
+
+    /// The single string stored in `jobs.dedup_key` (unique among live jobs).
+    pub fn dedup_key(&self) -> String {
+        format!("{}|{}|{}", self.kind, self.dataset, self.settings)
+    }
+}
+
+/// What a planned job waits for.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Dep {
+    /// Another job of the same study, by key.
+    Job(String),
+    /// An auxiliary model (a shared job, or an already stored model).
+    Aux(AuxKey),
+}
+
+/// A job the planner wants to exist.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannedJob {
+    /// Key within the study.
+    pub key: String,
+    /// What it computes.
+    pub kind: JobKind,
+    /// Its stage, for progress.
+    pub stage: Stage,
+    /// Its candidate, for per-candidate jobs.
+    pub candidate: Option<u32>,
+    /// What it waits for.
+    pub deps: Vec<Dep>,
+}
+
+/// The expansion of a spec.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    /// Candidates in order.
+    pub candidates: Vec<CandidateDef>,
+    /// Auxiliary models the study needs (created or reused by the store).
+    pub aux: Vec<AuxKey>,
+    /// The study's own jobs, dependencies before dependents.
+    pub jobs: Vec<PlannedJob>,
+}
+
+fn finite_in(x: f64, lo: f64, hi: f64) -> bool {
+    x.is_finite() && x >= lo && x <= hi
+}
+
+/// The FQI configurations of a grid spec, in candidate order (empty for uploaded policies).
+pub fn train_configs(spec: &StudySpec) -> Vec<TrainConfig> {
+    let CandidateSource::FqiGrid(grid) = &spec.candidates else {
+        return Vec::new();
+    };
+    let per = grid.snapshots.len() as u32;
+    let mut out = Vec::new();
+    let mut push = |layers, units, learning_rate| {
+        let first = out.len() as u32 * per;
+        out.push(TrainConfig {
+            layers,
+            units,
+            learning_rate,
+            candidates: (first..first + per).collect(),
+        });
+    };
+    match spec.approximator {
+        Approximator::Tabular => push(0, 0, 0.0),
+        Approximator::Neural => {
+            for &l in &grid.layers {
+                for &u in &grid.units {
+                    for &lr in &grid.learning_rates {
+                        push(l, u, lr);
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Checks a spec on its own (references to stored datasets and artifacts are the store's
+/// job) and expands it into candidates and jobs.
+pub fn plan(spec: &StudySpec) -> Result<Plan, PlanError> {
+    if let Some(name) = &spec.name {
+        if name.chars().count() > 200 {
+            return Err(bad("name", "at most 200 characters"));
+        }
+    }
+    if let Some(m) = spec.max_attempts {
+        if !(1..=100).contains(&m) {
+            return Err(bad("max_attempts", "must be in 1..=100"));
+        }
+    }
+    let sel = &spec.selection;
+    if !finite_in(sel.epsilon, 0.0, 1.0) {
+        return Err(bad("selection.epsilon", "must be a number in [0, 1]"));
+    }
+    if sel.horizon == 0 || sel.horizon > MAX_ITERATIONS {
+        return Err(bad(
+            "selection.horizon",
+            format!("must be in 1..={MAX_ITERATIONS}"),
+        ));
+    }
+
+    let mut candidates = Vec::new();
+    let configs = train_configs(spec);
+    match &spec.candidates {
+        CandidateSource::FqiGrid(grid) => {
+            if grid.snapshots.is_empty() {
+                return Err(bad("candidates.snapshots", "must not be empty"));
+            }
+            if grid.iterations == 0 || grid.iterations > MAX_ITERATIONS {
+                return Err(bad(
+                    "candidates.iterations",
+                    format!("must be in 1..={MAX_ITERATIONS}"),
+                ));
+            }
+            for (i, w) in grid.snapshots.windows(2).enumerate() {
+                if w[1] <= w[0] {
+                    return Err(bad(
+                        format!("candidates.snapshots[{}]", i + 1),
+                        "snapshots must be strictly ascending",
+                    ));
+                }
+            }
+            if let Some(&last) = grid.snapshots.last() {
+                if last > grid.iterations {
+                    return Err(bad(
+                        format!("candidates.snapshots[{}]", grid.snapshots.len() - 1),
+                        "a snapshot cannot exceed the number of iterations",
+                    ));
+                }
+            }
+            match spec.approximator {
+                Approximator::Tabular => {
+                    for (f, empty) in [
+                        ("candidates.layers", grid.layers.is_empty()),
+                        ("candidates.units", grid.units.is_empty()),
+                        ("candidates.learning_rates", grid.learning_rates.is_empty()),
+                    ] {
+                        if !empty {
+                            return Err(bad(f, "must be empty for tabular FQI"));
+                        }
+                    }
+                }
+                Approximator::Neural => {
+                    for (f, len) in [
+                        ("candidates.layers", grid.layers.len()),
+                        ("candidates.units", grid.units.len()),
+                        ("candidates.learning_rates", grid.learning_rates.len()),
+                    ] {
+                        if len == 0 {
+                            return Err(bad(f, "must not be empty for neural FQI"));
+                        }
+                    }
+                    for (i, &l) in grid.layers.iter().enumerate() {
+                        if !(1..=16).contains(&l) {
+                            return Err(bad(format!("candidates.layers[{i}]"), "must be in 1..=16"));
+                        }
+                    }
+                    for (i, &u) in grid.units.iter().enumerate() {
+                        if !(1..=16_384).contains(&u) {
+                            return Err(bad(
+                                format!("candidates.units[{i}]"),
+                                "must be in 1..=16384",
+                            ));
+                        }
+                    }
+                    for (i, &lr) in grid.learning_rates.iter().enumerate() {
+                        if !(lr.is_finite() && lr > 0.0 && lr <= 10.0) {
+                            return Err(bad(
+                                format!("candidates.learning_rates[{i}]"),
+                                "must be a number in (0, 10]",
+                            ));
+                        }
+                    }
+                }
+            }
+            let k = configs.len().saturating_mul(grid.snapshots.len());
+            if k > MAX_CANDIDATES {
+                return Err(bad(
+                    "candidates",
+                    format!("the grid has {k} candidates; at most {MAX_CANDIDATES}"),
+                ));
+            }
+            for (ci, c) in configs.iter().enumerate() {
+                for (&idx, &it) in c.candidates.iter().zip(&grid.snapshots) {
+                    let name = match spec.approximator {
+                        Approximator::Tabular => format!("fqi-tabular-k{it}"),
+                        Approximator::Neural => {
+                            format!("fqi-{}x{}-lr{}-k{it}", c.layers, c.units, c.learning_rate)
+                        }
+                    };
+                    candidates.push(CandidateDef {
+                        idx,
+                        name,
+                        hyper: Some(FqiCandidate {
+                            layers: c.layers,
+                            units: c.units,
+                            learning_rate: c.learning_rate,
+                            iteration: it,
+                        }),
+                        train_key: Some(format!("train:{ci}")),
+                        policy: None,
+                    });
+                }
+            }
+        }
+        CandidateSource::Uploaded { policies } => {
+            if policies.is_empty() {
+                return Err(bad("candidates.policies", "must not be empty"));
+            }
+            if policies.len() > MAX_CANDIDATES {
+                return Err(bad(
+                    "candidates.policies",
+                    format!("at most {MAX_CANDIDATES} policies"),
+                ));
+            }
+            for (i, p) in policies.iter().enumerate() {
+                let n = p.name.chars().count();
+                if n == 0 || n > 200 {
+                    return Err(bad(
+                        format!("candidates.policies[{i}].name"),
+                        "must have 1 to 200 characters",
+                    ));
+                }
+                candidates.push(CandidateDef {
+                    idx: i as u32,
+                    name: p.name.clone(),
+                    hyper: None,
+                    train_key: None,
+                    policy: Some(p.policy.clone()),
+                });
+            }
+        }
+    }
+    let k = candidates.len() as u32;
+    if sel.alpha == 0 || sel.alpha > k {
+        return Err(bad(
+            "selection.alpha",
+            format!("must be in 1..={k} (the number of candidates)"),
+        ));
+    }
+
+    let needs = |e: Estimator| sel.extra_estimators.contains(&e);
+    let wdr_everywhere = needs(Estimator::WdrFqe);
+    let fqe_everywhere = needs(Estimator::Fqe) || wdr_everywhere;
+    let need_behavior =
+        sel.stage1 == Stage1::Wis || sel.stage2 == Stage2::WdrFqe || needs(Estimator::Wis) || wdr_everywhere;
+    let need_am = sel.stage1 == Stage1::Am || needs(Estimator::Am);
+
+    let behavior = AuxKey::new(JobKind::FitBehavior, spec);
+    let am_models = AuxKey::new(JobKind::FitAmModels, spec);
+    let mut aux = Vec::new();
+    if need_behavior {
+        aux.push(behavior.clone());
+    }
+    if need_am {
+        aux.push(am_models.clone());
+    }
+
+    let mut jobs = Vec::new();
+    for ci in 0..configs.len() {
+        jobs.push(PlannedJob {
+            key: format!("train:{ci}"),
+            kind: JobKind::TrainCandidates,
+            stage: Stage::Train,
+            candidate: None,
+            deps: Vec::new(),
+        });
+    }
+    let train_dep = |c: &CandidateDef| c.train_key.clone().map(Dep::Job);
+    let all_train: Vec<Dep> = (0..configs.len())
+        .map(|ci| Dep::Job(format!("train:{ci}")))
+        .collect();
+
+    let wis_job = |stage| PlannedJob {
+        key: "wis".into(),
+        kind: JobKind::Wis,
+        stage,
+        candidate: None,
+        deps: all_train
+            .iter()
+            .cloned()
+            .chain([Dep::Aux(behavior.clone())])
+            .collect(),
+    };
+    let am_jobs = |stage, jobs: &mut Vec<PlannedJob>| {
+        for c in &candidates {
+            jobs.push(PlannedJob {
+                key: format!("am:{}", c.idx),
+                kind: JobKind::Am,
+                stage,
+                candidate: Some(c.idx),
+                deps: train_dep(c)
+                    .into_iter()
+                    .chain([Dep::Aux(am_models.clone())])
+                    .collect(),
+            });
+        }
+    };
+    match sel.stage1 {
+        Stage1::Wis => jobs.push(wis_job(Stage::Stage1)),
+        Stage1::Am => am_jobs(Stage::Stage1, &mut jobs),
+    }
+    if needs(Estimator::Wis) && sel.stage1 != Stage1::Wis {
+        jobs.push(wis_job(Stage::Extra));
+    }
+    if needs(Estimator::Am) && sel.stage1 != Stage1::Am {
+        am_jobs(Stage::Extra, &mut jobs);
+    }
+    if fqe_everywhere {
+        let all: Vec<u32> = candidates.iter().map(|c| c.idx).collect();
+        let with_wdr = wdr_everywhere;
+        jobs.extend(stage2_jobs_for(
+            spec,
+            &candidates,
+            &all,
+            Stage::Extra,
+            with_wdr,
+        ));
+    }
+    if spec.ground_truth {
+        jobs.push(PlannedJob {
+            key: "ground_truth".into(),
+            kind: JobKind::GroundTruth,
+            stage: Stage::Truth,
+            candidate: None,
+            deps: all_train.clone(),
+        });
+    }
+    Ok(Plan {
+        candidates,
+        aux,
+        jobs,
+    })
+}
+
+fn stage2_jobs_for(
+    spec: &StudySpec,
+    candidates: &[CandidateDef],
+    which: &[u32],
+    stage: Stage,
+    with_wdr: bool,
+) -> Vec<PlannedJob> {
+    let behavior = AuxKey::new(JobKind::FitBehavior, spec);
+    let mut out = Vec::new();
+    for &k in which {
+        let train = candidates
+            .get(k as usize)
+            .and_then(|c| c.train_key.clone())
+            .map(Dep::Job);
+        out.push(PlannedJob {
+            key: format!("fqe:{k}"),
+            kind: JobKind::Fqe,
+            stage,
+            candidate: Some(k),
+            deps: train.into_iter().collect(),
+        });
+        if with_wdr {
+            out.push(PlannedJob {
+                key: format!("wdr_fqe:{k}"),
+                kind: JobKind::WdrFqe,
+                stage,
+                candidate: Some(k),
+                deps: vec![Dep::Job(format!("fqe:{k}")), Dep::Aux(behavior.clone())],
+            });
+        }
+    }
+    out
+}
+
+/// The stage-2 jobs of the kept candidates (the store skips keys that already exist because
+/// an extra estimator planned them for every candidate).
+pub fn stage2_jobs(spec: &StudySpec, candidates: &[CandidateDef], kept: &[u32]) -> Vec<PlannedJob> {
+    let with_wdr = spec.selection.stage2 == Stage2::WdrFqe;
+    stage2_jobs_for(spec, candidates, kept, Stage::Stage2, with_wdr)
+}
+
+/// The estimator whose scores the gate ranks.
+pub fn stage1_estimator(s: Stage1) -> Estimator {
+    match s {
+        Stage1::Wis => Estimator::Wis,
+        Stage1::Am => Estimator::Am,
+    }
+}
+
+/// The estimator whose scores choose the policy.
+pub fn stage2_estimator(s: Stage2) -> Estimator {
+    match s {
+        Stage2::Fqe => Estimator::Fqe,
+        Stage2::WdrFqe => Estimator::WdrFqe,
+    }
+}
+
+/// The job kinds stage 2 runs per kept candidate.
+pub fn stage2_kinds(s: Stage2) -> &'static [JobKind] {
+    match s {
+        Stage2::Fqe => &[JobKind::Fqe],
+        Stage2::WdrFqe => &[JobKind::Fqe, JobKind::WdrFqe],
+    }
+}
+
+/// Candidate indices ordered best first by score, ties to the lower index.
+pub fn rank_desc(scores: &[f64]) -> Vec<u32> {
+    let mut order: Vec<u32> = (0..scores.len() as u32).collect();
+    order.sort_by(|&a, &b| {
+        scores[b as usize]
+            .total_cmp(&scores[a as usize])
+            .then(a.cmp(&b))
+    });
+    order
+}
+
+/// The two-stage gate: (kept, pruned), each best first.
+pub fn gate(stage1_scores: &[f64], alpha: u32) -> (Vec<u32>, Vec<u32>) {
+    let order = rank_desc(stage1_scores);
+    let a = (alpha as usize).min(order.len());
+    (order[..a].to_vec(), order[a..].to_vec())
+}
+
+/// The chosen candidate: the best stage-2 score among `(candidate, score)` pairs, ties to the
+/// lower index. `None` when there is no score.
+pub fn choose(stage2: &[(u32, f64)]) -> Option<(u32, f64)> {
+    stage2.iter().copied().reduce(|best, c| match c.1.total_cmp(&best.1) {
+        std::cmp::Ordering::Greater => c,
+        std::cmp::Ordering::Equal if c.0 < best.0 => c,
+        _ => best,
+    })
+}
+
+/// Inputs a job's spec is built from, gathered by the store once its dependencies are done.
+#[derive(Debug, Clone, Default)]
+pub struct SpecInputs {
+    /// The candidates' policies in candidate order (`None` while untrained).
+    pub policies: Vec<Option<ArtifactHash>>,
+    /// The fitted π̂_b, when the study needs it.
+    pub behavior_model: Option<ArtifactHash>,
+    /// The fitted AM models, when the study needs them.
+    pub am_model: Option<ArtifactHash>,
+    /// The candidate's FQE Q̂ (for `wdr_fqe`).
+    pub q_model: Option<ArtifactHash>,
+}
+
+/// Why a spec could not be built: an input the DAG should have provided is missing (a bug or
+/// a corrupt database, never the client's fault).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("cannot build the spec of job {key}: {missing} is missing")]
+pub struct MissingInput {
+    /// The job.
+    pub key: String,
+    /// What was missing.
+    pub missing: String,
+}
+
+/// Builds the spec of a study job from its key and inputs.
+pub fn build_spec(
+    spec: &StudySpec,
+    job: &PlannedJobRef<'_>,
+    inputs: &SpecInputs,
+) -> Result<JobSpec, MissingInput> {
+    let miss = |what: &str| MissingInput {
+        key: job.key.to_owned(),
+        missing: what.to_owned(),
+    };
+    let sel = &spec.selection;
+    let policy_of = |k: u32| -> Result<CandidatePolicy, MissingInput> {
+        inputs
+            .policies
+            .get(k as usize)
+            .cloned()
+            .flatten()
+            .map(|policy| CandidatePolicy {
+                candidate: k,
+                policy,
+            })
+            .ok_or_else(|| miss(&format!("the policy of candidate {k}")))
+    };
+    let all_policies = || -> Result<Vec<CandidatePolicy>, MissingInput> {
+        (0..inputs.policies.len() as u32).map(policy_of).collect()
+    };
+    let candidate = || job.candidate.ok_or_else(|| miss("the candidate index"));
+    let dataset = spec.validation_dataset.clone();
+    Ok(match job.kind {
+        JobKind::TrainCandidates => {
+            let ci: usize = job
+                .key
+                .strip_prefix("train:")
+                .and_then(|s| s.parse().ok())
+                .ok_or_else(|| miss("the configuration index"))?;
+            let configs = train_configs(spec);
+            let c = configs.get(ci).ok_or_else(|| miss("the configuration"))?;
+            let CandidateSource::FqiGrid(grid) = &spec.candidates else {
+                return Err(miss("the FQI grid"));
+            };
+            JobSpec::TrainCandidates(TrainCandidatesSpec {
+                dataset: spec.training_dataset.clone(),
+                convention: spec.convention,
+                approximator: spec.approximator,
+                layers: c.layers,
+                units: c.units,
+                learning_rate: c.learning_rate,
+                iterations: grid.iterations,
+                snapshots: grid.snapshots.clone(),
+                candidates: c.candidates.clone(),
+                seed: spec.seed,
+            })
+        }
+        JobKind::FitBehavior | JobKind::FitAmModels => {
+            let m = FitModelSpec {
+                dataset,
+                convention: spec.convention,
+                approximator: spec.approximator,
+                seed: spec.seed,
+            };
+            if job.kind == JobKind::FitBehavior {
+                JobSpec::FitBehavior(m)
+            } else {
+                JobSpec::FitAmModels(m)
+            }
+        }
+        JobKind::Wis => JobSpec::Wis(WisSpec {
+            dataset,
+            convention: spec.convention,
+            behavior_model: inputs
+                .behavior_model
+                .clone()
+                .ok_or_else(|| miss("the behaviour model"))?,
+            epsilon: sel.epsilon,
+            candidates: all_policies()?,
+        }),
+        JobKind::Am => JobSpec::Am(AmSpec {
+            dataset,
+            convention: spec.convention,
+            approximator: spec.approximator,
+            am_model: inputs.am_model.clone().ok_or_else(|| miss("the AM models"))?,
+            horizon: sel.horizon,
+            candidate: policy_of(candidate()?)?,
+        }),
+        JobKind::Fqe => JobSpec::Fqe(FqeSpec {
+            dataset,
+            convention: spec.convention,
+            approximator: spec.approximator,
+            horizon: sel.horizon,
+            seed: spec.seed,
+            candidate: policy_of(candidate()?)?,
+        }),
+        JobKind::WdrFqe => JobSpec::WdrFqe(WdrFqeSpec {
+            dataset,
+            convention: spec.convention,
+            approximator: spec.approximator,
+            behavior_model: inputs
+                .behavior_model
+                .clone()
+                .ok_or_else(|| miss("the behaviour model"))?,
+            q_model: inputs.q_model.clone().ok_or_else(|| miss("the FQE model"))?,
+            epsilon: sel.epsilon,
+            candidate: policy_of(candidate()?)?,
+        }),
+        JobKind::GroundTruth => JobSpec::GroundTruth(GroundTruthSpec {
+            dataset,
+            approximator: spec.approximator,
+            candidates: all_policies()?,
+        }),
+        JobKind::GenerateDataset => return Err(miss("a planner for generate_dataset")),
+    })
+}
+
+/// The fields of a job row that [`build_spec`] needs.
+#[derive(Debug, Clone, Copy)]
+pub struct PlannedJobRef<'a> {
+    /// Job key.
+    pub key: &'a str,
+    /// Kind.
+    pub kind: JobKind,
+    /// Candidate, for per-candidate jobs.
+    pub candidate: Option<u32>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use opesel_protocol::studies::{FqiGrid, SelectionPlan};
+    use opesel_protocol::Convention;
+
+    fn h(c: char) -> ArtifactHash {
+        ArtifactHash::parse(&c.to_string().repeat(64)).unwrap()
+    }
+
+    fn paper_spec() -> StudySpec {
+        StudySpec {
+            name: None,
+            training_dataset: h('a'),
+            validation_dataset: h('b'),
+            candidates: CandidateSource::FqiGrid(FqiGrid {
+                layers: vec![1, 2],
+                units: vec![100, 200, 500, 1000],
+                learning_rates: vec![1e-3, 1e-4],
+                iterations: 50,
+                snapshots: vec![1, 2, 4, 8, 16, 32],
+            }),
+            selection: SelectionPlan {
+                stage1: Stage1::Wis,
+                stage2: Stage2::Fqe,
+                alpha: 24,
+                epsilon: 0.01,
+                horizon: 20,
+                extra_estimators: vec![],
+            },
+            ground_truth: true,
+            convention: Convention::Native,
+            approximator: Approximator::Neural,
+            seed: 0,
+            max_attempts: None,
+        }
+    }
+
+    #[test]
+    fn paper_grid_expands_in_canonical_order() {
+        let p = plan(&paper_spec()).unwrap();
+        assert_eq!(p.candidates.len(), 96);
+        // index = ((layer_i·4 + units_i)·2 + lr_i)·6 + k_i
+        let c = &p.candidates[((4 + 2) * 2 + 1) * 6 + 3];
+        let hy = c.hyper.as_ref().unwrap();
+        assert_eq!((hy.layers, hy.units, hy.learning_rate, hy.iteration), (2, 500, 1e-4, 8));
+        let trains = p.jobs.iter().filter(|j| j.kind == JobKind::TrainCandidates).count();
+        assert_eq!(trains, 16);
+        assert_eq!(p.aux.len(), 1);
+        let wis = p.jobs.iter().find(|j| j.key == "wis").unwrap();
+        assert_eq!(wis.deps.len(), 17);
+        assert!(p.jobs.iter().all(|j| j.kind != JobKind::Fqe));
+        assert!(p.jobs.iter().any(|j| j.kind == JobKind::GroundTruth));
+    }
+
+    #[test]
+    fn gate_keeps_alpha_best_with_ties_by_index() {
+        let (kept, pruned) = gate(&[0.1, 0.5, 0.5, 0.9, 0.5], 3);
+        assert_eq!(kept, vec![3, 1, 2]);
+        assert_eq!(pruned, vec![4, 0]);
+        assert_eq!(choose(&[(4, 1.0), (2, 1.0), (7, 0.5)]), Some((2, 1.0)));
+        assert_eq!(choose(&[]), None);
+    }
+
+    #[test]
+    fn invalid_specs_name_their_field() {
+        let mut s = paper_spec();
+        s.selection.alpha = 97;
+        assert_eq!(plan(&s).unwrap_err().field, "selection.alpha");
+        let mut s = paper_spec();
+        s.selection.epsilon = f64::NAN;
+        assert_eq!(plan(&s).unwrap_err().field, "selection.epsilon");
+        let mut s = paper_spec();
+        if let CandidateSource::FqiGrid(g) = &mut s.candidates {
+            g.snapshots = vec![1, 4, 2];
+        }
+        assert_eq!(plan(&s).unwrap_err().field, "candidates.snapshots[2]");
+        let mut s = paper_spec();
+        if let CandidateSource::FqiGrid(g) = &mut s.candidates {
+            g.learning_rates = vec![1e-3, -1.0];
+        }
+        assert_eq!(plan(&s).unwrap_err().field, "candidates.learning_rates[1]");
+    }
+
+    #[test]
+    fn extras_plan_fqe_for_everyone_and_stage2_reuses_it() {
+        let mut s = paper_spec();
+        s.selection.extra_estimators = vec![Estimator::WdrFqe];
+        let p = plan(&s).unwrap();
+        assert_eq!(p.jobs.iter().filter(|j| j.kind == JobKind::Fqe).count(), 96);
+        assert_eq!(p.jobs.iter().filter(|j| j.kind == JobKind::WdrFqe).count(), 96);
+        let s2 = stage2_jobs(&s, &p.candidates, &[5, 7]);
+        assert_eq!(s2.len(), 2);
+        assert!(s2.iter().all(|j| p.jobs.iter().any(|x| x.key == j.key)));
+    }
+}

@@ -1,0 +1,228 @@
+//! The study report: a pure function of what the store recorded. Ranking metrics come from
+//! `ope::metrics` so the service and the experiments compute Spearman and regret identically.
+
+use std::collections::BTreeMap;
+
+use opesel_protocol::jobs::{JobKind, JobState};
+use opesel_protocol::studies::{
+    CandidateReport, ChosenPolicy, ComputeReport, Estimator, EstimatorMetrics, FqiCandidate,
+    GateDecision, Stage, StudyReport, StudySpec, StudyState,
+};
+use opesel_protocol::{ArtifactHash, StudyId};
+
+use crate::planner;
+
+/// One candidate as stored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CandidateRow {
+    /// Index.
+    pub idx: u32,
+    /// Label.
+    pub name: String,
+    /// FQI hyperparameters.
+    pub hyper: Option<FqiCandidate>,
+    /// Policy artifact.
+    pub policy: Option<ArtifactHash>,
+    /// Exact value.
+    pub true_value: Option<f64>,
+    /// Gate decision.
+    pub kept: Option<bool>,
+}
+
+/// One job of the study with its cost.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobCost {
+    /// Kind.
+    pub kind: JobKind,
+    /// Stage.
+    pub stage: Stage,
+    /// Candidate, for per-candidate jobs.
+    pub candidate: Option<u32>,
+    /// State.
+    pub state: JobState,
+    /// CPU-seconds of its result, when completed.
+    pub cpu_seconds: Option<f64>,
+}
+
+/// Everything the report is computed from.
+#[derive(Debug, Clone)]
+pub struct ReportInputs {
+    /// The study.
+    pub study_id: StudyId,
+    /// Its state.
+    pub state: StudyState,
+    /// Its spec.
+    pub spec: StudySpec,
+    /// Candidates in order.
+    pub candidates: Vec<CandidateRow>,
+    /// (candidate, estimator, score) for every recorded estimate.
+    pub scores: Vec<(u32, Estimator, f64)>,
+    /// The gate decision.
+    pub gate: Option<GateDecision>,
+    /// The chosen policy.
+    pub chosen: Option<ChosenPolicy>,
+    /// Every job of the study.
+    pub jobs: Vec<JobCost>,
+    /// CPU-seconds reported by failed attempts.
+    pub failed_attempt_cpu_seconds: f64,
+}
+
+const REGRET_AT: [usize; 3] = [1, 5, 10];
+
+/// Builds the report.
+pub fn build(inp: &ReportInputs) -> StudyReport {
+    let k = inp.candidates.len();
+    let mut by_est: BTreeMap<Estimator, Vec<Option<f64>>> = BTreeMap::new();
+    for &(c, e, s) in &inp.scores {
+        let v = by_est.entry(e).or_insert_with(|| vec![None; k]);
+        if let Some(slot) = v.get_mut(c as usize) {
+            *slot = Some(s);
+        }
+    }
+    let complete = |v: &Vec<Option<f64>>| -> Option<Vec<f64>> { v.iter().copied().collect() };
+
+    let mut ranks: BTreeMap<Estimator, Vec<u32>> = BTreeMap::new();
+    for (&e, v) in &by_est {
+        if let Some(all) = complete(v) {
+            let mut r = vec![0; k];
+            for (pos, idx) in planner::rank_desc(&all).into_iter().enumerate() {
+                r[idx as usize] = pos as u32 + 1;
+            }
+            ranks.insert(e, r);
+        }
+    }
+    let truth: Option<Vec<f64>> = inp.candidates.iter().map(|c| c.true_value).collect();
+    let true_ranks = truth.as_ref().map(|t| {
+        let mut r = vec![0; k];
+        for (pos, idx) in planner::rank_desc(t).into_iter().enumerate() {
+            r[idx as usize] = pos as u32 + 1;
+        }
+        r
+    });
+
+    let candidates = inp
+        .candidates
+        .iter()
+        .map(|c| {
+            let i = c.idx as usize;
+            CandidateReport {
+                candidate: c.idx,
+                name: c.name.clone(),
+                hyperparameters: c.hyper.clone(),
+                policy: c.policy.clone(),
+                scores: by_est
+                    .iter()
+                    .filter_map(|(&e, v)| v.get(i).copied().flatten().map(|s| (e, s)))
+                    .collect(),
+                ranks: ranks
+                    .iter()
+                    .filter_map(|(&e, r)| r.get(i).map(|&x| (e, x)))
+                    .collect(),
+                kept: c.kept,
+                true_value: c.true_value,
+                true_rank: true_ranks.as_ref().and_then(|r| r.get(i).copied()),
+            }
+        })
+        .collect();
+
+    let mut estimators = Vec::new();
+    for (&e, v) in &by_est {
+        let idx: Vec<usize> = (0..k).filter(|&i| v[i].is_some()).collect();
+        let sc: Vec<f64> = idx.iter().filter_map(|&i| v[i]).collect();
+        let mut m = EstimatorMetrics {
+            estimator: e,
+            scored: idx.len() as u32,
+            spearman: None,
+            regret: None,
+            regret_at: BTreeMap::new(),
+        };
+        if let Some(t) = &truth {
+            let tv: Vec<f64> = idx.iter().map(|&i| t[i]).collect();
+            m.spearman = ope::metrics::spearman(&tv, &sc).ok();
+            // Regret is measured against the best of *all* candidates, also for estimators
+            // that only scored the kept ones.
+            m.regret = ope::metrics::argmax(&sc)
+                .ok()
+                .and_then(|j| ope::metrics::regret_of(t, idx[j]).ok());
+            for n in REGRET_AT {
+                if let Ok(top) = ope::metrics::top_n(&sc, n.min(sc.len())) {
+                    let best_kept = top.iter().map(|&j| t[idx[j]]).fold(f64::NEG_INFINITY, f64::max);
+                    let best = t.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                    m.regret_at.insert(n.to_string(), best - best_kept);
+                }
+            }
+        }
+        estimators.push(m);
+    }
+    let chosen_regret = match (&truth, &inp.chosen) {
+        (Some(t), Some(c)) => ope::metrics::regret_of(t, c.candidate as usize).ok(),
+        _ => None,
+    };
+
+    StudyReport {
+        study_id: inp.study_id,
+        state: inp.state,
+        candidates,
+        gate: inp.gate.clone(),
+        chosen: inp.chosen.clone(),
+        chosen_regret,
+        estimators,
+        compute: compute(inp),
+    }
+}
+
+fn compute(inp: &ReportInputs) -> ComputeReport {
+    let k = inp.candidates.len();
+    let kinds = planner::stage2_kinds(inp.spec.selection.stage2);
+    let mut by_kind: BTreeMap<JobKind, f64> = BTreeMap::new();
+    let mut total = 0.0;
+    let mut stage2_spent = 0.0;
+    let mut per_candidate: BTreeMap<u32, (f64, usize)> = BTreeMap::new();
+    for j in &inp.jobs {
+        let Some(cpu) = j.cpu_seconds else { continue };
+        total += cpu;
+        *by_kind.entry(j.kind).or_default() += cpu;
+        if kinds.contains(&j.kind) {
+            stage2_spent += cpu;
+            if let Some(c) = j.candidate {
+                let e = per_candidate.entry(c).or_default();
+                e.0 += cpu;
+                e.1 += 1;
+            }
+        }
+    }
+    // Mean over candidates whose every stage-2 job finished.
+    let full: Vec<f64> = per_candidate
+        .values()
+        .filter(|(_, n)| *n == kinds.len())
+        .map(|(c, _)| *c)
+        .collect();
+    let mean = (!full.is_empty()).then(|| full.iter().sum::<f64>() / full.len() as f64);
+    let all_k = mean.map(|m| m * k as f64);
+    let kept = inp.gate.as_ref().map(|g| g.kept.len()).unwrap_or(0) as u32;
+    let mut avoided = 0;
+    if let Some(g) = &inp.gate {
+        for &p in &g.pruned {
+            for kind in kinds {
+                let exists = inp
+                    .jobs
+                    .iter()
+                    .any(|j| j.kind == *kind && j.candidate == Some(p));
+                if !exists {
+                    avoided += 1;
+                }
+            }
+        }
+    }
+    ComputeReport {
+        cpu_seconds_total: total,
+        cpu_seconds_by_kind: by_kind,
+        cpu_seconds_failed_attempts: inp.failed_attempt_cpu_seconds,
+        stage2_candidates: kept,
+        stage2_jobs_avoided: avoided,
+        stage2_mean_cpu_seconds_per_candidate: mean,
+        stage2_cpu_seconds: stage2_spent,
+        stage2_all_k_estimated_cpu_seconds: all_k,
+        estimated_cpu_seconds_saved: all_k.map(|a| a - stage2_spent),
+    }
+}

@@ -1,0 +1,170 @@
+//! Durable state behind one trait, so handlers never see SQL and a PostgreSQL backend can be
+//! added beside [`sqlite::SqliteStore`] without touching them.
+//!
+//! # Guarantees every backend must keep
+//!
+//! - a successful return means the write is committed and on disk;
+//! - a claim leases a job to exactly one caller: `(job, attempt)` is never handed out twice;
+//! - heartbeat, complete, fail and release change nothing unless `(attempt, lease_token)` is
+//!   the job's current lease ([`StoreError::StaleLease`] otherwise);
+//! - a job has at most one result; re-posting the same completion returns the first response;
+//! - completing a job, promoting its dependents, the two-stage gate and finishing the study
+//!   commit together or not at all;
+//! - the reaper only touches leases that have expired.
+
+use std::future::Future;
+use std::pin::Pin;
+
+use opesel_protocol::datasets::DatasetInfo;
+use opesel_protocol::jobs::{
+    ArtifactInfo, ClaimedJob, CompleteRequest, CompleteResponse, FailRequest, FailResponse,
+    HeartbeatRequest, HeartbeatResponse, JobInfo, JobKind, JobState, ReleaseRequest,
+    ReleaseResponse,
+};
+use opesel_protocol::studies::{StudySpec, StudyStatus, StudySummary};
+use opesel_protocol::{ArtifactHash, JobId, StudyId};
+
+use crate::report::ReportInputs;
+
+pub mod sqlite;
+
+/// Errors of the store, classified so the API can pick the status code.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// No such row.
+    #[error("{what} {id} not found")]
+    NotFound {
+        /// What was looked for.
+        what: &'static str,
+        /// Its id.
+        id: String,
+    },
+    /// The lease in the request is not the job's current lease.
+    #[error("{0}")]
+    StaleLease(String),
+    /// The job was cancelled.
+    #[error("job {0} was cancelled")]
+    JobCancelled(i64),
+    /// The request conflicts with the stored state (e.g. a different completion).
+    #[error("{0}")]
+    Conflict(String),
+    /// The request is well-formed but refers to something invalid.
+    #[error("{field}: {message}")]
+    Invalid {
+        /// Path of the offending field.
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// Stored data that cannot be read back (a bug or a damaged file, never input).
+    #[error("corrupt stored data: {0}")]
+    Corrupt(String),
+    /// The database failed.
+    #[error("database error: {0}")]
+    Database(#[from] sqlx::Error),
+    /// Applying migrations failed.
+    #[error("migration error: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+}
+
+impl StoreError {
+    /// Shorthand for [`StoreError::Invalid`].
+    pub fn invalid(field: impl Into<String>, message: impl Into<String>) -> Self {
+        StoreError::Invalid {
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+
+    /// True for SQLITE_BUSY / SQLITE_LOCKED, which the single-writer design should never see.
+    pub fn is_busy(&self) -> bool {
+        match self {
+            StoreError::Database(sqlx::Error::Database(e)) => {
+                matches!(e.code().as_deref(), Some("5") | Some("6") | Some("517") | Some("262"))
+            }
+            _ => false,
+        }
+    }
+}
+
+/// Result of a store call.
+pub type StoreResult<T> = Result<T, StoreError>;
+
+/// The future a store call returns (boxed so the trait can be used as `dyn Store`).
+pub type StoreFuture<'a, T> = Pin<Box<dyn Future<Output = StoreResult<T>> + Send + 'a>>;
+
+/// A validated dataset ready to be stored.
+#[derive(Debug, Clone)]
+pub struct NewDataset {
+    /// Everything but `created`/`created_at`, which the store fills in.
+    pub info: DatasetInfo,
+    /// Canonical JSON bytes (hash = `info.id`).
+    pub bytes: Vec<u8>,
+}
+
+/// A claim's parameters.
+#[derive(Debug, Clone)]
+pub struct ClaimParams {
+    /// Who is claiming.
+    pub worker_id: String,
+    /// Kinds it accepts (empty = all).
+    pub kinds: Vec<JobKind>,
+}
+
+/// What one reaper pass did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ReapStats {
+    /// Expired leases returned to `retryable`.
+    pub retried: u32,
+    /// Expired leases whose job had no attempt left (now `dead`).
+    pub dead: u32,
+}
+
+/// The coordinator's storage.
+pub trait Store: Send + Sync + 'static {
+    /// Checks the database answers (readiness).
+    fn ready(&self) -> StoreFuture<'_, ()>;
+
+    /// Stores bytes under their (already verified) hash; idempotent.
+    fn put_artifact(&self, hash: ArtifactHash, bytes: Vec<u8>, now: i64)
+        -> StoreFuture<'_, ArtifactInfo>;
+    /// Reads an artifact's bytes.
+    fn get_artifact(&self, hash: ArtifactHash) -> StoreFuture<'_, Option<Vec<u8>>>;
+
+    /// Stores a validated dataset (and its bytes as an artifact); idempotent.
+    fn put_dataset(&self, dataset: NewDataset, now: i64) -> StoreFuture<'_, DatasetInfo>;
+    /// Reads a dataset's summary.
+    fn get_dataset(&self, id: ArtifactHash) -> StoreFuture<'_, Option<DatasetInfo>>;
+
+    /// Validates the spec's references, plans the study and stores it with its jobs.
+    fn create_study(&self, spec: StudySpec, now: i64) -> StoreFuture<'_, StudyId>;
+    /// A study's status and progress.
+    fn study_status(&self, id: StudyId) -> StoreFuture<'_, Option<StudyStatus>>;
+    /// The newest studies.
+    fn list_studies(&self, limit: u32) -> StoreFuture<'_, Vec<StudySummary>>;
+    /// Everything the report is computed from.
+    fn report_inputs(&self, id: StudyId) -> StoreFuture<'_, Option<ReportInputs>>;
+    /// Cancels a study's unfinished jobs; false when there is no such study.
+    fn cancel_study(&self, id: StudyId, now: i64) -> StoreFuture<'_, bool>;
+
+    /// Leases the next claimable job, if any.
+    fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Option<ClaimedJob>>;
+    /// Extends a lease.
+    fn heartbeat(&self, job: JobId, req: HeartbeatRequest, now: i64)
+        -> StoreFuture<'_, HeartbeatResponse>;
+    /// Records a result, promotes dependents, runs the gate, finishes the study.
+    fn complete(&self, job: JobId, req: CompleteRequest, now: i64)
+        -> StoreFuture<'_, CompleteResponse>;
+    /// Records a failed attempt.
+    fn fail(&self, job: JobId, req: FailRequest, now: i64) -> StoreFuture<'_, FailResponse>;
+    /// Gives a job back without using up an attempt.
+    fn release(&self, job: JobId, req: ReleaseRequest, now: i64)
+        -> StoreFuture<'_, ReleaseResponse>;
+    /// Returns expired leases to `retryable` or `dead`.
+    fn reap_expired(&self, now: i64) -> StoreFuture<'_, ReapStats>;
+
+    /// A job's state and history.
+    fn job_info(&self, job: JobId) -> StoreFuture<'_, Option<JobInfo>>;
+    /// Number of jobs in each state.
+    fn job_counts(&self) -> StoreFuture<'_, Vec<(JobState, u64)>>;
+}
