@@ -165,10 +165,14 @@ impl Coordinator {
     }
 
     /// Runs the reaper every `reaper_interval_ms` until `shutdown` turns true.
-    pub fn spawn_reaper(self: &Arc<Self>, mut shutdown: watch::Receiver<bool>) -> tokio::task::JoinHandle<()> {
+    pub fn spawn_reaper(
+        self: &Arc<Self>,
+        mut shutdown: watch::Receiver<bool>,
+    ) -> tokio::task::JoinHandle<()> {
         let this = self.clone();
         tokio::spawn(async move {
-            let mut tick = tokio::time::interval(Duration::from_millis(this.config.reaper_interval_ms.max(1)));
+            let mut tick =
+                tokio::time::interval(Duration::from_millis(this.config.reaper_interval_ms.max(1)));
             tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
             loop {
                 tokio::select! {
@@ -201,7 +205,8 @@ impl Coordinator {
             message: e.to_string(),
             field: e.field(),
         })?;
-        self.store_dataset(&dataset, canonical, DatasetOrigin::Uploaded).await
+        self.store_dataset(&dataset, canonical, DatasetOrigin::Uploaded)
+            .await
     }
 
     /// Generates a dataset with the sepsis simulator (on a blocking thread) and stores it.
@@ -209,7 +214,10 @@ impl Coordinator {
     /// Simulation runs here rather than as a `generate_dataset` job because a client needs the
     /// dataset id (its content hash) synchronously to reference it in a study, and generating
     /// even 100,000 episodes takes well under a second.
-    pub async fn simulate_dataset(&self, req: SimulateRequest) -> Result<DatasetInfo, DatasetRejection> {
+    pub async fn simulate_dataset(
+        &self,
+        req: SimulateRequest,
+    ) -> Result<DatasetInfo, DatasetRejection> {
         let invalid = |field: &str, message: String| DatasetRejection::Invalid {
             code: opesel_protocol::error::codes::INVALID_INPUT,
             message,
@@ -228,7 +236,10 @@ impl Coordinator {
             SimBehavior::Uniform => ope::sepsis::Behavior::Uniform,
             SimBehavior::EpsilonGreedy { epsilon } => {
                 if !(epsilon.is_finite() && (0.0..=1.0).contains(&epsilon)) {
-                    return Err(invalid("behavior.epsilon", "must be a number in [0, 1]".into()));
+                    return Err(invalid(
+                        "behavior.epsilon",
+                        "must be a number in [0, 1]".into(),
+                    ));
                 }
                 ope::sepsis::Behavior::EpsilonGreedy(epsilon)
             }
@@ -250,7 +261,10 @@ impl Coordinator {
             skip: req.skip,
             convention,
         };
-        let mdp = self.sepsis.get_or_init(|| Arc::new(ope::sepsis::SepsisMdp::new())).clone();
+        let mdp = self
+            .sepsis
+            .get_or_init(|| Arc::new(ope::sepsis::SepsisMdp::new()))
+            .clone();
         let generated = tokio::task::spawn_blocking(move || {
             ope::sepsis::convert::generate(&mdp, &options).map(|d| {
                 let bytes = d.to_json_vec();

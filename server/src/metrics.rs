@@ -41,15 +41,51 @@ impl Metrics {
         let mut out = String::new();
         let counters: [(&str, &str, &AtomicU64); 10] = [
             ("opesel_claims_total", "Jobs leased.", &self.claims),
-            ("opesel_completions_total", "Results recorded.", &self.completions),
-            ("opesel_lease_expiries_total", "Leases that expired and were reaped.", &self.lease_expiries),
-            ("opesel_fenced_writes_total", "Writes rejected with 409 for a stale lease.", &self.fenced_writes),
-            ("opesel_retries_total", "Attempts that ended retryable.", &self.retries),
-            ("opesel_dead_jobs_total", "Jobs that ended dead.", &self.dead_jobs),
-            ("opesel_promotions_total", "Jobs made available by their dependencies.", &self.promotions),
-            ("opesel_stage2_jobs_avoided_total", "Stage-2 jobs the two-stage gate did not enqueue.", &self.stage2_jobs_avoided),
-            ("opesel_sqlite_busy_total", "SQLITE_BUSY errors seen by the store.", &self.sqlite_busy),
-            ("opesel_server_errors_total", "Responses with a 5xx status.", &self.server_errors),
+            (
+                "opesel_completions_total",
+                "Results recorded.",
+                &self.completions,
+            ),
+            (
+                "opesel_lease_expiries_total",
+                "Leases that expired and were reaped.",
+                &self.lease_expiries,
+            ),
+            (
+                "opesel_fenced_writes_total",
+                "Writes rejected with 409 for a stale lease.",
+                &self.fenced_writes,
+            ),
+            (
+                "opesel_retries_total",
+                "Attempts that ended retryable.",
+                &self.retries,
+            ),
+            (
+                "opesel_dead_jobs_total",
+                "Jobs that ended dead.",
+                &self.dead_jobs,
+            ),
+            (
+                "opesel_promotions_total",
+                "Jobs made available by their dependencies.",
+                &self.promotions,
+            ),
+            (
+                "opesel_stage2_jobs_avoided_total",
+                "Stage-2 jobs the two-stage gate did not enqueue.",
+                &self.stage2_jobs_avoided,
+            ),
+            (
+                "opesel_sqlite_busy_total",
+                "SQLITE_BUSY errors seen by the store.",
+                &self.sqlite_busy,
+            ),
+            (
+                "opesel_server_errors_total",
+                "Responses with a 5xx status.",
+                &self.server_errors,
+            ),
         ];
         for (name, help, c) in counters {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter");

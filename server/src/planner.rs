@@ -247,7 +247,10 @@ pub fn plan(spec: &StudySpec) -> Result<Plan, PlanError> {
                     }
                     for (i, &l) in grid.layers.iter().enumerate() {
                         if !(1..=16).contains(&l) {
-                            return Err(bad(format!("candidates.layers[{i}]"), "must be in 1..=16"));
+                            return Err(bad(
+                                format!("candidates.layers[{i}]"),
+                                "must be in 1..=16",
+                            ));
                         }
                     }
                     for (i, &u) in grid.units.iter().enumerate() {
@@ -337,8 +340,10 @@ pub fn plan(spec: &StudySpec) -> Result<Plan, PlanError> {
     let needs = |e: Estimator| sel.extra_estimators.contains(&e);
     let wdr_everywhere = needs(Estimator::WdrFqe);
     let fqe_everywhere = needs(Estimator::Fqe) || wdr_everywhere;
-    let need_behavior =
-        sel.stage1 == Stage1::Wis || sel.stage2 == Stage2::WdrFqe || needs(Estimator::Wis) || wdr_everywhere;
+    let need_behavior = sel.stage1 == Stage1::Wis
+        || sel.stage2 == Stage2::WdrFqe
+        || needs(Estimator::Wis)
+        || wdr_everywhere;
     let need_am = sel.stage1 == Stage1::Am || needs(Estimator::Am);
 
     let behavior = AuxKey::new(JobKind::FitBehavior, spec);
@@ -514,11 +519,14 @@ pub fn gate(stage1_scores: &[f64], alpha: u32) -> (Vec<u32>, Vec<u32>) {
 /// The chosen candidate: the best stage-2 score among `(candidate, score)` pairs, ties to the
 /// lower index. `None` when there is no score.
 pub fn choose(stage2: &[(u32, f64)]) -> Option<(u32, f64)> {
-    stage2.iter().copied().reduce(|best, c| match c.1.total_cmp(&best.1) {
-        std::cmp::Ordering::Greater => c,
-        std::cmp::Ordering::Equal if c.0 < best.0 => c,
-        _ => best,
-    })
+    stage2
+        .iter()
+        .copied()
+        .reduce(|best, c| match c.1.total_cmp(&best.1) {
+            std::cmp::Ordering::Greater => c,
+            std::cmp::Ordering::Equal if c.0 < best.0 => c,
+            _ => best,
+        })
 }
 
 /// Inputs a job's spec is built from, gathered by the store once its dependencies are done.
@@ -625,7 +633,10 @@ pub fn build_spec(
             dataset,
             convention: spec.convention,
             approximator: spec.approximator,
-            am_model: inputs.am_model.clone().ok_or_else(|| miss("the AM models"))?,
+            am_model: inputs
+                .am_model
+                .clone()
+                .ok_or_else(|| miss("the AM models"))?,
             horizon: sel.horizon,
             candidate: policy_of(candidate()?)?,
         }),
@@ -645,7 +656,10 @@ pub fn build_spec(
                 .behavior_model
                 .clone()
                 .ok_or_else(|| miss("the behaviour model"))?,
-            q_model: inputs.q_model.clone().ok_or_else(|| miss("the FQE model"))?,
+            q_model: inputs
+                .q_model
+                .clone()
+                .ok_or_else(|| miss("the FQE model"))?,
             epsilon: sel.epsilon,
             candidate: policy_of(candidate()?)?,
         }),
@@ -714,8 +728,15 @@ mod tests {
         // index = ((layer_i·4 + units_i)·2 + lr_i)·6 + k_i
         let c = &p.candidates[((4 + 2) * 2 + 1) * 6 + 3];
         let hy = c.hyper.as_ref().unwrap();
-        assert_eq!((hy.layers, hy.units, hy.learning_rate, hy.iteration), (2, 500, 1e-4, 8));
-        let trains = p.jobs.iter().filter(|j| j.kind == JobKind::TrainCandidates).count();
+        assert_eq!(
+            (hy.layers, hy.units, hy.learning_rate, hy.iteration),
+            (2, 500, 1e-4, 8)
+        );
+        let trains = p
+            .jobs
+            .iter()
+            .filter(|j| j.kind == JobKind::TrainCandidates)
+            .count();
         assert_eq!(trains, 16);
         assert_eq!(p.aux.len(), 1);
         let wis = p.jobs.iter().find(|j| j.key == "wis").unwrap();
@@ -759,7 +780,10 @@ mod tests {
         s.selection.extra_estimators = vec![Estimator::WdrFqe];
         let p = plan(&s).unwrap();
         assert_eq!(p.jobs.iter().filter(|j| j.kind == JobKind::Fqe).count(), 96);
-        assert_eq!(p.jobs.iter().filter(|j| j.kind == JobKind::WdrFqe).count(), 96);
+        assert_eq!(
+            p.jobs.iter().filter(|j| j.kind == JobKind::WdrFqe).count(),
+            96
+        );
         let s2 = stage2_jobs(&s, &p.candidates, &[5, 7]);
         assert_eq!(s2.len(), 2);
         assert!(s2.iter().all(|j| p.jobs.iter().any(|x| x.key == j.key)));

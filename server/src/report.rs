@@ -146,7 +146,10 @@ pub fn build(inp: &ReportInputs) -> StudyReport {
                 .and_then(|j| ope::metrics::regret_of(t, idx[j]).ok());
             for n in REGRET_AT {
                 if let Ok(top) = ope::metrics::top_n(&sc, n.min(sc.len())) {
-                    let best_kept = top.iter().map(|&j| t[idx[j]]).fold(f64::NEG_INFINITY, f64::max);
+                    let best_kept = top
+                        .iter()
+                        .map(|&j| t[idx[j]])
+                        .fold(f64::NEG_INFINITY, f64::max);
                     let best = t.iter().copied().fold(f64::NEG_INFINITY, f64::max);
                     m.regret_at.insert(n.to_string(), best - best_kept);
                 }

@@ -144,10 +144,8 @@ impl IntoResponse for ApiError {
                 .insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
         }
         if matches!(self, ApiError::Unauthorized) {
-            resp.headers_mut().insert(
-                header::WWW_AUTHENTICATE,
-                HeaderValue::from_static("Bearer"),
-            );
+            resp.headers_mut()
+                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
         }
         resp
     }
@@ -159,7 +157,9 @@ impl From<StoreError> for ApiError {
             return ApiError::Unavailable("the database is busy; retry".into());
         }
         match e {
-            StoreError::NotFound { what, id } => ApiError::NotFound(format!("{what} {id} not found")),
+            StoreError::NotFound { what, id } => {
+                ApiError::NotFound(format!("{what} {id} not found"))
+            }
             StoreError::StaleLease(m) => ApiError::StaleLease(m),
             StoreError::JobCancelled(id) => ApiError::JobCancelled(id),
             StoreError::Conflict(m) => ApiError::Conflict(m),

@@ -30,7 +30,9 @@ fn job_id(s: &str) -> Result<JobId, ApiError> {
         .ok()
         .filter(|&n| n > 0)
         .map(JobId)
-        .ok_or_else(|| ApiError::bad_param("id", format!("{s:?} is not a job id (a positive integer)")))
+        .ok_or_else(|| {
+            ApiError::bad_param("id", format!("{s:?} is not a job id (a positive integer)"))
+        })
 }
 
 fn hash(field: &str, s: &str) -> Result<ArtifactHash, ApiError> {
@@ -43,7 +45,9 @@ pub(super) async fn healthz() -> Json<serde_json::Value> {
 
 pub(super) async fn readyz(State(c): State<AppState>) -> Response {
     match c.store.ready().await {
-        Ok(()) if !c.is_draining() => Json(serde_json::json!({ "status": "ready" })).into_response(),
+        Ok(()) if !c.is_draining() => {
+            Json(serde_json::json!({ "status": "ready" })).into_response()
+        }
         Ok(()) => ApiError::Unavailable("shutting down".into()).into_response(),
         Err(e) => ApiError::Unavailable(format!("database not ready: {e}")).into_response(),
     }
@@ -71,7 +75,11 @@ pub(super) async fn upload_dataset(
     AppBytes(body): AppBytes,
 ) -> Result<(StatusCode, Json<DatasetInfo>), ApiError> {
     let info = c.upload_dataset(body.to_vec()).await?;
-    let status = if info.created { StatusCode::CREATED } else { StatusCode::OK };
+    let status = if info.created {
+        StatusCode::CREATED
+    } else {
+        StatusCode::OK
+    };
     Ok((status, Json(info)))
 }
 
@@ -80,7 +88,11 @@ pub(super) async fn simulate_dataset(
     AppJson(req): AppJson<SimulateRequest>,
 ) -> Result<(StatusCode, Json<DatasetInfo>), ApiError> {
     let info = c.simulate_dataset(req).await?;
-    let status = if info.created { StatusCode::CREATED } else { StatusCode::OK };
+    let status = if info.created {
+        StatusCode::CREATED
+    } else {
+        StatusCode::OK
+    };
     Ok((status, Json(info)))
 }
 
@@ -115,7 +127,12 @@ pub(super) async fn list_studies(
     RawQuery(q): RawQuery,
 ) -> Result<Json<StudyList>, ApiError> {
     let mut limit = 100u32;
-    for pair in q.as_deref().unwrap_or("").split('&').filter(|p| !p.is_empty()) {
+    for pair in q
+        .as_deref()
+        .unwrap_or("")
+        .split('&')
+        .filter(|p| !p.is_empty())
+    {
         let (k, v) = pair.split_once('=').unwrap_or((pair, ""));
         match k {
             "limit" => {
@@ -123,7 +140,9 @@ pub(super) async fn list_studies(
                     .parse()
                     .ok()
                     .filter(|n| (1..=1000).contains(n))
-                    .ok_or_else(|| ApiError::bad_param("limit", "must be an integer in 1..=1000"))?;
+                    .ok_or_else(|| {
+                        ApiError::bad_param("limit", "must be an integer in 1..=1000")
+                    })?;
             }
             other => return Err(ApiError::bad_param(other, "unknown query parameter")),
         }
@@ -179,10 +198,15 @@ pub(super) async fn claim(
 ) -> Result<Json<ClaimResponse>, ApiError> {
     let n = req.worker_id.chars().count();
     if n == 0 || n > 200 {
-        return Err(ApiError::invalid("worker_id", "must have 1 to 200 characters"));
+        return Err(ApiError::invalid(
+            "worker_id",
+            "must have 1 to 200 characters",
+        ));
     }
     if c.is_draining() {
-        return Err(ApiError::Unavailable("the coordinator is shutting down".into()));
+        return Err(ApiError::Unavailable(
+            "the coordinator is shutting down".into(),
+        ));
     }
     Ok(Json(ClaimResponse {
         job: c.claim(req).await?,
@@ -260,8 +284,15 @@ pub(super) async fn put_artifact(
             actual: actual.to_string(),
         });
     }
-    let info = c.store.put_artifact(expected, body.to_vec(), c.now()).await?;
-    let status = if info.created { StatusCode::CREATED } else { StatusCode::OK };
+    let info = c
+        .store
+        .put_artifact(expected, body.to_vec(), c.now())
+        .await?;
+    let status = if info.created {
+        StatusCode::CREATED
+    } else {
+        StatusCode::OK
+    };
     Ok((status, Json(info)))
 }
 

@@ -29,10 +29,16 @@ pub fn app(state: AppState) -> Router {
     use openapi::paths as p;
     let upload_limit = DefaultBodyLimit::max(state.config.max_upload_bytes);
     let protected = Router::new()
-        .route(p::DATASETS, post(handlers::upload_dataset).layer(upload_limit))
+        .route(
+            p::DATASETS,
+            post(handlers::upload_dataset).layer(upload_limit),
+        )
         .route(p::DATASETS_SIMULATE, post(handlers::simulate_dataset))
         .route(p::DATASET, get(handlers::get_dataset))
-        .route(p::STUDIES, post(handlers::create_study).get(handlers::list_studies))
+        .route(
+            p::STUDIES,
+            post(handlers::create_study).get(handlers::list_studies),
+        )
         .route(p::STUDY, get(handlers::get_study))
         .route(p::STUDY_REPORT, get(handlers::study_report))
         .route(p::STUDY_CANCEL, post(handlers::cancel_study))
@@ -95,11 +101,9 @@ async fn require_token(State(state): State<AppState>, req: Request, next: Next) 
         .and_then(|v| v.strip_prefix("Bearer "))
         .map(str::trim);
     let ok = presented.is_some_and(|t| {
-        state
-            .config
-            .tokens
-            .iter()
-            .fold(false, |acc, known| acc | constant_time_eq(known.as_bytes(), t.as_bytes()))
+        state.config.tokens.iter().fold(false, |acc, known| {
+            acc | constant_time_eq(known.as_bytes(), t.as_bytes())
+        })
     });
     if !ok {
         return ApiError::Unauthorized.into_response();

@@ -80,7 +80,10 @@ impl StoreError {
     pub fn is_busy(&self) -> bool {
         match self {
             StoreError::Database(sqlx::Error::Database(e)) => {
-                matches!(e.code().as_deref(), Some("5") | Some("6") | Some("517") | Some("262"))
+                matches!(
+                    e.code().as_deref(),
+                    Some("5") | Some("6") | Some("517") | Some("262")
+                )
             }
             _ => false,
         }
@@ -126,8 +129,12 @@ pub trait Store: Send + Sync + 'static {
     fn ready(&self) -> StoreFuture<'_, ()>;
 
     /// Stores bytes under their (already verified) hash; idempotent.
-    fn put_artifact(&self, hash: ArtifactHash, bytes: Vec<u8>, now: i64)
-        -> StoreFuture<'_, ArtifactInfo>;
+    fn put_artifact(
+        &self,
+        hash: ArtifactHash,
+        bytes: Vec<u8>,
+        now: i64,
+    ) -> StoreFuture<'_, ArtifactInfo>;
     /// Reads an artifact's bytes.
     fn get_artifact(&self, hash: ArtifactHash) -> StoreFuture<'_, Option<Vec<u8>>>;
 
@@ -150,16 +157,28 @@ pub trait Store: Send + Sync + 'static {
     /// Leases the next claimable job, if any.
     fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Option<ClaimedJob>>;
     /// Extends a lease.
-    fn heartbeat(&self, job: JobId, req: HeartbeatRequest, now: i64)
-        -> StoreFuture<'_, HeartbeatResponse>;
+    fn heartbeat(
+        &self,
+        job: JobId,
+        req: HeartbeatRequest,
+        now: i64,
+    ) -> StoreFuture<'_, HeartbeatResponse>;
     /// Records a result, promotes dependents, runs the gate, finishes the study.
-    fn complete(&self, job: JobId, req: CompleteRequest, now: i64)
-        -> StoreFuture<'_, CompleteResponse>;
+    fn complete(
+        &self,
+        job: JobId,
+        req: CompleteRequest,
+        now: i64,
+    ) -> StoreFuture<'_, CompleteResponse>;
     /// Records a failed attempt.
     fn fail(&self, job: JobId, req: FailRequest, now: i64) -> StoreFuture<'_, FailResponse>;
     /// Gives a job back without using up an attempt.
-    fn release(&self, job: JobId, req: ReleaseRequest, now: i64)
-        -> StoreFuture<'_, ReleaseResponse>;
+    fn release(
+        &self,
+        job: JobId,
+        req: ReleaseRequest,
+        now: i64,
+    ) -> StoreFuture<'_, ReleaseResponse>;
     /// Returns expired leases to `retryable` or `dead`.
     fn reap_expired(&self, now: i64) -> StoreFuture<'_, ReapStats>;
 

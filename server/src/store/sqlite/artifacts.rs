@@ -88,9 +88,10 @@ pub(super) async fn put_dataset(
     .execute(&mut *tx)
     .await?;
     let created = r.rows_affected() == 1;
-    let stored = read_dataset(&mut *tx, &info.id).await?;
+    let stored = read_dataset(&mut tx, &info.id).await?;
     tx.commit().await?;
-    let mut stored = stored.ok_or_else(|| crate::store::StoreError::Corrupt("dataset vanished".into()))?;
+    let mut stored =
+        stored.ok_or_else(|| crate::store::StoreError::Corrupt("dataset vanished".into()))?;
     stored.created = created;
     Ok(stored)
 }
@@ -100,7 +101,7 @@ pub(super) async fn get_dataset(
     id: &ArtifactHash,
 ) -> StoreResult<Option<DatasetInfo>> {
     let mut conn = reader.acquire().await?;
-    read_dataset(&mut *conn, id).await
+    read_dataset(&mut conn, id).await
 }
 
 pub(super) async fn read_dataset(

@@ -88,7 +88,10 @@ pub(super) async fn load_job(conn: &mut SqliteConnection, id: i64) -> StoreResul
 
 fn parse_study_id(s: &Option<String>) -> StoreResult<Option<StudyId>> {
     s.as_deref()
-        .map(|s| s.parse().map_err(|e| StoreError::Corrupt(format!("study id: {e}"))))
+        .map(|s| {
+            s.parse()
+                .map_err(|e| StoreError::Corrupt(format!("study id: {e}")))
+        })
         .transpose()
 }
 
@@ -102,7 +105,9 @@ pub(super) async fn claim(
     let kinds = if params.kinds.is_empty() {
         None
     } else {
-        Some(to_json(&params.kinds.iter().map(|k| k.as_str()).collect::<Vec<_>>())?)
+        Some(to_json(
+            &params.kinds.iter().map(|k| k.as_str()).collect::<Vec<_>>(),
+        )?)
     };
     // One autocommit statement: the subquery picks the first claimable job and the UPDATE
     // leases it, atomically, on the single writer connection, so two claims can never pick
@@ -216,10 +221,12 @@ pub(super) async fn heartbeat(
     }
     // Not extended: find out why, on the writer so the answer reflects the latest commit.
     let mut conn = store.writer.acquire().await?;
-    let row = load_job(&mut conn, job.0).await?.ok_or_else(|| StoreError::NotFound {
-        what: "job",
-        id: job.to_string(),
-    })?;
+    let row = load_job(&mut conn, job.0)
+        .await?
+        .ok_or_else(|| StoreError::NotFound {
+            what: "job",
+            id: job.to_string(),
+        })?;
     match fence_error(store, &row, req.attempt, &req.lease_token) {
         // The holder of a cancelled job learns it from its heartbeat (200, cancelled = true).
         StoreError::JobCancelled(_) => {
@@ -302,7 +309,12 @@ pub(super) async fn complete(
     if req.result.kind() != job.kind {
         return Err(StoreError::invalid(
             "result.kind",
-            format!("job {} is a {} job, not {}", job.id, job.kind, req.result.kind()),
+            format!(
+                "job {} is a {} job, not {}",
+                job.id,
+                job.kind,
+                req.result.kind()
+            ),
         ));
     }
     for (i, h) in req.artifacts.iter().enumerate() {
@@ -346,6 +358,25 @@ pub(super) async fn complete(
     )
     .await?;
 
+    // The result row first (dependents' specs read it, e.g. wdr_fqe needs fqe's Q̂); the
+    // primary key on job_id makes a second result row impossible.
+    sqlx::query(
+        "INSERT INTO results (job_id, attempt, lease_token, idempotency_key, result, artifacts,
+                              response, cpu_seconds, wall_seconds, created_at)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, '', ?7, ?8, ?9)",
+    )
+    .bind(job.id)
+    .bind(req.attempt as i64)
+    .bind(&token)
+    .bind(&req.idempotency_key)
+    .bind(to_json(&req.result)?)
+    .bind(to_json(&req.artifacts)?)
+    .bind(req.cpu_seconds)
+    .bind(req.wall_seconds)
+    .bind(now)
+    .execute(&mut *tx)
+    .await?;
+
     // Domain effects, promotion, the gate and the study's completion: same transaction.
     let promoted = studies::apply_result(store, &mut tx, &job, &req.result, now).await?;
 
@@ -355,24 +386,12 @@ pub(super) async fn complete(
         state: JobState::Completed,
         promoted,
     };
-    // The primary key on job_id makes a second result row impossible.
-    sqlx::query(
-        "INSERT INTO results (job_id, attempt, lease_token, idempotency_key, result, artifacts,
-                              response, cpu_seconds, wall_seconds, created_at)
-         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10)",
-    )
-    .bind(job.id)
-    .bind(req.attempt as i64)
-    .bind(&token)
-    .bind(&req.idempotency_key)
-    .bind(to_json(&req.result)?)
-    .bind(to_json(&req.artifacts)?)
-    .bind(to_json(&response)?)
-    .bind(req.cpu_seconds)
-    .bind(req.wall_seconds)
-    .bind(now)
-    .execute(&mut *tx)
-    .await?;
+    // Same transaction: the response replayed to identical re-posts.
+    sqlx::query("UPDATE results SET response = ?1 WHERE job_id = ?2")
+        .bind(to_json(&response)?)
+        .bind(job.id)
+        .execute(&mut *tx)
+        .await?;
     tx.commit().await?;
     Metrics::add(&store.metrics.completions, 1);
     Metrics::add(&store.metrics.promotions, promoted as u64);
@@ -432,12 +451,16 @@ async fn end_attempt_failed(
     job: &JobRow,
     message: &str,
     retryable: bool,
-    outcome: &str,
     now: i64,
 ) -> StoreResult<(JobState, Option<i64>)> {
     let dead = !retryable || job.attempt >= job.max_attempts;
-    let retry_at = (!dead).then(|| now + retry_delay_ms(&store.settings.backoff, job.id, job.attempt));
-    let state = if dead { JobState::Dead } else { JobState::Retryable };
+    let retry_at =
+        (!dead).then(|| now + retry_delay_ms(&store.settings.backoff, job.id, job.attempt));
+    let state = if dead {
+        JobState::Dead
+    } else {
+        JobState::Retryable
+    };
     // Fenced on (state, attempt): the caller checked the lease under the same write lock.
     let r = sqlx::query(
         "UPDATE jobs SET state = ?1, retry_at = ?2, last_error = ?3, updated_at = ?4,
@@ -454,7 +477,10 @@ async fn end_attempt_failed(
     .execute(&mut *tx)
     .await?;
     if r.rows_affected() != 1 {
-        return Err(StoreError::Corrupt(format!("job {} changed under the write lock", job.id)));
+        return Err(StoreError::Corrupt(format!(
+            "job {} changed under the write lock",
+            job.id
+        )));
     }
     if dead {
         Metrics::add(&store.metrics.dead_jobs, 1);
@@ -462,7 +488,6 @@ async fn end_attempt_failed(
     } else {
         Metrics::add(&store.metrics.retries, 1);
     }
-    let _ = outcome;
     Ok((state, retry_at))
 }
 
@@ -501,7 +526,7 @@ pub(super) async fn fail(
     )
     .await?;
     let (state, retry_at) =
-        end_attempt_failed(store, &mut tx, &job, &message, req.retryable, "failed", now).await?;
+        end_attempt_failed(store, &mut tx, &job, &message, req.retryable, now).await?;
     tx.commit().await?;
     Ok(FailResponse {
         job_id,
@@ -578,10 +603,18 @@ pub(super) async fn reap_expired(store: &SqliteStore, now: i64) -> StoreResult<R
                 job.attempt,
                 job.worker_id.as_deref().unwrap_or("?")
             );
-            insert_attempt(&mut tx, &job, now, "expired", Some(&message), Some(true), None, None)
-                .await?;
-            let (state, _) =
-                end_attempt_failed(store, &mut tx, &job, &message, true, "expired", now).await?;
+            insert_attempt(
+                &mut tx,
+                &job,
+                now,
+                "expired",
+                Some(&message),
+                Some(true),
+                None,
+                None,
+            )
+            .await?;
+            let (state, _) = end_attempt_failed(store, &mut tx, &job, &message, true, now).await?;
             Metrics::add(&store.metrics.lease_expiries, 1);
             match state {
                 JobState::Dead => stats.dead += 1,

@@ -34,9 +34,7 @@ use opesel_protocol::jobs::{
 use opesel_protocol::studies::{StudySpec, StudyStatus, StudySummary};
 use opesel_protocol::{ArtifactHash, JobId, StudyId};
 
-use super::{
-    ClaimParams, NewDataset, ReapStats, Store, StoreError, StoreFuture, StoreResult,
-};
+use super::{ClaimParams, NewDataset, ReapStats, Store, StoreError, StoreFuture, StoreResult};
 use crate::config::Backoff;
 use crate::metrics::Metrics;
 use crate::report::ReportInputs;

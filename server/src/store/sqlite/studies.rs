@@ -75,7 +75,11 @@ fn parse_study_state(s: &str) -> StoreResult<StudyState> {
         "completed" => StudyState::Completed,
         "failed" => StudyState::Failed,
         "cancelled" => StudyState::Cancelled,
-        other => return Err(StoreError::Corrupt(format!("unknown study state {other:?}"))),
+        other => {
+            return Err(StoreError::Corrupt(format!(
+                "unknown study state {other:?}"
+            )))
+        }
     })
 }
 
@@ -93,7 +97,8 @@ impl SpecCache {
             .bind(study)
             .fetch_one(&mut *tx)
             .await?;
-        let spec: Arc<StudySpec> = Arc::new(from_json("study spec", &row.try_get::<String, _>("spec")?)?);
+        let spec: Arc<StudySpec> =
+            Arc::new(from_json("study spec", &row.try_get::<String, _>("spec")?)?);
         self.0.insert(study.to_owned(), spec.clone());
         Ok(spec)
     }
@@ -122,7 +127,10 @@ pub(super) async fn create_study(
         ("validation_dataset", &spec.validation_dataset),
     ] {
         let ds = read_dataset(&mut tx, id).await?.ok_or_else(|| {
-            StoreError::invalid(field, format!("no dataset {id}; upload or simulate it first"))
+            StoreError::invalid(
+                field,
+                format!("no dataset {id}; upload or simulate it first"),
+            )
         })?;
         if spec.approximator == Approximator::Tabular && ds.n_states.is_none() {
             return Err(StoreError::invalid(
@@ -132,7 +140,11 @@ pub(super) async fn create_study(
         }
         origins.push(ds.origin);
     }
-    if spec.ground_truth && origins.iter().any(|o| !matches!(o, DatasetOrigin::Simulated { .. })) {
+    if spec.ground_truth
+        && origins
+            .iter()
+            .any(|o| !matches!(o, DatasetOrigin::Simulated { .. }))
+    {
         return Err(StoreError::invalid(
             "ground_truth",
             "ground truth needs both datasets to come from the simulator",
@@ -190,12 +202,31 @@ pub(super) async fn create_study(
                 candidate: None,
                 deps: Vec::new(),
             };
-            insert_planned(store, &mut tx, &mut cache, &sid, &job, Some(aux), max_attempts, now)
-                .await?;
+            insert_planned(
+                store,
+                &mut tx,
+                &mut cache,
+                &sid,
+                &job,
+                Some(aux),
+                max_attempts,
+                now,
+            )
+            .await?;
         }
     }
     for job in &plan.jobs {
-        insert_planned(store, &mut tx, &mut cache, &sid, job, None, max_attempts, now).await?;
+        insert_planned(
+            store,
+            &mut tx,
+            &mut cache,
+            &sid,
+            job,
+            None,
+            max_attempts,
+            now,
+        )
+        .await?;
     }
     tx.commit().await?;
     Ok(id)
@@ -214,7 +245,10 @@ async fn aux_stored(tx: &mut SqliteConnection, aux: &AuxKey) -> StoreResult<bool
     Ok(aux_artifact(tx, aux).await?.is_some())
 }
 
-async fn aux_artifact(tx: &mut SqliteConnection, aux: &AuxKey) -> StoreResult<Option<ArtifactHash>> {
+async fn aux_artifact(
+    tx: &mut SqliteConnection,
+    aux: &AuxKey,
+) -> StoreResult<Option<ArtifactHash>> {
     // aux_models rows are written once (by the completing fit) and never change.
     let row = sqlx::query(
         "SELECT artifact FROM aux_models WHERE kind = ?1 AND dataset = ?2 AND settings = ?3",
@@ -305,11 +339,13 @@ async fn insert_planned(
     let mut waiting = 0;
     for dep in &dep_ids {
         // Same transaction; the edge and the dependency's state are read under one lock.
-        sqlx::query("INSERT INTO job_deps (job_id, depends_on) VALUES (?1, ?2) ON CONFLICT DO NOTHING")
-            .bind(id)
-            .bind(dep)
-            .execute(&mut *tx)
-            .await?;
+        sqlx::query(
+            "INSERT INTO job_deps (job_id, depends_on) VALUES (?1, ?2) ON CONFLICT DO NOTHING",
+        )
+        .bind(id)
+        .bind(dep)
+        .execute(&mut *tx)
+        .await?;
         let st: String = sqlx::query("SELECT state FROM jobs WHERE id = ?1")
             .bind(dep)
             .fetch_one(&mut *tx)
@@ -343,7 +379,8 @@ async fn make_available(
 ) -> StoreResult<()> {
     let spec = cache.get(tx, study).await?;
     let inputs = load_inputs(tx, study, &spec, job).await?;
-    let js = planner::build_spec(&spec, &job, &inputs).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+    let js = planner::build_spec(&spec, &job, &inputs)
+        .map_err(|e| StoreError::Corrupt(e.to_string()))?;
     // Only a pending job is promoted; the state check makes a double promotion a no-op.
     sqlx::query(
         "UPDATE jobs SET state = 'available', spec = ?1, updated_at = ?2
@@ -373,7 +410,11 @@ async fn load_inputs(
              WHERE study_id = ?1 AND (?2 IS NULL OR idx = ?2) ORDER BY idx",
         )
         .bind(study)
-        .bind(if per_candidate { job.candidate.map(|c| c as i64) } else { None })
+        .bind(if per_candidate {
+            job.candidate.map(|c| c as i64)
+        } else {
+            None
+        })
         .fetch_all(&mut *tx)
         .await?;
         let n: i64 = sqlx::query("SELECT n_candidates FROM studies WHERE id = ?1")
@@ -408,7 +449,9 @@ async fn load_inputs(
         .fetch_optional(&mut *tx)
         .await?;
         if let Some(r) = row {
-            if let JobResult::Fqe { q_model, .. } = from_json("fqe result", &r.try_get::<String, _>("result")?)? {
+            if let JobResult::Fqe { q_model, .. } =
+                from_json("fqe result", &r.try_get::<String, _>("result")?)?
+            {
                 inputs.q_model = Some(q_model);
             }
         }
@@ -450,7 +493,8 @@ fn spec_of<T>(job: &JobRow, pick: impl Fn(JobSpec) -> Option<T>) -> StoreResult<
         .spec
         .as_deref()
         .ok_or_else(|| StoreError::Corrupt(format!("job {} has no spec", job.id)))?;
-    pick(from_json("job spec", s)?).ok_or_else(|| StoreError::Corrupt(format!("job {} spec kind", job.id)))
+    pick(from_json("job spec", s)?)
+        .ok_or_else(|| StoreError::Corrupt(format!("job {} spec kind", job.id)))
 }
 
 fn finite(field: &str, x: f64) -> StoreResult<()> {
@@ -468,17 +512,27 @@ fn same_candidates(field: &str, got: &[u32], want: &[u32]) -> StoreResult<()> {
     if g.len() != got.len() || g != w {
         return Err(StoreError::invalid(
             field,
-            format!("must list each of the job's {} candidates exactly once", want.len()),
+            format!(
+                "must list each of the job's {} candidates exactly once",
+                want.len()
+            ),
         ));
     }
     Ok(())
 }
 
-async fn require_artifact(tx: &mut SqliteConnection, field: &str, h: &ArtifactHash) -> StoreResult<()> {
+async fn require_artifact(
+    tx: &mut SqliteConnection,
+    field: &str,
+    h: &ArtifactHash,
+) -> StoreResult<()> {
     if artifact_exists(tx, h).await? {
         Ok(())
     } else {
-        Err(StoreError::invalid(field, format!("artifact {h} was not uploaded")))
+        Err(StoreError::invalid(
+            field,
+            format!("artifact {h} was not uploaded"),
+        ))
     }
 }
 
@@ -569,7 +623,9 @@ async fn record_result(
         }
         JobResult::Wis { scores } => {
             let want = spec_of(job, |s| match s {
-                JobSpec::Wis(w) => Some(w.candidates.iter().map(|c| c.candidate).collect::<Vec<_>>()),
+                JobSpec::Wis(w) => {
+                    Some(w.candidates.iter().map(|c| c.candidate).collect::<Vec<_>>())
+                }
                 _ => None,
             })?;
             let got: Vec<u32> = scores.iter().map(|s| s.candidate).collect();
@@ -596,7 +652,9 @@ async fn record_result(
         }
         JobResult::GroundTruth { values } => {
             let want = spec_of(job, |s| match s {
-                JobSpec::GroundTruth(g) => Some(g.candidates.iter().map(|c| c.candidate).collect::<Vec<_>>()),
+                JobSpec::GroundTruth(g) => {
+                    Some(g.candidates.iter().map(|c| c.candidate).collect::<Vec<_>>())
+                }
                 _ => None,
             })?;
             let got: Vec<u32> = values.iter().map(|s| s.candidate).collect();
@@ -606,12 +664,14 @@ async fn record_result(
             }
             for v in values {
                 // Same transaction; true values are written once.
-                sqlx::query("UPDATE candidates SET true_value = ?1 WHERE study_id = ?2 AND idx = ?3")
-                    .bind(v.score)
-                    .bind(&study)
-                    .bind(v.candidate as i64)
-                    .execute(&mut *tx)
-                    .await?;
+                sqlx::query(
+                    "UPDATE candidates SET true_value = ?1 WHERE study_id = ?2 AND idx = ?3",
+                )
+                .bind(v.score)
+                .bind(&study)
+                .bind(v.candidate as i64)
+                .execute(&mut *tx)
+                .await?;
             }
         }
     }
@@ -644,7 +704,10 @@ async fn promote_dependents(
         let id: i64 = r.try_get("id")?;
         let study: Option<String> = r.try_get("study_id")?;
         let key: String = r.try_get("job_key")?;
-        let kind: JobKind = r.try_get::<String, _>("kind")?.parse().map_err(StoreError::Corrupt)?;
+        let kind: JobKind = r
+            .try_get::<String, _>("kind")?
+            .parse()
+            .map_err(StoreError::Corrupt)?;
         let candidate = r.try_get::<Option<i64>, _>("candidate")?.map(|c| c as u32);
         let Some(study) = study else { continue };
         let job = PlannedJobRef {
@@ -658,12 +721,18 @@ async fn promote_dependents(
     Ok(n)
 }
 
-async fn study_row(tx: &mut SqliteConnection, study: &str) -> StoreResult<(StudyState, Option<String>)> {
+async fn study_row(
+    tx: &mut SqliteConnection,
+    study: &str,
+) -> StoreResult<(StudyState, Option<String>)> {
     let r = sqlx::query("SELECT state, gate FROM studies WHERE id = ?1")
         .bind(study)
         .fetch_one(tx)
         .await?;
-    Ok((parse_study_state(&r.try_get::<String, _>("state")?)?, r.try_get("gate")?))
+    Ok((
+        parse_study_state(&r.try_get::<String, _>("state")?)?,
+        r.try_get("gate")?,
+    ))
 }
 
 async fn maybe_run_gate(
@@ -692,11 +761,12 @@ async fn maybe_run_gate(
     let plan = planner::plan(&spec).map_err(|e| StoreError::Corrupt(e.to_string()))?;
     let k = plan.candidates.len();
     let est = planner::stage1_estimator(spec.selection.stage1);
-    let rows = sqlx::query("SELECT candidate, score FROM scores WHERE study_id = ?1 AND estimator = ?2")
-        .bind(study)
-        .bind(est.as_str())
-        .fetch_all(&mut *tx)
-        .await?;
+    let rows =
+        sqlx::query("SELECT candidate, score FROM scores WHERE study_id = ?1 AND estimator = ?2")
+            .bind(study)
+            .bind(est.as_str())
+            .fetch_all(&mut *tx)
+            .await?;
     let mut scores = vec![None; k];
     for r in rows {
         let c: i64 = r.try_get("candidate")?;
@@ -704,10 +774,9 @@ async fn maybe_run_gate(
             *slot = Some(r.try_get::<f64, _>("score")?);
         }
     }
-    let scores: Vec<f64> = scores
-        .into_iter()
-        .collect::<Option<_>>()
-        .ok_or_else(|| StoreError::Corrupt("stage 1 finished without scoring every candidate".into()))?;
+    let scores: Vec<f64> = scores.into_iter().collect::<Option<_>>().ok_or_else(|| {
+        StoreError::Corrupt("stage 1 finished without scoring every candidate".into())
+    })?;
     let (kept, pruned) = planner::gate(&scores, spec.selection.alpha);
     // Same transaction: the decision, the kept flags and the stage-2 jobs commit together.
     sqlx::query(
@@ -717,15 +786,14 @@ async fn maybe_run_gate(
     .bind(to_json(&kept)?)
     .execute(&mut *tx)
     .await?;
-    let max_attempts: i64 = sqlx::query("SELECT MAX(max_attempts) AS m FROM jobs WHERE study_id = ?1")
-        .bind(study)
-        .fetch_one(&mut *tx)
-        .await?
-        .try_get::<Option<i64>, _>("m")?
-        .unwrap_or(store.settings.default_max_attempts as i64);
-    let max_attempts = spec
-        .max_attempts
-        .unwrap_or(max_attempts as u32);
+    let max_attempts: i64 =
+        sqlx::query("SELECT MAX(max_attempts) AS m FROM jobs WHERE study_id = ?1")
+            .bind(study)
+            .fetch_one(&mut *tx)
+            .await?
+            .try_get::<Option<i64>, _>("m")?
+            .unwrap_or(store.settings.default_max_attempts as i64);
+    let max_attempts = spec.max_attempts.unwrap_or(max_attempts as u32);
     let mut promoted = 0;
     for job in planner::stage2_jobs(&spec, &plan.candidates, &kept) {
         if insert_planned(store, tx, cache, study, &job, None, max_attempts, now).await? {
@@ -792,11 +860,12 @@ async fn maybe_finish_study(
     let gate: GateDecision = from_json("gate", &gate)?;
     let spec = cache.get(tx, study).await?;
     let est = planner::stage2_estimator(spec.selection.stage2);
-    let rows = sqlx::query("SELECT candidate, score FROM scores WHERE study_id = ?1 AND estimator = ?2")
-        .bind(study)
-        .bind(est.as_str())
-        .fetch_all(&mut *tx)
-        .await?;
+    let rows =
+        sqlx::query("SELECT candidate, score FROM scores WHERE study_id = ?1 AND estimator = ?2")
+            .bind(study)
+            .bind(est.as_str())
+            .fetch_all(&mut *tx)
+            .await?;
     let mut pairs = Vec::new();
     for r in rows {
         let c = r.try_get::<i64, _>("candidate")? as u32;
@@ -953,7 +1022,10 @@ pub(super) async fn cancel_study(store: &SqliteStore, id: StudyId, now: i64) -> 
 // ---------------------------------------------------------------------------------------------
 // Read models
 
-pub(super) async fn study_status(store: &SqliteStore, id: StudyId) -> StoreResult<Option<StudyStatus>> {
+pub(super) async fn study_status(
+    store: &SqliteStore,
+    id: StudyId,
+) -> StoreResult<Option<StudyStatus>> {
     // Read pool, one read transaction: the study row and the job counts are one snapshot.
     let mut tx = store.reader.begin().await?;
     let sid = id.to_string();
@@ -999,7 +1071,10 @@ pub(super) async fn study_status(store: &SqliteStore, id: StudyId) -> StoreResul
         jobs_by_state,
         stages: stages.into_values().collect(),
         gate: gate.as_deref().map(|g| from_json("gate", g)).transpose()?,
-        chosen: chosen.as_deref().map(|c| from_json("chosen", c)).transpose()?,
+        chosen: chosen
+            .as_deref()
+            .map(|c| from_json("chosen", c))
+            .transpose()?,
         error: r.try_get("error")?,
         created_at: r.try_get("created_at")?,
         finished_at: r.try_get("finished_at")?,
@@ -1007,7 +1082,10 @@ pub(super) async fn study_status(store: &SqliteStore, id: StudyId) -> StoreResul
     }))
 }
 
-pub(super) async fn list_studies(store: &SqliteStore, limit: u32) -> StoreResult<Vec<StudySummary>> {
+pub(super) async fn list_studies(
+    store: &SqliteStore,
+    limit: u32,
+) -> StoreResult<Vec<StudySummary>> {
     // Read pool; newest first.
     let rows = sqlx::query(
         "SELECT id, name, state, n_candidates, created_at FROM studies
@@ -1032,7 +1110,10 @@ pub(super) async fn list_studies(store: &SqliteStore, limit: u32) -> StoreResult
         .collect()
 }
 
-pub(super) async fn report_inputs(store: &SqliteStore, id: StudyId) -> StoreResult<Option<ReportInputs>> {
+pub(super) async fn report_inputs(
+    store: &SqliteStore,
+    id: StudyId,
+) -> StoreResult<Option<ReportInputs>> {
     // Read pool, one read transaction for a consistent report.
     let mut tx = store.reader.begin().await?;
     let sid = id.to_string();
@@ -1055,7 +1136,10 @@ pub(super) async fn report_inputs(store: &SqliteStore, id: StudyId) -> StoreResu
         candidates.push(CandidateRow {
             idx: c.try_get::<i64, _>("idx")? as u32,
             name: c.try_get("name")?,
-            hyper: hyper.as_deref().map(|h| from_json::<FqiCandidate>("hyper", h)).transpose()?,
+            hyper: hyper
+                .as_deref()
+                .map(|h| from_json::<FqiCandidate>("hyper", h))
+                .transpose()?,
             policy: c
                 .try_get::<Option<String>, _>("policy")?
                 .map(|p| parse_hash(&p))
@@ -1086,7 +1170,10 @@ pub(super) async fn report_inputs(store: &SqliteStore, id: StudyId) -> StoreResu
     .await?
     {
         jobs.push(JobCost {
-            kind: r.try_get::<String, _>("kind")?.parse().map_err(StoreError::Corrupt)?,
+            kind: r
+                .try_get::<String, _>("kind")?
+                .parse()
+                .map_err(StoreError::Corrupt)?,
             stage: parse_stage(&r.try_get::<String, _>("stage")?)?,
             candidate: r.try_get::<Option<i64>, _>("candidate")?.map(|c| c as u32),
             state: parse_state(&r.try_get::<String, _>("state")?)?,
@@ -1111,7 +1198,10 @@ pub(super) async fn report_inputs(store: &SqliteStore, id: StudyId) -> StoreResu
         candidates,
         scores,
         gate: gate.as_deref().map(|g| from_json("gate", g)).transpose()?,
-        chosen: chosen.as_deref().map(|c| from_json("chosen", c)).transpose()?,
+        chosen: chosen
+            .as_deref()
+            .map(|c| from_json("chosen", c))
+            .transpose()?,
         jobs,
         failed_attempt_cpu_seconds: failed,
     }))
