@@ -25,11 +25,14 @@ pub enum Command {
     Experiment(experiment::ExperimentArgs),
     /// Submit, follow, report on and cancel studies on a running coordinator.
     Study(study::StudyArgs),
+    /// Run the coordinator: job store, study planner and REST API on a SQLite file.
+    Server(server::ServerArgs),
 }
 
 mod dataset;
 mod experiment;
 mod experiment_main;
+mod server;
 mod sim;
 mod study;
 mod worker;
@@ -42,5 +45,6 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Sim(args) => sim::run(args),
         Command::Experiment(args) => experiment::run(args),
         Command::Study(args) => study::run(args),
+        Command::Server(args) => server::run(args),
     }
 }

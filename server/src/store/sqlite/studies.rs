@@ -746,15 +746,17 @@ async fn maybe_run_gate(
     if state != StudyState::Running || gate.is_some() {
         return Ok(0);
     }
-    // Same transaction: counts the stage-1 jobs including the one just completed.
-    let left: i64 = sqlx::query(
-        "SELECT COUNT(*) AS n FROM jobs WHERE study_id = ?1 AND stage = 'stage1' AND state != 'completed'",
+    // Same transaction, so the job just completed counts as completed. The IN list (every
+    // state but completed) lets jobs_study_state answer with a few index probes instead of a
+    // scan of the study's jobs.
+    let unfinished = sqlx::query(
+        "SELECT 1 FROM jobs WHERE study_id = ?1 AND stage = 'stage1'
+         AND state IN ('pending', 'available', 'running', 'retryable', 'dead', 'cancelled') LIMIT 1",
     )
     .bind(study)
-    .fetch_one(&mut *tx)
-    .await?
-    .try_get("n")?;
-    if left > 0 {
+    .fetch_optional(&mut *tx)
+    .await?;
+    if unfinished.is_some() {
         return Ok(0);
     }
     let spec = cache.get(tx, study).await?;
@@ -845,16 +847,15 @@ async fn maybe_finish_study(
     if state != StudyState::Running {
         return Ok(());
     }
-    // Same transaction; uses jobs_study_state.
-    let left: i64 = sqlx::query(
-        "SELECT COUNT(*) AS n FROM jobs WHERE study_id = ?1
-         AND state NOT IN ('completed', 'dead', 'cancelled')",
+    // Same transaction; index probes on jobs_study_state for any non-terminal job.
+    let unfinished = sqlx::query(
+        "SELECT 1 FROM jobs WHERE study_id = ?1
+         AND state IN ('pending', 'available', 'running', 'retryable') LIMIT 1",
     )
     .bind(study)
-    .fetch_one(&mut *tx)
-    .await?
-    .try_get("n")?;
-    if left > 0 {
+    .fetch_optional(&mut *tx)
+    .await?;
+    if unfinished.is_some() {
         return Ok(());
     }
     let gate: GateDecision = from_json("gate", &gate)?;

@@ -1,0 +1,316 @@
+//! Claim + complete throughput of the coordinator on one SQLite file.
+//!
+//! 16 concurrent clients on loopback each loop {claim, complete} over HTTP until no job is
+//! left; the baseline is the same loop calling the store directly (no HTTP), in the same run.
+//! Prints one JSON object: jobs/s for both, their ratio, and claim latency percentiles.
+//!
+//! `cargo bench -p opesel-server --bench claim_throughput` (JOBS=n to change the job count).
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use serde_json::json;
+
+use opesel_protocol::jobs::{ClaimRequest, ClaimResponse, CompleteRequest, JobResult, JobSpec};
+use opesel_protocol::studies::{
+    CandidateSource, SelectionPlan, Stage1, Stage2, StudySpec, UploadedPolicy,
+};
+use opesel_protocol::{Approximator, Convention, JobId};
+use opesel_server::coordinator::sha256_hex;
+use opesel_server::store::NewDataset;
+use opesel_server::{Config, Coordinator, SystemClock};
+
+const CLIENTS: usize = 16;
+const TOKEN: &str = "bench";
+
+/// A coordinator with `jobs` AM jobs available (uploaded policies, AM models fitted).
+async fn setup(dir: &std::path::Path, jobs: usize) -> Arc<Coordinator> {
+    let config = Config {
+        tokens: vec![TOKEN.into()],
+        ..Config::default()
+    };
+    let c = Coordinator::open(&dir.join("bench.db"), config, Arc::new(SystemClock))
+        .await
+        .expect("open");
+    let ds = ope::sepsis::convert::generate(
+        &ope::sepsis::SepsisMdp::new(),
+        &ope::sepsis::convert::GenerateOptions {
+            behavior: ope::sepsis::Behavior::Uniform,
+            episodes: 20,
+            seed: 2,
+            skip: 0,
+            convention: ope::dataset::Convention::Native,
+        },
+    )
+    .expect("simulate");
+    let bytes = ds.to_json_vec();
+    let id = sha256_hex(&bytes);
+    let info = opesel_protocol::datasets::DatasetInfo {
+        id: id.clone(),
+        episodes: ds.episodes.len() as u64,
+        steps: ds.n_steps() as u64,
+        feature_dim: ds.feature_dim as u32,
+        n_actions: ds.n_actions as u32,
+        n_states: ds.n_states.map(|n| n as u32),
+        gamma: ds.gamma,
+        bytes: bytes.len() as u64,
+        origin: opesel_protocol::datasets::DatasetOrigin::Uploaded,
+        created_at: 0,
+        created: false,
+    };
+    c.store
+        .put_dataset(NewDataset { info, bytes }, c.now())
+        .await
+        .expect("dataset");
+    let mut policies = Vec::new();
+    for i in 0..jobs {
+        let b = format!("policy-{i}").into_bytes();
+        let h = sha256_hex(&b);
+        c.store
+            .put_artifact(h.clone(), b, c.now())
+            .await
+            .expect("artifact");
+        policies.push(UploadedPolicy {
+            name: format!("p{i}"),
+            policy: h,
+        });
+    }
+    let spec = StudySpec {
+        name: Some("bench".into()),
+        training_dataset: id.clone(),
+        validation_dataset: id,
+        candidates: CandidateSource::Uploaded { policies },
+        selection: SelectionPlan {
+            stage1: Stage1::Am,
+            stage2: Stage2::Fqe,
+            alpha: 1,
+            epsilon: 0.01,
+            horizon: 20,
+            extra_estimators: vec![],
+        },
+        ground_truth: false,
+        convention: Convention::Native,
+        approximator: Approximator::Neural,
+        seed: 0,
+        max_attempts: None,
+    };
+    c.store.create_study(spec, c.now()).await.expect("study");
+    let fit = c
+        .claim(ClaimRequest {
+            worker_id: "setup".into(),
+            kinds: vec![],
+            wait_ms: 0,
+        })
+        .await
+        .expect("claim")
+        .expect("fit job");
+    let model = b"am-model".to_vec();
+    let h = sha256_hex(&model);
+    c.store
+        .put_artifact(h.clone(), model, c.now())
+        .await
+        .expect("model");
+    c.store
+        .complete(
+            fit.job_id,
+            complete_req(&fit.spec, fit.attempt, fit.lease_token, Some(h)),
+            c.now(),
+        )
+        .await
+        .expect("fit complete");
+    c
+}
+
+fn complete_req(
+    spec: &JobSpec,
+    attempt: u32,
+    token: uuid::Uuid,
+    model: Option<opesel_protocol::ArtifactHash>,
+) -> CompleteRequest {
+    let result = match (spec, model) {
+        (JobSpec::FitAmModels(_), Some(m)) => JobResult::FitAmModels { model: m.clone() },
+        (JobSpec::Am(a), _) => JobResult::Am {
+            score: a.candidate.candidate as f64,
+        },
+        _ => panic!("unexpected job"),
+    };
+    CompleteRequest {
+        attempt,
+        lease_token: token,
+        idempotency_key: token.to_string(),
+        result,
+        artifacts: vec![],
+        cpu_seconds: 0.01,
+        wall_seconds: 0.01,
+    }
+}
+
+fn percentile(sorted: &[Duration], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
+    sorted[i].as_secs_f64() * 1e3
+}
+
+struct Run {
+    jobs: usize,
+    seconds: f64,
+    claim_latencies: Vec<Duration>,
+}
+
+async fn run_http(c: Arc<Coordinator>) -> Run {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
+    let base = format!("http://{}", listener.local_addr().expect("addr"));
+    let server = tokio::spawn(opesel_server::serve_with(
+        c,
+        listener,
+        std::future::pending(),
+    ));
+    let client = reqwest::Client::builder()
+        .pool_max_idle_per_host(CLIENTS)
+        .build()
+        .expect("client");
+    let start = Instant::now();
+    let mut tasks = Vec::new();
+    for w in 0..CLIENTS {
+        let (client, base) = (client.clone(), base.clone());
+        tasks.push(tokio::spawn(async move {
+            let mut lat = Vec::new();
+            let mut n = 0;
+            loop {
+                let t = Instant::now();
+                let r: ClaimResponse = client
+                    .post(format!("{base}/v1/jobs/claim"))
+                    .bearer_auth(TOKEN)
+                    .json(&json!({"worker_id": format!("bench-{w}")}))
+                    .send()
+                    .await
+                    .expect("claim")
+                    .json()
+                    .await
+                    .expect("claim body");
+                lat.push(t.elapsed());
+                let Some(job) = r.job else { break };
+                let req = complete_req(&job.spec, job.attempt, job.lease_token, None);
+                let s = client
+                    .post(format!("{base}/v1/jobs/{}/complete", job.job_id))
+                    .bearer_auth(TOKEN)
+                    .json(&req)
+                    .send()
+                    .await
+                    .expect("complete")
+                    .status();
+                assert!(s.is_success(), "complete: {s}");
+                n += 1;
+            }
+            (n, lat)
+        }));
+    }
+    let mut jobs = 0;
+    let mut claim_latencies = Vec::new();
+    for t in tasks {
+        let (n, lat) = t.await.expect("client");
+        jobs += n;
+        claim_latencies.extend(lat);
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    server.abort();
+    Run {
+        jobs,
+        seconds,
+        claim_latencies,
+    }
+}
+
+async fn run_direct(c: Arc<Coordinator>) -> Run {
+    let start = Instant::now();
+    let mut tasks = Vec::new();
+    for w in 0..CLIENTS {
+        let c = c.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut lat = Vec::new();
+            let mut n = 0;
+            loop {
+                let t = Instant::now();
+                let job = c
+                    .claim(ClaimRequest {
+                        worker_id: format!("direct-{w}"),
+                        kinds: vec![],
+                        wait_ms: 0,
+                    })
+                    .await
+                    .expect("claim");
+                lat.push(t.elapsed());
+                let Some(job) = job else { break };
+                let req = complete_req(&job.spec, job.attempt, job.lease_token, None);
+                c.store
+                    .complete(JobId(job.job_id.0), req, c.now())
+                    .await
+                    .expect("complete");
+                n += 1;
+            }
+            (n, lat)
+        }));
+    }
+    let mut jobs = 0;
+    let mut claim_latencies = Vec::new();
+    for t in tasks {
+        let (n, lat) = t.await.expect("task");
+        jobs += n;
+        claim_latencies.extend(lat);
+    }
+    Run {
+        jobs,
+        seconds: start.elapsed().as_secs_f64(),
+        claim_latencies,
+    }
+}
+
+fn summary(mut r: Run) -> serde_json::Value {
+    r.claim_latencies.sort();
+    json!({
+        "jobs": r.jobs,
+        "seconds": r.seconds,
+        "jobs_per_second": r.jobs as f64 / r.seconds,
+        "claim_latency_ms": {
+            "p50": percentile(&r.claim_latencies, 0.50),
+            "p99": percentile(&r.claim_latencies, 0.99),
+            "max": percentile(&r.claim_latencies, 1.0),
+        },
+    })
+}
+
+fn main() {
+    let jobs: usize = std::env::var("JOBS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(4000);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .expect("runtime");
+    rt.block_on(async {
+        let d1 = tempfile::tempdir().expect("tempdir");
+        let direct = run_direct(setup(d1.path(), jobs).await).await;
+        let d2 = tempfile::tempdir().expect("tempdir");
+        let http = run_http(setup(d2.path(), jobs).await).await;
+        assert_eq!(direct.jobs, jobs);
+        assert_eq!(http.jobs, jobs);
+        let (d, h) = (summary(direct), summary(http));
+        let ratio = h["jobs_per_second"].as_f64().unwrap_or(0.0)
+            / d["jobs_per_second"].as_f64().unwrap_or(1.0);
+        let out = json!({
+            "bench": "claim_throughput",
+            "clients": CLIENTS,
+            "synchronous": "FULL",
+            "http": h,
+            "baseline_direct_store": d,
+            "http_over_direct": ratio,
+            "target_jobs_per_second": 2000,
+        });
+        println!("{}", serde_json::to_string_pretty(&out).unwrap_or_default());
+    });
+}

@@ -1,0 +1,120 @@
+//! `opesel server` end to end: usage errors exit 2 with one line; a real process serves the
+//! API on a free port, answers health and authenticated requests, keeps its data across a
+//! restart on the same file, and stops on SIGTERM.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+
+fn opesel() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_opesel"))
+}
+
+#[test]
+fn usage_errors_exit_2_with_one_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("c.db");
+    let db = db.to_str().unwrap();
+    for args in [
+        vec!["server", "--db", db],
+        vec![
+            "server",
+            "--db",
+            db,
+            "--token",
+            "t",
+            "--listen",
+            "not-an-address",
+        ],
+        vec!["server", "--db", db, "--token", "t", "--max-attempts", "0"],
+        vec!["server", "--db", "/no/such/dir/c.db", "--token", "t"],
+    ] {
+        let out = opesel()
+            .args(&args)
+            .env_remove("OPESEL_TOKENS")
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
+        assert!(err.starts_with("error: "), "{err}");
+    }
+}
+
+/// Starts the server on port 0 and returns it with its base URL.
+fn start(db: &str) -> (Child, String) {
+    let mut child = opesel()
+        .args([
+            "server",
+            "--db",
+            db,
+            "--listen",
+            "127.0.0.1:0",
+            "--token",
+            "secret",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let url = line
+        .split_whitespace()
+        .find(|w| w.starts_with("http://"))
+        .unwrap_or_else(|| panic!("no address in {line:?}"))
+        .to_owned();
+    (child, url)
+}
+
+fn stop(mut child: Child) {
+    let pid = child.id().to_string();
+    let _ = Command::new("kill").args(["-TERM", &pid]).status();
+    let status = child.wait().unwrap();
+    assert!(status.success(), "graceful stop on SIGTERM: {status:?}");
+}
+
+#[test]
+fn serves_and_keeps_data_across_restarts() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("c.db");
+    let db = db.to_str().unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (child, url) = start(db);
+    let client = reqwest::Client::new();
+    let id = rt.block_on(async {
+        let h = client.get(format!("{url}/healthz")).send().await.unwrap();
+        assert_eq!(h.status(), 200);
+        let r = client
+            .get(format!("{url}/v1/studies"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 401);
+        let r = client
+            .post(format!("{url}/v1/datasets/simulate"))
+            .bearer_auth("secret")
+            .json(&serde_json::json!({"behavior": {"type": "uniform"}, "episodes": 5, "seed": 1}))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 201);
+        let v: serde_json::Value = r.json().await.unwrap();
+        v["id"].as_str().unwrap().to_owned()
+    });
+    stop(child);
+    let (child, url) = start(db);
+    rt.block_on(async {
+        let r = client
+            .get(format!("{url}/v1/datasets/{id}"))
+            .bearer_auth("secret")
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        let v: serde_json::Value = r.json().await.unwrap();
+        assert_eq!(v["episodes"], 5);
+    });
+    stop(child);
+}
