@@ -1,0 +1,605 @@
+//! Workers against a real in-process coordinator: the server crate's router on 127.0.0.1:0
+//! with a fresh SQLite file per test, real HTTP in between, real kernels.
+//!
+//! - a small tabular study runs to completion;
+//! - a worker killed mid-job: its lease expires and another worker completes the job;
+//! - the coordinator restarted while a worker holds a computed result: the result is kept on
+//!   disk, re-sent after the restart and recorded exactly once, without recomputing.
+//!
+//! Every wait is bounded in time (`DEADLINE`) and polls at a fixed period.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use opesel_protocol::datasets::{DatasetInfo, SimBehavior, SimulateRequest};
+use opesel_protocol::jobs::{JobInfo, JobSpec, JobState};
+use opesel_protocol::studies::{
+    CandidateSource, FqiGrid, SelectionPlan, Stage1, Stage2, StudyReport, StudySpec, StudyState,
+    StudyStatus,
+};
+use opesel_protocol::{Approximator, Convention, StudyId};
+use opesel_server::Config;
+use opesel_worker::backoff::BackoffPolicy;
+use opesel_worker::kinds::OpeRunner;
+use opesel_worker::{
+    CancelFlag, JobError, JobInputs, JobOutput, JobRunner, StatsSnapshot, Worker, WorkerConfig,
+};
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+
+const TOKEN: &str = "test-token";
+/// Upper bound of every wait in these tests.
+const DEADLINE: Duration = Duration::from_secs(20);
+const POLL: Duration = Duration::from_millis(50);
+
+/// Shows the worker's and coordinator's logs of a failing test (`RUST_LOG` to change the level).
+fn init_logs() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_test_writer()
+        .try_init();
+}
+
+fn coordinator_config(startup_grace_ms: i64) -> Config {
+    init_logs();
+    Config {
+        tokens: vec![TOKEN.to_owned()],
+        lease_ttl_ms: 1_500,
+        heartbeat_interval_ms: 250,
+        reaper_interval_ms: 100,
+        startup_grace_ms,
+        max_claim_wait_ms: 1_000,
+        ..Config::default()
+    }
+}
+
+/// A coordinator serving on loopback until stopped.
+struct Coordinator {
+    addr: SocketAddr,
+    stop: Option<oneshot::Sender<()>>,
+    task: JoinHandle<()>,
+}
+
+impl Coordinator {
+    /// Serves `db` on `addr` (port 0 for any), retrying the bind briefly so that a restart can
+    /// take the port its predecessor just released.
+    async fn start(db: &Path, config: Config, addr: SocketAddr) -> Coordinator {
+        let started = Instant::now();
+        let listener = loop {
+            match tokio::net::TcpListener::bind(addr).await {
+                Ok(l) => break l,
+                Err(err) if started.elapsed() < Duration::from_secs(10) => {
+                    eprintln!("bind {addr}: {err}; retrying");
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                }
+                Err(err) => panic!("cannot bind {addr}: {err}"),
+            }
+        };
+        let addr = listener.local_addr().unwrap();
+        let (stop, stopped) = oneshot::channel::<()>();
+        let db = db.to_owned();
+        let task = tokio::spawn(async move {
+            opesel_server::serve(&db, config, listener, async {
+                let _ = stopped.await;
+            })
+            .await
+            .expect("coordinator failed");
+        });
+        Coordinator {
+            addr,
+            stop: Some(stop),
+            task,
+        }
+    }
+
+    fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// Graceful stop: no new connections, in-flight requests drained, database closed.
+    async fn stop(mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        tokio::time::timeout(Duration::from_secs(30), self.task)
+            .await
+            .expect("coordinator did not stop in time")
+            .expect("coordinator task panicked");
+    }
+}
+
+/// A small REST client for the study side of the API.
+struct Api {
+    http: reqwest::Client,
+    base: String,
+}
+
+impl Api {
+    fn new(base: &str) -> Api {
+        Api {
+            http: reqwest::Client::new(),
+            base: base.to_owned(),
+        }
+    }
+
+    async fn post<B: serde::Serialize, R: serde::de::DeserializeOwned>(
+        &self,
+        path: &str,
+        body: &B,
+    ) -> R {
+        let resp = self
+            .http
+            .post(format!("{}{path}", self.base))
+            .bearer_auth(TOKEN)
+            .json(body)
+            .send()
+            .await
+            .unwrap();
+        let status = resp.status();
+        let text = resp.text().await.unwrap();
+        assert!(status.is_success(), "POST {path}: {status} {text}");
+        serde_json::from_str(&text).unwrap()
+    }
+
+    async fn get<R: serde::de::DeserializeOwned>(&self, path: &str) -> Option<R> {
+        let resp = self
+            .http
+            .get(format!("{}{path}", self.base))
+            .bearer_auth(TOKEN)
+            .send()
+            .await
+            .unwrap();
+        if resp.status() == reqwest::StatusCode::NOT_FOUND {
+            return None;
+        }
+        let status = resp.status();
+        let text = resp.text().await.unwrap();
+        assert!(status.is_success(), "GET {path}: {status} {text}");
+        Some(serde_json::from_str(&text).unwrap())
+    }
+
+    async fn simulate(&self, seed: u32, episodes: u32) -> DatasetInfo {
+        let request = SimulateRequest {
+            behavior: SimBehavior::Uniform,
+            episodes,
+            seed,
+            skip: 0,
+            convention: Convention::Native,
+        };
+        self.post("/v1/datasets/simulate", &request).await
+    }
+
+    /// A tabular study of 4 FQI snapshots, WIS then WDR-FQE on the best 2, with ground truth.
+    async fn create_study(&self) -> StudyStatus {
+        let train = self.simulate(1, 200).await;
+        let val = self.simulate(2, 200).await;
+        let spec = StudySpec {
+            name: Some("cluster test".into()),
+            training_dataset: train.id,
+            validation_dataset: val.id,
+            candidates: CandidateSource::FqiGrid(FqiGrid {
+                layers: vec![],
+                units: vec![],
+                learning_rates: vec![],
+                iterations: 10,
+                snapshots: vec![1, 2, 5, 10],
+            }),
+            selection: SelectionPlan {
+                stage1: Stage1::Wis,
+                stage2: Stage2::WdrFqe,
+                alpha: 2,
+                epsilon: 0.01,
+                horizon: 20,
+                extra_estimators: vec![],
+            },
+            ground_truth: true,
+            convention: Convention::Native,
+            approximator: Approximator::Tabular,
+            seed: 7,
+            max_attempts: Some(3),
+        };
+        self.post("/v1/studies", &spec).await
+    }
+
+    async fn study(&self, id: StudyId) -> StudyStatus {
+        self.get(&format!("/v1/studies/{id}")).await.unwrap()
+    }
+
+    /// Every job of a fresh database (ids are allocated from 1).
+    async fn jobs(&self) -> Vec<JobInfo> {
+        let mut jobs = Vec::new();
+        for id in 1..=1_000 {
+            match self.get::<JobInfo>(&format!("/v1/jobs/{id}")).await {
+                Some(job) => jobs.push(job),
+                None => break,
+            }
+        }
+        jobs
+    }
+
+    async fn wait_for_study(&self, id: StudyId) -> StudyStatus {
+        let started = Instant::now();
+        loop {
+            let status = self.study(id).await;
+            if status.state != StudyState::Running {
+                return status;
+            }
+            assert!(
+                started.elapsed() < DEADLINE,
+                "study still running after {DEADLINE:?}: {:?}",
+                status.jobs_by_state
+            );
+            tokio::time::sleep(POLL).await;
+        }
+    }
+}
+
+fn worker_config(coordinator: &str, cache: &Path, id: &str, concurrency: usize) -> WorkerConfig {
+    let mut config = WorkerConfig::new(coordinator, TOKEN, cache.to_owned());
+    config.worker_id = id.to_owned();
+    config.concurrency = concurrency;
+    config.claim_wait = Duration::from_millis(500);
+    config.shutdown_grace = Duration::from_secs(5);
+    config.backoff = BackoffPolicy {
+        base: Duration::from_millis(50),
+        max: Duration::from_millis(400),
+        jitter: 0.2,
+    };
+    config
+}
+
+/// A running worker and the switch that stops it gracefully.
+struct RunningWorker {
+    stop: oneshot::Sender<()>,
+    task: JoinHandle<Result<StatsSnapshot, opesel_worker::WorkerError>>,
+    stats: Arc<opesel_worker::WorkerStats>,
+}
+
+fn spawn_worker(config: WorkerConfig, runner: Arc<dyn JobRunner>) -> RunningWorker {
+    let worker = Worker::new(config, runner).unwrap();
+    let stats = worker.stats();
+    let (stop, stopped) = oneshot::channel::<()>();
+    let task = tokio::spawn(worker.run(async {
+        let _ = stopped.await;
+    }));
+    RunningWorker { stop, task, stats }
+}
+
+impl RunningWorker {
+    async fn shutdown(self) -> StatsSnapshot {
+        let _ = self.stop.send(());
+        tokio::time::timeout(Duration::from_secs(30), self.task)
+            .await
+            .expect("worker did not stop in time")
+            .expect("worker task panicked")
+            .expect("worker failed")
+    }
+}
+
+/// The real kernels, except that the first job waits at a gate: the test decides when it may
+/// finish. The wait is bounded and honours the cancel flag like any kernel.
+struct GatedRunner {
+    inner: OpeRunner,
+    first: AtomicBool,
+    /// Set when the gated job has started.
+    started: Arc<AtomicBool>,
+    /// Opened by the test.
+    gate: Arc<AtomicBool>,
+    runs: AtomicUsize,
+}
+
+impl GatedRunner {
+    fn new() -> (Arc<GatedRunner>, Arc<AtomicBool>, Arc<AtomicBool>) {
+        let started = Arc::new(AtomicBool::new(false));
+        let gate = Arc::new(AtomicBool::new(false));
+        let runner = Arc::new(GatedRunner {
+            inner: OpeRunner::new(),
+            first: AtomicBool::new(true),
+            started: Arc::clone(&started),
+            gate: Arc::clone(&gate),
+            runs: AtomicUsize::new(0),
+        });
+        (runner, started, gate)
+    }
+}
+
+impl JobRunner for GatedRunner {
+    fn run(
+        &self,
+        spec: &JobSpec,
+        inputs: &JobInputs,
+        cancel: &CancelFlag,
+    ) -> Result<JobOutput, JobError> {
+        self.runs.fetch_add(1, Ordering::SeqCst);
+        if self.first.swap(false, Ordering::SeqCst) {
+            self.started.store(true, Ordering::SeqCst);
+            let until = Instant::now() + DEADLINE;
+            while !self.gate.load(Ordering::SeqCst) {
+                cancel.check()?;
+                if Instant::now() > until {
+                    return Err(JobError::Internal("gate never opened".into()));
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
+        self.inner.run(spec, inputs, cancel)
+    }
+}
+
+async fn wait_until(what: &str, mut condition: impl FnMut() -> bool) {
+    let started = Instant::now();
+    while !condition() {
+        assert!(started.elapsed() < DEADLINE, "timed out waiting for {what}");
+        tokio::time::sleep(POLL).await;
+    }
+}
+
+fn outbox_len(cache: &Path) -> usize {
+    std::fs::read_dir(cache.join("outbox"))
+        .map(|d| d.count())
+        .unwrap_or(0)
+}
+
+fn temp() -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("coordinator.db");
+    (dir, db)
+}
+
+fn any_port() -> SocketAddr {
+    "127.0.0.1:0".parse().unwrap()
+}
+
+/// Checks the properties every finished test study must have.
+async fn assert_study_complete(api: &Api, id: StudyId) {
+    let status = api.wait_for_study(id).await;
+    assert_eq!(status.state, StudyState::Completed, "{:?}", status.error);
+    let gate = status.gate.expect("gate decision");
+    assert_eq!(gate.kept.len(), 2);
+    let chosen = status.chosen.expect("chosen policy");
+    assert!(gate.kept.contains(&chosen.candidate));
+    let report: StudyReport = api.get(&format!("/v1/studies/{id}/report")).await.unwrap();
+    assert_eq!(report.candidates.len(), 4);
+    for c in &report.candidates {
+        let truth = c.true_value.expect("true value");
+        assert!(
+            truth.is_finite() && (-1.0..=1.0).contains(&truth),
+            "{truth}"
+        );
+    }
+    // Pruned candidates × (fqe, wdr_fqe) were never run.
+    assert_eq!(report.compute.stage2_jobs_avoided, 4);
+    assert!(report.compute.cpu_seconds_total > 0.0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_runs_a_small_study_to_completion() {
+    let (dir, db) = temp();
+    let coordinator = Coordinator::start(&db, coordinator_config(0), any_port()).await;
+    let api = Api::new(&coordinator.url());
+    let study = api.create_study().await;
+
+    let worker = spawn_worker(
+        worker_config(&coordinator.url(), &dir.path().join("cache"), "w1", 2),
+        Arc::new(OpeRunner::new()),
+    );
+    assert_study_complete(&api, study.id).await;
+    let stats = worker.shutdown().await;
+
+    let jobs = api.jobs().await;
+    assert!(!jobs.is_empty());
+    for job in &jobs {
+        assert_eq!(
+            job.state,
+            JobState::Completed,
+            "{} {:?}",
+            job.key,
+            job.last_error
+        );
+        assert_eq!(job.attempt, 1, "{} ran more than once", job.key);
+        let cpu = job.attempts[0].cpu_seconds.expect("cpu seconds reported");
+        let wall = job.attempts[0].wall_seconds.expect("wall seconds reported");
+        assert!(
+            cpu >= 0.0 && wall >= 0.0 && cpu <= wall + 0.05,
+            "{}: {cpu} {wall}",
+            job.key
+        );
+    }
+    assert_eq!(stats.completed, jobs.len() as u64);
+    assert_eq!(stats.kernel_runs, jobs.len() as u64);
+    assert_eq!(stats.failed + stats.stale + stats.released, 0);
+    assert_eq!(outbox_len(&dir.path().join("cache")), 0);
+    coordinator.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_workers_job_is_leased_again_and_completed_by_another() {
+    let (dir, db) = temp();
+    let coordinator = Coordinator::start(&db, coordinator_config(0), any_port()).await;
+    let api = Api::new(&coordinator.url());
+    let study = api.create_study().await;
+
+    // Worker A takes one job and hangs in it; then it is killed (its task dropped: no
+    // heartbeat, no report, ever again).
+    let (gated, started, gate) = GatedRunner::new();
+    let a = spawn_worker(
+        worker_config(&coordinator.url(), &dir.path().join("cache-a"), "killed", 1),
+        gated,
+    );
+    wait_until("worker A to start its job", || {
+        started.load(Ordering::SeqCst)
+    })
+    .await;
+    a.task.abort();
+    let _ = a.task.await;
+    let a_stats = a.stats.snapshot();
+    assert_eq!((a_stats.claimed, a_stats.completed), (1, 0));
+
+    // Worker B finishes the study, including A's job once its lease has expired.
+    let b = spawn_worker(
+        worker_config(
+            &coordinator.url(),
+            &dir.path().join("cache-b"),
+            "survivor",
+            2,
+        ),
+        Arc::new(OpeRunner::new()),
+    );
+    assert_study_complete(&api, study.id).await;
+    let b_stats = b.shutdown().await;
+    gate.store(true, Ordering::SeqCst);
+
+    let jobs = api.jobs().await;
+    let reclaimed: Vec<&JobInfo> = jobs.iter().filter(|j| j.attempt > 1).collect();
+    assert_eq!(reclaimed.len(), 1, "exactly A's job ran twice");
+    let job = reclaimed[0];
+    assert_eq!(job.state, JobState::Completed);
+    assert_eq!(job.attempts.len(), 2);
+    assert_eq!(job.attempts[0].worker_id.as_deref(), Some("killed"));
+    assert_eq!(job.attempts[0].outcome, "expired");
+    assert_eq!(job.attempts[1].worker_id.as_deref(), Some("survivor"));
+    assert_eq!(job.attempts[1].outcome, "completed");
+    assert!(job.result.is_some());
+    assert!(jobs.iter().all(|j| j.state == JobState::Completed));
+    assert_eq!(b_stats.completed, jobs.len() as u64);
+    coordinator.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_result_computed_while_the_coordinator_restarts_arrives_exactly_once() {
+    let (dir, db) = temp();
+    // A long restart grace: the lease lapses during the downtime, and the result must still be
+    // accepted when it arrives after the restart.
+    let coordinator = Coordinator::start(&db, coordinator_config(30_000), any_port()).await;
+    let addr = coordinator.addr;
+    let api = Api::new(&coordinator.url());
+    let study = api.create_study().await;
+    let cache = dir.path().join("cache");
+
+    let (gated, started, gate) = GatedRunner::new();
+    let runner = Arc::clone(&gated);
+    let worker = spawn_worker(worker_config(&coordinator.url(), &cache, "w1", 1), runner);
+    wait_until("the job to start", || started.load(Ordering::SeqCst)).await;
+
+    // The coordinator goes down while the job computes; the job then finishes, and its result
+    // waits on disk.
+    coordinator.stop().await;
+    gate.store(true, Ordering::SeqCst);
+    wait_until("the result to reach the outbox", || outbox_len(&cache) == 1).await;
+    tokio::time::sleep(Duration::from_millis(2_000)).await; // longer than the lease
+    assert_eq!(
+        outbox_len(&cache),
+        1,
+        "the result is kept until acknowledged"
+    );
+
+    let coordinator = Coordinator::start(&db, coordinator_config(30_000), addr).await;
+    assert_study_complete(&api, study.id).await;
+    let stats = worker.shutdown().await;
+
+    let jobs = api.jobs().await;
+    for job in &jobs {
+        assert_eq!(job.state, JobState::Completed, "{}", job.key);
+        assert_eq!(job.attempt, 1, "{} was leased again", job.key);
+        assert_eq!(job.attempts.len(), 1, "{}: one recorded attempt", job.key);
+    }
+    // Each job's kernel ran once: the held result was re-sent, not recomputed.
+    assert_eq!(gated.runs.load(Ordering::SeqCst), jobs.len());
+    assert_eq!(stats.kernel_runs, jobs.len() as u64);
+    assert_eq!(stats.completed, jobs.len() as u64);
+    assert_eq!(stats.stale, 0);
+    assert_eq!(outbox_len(&cache), 0);
+    coordinator.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_releases_a_job_that_outlasts_the_grace_period() {
+    let (dir, db) = temp();
+    let coordinator = Coordinator::start(&db, coordinator_config(0), any_port()).await;
+    let api = Api::new(&coordinator.url());
+    let study = api.create_study().await;
+
+    let (gated, started, _gate) = GatedRunner::new();
+    let mut config = worker_config(
+        &coordinator.url(),
+        &dir.path().join("cache-a"),
+        "leaving",
+        1,
+    );
+    config.shutdown_grace = Duration::from_millis(300);
+    let a = spawn_worker(config, gated);
+    wait_until("the job to start", || started.load(Ordering::SeqCst)).await;
+    let stopping = Instant::now();
+    let a_stats = a.shutdown().await;
+    assert!(
+        stopping.elapsed() < Duration::from_secs(5),
+        "shutdown took {:?}",
+        stopping.elapsed()
+    );
+    assert_eq!((a_stats.released, a_stats.completed), (1, 0));
+
+    // The released job is available at once (no lease to wait out) and another worker
+    // finishes the study.
+    let b = spawn_worker(
+        worker_config(&coordinator.url(), &dir.path().join("cache-b"), "next", 2),
+        Arc::new(OpeRunner::new()),
+    );
+    assert_study_complete(&api, study.id).await;
+    b.shutdown().await;
+    let jobs = api.jobs().await;
+    let released: Vec<&JobInfo> = jobs
+        .iter()
+        .filter(|j| j.attempts.iter().any(|a| a.outcome == "released"))
+        .collect();
+    assert_eq!(released.len(), 1);
+    assert_eq!(
+        released[0].attempts[0].worker_id.as_deref(),
+        Some("leaving")
+    );
+    assert_eq!(released[0].state, JobState::Completed);
+    coordinator.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cancelled_study_stops_its_running_job_promptly() {
+    let (dir, db) = temp();
+    let coordinator = Coordinator::start(&db, coordinator_config(0), any_port()).await;
+    let api = Api::new(&coordinator.url());
+    let study = api.create_study().await;
+
+    let (gated, started, _gate) = GatedRunner::new();
+    let worker = spawn_worker(
+        worker_config(&coordinator.url(), &dir.path().join("cache"), "w1", 1),
+        gated,
+    );
+    wait_until("the job to start", || started.load(Ordering::SeqCst)).await;
+    let status: StudyStatus = api
+        .post(
+            &format!("/v1/studies/{}/cancel", study.id),
+            &serde_json::json!({}),
+        )
+        .await;
+    assert_eq!(status.state, StudyState::Cancelled);
+    // The next heartbeat (every 250 ms) tells the worker; the kernel sees its cancel flag.
+    let stats = Arc::clone(&worker.stats);
+    let cancelled_at = Instant::now();
+    wait_until("the worker to drop the cancelled job", || {
+        stats.cancelled.load(Ordering::SeqCst) == 1
+    })
+    .await;
+    assert!(cancelled_at.elapsed() < Duration::from_secs(3));
+    let final_stats = worker.shutdown().await;
+    assert_eq!(final_stats.completed, 0);
+    let jobs = api.jobs().await;
+    assert!(
+        jobs.iter().all(|j| j.state == JobState::Cancelled),
+        "{:?}",
+        jobs.iter().map(|j| (&j.key, j.state)).collect::<Vec<_>>()
+    );
+    coordinator.stop().await;
+}
