@@ -8,8 +8,9 @@
 //! - `merged`: the whole candidate (20 fits after the shared zero fit) on count-weighted
 //!   distinct `(x, a)` rows. `per_row`: the zero fit and the first iteration on every row,
 //!   timed and extrapolated to 20 iterations (set `OPESEL_BENCH_FULL=1` to run all of them).
-//! - FQI grid: the first FQI iteration of each of the 16 grid points is fitted, and the grid
-//!   (33 fits per grid point: iterations 0..32, the last kept snapshot) is extrapolated from it.
+//! - FQI grid: one epoch of each of the 16 grid points is timed on the training rows and the
+//!   grid (33 fits per grid point: iterations 0..32, the last kept snapshot) is extrapolated at
+//!   the per-row FQE fits' measured mean epochs per fit.
 //!
 //! Run: `cargo bench -p ope --bench fqe`.
 
@@ -108,31 +109,35 @@ fn main() {
         });
     }
 
-    // FQI grid: one fit per grid point, extrapolated to 33 fits each.
+    // FQI grid: one epoch per grid point, extrapolated to 33 fits of the measured mean epochs.
+    let epochs_per_fit = report["per_row"]["epochs_per_fit"]
+        .as_array()
+        .map(|e| e.iter().filter_map(|v| v.as_f64()).sum::<f64>() / e.len().max(1) as f64)
+        .unwrap_or(15.0);
     let mut grid = Vec::new();
     let mut total = 0.0;
     for layers in [1usize, 2] {
         for units in [100usize, 200, 500, 1000] {
             for lr in [1e-3, 1e-4] {
                 let mut c = FqiConfig::paper(vec![units; layers], lr, conv);
-                c.iterations = 1;
-                c.snapshots = vec![1];
+                c.iterations = 0;
+                c.snapshots = vec![0];
+                c.net.fit.max_epochs = 1;
                 let t = Instant::now();
-                let run = fqi(&train, &c).expect("fqi");
+                fqi(&train, &c).expect("fqi");
                 let s = t.elapsed().as_secs_f64();
-                let per_fit = s / run.epochs.len() as f64;
-                total += per_fit * 33.0;
+                total += s * epochs_per_fit * 33.0;
                 grid.push(serde_json::json!({
-                    "layers": layers, "units": units, "lr": lr,
-                    "epochs": run.epochs, "s_per_fit": per_fit,
+                    "layers": layers, "units": units, "lr": lr, "s_per_epoch": s,
                 }));
             }
         }
     }
     report["fqi_grid"] = serde_json::json!({
         "points": grid,
+        "epochs_per_fit_assumed": epochs_per_fit,
         "grid_s_extrapolated": total,
-        "note": "33 fits per grid point (iterations 0..32) at the measured mean time per fit",
+        "note": "33 fits per grid point (iterations 0..32) × measured s/epoch × mean epochs per fit of the per-row FQE fits",
     });
     println!("{report}");
 }

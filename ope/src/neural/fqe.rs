@@ -1,10 +1,10 @@
 //! Neural FQE (spec §4.3), WDR-FQE (§4.4) and the FQI-value and RMS-TDE baselines (§4.5).
 
 use super::fqi::{fit_q_net, split_at};
-use super::rows::{predict_rows, row_max, DistinctRows, EpisodeSlots, MergedRows};
+use super::rows::{predict_rows, row_max, EpisodeSlots, MergedRows};
 use super::wis::slot_ratios;
 use super::{check_transitions, clip, NetSettings, NeuralError, Speedups};
-use crate::dataset::{Convention, Transitions};
+use crate::dataset::{Convention, DistinctRows, Transitions};
 use crate::nn::rng::derive_seed;
 use crate::nn::Mlp;
 
@@ -63,10 +63,7 @@ impl FqeShared {
     /// Fits the zero network and indexes the rows.
     pub fn new(tr: &Transitions, cfg: &FqeConfig) -> Result<Self, NeuralError> {
         check_transitions(tr, cfg.n_actions)?;
-        let distinct_next = cfg
-            .speedups
-            .distinct_rows
-            .then(|| DistinctRows::new(&tr.x_next, tr.feature_dim));
+        let distinct_next = cfg.speedups.distinct_rows.then(|| tr.distinct_successors());
         let merged = cfg
             .speedups
             .merge_rows

@@ -1,6 +1,6 @@
 //! Neural fitted Q-iteration (spec §3.1) and the paper's candidate grid.
 
-use super::rows::{predict_rows, row_max, DistinctRows, MergedRows};
+use super::rows::{predict_rows, row_max, MergedRows};
 use super::{check_transitions, clip, NetSettings, NeuralError, Speedups};
 use crate::dataset::{Convention, Transitions};
 use crate::nn::rng::derive_seed;
@@ -159,10 +159,7 @@ pub fn fqi(tr: &Transitions, cfg: &FqiConfig) -> Result<FqiRun, NeuralError> {
             "a snapshot lies beyond the last iteration",
         ));
     }
-    let distinct = cfg
-        .speedups
-        .distinct_rows
-        .then(|| DistinctRows::new(&tr.x_next, tr.feature_dim));
+    let distinct = cfg.speedups.distinct_rows.then(|| tr.distinct_successors());
     let merged = cfg
         .speedups
         .merge_rows

@@ -13,9 +13,11 @@
 //! models and FQE's iteration-0 network (a fit to zeros, identical for every candidate).
 //!
 //! Speed-ups that keep the objective are options ([`Speedups`]):
-//! - `distinct_rows`: predictions on successor/initial features are computed once per distinct
-//!   feature vector and gathered (identical numbers, fewer forward passes);
-//! - `merge_rows`: identical `(x, a)` rows are merged into one row weighted by its count with
+//! - `distinct_rows`: predictions on successor features are computed once per distinct
+//!   feature vector ([`Transitions::distinct_successors`]) and gathered (identical numbers,
+//!   fewer forward passes);
+//! - `merge_rows`: identical `(x, a)` rows ([`Transitions::group_state_actions`]) are merged
+//!   into one row weighted by its count with
 //!   the mean target (the MSE is unchanged up to a constant; the minibatch dynamics change,
 //!   so its effect on rankings is measured, not assumed);
 //! - `warm_start`: each iteration starts from the previous iteration's network.
@@ -31,7 +33,7 @@ mod wis;
 pub use am::{am_score, fit_am, AmModels};
 pub use fqe::{fqe, rms_tde, state_value_score, wdr, FqeConfig, FqeResult, FqeShared};
 pub use fqi::{fqi, CandidateSpec, FqiConfig, FqiRun, PAPER_GRID_ITERATIONS, PAPER_SNAPSHOTS};
-pub use rows::{greedy_actions, DistinctRows, EpisodeSlots, Slot};
+pub use rows::{greedy_actions, EpisodeSlots, Slot};
 pub use truth::{sepsis_feature_rows, sepsis_greedy_policy, sepsis_true_value};
 pub use wis::{fit_behaviour, softened_prob, wis, BehaviourModel, WisEstimate};
 

@@ -1,62 +1,21 @@
 //! Row bookkeeping shared by the estimators: distinct feature vectors, greedy actions, merged
 //! `(x, a)` rows and the per-episode slots of WIS and WDR.
 
-use std::collections::HashMap;
-
-use crate::dataset::{Convention, Transitions};
+use crate::dataset::{Convention, DistinctRows, Transitions};
 use crate::nn::Mlp;
-
-/// The distinct rows of a feature matrix and, for every row, the index of its distinct row:
-/// lets a prediction over many repeated feature vectors run once per distinct vector.
-#[derive(Debug, Clone, PartialEq)]
-pub struct DistinctRows {
-    /// `n_distinct × dim` distinct rows, in order of first appearance.
-    pub unique: Vec<f32>,
-    /// For each input row, its index into `unique`.
-    pub index: Vec<u32>,
-    /// Row width.
-    pub dim: usize,
-}
-
-impl DistinctRows {
-    /// Groups the rows of `x` (`rows × dim`) by their exact bits.
-    pub fn new(x: &[f32], dim: usize) -> Self {
-        let mut map: HashMap<Vec<u32>, u32> = HashMap::new();
-        let mut unique = Vec::new();
-        let mut index = Vec::with_capacity(x.len() / dim.max(1));
-        for row in x.chunks_exact(dim.max(1)) {
-            let key: Vec<u32> = row.iter().map(|v| v.to_bits()).collect();
-            let next = map.len() as u32;
-            let id = *map.entry(key).or_insert_with(|| {
-                unique.extend_from_slice(row);
-                next
-            });
-            index.push(id);
-        }
-        DistinctRows { unique, index, dim }
-    }
-
-    /// Number of distinct rows.
-    pub fn n_unique(&self) -> usize {
-        self.unique.len() / self.dim.max(1)
-    }
-
-    /// `model`'s outputs for every original row, computed once per distinct row.
-    pub fn predict(&self, model: &Mlp) -> Vec<f32> {
-        let out = model.shape().outputs;
-        let u = model.predict(&self.unique);
-        let mut full = Vec::with_capacity(self.index.len() * out);
-        for &i in &self.index {
-            full.extend_from_slice(&u[i as usize * out..(i as usize + 1) * out]);
-        }
-        full
-    }
-}
 
 /// Outputs of `model` on `x`, through [`DistinctRows`] when `distinct` is on.
 pub(crate) fn predict_rows(model: &Mlp, x: &[f32], distinct: Option<&DistinctRows>) -> Vec<f32> {
     match distinct {
-        Some(d) => d.predict(model),
+        Some(d) => {
+            let out = model.shape().outputs;
+            let u = model.predict(&d.x);
+            let mut full = Vec::with_capacity(d.row_index.len() * out);
+            for &i in &d.row_index {
+                full.extend_from_slice(&u[i as usize * out..(i as usize + 1) * out]);
+            }
+            full
+        }
         None => model.predict(x),
     }
 }
@@ -107,27 +66,27 @@ impl MergedRows {
             x: Vec::new(),
             actions: Vec::new(),
             weights: Vec::new(),
-            group: vec![0; tr.len()],
+            group: Vec::with_capacity(tr.len()),
         };
         for range in [0..split, split..tr.len()] {
-            let mut map: HashMap<(Vec<u32>, u32), u32> = HashMap::new();
-            for i in range {
-                let key = (
-                    tr.x_row(i).iter().map(|v| v.to_bits()).collect(),
-                    tr.actions[i],
-                );
-                let next = m.actions.len() as u32;
-                let g = *map.entry(key).or_insert_with(|| {
-                    m.x.extend_from_slice(tr.x_row(i));
-                    m.actions.push(tr.actions[i]);
-                    m.weights.push(0.0);
-                    next
-                });
-                m.weights[g as usize] += tr.weight(i);
-                m.group[i] = g;
-            }
+            let part = Transitions {
+                feature_dim: d,
+                x: tr.x[range.start * d..range.end * d].to_vec(),
+                actions: tr.actions[range.clone()].to_vec(),
+                weights: if tr.weights.is_empty() {
+                    Vec::new()
+                } else {
+                    tr.weights[range.clone()].to_vec()
+                },
+                ..Transitions::default()
+            };
+            let groups = part.group_state_actions();
+            let offset = m.actions.len() as u32;
+            m.x.extend_from_slice(&groups.x);
+            m.actions.extend_from_slice(&groups.actions);
+            m.weights.extend_from_slice(&groups.weights);
+            m.group.extend(groups.row_group.iter().map(|g| g + offset));
         }
-        debug_assert_eq!(m.x.len(), m.actions.len() * d);
         m
     }
 
