@@ -95,6 +95,10 @@ async fn setup(dir: &std::path::Path, jobs: usize) -> Arc<Coordinator> {
         max_attempts: None,
     };
     c.store.create_study(spec, c.now()).await.expect("study");
+    c.store
+        .put_artifact(q_model(), b"q-model".to_vec(), c.now())
+        .await
+        .expect("q model");
     let fit = c
         .claim(ClaimRequest {
             worker_id: "setup".into(),
@@ -121,6 +125,11 @@ async fn setup(dir: &std::path::Path, jobs: usize) -> Arc<Coordinator> {
     c
 }
 
+/// The Q̂ artifact every FQE result of the bench names (uploaded in `setup`).
+fn q_model() -> opesel_protocol::ArtifactHash {
+    sha256_hex(b"q-model")
+}
+
 fn complete_req(
     spec: &JobSpec,
     attempt: u32,
@@ -132,7 +141,11 @@ fn complete_req(
         (JobSpec::Am(a), _) => JobResult::Am {
             score: a.candidate.candidate as f64,
         },
-        _ => panic!("unexpected job"),
+        (JobSpec::Fqe(f), Some(q)) => JobResult::Fqe {
+            score: f.candidate.candidate as f64,
+            q_model: q,
+        },
+        (other, _) => panic!("unexpected job {:?}", other.kind()),
     };
     CompleteRequest {
         attempt,
@@ -194,7 +207,7 @@ async fn run_http(c: Arc<Coordinator>) -> Run {
                     .expect("claim body");
                 lat.push(t.elapsed());
                 let Some(job) = r.job else { break };
-                let req = complete_req(&job.spec, job.attempt, job.lease_token, None);
+                let req = complete_req(&job.spec, job.attempt, job.lease_token, Some(q_model()));
                 let s = client
                     .post(format!("{base}/v1/jobs/{}/complete", job.job_id))
                     .bearer_auth(TOKEN)
@@ -245,7 +258,7 @@ async fn run_direct(c: Arc<Coordinator>) -> Run {
                     .expect("claim");
                 lat.push(t.elapsed());
                 let Some(job) = job else { break };
-                let req = complete_req(&job.spec, job.attempt, job.lease_token, None);
+                let req = complete_req(&job.spec, job.attempt, job.lease_token, Some(q_model()));
                 c.store
                     .complete(JobId(job.job_id.0), req, c.now())
                     .await
@@ -297,8 +310,9 @@ fn main() {
         let direct = run_direct(setup(d1.path(), jobs).await).await;
         let d2 = tempfile::tempdir().expect("tempdir");
         let http = run_http(setup(d2.path(), jobs).await).await;
-        assert_eq!(direct.jobs, jobs);
-        assert_eq!(http.jobs, jobs);
+        // The AM jobs, then the one FQE job the gate (alpha = 1) enqueues.
+        assert_eq!(direct.jobs, jobs + 1);
+        assert_eq!(http.jobs, jobs + 1);
         let (d, h) = (summary(direct), summary(http));
         let ratio = h["jobs_per_second"].as_f64().unwrap_or(0.0)
             / d["jobs_per_second"].as_f64().unwrap_or(1.0);
