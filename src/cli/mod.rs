@@ -23,6 +23,8 @@ pub enum Command {
     Sim(sim::SimArgs),
     /// Reproduce the reference study's experiments.
     Experiment(experiment::ExperimentArgs),
+    /// The whole service in one process: coordinator, local workers and the paper's study.
+    Demo(demo::DemoArgs),
     /// Submit, follow, report on and cancel studies on a running coordinator.
     Study(study::StudyArgs),
     /// Run the coordinator: job store, study planner and REST API on a SQLite file.
@@ -30,6 +32,9 @@ pub enum Command {
 }
 
 mod dataset;
+mod demo;
+#[cfg(test)]
+mod deploy_tests;
 mod experiment;
 mod experiment_main;
 mod server;
@@ -44,6 +49,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Worker(args) => worker::run(args),
         Command::Sim(args) => sim::run(args),
         Command::Experiment(args) => experiment::run(args),
+        Command::Demo(args) => demo::run(args),
         Command::Study(args) => study::run(args),
         Command::Server(args) => server::run(args),
     }
