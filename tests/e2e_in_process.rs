@@ -1,0 +1,163 @@
+//! The whole service in one test process: a coordinator on a fresh SQLite file and two workers
+//! with the real kernels, talking HTTP on 127.0.0.1, run a small tabular study. Checked: the
+//! gate kept the α best by stage 1 and exactly α FQE jobs ran, the chosen policy is the
+//! stage-2 argmax among the kept, and the metrics agree with the candidates' scores.
+
+mod common;
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use opesel_protocol::jobs::{JobKind, JobState};
+use opesel_protocol::studies::{Estimator, Stage, Stage1, StudyState};
+use opesel_server::Config;
+use opesel_worker::kinds::OpeRunner;
+use opesel_worker::{Worker, WorkerConfig};
+
+use common::{sim, tabular_spec, Api};
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_workers_run_a_two_stage_study_to_a_consistent_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let token = "e2e-token";
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let url = format!("http://{}", listener.local_addr().unwrap());
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let stop = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|s| *s).await;
+    };
+    let config = Config {
+        tokens: vec![token.into()],
+        ..Config::default()
+    };
+    let db = dir.path().join("opesel.db");
+    let server = {
+        let db = db.clone();
+        let s = stop(stop_rx.clone());
+        tokio::spawn(async move { opesel_server::serve(&db, config, listener, s).await })
+    };
+    let mut workers = Vec::new();
+    let mut stats = Vec::new();
+    for i in 0..2 {
+        let mut wc = WorkerConfig::new(&url, token, dir.path().join(format!("cache-{i}")));
+        wc.concurrency = 1;
+        wc.worker_id = format!("w{i}");
+        let w = Worker::new(wc, Arc::new(OpeRunner::new())).unwrap();
+        stats.push(w.stats());
+        let s = stop(stop_rx.clone());
+        workers.push(tokio::spawn(async move { w.run(s).await }));
+    }
+
+    let api = Api::new(&url, token);
+    // The coordinator opens its DB in the spawned task: retry the first request briefly.
+    let mut train = None;
+    for _ in 0..50 {
+        if let Ok(d) = api.simulate(&sim(400, 1)).await {
+            train = Some(d);
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let train = train.expect("coordinator up");
+    let val = api.simulate(&sim(400, 2)).await.unwrap();
+    let (k, alpha) = (12u32, 4u32);
+    let spec = tabular_spec(&train, &val, k, Stage1::Wis, alpha);
+    let created = api.submit(&spec).await.unwrap();
+    let status = api.wait(created.id, Duration::from_secs(120)).await;
+    assert_eq!(status.state, StudyState::Completed, "{:?}", status.error);
+
+    // Every job finished; stage 2 has exactly α jobs, all completed.
+    assert!(status
+        .jobs_by_state
+        .keys()
+        .all(|s| *s == JobState::Completed));
+    let stage2 = status
+        .stages
+        .iter()
+        .find(|s| s.stage == Stage::Stage2)
+        .expect("a stage-2 entry");
+    assert_eq!(stage2.total, alpha);
+    assert_eq!(stage2.by_state.get(&JobState::Completed), Some(&alpha));
+
+    let report = api.report(created.id).await.unwrap();
+    assert_eq!(report.candidates.len(), k as usize);
+    let fqe_scored: Vec<u32> = report
+        .candidates
+        .iter()
+        .filter(|c| c.scores.contains_key(&Estimator::Fqe))
+        .map(|c| c.candidate)
+        .collect();
+    assert_eq!(fqe_scored.len(), alpha as usize, "exactly α FQE scores");
+    assert_eq!(report.compute.stage2_candidates, alpha);
+    assert_eq!(report.compute.stage2_jobs_avoided, k - alpha);
+    assert!(report
+        .compute
+        .cpu_seconds_by_kind
+        .contains_key(&JobKind::Fqe));
+
+    // The gate kept the α best by WIS (ties → lower index) and only they got FQE.
+    let wis: Vec<f64> = report
+        .candidates
+        .iter()
+        .map(|c| c.scores[&Estimator::Wis])
+        .collect();
+    let mut order: Vec<u32> = (0..k).collect();
+    order.sort_by(|&a, &b| wis[b as usize].total_cmp(&wis[a as usize]).then(a.cmp(&b)));
+    let gate = report.gate.as_ref().expect("gate decision");
+    assert_eq!(gate.kept, order[..alpha as usize]);
+    let mut kept_sorted = gate.kept.clone();
+    kept_sorted.sort();
+    assert_eq!(kept_sorted, fqe_scored);
+
+    // The chosen policy is the FQE argmax among the kept (ties → lower index).
+    let fqe = |c: u32| report.candidates[c as usize].scores[&Estimator::Fqe];
+    let best = gate
+        .kept
+        .iter()
+        .copied()
+        .reduce(|a, b| {
+            if fqe(b) > fqe(a) || (fqe(b) == fqe(a) && b < a) {
+                b
+            } else {
+                a
+            }
+        })
+        .unwrap();
+    let chosen = report.chosen.as_ref().expect("a chosen policy");
+    assert_eq!(chosen.candidate, best);
+    assert_eq!(chosen.stage2_score, fqe(best));
+
+    // Metrics: Spearman of WIS over all K and the regret of the choice, from the scores.
+    let truth: Vec<f64> = report
+        .candidates
+        .iter()
+        .map(|c| c.true_value.expect("ground truth"))
+        .collect();
+    let max_true = truth.iter().copied().fold(f64::MIN, f64::max);
+    let regret = report.chosen_regret.expect("chosen regret");
+    assert!((regret - (max_true - truth[best as usize])).abs() < 1e-12);
+    let wis_m = report
+        .estimators
+        .iter()
+        .find(|m| m.estimator == Estimator::Wis)
+        .expect("WIS metrics");
+    assert_eq!(wis_m.scored, k);
+    let rho = ope::metrics::spearman(&truth, &wis).unwrap();
+    assert!((wis_m.spearman.unwrap() - rho).abs() < 1e-9);
+    let fqe_m = report
+        .estimators
+        .iter()
+        .find(|m| m.estimator == Estimator::Fqe)
+        .expect("FQE metrics");
+    assert_eq!(fqe_m.scored, alpha);
+
+    // No kernel ran twice for one job.
+    let _ = stop_tx.send(true);
+    for w in workers {
+        w.await.unwrap().unwrap();
+    }
+    server.await.unwrap().unwrap();
+    let runs: Vec<u64> = stats.iter().map(|s| s.snapshot().kernel_runs).collect();
+    let total_jobs: u32 = status.jobs_by_state.values().sum();
+    assert_eq!(runs.iter().sum::<u64>(), total_jobs as u64, "{runs:?}");
+}
