@@ -231,13 +231,19 @@ impl Panel {
 
     fn vline(&mut self, x: f64, label: &str) {
         let px = self.px(x);
+        // The label sits at the panel's foot, where legends never are, and on whichever side
+        // of the line keeps it inside the panel.
+        let (lx, anchor) = if px > self.x0 + PANEL_W / 2.0 {
+            (px - 3.0, "end")
+        } else {
+            (px + 3.0, "start")
+        };
         let _ = write!(
             self.body,
-            r##"<line x1="{px:.1}" y1="{:.1}" x2="{px:.1}" y2="{:.1}" stroke="#d62728" stroke-dasharray="3,3"/><text x="{:.1}" y="{:.1}" font-size="10" fill="#d62728">{}</text>"##,
+            r##"<line x1="{px:.1}" y1="{:.1}" x2="{px:.1}" y2="{:.1}" stroke="#d62728" stroke-dasharray="3,3"/><text x="{lx:.1}" y="{:.1}" text-anchor="{anchor}" font-size="10" fill="#d62728">{}</text>"##,
             self.y0,
             self.y0 + PANEL_H,
-            px + 3.0,
-            self.y0 + 12.0,
+            self.y0 + PANEL_H - 6.0,
             esc(label)
         );
     }
@@ -395,13 +401,15 @@ pub fn cost_vs_alpha(report: &StudyReport) -> Option<String> {
         .map(|g| (g.alpha as f64, stage1 + report.compute.stage2_cpu_seconds));
     let pts: Vec<(f64, f64)> = curve.iter().map(|&(a, c)| (a as f64, c)).collect();
     let xr = padded(pts.iter().map(|p| p.0));
-    let yr = padded(
+    let (y_lo, y_hi) = padded(
         pts.iter()
             .map(|p| p.1)
             .chain(all_k)
             .chain(measured.map(|m| m.1))
             .chain([0.0]),
     );
+    // Headroom above the highest cost keeps the two legend rows clear of the curves.
+    let yr = (y_lo, y_hi + (y_hi - y_lo) * 0.15);
     let mut panel = Panel::new(0, 0, xr, yr);
     panel.frame(
         "Selection compute by α",
