@@ -8,10 +8,13 @@
 //! - [`dataset`]: episodes, validation, the canonical JSON/CSV formats, transition views;
 //! - [`sepsis`]: the sepsis ICU simulator, its exact MDP and ground-truth policy values;
 //! - [`nn`]: small MLPs trained on one core (the function approximators of FQI/FQE/WIS/AM);
-//! - [`metrics`]: Spearman ρ, regret, regret@n and the selection rules (two-stage, …).
-//! - [`tabular`]: the discrete-state OPE pipeline (tabular FQI, WIS, AM, FQE, WDR).
+//! - [`metrics`]: Spearman ρ, regret, regret@n and the selection rules (two-stage, …);
+//! - [`tabular`]: the discrete-state OPE pipeline (tabular FQI, WIS, AM, FQE, WDR);
+//! - [`neural`]: the function-approximation pipeline (neural FQI, WIS, AM, FQE, WDR-FQE);
+//! - [`policy`]: stochastic tabular policy tables.
 
 pub mod dataset;
+mod linalg;
 pub mod metrics;
 pub mod neural;
 pub mod nn;

@@ -7,12 +7,12 @@
 //! non-terminating states of each half, solved directly.
 
 use super::dynamics::exact_outcomes;
-use super::linalg::{solve_diagonally_dominant, solve_partial_pivoting};
 use super::state::{
     non_terminating_states, state_class, Action, State, StateClass, DEATH, DISCHARGE, GAMMA, HALF,
     N_ACTIONS, N_REAL_STATES, N_STATES,
 };
 use super::SepsisError;
+use crate::linalg::{solve_diagonally_dominant, solve_partial_pivoting};
 use crate::policy::{first_argmax, TabularPolicy};
 
 /// The exact sepsis MDP: sparse transition rows, rewards and the initial distribution.

@@ -13,7 +13,6 @@
 
 pub mod convert;
 pub mod dynamics;
-mod linalg;
 pub mod mdp;
 pub mod rng;
 pub mod sampler;

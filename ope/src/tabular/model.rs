@@ -8,6 +8,7 @@
 //! states that really communicate.
 
 use super::TabularError;
+use crate::linalg::solve_diagonally_dominant;
 
 /// A finite MDP: for every `(s, a)` a sparse distribution over successors and a reward.
 #[derive(Debug, Clone, PartialEq)]
@@ -259,39 +260,6 @@ fn strongly_connected_components<'a>(
         }
     }
     components
-}
-
-/// Gaussian elimination without pivoting on `(I − γ P)` restricted to a set of states: such a
-/// matrix is strictly row diagonally dominant when γ < 1 (diagonal ≥ 1 − γ p_ss, off-diagonal
-/// row sum ≤ γ (1 − p_ss)), a property kept by every Schur complement, so no pivot vanishes and
-/// growth is bounded.
-fn solve_diagonally_dominant(a: &mut [f64], b: &mut [f64], n: usize) {
-    for k in 0..n {
-        let (top, rest) = a.split_at_mut((k + 1) * n);
-        let pivot_row = &top[k * n..];
-        let inv = 1.0 / pivot_row[k];
-        let pivot_tail = &pivot_row[k + 1..];
-        let bk = b[k];
-        for (off, row) in rest.chunks_exact_mut(n).enumerate() {
-            let l = row[k] * inv;
-            if l == 0.0 {
-                continue;
-            }
-            row[k] = 0.0;
-            for (x, &u) in row[k + 1..].iter_mut().zip(pivot_tail) {
-                *x -= l * u;
-            }
-            b[k + 1 + off] -= l * bk;
-        }
-    }
-    for k in (0..n).rev() {
-        let row = &a[k * n..(k + 1) * n];
-        let mut s = b[k];
-        for (j, &u) in row.iter().enumerate().skip(k + 1) {
-            s -= u * b[j];
-        }
-        b[k] = s / row[k];
-    }
 }
 
 #[cfg(test)]

@@ -1,7 +1,8 @@
-//! Dense linear solves for exact policy evaluation.
+//! Dense linear solves for exact policy evaluation, shared by the simulator's ground truth and
+//! the tabular AM model.
 //!
-//! The systems are `(I − γ P_π) v = b` restricted to the transient states of one diabetes
-//! half. Such a matrix is strictly row diagonally dominant (its diagonal is at least
+//! The systems are `(I − γ P_π) v = b` restricted to a set of transient states (one diabetes
+//! half of the sepsis MDP, or one strongly connected component of a fitted model). Such a matrix is strictly row diagonally dominant (its diagonal is at least
 //! `1 − γ p_ss` and its off-diagonal row sum at most `γ (1 − p_ss)`), a property every Schur
 //! complement keeps, so Gaussian elimination without pivoting is stable (growth factor ≤ 2)
 //! and no pivot can vanish.
