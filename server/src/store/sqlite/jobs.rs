@@ -77,6 +77,16 @@ fn job_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<JobRow> {
     })
 }
 
+/// [`load_job`] for a job the request names: a missing one is the caller's 404.
+async fn load_existing_job(conn: &mut SqliteConnection, job_id: JobId) -> StoreResult<JobRow> {
+    load_job(conn, job_id.0)
+        .await?
+        .ok_or_else(|| StoreError::NotFound {
+            what: "job",
+            id: job_id.to_string(),
+        })
+}
+
 pub(super) async fn load_job(conn: &mut SqliteConnection, id: i64) -> StoreResult<Option<JobRow>> {
     // Callers that act on the row hold BEGIN IMMEDIATE, so it stays current until commit.
     let row = sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = ?1"))
@@ -259,12 +269,7 @@ pub(super) async fn complete(
     now: i64,
 ) -> StoreResult<CompleteResponse> {
     let mut tx = store.begin_write().await?;
-    let job = load_job(&mut tx, job_id.0)
-        .await?
-        .ok_or_else(|| StoreError::NotFound {
-            what: "job",
-            id: job_id.to_string(),
-        })?;
+    let job = load_existing_job(&mut tx, job_id).await?;
     let token = req.lease_token.to_string();
 
     // Replay: under BEGIN IMMEDIATE no other completion can be in between this read and our
@@ -504,12 +509,7 @@ pub(super) async fn fail(
         check_seconds("wall_seconds", w)?;
     }
     let mut tx = store.begin_write().await?;
-    let job = load_job(&mut tx, job_id.0)
-        .await?
-        .ok_or_else(|| StoreError::NotFound {
-            what: "job",
-            id: job_id.to_string(),
-        })?;
+    let job = load_existing_job(&mut tx, job_id).await?;
     if !holds_lease(&job, req.attempt, &req.lease_token) {
         return Err(fence_error(store, &job, req.attempt, &req.lease_token));
     }
@@ -543,12 +543,7 @@ pub(super) async fn release(
     now: i64,
 ) -> StoreResult<ReleaseResponse> {
     let mut tx = store.begin_write().await?;
-    let job = load_job(&mut tx, job_id.0)
-        .await?
-        .ok_or_else(|| StoreError::NotFound {
-            what: "job",
-            id: job_id.to_string(),
-        })?;
+    let job = load_existing_job(&mut tx, job_id).await?;
     if !holds_lease(&job, req.attempt, &req.lease_token) {
         return match fence_error(store, &job, req.attempt, &req.lease_token) {
             StoreError::JobCancelled(_) => Ok(ReleaseResponse {
