@@ -1,6 +1,7 @@
 //! MLP training throughput on one core: seconds per epoch of 50,000 rows at batch 64 through
 //! 21 → 1000 → 8 (selected-output MSE, the FQE/FQI shape), against a plain GEMM
-//! microbenchmark of exactly the products one such epoch performs, measured in the same run.
+//! microbenchmark of exactly the products one such epoch performs, measured in the same run;
+//! and the structured step (sparse inputs, the selected output only) against the dense one.
 //!
 //! Run: `cargo bench -p ope --bench nn` (prints one JSON object).
 
@@ -126,21 +127,34 @@ fn main() {
         validation_split: 0.0,
         ..FitConfig::default()
     };
+    // Dense and structured epochs alternate, so both see the same machine conditions.
     let mut epoch_s = Vec::new();
+    let mut structured_s = Vec::new();
     let mut model = Mlp::glorot(shape.clone(), 0);
     for rep in 0..REPS + 1 {
-        let t = Instant::now();
-        fit(
-            &mut model,
-            data,
-            &FitConfig {
-                shuffle_seed: rep as u64,
-                ..cfg.clone()
-            },
-        )
-        .expect("fit");
-        if rep > 0 {
-            epoch_s.push(t.elapsed().as_secs_f64()); // rep 0 is warm-up
+        for structured_step in [false, true] {
+            let mut m = Mlp::glorot(shape.clone(), 0);
+            let t = Instant::now();
+            fit(
+                &mut m,
+                data,
+                &FitConfig {
+                    shuffle_seed: rep as u64,
+                    structured_step,
+                    ..cfg.clone()
+                },
+            )
+            .expect("fit");
+            if rep > 0 {
+                // rep 0 is warm-up
+                let s = t.elapsed().as_secs_f64();
+                if structured_step {
+                    structured_s.push(s);
+                } else {
+                    epoch_s.push(s);
+                }
+            }
+            model = m;
         }
     }
     // Prediction throughput over the same rows (FQE's per-iteration forward pass).
@@ -176,6 +190,7 @@ fn main() {
             - (INPUTS * HIDDEN) as f64);
     let epoch = median(epoch_s.clone());
     let gemm = median(gemm_s.clone());
+    let structured = median(structured_s.clone());
     println!(
         "{}",
         serde_json::json!({
@@ -189,6 +204,10 @@ fn main() {
             "gemm_only_epoch_s_median": gemm,
             "gemm_only_gflops": gemm_flop / gemm / 1e9,
             "epoch_vs_gemm_only_time_ratio": epoch / gemm,
+            "structured_epoch_s_median": structured,
+            "structured_epoch_s_all": structured_s,
+            "structured_vs_dense_speedup": epoch / structured,
+            "structured_vs_gemm_only_time_ratio": structured / gemm,
             "predict_rows_per_s": ROWS as f64 / predict_s,
             "threads": 1,
         })

@@ -6,7 +6,7 @@
 //! every length against the declared shapes before handing pointers over; callers never touch
 //! `unsafe`. Products always run single-threaded (`Parallelism::None`): the workers run one
 //! model per core, and a single-threaded product is bit-reproducible.
-#![allow(unsafe_code)] // the only unsafe in `ope`; see the module docs and `matmul`'s SAFETY note.
+#![allow(unsafe_code)] // one of two unsafe modules in `ope` (with `nn::simd`); see the module docs and `matmul`'s SAFETY note.
 
 /// A row-major matrix operand, optionally read transposed.
 #[derive(Debug, Clone, Copy)]

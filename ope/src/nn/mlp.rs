@@ -61,10 +61,10 @@ pub(crate) struct LayerSpan {
 }
 
 impl LayerSpan {
-    fn w_range(&self) -> std::ops::Range<usize> {
+    pub(crate) fn w_range(&self) -> std::ops::Range<usize> {
         self.w..self.w + self.n_in * self.n_out
     }
-    fn b_range(&self) -> std::ops::Range<usize> {
+    pub(crate) fn b_range(&self) -> std::ops::Range<usize> {
         self.b..self.b + self.n_out
     }
 }
@@ -172,84 +172,131 @@ impl Mlp {
             } else {
                 &before[l][..rows * s.n_in]
             };
-            let out = &mut after[0][..rows * s.n_out];
-            matmul(
-                out,
+            dense_forward(
+                s,
+                &self.params,
+                input,
+                &mut after[0][..rows * s.n_out],
                 rows,
-                s.n_out,
-                s.n_in,
-                Operand::plain(input),
-                Operand::plain(&self.params[s.w_range()]),
-                false,
+                l < last,
             );
-            let bias = &self.params[s.b_range()];
-            if l < last {
-                for row in out.chunks_exact_mut(s.n_out) {
-                    for (v, b) in row.iter_mut().zip(bias) {
-                        let z = *v + b;
-                        // Branch-free select: vectorises (a branchy ReLU cost 4× here).
-                        *v = if z > 0.0 { z } else { 0.0 };
-                    }
-                }
-            } else {
-                for row in out.chunks_exact_mut(s.n_out) {
-                    for (v, b) in row.iter_mut().zip(bias) {
-                        *v += b;
-                    }
-                }
-            }
         }
     }
 
     /// Backpropagates the tape's output delta (∂loss/∂output, `rows × outputs`) through the pass last
     /// recorded in `tape` for input `x`, writing ∂loss/∂params into `grad` (overwritten).
     pub(crate) fn backward(&self, x: &[f32], rows: usize, tape: &mut Tape, grad: &mut [f32]) {
-        let n_layers = self.spans.len();
-        for l in (0..n_layers).rev() {
-            let s = self.spans[l];
-            let input: &[f32] = if l == 0 {
-                x
-            } else {
-                &tape.acts[l][..rows * s.n_in]
-            };
-            let delta = &tape.deltas[l][..rows * s.n_out];
-            // dW = inputᵀ · δ
-            matmul(
-                &mut grad[s.w_range()],
-                s.n_in,
-                s.n_out,
-                rows,
-                Operand::t(input),
-                Operand::plain(delta),
-                false,
-            );
-            // db = column sums of δ (chunks_exact + zip so the sum vectorises).
-            let db = &mut grad[s.b_range()];
-            db.fill(0.0);
-            for row in delta.chunks_exact(s.n_out) {
-                for (g, d) in db.iter_mut().zip(row) {
-                    *g += d;
-                }
-            }
-            if l > 0 {
-                let (lower, upper) = tape.deltas.split_at_mut(l);
-                let prev = &mut lower[l - 1][..rows * s.n_in];
-                // δ_prev = (δ · Wᵀ) ⊙ 1[activation > 0]
-                matmul(
-                    prev,
-                    rows,
-                    s.n_in,
-                    s.n_out,
-                    Operand::plain(&upper[0][..rows * s.n_out]),
-                    Operand::t(&self.params[s.w_range()]),
-                    false,
-                );
-                let act = &tape.acts[l][..rows * s.n_in];
-                for (d, a) in prev.iter_mut().zip(act) {
-                    *d = if *a > 0.0 { *d } else { 0.0 };
-                }
+        for l in (0..self.spans.len()).rev() {
+            dense_backward(self.spans[l], l, &self.params, x, rows, tape, grad);
+        }
+    }
+
+    /// The layers' places in the parameter buffer, for the structured training step.
+    pub(crate) fn spans(&self) -> &[LayerSpan] {
+        &self.spans
+    }
+}
+
+/// One dense layer forward: `out = input · W + b`, then ReLU when `relu`.
+pub(crate) fn dense_forward(
+    s: &LayerSpan,
+    params: &[f32],
+    input: &[f32],
+    out: &mut [f32],
+    rows: usize,
+    relu: bool,
+) {
+    matmul(
+        out,
+        rows,
+        s.n_out,
+        s.n_in,
+        Operand::plain(input),
+        Operand::plain(&params[s.w_range()]),
+        false,
+    );
+    add_bias(out, &params[s.b_range()], relu);
+}
+
+/// Adds the bias to every row of `out` and applies ReLU when `relu`.
+pub(crate) fn add_bias(out: &mut [f32], bias: &[f32], relu: bool) {
+    if relu {
+        for row in out.chunks_exact_mut(bias.len()) {
+            for (v, b) in row.iter_mut().zip(bias) {
+                let z = *v + b;
+                // Branch-free select: vectorises (a branchy ReLU cost 4× here).
+                *v = if z > 0.0 { z } else { 0.0 };
             }
         }
+    } else {
+        for row in out.chunks_exact_mut(bias.len()) {
+            for (v, b) in row.iter_mut().zip(bias) {
+                *v += b;
+            }
+        }
+    }
+}
+
+/// Column sums of `delta` (`rows × db.len()`) into `db`: the bias gradient.
+pub(crate) fn bias_gradient(db: &mut [f32], delta: &[f32]) {
+    db.fill(0.0);
+    // chunks_exact + zip so the sum vectorises.
+    for row in delta.chunks_exact(db.len()) {
+        for (g, d) in db.iter_mut().zip(row) {
+            *g += d;
+        }
+    }
+}
+
+/// One dense layer backward (layer `l`, input `x` when `l == 0`): its weight and bias
+/// gradients and, below the first layer, the delta of the layer beneath.
+pub(crate) fn dense_backward(
+    s: LayerSpan,
+    l: usize,
+    params: &[f32],
+    x: &[f32],
+    rows: usize,
+    tape: &mut Tape,
+    grad: &mut [f32],
+) {
+    let input: &[f32] = if l == 0 {
+        x
+    } else {
+        &tape.acts[l][..rows * s.n_in]
+    };
+    let delta = &tape.deltas[l][..rows * s.n_out];
+    // dW = inputᵀ · δ
+    matmul(
+        &mut grad[s.w_range()],
+        s.n_in,
+        s.n_out,
+        rows,
+        Operand::t(input),
+        Operand::plain(delta),
+        false,
+    );
+    bias_gradient(&mut grad[s.b_range()], delta);
+    if l > 0 {
+        let (lower, upper) = tape.deltas.split_at_mut(l);
+        let prev = &mut lower[l - 1][..rows * s.n_in];
+        // δ_prev = (δ · Wᵀ) ⊙ 1[activation > 0]
+        matmul(
+            prev,
+            rows,
+            s.n_in,
+            s.n_out,
+            Operand::plain(&upper[0][..rows * s.n_out]),
+            Operand::t(&params[s.w_range()]),
+            false,
+        );
+        relu_mask(prev, &tape.acts[l][..rows * s.n_in]);
+    }
+}
+
+/// `d ← d ⊙ 1[a > 0]`: backprop through ReLU, given the layer's activations.
+pub(crate) fn relu_mask(d: &mut [f32], act: &[f32]) {
+    for (d, a) in d.iter_mut().zip(act) {
+        *d = if *a > 0.0 { *d } else { 0.0 };
     }
 }
 
@@ -275,7 +322,7 @@ impl Tape {
         t
     }
 
-    fn ensure(&mut self, shape: &MlpShape, rows: usize) {
+    pub(crate) fn ensure(&mut self, shape: &MlpShape, rows: usize) {
         let widths = shape.widths();
         if self.acts.len() != widths.len() || self.rows < rows {
             self.rows = rows.max(self.rows);

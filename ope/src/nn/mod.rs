@@ -16,6 +16,8 @@ mod bytes;
 pub mod gemm;
 mod mlp;
 pub mod rng;
+mod simd;
+mod step;
 mod train;
 
 pub use bytes::{ModelBytesError, MODEL_FORMAT_VERSION};

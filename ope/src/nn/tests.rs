@@ -456,3 +456,132 @@ fn bad_shapes_and_labels_are_typed_errors() {
     );
     assert!(matches!(err, Err(FitError::NonFiniteTarget { row: 1 })));
 }
+
+/// ∂(mean loss)/∂params of one batch over every row through the structured step.
+fn structured_gradient(model: &Mlp, data: TrainSet<'_>) -> Vec<f32> {
+    use super::step::{self, SparseRows, StepPlan, StepScratch};
+    let shape = model.shape().clone();
+    let rows = data.x.len() / shape.inputs;
+    let sparse = SparseRows::if_sparse(data.x, shape.inputs);
+    assert!(sparse.is_some(), "one-hot rows are sparse");
+    let select = match data.targets {
+        Targets::BlockMse {
+            block,
+            select: Some(s),
+            ..
+        } => Some((s, block)),
+        _ => None,
+    };
+    let plan = StepPlan::new(&shape, sparse.as_ref(), select);
+    let idx: Vec<usize> = (0..rows).collect();
+    let mut tape = super::mlp::Tape::new(&shape, rows);
+    let mut scratch = StepScratch::default();
+    step::forward(model, &plan, &idx, data.x, &mut tape, &mut scratch);
+    let (out, delta) = tape.output_and_delta(rows);
+    delta.fill(0.0);
+    let loss = super::train::RowLoss::new(data, shape.outputs);
+    for r in 0..rows {
+        let o = &out[r * shape.outputs..(r + 1) * shape.outputs];
+        let g = &mut delta[r * shape.outputs..(r + 1) * shape.outputs];
+        loss.eval(r, o, Some((g, 1.0 / rows as f64)));
+    }
+    let mut grad = vec![0.0f32; shape.n_params()];
+    step::backward(
+        model,
+        &plan,
+        &idx,
+        data.x,
+        &mut tape,
+        &mut grad,
+        &mut scratch,
+    );
+    grad
+}
+
+#[test]
+fn structured_step_gradient_equals_the_dense_gradient() {
+    let rows = 300;
+    let (x, _) = one_hot_rows(rows, 11);
+    let mut rng = Rng::new(12);
+    let actions: Vec<u32> = (0..rows).map(|_| rng.below(8) as u32).collect();
+    let y1: Vec<f64> = (0..rows).map(|_| rng.next_f64()).collect();
+    let y3: Vec<f64> = (0..rows * 3).map(|_| rng.next_f64()).collect();
+    let w: Vec<f64> = (0..rows).map(|_| 1.0 + rng.below(5) as f64).collect();
+    let cases = [
+        // Q-network: one selected output of eight, weighted rows; one and two hidden layers.
+        (vec![40], 8, 1, Some(&actions[..]), &y1, Some(&w[..])),
+        (vec![24, 16], 8, 1, Some(&actions[..]), &y1, None),
+        // AM-like: a selected 3-wide block of 24.
+        (vec![32], 24, 3, Some(&actions[..]), &y3, None),
+        // Sparse input only: plain regression on a 3-wide output.
+        (vec![32], 3, 3, None, &y3, None),
+    ];
+    for (hidden, outputs, block, select, y, weights) in cases {
+        let mut model = Mlp::glorot(MlpShape::new(21, &hidden, outputs), 5);
+        for p in model.params_mut() {
+            *p += (rng.next_f64() * 0.2 - 0.1) as f32;
+        }
+        let data = TrainSet {
+            x: &x,
+            targets: Targets::BlockMse { block, select, y },
+            weights,
+        };
+        let dense = full_gradient(&model, data).unwrap();
+        let fast = structured_gradient(&model, data);
+        let scale = dense.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+        assert!(scale > 0.0);
+        for (i, (a, b)) in dense.iter().zip(&fast).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-5 * scale,
+                "{hidden:?}→{outputs} param {i}: dense {a} vs structured {b}"
+            );
+        }
+    }
+}
+
+#[test]
+fn structured_fit_tracks_the_dense_fit() {
+    let rows = 2000;
+    let (x, levels) = one_hot_rows(rows, 21);
+    let mut rng = Rng::new(22);
+    let actions: Vec<u32> = (0..rows).map(|_| rng.below(8) as u32).collect();
+    let y: Vec<f64> = levels
+        .iter()
+        .zip(&actions)
+        .map(|(l, a)| q_target(l, *a))
+        .collect();
+    let data = TrainSet {
+        x: &x,
+        targets: Targets::BlockMse {
+            block: 1,
+            select: Some(&actions),
+            y: &y,
+        },
+        weights: None,
+    };
+    let run = |structured_step: bool| {
+        let mut m = Mlp::glorot(MlpShape::new(21, &[64], 8), 0);
+        let cfg = FitConfig {
+            max_epochs: 5,
+            structured_step,
+            ..FitConfig::default()
+        };
+        let report = fit(&mut m, data, &cfg).unwrap();
+        (m, report)
+    };
+    let (dense, dr) = run(false);
+    let (fast, fr) = run(true);
+    assert_eq!(dr.epochs, fr.epochs);
+    for (a, b) in dr.val_loss.iter().zip(&fr.val_loss) {
+        assert!((a - b).abs() <= 1e-4 * a.abs(), "hold-out loss {a} vs {b}");
+    }
+    let worst = dense
+        .params()
+        .iter()
+        .zip(fast.params())
+        .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(worst < 1e-3, "parameters drifted by {worst}");
+    // The structured fit is deterministic on its own.
+    let (again, _) = run(true);
+    assert_eq!(fast.params(), again.params());
+}

@@ -21,6 +21,8 @@
 
 use super::mlp::{Mlp, MlpShape, Tape};
 use super::rng::{derive_seed, Rng};
+use super::simd::{adam_update, AdamStep};
+use super::step::{self, SparseRows, StepPlan, StepScratch};
 
 /// What a network is fitted to.
 #[derive(Debug, Clone, Copy)]
@@ -82,6 +84,10 @@ pub struct FitConfig {
     pub restore_best: RestoreBest,
     /// Seed of the per-epoch shuffles.
     pub shuffle_seed: u64,
+    /// Skip the zero terms of sparse inputs and unread outputs ([`super::step`]): the same
+    /// sums in another order, so results agree with the dense step to rounding. Off only to
+    /// measure or check against the dense step.
+    pub structured_step: bool,
 }
 
 impl Default for FitConfig {
@@ -98,6 +104,7 @@ impl Default for FitConfig {
             patience: 10,
             restore_best: RestoreBest::OnStop,
             shuffle_seed: 0,
+            structured_step: true,
         }
     }
 }
@@ -162,20 +169,29 @@ pub enum FitError {
 }
 
 /// The loss of one row and its gradient with respect to the row's outputs.
-struct RowLoss<'a> {
+pub(crate) struct RowLoss<'a> {
     targets: Targets<'a>,
     weights: Option<&'a [f64]>,
     outputs: usize,
 }
 
-impl RowLoss<'_> {
+impl<'a> RowLoss<'a> {
+    /// The loss of `data`'s targets on a network with `outputs` outputs.
+    pub(crate) fn new(data: TrainSet<'a>, outputs: usize) -> Self {
+        RowLoss {
+            targets: data.targets,
+            weights: data.weights,
+            outputs,
+        }
+    }
+
     fn weight(&self, row: usize) -> f64 {
         self.weights.map_or(1.0, |w| w[row])
     }
 
     /// Loss of `row` given its outputs `out`; when `grad` is given, adds `scale ·
     /// ∂loss/∂out` into it.
-    fn eval(&self, row: usize, out: &[f32], grad: Option<(&mut [f32], f64)>) -> f64 {
+    pub(crate) fn eval(&self, row: usize, out: &[f32], grad: Option<(&mut [f32], f64)>) -> f64 {
         let w = self.weight(row);
         match self.targets {
             Targets::BlockMse { block, select, y } => {
@@ -362,25 +378,17 @@ impl Adam {
         let t = self.t as i32;
         let lr_t =
             (self.lr * (1.0 - self.beta2.powi(t)).sqrt() / (1.0 - self.beta1.powi(t))) as f32;
-        let (b1, b2, eps) = (self.beta1 as f32, self.beta2 as f32, self.epsilon as f32);
-        let (c1, c2) = (1.0 - b1, 1.0 - b2);
-        for (((p, g), m), v) in params
-            .iter_mut()
-            .zip(grad)
-            .zip(self.m.iter_mut())
-            .zip(self.v.iter_mut())
-        {
-            let mi = b1 * *m + c1 * g;
-            let vi = b2 * *v + c2 * g * g;
-            // Flush would-be subnormal moments to zero (see the module docs).
-            *m = if mi.abs() < f32::MIN_POSITIVE {
-                0.0
-            } else {
-                mi
-            };
-            *v = if vi < f32::MIN_POSITIVE { 0.0 } else { vi };
-            *p -= lr_t * *m / (v.sqrt() + eps);
-        }
+        let (b1, b2) = (self.beta1 as f32, self.beta2 as f32);
+        let k = AdamStep {
+            b1,
+            c1: 1.0 - b1,
+            b2,
+            c2: 1.0 - b2,
+            lr_t,
+            eps: self.epsilon as f32,
+        };
+        // Flushes would-be subnormal moments to zero (see the module docs).
+        adam_update(params, grad, &mut self.m, &mut self.v, k);
     }
 }
 
@@ -415,11 +423,7 @@ pub fn fit(model: &mut Mlp, data: TrainSet<'_>, cfg: &FitConfig) -> Result<FitRe
         return Err(FitError::Config("learning rate must be positive"));
     }
     let rows = data.x.len() / inputs;
-    let loss = RowLoss {
-        targets: data.targets,
-        weights: data.weights,
-        outputs: shape.outputs,
-    };
+    let loss = RowLoss::new(data, shape.outputs);
     loss.validate(rows)?;
 
     // Keras: split_at = int(n · (1 − validation_split)); the hold-out is rows[split_at..].
@@ -431,6 +435,21 @@ pub fn fit(model: &mut Mlp, data: TrainSet<'_>, cfg: &FitConfig) -> Result<FitRe
     let has_val = split < rows;
     let batch = cfg.batch_size;
     let outputs = shape.outputs;
+
+    let sparse_rows = cfg
+        .structured_step
+        .then(|| SparseRows::if_sparse(data.x, inputs))
+        .flatten();
+    let select = match data.targets {
+        Targets::BlockMse {
+            block,
+            select: Some(select),
+            ..
+        } if cfg.structured_step => Some((select, block)),
+        _ => None,
+    };
+    let plan = StepPlan::new(&shape, sparse_rows.as_ref(), select);
+    let mut scratch = StepScratch::default();
 
     let mut tape = Tape::new(&shape, batch);
     let mut val_tape = Tape::new(&shape, 0);
@@ -457,10 +476,13 @@ pub fn fit(model: &mut Mlp, data: TrainSet<'_>, cfg: &FitConfig) -> Result<FitRe
         let mut n_batches = 0usize;
         for idx in order.chunks(batch) {
             let n = idx.len();
-            for (dst, &r) in xb.chunks_exact_mut(inputs).zip(idx) {
-                dst.copy_from_slice(&data.x[r * inputs..(r + 1) * inputs]);
+            if plan.needs_dense_input() {
+                for (dst, &r) in xb.chunks_exact_mut(inputs).zip(idx) {
+                    dst.copy_from_slice(&data.x[r * inputs..(r + 1) * inputs]);
+                }
             }
-            model.forward(&xb[..n * inputs], n, &mut tape);
+            let xb = &xb[..n * inputs];
+            step::forward(model, &plan, idx, xb, &mut tape, &mut scratch);
             let (out, delta) = tape.output_and_delta(n);
             delta.fill(0.0);
             let scale = 1.0 / n as f64;
@@ -472,7 +494,7 @@ pub fn fit(model: &mut Mlp, data: TrainSet<'_>, cfg: &FitConfig) -> Result<FitRe
             }
             loss_sum += batch_loss * scale;
             n_batches += 1;
-            model.backward(&xb[..n * inputs], n, &mut tape, &mut grad);
+            step::backward(model, &plan, idx, xb, &mut tape, &mut grad, &mut scratch);
             adam.step(model.params_mut(), &grad);
         }
         report.epochs = epoch + 1;
@@ -556,11 +578,7 @@ pub fn mean_loss(model: &Mlp, data: TrainSet<'_>) -> Result<f64, FitError> {
         });
     }
     let rows = data.x.len() / inputs;
-    let loss = RowLoss {
-        targets: data.targets,
-        weights: data.weights,
-        outputs: model.shape().outputs,
-    };
+    let loss = RowLoss::new(data, model.shape().outputs);
     loss.validate(rows)?;
     if rows == 0 {
         return Ok(0.0);
@@ -580,11 +598,7 @@ pub fn full_gradient(model: &Mlp, data: TrainSet<'_>) -> Result<Vec<f32>, FitErr
         });
     }
     let rows = data.x.len() / inputs;
-    let loss = RowLoss {
-        targets: data.targets,
-        weights: data.weights,
-        outputs: shape.outputs,
-    };
+    let loss = RowLoss::new(data, shape.outputs);
     loss.validate(rows)?;
     let mut tape = Tape::new(&shape, rows);
     model.forward(data.x, rows, &mut tape);
