@@ -119,6 +119,7 @@ impl Scale {
             ground_truth: true,
             convention: Convention::TangWiens2021,
             approximator,
+            networks: Default::default(),
             seed,
             max_attempts: None,
         }

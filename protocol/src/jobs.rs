@@ -34,6 +34,7 @@ use uuid::Uuid;
 
 use crate::datasets::SimulateRequest;
 use crate::ids::{ArtifactHash, JobId, StudyId};
+use crate::networks::NetworkSettings;
 use crate::{Approximator, Convention};
 
 /// What a job computes. Workers may restrict the kinds they claim.
@@ -489,6 +490,10 @@ pub struct TrainCandidatesSpec {
     pub candidates: Vec<u32>,
     /// Seed of every random choice in training.
     pub seed: u64,
+    /// Fit settings of the Q-networks (neural only; the architecture is `layers × units`
+    /// above, the auxiliary widths do not apply).
+    #[serde(default)]
+    pub networks: NetworkSettings,
 }
 
 /// Fit an auxiliary model on the validation dataset: π̂_b for `fit_behavior`, the dynamics
@@ -504,6 +509,9 @@ pub struct FitModelSpec {
     pub approximator: Approximator,
     /// Seed of every random choice in fitting.
     pub seed: u64,
+    /// Size and fit settings of the networks (neural only).
+    #[serde(default)]
+    pub networks: NetworkSettings,
 }
 
 /// Weighted importance sampling of every listed candidate (stage 1 when `stage1 = wis`).
@@ -513,6 +521,10 @@ pub struct WisSpec {
     pub dataset: ArtifactHash,
     /// Data convention.
     pub convention: Convention,
+    /// Tabular or neural behaviour model and candidates. Absent in specs planned before the
+    /// field existed: the worker then reads it off the behaviour model's format.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub approximator: Option<Approximator>,
     /// The π̂_b artifact from `fit_behavior`.
     pub behavior_model: ArtifactHash,
     /// Softening of each greedy candidate: π̃(a|s) = 1 − ε on its action, ε/(n−1) elsewhere.
@@ -553,6 +565,9 @@ pub struct FqeSpec {
     pub seed: u64,
     /// The candidate.
     pub candidate: CandidatePolicy,
+    /// Size and fit settings of the Q-network (neural only).
+    #[serde(default)]
+    pub networks: NetworkSettings,
 }
 
 /// Weighted doubly robust estimate of one candidate with FQE's Q̂ as the control variate.
@@ -708,6 +723,7 @@ mod tests {
                 candidate: 3,
                 policy: h.clone(),
             },
+            networks: NetworkSettings::default(),
         });
         let v = serde_json::to_value(&spec).unwrap();
         assert_eq!(v["kind"], "fqe");

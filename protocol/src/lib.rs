@@ -16,6 +16,7 @@
 //! - [`ids`]: identifiers and the content hash newtype;
 //! - [`error`]: the error body and its stable codes;
 //! - [`jobs`]: job kinds and states, claim/heartbeat/complete/fail, each kind's spec and result;
+//! - [`networks`]: the neural network settings a study carries into its jobs;
 //! - [`studies`]: the study spec, status, gate decision and report;
 //! - [`datasets`]: dataset upload and simulation requests and the dataset summary.
 //!
@@ -45,6 +46,7 @@ pub mod datasets;
 pub mod error;
 pub mod ids;
 pub mod jobs;
+pub mod networks;
 pub mod studies;
 
 pub use error::{ErrorBody, ErrorDetail};

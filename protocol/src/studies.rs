@@ -23,6 +23,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::ids::{ArtifactHash, StudyId};
 use crate::jobs::{JobKind, JobState};
+use crate::networks::NetworkSettings;
 use crate::{Approximator, Convention};
 
 /// An estimator a selection plan can name.
@@ -99,6 +100,10 @@ pub struct StudySpec {
     /// Tabular or neural models for training and estimation.
     #[serde(default)]
     pub approximator: Approximator,
+    /// Sizes and fit settings of the neural networks (default: the reference study's;
+    /// ignored by tabular studies).
+    #[serde(default)]
+    pub networks: NetworkSettings,
     /// Seed of every stochastic step of the study.
     #[serde(default)]
     pub seed: u64,
@@ -416,6 +421,7 @@ mod tests {
         assert_eq!(spec.selection.horizon, 20);
         assert_eq!(spec.convention, Convention::Native);
         assert!(!spec.ground_truth);
+        assert!(spec.networks.is_default());
         let tw: Convention = serde_json::from_str("\"tang-wiens-2021\"").unwrap();
         assert_eq!(tw, Convention::TangWiens2021);
     }

@@ -91,6 +91,7 @@ async fn setup(dir: &std::path::Path, jobs: usize) -> Arc<Coordinator> {
         ground_truth: false,
         convention: Convention::Native,
         approximator: Approximator::Neural,
+        networks: Default::default(),
         seed: 0,
         max_attempts: None,
     };

@@ -80,13 +80,21 @@ pub struct AuxKey {
 
 impl AuxKey {
     /// The model of `kind` a study with this spec needs (fitted on its validation data).
+    ///
+    /// A neural study's network settings are part of the key, so models of different sizes
+    /// are never shared; they are left out when they are the defaults (and for tabular
+    /// studies, which ignore them), which keeps the keys of models stored before the settings
+    /// existed.
     pub fn new(kind: JobKind, spec: &StudySpec) -> Self {
-        let settings = serde_json::json!({
+        let mut settings = serde_json::json!({
             "approximator": spec.approximator,
             "convention": spec.convention,
             "seed": spec.seed,
-        })
-        .to_string();
+        });
+        if spec.approximator == Approximator::Neural && !spec.networks.is_default() {
+            settings["networks"] = serde_json::json!(spec.networks);
+        }
+        let settings = settings.to_string();
         AuxKey {
             kind,
             dataset: spec.validation_dataset.clone(),
@@ -193,6 +201,9 @@ pub fn plan(spec: &StudySpec) -> Result<Plan, PlanError> {
             format!("must be in 1..={MAX_ITERATIONS}"),
         ));
     }
+    spec.networks
+        .validate()
+        .map_err(|e| bad(format!("networks.{}", e.field), e.message))?;
 
     let mut candidates = Vec::new();
     let configs = train_configs(spec);
@@ -604,6 +615,7 @@ pub fn build_spec(
                 snapshots: grid.snapshots.clone(),
                 candidates: c.candidates.clone(),
                 seed: spec.seed,
+                networks: spec.networks.clone(),
             })
         }
         JobKind::FitBehavior | JobKind::FitAmModels => {
@@ -612,6 +624,7 @@ pub fn build_spec(
                 convention: spec.convention,
                 approximator: spec.approximator,
                 seed: spec.seed,
+                networks: spec.networks.clone(),
             };
             if job.kind == JobKind::FitBehavior {
                 JobSpec::FitBehavior(m)
@@ -622,6 +635,7 @@ pub fn build_spec(
         JobKind::Wis => JobSpec::Wis(WisSpec {
             dataset,
             convention: spec.convention,
+            approximator: Some(spec.approximator),
             behavior_model: inputs
                 .behavior_model
                 .clone()
@@ -647,6 +661,7 @@ pub fn build_spec(
             horizon: sel.horizon,
             seed: spec.seed,
             candidate: policy_of(candidate()?)?,
+            networks: spec.networks.clone(),
         }),
         JobKind::WdrFqe => JobSpec::WdrFqe(WdrFqeSpec {
             dataset,
@@ -716,6 +731,7 @@ mod tests {
             ground_truth: true,
             convention: Convention::Native,
             approximator: Approximator::Neural,
+            networks: Default::default(),
             seed: 0,
             max_attempts: None,
         }
@@ -772,6 +788,82 @@ mod tests {
             g.learning_rates = vec![1e-3, -1.0];
         }
         assert_eq!(plan(&s).unwrap_err().field, "candidates.learning_rates[1]");
+    }
+
+    #[test]
+    fn network_settings_reach_every_fitting_job_and_the_aux_key() {
+        use opesel_protocol::networks::NetworkSettings;
+        let mut s = paper_spec();
+        let default_key = AuxKey::new(JobKind::FitBehavior, &s);
+        // Default settings keep the key models stored before the settings existed had.
+        assert_eq!(
+            default_key.settings,
+            r#"{"approximator":"neural","convention":"native","seed":0}"#
+        );
+        s.networks = NetworkSettings {
+            auxiliary_hidden: vec![32, 16],
+            auxiliary_learning_rate: 3e-3,
+            max_epochs: 7,
+            patience: 2,
+            batch_size: 128,
+            merge_rows: true,
+            warm_start: false,
+        };
+        let small_key = AuxKey::new(JobKind::FitBehavior, &s);
+        assert_ne!(
+            small_key, default_key,
+            "models of other sizes are not shared"
+        );
+        assert!(small_key.settings.contains("\"auxiliary_hidden\":[32,16]"));
+
+        let p = plan(&s).unwrap();
+        let h = ArtifactHash::parse(&"c".repeat(64)).unwrap();
+        let inputs = SpecInputs {
+            policies: vec![Some(h.clone()); p.candidates.len()],
+            behavior_model: Some(h.clone()),
+            am_model: Some(h.clone()),
+            q_model: Some(h),
+        };
+        let build = |key: &str, kind, candidate| {
+            build_spec(
+                &s,
+                &PlannedJobRef {
+                    key,
+                    kind,
+                    candidate,
+                },
+                &inputs,
+            )
+            .unwrap()
+        };
+        match build("train:3", JobKind::TrainCandidates, None) {
+            JobSpec::TrainCandidates(t) => assert_eq!(t.networks, s.networks),
+            other => panic!("{other:?}"),
+        }
+        for kind in [JobKind::FitBehavior, JobKind::FitAmModels] {
+            match build("aux", kind, None) {
+                JobSpec::FitBehavior(m) | JobSpec::FitAmModels(m) => {
+                    assert_eq!(m.networks, s.networks)
+                }
+                other => panic!("{other:?}"),
+            }
+        }
+        match build("fqe:5", JobKind::Fqe, Some(5)) {
+            JobSpec::Fqe(f) => assert_eq!(f.networks, s.networks),
+            other => panic!("{other:?}"),
+        }
+        match build("wis", JobKind::Wis, None) {
+            JobSpec::Wis(w) => assert_eq!(w.approximator, Some(Approximator::Neural)),
+            other => panic!("{other:?}"),
+        }
+
+        s.networks.auxiliary_hidden = vec![0];
+        assert_eq!(plan(&s).unwrap_err().field, "networks.auxiliary_hidden[0]");
+        s.networks = NetworkSettings {
+            patience: 0,
+            ..NetworkSettings::default()
+        };
+        assert_eq!(plan(&s).unwrap_err().field, "networks.patience");
     }
 
     #[test]

@@ -139,6 +139,7 @@ pub fn tabular_spec(
         ground_truth: true,
         convention: Convention::Native,
         approximator: Approximator::Tabular,
+        networks: Default::default(),
         seed: 7,
         max_attempts: None,
     }

@@ -175,6 +175,7 @@ mod tests {
         let spec = JobSpec::Wis(WisSpec {
             dataset: hash('a'),
             convention: Convention::Native,
+            approximator: None,
             behavior_model: hash('b'),
             epsilon: 0.01,
             candidates: vec![

@@ -200,6 +200,7 @@ impl Api {
             ground_truth: true,
             convention: Convention::Native,
             approximator: Approximator::Tabular,
+            networks: Default::default(),
             seed: 7,
             max_attempts: Some(3),
         };

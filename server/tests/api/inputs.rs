@@ -157,6 +157,30 @@ async fn invalid_inputs_get_4xx_naming_the_field() {
         unprocessable,
         Some("convention"),
     );
+    with(
+        "auxiliary width",
+        &|s| s["networks"] = json!({"auxiliary_hidden": [32, 0]}),
+        unprocessable,
+        Some("networks.auxiliary_hidden[1]"),
+    );
+    with(
+        "max epochs",
+        &|s| s["networks"] = json!({"max_epochs": 0}),
+        unprocessable,
+        Some("networks.max_epochs"),
+    );
+    with(
+        "auxiliary learning rate type",
+        &|s| s["networks"] = json!({"auxiliary_learning_rate": "fast"}),
+        unprocessable,
+        Some("networks.auxiliary_learning_rate"),
+    );
+    with(
+        "small networks",
+        &|s| s["networks"] = json!({"auxiliary_hidden": [16], "max_epochs": 3}),
+        StatusCode::CREATED,
+        None,
+    );
     with("the valid spec itself", &|_| {}, StatusCode::CREATED, None);
     for (label, spec, want, field) in &cases {
         let (s, v) = app.post("/v1/studies", spec).await;

@@ -37,8 +37,8 @@ impl JobRunner for OpeRunner {
     ) -> Result<JobOutput, JobError> {
         cancel.check()?;
         use Approximator::{Neural, Tabular};
-        // A WIS spec names no approximator: the behaviour model's format says which one the
-        // study uses (one approximator per study), and the candidates follow it.
+        // A WIS spec planned before it named its approximator: the behaviour model's format
+        // says which one the study uses (one approximator per study).
         match spec {
             JobSpec::GenerateDataset(s) => generate::run(s),
             JobSpec::GroundTruth(s) => ground_truth::run(s, inputs, cancel),
@@ -66,7 +66,10 @@ impl JobRunner for OpeRunner {
                 Tabular => tabular::wdr_fqe(s, inputs),
                 Neural => neural::wdr_fqe(s, inputs),
             },
-            JobSpec::Wis(s) => match common::behavior_approximator(inputs, &s.behavior_model)? {
+            JobSpec::Wis(s) => match s.approximator.map_or_else(
+                || common::behavior_approximator(inputs, &s.behavior_model),
+                Ok,
+            )? {
                 Tabular => tabular::wis_all(s, inputs, cancel),
                 Neural => neural::wis_all(s, inputs, cancel),
             },

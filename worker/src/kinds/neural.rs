@@ -1,6 +1,7 @@
-//! The neural approximator's kinds, on `ope::neural` with the reference study's network
-//! settings (spec §3.1 and §4): FQI candidates of the requested architecture; π̂_b, AM's models
-//! and FQE's Q̂ as one hidden layer of 1000 units with Adam 1e-3, whatever the candidate.
+//! The neural approximator's kinds, on `ope::neural` with the network settings the job spec
+//! carries ([`NetworkSettings`], by default the reference study's, spec §3.1 and §4): FQI
+//! candidates of the requested architecture; π̂_b, AM's models and FQE's Q̂ of the auxiliary
+//! widths (one hidden layer of 1000 units with Adam 1e-3 by default), whatever the candidate.
 //!
 //! Each job's seed drives its shuffles; the Glorot initialisation uses seed 0 for every fit,
 //! as the reference reset its seed before building each network.
@@ -8,24 +9,20 @@
 use ope::dataset::{Convention, Dataset, Transitions};
 use ope::neural::{
     am_score, fit_am, fit_behaviour, fqe, fqi, wdr, wis, BehaviourModel, EpisodeSlots, FqeConfig,
-    FqeShared, FqiConfig, NetSettings, NeuralError,
+    FqeShared, FqiConfig, NetSettings, NeuralError, Speedups,
 };
-use ope::nn::{FitReport, Mlp, MlpShape};
+use ope::nn::{FitConfig, FitReport, Mlp};
 use opesel_protocol::jobs::{
     AmSpec, CandidatePolicy, CandidateScore, FitModelSpec, FqeSpec, JobResult, TrainCandidatesSpec,
     TrainedPolicy, WdrFqeSpec, WisSpec,
 };
+use opesel_protocol::networks::NetworkSettings;
 use opesel_protocol::{Approximator, ArtifactHash};
 
 use super::common;
 use crate::artifacts::{decode_neural_am, encode_neural_am, Policy};
 use crate::runner::{JobInputs, JobOutput, OutputArtifacts};
 use crate::{CancelFlag, JobError};
-
-/// Units of the one hidden layer of every auxiliary network (π̂_b, AM, FQE).
-const AUX_UNITS: usize = 1000;
-/// Adam learning rate of every auxiliary network.
-const AUX_LEARNING_RATE: f64 = 1e-3;
 
 fn convention(c: opesel_protocol::Convention) -> Convention {
     match c {
@@ -38,10 +35,47 @@ fn invalid(what: &'static str) -> impl Fn(NeuralError) -> JobError {
     move |e| JobError::InvalidInput(format!("{what}: {e}"))
 }
 
-fn aux_net(seed: u64) -> NetSettings {
-    let mut net = NetSettings::one_layer(AUX_UNITS, AUX_LEARNING_RATE);
-    net.fit.shuffle_seed = seed;
-    net
+/// Refuses settings the coordinator would have rejected (a spec that bypassed it).
+fn check_networks(n: &NetworkSettings) -> Result<(), JobError> {
+    n.validate()
+        .map_err(|e| JobError::InvalidInput(format!("networks.{e}")))
+}
+
+/// The fit settings of every network of the job: the common Keras settings with the spec's
+/// epochs, patience and batch size.
+fn fit_config(n: &NetworkSettings, learning_rate: f64, shuffle_seed: u64) -> FitConfig {
+    FitConfig {
+        learning_rate,
+        max_epochs: n.max_epochs as usize,
+        patience: n.patience as usize,
+        batch_size: n.batch_size as usize,
+        shuffle_seed,
+        ..FitConfig::default()
+    }
+}
+
+/// A network with the given hidden widths and the spec's fit settings.
+fn net_settings(n: &NetworkSettings, hidden: Vec<usize>, lr: f64, seed: u64) -> NetSettings {
+    NetSettings {
+        hidden,
+        fit: fit_config(n, lr, seed),
+        init_seed: 0,
+    }
+}
+
+/// The auxiliary network (π̂_b, AM's models, FQE's Q̂) of the spec.
+fn aux_net(n: &NetworkSettings, seed: u64) -> NetSettings {
+    let hidden = n.auxiliary_hidden.iter().map(|&u| u as usize).collect();
+    net_settings(n, hidden, n.auxiliary_learning_rate, seed)
+}
+
+/// Distinct-row prediction is exact and always on; the approximate speed-ups as asked.
+fn speedups(n: &NetworkSettings) -> Speedups {
+    Speedups {
+        distinct_rows: true,
+        merge_rows: n.merge_rows,
+        warm_start: n.warm_start,
+    }
 }
 
 struct Prepared {
@@ -88,10 +122,9 @@ fn behaviour(
     hash: &ArtifactHash,
     p: &Prepared,
 ) -> Result<BehaviourModel, JobError> {
-    let widths = MlpShape::new(p.dataset.feature_dim, &[AUX_UNITS], p.dataset.n_actions);
     let net = Mlp::from_bytes(inputs.bytes(hash)?)
         .map_err(|e| JobError::InvalidInput(format!("behaviour model: {e}")))?;
-    if net.shape().inputs != widths.inputs || net.shape().outputs != widths.outputs {
+    if net.shape().inputs != p.dataset.feature_dim || net.shape().outputs != p.dataset.n_actions {
         return Err(JobError::InvalidInput(
             "behaviour model does not fit the data's features and actions".into(),
         ));
@@ -128,6 +161,7 @@ pub(crate) fn train_candidates(
             spec.learning_rate
         )));
     }
+    check_networks(&spec.networks)?;
     let p = prepare(inputs, &spec.dataset, spec.convention)?;
     cancel.check()?;
     let mut cfg = FqiConfig::paper(
@@ -135,6 +169,13 @@ pub(crate) fn train_candidates(
         spec.learning_rate,
         p.convention,
     );
+    cfg.net = net_settings(
+        &spec.networks,
+        vec![spec.units as usize; spec.layers as usize],
+        spec.learning_rate,
+        0,
+    );
+    cfg.speedups = speedups(&spec.networks);
     cfg.iterations = spec.iterations as usize;
     cfg.snapshots = spec.snapshots.iter().map(|&k| k as usize).collect();
     cfg.gamma = p.dataset.gamma;
@@ -161,9 +202,14 @@ pub(crate) fn train_candidates(
 
 /// `fit_behavior`: the softmax classifier π̂_b.
 pub(crate) fn fit_behavior(spec: &FitModelSpec, inputs: &JobInputs) -> Result<JobOutput, JobError> {
+    check_networks(&spec.networks)?;
     let p = prepare(inputs, &spec.dataset, spec.convention)?;
-    let model = fit_behaviour(&p.tr, p.dataset.n_actions, &aux_net(spec.seed))
-        .map_err(invalid("behaviour model"))?;
+    let model = fit_behaviour(
+        &p.tr,
+        p.dataset.n_actions,
+        &aux_net(&spec.networks, spec.seed),
+    )
+    .map_err(invalid("behaviour model"))?;
     let mut artifacts = OutputArtifacts::new();
     let model = artifacts.add(model.net.to_bytes());
     Ok(JobOutput {
@@ -214,12 +260,13 @@ pub(crate) fn fit_am_models(
     spec: &FitModelSpec,
     inputs: &JobInputs,
 ) -> Result<JobOutput, JobError> {
+    check_networks(&spec.networks)?;
     let p = prepare(inputs, &spec.dataset, spec.convention)?;
     let models = fit_am(
         &p.tr,
         p.dataset.n_actions,
         p.convention,
-        &aux_net(spec.seed),
+        &aux_net(&spec.networks, spec.seed),
     )
     .map_err(invalid("AM models"))?;
     let mut artifacts = OutputArtifacts::new();
@@ -270,9 +317,12 @@ pub(crate) fn fqe_one(
             "FQE needs a horizon of at least 1".into(),
         ));
     }
+    check_networks(&spec.networks)?;
     let p = prepare(inputs, &spec.dataset, spec.convention)?;
     let net = q_network(inputs, &spec.candidate, &p)?;
     let mut cfg = FqeConfig::paper(p.convention);
+    cfg.net = aux_net(&spec.networks, 0);
+    cfg.speedups = speedups(&spec.networks);
     cfg.iterations = spec.horizon as usize;
     cfg.gamma = p.dataset.gamma;
     cfg.n_actions = p.dataset.n_actions;

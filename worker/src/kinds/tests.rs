@@ -63,6 +63,7 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
             snapshots: snapshots.clone(),
             candidates: candidates.clone(),
             seed: 0,
+            networks: Default::default(),
         }),
     )
     .unwrap() else {
@@ -80,6 +81,7 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
         convention: Convention::Native,
         approximator: Approximator::Tabular,
         seed: 0,
+        networks: Default::default(),
     };
     let JobResult::FitBehavior { model: pi_b } =
         run(&mut store, JobSpec::FitBehavior(fit.clone())).unwrap()
@@ -96,6 +98,7 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
         JobSpec::Wis(WisSpec {
             dataset: val.clone(),
             convention: Convention::Native,
+            approximator: None,
             behavior_model: pi_b.clone(),
             epsilon: 0.01,
             candidates: cands.clone(),
@@ -181,6 +184,7 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
                 horizon: opts.fqe_iterations as u32,
                 seed: 0,
                 candidate: c.clone(),
+                networks: Default::default(),
             }),
         )
         .unwrap()
@@ -228,6 +232,7 @@ fn bad_specs_are_invalid_input_not_panics() {
             snapshots,
             candidates,
             seed: 0,
+            networks: Default::default(),
         })
     };
     for bad in [
@@ -247,6 +252,7 @@ fn bad_specs_are_invalid_input_not_panics() {
             convention: Convention::Native,
             approximator: Approximator::Tabular,
             seed: 0,
+            networks: Default::default(),
         }),
     )
     .unwrap_err();
@@ -286,6 +292,7 @@ fn neural_candidates_flow_through_behaviour_wis_and_ground_truth() {
             snapshots: vec![1, 2],
             candidates: vec![0, 1],
             seed: 3,
+            networks: Default::default(),
         }),
     )
     .unwrap() else {
@@ -306,6 +313,7 @@ fn neural_candidates_flow_through_behaviour_wis_and_ground_truth() {
             convention: Convention::Native,
             approximator: Approximator::Neural,
             seed: 0,
+            networks: Default::default(),
         }),
     )
     .unwrap() else {
@@ -316,6 +324,7 @@ fn neural_candidates_flow_through_behaviour_wis_and_ground_truth() {
         JobSpec::Wis(WisSpec {
             dataset: val.clone(),
             convention: Convention::Native,
+            approximator: None,
             behavior_model: pi_b,
             epsilon: 0.01,
             candidates: cands.clone(),
@@ -363,4 +372,104 @@ fn neural_candidates_flow_through_behaviour_wis_and_ground_truth() {
     )
     .unwrap_err();
     assert!(!err.retryable(), "{err}");
+}
+
+#[test]
+fn neural_networks_take_the_sizes_the_spec_asks_for() {
+    use opesel_protocol::networks::NetworkSettings;
+    let mut store = JobInputs::new();
+    let train = simulate(&mut store, 1, 30);
+    let val = simulate(&mut store, 2, 30);
+    let small = NetworkSettings {
+        auxiliary_hidden: vec![12, 6],
+        auxiliary_learning_rate: 3e-3,
+        max_epochs: 2,
+        patience: 1,
+        batch_size: 32,
+        merge_rows: true,
+        warm_start: true,
+    };
+    let JobResult::TrainCandidates { policies } = run(
+        &mut store,
+        JobSpec::TrainCandidates(TrainCandidatesSpec {
+            dataset: train,
+            convention: Convention::Native,
+            approximator: Approximator::Neural,
+            layers: 2,
+            units: 9,
+            learning_rate: 1e-3,
+            iterations: 2,
+            snapshots: vec![2],
+            candidates: vec![0],
+            seed: 3,
+            networks: small.clone(),
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+    let hidden_of = |store: &JobInputs, h: &ArtifactHash| {
+        ope::nn::Mlp::from_bytes(store.bytes(h).unwrap())
+            .unwrap()
+            .shape()
+            .hidden
+            .clone()
+    };
+    // The candidate's architecture is the grid's, not the auxiliary one.
+    assert_eq!(hidden_of(&store, &policies[0].policy), vec![9, 9]);
+    let candidate = CandidatePolicy {
+        candidate: 0,
+        policy: policies[0].policy.clone(),
+    };
+    let fit = FitModelSpec {
+        dataset: val.clone(),
+        convention: Convention::Native,
+        approximator: Approximator::Neural,
+        seed: 0,
+        networks: small.clone(),
+    };
+    let JobResult::FitBehavior { model } =
+        run(&mut store, JobSpec::FitBehavior(fit.clone())).unwrap()
+    else {
+        panic!("wrong result")
+    };
+    assert_eq!(hidden_of(&store, &model), vec![12, 6]);
+    let JobResult::FitAmModels { model } = run(&mut store, JobSpec::FitAmModels(fit)).unwrap()
+    else {
+        panic!("wrong result")
+    };
+    let am = crate::artifacts::decode_neural_am(store.bytes(&model).unwrap()).unwrap();
+    assert_eq!(am.dynamics.shape().hidden, vec![12, 6]);
+    assert_eq!(am.reward.shape().hidden, vec![12, 6]);
+    let fqe_spec = |networks: NetworkSettings| {
+        JobSpec::Fqe(FqeSpec {
+            dataset: val.clone(),
+            convention: Convention::Native,
+            approximator: Approximator::Neural,
+            horizon: 2,
+            seed: 0,
+            candidate: candidate.clone(),
+            networks,
+        })
+    };
+    let JobResult::Fqe { q_model, score } = run(&mut store, fqe_spec(small.clone())).unwrap()
+    else {
+        panic!("wrong result")
+    };
+    assert!(score.is_finite());
+    assert_eq!(hidden_of(&store, &q_model), vec![12, 6]);
+
+    // Settings that bypassed the coordinator's validation are invalid input naming the field.
+    let err = run(
+        &mut store,
+        fqe_spec(NetworkSettings {
+            max_epochs: 0,
+            ..small
+        }),
+    )
+    .unwrap_err();
+    match err {
+        JobError::InvalidInput(m) => assert!(m.contains("networks.max_epochs"), "{m}"),
+        other => panic!("{other}"),
+    }
 }
