@@ -1,11 +1,15 @@
 //! Claim + complete throughput of the coordinator on one SQLite file.
 //!
 //! 16 concurrent clients on loopback each loop {claim, complete} over HTTP until no job is
-//! left; the baseline is the same loop calling the store directly (no HTTP), in the same run.
-//! Prints one JSON object: jobs/s for both, their ratio, and claim latency percentiles.
+//! left; the same loop also runs calling the store directly (no HTTP). Each runs twice in the
+//! same process: with group commit (the default `max_write_batch`) and with
+//! `max_write_batch = 1`, the baseline where every request is its own transaction and fsync.
+//! Prints one JSON object: jobs/s, claim latency percentiles and the mean write batch of each
+//! run, and the ratios group-commit/baseline and HTTP/direct.
 //!
 //! `cargo bench -p opesel-server --bench claim_throughput` (JOBS=n to change the job count).
 
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -24,9 +28,10 @@ const CLIENTS: usize = 16;
 const TOKEN: &str = "bench";
 
 /// A coordinator with `jobs` AM jobs available (uploaded policies, AM models fitted).
-async fn setup(dir: &std::path::Path, jobs: usize) -> Arc<Coordinator> {
+async fn setup(dir: &std::path::Path, jobs: usize, max_write_batch: usize) -> Arc<Coordinator> {
     let config = Config {
         tokens: vec![TOKEN.into()],
+        max_write_batch,
         ..Config::default()
     };
     let c = Coordinator::open(&dir.join("bench.db"), config, Arc::new(SystemClock))
@@ -171,15 +176,48 @@ struct Run {
     jobs: usize,
     seconds: f64,
     claim_latencies: Vec<Duration>,
+    /// Write requests per group-committed transaction (one fsync each) over the run.
+    mean_write_batch: f64,
+    /// CPU seconds the whole process (server, clients, SQLite) used during the run.
+    cpu_seconds: f64,
+}
+
+/// CPU time (user + system) of this process so far, from /proc (Linux; 0 elsewhere).
+fn process_cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = stat.rsplit(')').next().unwrap_or("");
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    // Clock ticks are 100 per second on every Linux configuration that matters here.
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+/// Mean requests per write transaction since `before` = (batches, requests).
+fn mean_batch(c: &Coordinator, before: (u64, u64)) -> f64 {
+    let b = c.metrics.write_batches.load(Ordering::Relaxed) - before.0;
+    let r = c.metrics.write_batch_requests.load(Ordering::Relaxed) - before.1;
+    r as f64 / b.max(1) as f64
+}
+
+fn batch_counters(c: &Coordinator) -> (u64, u64) {
+    (
+        c.metrics.write_batches.load(Ordering::Relaxed),
+        c.metrics.write_batch_requests.load(Ordering::Relaxed),
+    )
 }
 
 async fn run_http(c: Arc<Coordinator>) -> Run {
+    let before = batch_counters(&c);
+    let cpu = process_cpu_seconds();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
         .await
         .expect("bind");
     let base = format!("http://{}", listener.local_addr().expect("addr"));
     let server = tokio::spawn(opesel_server::serve_with(
-        c,
+        c.clone(),
         listener,
         std::future::pending(),
     ));
@@ -236,10 +274,14 @@ async fn run_http(c: Arc<Coordinator>) -> Run {
         jobs,
         seconds,
         claim_latencies,
+        mean_write_batch: mean_batch(&c, before),
+        cpu_seconds: process_cpu_seconds() - cpu,
     }
 }
 
 async fn run_direct(c: Arc<Coordinator>) -> Run {
+    let before = batch_counters(&c);
+    let cpu = process_cpu_seconds();
     let start = Instant::now();
     let mut tasks = Vec::new();
     for w in 0..CLIENTS {
@@ -280,6 +322,8 @@ async fn run_direct(c: Arc<Coordinator>) -> Run {
         jobs,
         seconds: start.elapsed().as_secs_f64(),
         claim_latencies,
+        mean_write_batch: mean_batch(&c, before),
+        cpu_seconds: process_cpu_seconds() - cpu,
     }
 }
 
@@ -294,6 +338,9 @@ fn summary(mut r: Run) -> serde_json::Value {
             "p99": percentile(&r.claim_latencies, 0.99),
             "max": percentile(&r.claim_latencies, 1.0),
         },
+        "mean_write_batch": r.mean_write_batch,
+        "cpu_ms_per_job": r.cpu_seconds * 1e3 / r.jobs.max(1) as f64,
+        "cpu_utilisation": r.cpu_seconds / r.seconds,
     })
 }
 
@@ -307,23 +354,35 @@ fn main() {
         .build()
         .expect("runtime");
     rt.block_on(async {
-        let d1 = tempfile::tempdir().expect("tempdir");
-        let direct = run_direct(setup(d1.path(), jobs).await).await;
-        let d2 = tempfile::tempdir().expect("tempdir");
-        let http = run_http(setup(d2.path(), jobs).await).await;
-        // The AM jobs, then the one FQE job the gate (alpha = 1) enqueues.
-        assert_eq!(direct.jobs, jobs + 1);
-        assert_eq!(http.jobs, jobs + 1);
-        let (d, h) = (summary(direct), summary(http));
-        let ratio = h["jobs_per_second"].as_f64().unwrap_or(0.0)
-            / d["jobs_per_second"].as_f64().unwrap_or(1.0);
+        let grouped = Config::default().max_write_batch;
+        let mut runs = serde_json::Map::new();
+        for (name, http, batch) in [
+            ("direct_unbatched", false, 1),
+            ("direct", false, grouped),
+            ("http_unbatched", true, 1),
+            ("http", true, grouped),
+        ] {
+            let dir = tempfile::tempdir().expect("tempdir");
+            let c = setup(dir.path(), jobs, batch).await;
+            let r = if http {
+                run_http(c).await
+            } else {
+                run_direct(c).await
+            };
+            // The AM jobs, then the one FQE job the gate (alpha = 1) enqueues.
+            assert_eq!(r.jobs, jobs + 1, "{name}");
+            runs.insert(name.into(), summary(r));
+        }
+        let rate = |k: &str| runs[k]["jobs_per_second"].as_f64().unwrap_or(0.0);
         let out = json!({
             "bench": "claim_throughput",
             "clients": CLIENTS,
             "synchronous": "FULL",
-            "http": h,
-            "baseline_direct_store": d,
-            "http_over_direct": ratio,
+            "max_write_batch": grouped,
+            "runs": runs,
+            "direct_group_commit_over_unbatched": rate("direct") / rate("direct_unbatched"),
+            "http_group_commit_over_unbatched": rate("http") / rate("http_unbatched"),
+            "http_over_direct": rate("http") / rate("direct"),
             "target_jobs_per_second": 2000,
         });
         println!("{}", serde_json::to_string_pretty(&out).unwrap_or_default());

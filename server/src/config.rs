@@ -52,6 +52,9 @@ pub struct Config {
     pub max_body_bytes: usize,
     /// Largest simulation a `POST /v1/datasets/simulate` may ask for.
     pub max_simulated_episodes: u32,
+    /// Most write requests committed together in one transaction (group commit); 1 gives
+    /// every request its own transaction and fsync.
+    pub max_write_batch: usize,
 }
 
 impl Default for Config {
@@ -68,6 +71,7 @@ impl Default for Config {
             max_upload_bytes: 1 << 30,
             max_body_bytes: 4 << 20,
             max_simulated_episodes: 1_000_000,
+            max_write_batch: 64,
         }
     }
 }

@@ -72,6 +72,7 @@ impl Coordinator {
             heartbeat_interval_ms: config.heartbeat_interval_ms,
             default_max_attempts: config.default_max_attempts,
             backoff: config.backoff,
+            max_write_batch: config.max_write_batch,
         };
         let store = SqliteStore::open(db, settings, metrics.clone()).await?;
         Ok(Self::with_store(Arc::new(store), config, clock, metrics))

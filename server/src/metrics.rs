@@ -28,6 +28,10 @@ pub struct Metrics {
     pub sqlite_busy: AtomicU64,
     /// Requests answered with a 5xx.
     pub server_errors: AtomicU64,
+    /// Write transactions committed by the group-commit writer (each one fsync).
+    pub write_batches: AtomicU64,
+    /// Write requests those transactions carried (÷ batches = mean batch size).
+    pub write_batch_requests: AtomicU64,
 }
 
 impl Metrics {
@@ -39,7 +43,7 @@ impl Metrics {
     /// Renders the counters, and the given per-state job counts, as Prometheus text.
     pub fn render(&self, jobs_by_state: &[(String, u64)]) -> String {
         let mut out = String::new();
-        let counters: [(&str, &str, &AtomicU64); 10] = [
+        let counters: [(&str, &str, &AtomicU64); 12] = [
             ("opesel_claims_total", "Jobs leased.", &self.claims),
             (
                 "opesel_completions_total",
@@ -85,6 +89,16 @@ impl Metrics {
                 "opesel_server_errors_total",
                 "Responses with a 5xx status.",
                 &self.server_errors,
+            ),
+            (
+                "opesel_write_batches_total",
+                "Write transactions committed together by the group-commit writer.",
+                &self.write_batches,
+            ),
+            (
+                "opesel_write_batch_requests_total",
+                "Write requests carried by those transactions.",
+                &self.write_batch_requests,
             ),
         ];
         for (name, help, c) in counters {

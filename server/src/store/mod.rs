@@ -65,6 +65,9 @@ pub enum StoreError {
     /// Applying migrations failed.
     #[error("migration error: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),
+    /// The write transaction this request ran in did not commit (its effects are gone).
+    #[error("write not committed: {0}")]
+    Commit(String),
 }
 
 impl StoreError {

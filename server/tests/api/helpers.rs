@@ -38,6 +38,7 @@ pub fn test_config() -> Config {
         max_upload_bytes: 8 << 20,
         max_body_bytes: 256 << 10,
         max_simulated_episodes: 10_000,
+        max_write_batch: 64,
     }
 }
 

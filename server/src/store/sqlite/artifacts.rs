@@ -1,23 +1,23 @@
 //! Content-addressed bytes and dataset summaries.
 
-use sqlx::{Row, SqlitePool};
+use sqlx::{Row, SqliteConnection, SqlitePool};
 
 use opesel_protocol::datasets::{DatasetInfo, DatasetOrigin};
 use opesel_protocol::jobs::ArtifactInfo;
 use opesel_protocol::ArtifactHash;
 
-use super::{from_json, to_json, SqliteStore};
+use super::{from_json, to_json};
 use crate::store::{NewDataset, StoreResult};
 
 pub(super) async fn put_artifact(
-    store: &SqliteStore,
+    conn: &mut SqliteConnection,
     hash: ArtifactHash,
     bytes: Vec<u8>,
     now: i64,
 ) -> StoreResult<ArtifactInfo> {
     let size = bytes.len() as u64;
-    // Autocommit single statement on the writer. The hash was verified by the caller; equal
-    // hashes mean equal bytes, so a conflicting insert is a no-op and uploads are idempotent.
+    // One statement on the writer. The hash was verified by the caller; equal hashes mean
+    // equal bytes, so a conflicting insert is a no-op and uploads are idempotent.
     let r = sqlx::query(
         "INSERT INTO artifacts (sha256, size, bytes, created_at) VALUES (?1, ?2, ?3, ?4)
          ON CONFLICT (sha256) DO NOTHING",
@@ -26,7 +26,7 @@ pub(super) async fn put_artifact(
     .bind(size as i64)
     .bind(bytes)
     .bind(now)
-    .execute(&store.writer)
+    .execute(conn)
     .await?;
     Ok(ArtifactInfo {
         sha256: hash,
@@ -36,13 +36,13 @@ pub(super) async fn put_artifact(
 }
 
 pub(super) async fn get_artifact(
-    store: &SqliteStore,
+    reader: &SqlitePool,
     hash: ArtifactHash,
 ) -> StoreResult<Option<Vec<u8>>> {
     // Reader pool; artifacts are immutable once written, any snapshot is good.
     let row = sqlx::query("SELECT bytes FROM artifacts WHERE sha256 = ?1")
         .bind(hash.as_str())
-        .fetch_optional(&store.reader)
+        .fetch_optional(reader)
         .await?;
     Ok(match row {
         Some(r) => Some(r.try_get("bytes")?),
@@ -51,13 +51,12 @@ pub(super) async fn get_artifact(
 }
 
 pub(super) async fn put_dataset(
-    store: &SqliteStore,
+    tx: &mut SqliteConnection,
     ds: NewDataset,
     now: i64,
 ) -> StoreResult<DatasetInfo> {
     let info = ds.info;
-    let mut tx = store.begin_write().await?;
-    // Inside BEGIN IMMEDIATE: the artifact and its dataset row appear together or not at all.
+    // On the writer, inside BEGIN IMMEDIATE: the artifact and its dataset row appear together or not at all.
     sqlx::query(
         "INSERT INTO artifacts (sha256, size, bytes, created_at) VALUES (?1, ?2, ?3, ?4)
          ON CONFLICT (sha256) DO NOTHING",
@@ -88,8 +87,7 @@ pub(super) async fn put_dataset(
     .execute(&mut *tx)
     .await?;
     let created = r.rows_affected() == 1;
-    let stored = read_dataset(&mut tx, &info.id).await?;
-    tx.commit().await?;
+    let stored = read_dataset(tx, &info.id).await?;
     let mut stored =
         stored.ok_or_else(|| crate::store::StoreError::Corrupt("dataset vanished".into()))?;
     stored.created = created;

@@ -6,7 +6,7 @@
 //! fence in the statement makes each one safe on its own (and on backends where the read
 //! does not lock).
 
-use sqlx::{Row, SqliteConnection};
+use sqlx::{Row, SqliteConnection, SqlitePool};
 use uuid::Uuid;
 
 use opesel_protocol::jobs::{
@@ -17,7 +17,7 @@ use opesel_protocol::jobs::{
 use opesel_protocol::studies::Stage;
 use opesel_protocol::{JobId, StudyId};
 
-use super::{from_json, parse_state, studies, to_json, SqliteStore};
+use super::{from_json, parse_state, studies, to_json, WriteCtx};
 use crate::backoff::retry_delay_ms;
 use crate::metrics::Metrics;
 use crate::store::{ClaimParams, ReapStats, StoreError, StoreResult};
@@ -49,8 +49,13 @@ pub(super) struct JobRow {
     pub last_error: Option<String>,
 }
 
-const JOB_COLUMNS: &str = "id, study_id, job_key, kind, stage, candidate, dedup_key, state, spec, \
-     attempt, max_attempts, lease_token, lease_expires_at, worker_id, claimed_at, retry_at, last_error";
+/// The [`JobRow`] columns of `jobs j` (qualified, so they can be joined with other tables).
+const JOB_COLUMNS: &str = "j.id AS id, j.study_id AS study_id, j.job_key AS job_key, \
+     j.kind AS kind, j.stage AS stage, j.candidate AS candidate, j.dedup_key AS dedup_key, \
+     j.state AS state, j.spec AS spec, j.attempt AS attempt, j.max_attempts AS max_attempts, \
+     j.lease_token AS lease_token, j.lease_expires_at AS lease_expires_at, \
+     j.worker_id AS worker_id, j.claimed_at AS claimed_at, j.retry_at AS retry_at, \
+     j.last_error AS last_error";
 
 fn job_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<JobRow> {
     let kind: String = r.try_get("kind")?;
@@ -88,8 +93,9 @@ async fn load_existing_job(conn: &mut SqliteConnection, job_id: JobId) -> StoreR
 }
 
 pub(super) async fn load_job(conn: &mut SqliteConnection, id: i64) -> StoreResult<Option<JobRow>> {
-    // Callers that act on the row hold BEGIN IMMEDIATE, so it stays current until commit.
-    let row = sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = ?1"))
+    // Callers that act on the row run on the writer inside BEGIN IMMEDIATE, so it stays
+    // current until commit.
+    let row = sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM jobs j WHERE j.id = ?1"))
         .bind(id)
         .fetch_optional(conn)
         .await?;
@@ -106,11 +112,12 @@ fn parse_study_id(s: &Option<String>) -> StoreResult<Option<StudyId>> {
 }
 
 pub(super) async fn claim(
-    store: &SqliteStore,
+    ctx: &WriteCtx,
+    conn: &mut SqliteConnection,
     params: ClaimParams,
     now: i64,
 ) -> StoreResult<Option<ClaimedJob>> {
-    let ttl = store.settings.lease_ttl_ms;
+    let ttl = ctx.settings.lease_ttl_ms;
     let token = Uuid::new_v4();
     let kinds = if params.kinds.is_empty() {
         None
@@ -119,9 +126,10 @@ pub(super) async fn claim(
             &params.kinds.iter().map(|k| k.as_str()).collect::<Vec<_>>(),
         )?)
     };
-    // One autocommit statement: the subquery picks the first claimable job and the UPDATE
-    // leases it, atomically, on the single writer connection, so two claims can never pick
-    // the same row and a (job, attempt) is leased once. No SKIP LOCKED is needed on SQLite
+    // One statement on the single writer connection, inside the batch's write transaction:
+    // the subquery picks the first claimable job and the UPDATE leases it atomically; the
+    // claims of one batch run one after the other and each sees the previous one's lease, so
+    // two claims can never pick the same row and a (job, attempt) is leased once. No SKIP LOCKED is needed on SQLite
     // (writes are serialized); on PostgreSQL the inner SELECTs gain FOR UPDATE SKIP LOCKED.
     // Available jobs come off the partial index jobs_available in (priority, id) order;
     // retryable jobs qualify once retry_at has passed (partial index jobs_retryable).
@@ -150,10 +158,9 @@ pub(super) async fn claim(
     .bind(&params.worker_id)
     .bind(now)
     .bind(kinds)
-    .fetch_optional(&store.writer)
+    .fetch_optional(&mut *conn)
     .await?;
     let Some(r) = row else { return Ok(None) };
-    Metrics::add(&store.metrics.claims, 1);
     let kind: String = r.try_get("kind")?;
     let spec: Option<String> = r.try_get("spec")?;
     let spec: JobSpec = from_json(
@@ -169,14 +176,14 @@ pub(super) async fn claim(
         lease_token: token,
         lease_expires_at: now + ttl,
         lease_ttl_ms: ttl as u64,
-        heartbeat_interval_ms: store.settings.heartbeat_interval_ms as u64,
+        heartbeat_interval_ms: ctx.settings.heartbeat_interval_ms as u64,
         spec,
     }))
 }
 
 /// Why a fenced write was refused, counting it.
-fn fence_error(store: &SqliteStore, job: &JobRow, attempt: u32, token: &Uuid) -> StoreError {
-    Metrics::add(&store.metrics.fenced_writes, 1);
+fn fence_error(ctx: &WriteCtx, job: &JobRow, attempt: u32, token: &Uuid) -> StoreError {
+    Metrics::add(&ctx.metrics.fenced_writes, 1);
     let same_lease =
         job.attempt == attempt && job.lease_token.as_deref() == Some(token.to_string().as_str());
     if same_lease && job.state == JobState::Cancelled {
@@ -202,13 +209,14 @@ fn holds_lease(job: &JobRow, attempt: u32, token: &Uuid) -> bool {
 }
 
 pub(super) async fn heartbeat(
-    store: &SqliteStore,
+    ctx: &WriteCtx,
+    conn: &mut SqliteConnection,
     job: JobId,
     req: HeartbeatRequest,
     now: i64,
 ) -> StoreResult<HeartbeatResponse> {
-    let expires = now + store.settings.lease_ttl_ms;
-    // Autocommit, fenced on (state, attempt, token): only the current holder extends the
+    let expires = now + ctx.settings.lease_ttl_ms;
+    // On the writer, fenced on (state, attempt, token): only the current holder extends the
     // lease. An expired but not yet reaped lease may still be extended: nobody else can hold
     // the job until the reaper (serialized on the same writer) has moved it.
     let r = sqlx::query(
@@ -221,7 +229,7 @@ pub(super) async fn heartbeat(
     .bind(job.0)
     .bind(req.attempt as i64)
     .bind(req.lease_token.to_string())
-    .fetch_optional(&store.writer)
+    .fetch_optional(&mut *conn)
     .await?;
     if r.is_some() {
         return Ok(HeartbeatResponse {
@@ -229,20 +237,18 @@ pub(super) async fn heartbeat(
             cancelled: false,
         });
     }
-    // Not extended: find out why, on the writer so the answer reflects the latest commit.
-    let mut conn = store.writer.acquire().await?;
-    let row = load_job(&mut conn, job.0)
+    // Not extended: find out why, on the writer so the answer reflects the latest write.
+    let row = load_job(conn, job.0)
         .await?
         .ok_or_else(|| StoreError::NotFound {
             what: "job",
             id: job.to_string(),
         })?;
-    match fence_error(store, &row, req.attempt, &req.lease_token) {
+    match fence_error(ctx, &row, req.attempt, &req.lease_token) {
         // The holder of a cancelled job learns it from its heartbeat (200, cancelled = true).
         StoreError::JobCancelled(_) => {
             // Not a fenced write from the worker's point of view: undo the count.
-            store
-                .metrics
+            ctx.metrics
                 .fenced_writes
                 .fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
             Ok(HeartbeatResponse {
@@ -262,44 +268,60 @@ fn check_seconds(field: &str, v: f64) -> StoreResult<()> {
     }
 }
 
+/// Records a completion. Returns the response and whether it was recorded now (false for the
+/// replay of an identical earlier completion).
 pub(super) async fn complete(
-    store: &SqliteStore,
+    ctx: &WriteCtx,
+    conn: &mut SqliteConnection,
     job_id: JobId,
     req: CompleteRequest,
     now: i64,
-) -> StoreResult<CompleteResponse> {
-    let mut tx = store.begin_write().await?;
-    let job = load_existing_job(&mut tx, job_id).await?;
+) -> StoreResult<(CompleteResponse, bool)> {
     let token = req.lease_token.to_string();
+    // One read of the job and of a result it may already have. On the writer under
+    // BEGIN IMMEDIATE: no other completion can come between this read and our decision; the
+    // results primary key is the final guard against a second row.
+    let row = sqlx::query(&format!(
+        "SELECT {JOB_COLUMNS}, r.attempt AS r_attempt, r.lease_token AS r_lease_token,
+                r.idempotency_key AS r_idempotency_key, r.response AS r_response
+         FROM jobs j LEFT JOIN results r ON r.job_id = j.id WHERE j.id = ?1"
+    ))
+    .bind(job_id.0)
+    .fetch_optional(&mut *conn)
+    .await?
+    .ok_or_else(|| StoreError::NotFound {
+        what: "job",
+        id: job_id.to_string(),
+    })?;
+    let job = job_row(&row)?;
 
-    // Replay: under BEGIN IMMEDIATE no other completion can be in between this read and our
-    // decision; the results primary key is the final guard against a second row.
-    let prior = sqlx::query(
-        "SELECT attempt, lease_token, idempotency_key, response FROM results WHERE job_id = ?1",
-    )
-    .bind(job.id)
-    .fetch_optional(&mut *tx)
-    .await?;
-    if let Some(p) = prior {
-        let same = p.try_get::<i64, _>("attempt")? as u32 == req.attempt
-            && p.try_get::<String, _>("lease_token")? == token
-            && p.try_get::<String, _>("idempotency_key")? == req.idempotency_key;
-        if same {
-            let resp: String = p.try_get("response")?;
-            return from_json("stored completion", &resp);
-        }
-        if p.try_get::<i64, _>("attempt")? as u32 == req.attempt
-            && p.try_get::<String, _>("lease_token")? == token
+    if let Some(prior_attempt) = row.try_get::<Option<i64>, _>("r_attempt")? {
+        let same_lease = prior_attempt as u32 == req.attempt
+            && row
+                .try_get::<Option<String>, _>("r_lease_token")?
+                .as_deref()
+                == Some(&token);
+        if same_lease
+            && row
+                .try_get::<Option<String>, _>("r_idempotency_key")?
+                .as_deref()
+                == Some(req.idempotency_key.as_str())
         {
+            let resp: String = row
+                .try_get::<Option<String>, _>("r_response")?
+                .unwrap_or_default();
+            return Ok((from_json("stored completion", &resp)?, false));
+        }
+        if same_lease {
             return Err(StoreError::Conflict(format!(
                 "job {} was already completed by this lease with another idempotency key",
                 job.id
             )));
         }
-        return Err(fence_error(store, &job, req.attempt, &req.lease_token));
+        return Err(fence_error(ctx, &job, req.attempt, &req.lease_token));
     }
     if !holds_lease(&job, req.attempt, &req.lease_token) {
-        return Err(fence_error(store, &job, req.attempt, &req.lease_token));
+        return Err(fence_error(ctx, &job, req.attempt, &req.lease_token));
     }
 
     let key_len = req.idempotency_key.chars().count();
@@ -326,7 +348,7 @@ pub(super) async fn complete(
         // Same transaction; artifacts are immutable, existence is all that matters.
         let found = sqlx::query("SELECT 1 FROM artifacts WHERE sha256 = ?1")
             .bind(h.as_str())
-            .fetch_optional(&mut *tx)
+            .fetch_optional(&mut *conn)
             .await?;
         if found.is_none() {
             return Err(StoreError::invalid(
@@ -346,13 +368,13 @@ pub(super) async fn complete(
     .bind(job.id)
     .bind(req.attempt as i64)
     .bind(&token)
-    .execute(&mut *tx)
+    .execute(&mut *conn)
     .await?;
     if r.rows_affected() != 1 {
-        return Err(fence_error(store, &job, req.attempt, &req.lease_token));
+        return Err(fence_error(ctx, &job, req.attempt, &req.lease_token));
     }
     insert_attempt(
-        &mut tx,
+        conn,
         &job,
         now,
         "completed",
@@ -379,11 +401,11 @@ pub(super) async fn complete(
     .bind(req.cpu_seconds)
     .bind(req.wall_seconds)
     .bind(now)
-    .execute(&mut *tx)
+    .execute(&mut *conn)
     .await?;
 
     // Domain effects, promotion, the gate and the study's completion: same transaction.
-    let promoted = studies::apply_result(store, &mut tx, &job, &req.result, now).await?;
+    let promoted = studies::apply_result(ctx, conn, &job, &req.result, now).await?;
 
     let response = CompleteResponse {
         job_id,
@@ -395,12 +417,9 @@ pub(super) async fn complete(
     sqlx::query("UPDATE results SET response = ?1 WHERE job_id = ?2")
         .bind(to_json(&response)?)
         .bind(job.id)
-        .execute(&mut *tx)
+        .execute(&mut *conn)
         .await?;
-    tx.commit().await?;
-    Metrics::add(&store.metrics.completions, 1);
-    Metrics::add(&store.metrics.promotions, promoted as u64);
-    Ok(response)
+    Ok((response, true))
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -451,7 +470,7 @@ fn truncate(s: &str) -> String {
 /// Ends a running attempt as failed: retryable with backoff while attempts remain, else
 /// dead (cascading to dependents). Runs inside the caller's transaction.
 async fn end_attempt_failed(
-    store: &SqliteStore,
+    ctx: &WriteCtx,
     tx: &mut SqliteConnection,
     job: &JobRow,
     message: &str,
@@ -460,7 +479,7 @@ async fn end_attempt_failed(
 ) -> StoreResult<(JobState, Option<i64>)> {
     let dead = !retryable || job.attempt >= job.max_attempts;
     let retry_at =
-        (!dead).then(|| now + retry_delay_ms(&store.settings.backoff, job.id, job.attempt));
+        (!dead).then(|| now + retry_delay_ms(&ctx.settings.backoff, job.id, job.attempt));
     let state = if dead {
         JobState::Dead
     } else {
@@ -488,16 +507,17 @@ async fn end_attempt_failed(
         )));
     }
     if dead {
-        Metrics::add(&store.metrics.dead_jobs, 1);
-        studies::on_job_dead(store, tx, job, message, now).await?;
+        Metrics::add(&ctx.metrics.dead_jobs, 1);
+        studies::on_job_dead(tx, job, message, now).await?;
     } else {
-        Metrics::add(&store.metrics.retries, 1);
+        Metrics::add(&ctx.metrics.retries, 1);
     }
     Ok((state, retry_at))
 }
 
 pub(super) async fn fail(
-    store: &SqliteStore,
+    ctx: &WriteCtx,
+    conn: &mut SqliteConnection,
     job_id: JobId,
     req: FailRequest,
     now: i64,
@@ -508,14 +528,13 @@ pub(super) async fn fail(
     if let Some(w) = req.wall_seconds {
         check_seconds("wall_seconds", w)?;
     }
-    let mut tx = store.begin_write().await?;
-    let job = load_existing_job(&mut tx, job_id).await?;
+    let job = load_existing_job(conn, job_id).await?;
     if !holds_lease(&job, req.attempt, &req.lease_token) {
-        return Err(fence_error(store, &job, req.attempt, &req.lease_token));
+        return Err(fence_error(ctx, &job, req.attempt, &req.lease_token));
     }
     let message = truncate(&req.message);
     insert_attempt(
-        &mut tx,
+        conn,
         &job,
         now,
         "failed",
@@ -526,8 +545,7 @@ pub(super) async fn fail(
     )
     .await?;
     let (state, retry_at) =
-        end_attempt_failed(store, &mut tx, &job, &message, req.retryable, now).await?;
-    tx.commit().await?;
+        end_attempt_failed(ctx, conn, &job, &message, req.retryable, now).await?;
     Ok(FailResponse {
         job_id,
         attempt: req.attempt,
@@ -537,15 +555,15 @@ pub(super) async fn fail(
 }
 
 pub(super) async fn release(
-    store: &SqliteStore,
+    ctx: &WriteCtx,
+    conn: &mut SqliteConnection,
     job_id: JobId,
     req: ReleaseRequest,
     now: i64,
 ) -> StoreResult<ReleaseResponse> {
-    let mut tx = store.begin_write().await?;
-    let job = load_existing_job(&mut tx, job_id).await?;
+    let job = load_existing_job(conn, job_id).await?;
     if !holds_lease(&job, req.attempt, &req.lease_token) {
-        return match fence_error(store, &job, req.attempt, &req.lease_token) {
+        return match fence_error(ctx, &job, req.attempt, &req.lease_token) {
             StoreError::JobCancelled(_) => Ok(ReleaseResponse {
                 job_id,
                 state: JobState::Cancelled,
@@ -553,7 +571,7 @@ pub(super) async fn release(
             e => Err(e),
         };
     }
-    insert_attempt(&mut tx, &job, now, "released", None, None, None, None).await?;
+    insert_attempt(conn, &job, now, "released", None, None, None, None).await?;
     // Fenced; the released attempt is refunded (max_attempts + 1) so a graceful shutdown
     // never uses up a job's retries, while attempt numbers stay unique.
     sqlx::query(
@@ -565,67 +583,66 @@ pub(super) async fn release(
     .bind(job.id)
     .bind(req.attempt as i64)
     .bind(req.lease_token.to_string())
-    .execute(&mut *tx)
+    .execute(&mut *conn)
     .await?;
-    tx.commit().await?;
     Ok(ReleaseResponse {
         job_id,
         state: JobState::Available,
     })
 }
 
-pub(super) async fn reap_expired(store: &SqliteStore, now: i64) -> StoreResult<ReapStats> {
+/// Returns up to [`REAP_BATCH`] expired leases to `retryable` or `dead`; the flag says
+/// whether more may be left.
+pub(super) async fn reap_expired_batch(
+    ctx: &WriteCtx,
+    conn: &mut SqliteConnection,
+    now: i64,
+) -> StoreResult<(ReapStats, bool)> {
     let mut stats = ReapStats::default();
-    loop {
-        let mut tx = store.begin_write().await?;
-        // Under BEGIN IMMEDIATE: only leases that have expired (lease_expires_at < now) are
-        // taken; a heartbeat that extended a lease before this transaction started has moved
-        // it out of the range, and none can interleave before commit.
-        let rows = sqlx::query(&format!(
-            "SELECT {JOB_COLUMNS} FROM jobs
-             WHERE state = 'running' AND lease_expires_at < ?1
-             ORDER BY lease_expires_at LIMIT ?2"
-        ))
-        .bind(now)
-        .bind(REAP_BATCH)
-        .fetch_all(&mut *tx)
+    // On the writer under BEGIN IMMEDIATE: only leases that have expired
+    // (lease_expires_at < now) are taken; a heartbeat that extended a lease before this
+    // request ran has moved it out of the range, and none can interleave before commit.
+    let rows = sqlx::query(&format!(
+        "SELECT {JOB_COLUMNS} FROM jobs j
+         WHERE j.state = 'running' AND j.lease_expires_at < ?1
+         ORDER BY j.lease_expires_at LIMIT ?2"
+    ))
+    .bind(now)
+    .bind(REAP_BATCH)
+    .fetch_all(&mut *conn)
+    .await?;
+    let n = rows.len() as i64;
+    for r in &rows {
+        let job = job_row(r)?;
+        let message = format!(
+            "lease of attempt {} expired (worker {} stopped heartbeating)",
+            job.attempt,
+            job.worker_id.as_deref().unwrap_or("?")
+        );
+        insert_attempt(
+            conn,
+            &job,
+            now,
+            "expired",
+            Some(&message),
+            Some(true),
+            None,
+            None,
+        )
         .await?;
-        let n = rows.len() as i64;
-        for r in &rows {
-            let job = job_row(r)?;
-            let message = format!(
-                "lease of attempt {} expired (worker {} stopped heartbeating)",
-                job.attempt,
-                job.worker_id.as_deref().unwrap_or("?")
-            );
-            insert_attempt(
-                &mut tx,
-                &job,
-                now,
-                "expired",
-                Some(&message),
-                Some(true),
-                None,
-                None,
-            )
-            .await?;
-            let (state, _) = end_attempt_failed(store, &mut tx, &job, &message, true, now).await?;
-            Metrics::add(&store.metrics.lease_expiries, 1);
-            match state {
-                JobState::Dead => stats.dead += 1,
-                _ => stats.retried += 1,
-            }
-        }
-        tx.commit().await?;
-        if n < REAP_BATCH {
-            return Ok(stats);
+        let (state, _) = end_attempt_failed(ctx, conn, &job, &message, true, now).await?;
+        Metrics::add(&ctx.metrics.lease_expiries, 1);
+        match state {
+            JobState::Dead => stats.dead += 1,
+            _ => stats.retried += 1,
         }
     }
+    Ok((stats, n == REAP_BATCH))
 }
 
-pub(super) async fn job_info(store: &SqliteStore, job_id: JobId) -> StoreResult<Option<JobInfo>> {
+pub(super) async fn job_info(reader: &SqlitePool, job_id: JobId) -> StoreResult<Option<JobInfo>> {
     // Read pool, one read transaction so the job, its attempts and result agree.
-    let mut tx = store.reader.begin().await?;
+    let mut tx = reader.begin().await?;
     let Some(job) = load_job(&mut tx, job_id.0).await? else {
         return Ok(None);
     };
@@ -680,10 +697,10 @@ pub(super) async fn job_info(store: &SqliteStore, job_id: JobId) -> StoreResult<
     }))
 }
 
-pub(super) async fn job_counts(store: &SqliteStore) -> StoreResult<Vec<(JobState, u64)>> {
+pub(super) async fn job_counts(reader: &SqlitePool) -> StoreResult<Vec<(JobState, u64)>> {
     // Read pool; a snapshot count for the metrics gauge.
     let rows = sqlx::query("SELECT state, COUNT(*) AS n FROM jobs GROUP BY state")
-        .fetch_all(&store.reader)
+        .fetch_all(reader)
         .await?;
     let mut out: Vec<(JobState, u64)> = JobState::ALL.iter().map(|&s| (s, 0)).collect();
     for r in rows {

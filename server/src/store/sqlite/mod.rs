@@ -2,19 +2,25 @@
 //!
 //! # Locking model
 //!
-//! - Every write goes through the single-connection `writer` pool, so writers never contend
-//!   for the SQLite write lock among themselves and `SQLITE_BUSY` cannot arise between them.
-//! - Every multi-statement write is a `BEGIN IMMEDIATE` transaction: it takes the write lock
-//!   up front, so a read-then-write inside it can never fail with a deferred-upgrade
-//!   `SQLITE_BUSY`, and what it read stays true until it commits.
-//! - Single-statement writes (claim, heartbeat) run in autocommit mode; one statement is
-//!   atomic on its own.
+//! - Every write goes through the single write connection, owned by the group-commit writer
+//!   task ([`writer`]): writers never contend for the SQLite write lock among themselves, so
+//!   `SQLITE_BUSY` cannot arise between them.
+//! - The writer runs the requests queued at one moment, in order, inside ONE
+//!   `BEGIN IMMEDIATE … COMMIT`, each request inside its own `SAVEPOINT`. `BEGIN IMMEDIATE`
+//!   takes the write lock up front, so a read-then-write inside a request can never fail with
+//!   a deferred-upgrade `SQLITE_BUSY`, and what a request read stays true until the commit:
+//!   every request behaves as its own serializable transaction, run in the writer's order.
+//! - A request that fails is rolled back to its savepoint: its writes are undone, the other
+//!   requests of its batch are not affected. If the batch itself cannot commit, every request
+//!   in it gets an error and none of its effects survive.
+//! - A request is answered only after its batch's `COMMIT` returned. With
+//!   `synchronous = FULL` the commit returns only once the WAL is fsynced, so a 2xx still
+//!   means the write survives a power loss; the fsync is shared by the whole batch.
 //! - Readers use a separate read-only pool; in WAL mode they see the last committed snapshot
 //!   and never block the writer. Read handlers keep their transactions short.
-//! - `synchronous = FULL`: a commit returns only once the WAL is fsynced, so a 2xx means the
-//!   write survives a power loss.
 //!
-//! Every statement carries a comment on its locking and fencing assumption.
+//! Every statement carries a comment on its locking and fencing assumption; "the write lock"
+//! and "the same transaction" there mean the request's savepoint inside the batch.
 
 use std::path::Path;
 use std::str::FromStr;
@@ -24,7 +30,7 @@ use std::time::Duration;
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
-use sqlx::{Sqlite, Transaction};
+use sqlx::{ConnectOptions, SqliteConnection};
 
 use opesel_protocol::datasets::DatasetInfo;
 use opesel_protocol::jobs::{
@@ -42,6 +48,10 @@ use crate::report::ReportInputs;
 mod artifacts;
 mod jobs;
 mod studies;
+mod writer;
+
+pub(crate) use writer::WriteCtx;
+use writer::{WriteFuture, Writer};
 
 /// Scheduling settings the store applies inside its transactions.
 #[derive(Debug, Clone)]
@@ -54,14 +64,15 @@ pub struct StoreSettings {
     pub default_max_attempts: u32,
     /// Retry schedule.
     pub backoff: Backoff,
+    /// Most write requests per group-committed transaction (at least 1).
+    pub max_write_batch: usize,
 }
 
 /// The SQLite store.
 pub struct SqliteStore {
-    writer: SqlitePool,
+    writer: Writer,
     reader: SqlitePool,
-    settings: StoreSettings,
-    metrics: Arc<Metrics>,
+    ctx: Arc<WriteCtx>,
 }
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
@@ -79,47 +90,57 @@ impl SqliteStore {
             .foreign_keys(true)
             .synchronous(SqliteSynchronous::Full)
             .pragma("journal_size_limit", "67108864");
-        // The writer opens first and switches the file to WAL: a read-only connection could not.
-        let writer = SqlitePoolOptions::new()
+        // The writer opens first and switches the file to WAL: a read-only connection could
+        // not. Migrations run on a short-lived pool of that one connection (the migrator
+        // takes a pool), which is then handed to the writer task.
+        let writable = base
+            .clone()
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal);
+        let setup = SqlitePoolOptions::new()
             .max_connections(1)
-            .min_connections(1)
-            .acquire_timeout(Duration::from_secs(30))
-            .connect_with(
-                base.clone()
-                    .create_if_missing(true)
-                    .journal_mode(SqliteJournalMode::Wal),
-            )
+            .connect_with(writable.clone())
             .await?;
-        MIGRATOR.run(&writer).await?;
+        MIGRATOR.run(&setup).await?;
+        setup.close().await;
+        let conn = writable.connect().await?;
         let reader = SqlitePoolOptions::new()
             .max_connections(4)
             .acquire_timeout(Duration::from_secs(30))
             .connect_with(base.read_only(true))
             .await?;
+        let ctx = Arc::new(WriteCtx { settings, metrics });
         Ok(SqliteStore {
-            writer,
+            writer: Writer::spawn(conn, ctx.clone()),
             reader,
-            settings,
-            metrics,
+            ctx,
         })
     }
 
-    /// Closes both pools (checkpointing the WAL).
+    /// Lets queued writes commit, then closes the readers and the writer (checkpointing the
+    /// WAL).
     pub async fn close(&self) {
-        self.reader.close().await;
         self.writer.close().await;
+        self.reader.close().await;
     }
 
-    /// Starts a write transaction that holds the write lock from its first statement.
-    async fn begin_write(&self) -> StoreResult<Transaction<'static, Sqlite>> {
-        Ok(self.writer.begin_with("BEGIN IMMEDIATE").await?)
+    /// Runs `op` on the write connection inside a group-committed transaction (see
+    /// [`writer`]); returns once it is committed.
+    async fn write<T, F>(&self, op: F) -> StoreResult<T>
+    where
+        T: Send + 'static,
+        F: for<'c> FnOnce(&'c mut SqliteConnection, &'c WriteCtx) -> WriteFuture<'c, T>
+            + Send
+            + 'static,
+    {
+        self.observe(self.writer.write(op).await)
     }
 
     /// Counts busy errors on the way out, so the metric proves the single-writer claim.
     fn observe<T>(&self, r: StoreResult<T>) -> StoreResult<T> {
         if let Err(e) = &r {
             if e.is_busy() {
-                Metrics::add(&self.metrics.sqlite_busy, 1);
+                Metrics::add(&self.ctx.metrics.sqlite_busy, 1);
             }
         }
         r
@@ -161,18 +182,17 @@ impl Store for SqliteStore {
         bytes: Vec<u8>,
         now: i64,
     ) -> StoreFuture<'_, ArtifactInfo> {
-        Box::pin(async move {
-            let r = artifacts::put_artifact(self, hash, bytes, now).await;
-            self.observe(r)
-        })
+        Box::pin(
+            self.write(move |conn, _| Box::pin(artifacts::put_artifact(conn, hash, bytes, now))),
+        )
     }
 
     fn get_artifact(&self, hash: ArtifactHash) -> StoreFuture<'_, Option<Vec<u8>>> {
-        Box::pin(async move { self.observe(artifacts::get_artifact(self, hash).await) })
+        Box::pin(async move { self.observe(artifacts::get_artifact(&self.reader, hash).await) })
     }
 
     fn put_dataset(&self, dataset: NewDataset, now: i64) -> StoreFuture<'_, DatasetInfo> {
-        Box::pin(async move { self.observe(artifacts::put_dataset(self, dataset, now).await) })
+        Box::pin(self.write(move |conn, _| Box::pin(artifacts::put_dataset(conn, dataset, now))))
     }
 
     fn get_dataset(&self, id: ArtifactHash) -> StoreFuture<'_, Option<DatasetInfo>> {
@@ -180,27 +200,35 @@ impl Store for SqliteStore {
     }
 
     fn create_study(&self, spec: StudySpec, now: i64) -> StoreFuture<'_, StudyId> {
-        Box::pin(async move { self.observe(studies::create_study(self, spec, now).await) })
+        Box::pin(self.write(move |conn, ctx| Box::pin(studies::create_study(ctx, conn, spec, now))))
     }
 
     fn study_status(&self, id: StudyId) -> StoreFuture<'_, Option<StudyStatus>> {
-        Box::pin(async move { self.observe(studies::study_status(self, id).await) })
+        Box::pin(async move { self.observe(studies::study_status(&self.reader, id).await) })
     }
 
     fn list_studies(&self, limit: u32) -> StoreFuture<'_, Vec<StudySummary>> {
-        Box::pin(async move { self.observe(studies::list_studies(self, limit).await) })
+        Box::pin(async move { self.observe(studies::list_studies(&self.reader, limit).await) })
     }
 
     fn report_inputs(&self, id: StudyId) -> StoreFuture<'_, Option<ReportInputs>> {
-        Box::pin(async move { self.observe(studies::report_inputs(self, id).await) })
+        Box::pin(async move { self.observe(studies::report_inputs(&self.reader, id).await) })
     }
 
     fn cancel_study(&self, id: StudyId, now: i64) -> StoreFuture<'_, bool> {
-        Box::pin(async move { self.observe(studies::cancel_study(self, id, now).await) })
+        Box::pin(self.write(move |conn, _| Box::pin(studies::cancel_study(conn, id, now))))
     }
 
     fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Option<ClaimedJob>> {
-        Box::pin(async move { self.observe(jobs::claim(self, params, now).await) })
+        Box::pin(async move {
+            let job = self
+                .write(move |conn, ctx| Box::pin(jobs::claim(ctx, conn, params, now)))
+                .await?;
+            if job.is_some() {
+                Metrics::add(&self.ctx.metrics.claims, 1);
+            }
+            Ok(job)
+        })
     }
 
     fn heartbeat(
@@ -209,7 +237,7 @@ impl Store for SqliteStore {
         req: HeartbeatRequest,
         now: i64,
     ) -> StoreFuture<'_, HeartbeatResponse> {
-        Box::pin(async move { self.observe(jobs::heartbeat(self, job, req, now).await) })
+        Box::pin(self.write(move |conn, ctx| Box::pin(jobs::heartbeat(ctx, conn, job, req, now))))
     }
 
     fn complete(
@@ -218,11 +246,20 @@ impl Store for SqliteStore {
         req: CompleteRequest,
         now: i64,
     ) -> StoreFuture<'_, CompleteResponse> {
-        Box::pin(async move { self.observe(jobs::complete(self, job, req, now).await) })
+        Box::pin(async move {
+            let (resp, fresh) = self
+                .write(move |conn, ctx| Box::pin(jobs::complete(ctx, conn, job, req, now)))
+                .await?;
+            if fresh {
+                Metrics::add(&self.ctx.metrics.completions, 1);
+                Metrics::add(&self.ctx.metrics.promotions, resp.promoted as u64);
+            }
+            Ok(resp)
+        })
     }
 
     fn fail(&self, job: JobId, req: FailRequest, now: i64) -> StoreFuture<'_, FailResponse> {
-        Box::pin(async move { self.observe(jobs::fail(self, job, req, now).await) })
+        Box::pin(self.write(move |conn, ctx| Box::pin(jobs::fail(ctx, conn, job, req, now))))
     }
 
     fn release(
@@ -231,18 +268,32 @@ impl Store for SqliteStore {
         req: ReleaseRequest,
         now: i64,
     ) -> StoreFuture<'_, ReleaseResponse> {
-        Box::pin(async move { self.observe(jobs::release(self, job, req, now).await) })
+        Box::pin(self.write(move |conn, ctx| Box::pin(jobs::release(ctx, conn, job, req, now))))
     }
 
     fn reap_expired(&self, now: i64) -> StoreFuture<'_, ReapStats> {
-        Box::pin(async move { self.observe(jobs::reap_expired(self, now).await) })
+        Box::pin(async move {
+            // One bounded batch per write request, so a large backlog of expired leases never
+            // holds up other writers for long.
+            let mut stats = ReapStats::default();
+            loop {
+                let (batch, more) = self
+                    .write(move |conn, ctx| Box::pin(jobs::reap_expired_batch(ctx, conn, now)))
+                    .await?;
+                stats.retried += batch.retried;
+                stats.dead += batch.dead;
+                if !more {
+                    return Ok(stats);
+                }
+            }
+        })
     }
 
     fn job_info(&self, job: JobId) -> StoreFuture<'_, Option<JobInfo>> {
-        Box::pin(async move { self.observe(jobs::job_info(self, job).await) })
+        Box::pin(async move { self.observe(jobs::job_info(&self.reader, job).await) })
     }
 
     fn job_counts(&self) -> StoreFuture<'_, Vec<(JobState, u64)>> {
-        Box::pin(async move { self.observe(jobs::job_counts(self).await) })
+        Box::pin(async move { self.observe(jobs::job_counts(&self.reader).await) })
     }
 }

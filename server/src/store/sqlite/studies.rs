@@ -8,7 +8,7 @@
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::sync::Arc;
 
-use sqlx::{Row, SqliteConnection};
+use sqlx::{Row, SqliteConnection, SqlitePool};
 use uuid::Uuid;
 
 use opesel_protocol::datasets::DatasetOrigin;
@@ -21,7 +21,7 @@ use opesel_protocol::{Approximator, ArtifactHash, StudyId};
 
 use super::artifacts::read_dataset;
 use super::jobs::JobRow;
-use super::{from_json, parse_hash, parse_state, to_json, SqliteStore};
+use super::{from_json, parse_hash, parse_state, to_json, WriteCtx};
 use crate::metrics::Metrics;
 use crate::planner::{self, AuxKey, Dep, PlannedJob, PlannedJobRef, SpecInputs};
 use crate::report::{CandidateRow, JobCost, ReportInputs};
@@ -108,16 +108,16 @@ impl SpecCache {
 // Creation
 
 pub(super) async fn create_study(
-    store: &SqliteStore,
+    ctx: &WriteCtx,
+    tx: &mut SqliteConnection,
     spec: StudySpec,
     now: i64,
 ) -> StoreResult<StudyId> {
     let plan = planner::plan(&spec).map_err(|e| StoreError::invalid(e.field, e.message))?;
     let max_attempts = spec
         .max_attempts
-        .unwrap_or(store.settings.default_max_attempts)
+        .unwrap_or(ctx.settings.default_max_attempts)
         .max(1);
-    let mut tx = store.begin_write().await?;
 
     // References are checked under the write lock, so nothing they name can vanish before
     // commit (nothing is ever deleted anyway).
@@ -126,7 +126,7 @@ pub(super) async fn create_study(
         ("training_dataset", &spec.training_dataset),
         ("validation_dataset", &spec.validation_dataset),
     ] {
-        let ds = read_dataset(&mut tx, id).await?.ok_or_else(|| {
+        let ds = read_dataset(&mut *tx, id).await?.ok_or_else(|| {
             StoreError::invalid(
                 field,
                 format!("no dataset {id}; upload or simulate it first"),
@@ -152,7 +152,7 @@ pub(super) async fn create_study(
     }
     if let CandidateSource::Uploaded { policies } = &spec.candidates {
         for (i, p) in policies.iter().enumerate() {
-            if !artifact_exists(&mut tx, &p.policy).await? {
+            if !artifact_exists(&mut *tx, &p.policy).await? {
                 return Err(StoreError::invalid(
                     format!("candidates.policies[{i}].policy"),
                     format!("artifact {} was not uploaded", p.policy),
@@ -194,7 +194,7 @@ pub(super) async fn create_study(
     let mut cache = SpecCache::default();
     cache.0.insert(sid.clone(), Arc::new(spec.clone()));
     for aux in &plan.aux {
-        if resolve_aux(&mut tx, aux).await?.is_none() && !aux_stored(&mut tx, aux).await? {
+        if resolve_aux(&mut *tx, aux).await?.is_none() && !aux_stored(&mut *tx, aux).await? {
             let job = PlannedJob {
                 key: aux.kind.as_str().to_owned(),
                 kind: aux.kind,
@@ -203,8 +203,7 @@ pub(super) async fn create_study(
                 deps: Vec::new(),
             };
             insert_planned(
-                store,
-                &mut tx,
+                &mut *tx,
                 &mut cache,
                 &sid,
                 &job,
@@ -216,19 +215,8 @@ pub(super) async fn create_study(
         }
     }
     for job in &plan.jobs {
-        insert_planned(
-            store,
-            &mut tx,
-            &mut cache,
-            &sid,
-            job,
-            None,
-            max_attempts,
-            now,
-        )
-        .await?;
+        insert_planned(&mut *tx, &mut cache, &sid, job, None, max_attempts, now).await?;
     }
-    tx.commit().await?;
     Ok(id)
 }
 
@@ -280,7 +268,6 @@ async fn resolve_aux(tx: &mut SqliteConnection, aux: &AuxKey) -> StoreResult<Opt
 /// available.
 #[allow(clippy::too_many_arguments)]
 async fn insert_planned(
-    store: &SqliteStore,
     tx: &mut SqliteConnection,
     cache: &mut SpecCache,
     study: &str,
@@ -363,13 +350,12 @@ async fn insert_planned(
         kind: job.kind,
         candidate: job.candidate,
     };
-    make_available(store, tx, cache, study, id, r, now).await?;
+    make_available(tx, cache, study, id, r, now).await?;
     Ok(true)
 }
 
 /// Builds a ready job's spec from its inputs and makes it claimable.
 async fn make_available(
-    _store: &SqliteStore,
     tx: &mut SqliteConnection,
     cache: &mut SpecCache,
     study: &str,
@@ -470,7 +456,7 @@ fn aux_key(kind: JobKind, spec: &StudySpec) -> AuxKey {
 /// is done, and finishes the study when nothing is left. Returns how many jobs became
 /// available.
 pub(super) async fn apply_result(
-    store: &SqliteStore,
+    ctx: &WriteCtx,
     tx: &mut SqliteConnection,
     job: &JobRow,
     result: &JobResult,
@@ -478,14 +464,59 @@ pub(super) async fn apply_result(
 ) -> StoreResult<u32> {
     record_result(tx, job, result, now).await?;
     let mut cache = SpecCache::default();
-    let mut promoted = promote_dependents(store, tx, &mut cache, job.id, now).await?;
-    if let Some(study) = &job.study_id {
-        if job.stage == Stage::Stage1 {
-            promoted += maybe_run_gate(store, tx, &mut cache, study, now).await?;
-        }
+    let mut promoted = promote_dependents(tx, &mut cache, job.id, now).await?;
+    let Some(study) = &job.study_id else {
+        return Ok(promoted);
+    };
+    // One look at the study decides whether the gate or the study's completion is due; the
+    // common completion (more work left) costs this single statement.
+    let p = study_progress(tx, study).await?;
+    if p.state != StudyState::Running {
+        return Ok(promoted);
+    }
+    let gate_due = job.stage == Stage::Stage1 && !p.gate_decided && !p.stage1_unfinished;
+    if gate_due {
+        promoted += run_gate(ctx, tx, &mut cache, study, now).await?;
+    }
+    if gate_due || (p.gate_decided && !p.unfinished) {
         maybe_finish_study(tx, &mut cache, study, now).await?;
     }
     Ok(promoted)
+}
+
+/// What [`apply_result`] needs to know about a study after recording a completion.
+struct StudyProgress {
+    state: StudyState,
+    gate_decided: bool,
+    /// Some stage-1 job is not completed.
+    stage1_unfinished: bool,
+    /// Some job is not in a terminal state.
+    unfinished: bool,
+}
+
+async fn study_progress(tx: &mut SqliteConnection, study: &str) -> StoreResult<StudyProgress> {
+    // Same transaction, so the job just completed counts as completed. The IN lists (every
+    // state but completed; every non-terminal state) let jobs_study_state answer with a few
+    // index probes instead of a scan of the study's jobs.
+    let r = sqlx::query(
+        "SELECT state, gate IS NOT NULL AS gate_decided,
+                EXISTS (SELECT 1 FROM jobs WHERE study_id = ?1 AND stage = 'stage1'
+                        AND state IN ('pending', 'available', 'running', 'retryable', 'dead',
+                                      'cancelled')) AS stage1_unfinished,
+                EXISTS (SELECT 1 FROM jobs WHERE study_id = ?1
+                        AND state IN ('pending', 'available', 'running', 'retryable'))
+                    AS unfinished
+         FROM studies WHERE id = ?1",
+    )
+    .bind(study)
+    .fetch_one(tx)
+    .await?;
+    Ok(StudyProgress {
+        state: parse_study_state(&r.try_get::<String, _>("state")?)?,
+        gate_decided: r.try_get("gate_decided")?,
+        stage1_unfinished: r.try_get("stage1_unfinished")?,
+        unfinished: r.try_get("unfinished")?,
+    })
 }
 
 fn spec_of<T>(job: &JobRow, pick: impl Fn(JobSpec) -> Option<T>) -> StoreResult<T> {
@@ -681,7 +712,6 @@ async fn record_result(
 /// Makes available every pending dependent of `job_id` whose dependencies are now all
 /// complete.
 async fn promote_dependents(
-    store: &SqliteStore,
     tx: &mut SqliteConnection,
     cache: &mut SpecCache,
     job_id: i64,
@@ -715,7 +745,7 @@ async fn promote_dependents(
             kind,
             candidate,
         };
-        make_available(store, tx, cache, &study, id, job, now).await?;
+        make_available(tx, cache, &study, id, job, now).await?;
         n += 1;
     }
     Ok(n)
@@ -735,30 +765,15 @@ async fn study_row(
     ))
 }
 
-async fn maybe_run_gate(
-    store: &SqliteStore,
+/// The two-stage gate, once every stage-1 job has completed (the caller checked, in this
+/// transaction, that the study is running, undecided and its stage 1 complete).
+async fn run_gate(
+    ctx: &WriteCtx,
     tx: &mut SqliteConnection,
     cache: &mut SpecCache,
     study: &str,
     now: i64,
 ) -> StoreResult<u32> {
-    let (state, gate) = study_row(tx, study).await?;
-    if state != StudyState::Running || gate.is_some() {
-        return Ok(0);
-    }
-    // Same transaction, so the job just completed counts as completed. The IN list (every
-    // state but completed) lets jobs_study_state answer with a few index probes instead of a
-    // scan of the study's jobs.
-    let unfinished = sqlx::query(
-        "SELECT 1 FROM jobs WHERE study_id = ?1 AND stage = 'stage1'
-         AND state IN ('pending', 'available', 'running', 'retryable', 'dead', 'cancelled') LIMIT 1",
-    )
-    .bind(study)
-    .fetch_optional(&mut *tx)
-    .await?;
-    if unfinished.is_some() {
-        return Ok(0);
-    }
     let spec = cache.get(tx, study).await?;
     let plan = planner::plan(&spec).map_err(|e| StoreError::Corrupt(e.to_string()))?;
     let k = plan.candidates.len();
@@ -794,11 +809,11 @@ async fn maybe_run_gate(
             .fetch_one(&mut *tx)
             .await?
             .try_get::<Option<i64>, _>("m")?
-            .unwrap_or(store.settings.default_max_attempts as i64);
+            .unwrap_or(ctx.settings.default_max_attempts as i64);
     let max_attempts = spec.max_attempts.unwrap_or(max_attempts as u32);
     let mut promoted = 0;
     for job in planner::stage2_jobs(&spec, &plan.candidates, &kept) {
-        if insert_planned(store, tx, cache, study, &job, None, max_attempts, now).await? {
+        if insert_planned(tx, cache, study, &job, None, max_attempts, now).await? {
             promoted += 1;
         }
     }
@@ -818,7 +833,7 @@ async fn maybe_run_gate(
             }
         }
     }
-    Metrics::add(&store.metrics.stage2_jobs_avoided, avoided as u64);
+    Metrics::add(&ctx.metrics.stage2_jobs_avoided, avoided as u64);
     let decision = GateDecision {
         stage1: spec.selection.stage1,
         alpha: spec.selection.alpha,
@@ -917,7 +932,6 @@ async fn maybe_finish_study(
 /// A job died: its pending dependents (transitively) can never run, so they are cancelled,
 /// and every study that needed it fails.
 pub(super) async fn on_job_dead(
-    _store: &SqliteStore,
     tx: &mut SqliteConnection,
     job: &JobRow,
     message: &str,
@@ -1004,8 +1018,11 @@ async fn end_study(
     Ok(())
 }
 
-pub(super) async fn cancel_study(store: &SqliteStore, id: StudyId, now: i64) -> StoreResult<bool> {
-    let mut tx = store.begin_write().await?;
+pub(super) async fn cancel_study(
+    tx: &mut SqliteConnection,
+    id: StudyId,
+    now: i64,
+) -> StoreResult<bool> {
     let sid = id.to_string();
     let exists = sqlx::query("SELECT 1 FROM studies WHERE id = ?1")
         .bind(&sid)
@@ -1015,8 +1032,7 @@ pub(super) async fn cancel_study(store: &SqliteStore, id: StudyId, now: i64) -> 
     if !exists {
         return Ok(false);
     }
-    end_study(&mut tx, &sid, StudyState::Cancelled, None, now).await?;
-    tx.commit().await?;
+    end_study(tx, &sid, StudyState::Cancelled, None, now).await?;
     Ok(true)
 }
 
@@ -1024,11 +1040,11 @@ pub(super) async fn cancel_study(store: &SqliteStore, id: StudyId, now: i64) -> 
 // Read models
 
 pub(super) async fn study_status(
-    store: &SqliteStore,
+    reader: &SqlitePool,
     id: StudyId,
 ) -> StoreResult<Option<StudyStatus>> {
     // Read pool, one read transaction: the study row and the job counts are one snapshot.
-    let mut tx = store.reader.begin().await?;
+    let mut tx = reader.begin().await?;
     let sid = id.to_string();
     let Some(r) = sqlx::query(
         "SELECT name, spec, state, n_candidates, gate, chosen, error, created_at, finished_at
@@ -1084,7 +1100,7 @@ pub(super) async fn study_status(
 }
 
 pub(super) async fn list_studies(
-    store: &SqliteStore,
+    reader: &SqlitePool,
     limit: u32,
 ) -> StoreResult<Vec<StudySummary>> {
     // Read pool; newest first.
@@ -1093,7 +1109,7 @@ pub(super) async fn list_studies(
          ORDER BY created_at DESC, id LIMIT ?1",
     )
     .bind(limit as i64)
-    .fetch_all(&store.reader)
+    .fetch_all(reader)
     .await?;
     rows.iter()
         .map(|r| {
@@ -1112,11 +1128,11 @@ pub(super) async fn list_studies(
 }
 
 pub(super) async fn report_inputs(
-    store: &SqliteStore,
+    reader: &SqlitePool,
     id: StudyId,
 ) -> StoreResult<Option<ReportInputs>> {
     // Read pool, one read transaction for a consistent report.
-    let mut tx = store.reader.begin().await?;
+    let mut tx = reader.begin().await?;
     let sid = id.to_string();
     let Some(s) = sqlx::query("SELECT spec, state, gate, chosen FROM studies WHERE id = ?1")
         .bind(&sid)
