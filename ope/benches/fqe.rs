@@ -14,7 +14,8 @@
 //! - Times are thread CPU seconds (robust when other work shares the machine); the FQE parts
 //!   also report wall seconds.
 //!
-//! Run: `cargo bench -p ope --bench fqe`.
+//! Run: `cargo bench -p ope --bench fqe` (`OPESEL_BENCH_MERGED_ONLY=1`: the merged FQE
+//! candidate alone, about a minute).
 
 use std::time::Instant;
 
@@ -50,6 +51,8 @@ fn main() {
     let conv = Convention::TangWiens2021;
     let full = std::env::var("OPESEL_BENCH_FULL").is_ok_and(|v| v == "1");
     let grid_only = std::env::var("OPESEL_BENCH_SKIP_FQE").is_ok_and(|v| v == "1");
+    // Only the merged FQE candidate: the headline figure, in seconds.
+    let merged_only = std::env::var("OPESEL_BENCH_MERGED_ONLY").is_ok_and(|v| v == "1");
     let mdp = SepsisMdp::new();
     let train = block(&mdp, 1, conv);
     let val = block(&mdp, 2, conv);
@@ -101,6 +104,10 @@ fn main() {
             "score": r.score,
         });
 
+        if merged_only {
+            println!("{report}");
+            return;
+        }
         // Per-row training.
         let mut cfg = FqeConfig::paper(conv);
         cfg.speedups = Speedups::exact();
