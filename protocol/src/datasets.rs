@@ -11,6 +11,7 @@ use crate::Convention;
 
 /// The behaviour policy that generates simulated episodes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum SimBehavior {
     /// Each of the 8 actions with probability 1/8 (the reference study's training data).
@@ -30,6 +31,7 @@ pub enum SimBehavior {
 /// `POST /v1/datasets/simulate`: generate a dataset with the built-in sepsis simulator.
 /// The same request always yields the same dataset (and so the same id).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct SimulateRequest {
     /// Who chooses the actions.
     pub behavior: SimBehavior,
@@ -48,6 +50,7 @@ pub struct SimulateRequest {
 
 /// Where a dataset came from; ground truth is available only for simulated data.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum DatasetOrigin {
     /// Uploaded by a client.
@@ -61,6 +64,7 @@ pub enum DatasetOrigin {
 
 /// What the coordinator knows about a stored dataset.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct DatasetInfo {
     /// The dataset id: SHA-256 of its canonical JSON (also its artifact hash).
     pub id: ArtifactHash,

@@ -9,6 +9,7 @@ use uuid::Uuid;
 
 /// A study, named by a random UUID the coordinator assigns at creation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(transparent)]
 pub struct StudyId(pub Uuid);
 
@@ -27,6 +28,7 @@ impl FromStr for StudyId {
 
 /// A job, numbered by the coordinator's store (monotonically increasing).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(transparent)]
 pub struct JobId(pub i64);
 
@@ -39,6 +41,7 @@ impl fmt::Display for JobId {
 /// Lowercase hex SHA-256 of an artifact's exact bytes (64 characters). Datasets, policies and
 /// fitted models are all addressed this way, so equal content is stored and fetched once.
 #[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(try_from = "String", into = "String")]
 pub struct ArtifactHash(String);
 

@@ -39,6 +39,7 @@ use crate::{Approximator, Convention};
 
 /// What a job computes. Workers may restrict the kinds they claim.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum JobKind {
     /// Simulate a sepsis dataset on a worker (see [`GenerateDatasetSpec`]).
@@ -111,6 +112,7 @@ impl FromStr for JobKind {
 /// `pending → available → running → completed`, or `running → retryable → available → …`
 /// until `dead`; any non-terminal state → `cancelled`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum JobState {
     /// Waiting for the jobs it depends on.
@@ -184,6 +186,7 @@ impl FromStr for JobState {
 
 /// `POST /v1/jobs/claim`: ask for one job.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ClaimRequest {
     /// Free-form name of the worker (host/pid), recorded with the attempt for diagnosis.
     pub worker_id: String,
@@ -198,6 +201,7 @@ pub struct ClaimRequest {
 
 /// The answer to a claim: a job, or none (after `wait_ms` passed with nothing to do).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ClaimResponse {
     /// The leased job, if any.
     pub job: Option<ClaimedJob>,
@@ -205,6 +209,7 @@ pub struct ClaimResponse {
 
 /// A job leased to the caller.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ClaimedJob {
     /// The job.
     pub job_id: JobId,
@@ -225,11 +230,13 @@ pub struct ClaimedJob {
     /// Suggested heartbeat period (a fraction of the lease).
     pub heartbeat_interval_ms: u64,
     /// What to compute, with every input named by hash.
+    #[cfg_attr(feature = "openapi", schema(value_type = Object))]
     pub spec: JobSpec,
 }
 
 /// `POST /v1/jobs/{id}/heartbeat`: keep the lease alive.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct HeartbeatRequest {
     /// The claim's attempt.
     pub attempt: u32,
@@ -239,6 +246,7 @@ pub struct HeartbeatRequest {
 
 /// The answer to a heartbeat.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct HeartbeatResponse {
     /// The extended expiry (Unix ms).
     pub lease_expires_at: i64,
@@ -249,6 +257,7 @@ pub struct HeartbeatResponse {
 
 /// `POST /v1/jobs/{id}/complete`: record the result. See the module docs on idempotency.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct CompleteRequest {
     /// The claim's attempt.
     pub attempt: u32,
@@ -270,6 +279,7 @@ pub struct CompleteRequest {
 
 /// The answer to a completion (returned identically to every re-post of the same request).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct CompleteResponse {
     /// The job.
     pub job_id: JobId,
@@ -284,6 +294,7 @@ pub struct CompleteResponse {
 
 /// `POST /v1/jobs/{id}/fail`: report that the attempt failed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct FailRequest {
     /// The claim's attempt.
     pub attempt: u32,
@@ -305,6 +316,7 @@ pub struct FailRequest {
 
 /// The answer to a failure report.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct FailResponse {
     /// The job.
     pub job_id: JobId,
@@ -319,6 +331,7 @@ pub struct FailResponse {
 /// `POST /v1/jobs/{id}/release`: give a job back without using up an attempt (a worker
 /// shutting down gracefully). The job becomes available at once.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ReleaseRequest {
     /// The claim's attempt.
     pub attempt: u32,
@@ -328,6 +341,7 @@ pub struct ReleaseRequest {
 
 /// The answer to a release.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ReleaseResponse {
     /// The job.
     pub job_id: JobId,
@@ -337,6 +351,7 @@ pub struct ReleaseResponse {
 
 /// The answer to `PUT /v1/artifacts/{sha256}`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ArtifactInfo {
     /// The verified hash.
     pub sha256: ArtifactHash,
@@ -348,6 +363,7 @@ pub struct ArtifactInfo {
 
 /// `GET /v1/jobs/{id}`: a job's state and history, for operators and tests.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct JobInfo {
     /// The job.
     pub job_id: JobId,
@@ -379,6 +395,7 @@ pub struct JobInfo {
 
 /// How one lease of a job ended.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct AttemptInfo {
     /// The attempt number.
     pub attempt: u32,
@@ -606,6 +623,7 @@ pub struct GroundTruthSpec {
 
 /// A policy written by a `train_candidates` job.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct TrainedPolicy {
     /// Candidate index (one of the spec's `candidates`).
     pub candidate: u32,
@@ -615,6 +633,7 @@ pub struct TrainedPolicy {
 
 /// One candidate's estimate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct CandidateScore {
     /// Candidate index.
     pub candidate: u32,
@@ -625,6 +644,7 @@ pub struct CandidateScore {
 /// What a job produced, one variant per [`JobKind`] (tagged by `"kind"`, which must match
 /// the job's kind).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum JobResult {
     /// The dataset was uploaded as an artifact.

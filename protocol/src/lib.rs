@@ -57,6 +57,7 @@ use serde::{Deserialize, Serialize};
 /// Which data and estimator conventions to follow; mirrors `ope::dataset::Convention` (same
 /// names on the wire) so that this crate need not depend on the math crate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "kebab-case")]
 pub enum Convention {
     /// Nothing dropped, terminal steps masked. The default.
@@ -71,6 +72,7 @@ pub enum Convention {
 /// neural networks over the features. One choice per study keeps the candidates and the
 /// estimators that judge them comparable.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum Approximator {
     /// Multi-layer perceptrons over the step features. The default.

@@ -28,6 +28,7 @@ use crate::{Approximator, Convention};
 
 /// An estimator a selection plan can name.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum Estimator {
     /// Weighted importance sampling.
@@ -59,6 +60,7 @@ impl Estimator {
 
 /// The cheap estimator that ranks every candidate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum Stage1 {
     /// WIS (one job for all candidates).
@@ -69,6 +71,7 @@ pub enum Stage1 {
 
 /// The expensive estimator run on the kept candidates only.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum Stage2 {
     /// FQE.
@@ -79,6 +82,7 @@ pub enum Stage2 {
 
 /// `POST /v1/studies`: everything needed to plan a selection study.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct StudySpec {
     /// Free-form label.
     #[serde(default)]
@@ -114,6 +118,7 @@ pub struct StudySpec {
 
 /// The set of candidate policies.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum CandidateSource {
     /// Train candidates by FQI over a hyperparameter grid.
@@ -128,6 +133,7 @@ pub enum CandidateSource {
 /// An FQI hyperparameter grid: K = |layers| · |units| · |learning_rates| · |snapshots|
 /// candidates (tabular: K = |snapshots|, and layers/units/learning_rates must be empty).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct FqiGrid {
     /// Hidden-layer counts, e.g. `[1, 2]`.
     #[serde(default)]
@@ -146,6 +152,7 @@ pub struct FqiGrid {
 
 /// A policy the client uploaded (`PUT /v1/artifacts/{sha256}`) to be a candidate.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct UploadedPolicy {
     /// Label shown in reports.
     pub name: String,
@@ -155,6 +162,7 @@ pub struct UploadedPolicy {
 
 /// How to score and select.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct SelectionPlan {
     /// The cheap first stage.
     pub stage1: Stage1,
@@ -183,6 +191,7 @@ fn default_horizon() -> u32 {
 
 /// The lifecycle of a study.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum StudyState {
     /// Jobs are still to run.
@@ -197,6 +206,7 @@ pub enum StudyState {
 
 /// The stage a job belongs to, for progress reporting.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum Stage {
     /// Training candidates.
@@ -215,6 +225,7 @@ pub enum Stage {
 
 /// Job counts of one stage.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct StageProgress {
     /// The stage.
     pub stage: Stage,
@@ -226,6 +237,7 @@ pub struct StageProgress {
 
 /// `GET /v1/studies/{id}`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct StudyStatus {
     /// The study.
     pub id: StudyId,
@@ -255,6 +267,7 @@ pub struct StudyStatus {
 
 /// `GET /v1/studies`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct StudyList {
     /// Studies, newest first.
     pub studies: Vec<StudySummary>,
@@ -262,6 +275,7 @@ pub struct StudyList {
 
 /// One line of the study list.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct StudySummary {
     /// The study.
     pub id: StudyId,
@@ -277,6 +291,7 @@ pub struct StudySummary {
 
 /// The two-stage gate's recorded decision.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct GateDecision {
     /// The stage-1 estimator whose scores ranked the candidates.
     pub stage1: Stage1,
@@ -294,6 +309,7 @@ pub struct GateDecision {
 
 /// The study's answer.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ChosenPolicy {
     /// Candidate index.
     pub candidate: u32,
@@ -307,6 +323,7 @@ pub struct ChosenPolicy {
 
 /// FQI hyperparameters of a trained candidate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct FqiCandidate {
     /// Hidden layers (0 for tabular).
     pub layers: u32,
@@ -320,6 +337,7 @@ pub struct FqiCandidate {
 
 /// One candidate in the report.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct CandidateReport {
     /// Candidate index.
     pub candidate: u32,
@@ -343,6 +361,7 @@ pub struct CandidateReport {
 
 /// How well one estimator ranked the candidates (needs ground truth).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct EstimatorMetrics {
     /// The estimator.
     pub estimator: Estimator,
@@ -358,6 +377,7 @@ pub struct EstimatorMetrics {
 
 /// Compute spent, and what two-stage selection saved.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ComputeReport {
     /// CPU-seconds of every completed job of the study (reused models count zero).
     pub cpu_seconds_total: f64,
@@ -384,6 +404,7 @@ pub struct ComputeReport {
 /// ranking metrics, the selection and its cost. Available at any time; fields fill in as
 /// jobs complete.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct StudyReport {
     /// The study.
     pub study_id: StudyId,

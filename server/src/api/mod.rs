@@ -7,7 +7,7 @@ use axum::extract::{DefaultBodyLimit, Request, State};
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post, put};
+use axum::routing::{get, post, put, MethodRouter};
 use axum::Router;
 
 use crate::coordinator::Coordinator;
@@ -23,44 +23,88 @@ pub use error::ApiError;
 /// What every handler gets.
 pub type AppState = Arc<Coordinator>;
 
-/// Builds the router. Paths come from [`openapi::ROUTES`]' constants so the document and the
-/// router cannot drift apart (a test requests every documented route).
-pub fn app(state: AppState) -> Router {
+/// One operation the router serves.
+struct Operation {
+    method: &'static str,
+    path: &'static str,
+    /// Whether a bearer token is required.
+    auth: bool,
+    handler: MethodRouter<AppState>,
+}
+
+/// Every operation the router serves; [`app`] is built from this list and nothing else, so
+/// [`served_routes`] is exactly what the router answers.
+fn operations(upload_limit: DefaultBodyLimit) -> Vec<Operation> {
     use openapi::paths as p;
-    let upload_limit = DefaultBodyLimit::max(state.config.max_upload_bytes);
-    let protected = Router::new()
-        .route(
+    let op = |method, path, auth, handler| Operation {
+        method,
+        path,
+        auth,
+        handler,
+    };
+    vec![
+        op(
+            "post",
             p::DATASETS,
+            true,
             post(handlers::upload_dataset).layer(upload_limit),
-        )
-        .route(p::DATASETS_SIMULATE, post(handlers::simulate_dataset))
-        .route(p::DATASET, get(handlers::get_dataset))
-        .route(
-            p::STUDIES,
-            post(handlers::create_study).get(handlers::list_studies),
-        )
-        .route(p::STUDY, get(handlers::get_study))
-        .route(p::STUDY_REPORT, get(handlers::study_report))
-        .route(p::STUDY_CANCEL, post(handlers::cancel_study))
-        .route(p::JOBS_CLAIM, post(handlers::claim))
-        .route(p::JOB, get(handlers::get_job))
-        .route(p::JOB_HEARTBEAT, post(handlers::heartbeat))
-        .route(p::JOB_COMPLETE, post(handlers::complete))
-        .route(p::JOB_FAIL, post(handlers::fail))
-        .route(p::JOB_RELEASE, post(handlers::release))
-        .route(
+        ),
+        op(
+            "post",
+            p::DATASETS_SIMULATE,
+            true,
+            post(handlers::simulate_dataset),
+        ),
+        op("get", p::DATASET, true, get(handlers::get_dataset)),
+        op("post", p::STUDIES, true, post(handlers::create_study)),
+        op("get", p::STUDIES, true, get(handlers::list_studies)),
+        op("get", p::STUDY, true, get(handlers::get_study)),
+        op("get", p::STUDY_REPORT, true, get(handlers::study_report)),
+        op("post", p::STUDY_CANCEL, true, post(handlers::cancel_study)),
+        op("post", p::JOBS_CLAIM, true, post(handlers::claim)),
+        op("get", p::JOB, true, get(handlers::get_job)),
+        op("post", p::JOB_HEARTBEAT, true, post(handlers::heartbeat)),
+        op("post", p::JOB_COMPLETE, true, post(handlers::complete)),
+        op("post", p::JOB_FAIL, true, post(handlers::fail)),
+        op("post", p::JOB_RELEASE, true, post(handlers::release)),
+        op(
+            "put",
             p::ARTIFACT,
-            put(handlers::put_artifact)
-                .layer(upload_limit)
-                .get(handlers::get_artifact),
-        )
-        .route(p::METRICS, get(handlers::metrics))
-        .route_layer(middleware::from_fn_with_state(state.clone(), require_token));
-    Router::new()
-        .route(p::HEALTHZ, get(handlers::healthz))
-        .route(p::READYZ, get(handlers::readyz))
-        .route(p::OPENAPI, get(handlers::openapi))
-        .merge(protected)
+            true,
+            put(handlers::put_artifact).layer(upload_limit),
+        ),
+        op("get", p::ARTIFACT, true, get(handlers::get_artifact)),
+        op("get", p::METRICS, true, get(handlers::metrics)),
+        op("get", p::HEALTHZ, false, get(handlers::healthz)),
+        op("get", p::READYZ, false, get(handlers::readyz)),
+        op("get", p::OPENAPI, false, get(handlers::openapi)),
+    ]
+}
+
+/// `(method, path, needs a token)` of every operation the router serves (lowercase method).
+pub fn served_routes() -> Vec<(&'static str, &'static str, bool)> {
+    operations(DefaultBodyLimit::disable())
+        .into_iter()
+        .map(|o| (o.method, o.path, o.auth))
+        .collect()
+}
+
+/// Builds the router from [`operations`]; paths are [`openapi::paths`] constants, and a test
+/// checks every served operation against `/openapi.json` and requests every documented one.
+pub fn app(state: AppState) -> Router {
+    let mut protected = Router::new();
+    let mut open = Router::new();
+    for o in operations(DefaultBodyLimit::max(state.config.max_upload_bytes)) {
+        // Two operations on one path merge into one method router.
+        if o.auth {
+            protected = protected.route(o.path, o.handler);
+        } else {
+            open = open.route(o.path, o.handler);
+        }
+    }
+    let protected =
+        protected.route_layer(middleware::from_fn_with_state(state.clone(), require_token));
+    open.merge(protected)
         .fallback(no_route)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(state.config.max_body_bytes))

@@ -1,8 +1,12 @@
-//! `/openapi.json`, generated from one table of routes ([`ROUTES`]) whose path constants the
-//! router itself uses. Request and response bodies are named by their `opesel_protocol` type;
-//! that crate's documentation is the field-level reference.
+//! `/openapi.json`: the operations come from one table ([`ROUTES`]) whose path constants the
+//! router itself uses; the request and response schemas are derived from the
+//! `opesel_protocol` types (`utoipa::ToSchema`, behind that crate's `openapi` feature), so
+//! every field, its type, whether it is required and each enum's variants are in the document.
 
 use serde_json::{json, Map, Value};
+use utoipa::OpenApi;
+
+use opesel_protocol::{datasets, error, jobs, studies};
 
 /// Every path the API serves (the router is built from these constants).
 pub mod paths {
@@ -53,9 +57,10 @@ pub struct RouteDoc {
     pub path: &'static str,
     /// One-line summary.
     pub summary: &'static str,
-    /// Request body type (`opesel_protocol` name), if any.
+    /// Request body: a schema name in `components.schemas`, or a media type (with a `/`) for
+    /// raw bytes.
     pub request: Option<&'static str>,
-    /// Success response type, or a media type for non-JSON answers.
+    /// Success response body, likewise.
     pub response: &'static str,
     /// Whether a bearer token is required.
     pub auth: bool,
@@ -85,16 +90,16 @@ pub const ROUTES: &[RouteDoc] = &[
         "post",
         paths::DATASETS,
         "Upload a dataset in the canonical JSON format; validated and stored by content hash",
-        Some("ope::dataset::Dataset"),
-        "datasets::DatasetInfo",
+        Some("Dataset"),
+        "DatasetInfo",
         true,
     ),
     r(
         "post",
         paths::DATASETS_SIMULATE,
         "Generate a dataset with the sepsis simulator",
-        Some("datasets::SimulateRequest"),
-        "datasets::DatasetInfo",
+        Some("SimulateRequest"),
+        "DatasetInfo",
         true,
     ),
     r(
@@ -102,15 +107,15 @@ pub const ROUTES: &[RouteDoc] = &[
         paths::DATASET,
         "A dataset's summary",
         None,
-        "datasets::DatasetInfo",
+        "DatasetInfo",
         true,
     ),
     r(
         "post",
         paths::STUDIES,
         "Create a study; its jobs are planned at once",
-        Some("studies::StudySpec"),
-        "studies::StudyStatus",
+        Some("StudySpec"),
+        "StudyStatus",
         true,
     ),
     r(
@@ -118,7 +123,7 @@ pub const ROUTES: &[RouteDoc] = &[
         paths::STUDIES,
         "The newest studies (?limit=1..1000)",
         None,
-        "studies::StudyList",
+        "StudyList",
         true,
     ),
     r(
@@ -126,7 +131,7 @@ pub const ROUTES: &[RouteDoc] = &[
         paths::STUDY,
         "A study's status and progress by job state and stage",
         None,
-        "studies::StudyStatus",
+        "StudyStatus",
         true,
     ),
     r(
@@ -134,7 +139,7 @@ pub const ROUTES: &[RouteDoc] = &[
         paths::STUDY_REPORT,
         "Per-candidate scores, ranks, true values, Spearman, regret@k, compute spent and saved",
         None,
-        "studies::StudyReport",
+        "StudyReport",
         true,
     ),
     r(
@@ -142,15 +147,15 @@ pub const ROUTES: &[RouteDoc] = &[
         paths::STUDY_CANCEL,
         "Cancel a study's unfinished jobs",
         None,
-        "studies::StudyStatus",
+        "StudyStatus",
         true,
     ),
     r(
         "post",
         paths::JOBS_CLAIM,
         "Lease one job (long-poll with wait_ms)",
-        Some("jobs::ClaimRequest"),
-        "jobs::ClaimResponse",
+        Some("ClaimRequest"),
+        "ClaimResponse",
         true,
     ),
     r(
@@ -158,39 +163,39 @@ pub const ROUTES: &[RouteDoc] = &[
         paths::JOB,
         "A job's state, attempt history and result",
         None,
-        "jobs::JobInfo",
+        "JobInfo",
         true,
     ),
     r(
         "post",
         paths::JOB_HEARTBEAT,
         "Extend a lease; reports cancellation",
-        Some("jobs::HeartbeatRequest"),
-        "jobs::HeartbeatResponse",
+        Some("HeartbeatRequest"),
+        "HeartbeatResponse",
         true,
     ),
     r(
         "post",
         paths::JOB_COMPLETE,
         "Record a result (fenced, idempotent)",
-        Some("jobs::CompleteRequest"),
-        "jobs::CompleteResponse",
+        Some("CompleteRequest"),
+        "CompleteResponse",
         true,
     ),
     r(
         "post",
         paths::JOB_FAIL,
         "Record a failed attempt (fenced)",
-        Some("jobs::FailRequest"),
-        "jobs::FailResponse",
+        Some("FailRequest"),
+        "FailResponse",
         true,
     ),
     r(
         "post",
         paths::JOB_RELEASE,
         "Give a job back without using an attempt (fenced)",
-        Some("jobs::ReleaseRequest"),
-        "jobs::ReleaseResponse",
+        Some("ReleaseRequest"),
+        "ReleaseResponse",
         true,
     ),
     r(
@@ -198,7 +203,7 @@ pub const ROUTES: &[RouteDoc] = &[
         paths::ARTIFACT,
         "Store bytes under their SHA-256 (verified)",
         Some("application/octet-stream"),
-        "jobs::ArtifactInfo",
+        "ArtifactInfo",
         true,
     ),
     r(
@@ -217,13 +222,13 @@ pub const ROUTES: &[RouteDoc] = &[
         "text/plain",
         true,
     ),
-    r("get", paths::HEALTHZ, "Liveness", None, "object", false),
+    r("get", paths::HEALTHZ, "Liveness", None, "Health", false),
     r(
         "get",
         paths::READYZ,
         "Readiness: database reachable, migrations applied",
         None,
-        "object",
+        "Health",
         false,
     ),
     r(
@@ -231,10 +236,65 @@ pub const ROUTES: &[RouteDoc] = &[
         paths::OPENAPI,
         "This document",
         None,
-        "object",
+        "OpenApiDocument",
         false,
     ),
 ];
+
+/// The protocol types whose schemas the document carries (the types they contain are
+/// collected with them).
+#[derive(OpenApi)]
+#[openapi(components(schemas(
+    datasets::SimulateRequest,
+    datasets::DatasetInfo,
+    studies::StudySpec,
+    studies::StudyStatus,
+    studies::StudyList,
+    studies::StudyReport,
+    jobs::ClaimRequest,
+    jobs::ClaimResponse,
+    jobs::HeartbeatRequest,
+    jobs::HeartbeatResponse,
+    jobs::CompleteRequest,
+    jobs::CompleteResponse,
+    jobs::FailRequest,
+    jobs::FailResponse,
+    jobs::ReleaseRequest,
+    jobs::ReleaseResponse,
+    jobs::ArtifactInfo,
+    jobs::JobInfo,
+    error::ErrorBody,
+)))]
+struct ProtocolSchemas;
+
+/// The derived schemas, plus the few bodies that are not protocol types.
+fn schemas() -> Map<String, Value> {
+    let components = ProtocolSchemas::openapi().components;
+    let mut schemas = match serde_json::to_value(components) {
+        Ok(Value::Object(mut c)) => match c.remove("schemas") {
+            Some(Value::Object(s)) => s,
+            _ => Map::new(),
+        },
+        _ => Map::new(),
+    };
+    schemas.insert(
+        "Dataset".into(),
+        json!({
+            "type": "object",
+            "description": "A dataset in the canonical JSON format of ope::dataset::Dataset \
+                            (episodes of steps; validated on upload, errors name the field)",
+        }),
+    );
+    schemas.insert(
+        "Health".into(),
+        json!({ "type": "object", "properties": { "status": { "type": "string" } } }),
+    );
+    schemas.insert(
+        "OpenApiDocument".into(),
+        json!({ "type": "object", "description": "An OpenAPI 3.1 document" }),
+    );
+    schemas
+}
 
 fn content(type_name: &str) -> Value {
     if type_name.contains('/') {
@@ -247,7 +307,6 @@ fn content(type_name: &str) -> Value {
 /// The OpenAPI 3.1 document.
 pub fn document() -> Value {
     let mut paths = Map::new();
-    let mut schemas = Map::new();
     let error_ref = json!({ "$ref": "#/components/schemas/ErrorBody" });
     for route in ROUTES {
         let mut op = json!({
@@ -271,41 +330,17 @@ pub fn document() -> Value {
         if route.auth {
             op["security"] = json!([{ "bearer": [] }]);
         }
-        for t in [route.request, Some(route.response)].into_iter().flatten() {
-            if !t.contains('/') && t != "object" {
-                schemas.insert(
-                    t.to_owned(),
-                    json!({ "type": "object", "description": format!("opesel_protocol::{t}; see the crate documentation for its fields") }),
-                );
-            }
-        }
         let entry = paths
             .entry(route.path.to_owned())
             .or_insert_with(|| Value::Object(Map::new()));
         entry[route.method] = op;
     }
-    schemas.insert("object".into(), json!({ "type": "object" }));
-    schemas.insert(
-        "ErrorBody".into(),
-        json!({
-            "type": "object",
-            "required": ["error"],
-            "properties": { "error": {
-                "type": "object", "required": ["code", "message"],
-                "properties": {
-                    "code": { "type": "string" },
-                    "message": { "type": "string" },
-                    "field": { "type": "string" },
-                },
-            }},
-        }),
-    );
     json!({
         "openapi": "3.1.0",
         "info": { "title": "opesel coordinator", "version": env!("CARGO_PKG_VERSION") },
         "paths": paths,
         "components": {
-            "schemas": schemas,
+            "schemas": schemas(),
             "securitySchemes": { "bearer": { "type": "http", "scheme": "bearer" } },
         },
     })

@@ -609,3 +609,96 @@ async fn metrics_count_jobs_by_state() {
     assert_eq!(app.metric("opesel_jobs{state=\"available\"}").await, 4.0);
     assert_eq!(app.metric("opesel_promotions_total").await, 4.0);
 }
+
+/// Every `$ref` in `v`.
+fn refs<'a>(v: &'a Value, out: &mut Vec<&'a str>) {
+    match v {
+        Value::Object(m) => {
+            for (k, x) in m {
+                match (k.as_str(), x) {
+                    ("$ref", Value::String(r)) => out.push(r),
+                    _ => refs(x, out),
+                }
+            }
+        }
+        Value::Array(a) => a.iter().for_each(|x| refs(x, out)),
+        _ => {}
+    }
+}
+
+#[tokio::test]
+async fn every_served_route_is_documented_with_field_schemas() {
+    let app = TestApp::spawn().await;
+    let (s, doc) = app.get("/openapi.json").await;
+    assert_eq!(s, StatusCode::OK);
+    let served = opesel_server::api::served_routes();
+    assert!(served.len() >= 20);
+    for (method, path, auth) in served {
+        let op = &doc["paths"][path][method];
+        assert!(
+            op.is_object(),
+            "{method} {path} is served but not documented"
+        );
+        assert_eq!(
+            op["security"].is_array(),
+            auth,
+            "{method} {path}: documented authentication differs from the router's"
+        );
+    }
+    // Every reference resolves to a schema in the document.
+    let mut all = Vec::new();
+    refs(&doc, &mut all);
+    assert!(all.len() > 50, "{}", all.len());
+    for r in all {
+        let name = r.strip_prefix("#/components/schemas/").unwrap_or(r);
+        assert!(
+            doc["components"]["schemas"][name].is_object(),
+            "dangling reference {r}"
+        );
+    }
+    let schema = |name: &str| doc["components"]["schemas"][name].clone();
+    // Field-level schemas, derived from the protocol types.
+    let complete = schema("CompleteRequest");
+    for field in ["attempt", "lease_token", "idempotency_key", "result"] {
+        assert!(complete["properties"][field].is_object(), "{field}");
+        assert!(
+            complete["required"]
+                .as_array()
+                .unwrap()
+                .contains(&json!(field)),
+            "{field} is required"
+        );
+    }
+    assert_eq!(complete["properties"]["attempt"]["type"], "integer");
+    assert_eq!(complete["properties"]["lease_token"]["format"], "uuid");
+    let spec = schema("StudySpec");
+    assert_eq!(
+        spec["properties"]["selection"]["$ref"],
+        "#/components/schemas/SelectionPlan"
+    );
+    let required = spec["required"].as_array().unwrap();
+    assert!(required.contains(&json!("training_dataset")));
+    // A defaulted field is optional on the wire, and so in the schema.
+    assert!(!required.contains(&json!("ground_truth")));
+    assert_eq!(
+        schema("SelectionPlan")["properties"]["alpha"]["type"],
+        "integer"
+    );
+    let states = schema("JobState")["enum"].clone();
+    assert!(
+        states.as_array().unwrap().contains(&json!("dead")),
+        "{states}"
+    );
+    // The tagged result enum documents each variant with its tag.
+    let variants = schema("JobResult")["oneOf"].as_array().unwrap().clone();
+    assert!(variants
+        .iter()
+        .any(|v| v["properties"]["kind"]["enum"] == json!(["fqe"])
+            && v["properties"]["q_model"].is_object()));
+    // The posted request routes name their bodies.
+    assert_eq!(
+        doc["paths"]["/v1/jobs/{id}/complete"]["post"]["requestBody"]["content"]
+            ["application/json"]["schema"]["$ref"],
+        "#/components/schemas/CompleteRequest"
+    );
+}
