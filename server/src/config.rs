@@ -55,6 +55,14 @@ pub struct Config {
     /// Most write requests committed together in one transaction (group commit); 1 gives
     /// every request its own transaction and fsync.
     pub max_write_batch: usize,
+    /// How long a finished study's terminal jobs keep their bulky data (specs, per-attempt
+    /// error texts) before maintenance prunes it (coordinator clock).
+    pub retention_ms: i64,
+    /// How often the background maintenance (pruning, WAL checkpoint) runs (real time).
+    pub maintenance_interval_ms: u64,
+    /// The write-ahead log is truncated back to this size when it is reset, and a checkpoint
+    /// that finds it larger truncates it.
+    pub wal_size_limit_bytes: u64,
 }
 
 impl Default for Config {
@@ -72,6 +80,9 @@ impl Default for Config {
             max_body_bytes: 4 << 20,
             max_simulated_episodes: 1_000_000,
             max_write_batch: 64,
+            retention_ms: 7 * 24 * 3_600_000,
+            maintenance_interval_ms: 60_000,
+            wal_size_limit_bytes: 64 << 20,
         }
     }
 }

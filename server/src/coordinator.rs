@@ -17,7 +17,9 @@ use crate::clock::Clock;
 use crate::config::Config;
 use crate::metrics::Metrics;
 use crate::store::sqlite::{SqliteStore, StoreSettings};
-use crate::store::{ClaimParams, NewDataset, ReapStats, Store, StoreError, StoreResult};
+use crate::store::{
+    CheckpointStats, ClaimParams, NewDataset, ReapStats, Store, StoreError, StoreResult,
+};
 
 /// Why a dataset upload or simulation was refused.
 #[derive(Debug, thiserror::Error)]
@@ -35,6 +37,15 @@ pub enum DatasetRejection {
     /// Storing failed.
     #[error(transparent)]
     Store(#[from] StoreError),
+}
+
+/// What one maintenance pass did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MaintenanceStats {
+    /// Terminal jobs whose bulky data was pruned.
+    pub pruned_jobs: u64,
+    /// The WAL checkpoint.
+    pub checkpoint: CheckpointStats,
 }
 
 /// Shared state of a running coordinator.
@@ -73,6 +84,7 @@ impl Coordinator {
             default_max_attempts: config.default_max_attempts,
             backoff: config.backoff,
             max_write_batch: config.max_write_batch,
+            wal_size_limit_bytes: config.wal_size_limit_bytes,
         };
         let store = SqliteStore::open(db, settings, metrics.clone()).await?;
         Ok(Self::with_store(Arc::new(store), config, clock, metrics))
@@ -165,21 +177,49 @@ impl Coordinator {
         Ok(stats)
     }
 
-    /// Runs the reaper every `reaper_interval_ms` until `shutdown` turns true.
+    /// One maintenance pass: prunes the bulky data of terminal jobs of finished studies older
+    /// than `retention_ms` (see [`Store::prune_terminal`] for what is kept), then checkpoints
+    /// the WAL so it cannot grow without bound.
+    pub async fn maintain(&self) -> StoreResult<MaintenanceStats> {
+        let now = self.now();
+        let pruned_jobs = self
+            .store
+            .prune_terminal(now.saturating_sub(self.config.retention_ms), now)
+            .await?;
+        Metrics::add(&self.metrics.pruned_jobs, pruned_jobs);
+        let checkpoint = self.store.checkpoint().await?;
+        Ok(MaintenanceStats {
+            pruned_jobs,
+            checkpoint,
+        })
+    }
+
+    /// Runs the reaper every `reaper_interval_ms` and maintenance every
+    /// `maintenance_interval_ms` until `shutdown` turns true.
     pub fn spawn_reaper(
         self: &Arc<Self>,
         mut shutdown: watch::Receiver<bool>,
     ) -> tokio::task::JoinHandle<()> {
         let this = self.clone();
         tokio::spawn(async move {
-            let mut tick =
-                tokio::time::interval(Duration::from_millis(this.config.reaper_interval_ms.max(1)));
-            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            let every = |ms: u64| {
+                let mut t = tokio::time::interval(Duration::from_millis(ms.max(1)));
+                t.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+                t
+            };
+            let mut reap = every(this.config.reaper_interval_ms);
+            let mut maintain = every(this.config.maintenance_interval_ms);
             loop {
                 tokio::select! {
-                    _ = tick.tick() => {
+                    _ = reap.tick() => {
                         if let Err(e) = this.reap().await {
                             tracing::warn!(error = %e, "reaper pass failed");
+                        }
+                    }
+                    _ = maintain.tick() => {
+                        match this.maintain().await {
+                            Ok(m) => tracing::debug!(?m, "maintenance pass"),
+                            Err(e) => tracing::warn!(error = %e, "maintenance pass failed"),
                         }
                     }
                     _ = shutdown.changed() => return,

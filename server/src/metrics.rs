@@ -32,6 +32,8 @@ pub struct Metrics {
     pub write_batches: AtomicU64,
     /// Write requests those transactions carried (÷ batches = mean batch size).
     pub write_batch_requests: AtomicU64,
+    /// Terminal jobs whose bulky data maintenance pruned.
+    pub pruned_jobs: AtomicU64,
 }
 
 impl Metrics {
@@ -43,7 +45,7 @@ impl Metrics {
     /// Renders the counters, and the given per-state job counts, as Prometheus text.
     pub fn render(&self, jobs_by_state: &[(String, u64)]) -> String {
         let mut out = String::new();
-        let counters: [(&str, &str, &AtomicU64); 12] = [
+        let counters: [(&str, &str, &AtomicU64); 13] = [
             ("opesel_claims_total", "Jobs leased.", &self.claims),
             (
                 "opesel_completions_total",
@@ -99,6 +101,11 @@ impl Metrics {
                 "opesel_write_batch_requests_total",
                 "Write requests carried by those transactions.",
                 &self.write_batch_requests,
+            ),
+            (
+                "opesel_pruned_jobs_total",
+                "Terminal jobs whose specs and attempt error texts were pruned.",
+                &self.pruned_jobs,
             ),
         ];
         for (name, help, c) in counters {

@@ -126,6 +126,19 @@ pub struct ReapStats {
     pub dead: u32,
 }
 
+/// What one WAL checkpoint did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CheckpointStats {
+    /// Size of the write-ahead log before the checkpoint, in bytes.
+    pub wal_bytes_before: u64,
+    /// Its size after.
+    pub wal_bytes_after: u64,
+    /// Whether every frame was copied back (false while a reader still needs old frames).
+    pub complete: bool,
+    /// Whether the log was truncated (it had outgrown its size limit).
+    pub truncated: bool,
+}
+
 /// The coordinator's storage.
 pub trait Store: Send + Sync + 'static {
     /// Checks the database answers (readiness).
@@ -184,6 +197,14 @@ pub trait Store: Send + Sync + 'static {
     ) -> StoreFuture<'_, ReleaseResponse>;
     /// Returns expired leases to `retryable` or `dead`.
     fn reap_expired(&self, now: i64) -> StoreFuture<'_, ReapStats>;
+    /// Drops the bulky data of terminal jobs that finished before `finished_before` and
+    /// whose study is no longer running: their specs and per-attempt error texts. Studies,
+    /// candidates, scores, gate decisions, results and attempt outcomes and costs (all a
+    /// report or a replayed completion reads) are kept. Returns how many jobs were pruned.
+    fn prune_terminal(&self, finished_before: i64, now: i64) -> StoreFuture<'_, u64>;
+    /// Copies the write-ahead log back into the database so it cannot grow without bound;
+    /// truncates it when it has outgrown its limit.
+    fn checkpoint(&self) -> StoreFuture<'_, CheckpointStats>;
 
     /// A job's state and history.
     fn job_info(&self, job: JobId) -> StoreFuture<'_, Option<JobInfo>>;

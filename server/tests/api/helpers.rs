@@ -39,6 +39,10 @@ pub fn test_config() -> Config {
         max_body_bytes: 256 << 10,
         max_simulated_episodes: 10_000,
         max_write_batch: 64,
+        retention_ms: 24 * 3_600_000,
+        // Tests call `maintain()` themselves.
+        maintenance_interval_ms: 3_600_000,
+        wal_size_limit_bytes: 256 << 10,
     }
 }
 

@@ -7,4 +7,5 @@ mod dag;
 mod inputs;
 mod leases;
 mod load;
+mod maintenance;
 mod restart;

@@ -18,11 +18,17 @@
 //!   means the write survives a power loss; the fsync is shared by the whole batch.
 //! - Readers use a separate read-only pool; in WAL mode they see the last committed snapshot
 //!   and never block the writer. Read handlers keep their transactions short.
+//! - Checkpoints run on a third connection that writes no rows ([`Store::checkpoint`], from
+//!   the maintenance loop): a PASSIVE checkpoint runs beside the writer; only when the WAL
+//!   has outgrown `wal_size_limit_bytes` (a long reader pinned it) does a TRUNCATE one hold
+//!   off the writer, for at most its 100 ms busy timeout, so the writer's `BEGIN IMMEDIATE`
+//!   waits in its own busy handler and never reports `SQLITE_BUSY`. SQLite's automatic
+//!   checkpoints on commit stay on.
 //!
 //! Every statement carries a comment on its locking and fencing assumption; "the write lock"
 //! and "the same transaction" there mean the request's savepoint inside the batch.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::sync::Arc;
 use std::time::Duration;
@@ -30,7 +36,7 @@ use std::time::Duration;
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
-use sqlx::{ConnectOptions, SqliteConnection};
+use sqlx::{ConnectOptions, Connection, Row, SqliteConnection};
 
 use opesel_protocol::datasets::DatasetInfo;
 use opesel_protocol::jobs::{
@@ -40,7 +46,10 @@ use opesel_protocol::jobs::{
 use opesel_protocol::studies::{StudySpec, StudyStatus, StudySummary};
 use opesel_protocol::{ArtifactHash, JobId, StudyId};
 
-use super::{ClaimParams, NewDataset, ReapStats, Store, StoreError, StoreFuture, StoreResult};
+use super::{
+    CheckpointStats, ClaimParams, NewDataset, ReapStats, Store, StoreError, StoreFuture,
+    StoreResult,
+};
 use crate::config::Backoff;
 use crate::metrics::Metrics;
 use crate::report::ReportInputs;
@@ -66,12 +75,20 @@ pub struct StoreSettings {
     pub backoff: Backoff,
     /// Most write requests per group-committed transaction (at least 1).
     pub max_write_batch: usize,
+    /// Size the write-ahead log is truncated to when it is reset (`journal_size_limit`), and
+    /// above which a checkpoint truncates it.
+    pub wal_size_limit_bytes: u64,
 }
 
 /// The SQLite store.
 pub struct SqliteStore {
     writer: Writer,
     reader: SqlitePool,
+    /// A writable connection that only ever checkpoints, so a checkpoint never waits for the
+    /// writer's batches (a passive one runs beside them).
+    checkpointer: tokio::sync::Mutex<Option<SqliteConnection>>,
+    /// The write-ahead log file, measured by [`Store::checkpoint`].
+    wal_path: PathBuf,
     ctx: Arc<WriteCtx>,
 }
 
@@ -89,7 +106,10 @@ impl SqliteStore {
             .busy_timeout(Duration::from_secs(10))
             .foreign_keys(true)
             .synchronous(SqliteSynchronous::Full)
-            .pragma("journal_size_limit", "67108864");
+            .pragma(
+                "journal_size_limit",
+                settings.wal_size_limit_bytes.to_string(),
+            );
         // The writer opens first and switches the file to WAL: a read-only connection could
         // not. Migrations run on a short-lived pool of that one connection (the migrator
         // takes a pool), which is then handed to the writer task.
@@ -104,6 +124,15 @@ impl SqliteStore {
         MIGRATOR.run(&setup).await?;
         setup.close().await;
         let conn = writable.connect().await?;
+        // A short busy timeout: a truncating checkpoint holds off writers while it waits for
+        // readers, so it gives up quickly (and is retried next time) rather than stall them.
+        let checkpointer = base
+            .clone()
+            .busy_timeout(Duration::from_millis(100))
+            .connect()
+            .await?;
+        let mut wal_path = path.as_os_str().to_owned();
+        wal_path.push("-wal");
         let reader = SqlitePoolOptions::new()
             .max_connections(4)
             .acquire_timeout(Duration::from_secs(30))
@@ -113,6 +142,8 @@ impl SqliteStore {
         Ok(SqliteStore {
             writer: Writer::spawn(conn, ctx.clone()),
             reader,
+            checkpointer: tokio::sync::Mutex::new(Some(checkpointer)),
+            wal_path: wal_path.into(),
             ctx,
         })
     }
@@ -122,6 +153,15 @@ impl SqliteStore {
     pub async fn close(&self) {
         self.writer.close().await;
         self.reader.close().await;
+        if let Some(conn) = self.checkpointer.lock().await.take() {
+            let _ = conn.close().await;
+        }
+    }
+
+    fn wal_bytes(&self) -> u64 {
+        std::fs::metadata(&self.wal_path)
+            .map(|m| m.len())
+            .unwrap_or(0)
     }
 
     /// Runs `op` on the write connection inside a group-committed transaction (see
@@ -286,6 +326,54 @@ impl Store for SqliteStore {
                     return Ok(stats);
                 }
             }
+        })
+    }
+
+    fn prune_terminal(&self, finished_before: i64, now: i64) -> StoreFuture<'_, u64> {
+        Box::pin(async move {
+            let mut pruned = 0;
+            loop {
+                let (n, more) = self
+                    .write(move |conn, _| {
+                        Box::pin(jobs::prune_terminal_batch(conn, finished_before, now))
+                    })
+                    .await?;
+                pruned += n;
+                if !more {
+                    return Ok(pruned);
+                }
+            }
+        })
+    }
+
+    fn checkpoint(&self) -> StoreFuture<'_, CheckpointStats> {
+        Box::pin(async move {
+            let mut guard = self.checkpointer.lock().await;
+            let conn = guard
+                .as_mut()
+                .ok_or_else(|| StoreError::Commit("the store is closed".into()))?;
+            let before = self.wal_bytes();
+            let truncate = before > self.ctx.settings.wal_size_limit_bytes;
+            // PASSIVE copies what no reader still needs, beside the writer. TRUNCATE (only
+            // when the log has outgrown its limit) also waits, up to this connection's short
+            // busy timeout, for readers and the writer, then empties the file; its "busy"
+            // answer just means "not this time".
+            let sql = if truncate {
+                "PRAGMA wal_checkpoint(TRUNCATE)"
+            } else {
+                "PRAGMA wal_checkpoint(PASSIVE)"
+            };
+            let r = sqlx::query(sql).fetch_one(&mut *conn).await;
+            let r = self.observe(r.map_err(StoreError::from))?;
+            let busy: i64 = r.try_get(0)?;
+            let log: i64 = r.try_get(1)?;
+            let copied: i64 = r.try_get(2)?;
+            Ok(CheckpointStats {
+                wal_bytes_before: before,
+                wal_bytes_after: self.wal_bytes(),
+                complete: busy == 0 && log == copied,
+                truncated: truncate && busy == 0,
+            })
         })
     }
 

@@ -279,6 +279,7 @@ mod tests {
                 default_max_attempts: 3,
                 backoff: Backoff::default(),
                 max_write_batch: 64,
+                wal_size_limit_bytes: 1 << 20,
             },
             metrics: Arc::new(Metrics::default()),
         });
