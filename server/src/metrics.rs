@@ -4,6 +4,72 @@
 
 use std::fmt::Write;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+
+/// Upper bounds, in seconds, of the latency histograms' buckets (`+Inf` is implicit): from
+/// well under one fsync to a long-poll.
+pub const LATENCY_BUCKETS: [f64; 14] = [
+    0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0, 30.0,
+];
+
+/// A Prometheus histogram over [`LATENCY_BUCKETS`], lock-free.
+#[derive(Debug, Default)]
+pub struct Histogram {
+    /// Observations per bucket (not cumulative; the last slot is `+Inf`).
+    buckets: [AtomicU64; LATENCY_BUCKETS.len() + 1],
+    count: AtomicU64,
+    sum_ns: AtomicU64,
+}
+
+impl Histogram {
+    /// Records one duration.
+    pub fn observe(&self, d: Duration) {
+        let secs = d.as_secs_f64();
+        let i = LATENCY_BUCKETS
+            .iter()
+            .position(|&b| secs <= b)
+            .unwrap_or(LATENCY_BUCKETS.len());
+        self.buckets[i].fetch_add(1, Ordering::Relaxed);
+        self.count.fetch_add(1, Ordering::Relaxed);
+        let ns = u64::try_from(d.as_nanos()).unwrap_or(u64::MAX);
+        self.sum_ns.fetch_add(ns, Ordering::Relaxed);
+    }
+
+    /// Appends the `_bucket` (cumulative), `_sum` and `_count` lines; `labels` is either
+    /// empty or `key="value",` pairs ending in a comma.
+    fn render(&self, out: &mut String, name: &str, labels: &str) {
+        let mut cumulative = 0;
+        for (i, slot) in self.buckets.iter().enumerate() {
+            cumulative += slot.load(Ordering::Relaxed);
+            let le = LATENCY_BUCKETS
+                .get(i)
+                .map_or_else(|| "+Inf".to_owned(), |b| b.to_string());
+            let _ = writeln!(out, "{name}_bucket{{{labels}le=\"{le}\"}} {cumulative}");
+        }
+        let braces = if labels.is_empty() {
+            String::new()
+        } else {
+            format!("{{{}}}", labels.trim_end_matches(','))
+        };
+        let sum = self.sum_ns.load(Ordering::Relaxed) as f64 / 1e9;
+        let _ = writeln!(out, "{name}_sum{braces} {sum}");
+        let count = self.count.load(Ordering::Relaxed);
+        let _ = writeln!(out, "{name}_count{braces} {count}");
+    }
+}
+
+/// Handling-time histograms of the worker endpoints.
+#[derive(Debug, Default)]
+pub struct RequestLatency {
+    /// `POST /v1/jobs/claim`, including any long-poll wait the request asked for.
+    pub claim: Histogram,
+    /// `POST /v1/jobs/{id}/heartbeat`.
+    pub heartbeat: Histogram,
+    /// `POST /v1/jobs/{id}/complete`.
+    pub complete: Histogram,
+    /// `POST /v1/jobs/{id}/fail`.
+    pub fail: Histogram,
+}
 
 /// The coordinator's event counters.
 #[derive(Debug, Default)]
@@ -34,6 +100,11 @@ pub struct Metrics {
     pub write_batch_requests: AtomicU64,
     /// Terminal jobs whose bulky data maintenance pruned.
     pub pruned_jobs: AtomicU64,
+    /// How long the worker endpoints took to answer.
+    pub request_latency: RequestLatency,
+    /// How long each group-committed write transaction held the write lock, from
+    /// `BEGIN IMMEDIATE` to the end of its `COMMIT` (fsync included).
+    pub write_transaction: Histogram,
 }
 
 impl Metrics {
@@ -119,6 +190,26 @@ impl Metrics {
         for (state, n) in jobs_by_state {
             let _ = writeln!(out, "opesel_jobs{{state=\"{state}\"}} {n}");
         }
+        let name = "opesel_request_duration_seconds";
+        let _ = writeln!(
+            out,
+            "# HELP {name} Time to answer a worker request.\n# TYPE {name} histogram"
+        );
+        let l = &self.request_latency;
+        for (endpoint, h) in [
+            ("claim", &l.claim),
+            ("heartbeat", &l.heartbeat),
+            ("complete", &l.complete),
+            ("fail", &l.fail),
+        ] {
+            h.render(&mut out, name, &format!("endpoint=\"{endpoint}\","));
+        }
+        let name = "opesel_write_transaction_seconds";
+        let _ = writeln!(
+            out,
+            "# HELP {name} Write-lock hold time of each group-committed transaction, fsync included.\n# TYPE {name} histogram"
+        );
+        self.write_transaction.render(&mut out, name, "");
         out
     }
 }

@@ -1,5 +1,7 @@
 //! Thin handlers: parse, call the coordinator, answer. No SQL and no scheduling logic here.
 
+use std::time::Instant;
+
 use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -18,6 +20,7 @@ use super::error::ApiError;
 use super::extract::{AppBytes, AppJson};
 use super::{openapi, AppState};
 use crate::coordinator::sha256_hex;
+use crate::metrics::Histogram;
 use crate::report;
 
 fn study_id(s: &str) -> Result<StudyId, ApiError> {
@@ -55,6 +58,27 @@ pub(super) async fn readyz(State(c): State<AppState>) -> Response {
 
 pub(super) async fn openapi() -> Json<serde_json::Value> {
     Json(openapi::document())
+}
+
+/// Records the time until it is dropped (every return path of a handler, errors included).
+struct Timer<'a> {
+    histogram: &'a Histogram,
+    started: Instant,
+}
+
+impl<'a> Timer<'a> {
+    fn start(histogram: &'a Histogram) -> Self {
+        Timer {
+            histogram,
+            started: Instant::now(),
+        }
+    }
+}
+
+impl Drop for Timer<'_> {
+    fn drop(&mut self) {
+        self.histogram.observe(self.started.elapsed());
+    }
 }
 
 pub(super) async fn metrics(State(c): State<AppState>) -> Result<Response, ApiError> {
@@ -196,6 +220,7 @@ pub(super) async fn claim(
     State(c): State<AppState>,
     AppJson(req): AppJson<ClaimRequest>,
 ) -> Result<Json<ClaimResponse>, ApiError> {
+    let _timer = Timer::start(&c.metrics.request_latency.claim);
     let n = req.worker_id.chars().count();
     if n == 0 || n > 200 {
         return Err(ApiError::invalid(
@@ -230,6 +255,7 @@ pub(super) async fn heartbeat(
     Path(id): Path<String>,
     AppJson(req): AppJson<HeartbeatRequest>,
 ) -> Result<Json<HeartbeatResponse>, ApiError> {
+    let _timer = Timer::start(&c.metrics.request_latency.heartbeat);
     let id = job_id(&id)?;
     Ok(Json(c.store.heartbeat(id, req, c.now()).await?))
 }
@@ -239,6 +265,7 @@ pub(super) async fn complete(
     Path(id): Path<String>,
     AppJson(req): AppJson<CompleteRequest>,
 ) -> Result<Json<CompleteResponse>, ApiError> {
+    let _timer = Timer::start(&c.metrics.request_latency.complete);
     let id = job_id(&id)?;
     let resp = c.store.complete(id, req, c.now()).await?;
     if resp.promoted > 0 {
@@ -252,6 +279,7 @@ pub(super) async fn fail(
     Path(id): Path<String>,
     AppJson(req): AppJson<FailRequest>,
 ) -> Result<Json<FailResponse>, ApiError> {
+    let _timer = Timer::start(&c.metrics.request_latency.fail);
     let id = job_id(&id)?;
     let resp = c.store.fail(id, req, c.now()).await?;
     if resp.state == JobState::Retryable {

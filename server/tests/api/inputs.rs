@@ -702,3 +702,104 @@ async fn every_served_route_is_documented_with_field_schemas() {
         "#/components/schemas/CompleteRequest"
     );
 }
+
+/// The `(le, count)` buckets, `_sum` and `_count` of one histogram series in a scrape.
+fn histogram(text: &str, name: &str, labels: &str) -> (Vec<(f64, f64)>, f64, f64) {
+    let mut buckets = Vec::new();
+    let (mut sum, mut count) = (f64::NAN, f64::NAN);
+    let braces = if labels.is_empty() {
+        String::new()
+    } else {
+        format!("{{{labels}}}")
+    };
+    for line in text.lines() {
+        let (key, value) = line.rsplit_once(' ').unwrap();
+        let value: f64 = match value.parse() {
+            Ok(v) => v,
+            Err(_) => continue,
+        };
+        if let Some(rest) = key.strip_prefix(&format!("{name}_bucket{{")) {
+            let rest = rest.strip_prefix(labels).unwrap_or("");
+            let Some(le) = rest
+                .trim_start_matches(',')
+                .strip_prefix("le=\"")
+                .and_then(|r| r.strip_suffix("\"}"))
+            else {
+                continue;
+            };
+            if !labels.is_empty() && !key.contains(labels) {
+                continue;
+            }
+            let le = if le == "+Inf" {
+                f64::INFINITY
+            } else {
+                le.parse().unwrap()
+            };
+            buckets.push((le, value));
+        } else if key == format!("{name}_sum{braces}") {
+            sum = value;
+        } else if key == format!("{name}_count{braces}") {
+            count = value;
+        }
+    }
+    (buckets, sum, count)
+}
+
+#[tokio::test]
+async fn metrics_export_latency_histograms() {
+    let app = TestApp::spawn().await;
+    let val = app.simulate(10, 2).await;
+    create_study(&app, &uploaded_am_study(&app, &val, 2, 1).await).await;
+    let fit = app.claim("w").await.unwrap();
+    for _ in 0..3 {
+        assert_eq!(app.heartbeat(&fit).await.0, StatusCode::OK);
+    }
+    let (r, a) = scripted_result(&app, &fit).await;
+    assert_eq!(app.complete(&fit, r, a).await.0, StatusCode::OK);
+    // A refused request is timed too.
+    let (r, a) = scripted_result(&app, &fit).await;
+    let mut stale = fit.clone();
+    stale.lease_token = uuid::Uuid::new_v4();
+    assert_eq!(app.complete(&stale, r, a).await.0, StatusCode::CONFLICT);
+    app.claim("w").await.unwrap();
+
+    let text = app
+        .client
+        .get(app.url("/metrics"))
+        .bearer_auth(TOKEN)
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(text.contains("# TYPE opesel_request_duration_seconds histogram"));
+    assert!(text.contains("# TYPE opesel_write_transaction_seconds histogram"));
+    for (endpoint, n) in [
+        ("claim", 2.0),
+        ("heartbeat", 3.0),
+        ("complete", 2.0),
+        ("fail", 0.0),
+    ] {
+        let labels = format!("endpoint=\"{endpoint}\"");
+        let (buckets, sum, count) = histogram(&text, "opesel_request_duration_seconds", &labels);
+        assert_eq!(buckets.len(), 15, "{endpoint}: {buckets:?}");
+        assert!(buckets
+            .windows(2)
+            .all(|w| w[0].0 < w[1].0 && w[0].1 <= w[1].1));
+        let (le, total) = *buckets.last().unwrap();
+        assert!(le.is_infinite());
+        assert_eq!(total, n, "{endpoint}");
+        assert_eq!(count, n, "{endpoint}");
+        assert!(
+            sum >= 0.0 && (n == 0.0) == (sum == 0.0),
+            "{endpoint}: sum {sum}"
+        );
+    }
+    // Every write went through a timed transaction; each took at least one fsync's time.
+    let (buckets, sum, count) = histogram(&text, "opesel_write_transaction_seconds", "");
+    assert!(count >= 5.0, "{count}");
+    assert_eq!(buckets.last().unwrap().1, count);
+    assert_eq!(app.metric("opesel_write_batches_total").await, count);
+    assert!(sum > 0.0);
+}

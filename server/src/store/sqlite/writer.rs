@@ -185,7 +185,9 @@ async fn run_batch(
     ctx: &WriteCtx,
     batch: &mut Vec<Box<dyn QueuedWrite>>,
 ) {
+    let started = std::time::Instant::now();
     let result = execute(conn, ctx, batch).await;
+    ctx.metrics.write_transaction.observe(started.elapsed());
     let commit = match &result {
         Ok(()) => {
             Metrics::add(&ctx.metrics.write_batches, 1);
