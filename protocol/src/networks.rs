@@ -30,9 +30,12 @@ pub struct NetworkSettings {
     /// Adam learning rate of every auxiliary network (default 1e-3).
     #[serde(default = "default_auxiliary_learning_rate")]
     pub auxiliary_learning_rate: f64,
-    /// Most epochs of every network fit, FQI's included (default 100).
+    /// Most epochs of each fit of FQI's Q-networks, the candidates (default 100).
     #[serde(default = "default_max_epochs")]
-    pub max_epochs: u32,
+    pub fqi_max_epochs: u32,
+    /// Most epochs of each fit of an auxiliary network (default 100).
+    #[serde(default = "default_max_epochs")]
+    pub auxiliary_max_epochs: u32,
     /// Early-stopping patience in epochs of every fit (default 10).
     #[serde(default = "default_patience")]
     pub patience: u32,
@@ -76,7 +79,8 @@ impl Default for NetworkSettings {
         NetworkSettings {
             auxiliary_hidden: default_auxiliary_hidden(),
             auxiliary_learning_rate: default_auxiliary_learning_rate(),
-            max_epochs: default_max_epochs(),
+            fqi_max_epochs: default_max_epochs(),
+            auxiliary_max_epochs: default_max_epochs(),
             patience: default_patience(),
             batch_size: default_batch_size(),
             merge_rows: false,
@@ -130,7 +134,12 @@ impl NetworkSettings {
             );
         }
         for (field, v, max) in [
-            ("max_epochs", self.max_epochs, MAX_EPOCHS),
+            ("fqi_max_epochs", self.fqi_max_epochs, MAX_EPOCHS),
+            (
+                "auxiliary_max_epochs",
+                self.auxiliary_max_epochs,
+                MAX_EPOCHS,
+            ),
             ("patience", self.patience, MAX_EPOCHS),
             ("batch_size", self.batch_size, MAX_BATCH_SIZE),
         ] {
@@ -156,10 +165,18 @@ mod tests {
         let s: NetworkSettings = serde_json::from_str("{}").unwrap();
         assert!(s.is_default());
         assert_eq!(s.auxiliary_hidden, vec![1000]);
-        assert_eq!((s.max_epochs, s.patience, s.batch_size), (100, 10, 64));
+        assert_eq!(
+            (
+                s.fqi_max_epochs,
+                s.auxiliary_max_epochs,
+                s.patience,
+                s.batch_size
+            ),
+            (100, 100, 10, 64)
+        );
         assert!(s.validate().is_ok());
         let s: NetworkSettings =
-            serde_json::from_str(r#"{"auxiliary_hidden":[32,16],"max_epochs":5}"#).unwrap();
+            serde_json::from_str(r#"{"auxiliary_hidden":[32,16],"fqi_max_epochs":5}"#).unwrap();
         assert_eq!(s.auxiliary_hidden, vec![32, 16]);
         assert_eq!(s.auxiliary_learning_rate, 1e-3);
         assert!(!s.is_default());
@@ -192,10 +209,17 @@ mod tests {
         );
         assert_eq!(
             field(NetworkSettings {
-                max_epochs: 0,
+                fqi_max_epochs: 0,
                 ..d()
             }),
-            "max_epochs"
+            "fqi_max_epochs"
+        );
+        assert_eq!(
+            field(NetworkSettings {
+                auxiliary_max_epochs: 0,
+                ..d()
+            }),
+            "auxiliary_max_epochs"
         );
         assert_eq!(field(NetworkSettings { patience: 0, ..d() }), "patience");
         assert_eq!(

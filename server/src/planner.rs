@@ -803,7 +803,8 @@ mod tests {
         s.networks = NetworkSettings {
             auxiliary_hidden: vec![32, 16],
             auxiliary_learning_rate: 3e-3,
-            max_epochs: 7,
+            fqi_max_epochs: 7,
+            auxiliary_max_epochs: 5,
             patience: 2,
             batch_size: 128,
             merge_rows: true,

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use clap::Args;
 use opesel_protocol::studies::StudyState;
+use opesel_protocol::Approximator;
 use opesel_server::Config;
 use opesel_worker::kinds::OpeRunner;
 use opesel_worker::{Worker, WorkerConfig};
@@ -35,9 +36,31 @@ pub struct DemoArgs {
     /// Study size: `demo` (reduced, minutes) or `paper` (the paper's sizes, hours of CPU).
     #[arg(long, value_enum, default_value = "demo")]
     pub scale: Scale,
+    /// Candidates and estimators: the paper's neural networks, or tables over the
+    /// simulator's discrete states (seconds).
+    #[arg(long, value_enum, default_value = "neural")]
+    pub approximator: DemoApproximator,
     /// Replication of the simulated data (the reference's seed blocks).
     #[arg(long, default_value_t = 0)]
     pub run: u32,
+}
+
+/// The approximator of the demo's study.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum DemoApproximator {
+    /// Neural FQI candidates, neural π̂_b and FQE (the paper's study).
+    Neural,
+    /// Tabular FQI candidates and tabular estimators.
+    Tabular,
+}
+
+impl From<DemoApproximator> for Approximator {
+    fn from(a: DemoApproximator) -> Self {
+        match a {
+            DemoApproximator::Neural => Approximator::Neural,
+            DemoApproximator::Tabular => Approximator::Tabular,
+        }
+    }
 }
 
 fn usage(message: &str) -> anyhow::Result<ExitCode> {
@@ -93,7 +116,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
         .context("cannot start the async runtime")?;
     runtime.block_on(async move {
         let started = Instant::now();
-        println!("opesel demo: {}", args.scale.describe());
+        let approximator = Approximator::from(args.approximator);
+        println!("opesel demo: {}", args.scale.describe(approximator));
         println!("directory: {} (database opesel.db)", dir.display());
 
         let token = fresh_token();
@@ -129,7 +153,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
             workers.push(tokio::spawn(async move { worker.run(stop).await }));
         }
 
-        let outcome = drive(&url, &token, args.scale, args.run, &dir).await;
+        let outcome = drive(&url, &token, args.scale, approximator, args.run, &dir).await;
         let _ = stop_tx.send(true);
         for w in workers {
             match w.await {
@@ -162,6 +186,7 @@ async fn drive(
     url: &str,
     token: &str,
     scale: Scale,
+    approximator: Approximator,
     run: u32,
     dir: &std::path::Path,
 ) -> anyhow::Result<StudyState> {
@@ -169,7 +194,7 @@ async fn drive(
     // The coordinator may still be opening its database: wait for it briefly.
     let t0 = Instant::now();
     let spec = loop {
-        match preset_spec(&client, scale, run).await {
+        match preset_spec(&client, scale, approximator, run).await {
             Ok(spec) => break spec,
             Err(e) if t0.elapsed() < Duration::from_secs(10) => {
                 tracing::debug!(%e, "coordinator not ready yet");

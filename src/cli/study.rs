@@ -9,7 +9,7 @@ use clap::{Args, Subcommand, ValueEnum};
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use opesel_protocol::jobs::JobState;
 use opesel_protocol::studies::{Stage, StudySpec, StudyState, StudyStatus};
-use opesel_protocol::StudyId;
+use opesel_protocol::{Approximator, StudyId};
 
 use crate::client::{Client, ConnectArgs};
 use crate::presets::Scale;
@@ -44,8 +44,11 @@ pub enum StudyCommand {
 pub enum Preset {
     /// The paper's sepsis study at its own sizes (neural grid, 10,000 + 10,000 episodes).
     SepsisPaper,
-    /// The same study shape at the demo's reduced sizes (tabular, 5,000 + 5,000 episodes).
+    /// The same study at the demo's reduced sizes (5,000 + 5,000 episodes, few epochs per
+    /// fit, merged rows).
     SepsisDemo,
+    /// The demo's sizes with tabular candidates and estimators.
+    SepsisDemoTabular,
 }
 
 /// Arguments of `opesel study submit`.
@@ -188,23 +191,29 @@ fn read_spec(path: &Path) -> anyhow::Result<StudySpec> {
 }
 
 /// Simulates a preset's datasets on the coordinator and builds its spec.
-pub async fn preset_spec(client: &Client, scale: Scale, run: u32) -> anyhow::Result<StudySpec> {
+pub async fn preset_spec(
+    client: &Client,
+    scale: Scale,
+    approximator: Approximator,
+    run: u32,
+) -> anyhow::Result<StudySpec> {
     let (train, val) = scale.datasets(run);
     let train = client.simulate(&train).await?;
     let val = client.simulate(&val).await?;
-    Ok(scale.spec(train.id, val.id, run as u64))
+    Ok(scale.spec(approximator, train.id, val.id, run as u64))
 }
 
 async fn submit(client: &Client, args: SubmitArgs) -> anyhow::Result<ExitCode> {
     let spec = match (&args.file, args.preset) {
         (Some(path), _) => read_spec(path)?,
         (None, Some(preset)) => {
-            let scale = match preset {
-                Preset::SepsisPaper => Scale::Paper,
-                Preset::SepsisDemo => Scale::Demo,
+            let (scale, approximator) = match preset {
+                Preset::SepsisPaper => (Scale::Paper, Approximator::Neural),
+                Preset::SepsisDemo => (Scale::Demo, Approximator::Neural),
+                Preset::SepsisDemoTabular => (Scale::Demo, Approximator::Tabular),
             };
-            eprintln!("{}", scale.describe());
-            preset_spec(client, scale, args.run).await?
+            eprintln!("{}", scale.describe(approximator));
+            preset_spec(client, scale, approximator, args.run).await?
         }
         (None, None) => return usage("give a spec FILE or --preset"),
     };

@@ -165,9 +165,9 @@ async fn invalid_inputs_get_4xx_naming_the_field() {
     );
     with(
         "max epochs",
-        &|s| s["networks"] = json!({"max_epochs": 0}),
+        &|s| s["networks"] = json!({"fqi_max_epochs": 0}),
         unprocessable,
-        Some("networks.max_epochs"),
+        Some("networks.fqi_max_epochs"),
     );
     with(
         "auxiliary learning rate type",
@@ -177,7 +177,10 @@ async fn invalid_inputs_get_4xx_naming_the_field() {
     );
     with(
         "small networks",
-        &|s| s["networks"] = json!({"auxiliary_hidden": [16], "max_epochs": 3}),
+        &|s| {
+            s["networks"] =
+                json!({"auxiliary_hidden": [16], "fqi_max_epochs": 3, "auxiliary_max_epochs": 4})
+        },
         StatusCode::CREATED,
         None,
     );

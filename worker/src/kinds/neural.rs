@@ -6,7 +6,7 @@
 //! Each job's seed drives its shuffles; the Glorot initialisation uses seed 0 for every fit,
 //! as the reference reset its seed before building each network.
 
-use ope::dataset::{Convention, Dataset, Transitions};
+use ope::dataset::{Convention, Dataset, DistinctRows, Transitions};
 use ope::neural::{
     am_score, fit_am, fit_behaviour, fqe, fqi, wdr, wis, BehaviourModel, EpisodeSlots, FqeConfig,
     FqeShared, FqiConfig, NetSettings, NeuralError, Speedups,
@@ -41,24 +41,25 @@ fn check_networks(n: &NetworkSettings) -> Result<(), JobError> {
         .map_err(|e| JobError::InvalidInput(format!("networks.{e}")))
 }
 
-/// The fit settings of every network of the job: the common Keras settings with the spec's
-/// epochs, patience and batch size.
-fn fit_config(n: &NetworkSettings, learning_rate: f64, shuffle_seed: u64) -> FitConfig {
-    FitConfig {
-        learning_rate,
-        max_epochs: n.max_epochs as usize,
-        patience: n.patience as usize,
-        batch_size: n.batch_size as usize,
-        shuffle_seed,
-        ..FitConfig::default()
-    }
-}
-
-/// A network with the given hidden widths and the spec's fit settings.
-fn net_settings(n: &NetworkSettings, hidden: Vec<usize>, lr: f64, seed: u64) -> NetSettings {
+/// A network with the given hidden widths, learning rate and epochs, and the spec's patience
+/// and batch size (the other fit settings are the common Keras ones).
+fn net_settings(
+    n: &NetworkSettings,
+    hidden: Vec<usize>,
+    learning_rate: f64,
+    max_epochs: u32,
+    shuffle_seed: u64,
+) -> NetSettings {
     NetSettings {
         hidden,
-        fit: fit_config(n, lr, seed),
+        fit: FitConfig {
+            learning_rate,
+            max_epochs: max_epochs as usize,
+            patience: n.patience as usize,
+            batch_size: n.batch_size as usize,
+            shuffle_seed,
+            ..FitConfig::default()
+        },
         init_seed: 0,
     }
 }
@@ -66,7 +67,13 @@ fn net_settings(n: &NetworkSettings, hidden: Vec<usize>, lr: f64, seed: u64) -> 
 /// The auxiliary network (π̂_b, AM's models, FQE's Q̂) of the spec.
 fn aux_net(n: &NetworkSettings, seed: u64) -> NetSettings {
     let hidden = n.auxiliary_hidden.iter().map(|&u| u as usize).collect();
-    net_settings(n, hidden, n.auxiliary_learning_rate, seed)
+    net_settings(
+        n,
+        hidden,
+        n.auxiliary_learning_rate,
+        n.auxiliary_max_epochs,
+        seed,
+    )
 }
 
 /// Distinct-row prediction is exact and always on; the approximate speed-ups as asked.
@@ -113,8 +120,21 @@ fn q_network(
     }
 }
 
-fn greedy(net: &Mlp, x: &[f32]) -> Vec<u32> {
-    ope::neural::greedy_actions(&net.predict(x), net.shape().outputs)
+/// Feature rows deduplicated once, so that a candidate's greedy actions cost one forward pass
+/// per distinct row (sepsis: at most 1442 distinct of ~10⁵ rows) instead of one per row; the
+/// actions are identical.
+struct DistinctFeatures(DistinctRows);
+
+impl DistinctFeatures {
+    fn new(x: &[f32], feature_dim: usize) -> Self {
+        DistinctFeatures(DistinctRows::from_rows(x, feature_dim))
+    }
+
+    /// The first-maximum greedy action of `net` on every source row.
+    fn greedy(&self, net: &Mlp) -> Vec<u32> {
+        let actions = ope::neural::greedy_actions(&net.predict(&self.0.x), net.shape().outputs);
+        self.0.gather(&actions)
+    }
 }
 
 fn behaviour(
@@ -173,6 +193,7 @@ pub(crate) fn train_candidates(
         &spec.networks,
         vec![spec.units as usize; spec.layers as usize],
         spec.learning_rate,
+        spec.networks.fqi_max_epochs,
         0,
     );
     cfg.speedups = speedups(&spec.networks);
@@ -229,11 +250,12 @@ pub(crate) fn wis_all(
     let pi_b = behaviour(inputs, &spec.behavior_model, &p)?;
     let probs = pi_b.probs(&p.tr.x);
     let slots = EpisodeSlots::new(&p.tr, p.convention);
+    let rows = DistinctFeatures::new(&p.tr.x, p.tr.feature_dim);
     let mut scores = Vec::with_capacity(spec.candidates.len());
     for c in &spec.candidates {
         cancel.check()?;
         let net = q_network(inputs, c, &p)?;
-        let actions = greedy(&net, &p.tr.x);
+        let actions = rows.greedy(&net);
         let estimate = wis(
             &p.tr,
             &slots,
@@ -329,8 +351,8 @@ pub(crate) fn fqe_one(
     cfg.seed = spec.seed;
     let shared = FqeShared::new(&p.tr, &cfg).map_err(invalid("FQE"))?;
     cancel.check()?;
-    let next_actions = greedy(&net, &p.tr.x_next);
-    let init_actions = greedy(&net, &p.tr.x_init);
+    let next_actions = DistinctFeatures::new(&p.tr.x_next, p.tr.feature_dim).greedy(&net);
+    let init_actions = DistinctFeatures::new(&p.tr.x_init, p.tr.feature_dim).greedy(&net);
     let result = fqe(&p.tr, &shared, &next_actions, &init_actions, &cfg).map_err(invalid("FQE"))?;
     let mut artifacts = OutputArtifacts::new();
     let q_model = artifacts.add(result.q.to_bytes());
@@ -357,7 +379,7 @@ pub(crate) fn wdr_fqe(spec: &WdrFqeSpec, inputs: &JobInputs) -> Result<JobOutput
     }
     let net = q_network(inputs, &spec.candidate, &p)?;
     let probs = pi_b.probs(&p.tr.x);
-    let actions = greedy(&net, &p.tr.x);
+    let actions = DistinctFeatures::new(&p.tr.x, p.tr.feature_dim).greedy(&net);
     let slots = EpisodeSlots::new(&p.tr, p.convention);
     let score = wdr(
         &q,

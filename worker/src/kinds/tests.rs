@@ -383,7 +383,8 @@ fn neural_networks_take_the_sizes_the_spec_asks_for() {
     let small = NetworkSettings {
         auxiliary_hidden: vec![12, 6],
         auxiliary_learning_rate: 3e-3,
-        max_epochs: 2,
+        fqi_max_epochs: 2,
+        auxiliary_max_epochs: 2,
         patience: 1,
         batch_size: 32,
         merge_rows: true,
@@ -463,13 +464,13 @@ fn neural_networks_take_the_sizes_the_spec_asks_for() {
     let err = run(
         &mut store,
         fqe_spec(NetworkSettings {
-            max_epochs: 0,
+            auxiliary_max_epochs: 0,
             ..small
         }),
     )
     .unwrap_err();
     match err {
-        JobError::InvalidInput(m) => assert!(m.contains("networks.max_epochs"), "{m}"),
+        JobError::InvalidInput(m) => assert!(m.contains("networks.auxiliary_max_epochs"), "{m}"),
         other => panic!("{other}"),
     }
 }
