@@ -40,6 +40,8 @@ pub enum StudyCommand {
 }
 
 /// Built-in studies.
+// The variant names are the CLI's preset names (`sepsis-paper`, …).
+#[allow(clippy::enum_variant_names)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Preset {
     /// The paper's sepsis study at its own sizes (neural grid, 10,000 + 10,000 episodes).
