@@ -6,7 +6,8 @@
 //! - FQE: 1 × 1000, Adam 1e-3, H = 20, clipping, the common fit settings. The candidate is the
 //!   greedy policy of an FQI iteration-2 network (1 × 100).
 //! - `merged`: the whole candidate (20 fits after the shared zero fit) on count-weighted
-//!   distinct `(x, a)` rows. `per_row`: the zero fit and the first iteration on every row,
+//!   distinct `(x, a)` rows; `merged_warm_start`: the same with each fit starting from the
+//!   previous iteration's network. `per_row`: the zero fit and the first iteration on every row,
 //!   timed and extrapolated to 20 iterations (set `OPESEL_BENCH_FULL=1` to run all of them).
 //! - FQI grid: one epoch of each of the 16 grid points is timed on the training rows, per row
 //!   and merged, and the grid (33 fits per grid point: iterations 0..32, the last kept
@@ -76,33 +77,36 @@ fn main() {
     });
 
     if !grid_only {
-        // Merged rows: a whole candidate.
-        let mut cfg = FqeConfig::paper(conv);
-        cfg.speedups = Speedups {
-            distinct_rows: true,
-            merge_rows: true,
-            warm_start: false,
-        };
-        let t = Instant::now();
-        let c = thread_cpu_s();
-        let shared = FqeShared::new(&val, &cfg).expect("zero fit");
-        let zero_s = t.elapsed().as_secs_f64();
-        let zero_cpu_s = thread_cpu_s() - c;
-        let t = Instant::now();
-        let c = thread_cpu_s();
-        let r = fqe(&val, &shared, &next, &init, &cfg).expect("fqe");
-        let cand_s = t.elapsed().as_secs_f64();
-        let cand_cpu_s = thread_cpu_s() - c;
-        report["merged"] = serde_json::json!({
-            "merged_rows": val.group_state_actions().len(),
-            "candidate_cpu_s": cand_cpu_s,
-            "candidate_plus_zero_fit_cpu_s": cand_cpu_s + zero_cpu_s,
-            "shared_zero_fit_s": zero_s,
-            "candidate_s": cand_s,
-            "candidate_plus_zero_fit_s": cand_s + zero_s,
-            "epochs_per_fit": r.epochs,
-            "score": r.score,
-        });
+        // Merged rows, without and with warm starts: a whole candidate each (the zero fit is
+        // shared by every candidate of a study, so it is reported apart).
+        for (key, warm_start) in [("merged", false), ("merged_warm_start", true)] {
+            let mut cfg = FqeConfig::paper(conv);
+            cfg.speedups = Speedups {
+                distinct_rows: true,
+                merge_rows: true,
+                warm_start,
+            };
+            let t = Instant::now();
+            let c = thread_cpu_s();
+            let shared = FqeShared::new(&val, &cfg).expect("zero fit");
+            let zero_s = t.elapsed().as_secs_f64();
+            let zero_cpu_s = thread_cpu_s() - c;
+            let t = Instant::now();
+            let c = thread_cpu_s();
+            let r = fqe(&val, &shared, &next, &init, &cfg).expect("fqe");
+            let cand_s = t.elapsed().as_secs_f64();
+            let cand_cpu_s = thread_cpu_s() - c;
+            report[key] = serde_json::json!({
+                "merged_rows": val.group_state_actions().len(),
+                "candidate_cpu_s": cand_cpu_s,
+                "candidate_plus_zero_fit_cpu_s": cand_cpu_s + zero_cpu_s,
+                "shared_zero_fit_s": zero_s,
+                "candidate_s": cand_s,
+                "candidate_plus_zero_fit_s": cand_s + zero_s,
+                "epochs_per_fit": r.epochs,
+                "score": r.score,
+            });
+        }
 
         if merged_only {
             println!("{report}");
