@@ -3,14 +3,16 @@
 //! A blocking thread cannot be killed safely, so cancellation is cooperative: the heartbeat
 //! task sets the flag when the coordinator reports the job cancelled (or its lease lost, or the
 //! worker is shutting down), and the job code checks it between units of work (an FQI
-//! iteration, a candidate, a batch of episodes) and returns [`crate::JobError::Cancelled`].
+//! iteration, a candidate, a batch of episodes) and every neural network fit checks it once
+//! per minibatch; either returns [`crate::JobError::Cancelled`].
 
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use ope::nn::CancelToken;
 
-/// Cheap to clone; every clone observes the same flag.
+/// Cheap to clone; every clone observes the same flag. It wraps the kernels' own
+/// [`CancelToken`], so a long network fit sees the request at its next minibatch rather than
+/// at the end of a phase.
 #[derive(Debug, Clone, Default)]
-pub struct CancelFlag(Arc<AtomicBool>);
+pub struct CancelFlag(CancelToken);
 
 impl CancelFlag {
     /// A flag that is not set.
@@ -20,12 +22,17 @@ impl CancelFlag {
 
     /// Asks the job to stop at its next check.
     pub fn cancel(&self) {
-        self.0.store(true, Ordering::Release);
+        self.0.cancel();
     }
 
     /// True once [`CancelFlag::cancel`] was called on any clone.
     pub fn is_cancelled(&self) -> bool {
-        self.0.load(Ordering::Acquire)
+        self.0.is_cancelled()
+    }
+
+    /// The token to put in a kernel's fit settings (`ope::nn::FitConfig::cancel`).
+    pub fn token(&self) -> CancelToken {
+        self.0.clone()
     }
 
     /// `Err(Cancelled)` once cancelled: the one-liner for a check point in job code.

@@ -88,7 +88,7 @@ impl NetSettings {
     }
 }
 
-/// Errors of the neural estimators: bad inputs only.
+/// Errors of the neural estimators: bad inputs, or a fit cancelled by its caller.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum NeuralError {
     /// The transitions are empty or inconsistent.
@@ -110,6 +110,14 @@ pub enum NeuralError {
     /// An estimator setting is unusable.
     #[error("invalid setting: {0}")]
     Config(&'static str),
+}
+
+impl NeuralError {
+    /// True when a fit stopped because its [`crate::nn::CancelToken`] was set (the caller
+    /// asked for it; not a fault of the inputs).
+    pub fn is_cancelled(&self) -> bool {
+        matches!(self, NeuralError::Fit(FitError::Cancelled))
+    }
 }
 
 /// Checks that every buffer of `tr` agrees with its row and episode counts and with

@@ -13,6 +13,7 @@
 //! - [`rng`]: the seeded generator used for initialisation and shuffles.
 
 mod bytes;
+mod cancel;
 pub mod gemm;
 mod mlp;
 pub mod rng;
@@ -21,6 +22,7 @@ mod step;
 mod train;
 
 pub use bytes::{ModelBytesError, MODEL_FORMAT_VERSION};
+pub use cancel::CancelToken;
 pub use mlp::{Mlp, MlpShape};
 pub use train::{
     fit, full_gradient, mean_loss, EarlyStopping, Epoch, FitConfig, FitError, FitReport,

@@ -585,3 +585,68 @@ fn structured_fit_tracks_the_dense_fit() {
     let (again, _) = run(true);
     assert_eq!(fast.params(), again.params());
 }
+
+#[test]
+fn a_cancelled_fit_stops_within_a_minibatch() {
+    let rows = 4000;
+    let (x, levels) = one_hot_rows(rows, 2);
+    let mut rng = Rng::new(5);
+    let actions: Vec<u32> = (0..rows).map(|_| rng.below(8) as u32).collect();
+    let y: Vec<f64> = levels
+        .iter()
+        .zip(&actions)
+        .map(|(l, a)| q_target(l, *a))
+        .collect();
+    let data = TrainSet {
+        x: &x,
+        targets: Targets::BlockMse {
+            block: 1,
+            select: Some(&actions),
+            y: &y,
+        },
+        weights: None,
+    };
+    // A token set before the fit: nothing is trained.
+    let token = CancelToken::new();
+    token.cancel();
+    let shape = MlpShape::new(21, &[256, 256], 8);
+    let mut net = Mlp::glorot(shape.clone(), 0);
+    let untouched = net.clone();
+    let cfg = FitConfig {
+        // Tens of seconds of work: without the check the fit would end Ok, failing the test.
+        max_epochs: 2_000,
+        validation_split: 0.0,
+        cancel: Some(token),
+        ..FitConfig::default()
+    };
+    assert_eq!(fit(&mut net, data, &cfg), Err(FitError::Cancelled));
+    assert_eq!(net.params(), untouched.params());
+
+    // Set from another thread mid-fit: the fit returns promptly.
+    let token = CancelToken::new();
+    let cfg = FitConfig {
+        cancel: Some(token.clone()),
+        ..cfg
+    };
+    let setter = std::thread::spawn(move || {
+        std::thread::sleep(std::time::Duration::from_millis(200));
+        token.cancel();
+        std::time::Instant::now()
+    });
+    let result = fit(&mut net, data, &cfg);
+    let stopped = std::time::Instant::now();
+    let cancelled_at = setter.join().unwrap();
+    assert_eq!(result, Err(FitError::Cancelled));
+    // One minibatch of 64 rows through 21 → 256 → 256 → 8 takes well under a millisecond;
+    // the bound only guards against a missing check on a heavily loaded machine.
+    let latency = stopped.saturating_duration_since(cancelled_at);
+    assert!(
+        latency.as_secs_f64() < 5.0,
+        "stopped {latency:?} after the request"
+    );
+    assert_ne!(
+        net.params(),
+        untouched.params(),
+        "it trained before the request"
+    );
+}

@@ -88,6 +88,8 @@ pub struct FitConfig {
     /// sums in another order, so results agree with the dense step to rounding. Off only to
     /// measure or check against the dense step.
     pub structured_step: bool,
+    /// Checked once per minibatch: when set, the fit stops with [`FitError::Cancelled`].
+    pub cancel: Option<super::CancelToken>,
 }
 
 impl Default for FitConfig {
@@ -105,6 +107,7 @@ impl Default for FitConfig {
             restore_best: RestoreBest::OnStop,
             shuffle_seed: 0,
             structured_step: true,
+            cancel: None,
         }
     }
 }
@@ -166,6 +169,10 @@ pub enum FitError {
     /// A hyperparameter is unusable.
     #[error("invalid fit setting: {0}")]
     Config(&'static str),
+    /// The configuration's [`super::CancelToken`] was set during the fit; the model holds
+    /// partly trained weights.
+    #[error("the fit was cancelled")]
+    Cancelled,
 }
 
 /// The loss of one row and its gradient with respect to the row's outputs.
@@ -475,6 +482,9 @@ pub fn fit(model: &mut Mlp, data: TrainSet<'_>, cfg: &FitConfig) -> Result<FitRe
         let mut loss_sum = 0.0;
         let mut n_batches = 0usize;
         for idx in order.chunks(batch) {
+            if cfg.cancel.as_ref().is_some_and(|c| c.is_cancelled()) {
+                return Err(FitError::Cancelled);
+            }
             let n = idx.len();
             if plan.needs_dense_input() {
                 for (dst, &r) in xb.chunks_exact_mut(inputs).zip(idx) {

@@ -48,11 +48,11 @@ impl JobRunner for OpeRunner {
             },
             JobSpec::FitBehavior(s) => match s.approximator {
                 Tabular => tabular::fit_behavior(s, inputs),
-                Neural => neural::fit_behavior(s, inputs),
+                Neural => neural::fit_behavior(s, inputs, cancel),
             },
             JobSpec::FitAmModels(s) => match s.approximator {
                 Tabular => tabular::fit_am_models(s, inputs),
-                Neural => neural::fit_am_models(s, inputs),
+                Neural => neural::fit_am_models(s, inputs, cancel),
             },
             JobSpec::Am(s) => match s.approximator {
                 Tabular => tabular::am(s, inputs),

@@ -31,8 +31,16 @@ fn convention(c: opesel_protocol::Convention) -> Convention {
     }
 }
 
+/// A kernel error as a job error: a cancelled fit is [`JobError::Cancelled`], anything else
+/// is invalid input.
 fn invalid(what: &'static str) -> impl Fn(NeuralError) -> JobError {
-    move |e| JobError::InvalidInput(format!("{what}: {e}"))
+    move |e| {
+        if e.is_cancelled() {
+            JobError::Cancelled
+        } else {
+            JobError::InvalidInput(format!("{what}: {e}"))
+        }
+    }
 }
 
 /// Refuses settings the coordinator would have rejected (a spec that bypassed it).
@@ -49,6 +57,7 @@ fn net_settings(
     learning_rate: f64,
     max_epochs: u32,
     shuffle_seed: u64,
+    cancel: &CancelFlag,
 ) -> NetSettings {
     NetSettings {
         hidden,
@@ -58,6 +67,7 @@ fn net_settings(
             patience: n.patience as usize,
             batch_size: n.batch_size as usize,
             shuffle_seed,
+            cancel: Some(cancel.token()),
             ..FitConfig::default()
         },
         init_seed: 0,
@@ -65,7 +75,7 @@ fn net_settings(
 }
 
 /// The auxiliary network (π̂_b, AM's models, FQE's Q̂) of the spec.
-fn aux_net(n: &NetworkSettings, seed: u64) -> NetSettings {
+fn aux_net(n: &NetworkSettings, seed: u64, cancel: &CancelFlag) -> NetSettings {
     let hidden = n.auxiliary_hidden.iter().map(|&u| u as usize).collect();
     net_settings(
         n,
@@ -73,6 +83,7 @@ fn aux_net(n: &NetworkSettings, seed: u64) -> NetSettings {
         n.auxiliary_learning_rate,
         n.auxiliary_max_epochs,
         seed,
+        cancel,
     )
 }
 
@@ -195,6 +206,7 @@ pub(crate) fn train_candidates(
         spec.learning_rate,
         spec.networks.fqi_max_epochs,
         0,
+        cancel,
     );
     cfg.speedups = speedups(&spec.networks);
     cfg.iterations = spec.iterations as usize;
@@ -222,13 +234,17 @@ pub(crate) fn train_candidates(
 }
 
 /// `fit_behavior`: the softmax classifier π̂_b.
-pub(crate) fn fit_behavior(spec: &FitModelSpec, inputs: &JobInputs) -> Result<JobOutput, JobError> {
+pub(crate) fn fit_behavior(
+    spec: &FitModelSpec,
+    inputs: &JobInputs,
+    cancel: &CancelFlag,
+) -> Result<JobOutput, JobError> {
     check_networks(&spec.networks)?;
     let p = prepare(inputs, &spec.dataset, spec.convention)?;
     let model = fit_behaviour(
         &p.tr,
         p.dataset.n_actions,
-        &aux_net(&spec.networks, spec.seed),
+        &aux_net(&spec.networks, spec.seed, cancel),
     )
     .map_err(invalid("behaviour model"))?;
     let mut artifacts = OutputArtifacts::new();
@@ -281,6 +297,7 @@ pub(crate) fn wis_all(
 pub(crate) fn fit_am_models(
     spec: &FitModelSpec,
     inputs: &JobInputs,
+    cancel: &CancelFlag,
 ) -> Result<JobOutput, JobError> {
     check_networks(&spec.networks)?;
     let p = prepare(inputs, &spec.dataset, spec.convention)?;
@@ -288,7 +305,7 @@ pub(crate) fn fit_am_models(
         &p.tr,
         p.dataset.n_actions,
         p.convention,
-        &aux_net(&spec.networks, spec.seed),
+        &aux_net(&spec.networks, spec.seed, cancel),
     )
     .map_err(invalid("AM models"))?;
     let mut artifacts = OutputArtifacts::new();
@@ -343,7 +360,7 @@ pub(crate) fn fqe_one(
     let p = prepare(inputs, &spec.dataset, spec.convention)?;
     let net = q_network(inputs, &spec.candidate, &p)?;
     let mut cfg = FqeConfig::paper(p.convention);
-    cfg.net = aux_net(&spec.networks, 0);
+    cfg.net = aux_net(&spec.networks, 0, cancel);
     cfg.speedups = speedups(&spec.networks);
     cfg.iterations = spec.horizon as usize;
     cfg.gamma = p.dataset.gamma;

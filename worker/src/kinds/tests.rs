@@ -474,3 +474,54 @@ fn neural_networks_take_the_sizes_the_spec_asks_for() {
         other => panic!("{other}"),
     }
 }
+
+#[test]
+fn a_cancelled_neural_job_stops_inside_its_network_fits() {
+    use opesel_protocol::networks::NetworkSettings;
+    let mut store = JobInputs::new();
+    let train = simulate(&mut store, 1, 300);
+    // 2 × 500 units on every one of ~4,000 rows, 50 epochs per fit, 5 fits: about 20 s of one
+    // core, nearly all of it inside `ope`'s fit loop (without the check the job runs to its
+    // end and returns a result).
+    let spec = JobSpec::TrainCandidates(TrainCandidatesSpec {
+        dataset: train,
+        convention: Convention::Native,
+        approximator: Approximator::Neural,
+        layers: 2,
+        units: 500,
+        learning_rate: 1e-3,
+        iterations: 4,
+        snapshots: vec![4],
+        candidates: vec![0],
+        seed: 0,
+        networks: NetworkSettings {
+            fqi_max_epochs: 50,
+            patience: 50,
+            ..NetworkSettings::default()
+        },
+    });
+    let cancel = CancelFlag::new();
+    let job = {
+        let cancel = cancel.clone();
+        std::thread::spawn(move || {
+            let out = OpeRunner::new().run(&spec, &store, &cancel);
+            (out.map(|o| o.result), std::time::Instant::now())
+        })
+    };
+    // Well past the data preparation: the job is inside a fit when the request comes.
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    let requested = std::time::Instant::now();
+    cancel.cancel();
+    let (result, stopped) = job.join().unwrap();
+    let latency = stopped.saturating_duration_since(requested);
+    assert!(
+        matches!(result, Err(JobError::Cancelled)),
+        "the job ran to its end instead of stopping: {result:?}"
+    );
+    // A minibatch takes milliseconds; the bound is generous for a loaded machine.
+    assert!(
+        latency.as_secs_f64() < 5.0,
+        "stopped {latency:?} after the request"
+    );
+    eprintln!("neural job stopped {latency:?} after the cancel request");
+}
