@@ -199,17 +199,24 @@ fn q_target(levels: &[usize], a: u32) -> f64 {
     (0.4 * s).tanh() + bump * (a as f64 / 7.0)
 }
 
-#[test]
-fn fit_learns_a_known_q_function_and_is_bit_deterministic() {
-    let rows = 4000;
-    let (x, levels) = one_hot_rows(rows, 2);
-    let mut rng = Rng::new(3);
+/// `rows` one-hot rows (seed `x_seed`), uniformly random actions (seed `action_seed`) and the
+/// known Q-function's value of each row: the fixture of the Q-network fit tests.
+fn known_q_rows(rows: usize, x_seed: u64, action_seed: u64) -> (Vec<f32>, Vec<u32>, Vec<f64>) {
+    let (x, levels) = one_hot_rows(rows, x_seed);
+    let mut rng = Rng::new(action_seed);
     let actions: Vec<u32> = (0..rows).map(|_| rng.below(8) as u32).collect();
-    let y: Vec<f64> = levels
+    let y = levels
         .iter()
         .zip(&actions)
         .map(|(l, a)| q_target(l, *a))
         .collect();
+    (x, actions, y)
+}
+
+#[test]
+fn fit_learns_a_known_q_function_and_is_bit_deterministic() {
+    let rows = 4000;
+    let (x, actions, y) = known_q_rows(rows, 2, 3);
     let mean = y.iter().sum::<f64>() / rows as f64;
     let var = y.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / rows as f64;
     let data = TrainSet {
@@ -542,14 +549,7 @@ fn structured_step_gradient_equals_the_dense_gradient() {
 #[test]
 fn structured_fit_tracks_the_dense_fit() {
     let rows = 2000;
-    let (x, levels) = one_hot_rows(rows, 21);
-    let mut rng = Rng::new(22);
-    let actions: Vec<u32> = (0..rows).map(|_| rng.below(8) as u32).collect();
-    let y: Vec<f64> = levels
-        .iter()
-        .zip(&actions)
-        .map(|(l, a)| q_target(l, *a))
-        .collect();
+    let (x, actions, y) = known_q_rows(rows, 21, 22);
     let data = TrainSet {
         x: &x,
         targets: Targets::BlockMse {
@@ -589,14 +589,7 @@ fn structured_fit_tracks_the_dense_fit() {
 #[test]
 fn a_cancelled_fit_stops_within_a_minibatch() {
     let rows = 4000;
-    let (x, levels) = one_hot_rows(rows, 2);
-    let mut rng = Rng::new(5);
-    let actions: Vec<u32> = (0..rows).map(|_| rng.below(8) as u32).collect();
-    let y: Vec<f64> = levels
-        .iter()
-        .zip(&actions)
-        .map(|(l, a)| q_target(l, *a))
-        .collect();
+    let (x, actions, y) = known_q_rows(rows, 2, 5);
     let data = TrainSet {
         x: &x,
         targets: Targets::BlockMse {
