@@ -219,7 +219,7 @@ pub(crate) fn dense_forward(
 }
 
 /// Adds the bias to every row of `out` and applies ReLU when `relu`.
-pub(crate) fn add_bias(out: &mut [f32], bias: &[f32], relu: bool) {
+fn add_bias(out: &mut [f32], bias: &[f32], relu: bool) {
     if relu {
         for row in out.chunks_exact_mut(bias.len()) {
             for (v, b) in row.iter_mut().zip(bias) {
@@ -294,7 +294,7 @@ pub(crate) fn dense_backward(
 }
 
 /// `d ← d ⊙ 1[a > 0]`: backprop through ReLU, given the layer's activations.
-pub(crate) fn relu_mask(d: &mut [f32], act: &[f32]) {
+fn relu_mask(d: &mut [f32], act: &[f32]) {
     for (d, a) in d.iter_mut().zip(act) {
         *d = if *a > 0.0 { *d } else { 0.0 };
     }
