@@ -230,7 +230,6 @@ pub struct ClaimedJob {
     /// Suggested heartbeat period (a fraction of the lease).
     pub heartbeat_interval_ms: u64,
     /// What to compute, with every input named by hash.
-    #[cfg_attr(feature = "openapi", schema(value_type = Object))]
     pub spec: JobSpec,
 }
 
@@ -421,6 +420,7 @@ pub struct AttemptInfo {
 /// A candidate policy as an estimator job sees it: its index in the study (the canonical
 /// candidate order, which also breaks ties) and the hash of its policy artifact.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct CandidatePolicy {
     /// Index in the study's candidate order (0-based).
     pub candidate: u32,
@@ -434,6 +434,7 @@ pub struct CandidatePolicy {
 /// "The validation dataset" below is the study's validation dataset; every estimator and
 /// auxiliary model works on it, candidates are trained on the training dataset.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum JobSpec {
     /// See [`GenerateDatasetSpec`].
@@ -477,6 +478,7 @@ impl JobSpec {
 /// coordinator simulates `POST /v1/datasets/simulate` requests itself; this kind exists for
 /// batch generation on workers (e.g. many replications) and is not planned by studies.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct GenerateDatasetSpec {
     /// The simulation to run.
     pub simulate: SimulateRequest,
@@ -486,6 +488,7 @@ pub struct GenerateDatasetSpec {
 /// function after each iteration listed in `snapshots`. Candidate `candidates[i]` is the
 /// snapshot after `snapshots[i]` iterations.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct TrainCandidatesSpec {
     /// Training dataset id.
     pub dataset: ArtifactHash,
@@ -517,6 +520,7 @@ pub struct TrainCandidatesSpec {
 /// and reward models (p̂, r̂) for `fit_am_models`. One fit is shared by every candidate, and by
 /// later studies on the same dataset and settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct FitModelSpec {
     /// Validation dataset id.
     pub dataset: ArtifactHash,
@@ -533,6 +537,7 @@ pub struct FitModelSpec {
 
 /// Weighted importance sampling of every listed candidate (stage 1 when `stage1 = wis`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct WisSpec {
     /// Validation dataset id.
     pub dataset: ArtifactHash,
@@ -552,6 +557,7 @@ pub struct WisSpec {
 
 /// Approximate-model rollouts of one candidate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct AmSpec {
     /// Validation dataset id (its initial states start the rollouts).
     pub dataset: ArtifactHash,
@@ -569,6 +575,7 @@ pub struct AmSpec {
 
 /// Fitted Q evaluation of one candidate on the validation data.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct FqeSpec {
     /// Validation dataset id.
     pub dataset: ArtifactHash,
@@ -589,6 +596,7 @@ pub struct FqeSpec {
 
 /// Weighted doubly robust estimate of one candidate with FQE's Q̂ as the control variate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct WdrFqeSpec {
     /// Validation dataset id.
     pub dataset: ArtifactHash,
@@ -609,6 +617,7 @@ pub struct WdrFqeSpec {
 /// Exact value of every listed candidate's (greedy) policy in the sepsis MDP, with the
 /// dataset's γ. Planned only when both datasets come from the simulator.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct GroundTruthSpec {
     /// The validation dataset id (its γ and provenance define the MDP).
     pub dataset: ArtifactHash,

@@ -698,6 +698,79 @@ async fn every_served_route_is_documented_with_field_schemas() {
         .iter()
         .any(|v| v["properties"]["kind"]["enum"] == json!(["fqe"])
             && v["properties"]["q_model"].is_object()));
+    // The claim response's spec is the tagged spec enum, not an opaque object: one variant
+    // per job kind, each the kind tag plus a reference to that kind's spec struct.
+    let claimed = schema("ClaimedJob");
+    assert_eq!(
+        claimed["properties"]["spec"]["$ref"],
+        "#/components/schemas/JobSpec"
+    );
+    let variants = schema("JobSpec")["oneOf"].as_array().unwrap().clone();
+    let tag_of = |v: &Value| -> Option<(String, Option<String>)> {
+        let parts = v["allOf"].as_array()?;
+        let tag = parts
+            .iter()
+            .find_map(|p| p["properties"]["kind"]["enum"][0].as_str())?;
+        assert!(
+            parts.iter().any(|p| p["required"]
+                .as_array()
+                .is_some_and(|r| r.contains(&json!("kind")))),
+            "the kind tag of {tag} is required"
+        );
+        let target = parts.iter().find_map(|p| p["$ref"].as_str());
+        Some((tag.to_owned(), target.map(str::to_owned)))
+    };
+    let tags: Vec<_> = variants.iter().filter_map(tag_of).collect();
+    let names: Vec<&str> = tags.iter().map(|(t, _)| t.as_str()).collect();
+    let kinds: Vec<&str> = opesel_protocol::jobs::JobKind::ALL
+        .iter()
+        .map(|k| k.as_str())
+        .collect();
+    assert_eq!(names, kinds, "{}", schema("JobSpec"));
+    let fqe_ref = tags
+        .iter()
+        .find(|(t, _)| t == "fqe")
+        .and_then(|(_, r)| r.clone())
+        .expect("the fqe variant refers to its spec struct");
+    assert_eq!(fqe_ref, "#/components/schemas/FqeSpec");
+    let fqe = schema("FqeSpec");
+    for field in [
+        "dataset",
+        "convention",
+        "approximator",
+        "horizon",
+        "seed",
+        "candidate",
+    ] {
+        assert!(
+            fqe["properties"][field].is_object(),
+            "FqeSpec.{field}: {fqe}"
+        );
+        assert!(
+            fqe["required"].as_array().unwrap().contains(&json!(field)),
+            "FqeSpec.{field} is required"
+        );
+    }
+    assert_eq!(fqe["properties"]["horizon"]["type"], "integer");
+    assert_eq!(
+        fqe["properties"]["candidate"]["$ref"],
+        "#/components/schemas/CandidatePolicy"
+    );
+    // `networks` has a serde default, so it may be omitted.
+    assert!(!fqe["required"]
+        .as_array()
+        .unwrap()
+        .contains(&json!("networks")));
+    assert!(schema("CandidatePolicy")["properties"]["policy"].is_object());
+    // Both fit kinds share one spec struct.
+    for kind in ["fit_behavior", "fit_am_models"] {
+        assert!(
+            tags.iter().any(
+                |(t, r)| t == kind && r.as_deref() == Some("#/components/schemas/FitModelSpec")
+            ),
+            "{kind}"
+        );
+    }
     // The posted request routes name their bodies.
     assert_eq!(
         doc["paths"]["/v1/jobs/{id}/complete"]["post"]["requestBody"]["content"]
