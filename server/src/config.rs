@@ -63,6 +63,15 @@ pub struct Config {
     /// The write-ahead log is truncated back to this size when it is reset, and a checkpoint
     /// that finds it larger truncates it.
     pub wal_size_limit_bytes: u64,
+    /// After a shutdown signal, how long (real time) the coordinator keeps serving workers'
+    /// reports while refusing new claims: it waits until no lease is outstanding (every
+    /// running job completed, failed or was released) or this long, whichever is first. A
+    /// job that outlasts it keeps its lease (the shutdown expires nothing); its worker reports
+    /// to the restarted coordinator, within `startup_grace_ms`.
+    pub drain_timeout_ms: u64,
+    /// Then, once new connections are refused, how long (real time) requests still in flight
+    /// get to finish; after it `serve` returns anyway and the database is closed.
+    pub close_timeout_ms: u64,
 }
 
 impl Default for Config {
@@ -83,6 +92,10 @@ impl Default for Config {
             retention_ms: 7 * 24 * 3_600_000,
             maintenance_interval_ms: 60_000,
             wal_size_limit_bytes: 64 << 20,
+            // Within the 30 s a process manager (systemd, Kubernetes) gives by default
+            // between SIGTERM and SIGKILL, with room for the close.
+            drain_timeout_ms: 10_000,
+            close_timeout_ms: 5_000,
         }
     }
 }

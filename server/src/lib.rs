@@ -21,16 +21,18 @@ pub mod report;
 pub mod store;
 
 use std::future::Future;
+use std::future::IntoFuture;
 use std::net::SocketAddr;
 use std::path::Path;
 use std::sync::Arc;
+use std::time::Duration;
 
 pub use clock::{Clock, FakeClock, SystemClock};
 pub use config::Config;
 pub use coordinator::Coordinator;
 
-/// Opens the database and serves the API on `listener` until `shutdown` resolves; then stops
-/// granting leases, drains in-flight requests and closes the database.
+/// Opens the database and serves the API on `listener` until `shutdown` resolves, then shuts
+/// down gracefully (see [`serve_with`]).
 pub async fn serve(
     db: &Path,
     config: Config,
@@ -42,6 +44,19 @@ pub async fn serve(
 }
 
 /// Serves an already built coordinator (tests inject a fake clock this way).
+///
+/// When `shutdown` resolves the coordinator drains in two steps, each bounded in real time:
+///
+/// 1. **Reports** (`drain_timeout_ms`): new claims get 503 with `Retry-After` (long-polls
+///    waiting for a job end the same way) and `/readyz` turns 503, while heartbeats,
+///    completions, failures and releases are served as usual, until no lease is outstanding.
+///    Nothing expires a lease because of the shutdown: a job that outlasts the drain keeps
+///    its lease in the database and is reported to the restarted coordinator.
+/// 2. **Connections** (`close_timeout_ms`): the listener closes, idle connections are
+///    dropped and requests in flight finish; after the timeout the rest are dropped.
+///
+/// Then the background tasks stop and the database is closed cleanly (queued writes commit
+/// first).
 pub async fn serve_with(
     coordinator: Arc<Coordinator>,
     listener: tokio::net::TcpListener,
@@ -50,17 +65,76 @@ pub async fn serve_with(
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let reaper = coordinator.spawn_reaper(stop_rx);
     let app = api::app(coordinator.clone()).into_make_service_with_connect_info::<SocketAddr>();
+    let (closing_tx, closing_rx) = tokio::sync::oneshot::channel::<()>();
     let c2 = coordinator.clone();
-    axum::serve(listener, app)
+    let server = axum::serve(listener, app)
         .with_graceful_shutdown(async move {
             shutdown.await;
+            tracing::info!("shutdown requested: refusing claims, draining leases");
             c2.start_draining();
+            drain_leases(&c2).await;
+            let _ = closing_tx.send(());
         })
-        .await?;
+        .into_future();
+    tokio::pin!(server);
+    let served = tokio::select! {
+        served = &mut server => served,
+        // Sent (or dropped) once the drain of leases is over and the listener closes.
+        _ = closing_rx => {
+            let limit = Duration::from_millis(coordinator.config.close_timeout_ms);
+            match tokio::time::timeout(limit, &mut server).await {
+                Ok(served) => served,
+                Err(_) => {
+                    tracing::warn!(?limit, "requests still in flight after the close timeout; dropping them");
+                    Ok(())
+                }
+            }
+        }
+    };
     let _ = stop_tx.send(true);
     let _ = reaper.await;
-    Ok(())
+    if let Err(e) = coordinator.store.close().await {
+        tracing::warn!(error = %e, "closing the database");
+    }
+    tracing::info!("coordinator stopped");
+    served.map_err(ServeError::Io)
 }
+
+/// Waits until no job is running (every lease was reported), or `drain_timeout_ms`.
+async fn drain_leases(coordinator: &Coordinator) {
+    let limit = Duration::from_millis(coordinator.config.drain_timeout_ms);
+    let deadline = tokio::time::Instant::now() + limit;
+    loop {
+        let running = match coordinator.store.job_counts().await {
+            Ok(counts) => counts
+                .iter()
+                .find(|(s, _)| *s == opesel_protocol::jobs::JobState::Running)
+                .map_or(0, |&(_, n)| n),
+            // The database cannot tell: do not wait on it.
+            Err(e) => {
+                tracing::warn!(error = %e, "cannot count running jobs; not waiting for them");
+                return;
+            }
+        };
+        if running == 0 {
+            return;
+        }
+        if tokio::time::Instant::now() >= deadline {
+            tracing::info!(
+                running,
+                ?limit,
+                "drain timeout: leases stay valid for the restarted coordinator"
+            );
+            return;
+        }
+        // A poll (a read-pool count) rather than a signal from every report: it runs only
+        // while shutting down.
+        tokio::time::sleep(DRAIN_POLL.min(deadline - tokio::time::Instant::now())).await;
+    }
+}
+
+/// How often the drain looks whether leases are still outstanding.
+const DRAIN_POLL: Duration = Duration::from_millis(50);
 
 /// What can stop the server.
 #[derive(Debug, thiserror::Error)]

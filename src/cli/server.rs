@@ -31,6 +31,10 @@ pub struct ServerArgs {
     /// After a start, wait this long before reclaiming expired leases.
     #[arg(long, default_value_t = 60_000)]
     pub startup_grace_ms: i64,
+    /// On SIGTERM/SIGINT, how long to keep serving workers' heartbeats and results (claims
+    /// are refused with 503) while jobs are still running, before closing.
+    #[arg(long, default_value_t = 10_000)]
+    pub drain_timeout_ms: u64,
     /// Largest dataset or artifact upload, in MiB.
     #[arg(long, default_value_t = 1024)]
     pub max_upload_mib: usize,
@@ -96,6 +100,7 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
         default_max_attempts: args.max_attempts,
         startup_grace_ms: args.startup_grace_ms,
         max_upload_bytes: args.max_upload_mib.saturating_mul(1 << 20),
+        drain_timeout_ms: args.drain_timeout_ms,
         ..Config::default()
     };
 

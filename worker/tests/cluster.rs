@@ -54,6 +54,8 @@ fn coordinator_config(startup_grace_ms: i64) -> Config {
         reaper_interval_ms: 100,
         startup_grace_ms,
         max_claim_wait_ms: 1_000,
+        // A stop with a job still running waits this long for its report.
+        drain_timeout_ms: 500,
         ..Config::default()
     }
 }

@@ -11,6 +11,13 @@ use opesel_protocol::ErrorBody;
 use crate::coordinator::DatasetRejection;
 use crate::store::StoreError;
 
+/// The `Retry-After` of every 503, in seconds. Both causes are short: a busy database clears
+/// in milliseconds, and a coordinator that is shutting down is about to be replaced (a
+/// restart or another replica answers within seconds). One second keeps a refused worker
+/// from hammering the coordinator without leaving it idle for long; the worker's own backoff
+/// takes over once connections are refused.
+pub const RETRY_AFTER_SECONDS: u64 = 1;
+
 /// An error answer of the API.
 #[derive(Debug, thiserror::Error)]
 pub enum ApiError {
@@ -60,7 +67,8 @@ pub enum ApiError {
         /// Hash of the body.
         actual: String,
     },
-    /// Shutting down or the database is momentarily unavailable (503).
+    /// Shutting down or the database is momentarily unavailable (503; the response carries
+    /// `Retry-After`, see [`RETRY_AFTER_SECONDS`]).
     #[error("{0}")]
     Unavailable(String),
     /// A fault of the coordinator (500); the detail is logged only.
@@ -139,10 +147,6 @@ impl IntoResponse for ApiError {
         }
         let body = ErrorBody::new(self.code(), self.to_string(), self.field());
         let mut resp = (status, Json(body)).into_response();
-        if matches!(self, ApiError::Unavailable(_)) {
-            resp.headers_mut()
-                .insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
-        }
         if matches!(self, ApiError::Unauthorized) {
             resp.headers_mut()
                 .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));

@@ -228,14 +228,17 @@ pub(super) async fn claim(
             "must have 1 to 200 characters",
         ));
     }
+    let draining = || ApiError::Unavailable("the coordinator is shutting down".into());
     if c.is_draining() {
-        return Err(ApiError::Unavailable(
-            "the coordinator is shutting down".into(),
-        ));
+        return Err(draining());
     }
-    Ok(Json(ClaimResponse {
-        job: c.claim(req).await?,
-    }))
+    let job = c.claim(req).await?;
+    // A long-poll that the shutdown ended is refused like a new claim, so the worker backs
+    // off (Retry-After) instead of polling again at once.
+    if job.is_none() && c.is_draining() {
+        return Err(draining());
+    }
+    Ok(Json(ClaimResponse { job }))
 }
 
 pub(super) async fn get_job(

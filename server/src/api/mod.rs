@@ -18,7 +18,7 @@ pub mod extract;
 mod handlers;
 pub mod openapi;
 
-pub use error::ApiError;
+pub use error::{ApiError, RETRY_AFTER_SECONDS};
 
 /// What every handler gets.
 pub type AppState = Arc<Coordinator>;
@@ -155,7 +155,8 @@ async fn require_token(State(state): State<AppState>, req: Request, next: Next) 
     next.run(req).await
 }
 
-/// Gives every response an `x-request-id` (the client's, or a fresh one) and counts 5xx.
+/// Gives every response an `x-request-id` (the client's, or a fresh one), every 503 a
+/// `Retry-After` (whichever layer produced it), and counts 5xx.
 async fn request_id(State(state): State<AppState>, req: Request, next: Next) -> Response {
     let id = req
         .headers()
@@ -169,6 +170,12 @@ async fn request_id(State(state): State<AppState>, req: Request, next: Next) -> 
     let mut resp = next.run(req).await;
     if resp.status().is_server_error() {
         Metrics::add(&state.metrics.server_errors, 1);
+    }
+    if resp.status() == StatusCode::SERVICE_UNAVAILABLE
+        && !resp.headers().contains_key(header::RETRY_AFTER)
+    {
+        resp.headers_mut()
+            .insert(header::RETRY_AFTER, HeaderValue::from(RETRY_AFTER_SECONDS));
     }
     resp.headers_mut().insert("x-request-id", id);
     resp

@@ -210,4 +210,8 @@ pub trait Store: Send + Sync + 'static {
     fn job_info(&self, job: JobId) -> StoreFuture<'_, Option<JobInfo>>;
     /// Number of jobs in each state.
     fn job_counts(&self) -> StoreFuture<'_, Vec<(JobState, u64)>>;
+
+    /// Lets queued writes commit, then closes every connection (at shutdown, so the next
+    /// start finds a checkpointed file). Later calls fail.
+    fn close(&self) -> StoreFuture<'_, ()>;
 }

@@ -43,6 +43,9 @@ pub fn test_config() -> Config {
         // Tests call `maintain()` themselves.
         maintenance_interval_ms: 3_600_000,
         wal_size_limit_bytes: 256 << 10,
+        // Real time; a drain normally ends as soon as no lease is outstanding.
+        drain_timeout_ms: 30_000,
+        close_timeout_ms: 5_000,
     }
 }
 
@@ -54,7 +57,8 @@ pub struct TestApp {
     pub db: PathBuf,
     pub config: Config,
     _dir: Arc<tempfile::TempDir>,
-    server: tokio::task::JoinHandle<()>,
+    server: tokio::task::JoinHandle<Result<(), String>>,
+    stop: std::sync::Mutex<Option<tokio::sync::oneshot::Sender<()>>>,
 }
 
 impl TestApp {
@@ -82,8 +86,17 @@ impl TestApp {
             .expect("bind");
         let addr = listener.local_addr().expect("addr");
         let c = coordinator.clone();
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let server = tokio::spawn(async move {
-            let _ = opesel_server::serve_with(c, listener, std::future::pending()).await;
+            let shutdown = async {
+                // A dropped sender (the test ended) is not a shutdown request.
+                if stopped.await.is_err() {
+                    std::future::pending::<()>().await;
+                }
+            };
+            opesel_server::serve_with(c, listener, shutdown)
+                .await
+                .map_err(|e| e.to_string())
         });
         TestApp {
             base: format!("http://{addr}"),
@@ -94,14 +107,22 @@ impl TestApp {
             config,
             _dir: dir,
             server,
+            stop: std::sync::Mutex::new(Some(stop)),
         }
     }
 
     /// Kills the server abruptly (no drain, no close) and starts a new one on the same file,
     /// with the clock moved on by `downtime_ms` and the given startup grace.
-    pub async fn crash_and_restart(self, downtime_ms: i64, grace_ms: i64) -> TestApp {
+    pub async fn crash_and_restart(mut self, downtime_ms: i64, grace_ms: i64) -> TestApp {
         self.server.abort();
-        let _ = self.server.await;
+        let _ = (&mut self.server).await;
+        self.reopen(downtime_ms, grace_ms).await
+    }
+
+    /// Starts a new server on the same file once the old one has stopped (crashed, or shut
+    /// down with [`TestApp::begin_shutdown`]), with the clock moved on by `downtime_ms` and
+    /// the given startup grace.
+    pub async fn reopen(self, downtime_ms: i64, grace_ms: i64) -> TestApp {
         let TestApp {
             clock,
             db,
@@ -114,6 +135,26 @@ impl TestApp {
         clock.advance(downtime_ms);
         config.startup_grace_ms = grace_ms;
         Self::start(_dir, db, config, clock).await
+    }
+
+    /// Asks the server to shut down gracefully (what SIGTERM does) and returns once it is
+    /// draining.
+    pub async fn begin_shutdown(&self) {
+        let stop = self.stop.lock().expect("stop sender").take();
+        if let Some(stop) = stop {
+            let _ = stop.send(());
+        }
+        while !self.coordinator.is_draining() {
+            tokio::task::yield_now().await;
+        }
+    }
+
+    /// Waits (at most `limit`, real time) for the server to return after [`begin_shutdown`].
+    pub async fn stopped(&mut self, limit: std::time::Duration) -> Result<(), String> {
+        match tokio::time::timeout(limit, &mut self.server).await {
+            Ok(joined) => joined.map_err(|e| e.to_string())?,
+            Err(_) => Err(format!("the server did not stop within {limit:?}")),
+        }
     }
 
     pub fn url(&self, path: &str) -> String {

@@ -9,3 +9,4 @@ mod leases;
 mod load;
 mod maintenance;
 mod restart;
+mod shutdown;

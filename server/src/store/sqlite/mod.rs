@@ -384,4 +384,11 @@ impl Store for SqliteStore {
     fn job_counts(&self) -> StoreFuture<'_, Vec<(JobState, u64)>> {
         Box::pin(async move { self.observe(jobs::job_counts(&self.reader).await) })
     }
+
+    fn close(&self) -> StoreFuture<'_, ()> {
+        Box::pin(async move {
+            SqliteStore::close(self).await;
+            Ok(())
+        })
+    }
 }
