@@ -7,7 +7,8 @@
 //! Prints one JSON object: jobs/s, claim latency percentiles and the mean write batch of each
 //! run, and the ratios group-commit/baseline and HTTP/direct.
 //!
-//! `cargo bench -p opesel-server --bench claim_throughput` (JOBS=n to change the job count).
+//! `cargo bench -p opesel-server --bench claim_throughput` (JOBS=n to change the job count,
+//! RUNS=http,direct to run only some of the four).
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -176,8 +177,8 @@ struct Run {
     jobs: usize,
     seconds: f64,
     claim_latencies: Vec<Duration>,
-    /// Write requests per group-committed transaction (one fsync each) over the run.
-    mean_write_batch: f64,
+    /// The writer's figures over the run (batch size, busy fraction, commit time).
+    writer: serde_json::Value,
     /// CPU seconds the whole process (server, clients, SQLite) used during the run.
     cpu_seconds: f64,
 }
@@ -195,22 +196,51 @@ fn process_cpu_seconds() -> f64 {
     (ticks(11) + ticks(12)) / 100.0
 }
 
-/// Mean requests per write transaction since `before` = (batches, requests).
-fn mean_batch(c: &Coordinator, before: (u64, u64)) -> f64 {
-    let b = c.metrics.write_batches.load(Ordering::Relaxed) - before.0;
-    let r = c.metrics.write_batch_requests.load(Ordering::Relaxed) - before.1;
-    r as f64 / b.max(1) as f64
+/// The writer's counters at one moment; two of them give a run's figures.
+#[derive(Clone, Copy)]
+struct WriterCounters {
+    batches: u64,
+    requests: u64,
+    /// Time the write lock was held (sum over transactions).
+    busy: Duration,
+    /// Time of the COMMITs (fsync) within it.
+    commit: Duration,
+    /// Time requests waited for the writer (sum over requests).
+    queue_wait: Duration,
 }
 
-fn batch_counters(c: &Coordinator) -> (u64, u64) {
-    (
-        c.metrics.write_batches.load(Ordering::Relaxed),
-        c.metrics.write_batch_requests.load(Ordering::Relaxed),
-    )
+impl WriterCounters {
+    fn read(c: &Coordinator) -> Self {
+        let m = &c.metrics;
+        WriterCounters {
+            batches: m.write_batches.load(Ordering::Relaxed),
+            requests: m.write_batch_requests.load(Ordering::Relaxed),
+            busy: m.write_transaction.sum(),
+            commit: m.write_commit.sum(),
+            queue_wait: m.write_queue_wait.sum(),
+        }
+    }
+
+    /// The writer's figures of a run of `seconds` that ended now.
+    fn since(before: Self, c: &Coordinator, seconds: f64) -> serde_json::Value {
+        let now = Self::read(c);
+        let batches = (now.batches - before.batches).max(1) as f64;
+        let requests = (now.requests - before.requests).max(1) as f64;
+        let busy = (now.busy - before.busy).as_secs_f64();
+        let commit = (now.commit - before.commit).as_secs_f64();
+        json!({
+            "mean_write_batch": requests / batches,
+            "busy_fraction": busy / seconds,
+            "commit_fraction_of_busy": commit / busy.max(1e-9),
+            "ms_per_transaction": busy * 1e3 / batches,
+            "ms_per_commit": commit * 1e3 / batches,
+            "mean_queue_wait_ms": (now.queue_wait - before.queue_wait).as_secs_f64() * 1e3 / requests,
+        })
+    }
 }
 
 async fn run_http(c: Arc<Coordinator>) -> Run {
-    let before = batch_counters(&c);
+    let before = WriterCounters::read(&c);
     let cpu = process_cpu_seconds();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
         .await
@@ -274,13 +304,13 @@ async fn run_http(c: Arc<Coordinator>) -> Run {
         jobs,
         seconds,
         claim_latencies,
-        mean_write_batch: mean_batch(&c, before),
+        writer: WriterCounters::since(before, &c, seconds),
         cpu_seconds: process_cpu_seconds() - cpu,
     }
 }
 
 async fn run_direct(c: Arc<Coordinator>) -> Run {
-    let before = batch_counters(&c);
+    let before = WriterCounters::read(&c);
     let cpu = process_cpu_seconds();
     let start = Instant::now();
     let mut tasks = Vec::new();
@@ -318,11 +348,12 @@ async fn run_direct(c: Arc<Coordinator>) -> Run {
         jobs += n;
         claim_latencies.extend(lat);
     }
+    let seconds = start.elapsed().as_secs_f64();
     Run {
         jobs,
-        seconds: start.elapsed().as_secs_f64(),
+        seconds,
         claim_latencies,
-        mean_write_batch: mean_batch(&c, before),
+        writer: WriterCounters::since(before, &c, seconds),
         cpu_seconds: process_cpu_seconds() - cpu,
     }
 }
@@ -338,7 +369,7 @@ fn summary(mut r: Run) -> serde_json::Value {
             "p99": percentile(&r.claim_latencies, 0.99),
             "max": percentile(&r.claim_latencies, 1.0),
         },
-        "mean_write_batch": r.mean_write_batch,
+        "writer": r.writer,
         "cpu_ms_per_job": r.cpu_seconds * 1e3 / r.jobs.max(1) as f64,
         "cpu_utilisation": r.cpu_seconds / r.seconds,
     })
@@ -349,6 +380,10 @@ fn main() {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(4000);
+    // RUNS=http,direct runs only those (for profiling one of them).
+    let selected: Vec<String> = std::env::var("RUNS")
+        .map(|v| v.split(',').map(str::to_owned).collect())
+        .unwrap_or_default();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -362,6 +397,9 @@ fn main() {
             ("http_unbatched", true, 1),
             ("http", true, grouped),
         ] {
+            if !selected.is_empty() && !selected.iter().any(|s| s == name) {
+                continue;
+            }
             let dir = tempfile::tempdir().expect("tempdir");
             let c = setup(dir.path(), jobs, batch).await;
             let r = if http {
@@ -373,7 +411,11 @@ fn main() {
             assert_eq!(r.jobs, jobs + 1, "{name}");
             runs.insert(name.into(), summary(r));
         }
-        let rate = |k: &str| runs[k]["jobs_per_second"].as_f64().unwrap_or(0.0);
+        let rate = |k: &str| {
+            runs.get(k)
+                .and_then(|r| r["jobs_per_second"].as_f64())
+                .unwrap_or(f64::NAN)
+        };
         let out = json!({
             "bench": "claim_throughput",
             "clients": CLIENTS,

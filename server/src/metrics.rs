@@ -35,6 +35,16 @@ impl Histogram {
         self.sum_ns.fetch_add(ns, Ordering::Relaxed);
     }
 
+    /// Total of the observed durations (benchmarks turn it into a busy fraction).
+    pub fn sum(&self) -> Duration {
+        Duration::from_nanos(self.sum_ns.load(Ordering::Relaxed))
+    }
+
+    /// Number of observations.
+    pub fn count(&self) -> u64 {
+        self.count.load(Ordering::Relaxed)
+    }
+
     /// Appends the `_bucket` (cumulative), `_sum` and `_count` lines; `labels` is either
     /// empty or `key="value",` pairs ending in a comma.
     fn render(&self, out: &mut String, name: &str, labels: &str) {
@@ -105,6 +115,12 @@ pub struct Metrics {
     /// How long each group-committed write transaction held the write lock, from
     /// `BEGIN IMMEDIATE` to the end of its `COMMIT` (fsync included).
     pub write_transaction: Histogram,
+    /// How long each of those transactions' final `COMMIT` took: the fsync, which says how
+    /// much of the write path the disk costs.
+    pub write_commit: Histogram,
+    /// How long each write request waited in the writer's queue before its transaction
+    /// began: the wait for the write lock, which grows when the writer is saturated.
+    pub write_queue_wait: Histogram,
 }
 
 impl Metrics {
@@ -210,6 +226,18 @@ impl Metrics {
             "# HELP {name} Write-lock hold time of each group-committed transaction, fsync included.\n# TYPE {name} histogram"
         );
         self.write_transaction.render(&mut out, name, "");
+        let name = "opesel_write_commit_seconds";
+        let _ = writeln!(
+            out,
+            "# HELP {name} Time of the COMMIT (fsync) ending each write transaction.\n# TYPE {name} histogram"
+        );
+        self.write_commit.render(&mut out, name, "");
+        let name = "opesel_write_queue_wait_seconds";
+        let _ = writeln!(
+            out,
+            "# HELP {name} Time a write request waited for the write lock (the writer's queue).\n# TYPE {name} histogram"
+        );
+        self.write_queue_wait.render(&mut out, name, "");
         out
     }
 }

@@ -277,3 +277,97 @@ async fn cancelling_a_study_stops_its_jobs_and_tells_the_running_worker() {
         .await;
     assert_eq!(s, StatusCode::OK);
 }
+
+/// The identical completions of a plain score (recorded by the two-round-trip path) replay
+/// the first response, like those of any other job.
+#[tokio::test]
+async fn identical_score_completions_store_one_result() {
+    let (app, _) = one_job_app().await;
+    let fit = app.claim("w").await.unwrap();
+    let h = app.put_artifact(b"the-model").await;
+    let (s, _) = app
+        .complete(&fit, JobResult::FitAmModels { model: h.clone() }, vec![h])
+        .await;
+    assert_eq!(s, StatusCode::OK);
+    let job = app.claim("w").await.unwrap();
+    assert_eq!(job.kind, JobKind::Am);
+    let app = std::sync::Arc::new(app);
+    let mut handles = Vec::new();
+    for _ in 0..10 {
+        let (app, job) = (app.clone(), job.clone());
+        handles.push(tokio::spawn(async move {
+            app.complete(&job, JobResult::Am { score: 0.25 }, vec![])
+                .await
+        }));
+    }
+    let mut bodies = Vec::new();
+    for hd in handles {
+        let (s, v) = hd.await.unwrap();
+        assert_eq!(s, StatusCode::OK, "{v}");
+        bodies.push(v);
+    }
+    assert!(bodies.iter().all(|b| *b == bodies[0]), "{bodies:?}");
+    assert_eq!(bodies[0]["state"], "completed");
+    assert_eq!(bodies[0]["promoted"], 0);
+    let info = app.job(job.job_id.0).await;
+    assert_eq!(info["state"], "completed");
+    assert_eq!(info["result"]["score"], 0.25);
+    let outcomes: Vec<&str> = info["attempts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x["outcome"].as_str().unwrap())
+        .collect();
+    assert_eq!(outcomes, ["completed"]);
+    assert_eq!(app.metric("opesel_completions_total").await, 2.0);
+}
+
+/// A job whose stored spec cannot be read is buried with the reason (no retries) and the
+/// claim hands out the next job instead of failing every claim after it.
+#[tokio::test]
+async fn a_job_with_an_unreadable_spec_is_buried_and_the_next_one_claimed() {
+    let (app, _) = one_job_app().await;
+    let fit = app.claim("w").await.unwrap();
+    let h = app.put_artifact(b"the-model").await;
+    let (s, _) = app
+        .complete(&fit, JobResult::FitAmModels { model: h.clone() }, vec![h])
+        .await;
+    assert_eq!(s, StatusCode::OK);
+    // A second study, which reuses the fitted AM models: the dead job fails the first study
+    // (a dead stage-1 job ends it), and the claim must then find the second study's jobs.
+    let val = app.simulate(20, 2).await;
+    let spec = uploaded_am_study(&app, &val, 2, 1).await;
+    let second = create_study(&app, &spec).await;
+    // Damage the first available AM job's spec behind the coordinator's back.
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", app.db.display()))
+        .await
+        .unwrap();
+    let damaged: i64 = sqlx::query_scalar(
+        "UPDATE jobs SET spec = '{\"kind\": \"am\", \"truncated' WHERE id = (
+             SELECT id FROM jobs WHERE state = 'available' ORDER BY priority, id LIMIT 1)
+         RETURNING id",
+    )
+    .fetch_one(&pool)
+    .await
+    .unwrap();
+    pool.close().await;
+
+    let job = app.claim("w").await.expect("the next job");
+    assert_ne!(job.job_id.0, damaged);
+    assert_eq!(job.kind, JobKind::Am);
+    assert_eq!(job.study_id.map(|s| s.to_string()), Some(second));
+    let info = app.job(damaged).await;
+    assert_eq!(info["state"], "dead", "{info}");
+    assert_eq!(info["attempt"], 1);
+    let attempt = &info["attempts"][0];
+    assert_eq!(attempt["outcome"], "failed");
+    assert!(
+        attempt["error"]
+            .as_str()
+            .unwrap()
+            .contains("cannot read this job"),
+        "{attempt}"
+    );
+    assert_eq!(app.metric("opesel_dead_jobs_total").await, 1.0);
+    assert_eq!(app.metric("opesel_server_errors_total").await, 0.0);
+}

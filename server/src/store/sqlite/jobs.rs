@@ -14,7 +14,7 @@ use opesel_protocol::jobs::{
     HeartbeatRequest, HeartbeatResponse, JobInfo, JobKind, JobResult, JobSpec, JobState,
     ReleaseRequest, ReleaseResponse,
 };
-use opesel_protocol::studies::Stage;
+use opesel_protocol::studies::{Estimator, Stage};
 use opesel_protocol::{JobId, StudyId};
 
 use super::{from_json, parse_state, studies, to_json, WriteCtx};
@@ -111,14 +111,22 @@ fn parse_study_id(s: &Option<String>) -> StoreResult<Option<StudyId>> {
         .transpose()
 }
 
+/// Most jobs with an unreadable stored spec one claim buries before it gives up (a bound, so
+/// a damaged file cannot keep one request looping).
+const MAX_UNREADABLE_PER_CLAIM: usize = 8;
+
+/// Claims the next claimable job.
+///
+/// Runs without a savepoint (`Atomicity::NothingOnError`): it fails only when its lease
+/// statement failed, which SQLite undid by itself. A job whose stored spec cannot be read
+/// (a bug or a damaged file, never input) is not handed out and not left to wedge every later
+/// claim: it is buried, dead with the reason and no retries, and the next job is claimed.
 pub(super) async fn claim(
     ctx: &WriteCtx,
     conn: &mut SqliteConnection,
     params: ClaimParams,
     now: i64,
 ) -> StoreResult<Option<ClaimedJob>> {
-    let ttl = ctx.settings.lease_ttl_ms;
-    let token = Uuid::new_v4();
     let kinds = if params.kinds.is_empty() {
         None
     } else {
@@ -126,14 +134,43 @@ pub(super) async fn claim(
             &params.kinds.iter().map(|k| k.as_str()).collect::<Vec<_>>(),
         )?)
     };
+    for _ in 0..MAX_UNREADABLE_PER_CLAIM {
+        let token = Uuid::new_v4();
+        let Some(row) = grant_lease(ctx, conn, &params.worker_id, &kinds, token, now).await? else {
+            return Ok(None);
+        };
+        let id: i64 = row.try_get("id")?;
+        match claimed_job(ctx, &row, token, now) {
+            Ok(job) => return Ok(Some(job)),
+            Err(e) => {
+                tracing::error!(job = id, error = %e, "burying a job whose stored spec is unreadable");
+                // Should this fail too, the lease stays granted to nobody and the reaper
+                // returns it after the lease TTL, as for a worker that died after claiming.
+                bury_unreadable(ctx, conn, id, &e.to_string(), now).await?;
+            }
+        }
+    }
+    Ok(None)
+}
+
+/// Leases the first claimable job to `worker_id`: one statement.
+async fn grant_lease(
+    ctx: &WriteCtx,
+    conn: &mut SqliteConnection,
+    worker_id: &str,
+    kinds: &Option<String>,
+    token: Uuid,
+    now: i64,
+) -> StoreResult<Option<sqlx::sqlite::SqliteRow>> {
     // One statement on the single writer connection, inside the batch's write transaction:
     // the subquery picks the first claimable job and the UPDATE leases it atomically; the
     // claims of one batch run one after the other and each sees the previous one's lease, so
-    // two claims can never pick the same row and a (job, attempt) is leased once. No SKIP LOCKED is needed on SQLite
-    // (writes are serialized); on PostgreSQL the inner SELECTs gain FOR UPDATE SKIP LOCKED.
-    // Available jobs come off the partial index jobs_available in (priority, id) order;
-    // retryable jobs qualify once retry_at has passed (partial index jobs_retryable).
-    let row = sqlx::query(
+    // two claims can never pick the same row and a (job, attempt) is leased once. No SKIP
+    // LOCKED is needed on SQLite (writes are serialized); on PostgreSQL the inner SELECTs gain
+    // FOR UPDATE SKIP LOCKED. Available jobs come off the partial index jobs_available in
+    // (priority, id) order; retryable jobs qualify once retry_at has passed (partial index
+    // jobs_retryable).
+    Ok(sqlx::query(
         "UPDATE jobs
          SET state = 'running', attempt = attempt + 1, lease_token = ?1, lease_expires_at = ?2,
              worker_id = ?3, claimed_at = ?4, updated_at = ?4, retry_at = NULL
@@ -154,13 +191,22 @@ pub(super) async fn claim(
          RETURNING id, kind, study_id, attempt, spec",
     )
     .bind(token.to_string())
-    .bind(now + ttl)
-    .bind(&params.worker_id)
+    .bind(now + ctx.settings.lease_ttl_ms)
+    .bind(worker_id)
     .bind(now)
     .bind(kinds)
     .fetch_optional(&mut *conn)
-    .await?;
-    let Some(r) = row else { return Ok(None) };
+    .await?)
+}
+
+/// The claimed job of a granted lease's row.
+fn claimed_job(
+    ctx: &WriteCtx,
+    r: &sqlx::sqlite::SqliteRow,
+    token: Uuid,
+    now: i64,
+) -> StoreResult<ClaimedJob> {
+    let ttl = ctx.settings.lease_ttl_ms;
     let kind: String = r.try_get("kind")?;
     let spec: Option<String> = r.try_get("spec")?;
     let spec: JobSpec = from_json(
@@ -168,7 +214,7 @@ pub(super) async fn claim(
         spec.as_deref()
             .ok_or_else(|| StoreError::Corrupt("available job without a spec".into()))?,
     )?;
-    Ok(Some(ClaimedJob {
+    Ok(ClaimedJob {
         job_id: JobId(r.try_get("id")?),
         kind: kind.parse().map_err(StoreError::Corrupt)?,
         study_id: parse_study_id(&r.try_get("study_id")?)?,
@@ -178,7 +224,35 @@ pub(super) async fn claim(
         lease_ttl_ms: ttl as u64,
         heartbeat_interval_ms: ctx.settings.heartbeat_interval_ms as u64,
         spec,
-    }))
+    })
+}
+
+/// Ends the attempt just granted on a job that cannot be handed out: dead, not retryable
+/// (every retry would read the same bytes), its dependents cancelled as for any dead job.
+async fn bury_unreadable(
+    ctx: &WriteCtx,
+    conn: &mut SqliteConnection,
+    id: i64,
+    reason: &str,
+    now: i64,
+) -> StoreResult<()> {
+    let job = load_job(conn, id)
+        .await?
+        .ok_or_else(|| StoreError::Corrupt(format!("job {id} vanished under the write lock")))?;
+    let message = truncate(&format!("the coordinator cannot read this job: {reason}"));
+    insert_attempt(
+        conn,
+        &job,
+        now,
+        "failed",
+        Some(&message),
+        Some(false),
+        None,
+        None,
+    )
+    .await?;
+    end_attempt_failed(ctx, conn, &job, &message, false, now).await?;
+    Ok(())
 }
 
 /// Why a fenced write was refused, counting it.
@@ -268,8 +342,41 @@ fn check_seconds(field: &str, v: f64) -> StoreResult<()> {
     }
 }
 
+/// The completion's one read: the job, a result it may already have, and what decides
+/// whether recording it is all there is to do (see [`fast_completion`]). On the writer under
+/// BEGIN IMMEDIATE: no other write can come between this read and the decision; the results
+/// primary key is the final guard against a second row. The `other_*` columns leave this job
+/// out, so they say what the study looks like once it is completed.
+static COMPLETION_LOOK: std::sync::LazyLock<String> = std::sync::LazyLock::new(|| {
+    format!(
+        "SELECT {JOB_COLUMNS}, r.attempt AS r_attempt, r.lease_token AS r_lease_token,
+                r.idempotency_key AS r_idempotency_key, r.response AS r_response,
+                EXISTS (SELECT 1 FROM job_deps d JOIN jobs dj ON dj.id = d.job_id
+                        WHERE d.depends_on = j.id AND dj.state = 'pending')
+                    AS has_pending_dependents,
+                s.state AS study_state, s.gate IS NOT NULL AS gate_decided,
+                EXISTS (SELECT 1 FROM jobs o WHERE o.study_id = j.study_id AND o.id != j.id
+                        AND o.stage = 'stage1'
+                        AND o.state IN ('pending', 'available', 'running', 'retryable', 'dead',
+                                        'cancelled')) AS other_stage1_unfinished,
+                EXISTS (SELECT 1 FROM jobs o WHERE o.study_id = j.study_id AND o.id != j.id
+                        AND o.state IN ('pending', 'available', 'running', 'retryable'))
+                    AS other_unfinished,
+                (SELECT COUNT(*) FROM artifacts
+                 WHERE sha256 IN (SELECT value FROM json_each(?2))) AS artifacts_found
+         FROM jobs j LEFT JOIN results r ON r.job_id = j.id
+                     LEFT JOIN studies s ON s.id = j.study_id
+         WHERE j.id = ?1"
+    )
+});
+
 /// Records a completion. Returns the response and whether it was recorded now (false for the
 /// replay of an identical earlier completion).
+///
+/// The common completion (a per-candidate score, nothing promoted, the study not due for its
+/// gate or its end) costs two round trips to the connection's thread: the look and one
+/// multi-statement write ([`fast_completion`]). Every other completion, and every completion
+/// that will be refused, takes the general path below, so each error has one source.
 pub(super) async fn complete(
     ctx: &WriteCtx,
     conn: &mut SqliteConnection,
@@ -277,24 +384,49 @@ pub(super) async fn complete(
     req: CompleteRequest,
     now: i64,
 ) -> StoreResult<(CompleteResponse, bool)> {
-    let token = req.lease_token.to_string();
-    // One read of the job and of a result it may already have. On the writer under
-    // BEGIN IMMEDIATE: no other completion can come between this read and our decision; the
-    // results primary key is the final guard against a second row.
-    let row = sqlx::query(&format!(
-        "SELECT {JOB_COLUMNS}, r.attempt AS r_attempt, r.lease_token AS r_lease_token,
-                r.idempotency_key AS r_idempotency_key, r.response AS r_response
-         FROM jobs j LEFT JOIN results r ON r.job_id = j.id WHERE j.id = ?1"
-    ))
-    .bind(job_id.0)
-    .fetch_optional(&mut *conn)
-    .await?
-    .ok_or_else(|| StoreError::NotFound {
-        what: "job",
-        id: job_id.to_string(),
-    })?;
+    let mut referenced: Vec<&str> = req.artifacts.iter().map(|h| h.as_str()).collect();
+    if let JobResult::Fqe { q_model, .. } = &req.result {
+        referenced.push(q_model.as_str());
+    }
+    referenced.sort_unstable();
+    referenced.dedup();
+    let row = look_before_completion(conn, job_id, &referenced).await?;
     let job = job_row(&row)?;
+    if let Some(score) = fast_completion(&row, &job, &req, referenced.len())? {
+        return record_fast_completion(conn, &job, job_id, &req, score, now).await;
+    }
+    complete_general(ctx, conn, &row, job, job_id, req, now).await
+}
 
+/// Runs [`COMPLETION_LOOK`] for `job_id`, checking that the `referenced` artifacts exist.
+async fn look_before_completion(
+    conn: &mut SqliteConnection,
+    job_id: JobId,
+    referenced: &[&str],
+) -> StoreResult<sqlx::sqlite::SqliteRow> {
+    sqlx::query(COMPLETION_LOOK.as_str())
+        .bind(job_id.0)
+        .bind(to_json(&referenced)?)
+        .fetch_optional(&mut *conn)
+        .await?
+        .ok_or_else(|| StoreError::NotFound {
+            what: "job",
+            id: job_id.to_string(),
+        })
+}
+
+/// The general completion path: replays, refusals, and every completion with more to do than
+/// recording a score. `row` is the completion's look.
+async fn complete_general(
+    ctx: &WriteCtx,
+    conn: &mut SqliteConnection,
+    row: &sqlx::sqlite::SqliteRow,
+    job: JobRow,
+    job_id: JobId,
+    req: CompleteRequest,
+    now: i64,
+) -> StoreResult<(CompleteResponse, bool)> {
+    let token = req.lease_token.to_string();
     if let Some(prior_attempt) = row.try_get::<Option<i64>, _>("r_attempt")? {
         let same_lease = prior_attempt as u32 == req.attempt
             && row
@@ -419,6 +551,118 @@ pub(super) async fn complete(
         .bind(job.id)
         .execute(&mut *conn)
         .await?;
+    Ok((response, true))
+}
+
+/// The score a completion records, when it can take the two-round-trip path: no result yet,
+/// the lease held, every check of the general path passing, a single-score result (AM, FQE,
+/// WDR-FQE) and nothing to follow (no pending dependent, the study not due for its gate or
+/// its end). `None` sends it down the general path, which gives the same answer, slower.
+fn fast_completion(
+    row: &sqlx::sqlite::SqliteRow,
+    job: &JobRow,
+    req: &CompleteRequest,
+    referenced_artifacts: usize,
+) -> StoreResult<Option<(Estimator, f64)>> {
+    let score = match &req.result {
+        JobResult::Am { score } => (Estimator::Am, *score),
+        JobResult::Fqe { score, .. } => (Estimator::Fqe, *score),
+        JobResult::WdrFqe { score } => (Estimator::WdrFqe, *score),
+        _ => return Ok(None),
+    };
+    let key_len = req.idempotency_key.chars().count();
+    let checks_pass = row.try_get::<Option<i64>, _>("r_attempt")?.is_none()
+        && holds_lease(job, req.attempt, &req.lease_token)
+        && (1..=128).contains(&key_len)
+        && check_seconds("cpu_seconds", req.cpu_seconds).is_ok()
+        && check_seconds("wall_seconds", req.wall_seconds).is_ok()
+        && req.result.kind() == job.kind
+        && row.try_get::<i64, _>("artifacts_found")? as usize == referenced_artifacts
+        && score.1.is_finite()
+        && job.candidate.is_some();
+    if !checks_pass || row.try_get::<bool, _>("has_pending_dependents")? {
+        return Ok(None);
+    }
+    // Scores belong to a study; a job without one takes the general path.
+    let (Some(_), Some(state)) = (
+        &job.study_id,
+        row.try_get::<Option<String>, _>("study_state")?,
+    ) else {
+        return Ok(None);
+    };
+    let progress = studies::StudyProgress {
+        state: studies::parse_study_state(&state)?,
+        gate_decided: row.try_get("gate_decided")?,
+        stage1_unfinished: row.try_get("other_stage1_unfinished")?,
+        unfinished: row.try_get("other_unfinished")?,
+    };
+    if progress.follow_up(job.stage) != studies::FollowUp::default() {
+        return Ok(None);
+    }
+    Ok(Some(score))
+}
+
+/// Records a completion [`fast_completion`] accepted: one multi-statement write (numbered
+/// parameters are shared by its statements).
+async fn record_fast_completion(
+    conn: &mut SqliteConnection,
+    job: &JobRow,
+    job_id: JobId,
+    req: &CompleteRequest,
+    (estimator, score): (Estimator, f64),
+    now: i64,
+) -> StoreResult<(CompleteResponse, bool)> {
+    let response = CompleteResponse {
+        job_id,
+        attempt: req.attempt,
+        state: JobState::Completed,
+        promoted: 0,
+    };
+    // Under the write lock the look just saw the lease held; the UPDATE still repeats the
+    // fence and RETURNING proves it matched, or the request fails and its savepoint undoes the
+    // rest. The attempt row, the result (one per job by its primary key) and the score are
+    // the general path's statements, in one round trip.
+    let fenced = sqlx::query(
+        "UPDATE jobs SET state = 'completed', finished_at = ?1, updated_at = ?1,
+                         lease_expires_at = NULL
+         WHERE id = ?2 AND state = 'running' AND attempt = ?3 AND lease_token = ?4
+         RETURNING id;
+         INSERT INTO attempts (job_id, attempt, worker_id, lease_token, claimed_at, finished_at,
+                               outcome, cpu_seconds, wall_seconds)
+         VALUES (?2, ?3, ?5, ?4, ?6, ?1, 'completed', ?7, ?8)
+         ON CONFLICT (job_id, attempt) DO NOTHING;
+         INSERT INTO results (job_id, attempt, lease_token, idempotency_key, result, artifacts,
+                              response, cpu_seconds, wall_seconds, created_at)
+         VALUES (?2, ?3, ?4, ?9, ?10, ?11, ?12, ?7, ?8, ?1);
+         INSERT INTO scores (study_id, candidate, estimator, score, job_id)
+         VALUES (?13, ?14, ?15, ?16, ?2)
+         ON CONFLICT (study_id, candidate, estimator) DO UPDATE SET score = excluded.score,
+                                                                    job_id = excluded.job_id",
+    )
+    .bind(now)
+    .bind(job.id)
+    .bind(req.attempt as i64)
+    .bind(req.lease_token.to_string())
+    .bind(&job.worker_id)
+    .bind(job.claimed_at)
+    .bind(req.cpu_seconds)
+    .bind(req.wall_seconds)
+    .bind(&req.idempotency_key)
+    .bind(to_json(&req.result)?)
+    .bind(to_json(&req.artifacts)?)
+    .bind(to_json(&response)?)
+    .bind(&job.study_id)
+    .bind(job.candidate.map(i64::from))
+    .bind(estimator.as_str())
+    .bind(score)
+    .fetch_all(&mut *conn)
+    .await?;
+    if fenced.len() != 1 {
+        return Err(StoreError::Corrupt(format!(
+            "job {} changed under the write lock",
+            job.id
+        )));
+    }
     Ok((response, true))
 }
 
@@ -749,4 +993,307 @@ pub(super) async fn prune_terminal_batch(
     .await?
     .rows_affected();
     Ok((n, n == PRUNE_BATCH as u64))
+}
+
+#[cfg(test)]
+mod tests {
+    //! The two completion paths must leave the database in the same state: the same study
+    //! is run on two stores, its plain score completions recorded by the fast path in one and
+    //! by the general path in the other, and every table is compared.
+
+    use std::sync::Arc;
+
+    use opesel_protocol::jobs::{ClaimedJob, CompleteRequest, JobResult, JobSpec};
+    use opesel_protocol::studies::{
+        CandidateSource, SelectionPlan, Stage1, Stage2, StudySpec, UploadedPolicy,
+    };
+    use opesel_protocol::{Approximator, Convention, JobId};
+
+    use super::super::writer::Atomicity;
+    use super::super::{SqliteStore, StoreSettings};
+    use super::*;
+    use crate::config::Backoff;
+    use crate::coordinator::sha256_hex;
+    use crate::store::{ClaimParams, NewDataset, Store};
+
+    const NOW: i64 = 1_000_000;
+
+    async fn store(dir: &std::path::Path) -> SqliteStore {
+        let settings = StoreSettings {
+            lease_ttl_ms: 60_000,
+            heartbeat_interval_ms: 10_000,
+            default_max_attempts: 3,
+            backoff: Backoff::default(),
+            max_write_batch: 64,
+            wal_size_limit_bytes: 1 << 20,
+        };
+        SqliteStore::open(&dir.join("s.db"), settings, Arc::new(Metrics::default()))
+            .await
+            .unwrap()
+    }
+
+    /// A study of three uploaded policies scored by AM, the top two kept for FQE.
+    async fn study(s: &SqliteStore) {
+        let ds = ope::sepsis::convert::generate(
+            &ope::sepsis::SepsisMdp::new(),
+            &ope::sepsis::convert::GenerateOptions {
+                behavior: ope::sepsis::Behavior::Uniform,
+                episodes: 5,
+                seed: 3,
+                skip: 0,
+                convention: ope::dataset::Convention::Native,
+            },
+        )
+        .unwrap();
+        let bytes = ds.to_json_vec();
+        let id = sha256_hex(&bytes);
+        let info = opesel_protocol::datasets::DatasetInfo {
+            id: id.clone(),
+            episodes: ds.episodes.len() as u64,
+            steps: ds.n_steps() as u64,
+            feature_dim: ds.feature_dim as u32,
+            n_actions: ds.n_actions as u32,
+            n_states: ds.n_states.map(|n| n as u32),
+            gamma: ds.gamma,
+            bytes: bytes.len() as u64,
+            origin: opesel_protocol::datasets::DatasetOrigin::Uploaded,
+            created_at: 0,
+            created: false,
+        };
+        s.put_dataset(NewDataset { info, bytes }, NOW)
+            .await
+            .unwrap();
+        let mut policies = Vec::new();
+        for name in ["p0", "p1", "p2", "model", "q"] {
+            let h = sha256_hex(name.as_bytes());
+            s.put_artifact(h.clone(), name.as_bytes().to_vec(), NOW)
+                .await
+                .unwrap();
+            if name.starts_with('p') {
+                policies.push(UploadedPolicy {
+                    name: name.into(),
+                    policy: h,
+                });
+            }
+        }
+        let spec = StudySpec {
+            name: Some("paths".into()),
+            training_dataset: id.clone(),
+            validation_dataset: id,
+            candidates: CandidateSource::Uploaded { policies },
+            selection: SelectionPlan {
+                stage1: Stage1::Am,
+                stage2: Stage2::Fqe,
+                alpha: 2,
+                epsilon: 0.01,
+                horizon: 20,
+                extra_estimators: vec![],
+            },
+            ground_truth: false,
+            convention: Convention::Native,
+            approximator: Approximator::Neural,
+            networks: Default::default(),
+            seed: 0,
+            max_attempts: None,
+        };
+        s.create_study(spec, NOW).await.unwrap();
+    }
+
+    async fn claim(s: &SqliteStore, now: i64) -> ClaimedJob {
+        s.claim(
+            ClaimParams {
+                worker_id: "w".into(),
+                kinds: vec![],
+            },
+            now,
+        )
+        .await
+        .unwrap()
+        .expect("a claimable job")
+    }
+
+    fn result_for(job: &ClaimedJob) -> JobResult {
+        match &job.spec {
+            JobSpec::FitAmModels(_) => JobResult::FitAmModels {
+                model: sha256_hex(b"model"),
+            },
+            // Distinct scores, so the gate's ranking is fixed: candidate 2, then 1.
+            JobSpec::Am(a) => JobResult::Am {
+                score: a.candidate.candidate as f64 * 0.25,
+            },
+            JobSpec::Fqe(f) => JobResult::Fqe {
+                score: f.candidate.candidate as f64 * 0.5,
+                q_model: sha256_hex(b"q"),
+            },
+            other => panic!("unexpected job {:?}", other.kind()),
+        }
+    }
+
+    fn request(job: &ClaimedJob) -> CompleteRequest {
+        CompleteRequest {
+            attempt: job.attempt,
+            lease_token: job.lease_token,
+            idempotency_key: format!("key-{}", job.job_id.0),
+            result: result_for(job),
+            artifacts: vec![],
+            cpu_seconds: 0.5,
+            wall_seconds: 0.75,
+        }
+    }
+
+    /// Completes `job`; `fast` forces the path (asserting the fast one applies), `None` lets
+    /// `complete` choose.
+    async fn finish(s: &SqliteStore, job: &ClaimedJob, fast: Option<bool>, now: i64) {
+        let (id, req) = (JobId(job.job_id.0), request(job));
+        let Some(fast) = fast else {
+            s.complete(id, req, now).await.unwrap();
+            return;
+        };
+        s.writer
+            .write(Atomicity::Savepoint, move |conn, ctx| {
+                Box::pin(async move {
+                    let referenced: Vec<&str> = match &req.result {
+                        JobResult::Fqe { q_model, .. } => vec![q_model.as_str()],
+                        _ => vec![],
+                    };
+                    let row = look_before_completion(conn, id, &referenced).await?;
+                    let job = job_row(&row)?;
+                    let score = fast_completion(&row, &job, &req, referenced.len())?;
+                    assert!(score.is_some(), "job {id} qualifies for the fast path");
+                    if fast {
+                        record_fast_completion(conn, &job, id, &req, score.unwrap(), now).await
+                    } else {
+                        complete_general(ctx, conn, &row, job, id, req, now).await
+                    }
+                })
+            })
+            .await
+            .unwrap();
+    }
+
+    /// Every row of every table, with the values that differ by construction (random study
+    /// ids and lease tokens) replaced by stable names.
+    async fn dump(s: &SqliteStore) -> Vec<String> {
+        let mut conn = s.reader.acquire().await.unwrap();
+        let tables: Vec<String> = sqlx::query_scalar(
+            "SELECT name FROM sqlite_schema WHERE type = 'table' AND name NOT LIKE '\\_%' ESCAPE '\\'
+             AND name NOT LIKE 'sqlite%' ORDER BY name",
+        )
+        .fetch_all(&mut *conn)
+        .await
+        .unwrap();
+        let mut names: Vec<(String, String)> = Vec::new();
+        let mut out = Vec::new();
+        for t in tables {
+            let cols: Vec<String> =
+                sqlx::query_scalar("SELECT name FROM pragma_table_info(?1) ORDER BY cid")
+                    .bind(&t)
+                    .fetch_all(&mut *conn)
+                    .await
+                    .unwrap();
+            let expr = cols
+                .iter()
+                .map(|c| format!("quote(\"{c}\")"))
+                .collect::<Vec<_>>()
+                .join(" || '|' || ");
+            let rows: Vec<String> = sqlx::query_scalar(&format!(
+                "SELECT {expr} FROM \"{t}\" ORDER BY {}",
+                cols.iter()
+                    .map(|c| format!("\"{c}\""))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))
+            .fetch_all(&mut *conn)
+            .await
+            .unwrap();
+            for r in rows {
+                out.push(format!("{t}: {r}"));
+            }
+        }
+        // Study ids and lease tokens are UUIDs: rename each by first appearance.
+        let uuid = regex_lite_uuid;
+        let mut renamed = Vec::new();
+        for line in out {
+            let mut l = line.clone();
+            for u in uuid(&line) {
+                let n = match names.iter().find(|(k, _)| *k == u) {
+                    Some((_, v)) => v.clone(),
+                    None => {
+                        let v = format!("<uuid{}>", names.len());
+                        names.push((u.clone(), v.clone()));
+                        v
+                    }
+                };
+                l = l.replace(&u, &n);
+            }
+            renamed.push(l);
+        }
+        renamed
+    }
+
+    /// The hyphenated UUIDs in `s`.
+    fn regex_lite_uuid(s: &str) -> Vec<String> {
+        let b = s.as_bytes();
+        let mut found = Vec::new();
+        let mut i = 0;
+        while i + 36 <= b.len() {
+            let cand = &s[i..i + 36];
+            if Uuid::try_parse(cand).is_ok() && cand.as_bytes()[8] == b'-' {
+                found.push(cand.to_owned());
+                i += 36;
+            } else {
+                i += 1;
+            }
+        }
+        found
+    }
+
+    #[tokio::test]
+    async fn fast_and_general_completions_store_the_same_rows() {
+        let (da, db) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let (a, b) = (store(da.path()).await, store(db.path()).await);
+        for s in [&a, &b] {
+            study(s).await;
+        }
+        let mut now = NOW;
+        // The AM fit promotes the three AM jobs: general path in both.
+        now += 10;
+        for s in [&a, &b] {
+            let fit = claim(s, now).await;
+            finish(s, &fit, None, now + 1).await;
+        }
+        // AM jobs 0 and 1 take the path under test; job 2's completion runs the gate (general
+        // path in both), which keeps candidates 2 and 1 for FQE.
+        for (step, path) in [
+            (Some(true), Some(false)),
+            (Some(true), Some(false)),
+            (None, None),
+        ] {
+            now += 10;
+            for (s, fast) in [(&a, step), (&b, path)] {
+                let job = claim(s, now).await;
+                assert!(matches!(job.spec, JobSpec::Am(_)), "{:?}", job.spec.kind());
+                finish(s, &job, fast, now + 1).await;
+            }
+        }
+        // The first FQE completion has a sibling left (fast-path eligible); the last one
+        // finishes the study (general path in both).
+        for (step, path) in [(Some(true), Some(false)), (None, None)] {
+            now += 10;
+            for (s, fast) in [(&a, step), (&b, path)] {
+                let job = claim(s, now).await;
+                assert!(matches!(job.spec, JobSpec::Fqe(_)), "{:?}", job.spec.kind());
+                finish(s, &job, fast, now + 1).await;
+            }
+        }
+        let (rows_a, rows_b) = (dump(&a).await, dump(&b).await);
+        assert!(rows_a.iter().any(|r| r.starts_with("scores: ")));
+        assert!(rows_a.iter().any(|r| r.starts_with("results: ")));
+        assert_eq!(rows_a, rows_b);
+        let state: String = sqlx::query_scalar("SELECT state FROM studies")
+            .fetch_one(&a.reader)
+            .await
+            .unwrap();
+        assert_eq!(state, "completed");
+    }
 }

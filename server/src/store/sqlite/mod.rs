@@ -60,7 +60,7 @@ mod studies;
 mod writer;
 
 pub(crate) use writer::WriteCtx;
-use writer::{WriteFuture, Writer};
+use writer::{Atomicity, WriteFuture, Writer};
 
 /// Scheduling settings the store applies inside its transactions.
 #[derive(Debug, Clone)]
@@ -140,7 +140,7 @@ impl SqliteStore {
             .await?;
         let ctx = Arc::new(WriteCtx { settings, metrics });
         Ok(SqliteStore {
-            writer: Writer::spawn(conn, ctx.clone()),
+            writer: Writer::spawn(conn, ctx.clone()).map_err(sqlx::Error::Io)?,
             reader,
             checkpointer: tokio::sync::Mutex::new(Some(checkpointer)),
             wal_path: wal_path.into(),
@@ -166,14 +166,14 @@ impl SqliteStore {
 
     /// Runs `op` on the write connection inside a group-committed transaction (see
     /// [`writer`]); returns once it is committed.
-    async fn write<T, F>(&self, op: F) -> StoreResult<T>
+    async fn write<T, F>(&self, atomicity: Atomicity, op: F) -> StoreResult<T>
     where
         T: Send + 'static,
         F: for<'c> FnOnce(&'c mut SqliteConnection, &'c WriteCtx) -> WriteFuture<'c, T>
             + Send
             + 'static,
     {
-        self.observe(self.writer.write(op).await)
+        self.observe(self.writer.write(atomicity, op).await)
     }
 
     /// Counts busy errors on the way out, so the metric proves the single-writer claim.
@@ -222,9 +222,9 @@ impl Store for SqliteStore {
         bytes: Vec<u8>,
         now: i64,
     ) -> StoreFuture<'_, ArtifactInfo> {
-        Box::pin(
-            self.write(move |conn, _| Box::pin(artifacts::put_artifact(conn, hash, bytes, now))),
-        )
+        Box::pin(self.write(Atomicity::Savepoint, move |conn, _| {
+            Box::pin(artifacts::put_artifact(conn, hash, bytes, now))
+        }))
     }
 
     fn get_artifact(&self, hash: ArtifactHash) -> StoreFuture<'_, Option<Vec<u8>>> {
@@ -232,7 +232,9 @@ impl Store for SqliteStore {
     }
 
     fn put_dataset(&self, dataset: NewDataset, now: i64) -> StoreFuture<'_, DatasetInfo> {
-        Box::pin(self.write(move |conn, _| Box::pin(artifacts::put_dataset(conn, dataset, now))))
+        Box::pin(self.write(Atomicity::Savepoint, move |conn, _| {
+            Box::pin(artifacts::put_dataset(conn, dataset, now))
+        }))
     }
 
     fn get_dataset(&self, id: ArtifactHash) -> StoreFuture<'_, Option<DatasetInfo>> {
@@ -240,7 +242,9 @@ impl Store for SqliteStore {
     }
 
     fn create_study(&self, spec: StudySpec, now: i64) -> StoreFuture<'_, StudyId> {
-        Box::pin(self.write(move |conn, ctx| Box::pin(studies::create_study(ctx, conn, spec, now))))
+        Box::pin(self.write(Atomicity::Savepoint, move |conn, ctx| {
+            Box::pin(studies::create_study(ctx, conn, spec, now))
+        }))
     }
 
     fn study_status(&self, id: StudyId) -> StoreFuture<'_, Option<StudyStatus>> {
@@ -256,13 +260,17 @@ impl Store for SqliteStore {
     }
 
     fn cancel_study(&self, id: StudyId, now: i64) -> StoreFuture<'_, bool> {
-        Box::pin(self.write(move |conn, _| Box::pin(studies::cancel_study(conn, id, now))))
+        Box::pin(self.write(Atomicity::Savepoint, move |conn, _| {
+            Box::pin(studies::cancel_study(conn, id, now))
+        }))
     }
 
     fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Option<ClaimedJob>> {
         Box::pin(async move {
             let job = self
-                .write(move |conn, ctx| Box::pin(jobs::claim(ctx, conn, params, now)))
+                .write(Atomicity::NothingOnError, move |conn, ctx| {
+                    Box::pin(jobs::claim(ctx, conn, params, now))
+                })
                 .await?;
             if job.is_some() {
                 Metrics::add(&self.ctx.metrics.claims, 1);
@@ -277,7 +285,10 @@ impl Store for SqliteStore {
         req: HeartbeatRequest,
         now: i64,
     ) -> StoreFuture<'_, HeartbeatResponse> {
-        Box::pin(self.write(move |conn, ctx| Box::pin(jobs::heartbeat(ctx, conn, job, req, now))))
+        // One fenced UPDATE; when it matches nothing, only reads follow.
+        Box::pin(self.write(Atomicity::NothingOnError, move |conn, ctx| {
+            Box::pin(jobs::heartbeat(ctx, conn, job, req, now))
+        }))
     }
 
     fn complete(
@@ -288,7 +299,9 @@ impl Store for SqliteStore {
     ) -> StoreFuture<'_, CompleteResponse> {
         Box::pin(async move {
             let (resp, fresh) = self
-                .write(move |conn, ctx| Box::pin(jobs::complete(ctx, conn, job, req, now)))
+                .write(Atomicity::Savepoint, move |conn, ctx| {
+                    Box::pin(jobs::complete(ctx, conn, job, req, now))
+                })
                 .await?;
             if fresh {
                 Metrics::add(&self.ctx.metrics.completions, 1);
@@ -299,7 +312,9 @@ impl Store for SqliteStore {
     }
 
     fn fail(&self, job: JobId, req: FailRequest, now: i64) -> StoreFuture<'_, FailResponse> {
-        Box::pin(self.write(move |conn, ctx| Box::pin(jobs::fail(ctx, conn, job, req, now))))
+        Box::pin(self.write(Atomicity::Savepoint, move |conn, ctx| {
+            Box::pin(jobs::fail(ctx, conn, job, req, now))
+        }))
     }
 
     fn release(
@@ -308,7 +323,9 @@ impl Store for SqliteStore {
         req: ReleaseRequest,
         now: i64,
     ) -> StoreFuture<'_, ReleaseResponse> {
-        Box::pin(self.write(move |conn, ctx| Box::pin(jobs::release(ctx, conn, job, req, now))))
+        Box::pin(self.write(Atomicity::Savepoint, move |conn, ctx| {
+            Box::pin(jobs::release(ctx, conn, job, req, now))
+        }))
     }
 
     fn reap_expired(&self, now: i64) -> StoreFuture<'_, ReapStats> {
@@ -318,7 +335,9 @@ impl Store for SqliteStore {
             let mut stats = ReapStats::default();
             loop {
                 let (batch, more) = self
-                    .write(move |conn, ctx| Box::pin(jobs::reap_expired_batch(ctx, conn, now)))
+                    .write(Atomicity::Savepoint, move |conn, ctx| {
+                        Box::pin(jobs::reap_expired_batch(ctx, conn, now))
+                    })
                     .await?;
                 stats.retried += batch.retried;
                 stats.dead += batch.dead;
@@ -334,7 +353,7 @@ impl Store for SqliteStore {
             let mut pruned = 0;
             loop {
                 let (n, more) = self
-                    .write(move |conn, _| {
+                    .write(Atomicity::Savepoint, move |conn, _| {
                         Box::pin(jobs::prune_terminal_batch(conn, finished_before, now))
                     })
                     .await?;

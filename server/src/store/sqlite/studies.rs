@@ -69,7 +69,7 @@ fn study_state_str(s: StudyState) -> &'static str {
     }
 }
 
-fn parse_study_state(s: &str) -> StoreResult<StudyState> {
+pub(super) fn parse_study_state(s: &str) -> StoreResult<StudyState> {
     Ok(match s {
         "running" => StudyState::Running,
         "completed" => StudyState::Completed,
@@ -470,28 +470,48 @@ pub(super) async fn apply_result(
     };
     // One look at the study decides whether the gate or the study's completion is due; the
     // common completion (more work left) costs this single statement.
-    let p = study_progress(tx, study).await?;
-    if p.state != StudyState::Running {
-        return Ok(promoted);
-    }
-    let gate_due = job.stage == Stage::Stage1 && !p.gate_decided && !p.stage1_unfinished;
-    if gate_due {
+    let due = study_progress(tx, study).await?.follow_up(job.stage);
+    if due.gate {
         promoted += run_gate(ctx, tx, &mut cache, study, now).await?;
     }
-    if gate_due || (p.gate_decided && !p.unfinished) {
+    if due.finish {
         maybe_finish_study(tx, &mut cache, study, now).await?;
     }
     Ok(promoted)
 }
 
 /// What [`apply_result`] needs to know about a study after recording a completion.
-struct StudyProgress {
-    state: StudyState,
-    gate_decided: bool,
+pub(super) struct StudyProgress {
+    pub state: StudyState,
+    pub gate_decided: bool,
     /// Some stage-1 job is not completed.
-    stage1_unfinished: bool,
+    pub stage1_unfinished: bool,
     /// Some job is not in a terminal state.
-    unfinished: bool,
+    pub unfinished: bool,
+}
+
+/// The study-level work a completion triggers.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub(super) struct FollowUp {
+    /// The two-stage gate: the last stage-1 job just completed.
+    pub gate: bool,
+    /// The study may be finished: nothing is left to run.
+    pub finish: bool,
+}
+
+impl StudyProgress {
+    /// What is due after a job of `stage` completed, given the study as it is with that
+    /// completion (one rule, shared by both completion paths).
+    pub(super) fn follow_up(&self, stage: Stage) -> FollowUp {
+        if self.state != StudyState::Running {
+            return FollowUp::default();
+        }
+        let gate = stage == Stage::Stage1 && !self.gate_decided && !self.stage1_unfinished;
+        FollowUp {
+            gate,
+            finish: gate || (self.gate_decided && !self.unfinished),
+        }
+    }
 }
 
 async fn study_progress(tx: &mut SqliteConnection, study: &str) -> StoreResult<StudyProgress> {

@@ -2,9 +2,12 @@
 //!
 //! Every write request is a closure over the write connection, queued on a channel. The
 //! writer takes the first queued request and everything queued behind it (up to
-//! `max_write_batch`, which bounds the latency a batch adds to its first request), and runs them in order inside ONE `BEGIN IMMEDIATE … COMMIT`, each in its
-//! own `SAVEPOINT` so that a request's error rolls back only its own work (a batch of one runs
-//! without a savepoint, exactly like a transaction of its own). Replies are sent
+//! `max_write_batch`, which bounds the latency a batch adds to its first request), and runs
+//! them in order inside ONE `BEGIN IMMEDIATE … COMMIT`, each in its own `SAVEPOINT` so that a
+//! request's error rolls back only its own work (a batch of one runs without a savepoint,
+//! exactly like a transaction of its own). A request declared [`Atomicity::NothingOnError`]
+//! (it fails only before writing anything, e.g. one statement) needs no savepoint and runs
+//! without one. Replies are sent
 //! only after the `COMMIT` returned, so a reply still means "committed and fsynced"
 //! (`synchronous = FULL`); the fsync, which dominates a small write transaction, is paid once
 //! per batch instead of once per request. While a batch is committing, new requests queue up
@@ -42,6 +45,19 @@ pub(crate) struct WriteCtx {
 /// The future a write request runs on the write connection.
 pub(super) type WriteFuture<'c, T> = Pin<Box<dyn Future<Output = StoreResult<T>> + Send + 'c>>;
 
+/// What the writer may assume about a request that fails, which decides whether it needs a
+/// savepoint of its own.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Atomicity {
+    /// It may fail after some of its statements wrote: it runs in a savepoint, rolled back
+    /// when it fails.
+    Savepoint,
+    /// It returns an error only when it wrote nothing (one statement, which SQLite undoes
+    /// by itself when it fails; or reads followed by one such statement). It runs without a
+    /// savepoint, which saves a round trip to the connection's thread per request.
+    NothingOnError,
+}
+
 /// A queued request with its result type erased.
 trait QueuedWrite: Send {
     /// Runs the request inside the batch's transaction; true when it succeeded.
@@ -52,9 +68,15 @@ trait QueuedWrite: Send {
     ) -> Pin<Box<dyn Future<Output = bool> + Send + 'c>>;
     /// Replies, once the batch's commit (or its failure) is known.
     fn finish(self: Box<Self>, commit: Result<(), &str>);
+    /// When the request was queued.
+    fn queued_at(&self) -> std::time::Instant;
+    /// Whether it needs a savepoint.
+    fn atomicity(&self) -> Atomicity;
 }
 
 struct Queued<T, F> {
+    queued_at: std::time::Instant,
+    atomicity: Atomicity,
     op: Option<F>,
     outcome: Option<StoreResult<T>>,
     reply: oneshot::Sender<StoreResult<T>>,
@@ -94,6 +116,14 @@ where
         // The caller may have gone away (client disconnected); the write stands regardless.
         let _ = self.reply.send(out);
     }
+
+    fn queued_at(&self) -> std::time::Instant {
+        self.queued_at
+    }
+
+    fn atomicity(&self) -> Atomicity {
+        self.atomicity
+    }
 }
 
 enum Msg {
@@ -104,22 +134,38 @@ enum Msg {
 /// Handle to the writer task.
 pub(super) struct Writer {
     tx: mpsc::Sender<Msg>,
-    task: Mutex<Option<tokio::task::JoinHandle<()>>>,
+    /// Signalled when the writer has closed its connection and stopped.
+    stopped: Mutex<Option<oneshot::Receiver<()>>>,
 }
 
 impl Writer {
-    /// Starts the writer task on an open connection.
-    pub(super) fn spawn(conn: SqliteConnection, ctx: Arc<WriteCtx>) -> Writer {
+    /// Starts the writer on an open connection, on a thread of its own.
+    ///
+    /// The writer is the serial stage every write goes through, and each statement is a
+    /// round trip to the connection's thread. On the shared runtime each of those wake-ups
+    /// waited behind HTTP tasks in the workers' run queues; on its own thread (a
+    /// single-threaded runtime) the writer is woken by the OS at once, and the HTTP side keeps
+    /// the shared runtime's threads.
+    pub(super) fn spawn(conn: SqliteConnection, ctx: Arc<WriteCtx>) -> std::io::Result<Writer> {
         let (tx, rx) = mpsc::channel(QUEUE_DEPTH);
-        let task = tokio::spawn(run(conn, ctx, rx));
-        Writer {
+        let (stopped_tx, stopped) = oneshot::channel();
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()?;
+        std::thread::Builder::new()
+            .name("opesel-writer".into())
+            .spawn(move || {
+                runtime.block_on(run(conn, ctx, rx));
+                let _ = stopped_tx.send(());
+            })?;
+        Ok(Writer {
             tx,
-            task: Mutex::new(Some(task)),
-        }
+            stopped: Mutex::new(Some(stopped)),
+        })
     }
 
     /// Queues `op` and waits until the batch it ran in has committed.
-    pub(super) async fn write<T, F>(&self, op: F) -> StoreResult<T>
+    pub(super) async fn write<T, F>(&self, atomicity: Atomicity, op: F) -> StoreResult<T>
     where
         T: Send + 'static,
         F: for<'c> FnOnce(&'c mut SqliteConnection, &'c WriteCtx) -> WriteFuture<'c, T>
@@ -128,6 +174,8 @@ impl Writer {
     {
         let (reply, rx) = oneshot::channel();
         let q = Queued {
+            queued_at: std::time::Instant::now(),
+            atomicity,
             op: Some(op),
             outcome: None,
             reply,
@@ -146,8 +194,8 @@ impl Writer {
         if self.tx.send(Msg::Close(done)).await.is_ok() {
             let _ = rx.await;
         }
-        if let Some(task) = self.task.lock().await.take() {
-            let _ = task.await;
+        if let Some(stopped) = self.stopped.lock().await.take() {
+            let _ = stopped.await;
         }
     }
 }
@@ -186,6 +234,11 @@ async fn run_batch(
     batch: &mut Vec<Box<dyn QueuedWrite>>,
 ) {
     let started = std::time::Instant::now();
+    for w in batch.iter() {
+        ctx.metrics
+            .write_queue_wait
+            .observe(started.saturating_duration_since(w.queued_at()));
+    }
     let result = execute(conn, ctx, batch).await;
     ctx.metrics.write_transaction.observe(started.elapsed());
     let commit = match &result {
@@ -200,7 +253,7 @@ async fn run_batch(
             }
             tracing::error!(error = %e, requests = batch.len(), "write batch failed");
             // Possibly already rolled back by SQLite itself; then this fails harmlessly.
-            let _ = control(conn, "ROLLBACK").await;
+            let _ = run_control(conn, "ROLLBACK").await;
             Err(e.to_string())
         }
     };
@@ -209,9 +262,10 @@ async fn run_batch(
     }
 }
 
-/// `BEGIN IMMEDIATE`, each request in its savepoint, `COMMIT`. Adjacent control statements
-/// share one round trip to the connection's thread. (Boxed with explicit lifetimes: the
-/// spawned task must be `Send` for every borrow of the connection.)
+/// `BEGIN IMMEDIATE`, each request in its savepoint (when it needs one), `COMMIT`. Adjacent
+/// control statements share one round trip to the connection's thread: they wait in
+/// `control` until the next request that needs a savepoint, or the COMMIT. (Boxed with
+/// explicit lifetimes: the spawned task must be `Send` for every borrow of the connection.)
 fn execute<'c>(
     conn: &'c mut SqliteConnection,
     ctx: &'c WriteCtx,
@@ -222,31 +276,62 @@ fn execute<'c>(
         // can fail with a deferred-upgrade SQLITE_BUSY, and what a request read stays true
         // until the commit (this connection is the only writer).
         if let [single] = batch {
-            control(conn, "BEGIN IMMEDIATE").await?;
+            run_control(conn, "BEGIN IMMEDIATE").await?;
             let ok = single.run(conn, ctx).await;
-            return control(conn, if ok { "COMMIT" } else { "ROLLBACK" }).await;
+            return end(conn, ctx, if ok { "COMMIT" } else { "ROLLBACK" }).await;
         }
-        control(conn, "BEGIN IMMEDIATE; SAVEPOINT request").await?;
-        let n = batch.len();
-        for (i, w) in batch.iter_mut().enumerate() {
+        let mut control = String::from("BEGIN IMMEDIATE");
+        // Whether `control` must run before the next request: BEGIN and ROLLBACK TO must
+        // (the rollback must not undo the next request's writes), a bare RELEASE need not (a
+        // request without a savepoint that fails wrote nothing, so running it inside the
+        // previous request's released-to-be savepoint changes nothing).
+        let mut must_run = true;
+        for w in batch.iter_mut() {
+            let savepoint = w.atomicity() == Atomicity::Savepoint;
+            if savepoint {
+                if !control.is_empty() {
+                    control.push_str("; ");
+                }
+                control.push_str("SAVEPOINT request");
+            }
+            if savepoint || must_run {
+                run_control(conn, &control).await?;
+                control.clear();
+                must_run = false;
+            }
             let ok = w.run(conn, ctx).await;
-            let last = i + 1 == n;
-            let sql = match (ok, last) {
-                (true, false) => "RELEASE request; SAVEPOINT request",
-                (true, true) => "RELEASE request; COMMIT",
-                (false, false) => "ROLLBACK TO request; RELEASE request; SAVEPOINT request",
-                (false, true) => "ROLLBACK TO request; RELEASE request; COMMIT",
-            };
-            control(conn, sql).await?;
+            if savepoint {
+                if !control.is_empty() {
+                    control.push_str("; ");
+                }
+                if ok {
+                    control.push_str("RELEASE request");
+                } else {
+                    control.push_str("ROLLBACK TO request; RELEASE request");
+                    must_run = true;
+                }
+            }
         }
-        Ok(())
+        if !control.is_empty() {
+            control.push_str("; ");
+        }
+        control.push_str("COMMIT");
+        end(conn, ctx, &control).await
     })
 }
 
+/// Runs the control statements that end the transaction, timing them (the fsync).
+async fn end(conn: &mut SqliteConnection, ctx: &WriteCtx, sql: &str) -> StoreResult<()> {
+    let started = std::time::Instant::now();
+    let r = run_control(conn, sql).await;
+    ctx.metrics.write_commit.observe(started.elapsed());
+    r
+}
+
 /// Runs transaction-control statements.
-fn control<'c>(
+fn run_control<'c>(
     conn: &'c mut SqliteConnection,
-    sql: &'static str,
+    sql: &'c str,
 ) -> Pin<Box<dyn Future<Output = StoreResult<()>> + Send + 'c>> {
     Box::pin(async move {
         // sqlx's SQLite driver runs every statement of the string, in order.
@@ -285,7 +370,11 @@ mod tests {
             },
             metrics: Arc::new(Metrics::default()),
         });
-        (Writer::spawn(conn, ctx.clone()), ctx, opts)
+        (
+            Writer::spawn(conn, ctx.clone()).expect("writer thread"),
+            ctx,
+            opts,
+        )
     }
 
     /// Inserts row `id`, then fails when `fail` is set (after writing, so only the savepoint
@@ -313,7 +402,7 @@ mod tests {
         let first = {
             let w = w.clone();
             tokio::spawn(async move {
-                w.write(move |conn, _| {
+                w.write(Atomicity::Savepoint, move |conn, _| {
                     Box::pin(async move {
                         let _ = started.send(());
                         let _ = hold.await;
@@ -324,16 +413,40 @@ mod tests {
             })
         };
         is_running.await.unwrap();
+        // Every mix of neighbours: by id % 4, a request with a savepoint that succeeds (1) or
+        // fails after writing (2), and one without that succeeds (0) or fails writing
+        // nothing (3: its insert hits the primary key of row 0).
+        const QUEUED: i64 = 12;
         let mut queued = Vec::new();
-        for id in 1..=10i64 {
-            let w = w.clone();
+        for id in 1..=QUEUED {
+            let writer = w.clone();
             queued.push(tokio::spawn(async move {
-                w.write(move |conn, _| Box::pin(insert(conn, id, id % 3 == 0)))
-                    .await
+                let w = writer;
+                match id % 4 {
+                    1 | 2 => {
+                        w.write(Atomicity::Savepoint, move |conn, _| {
+                            Box::pin(insert(conn, id, id % 4 == 2))
+                        })
+                        .await
+                    }
+                    0 => {
+                        w.write(Atomicity::NothingOnError, move |conn, _| {
+                            Box::pin(insert(conn, id, false))
+                        })
+                        .await
+                    }
+                    _ => {
+                        w.write(Atomicity::NothingOnError, move |conn, _| {
+                            Box::pin(insert(conn, 0, false))
+                        })
+                        .await
+                    }
+                }
             }));
-        }
-        while w.tx.max_capacity() - w.tx.capacity() < 10 {
-            tokio::task::yield_now().await;
+            // Queued one after the other, so the batch runs them in id order.
+            while w.tx.max_capacity() - w.tx.capacity() < id as usize {
+                tokio::task::yield_now().await;
+            }
         }
         release.send(()).unwrap();
         assert_eq!(first.await.unwrap().unwrap(), 0);
@@ -348,14 +461,27 @@ mod tests {
                 .await
                 .unwrap()
                 .get::<i64, _>("n");
-            if id % 3 == 0 {
-                assert!(matches!(r, Err(StoreError::Invalid { .. })), "{r:?}");
-                assert_eq!(seen, 0, "the failed request's insert was rolled back");
-            } else {
-                assert_eq!(r.unwrap(), id);
-                assert_eq!(seen, 1, "row {id} is committed when its reply arrives");
+            match id % 4 {
+                2 => {
+                    assert!(matches!(r, Err(StoreError::Invalid { .. })), "{r:?}");
+                    assert_eq!(seen, 0, "the failed request's insert was rolled back");
+                }
+                3 => {
+                    assert!(matches!(r, Err(StoreError::Database(_))), "{r:?}");
+                    assert_eq!(seen, 0);
+                }
+                _ => {
+                    assert_eq!(r.unwrap(), id);
+                    assert_eq!(seen, 1, "row {id} is committed when its reply arrives");
+                }
             }
         }
+        let n: i64 = sqlx::query("SELECT COUNT(*) AS n FROM t")
+            .fetch_one(&mut reader)
+            .await
+            .unwrap()
+            .get("n");
+        assert_eq!(n, 1 + 6, "row 0 and the six successful requests' rows");
         let batches = ctx
             .metrics
             .write_batches
@@ -364,8 +490,8 @@ mod tests {
             .metrics
             .write_batch_requests
             .load(std::sync::atomic::Ordering::Relaxed);
-        assert_eq!(requests, 11);
-        assert_eq!(batches, 2, "the ten queued requests shared one commit");
+        assert_eq!(requests, 1 + QUEUED as u64);
+        assert_eq!(batches, 2, "the queued requests shared one commit");
         w.close().await;
     }
 
@@ -376,8 +502,10 @@ mod tests {
         // A request that ends the transaction itself makes the batch's COMMIT fail; its
         // successful neighbour must then get an error too, not a false acknowledgement.
         let (a, b) = tokio::join!(
-            w.write(|conn, _| Box::pin(insert(conn, 1, false))),
-            w.write(|conn, _| Box::pin(async move {
+            w.write(Atomicity::Savepoint, |conn, _| Box::pin(insert(
+                conn, 1, false
+            ))),
+            w.write(Atomicity::Savepoint, |conn, _| Box::pin(async move {
                 sqlx::query("ROLLBACK").execute(&mut *conn).await?;
                 Ok(())
             })),
@@ -394,9 +522,11 @@ mod tests {
         assert!(b.is_err());
         // The writer is still usable afterwards.
         assert_eq!(
-            w.write(|conn, _| Box::pin(insert(conn, 2, false)))
-                .await
-                .unwrap(),
+            w.write(Atomicity::Savepoint, |conn, _| Box::pin(insert(
+                conn, 2, false
+            )))
+            .await
+            .unwrap(),
             2
         );
         w.close().await;
