@@ -25,9 +25,19 @@
 //! `PUT /v1/artifacts/{sha256}` **before** completing, and list the hashes in
 //! [`CompleteRequest::artifacts`]; the coordinator rejects a completion naming an artifact it
 //! does not hold (422, field `artifacts[i]`).
+//!
+//! # Diagnostics
+//!
+//! Workers name themselves in the [`WORKER_ID_HEADER`] of every request, so the
+//! coordinator's logs of heartbeats and reports carry the worker as well as the job and
+//! attempt. It is informational only: fencing rests on `(attempt, lease_token)`.
 
 use std::fmt;
 use std::str::FromStr;
+
+/// The request header in which a worker sends its `worker_id` (the one of its claims) on every
+/// call, for the coordinator's logs.
+pub const WORKER_ID_HEADER: &str = "x-worker-id";
 
 use serde::{Deserialize, Serialize};
 use uuid::Uuid;

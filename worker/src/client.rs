@@ -80,8 +80,25 @@ pub struct CoordinatorClient {
 impl CoordinatorClient {
     /// A client of the coordinator at `base_url` (e.g. `http://127.0.0.1:8080`).
     pub fn new(base_url: &str, token: &str) -> Result<Self, ClientError> {
+        Self::build(base_url, token, None)
+    }
+
+    /// Like [`CoordinatorClient::new`], naming the worker in the
+    /// [`WORKER_ID_HEADER`](opesel_protocol::jobs::WORKER_ID_HEADER) of every request so the
+    /// coordinator's logs say which worker sent it (skipped if the id is not a valid header).
+    pub fn for_worker(base_url: &str, token: &str, worker_id: &str) -> Result<Self, ClientError> {
+        Self::build(base_url, token, Some(worker_id))
+    }
+
+    fn build(base_url: &str, token: &str, worker_id: Option<&str>) -> Result<Self, ClientError> {
+        let mut headers = reqwest::header::HeaderMap::new();
+        if let Some(value) = worker_id.and_then(|w| reqwest::header::HeaderValue::from_str(w).ok())
+        {
+            headers.insert(opesel_protocol::jobs::WORKER_ID_HEADER, value);
+        }
         let http = reqwest::Client::builder()
             .connect_timeout(Duration::from_secs(5))
+            .default_headers(headers)
             .build()
             .map_err(|e| ClientError::Network(format!("cannot build HTTP client: {e}")))?;
         Ok(Self {

@@ -229,8 +229,12 @@ impl Worker {
         self,
         shutdown: impl Future<Output = ()>,
     ) -> Result<StatsSnapshot, WorkerError> {
-        let client = CoordinatorClient::new(&self.config.coordinator, &self.config.token)
-            .map_err(|e| WorkerError::Config(e.to_string()))?;
+        let client = CoordinatorClient::for_worker(
+            &self.config.coordinator,
+            &self.config.token,
+            &self.config.worker_id,
+        )
+        .map_err(|e| WorkerError::Config(e.to_string()))?;
         let cache = ArtifactCache::open(&self.config.cache_dir)?;
         let outbox = Outbox::open(&self.config.cache_dir)?;
         let (abandon_tx, abandon) = watch::channel(false);

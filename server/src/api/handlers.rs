@@ -6,6 +6,7 @@ use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
+use tracing::Instrument;
 
 use opesel_protocol::datasets::{DatasetInfo, SimulateRequest};
 use opesel_protocol::jobs::{
@@ -228,11 +229,29 @@ pub(super) async fn claim(
             "must have 1 to 200 characters",
         ));
     }
+    // The job and attempt are recorded once granted.
+    let span = tracing::info_span!(
+        "job",
+        op = "claim",
+        worker_id = req.worker_id.as_str(),
+        job_id = tracing::field::Empty,
+        attempt = tracing::field::Empty,
+    );
+    claim_in(&c, req).instrument(span).await
+}
+
+async fn claim_in(c: &AppState, req: ClaimRequest) -> Result<Json<ClaimResponse>, ApiError> {
     let draining = || ApiError::Unavailable("the coordinator is shutting down".into());
     if c.is_draining() {
         return Err(draining());
     }
     let job = c.claim(req).await?;
+    if let Some(job) = &job {
+        let span = tracing::Span::current();
+        span.record("job_id", job.job_id.0);
+        span.record("attempt", job.attempt);
+        tracing::debug!(kind = job.kind.as_str(), "job leased");
+    }
     // A long-poll that the shutdown ended is refused like a new claim, so the worker backs
     // off (Retry-After) instead of polling again at once.
     if job.is_none() && c.is_draining() {
@@ -260,7 +279,20 @@ pub(super) async fn heartbeat(
 ) -> Result<Json<HeartbeatResponse>, ApiError> {
     let _timer = Timer::start(&c.metrics.request_latency.heartbeat);
     let id = job_id(&id)?;
-    Ok(Json(c.store.heartbeat(id, req, c.now()).await?))
+    let span = job_span("heartbeat", id, req.attempt);
+    async {
+        let resp = c.store.heartbeat(id, req, c.now()).await?;
+        tracing::debug!(cancelled = resp.cancelled, "lease extended");
+        Ok(Json(resp))
+    }
+    .instrument(span)
+    .await
+}
+
+/// The span of a request about one attempt of one job (`op` is the operation; the request
+/// span around it names the request and the worker).
+fn job_span(op: &'static str, job: JobId, attempt: u32) -> tracing::Span {
+    tracing::info_span!("job", op, job_id = job.0, attempt)
 }
 
 pub(super) async fn complete(
@@ -270,11 +302,17 @@ pub(super) async fn complete(
 ) -> Result<Json<CompleteResponse>, ApiError> {
     let _timer = Timer::start(&c.metrics.request_latency.complete);
     let id = job_id(&id)?;
-    let resp = c.store.complete(id, req, c.now()).await?;
-    if resp.promoted > 0 {
-        c.notify_jobs();
+    let span = job_span("complete", id, req.attempt);
+    async {
+        let resp = c.store.complete(id, req, c.now()).await?;
+        if resp.promoted > 0 {
+            c.notify_jobs();
+        }
+        tracing::debug!(promoted = resp.promoted, "job completed");
+        Ok(Json(resp))
     }
-    Ok(Json(resp))
+    .instrument(span)
+    .await
 }
 
 pub(super) async fn fail(
@@ -284,11 +322,17 @@ pub(super) async fn fail(
 ) -> Result<Json<FailResponse>, ApiError> {
     let _timer = Timer::start(&c.metrics.request_latency.fail);
     let id = job_id(&id)?;
-    let resp = c.store.fail(id, req, c.now()).await?;
-    if resp.state == JobState::Retryable {
-        c.notify_jobs();
+    let span = job_span("fail", id, req.attempt);
+    async {
+        let resp = c.store.fail(id, req, c.now()).await?;
+        if resp.state == JobState::Retryable {
+            c.notify_jobs();
+        }
+        tracing::debug!(state = resp.state.as_str(), "attempt failed");
+        Ok(Json(resp))
     }
-    Ok(Json(resp))
+    .instrument(span)
+    .await
 }
 
 pub(super) async fn release(
@@ -297,9 +341,15 @@ pub(super) async fn release(
     AppJson(req): AppJson<ReleaseRequest>,
 ) -> Result<Json<ReleaseResponse>, ApiError> {
     let id = job_id(&id)?;
-    let resp = c.store.release(id, req, c.now()).await?;
-    c.notify_jobs();
-    Ok(Json(resp))
+    let span = job_span("release", id, req.attempt);
+    async {
+        let resp = c.store.release(id, req, c.now()).await?;
+        c.notify_jobs();
+        tracing::debug!(state = resp.state.as_str(), "job released");
+        Ok(Json(resp))
+    }
+    .instrument(span)
+    .await
 }
 
 pub(super) async fn put_artifact(

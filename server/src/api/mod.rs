@@ -10,6 +10,9 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post, put, MethodRouter};
 use axum::Router;
 
+use opesel_protocol::jobs::WORKER_ID_HEADER;
+use tracing::Instrument;
+
 use crate::coordinator::Coordinator;
 use crate::metrics::Metrics;
 
@@ -157,6 +160,11 @@ async fn require_token(State(state): State<AppState>, req: Request, next: Next) 
 
 /// Gives every response an `x-request-id` (the client's, or a fresh one), every 503 a
 /// `Retry-After` (whichever layer produced it), and counts 5xx.
+///
+/// The request runs inside an info-level `request` span carrying that id and the worker's
+/// [`WORKER_ID_HEADER`] (when sent), so every log line of a handler, including the job
+/// handlers' own spans with `job_id` and `attempt`, names the request and the worker. The
+/// fields borrow from the request; nothing is formatted unless a subscriber wants the span.
 async fn request_id(State(state): State<AppState>, req: Request, next: Next) -> Response {
     let id = req
         .headers()
@@ -167,7 +175,20 @@ async fn request_id(State(state): State<AppState>, req: Request, next: Next) -> 
             HeaderValue::from_str(&uuid::Uuid::new_v4().to_string())
                 .unwrap_or(HeaderValue::from_static("-"))
         });
-    let mut resp = next.run(req).await;
+    let span = tracing::info_span!(
+        "request",
+        request_id = id.to_str().unwrap_or("-"),
+        worker_id = tracing::field::Empty,
+    );
+    if let Some(worker) = req
+        .headers()
+        .get(WORKER_ID_HEADER)
+        .and_then(|v| v.to_str().ok())
+        .filter(|w| w.len() <= 200)
+    {
+        span.record("worker_id", worker);
+    }
+    let mut resp = next.run(req).instrument(span).await;
     if resp.status().is_server_error() {
         Metrics::add(&state.metrics.server_errors, 1);
     }

@@ -16,6 +16,52 @@ pub use opesel_server::Clock;
 use opesel_server::{Coordinator, FakeClock};
 
 pub const TOKEN: &str = "test-token";
+
+thread_local! {
+    /// Where this thread's log lines go, while a test captures them.
+    static CAPTURED: std::cell::RefCell<Option<Arc<std::sync::Mutex<Vec<u8>>>>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+/// Writes a log line to the capture of the thread that logs it, if any.
+struct ThreadCapture;
+
+impl std::io::Write for ThreadCapture {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        CAPTURED.with(|c| {
+            if let Some(c) = &*c.borrow() {
+                c.lock().unwrap().extend_from_slice(buf);
+            }
+        });
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+/// One global subscriber for the whole test binary, installed before any server logs (a
+/// per-test `set_default` races with callsites first hit on other threads). Lines go to the
+/// capture of the logging thread, so a single-threaded test sees only its own server's.
+fn init_logs() {
+    static ONCE: std::sync::OnceLock<()> = std::sync::OnceLock::new();
+    ONCE.get_or_init(|| {
+        let _ = tracing_subscriber::fmt()
+            .with_env_filter(tracing_subscriber::EnvFilter::new("opesel_server=debug"))
+            .with_writer(|| ThreadCapture)
+            .with_ansi(false)
+            .try_init();
+    });
+}
+
+/// Starts capturing the log lines of this thread (and so, in a `#[tokio::test]` on the
+/// default single-threaded runtime, of the servers it spawns).
+pub fn capture_logs() -> Arc<std::sync::Mutex<Vec<u8>>> {
+    init_logs();
+    let buf = Arc::new(std::sync::Mutex::new(Vec::new()));
+    CAPTURED.with(|c| *c.borrow_mut() = Some(buf.clone()));
+    buf
+}
 pub const T0: i64 = 1_700_000_000_000;
 pub const TTL: i64 = 10_000;
 
@@ -78,6 +124,7 @@ impl TestApp {
         config: Config,
         clock: FakeClock,
     ) -> TestApp {
+        init_logs();
         let coordinator = Coordinator::open(&db, config.clone(), Arc::new(clock.clone()))
             .await
             .expect("open coordinator");

@@ -7,6 +7,7 @@ mod dag;
 mod inputs;
 mod leases;
 mod load;
+mod logs;
 mod maintenance;
 mod restart;
 mod shutdown;
