@@ -342,41 +342,25 @@ fn check_seconds(field: &str, v: f64) -> StoreResult<()> {
     }
 }
 
-/// The completion's one read: the job, a result it may already have, and what decides
-/// whether recording it is all there is to do (see [`fast_completion`]). On the writer under
-/// BEGIN IMMEDIATE: no other write can come between this read and the decision; the results
-/// primary key is the final guard against a second row. The `other_*` columns leave this job
-/// out, so they say what the study looks like once it is completed.
+/// The general completion path's first read: the job and a result it may already have. On the
+/// writer under BEGIN IMMEDIATE: no other write can come between this read and the decision;
+/// the results primary key is the final guard against a second row.
 static COMPLETION_LOOK: std::sync::LazyLock<String> = std::sync::LazyLock::new(|| {
     format!(
         "SELECT {JOB_COLUMNS}, r.attempt AS r_attempt, r.lease_token AS r_lease_token,
-                r.idempotency_key AS r_idempotency_key, r.response AS r_response,
-                EXISTS (SELECT 1 FROM job_deps d JOIN jobs dj ON dj.id = d.job_id
-                        WHERE d.depends_on = j.id AND dj.state = 'pending')
-                    AS has_pending_dependents,
-                s.state AS study_state, s.gate IS NOT NULL AS gate_decided,
-                EXISTS (SELECT 1 FROM jobs o WHERE o.study_id = j.study_id AND o.id != j.id
-                        AND o.stage = 'stage1'
-                        AND o.state IN ('pending', 'available', 'running', 'retryable', 'dead',
-                                        'cancelled')) AS other_stage1_unfinished,
-                EXISTS (SELECT 1 FROM jobs o WHERE o.study_id = j.study_id AND o.id != j.id
-                        AND o.state IN ('pending', 'available', 'running', 'retryable'))
-                    AS other_unfinished,
-                (SELECT COUNT(*) FROM artifacts
-                 WHERE sha256 IN (SELECT value FROM json_each(?2))) AS artifacts_found
-         FROM jobs j LEFT JOIN results r ON r.job_id = j.id
-                     LEFT JOIN studies s ON s.id = j.study_id
-         WHERE j.id = ?1"
+                r.idempotency_key AS r_idempotency_key, r.response AS r_response
+         FROM jobs j LEFT JOIN results r ON r.job_id = j.id WHERE j.id = ?1"
     )
 });
 
 /// Records a completion. Returns the response and whether it was recorded now (false for the
 /// replay of an identical earlier completion).
 ///
-/// The common completion (a per-candidate score, nothing promoted, the study not due for its
-/// gate or its end) costs two round trips to the connection's thread: the look and one
-/// multi-statement write ([`fast_completion`]). Every other completion, and every completion
-/// that will be refused, takes the general path below, so each error has one source.
+/// Runs without the writer's savepoint (`Atomicity::NothingOnError`): the common completion
+/// (a single score, nothing promoted, the study not due for its gate or its end) is one
+/// guarded multi-statement write, [`record_plain_score`], which writes all or nothing. Every
+/// other completion, and every one that will be refused, takes the general path inside a
+/// savepoint of its own, so each error has one source and a failure leaves nothing behind.
 pub(super) async fn complete(
     ctx: &WriteCtx,
     conn: &mut SqliteConnection,
@@ -384,49 +368,45 @@ pub(super) async fn complete(
     req: CompleteRequest,
     now: i64,
 ) -> StoreResult<(CompleteResponse, bool)> {
-    let mut referenced: Vec<&str> = req.artifacts.iter().map(|h| h.as_str()).collect();
-    if let JobResult::Fqe { q_model, .. } = &req.result {
-        referenced.push(q_model.as_str());
+    if let Some(recorded) = record_plain_score(conn, job_id, &req, now).await? {
+        return Ok((recorded, true));
     }
-    referenced.sort_unstable();
-    referenced.dedup();
-    let row = look_before_completion(conn, job_id, &referenced).await?;
-    let job = job_row(&row)?;
-    if let Some(score) = fast_completion(&row, &job, &req, referenced.len())? {
-        return record_fast_completion(conn, &job, job_id, &req, score, now).await;
+    sqlx::query("SAVEPOINT completion")
+        .execute(&mut *conn)
+        .await?;
+    let outcome = complete_general(ctx, conn, job_id, req, now).await;
+    let end = if outcome.is_ok() {
+        "RELEASE completion"
+    } else {
+        "ROLLBACK TO completion; RELEASE completion"
+    };
+    let ended = sqlx::query(end).execute(&mut *conn).await;
+    match (outcome, ended) {
+        (Err(e), _) => Err(e),
+        (Ok(_), Err(e)) => Err(e.into()),
+        (Ok(v), Ok(_)) => Ok(v),
     }
-    complete_general(ctx, conn, &row, job, job_id, req, now).await
-}
-
-/// Runs [`COMPLETION_LOOK`] for `job_id`, checking that the `referenced` artifacts exist.
-async fn look_before_completion(
-    conn: &mut SqliteConnection,
-    job_id: JobId,
-    referenced: &[&str],
-) -> StoreResult<sqlx::sqlite::SqliteRow> {
-    sqlx::query(COMPLETION_LOOK.as_str())
-        .bind(job_id.0)
-        .bind(to_json(&referenced)?)
-        .fetch_optional(&mut *conn)
-        .await?
-        .ok_or_else(|| StoreError::NotFound {
-            what: "job",
-            id: job_id.to_string(),
-        })
 }
 
 /// The general completion path: replays, refusals, and every completion with more to do than
-/// recording a score. `row` is the completion's look.
+/// recording a score.
 async fn complete_general(
     ctx: &WriteCtx,
     conn: &mut SqliteConnection,
-    row: &sqlx::sqlite::SqliteRow,
-    job: JobRow,
     job_id: JobId,
     req: CompleteRequest,
     now: i64,
 ) -> StoreResult<(CompleteResponse, bool)> {
     let token = req.lease_token.to_string();
+    let row = sqlx::query(COMPLETION_LOOK.as_str())
+        .bind(job_id.0)
+        .fetch_optional(&mut *conn)
+        .await?
+        .ok_or_else(|| StoreError::NotFound {
+            what: "job",
+            id: job_id.to_string(),
+        })?;
+    let job = job_row(&row)?;
     if let Some(prior_attempt) = row.try_get::<Option<i64>, _>("r_attempt")? {
         let same_lease = prior_attempt as u32 == req.attempt
             && row
@@ -554,116 +534,131 @@ async fn complete_general(
     Ok((response, true))
 }
 
-/// The score a completion records, when it can take the two-round-trip path: no result yet,
-/// the lease held, every check of the general path passing, a single-score result (AM, FQE,
-/// WDR-FQE) and nothing to follow (no pending dependent, the study not due for its gate or
-/// its end). `None` sends it down the general path, which gives the same answer, slower.
-fn fast_completion(
-    row: &sqlx::sqlite::SqliteRow,
-    job: &JobRow,
+/// Records a plain score completion in one round trip to the connection's thread, or writes
+/// nothing and returns `None` (the general path then decides, and gives any error).
+///
+/// Plain means: an AM, FQE or WDR-FQE score whose request passes every check of the general
+/// path, for the current lease of a job without a result yet, with no pending dependent (no
+/// promotion), the artifacts it names uploaded, and its study not due for the gate or its end
+/// once this job is completed. Those conditions guard the UPDATE; each INSERT after it runs
+/// only when the statement before it changed one row (`changes() = 1`), so the write is all
+/// or nothing, and its own savepoint undoes it should a statement fail.
+async fn record_plain_score(
+    conn: &mut SqliteConnection,
+    job_id: JobId,
     req: &CompleteRequest,
-    referenced_artifacts: usize,
-) -> StoreResult<Option<(Estimator, f64)>> {
-    let score = match &req.result {
-        JobResult::Am { score } => (Estimator::Am, *score),
-        JobResult::Fqe { score, .. } => (Estimator::Fqe, *score),
-        JobResult::WdrFqe { score } => (Estimator::WdrFqe, *score),
+    now: i64,
+) -> StoreResult<Option<CompleteResponse>> {
+    let (estimator, score, q_model) = match &req.result {
+        JobResult::Am { score } => (Estimator::Am, *score, None),
+        JobResult::Fqe { score, q_model } => (Estimator::Fqe, *score, Some(q_model)),
+        JobResult::WdrFqe { score } => (Estimator::WdrFqe, *score, None),
         _ => return Ok(None),
     };
     let key_len = req.idempotency_key.chars().count();
-    let checks_pass = row.try_get::<Option<i64>, _>("r_attempt")?.is_none()
-        && holds_lease(job, req.attempt, &req.lease_token)
-        && (1..=128).contains(&key_len)
-        && check_seconds("cpu_seconds", req.cpu_seconds).is_ok()
-        && check_seconds("wall_seconds", req.wall_seconds).is_ok()
-        && req.result.kind() == job.kind
-        && row.try_get::<i64, _>("artifacts_found")? as usize == referenced_artifacts
-        && score.1.is_finite()
-        && job.candidate.is_some();
-    if !checks_pass || row.try_get::<bool, _>("has_pending_dependents")? {
+    if !(1..=128).contains(&key_len)
+        || check_seconds("cpu_seconds", req.cpu_seconds).is_err()
+        || check_seconds("wall_seconds", req.wall_seconds).is_err()
+        || !score.is_finite()
+    {
         return Ok(None);
     }
-    // Scores belong to a study; a job without one takes the general path.
-    let (Some(_), Some(state)) = (
-        &job.study_id,
-        row.try_get::<Option<String>, _>("study_state")?,
-    ) else {
-        return Ok(None);
-    };
-    let progress = studies::StudyProgress {
-        state: studies::parse_study_state(&state)?,
-        gate_decided: row.try_get("gate_decided")?,
-        stage1_unfinished: row.try_get("other_stage1_unfinished")?,
-        unfinished: row.try_get("other_unfinished")?,
-    };
-    if progress.follow_up(job.stage) != studies::FollowUp::default() {
-        return Ok(None);
-    }
-    Ok(Some(score))
-}
-
-/// Records a completion [`fast_completion`] accepted: one multi-statement write (numbered
-/// parameters are shared by its statements).
-async fn record_fast_completion(
-    conn: &mut SqliteConnection,
-    job: &JobRow,
-    job_id: JobId,
-    req: &CompleteRequest,
-    (estimator, score): (Estimator, f64),
-    now: i64,
-) -> StoreResult<(CompleteResponse, bool)> {
+    let mut referenced: Vec<&str> = req.artifacts.iter().map(|h| h.as_str()).collect();
+    referenced.extend(q_model.map(|h| h.as_str()));
+    referenced.sort_unstable();
+    referenced.dedup();
     let response = CompleteResponse {
         job_id,
         attempt: req.attempt,
         state: JobState::Completed,
         promoted: 0,
     };
-    // Under the write lock the look just saw the lease held; the UPDATE still repeats the
-    // fence and RETURNING proves it matched, or the request fails and its savepoint undoes the
-    // rest. The attempt row, the result (one per job by its primary key) and the score are
-    // the general path's statements, in one round trip.
-    let fenced = sqlx::query(
-        "UPDATE jobs SET state = 'completed', finished_at = ?1, updated_at = ?1,
+    // The UPDATE is fenced like every lease write. Its last condition is
+    // `StudyProgress::follow_up` (studies.rs) written in SQL, for the study as it will be with
+    // this job completed (the other jobs, `o.id != jobs.id`): no gate due, no end due, or the
+    // study not running. The two must stay the same rule; a test runs a study through both
+    // paths and compares every table.
+    // sqlx binds the arguments of a multi-statement query to its statements' `?`s in order
+    // (numbered `?N` would not work here: sqlx stops binding at gaps in a statement's
+    // numbers), so values used twice are bound twice, in the order they appear.
+    let sql = "SAVEPOINT plain_score;
+         UPDATE jobs SET state = 'completed', finished_at = ?, updated_at = ?,
                          lease_expires_at = NULL
-         WHERE id = ?2 AND state = 'running' AND attempt = ?3 AND lease_token = ?4
+         WHERE id = ? AND state = 'running' AND attempt = ? AND lease_token = ?
+           AND kind = ? AND candidate IS NOT NULL
+           AND NOT EXISTS (SELECT 1 FROM results r WHERE r.job_id = jobs.id)
+           AND NOT EXISTS (SELECT 1 FROM job_deps d JOIN jobs dj ON dj.id = d.job_id
+                           WHERE d.depends_on = jobs.id AND dj.state = 'pending')
+           AND (SELECT COUNT(*) FROM artifacts
+                WHERE sha256 IN (SELECT value FROM json_each(?))) = ?
+           AND EXISTS (
+               SELECT 1 FROM studies s WHERE s.id = jobs.study_id AND (s.state != 'running' OR (
+                   NOT (jobs.stage = 'stage1' AND s.gate IS NULL AND NOT EXISTS (
+                       SELECT 1 FROM jobs o WHERE o.study_id = jobs.study_id AND o.id != jobs.id
+                         AND o.stage = 'stage1'
+                         AND o.state IN ('pending', 'available', 'running', 'retryable', 'dead',
+                                         'cancelled')))
+                   AND NOT (s.gate IS NOT NULL AND NOT EXISTS (
+                       SELECT 1 FROM jobs o WHERE o.study_id = jobs.study_id AND o.id != jobs.id
+                         AND o.state IN ('pending', 'available', 'running', 'retryable'))))))
          RETURNING id;
          INSERT INTO attempts (job_id, attempt, worker_id, lease_token, claimed_at, finished_at,
                                outcome, cpu_seconds, wall_seconds)
-         VALUES (?2, ?3, ?5, ?4, ?6, ?1, 'completed', ?7, ?8)
-         ON CONFLICT (job_id, attempt) DO NOTHING;
+         SELECT id, attempt, worker_id, lease_token, claimed_at, finished_at, 'completed', ?, ?
+         FROM jobs WHERE id = ? AND changes() = 1;
          INSERT INTO results (job_id, attempt, lease_token, idempotency_key, result, artifacts,
                               response, cpu_seconds, wall_seconds, created_at)
-         VALUES (?2, ?3, ?4, ?9, ?10, ?11, ?12, ?7, ?8, ?1);
+         SELECT id, attempt, lease_token, ?, ?, ?, ?, ?, ?, finished_at
+         FROM jobs WHERE id = ? AND changes() = 1;
          INSERT INTO scores (study_id, candidate, estimator, score, job_id)
-         VALUES (?13, ?14, ?15, ?16, ?2)
+         SELECT study_id, candidate, ?, ?, id FROM jobs WHERE id = ? AND changes() = 1
          ON CONFLICT (study_id, candidate, estimator) DO UPDATE SET score = excluded.score,
-                                                                    job_id = excluded.job_id",
-    )
-    .bind(now)
-    .bind(job.id)
-    .bind(req.attempt as i64)
-    .bind(req.lease_token.to_string())
-    .bind(&job.worker_id)
-    .bind(job.claimed_at)
-    .bind(req.cpu_seconds)
-    .bind(req.wall_seconds)
-    .bind(&req.idempotency_key)
-    .bind(to_json(&req.result)?)
-    .bind(to_json(&req.artifacts)?)
-    .bind(to_json(&response)?)
-    .bind(&job.study_id)
-    .bind(job.candidate.map(i64::from))
-    .bind(estimator.as_str())
-    .bind(score)
-    .fetch_all(&mut *conn)
-    .await?;
-    if fenced.len() != 1 {
-        return Err(StoreError::Corrupt(format!(
-            "job {} changed under the write lock",
-            job.id
-        )));
+                                                                    job_id = excluded.job_id;
+         RELEASE plain_score";
+    let (result, artifacts, response_json) = (
+        to_json(&req.result)?,
+        to_json(&req.artifacts)?,
+        to_json(&response)?,
+    );
+    let written = sqlx::query(sql)
+        // UPDATE
+        .bind(now)
+        .bind(now)
+        .bind(job_id.0)
+        .bind(req.attempt as i64)
+        .bind(req.lease_token.to_string())
+        .bind(req.result.kind().as_str())
+        .bind(to_json(&referenced)?)
+        .bind(referenced.len() as i64)
+        // attempts
+        .bind(req.cpu_seconds)
+        .bind(req.wall_seconds)
+        .bind(job_id.0)
+        // results
+        .bind(&req.idempotency_key)
+        .bind(result)
+        .bind(artifacts)
+        .bind(response_json)
+        .bind(req.cpu_seconds)
+        .bind(req.wall_seconds)
+        .bind(job_id.0)
+        // scores
+        .bind(estimator.as_str())
+        .bind(score)
+        .bind(job_id.0)
+        .fetch_all(&mut *conn)
+        .await;
+    match written {
+        Ok(rows) if rows.len() == 1 => Ok(Some(response)),
+        Ok(_) => Ok(None),
+        Err(e) => {
+            // Undo whatever ran before the failing statement; the error stands.
+            let _ = sqlx::query("ROLLBACK TO plain_score; RELEASE plain_score")
+                .execute(&mut *conn)
+                .await;
+            Err(e.into())
+        }
     }
-    Ok((response, true))
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -1141,30 +1136,40 @@ mod tests {
         }
     }
 
-    /// Completes `job`; `fast` forces the path (asserting the fast one applies), `None` lets
-    /// `complete` choose.
-    async fn finish(s: &SqliteStore, job: &ClaimedJob, fast: Option<bool>, now: i64) {
+    /// How a test completion is recorded.
+    #[derive(Clone, Copy, Debug)]
+    enum Path {
+        /// By the one-round-trip write, which must apply.
+        Plain,
+        /// By the general path directly.
+        General,
+        /// The one-round-trip write must refuse (and write nothing); then the general path.
+        NotPlain,
+        /// As the store chooses.
+        Auto,
+    }
+
+    async fn finish(s: &SqliteStore, job: &ClaimedJob, path: Path, now: i64) {
         let (id, req) = (JobId(job.job_id.0), request(job));
-        let Some(fast) = fast else {
+        if let Path::Auto = path {
             s.complete(id, req, now).await.unwrap();
             return;
-        };
+        }
         s.writer
             .write(Atomicity::Savepoint, move |conn, ctx| {
                 Box::pin(async move {
-                    let referenced: Vec<&str> = match &req.result {
-                        JobResult::Fqe { q_model, .. } => vec![q_model.as_str()],
-                        _ => vec![],
-                    };
-                    let row = look_before_completion(conn, id, &referenced).await?;
-                    let job = job_row(&row)?;
-                    let score = fast_completion(&row, &job, &req, referenced.len())?;
-                    assert!(score.is_some(), "job {id} qualifies for the fast path");
-                    if fast {
-                        record_fast_completion(conn, &job, id, &req, score.unwrap(), now).await
-                    } else {
-                        complete_general(ctx, conn, &row, job, id, req, now).await
+                    if let Path::Plain | Path::NotPlain = path {
+                        let plain = record_plain_score(conn, id, &req, now).await?;
+                        assert_eq!(
+                            plain.is_some(),
+                            matches!(path, Path::Plain),
+                            "{path:?} {id}"
+                        );
+                        if let Some(response) = plain {
+                            return Ok((response, true));
+                        }
                     }
+                    complete_general(ctx, conn, id, req, now).await
                 })
             })
             .await
@@ -1260,30 +1265,26 @@ mod tests {
         now += 10;
         for s in [&a, &b] {
             let fit = claim(s, now).await;
-            finish(s, &fit, None, now + 1).await;
+            finish(s, &fit, Path::Auto, now + 1).await;
         }
-        // AM jobs 0 and 1 take the path under test; job 2's completion runs the gate (general
-        // path in both), which keeps candidates 2 and 1 for FQE.
-        for (step, path) in [
-            (Some(true), Some(false)),
-            (Some(true), Some(false)),
-            (None, None),
-        ] {
+        // AM jobs 0 and 1 take the path under test; job 2's completion runs the gate, so the
+        // one-round-trip write must refuse it; the gate keeps candidates 2 and 1 for FQE.
+        use Path::*;
+        for (in_a, in_b) in [(Plain, General), (Plain, General), (NotPlain, Auto)] {
             now += 10;
-            for (s, fast) in [(&a, step), (&b, path)] {
+            for (s, path) in [(&a, in_a), (&b, in_b)] {
                 let job = claim(s, now).await;
                 assert!(matches!(job.spec, JobSpec::Am(_)), "{:?}", job.spec.kind());
-                finish(s, &job, fast, now + 1).await;
+                finish(s, &job, path, now + 1).await;
             }
         }
-        // The first FQE completion has a sibling left (fast-path eligible); the last one
-        // finishes the study (general path in both).
-        for (step, path) in [(Some(true), Some(false)), (None, None)] {
+        // The first FQE completion has a sibling left; the last one ends the study.
+        for (in_a, in_b) in [(Plain, General), (NotPlain, Auto)] {
             now += 10;
-            for (s, fast) in [(&a, step), (&b, path)] {
+            for (s, path) in [(&a, in_a), (&b, in_b)] {
                 let job = claim(s, now).await;
                 assert!(matches!(job.spec, JobSpec::Fqe(_)), "{:?}", job.spec.kind());
-                finish(s, &job, fast, now + 1).await;
+                finish(s, &job, path, now + 1).await;
             }
         }
         let (rows_a, rows_b) = (dump(&a).await, dump(&b).await);

@@ -299,7 +299,8 @@ impl Store for SqliteStore {
     ) -> StoreFuture<'_, CompleteResponse> {
         Box::pin(async move {
             let (resp, fresh) = self
-                .write(Atomicity::Savepoint, move |conn, ctx| {
+                // Writes all or nothing by itself (see jobs::complete).
+                .write(Atomicity::NothingOnError, move |conn, ctx| {
                     Box::pin(jobs::complete(ctx, conn, job, req, now))
                 })
                 .await?;
