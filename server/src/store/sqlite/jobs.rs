@@ -6,6 +6,8 @@
 //! fence in the statement makes each one safe on its own (and on backends where the read
 //! does not lock).
 
+use std::collections::HashMap;
+
 use sqlx::{Row, SqliteConnection, SqlitePool};
 use uuid::Uuid;
 
@@ -127,13 +129,7 @@ pub(super) async fn claim(
     params: ClaimParams,
     now: i64,
 ) -> StoreResult<Option<ClaimedJob>> {
-    let kinds = if params.kinds.is_empty() {
-        None
-    } else {
-        Some(to_json(
-            &params.kinds.iter().map(|k| k.as_str()).collect::<Vec<_>>(),
-        )?)
-    };
+    let kinds = kinds_filter(&params)?;
     for _ in 0..MAX_UNREADABLE_PER_CLAIM {
         let token = Uuid::new_v4();
         let Some(row) = grant_lease(ctx, conn, &params.worker_id, &kinds, token, now).await? else {
@@ -153,6 +149,60 @@ pub(super) async fn claim(
     Ok(None)
 }
 
+/// The claim statement: leases the first claimable job. Its parameters are plain `?`s, bound
+/// in order of appearance by [`bind_claim`], so that several claims can share one
+/// multi-statement query ([`claim_batch`]; sqlx binds such a query's arguments to its
+/// statements' `?`s in order).
+///
+/// One statement on the single writer connection, inside the batch's write transaction: the
+/// subquery picks the first claimable job and the UPDATE leases it atomically; the claims of
+/// one batch run one after the other and each sees the previous one's lease, so two claims can
+/// never pick the same row and a (job, attempt) is leased once. No SKIP LOCKED is needed on
+/// SQLite (writes are serialized); on PostgreSQL the inner SELECTs gain FOR UPDATE SKIP
+/// LOCKED. Available jobs come off the partial index jobs_available in (priority, id) order;
+/// retryable jobs qualify once retry_at has passed (partial index jobs_retryable).
+const CLAIM_SQL: &str = "UPDATE jobs
+         SET state = 'running', attempt = attempt + 1, lease_token = ?, lease_expires_at = ?,
+             worker_id = ?, claimed_at = ?, updated_at = ?, retry_at = NULL
+         WHERE id = (
+             SELECT id FROM (
+                 SELECT id, priority FROM (
+                     SELECT id, priority FROM jobs
+                     WHERE state = 'available'
+                       AND (? IS NULL OR kind IN (SELECT value FROM json_each(?)))
+                     ORDER BY priority, id LIMIT 1)
+                 UNION ALL
+                 SELECT id, priority FROM (
+                     SELECT id, priority FROM jobs
+                     WHERE state = 'retryable' AND retry_at <= ?
+                       AND (? IS NULL OR kind IN (SELECT value FROM json_each(?)))
+                     ORDER BY priority, id LIMIT 1)
+             ) ORDER BY priority, id LIMIT 1)
+         RETURNING id, kind, study_id, attempt, spec, lease_token";
+
+type SqliteQuery<'q> = sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments<'q>>;
+
+/// Binds one [`CLAIM_SQL`]'s parameters, in their order of appearance.
+fn bind_claim<'q>(
+    q: SqliteQuery<'q>,
+    ctx: &WriteCtx,
+    worker_id: &str,
+    kinds: &Option<String>,
+    token: Uuid,
+    now: i64,
+) -> SqliteQuery<'q> {
+    q.bind(token.to_string())
+        .bind(now + ctx.settings.lease_ttl_ms)
+        .bind(worker_id.to_owned())
+        .bind(now)
+        .bind(now)
+        .bind(kinds.clone())
+        .bind(kinds.clone())
+        .bind(now)
+        .bind(kinds.clone())
+        .bind(kinds.clone())
+}
+
 /// Leases the first claimable job to `worker_id`: one statement.
 async fn grant_lease(
     ctx: &WriteCtx,
@@ -162,41 +212,79 @@ async fn grant_lease(
     token: Uuid,
     now: i64,
 ) -> StoreResult<Option<sqlx::sqlite::SqliteRow>> {
-    // One statement on the single writer connection, inside the batch's write transaction:
-    // the subquery picks the first claimable job and the UPDATE leases it atomically; the
-    // claims of one batch run one after the other and each sees the previous one's lease, so
-    // two claims can never pick the same row and a (job, attempt) is leased once. No SKIP
-    // LOCKED is needed on SQLite (writes are serialized); on PostgreSQL the inner SELECTs gain
-    // FOR UPDATE SKIP LOCKED. Available jobs come off the partial index jobs_available in
-    // (priority, id) order; retryable jobs qualify once retry_at has passed (partial index
-    // jobs_retryable).
-    Ok(sqlx::query(
-        "UPDATE jobs
-         SET state = 'running', attempt = attempt + 1, lease_token = ?1, lease_expires_at = ?2,
-             worker_id = ?3, claimed_at = ?4, updated_at = ?4, retry_at = NULL
-         WHERE id = (
-             SELECT id FROM (
-                 SELECT id, priority FROM (
-                     SELECT id, priority FROM jobs
-                     WHERE state = 'available'
-                       AND (?5 IS NULL OR kind IN (SELECT value FROM json_each(?5)))
-                     ORDER BY priority, id LIMIT 1)
-                 UNION ALL
-                 SELECT id, priority FROM (
-                     SELECT id, priority FROM jobs
-                     WHERE state = 'retryable' AND retry_at <= ?4
-                       AND (?5 IS NULL OR kind IN (SELECT value FROM json_each(?5)))
-                     ORDER BY priority, id LIMIT 1)
-             ) ORDER BY priority, id LIMIT 1)
-         RETURNING id, kind, study_id, attempt, spec",
+    Ok(
+        bind_claim(sqlx::query(CLAIM_SQL), ctx, worker_id, kinds, token, now)
+            .fetch_optional(&mut *conn)
+            .await?,
     )
-    .bind(token.to_string())
-    .bind(now + ctx.settings.lease_ttl_ms)
-    .bind(worker_id)
-    .bind(now)
-    .bind(kinds)
-    .fetch_optional(&mut *conn)
-    .await?)
+}
+
+/// The kinds filter of a claim as the statement takes it (a JSON array, or NULL for all).
+fn kinds_filter(params: &ClaimParams) -> StoreResult<Option<String>> {
+    if params.kinds.is_empty() {
+        return Ok(None);
+    }
+    Ok(Some(to_json(
+        &params.kinds.iter().map(|k| k.as_str()).collect::<Vec<_>>(),
+    )?))
+}
+
+/// Runs the claims of one write batch in a single round trip to the connection's thread:
+/// `prefix` (the batch's `BEGIN IMMEDIATE`), then one [`CLAIM_SQL`] per claim, in order, as
+/// one multi-statement query. Each granted row is matched to its claim by its fresh lease
+/// token. A claim whose job cannot be handed out (unreadable spec) is then retried alone by
+/// [`claim`], which buries such jobs.
+///
+/// An `Err` means the query failed (the batch cannot commit); otherwise each claim has its
+/// own outcome, in the order of `claims`.
+pub(super) async fn claim_batch(
+    ctx: &WriteCtx,
+    conn: &mut SqliteConnection,
+    prefix: &str,
+    claims: &[(ClaimParams, i64)],
+) -> StoreResult<Vec<StoreResult<Option<ClaimedJob>>>> {
+    let mut sql = String::from(prefix);
+    let mut args = Vec::with_capacity(claims.len());
+    for (params, _) in claims {
+        args.push((kinds_filter(params), Uuid::new_v4()));
+        if !sql.is_empty() {
+            sql.push_str(";\n");
+        }
+        sql.push_str(CLAIM_SQL);
+    }
+    let mut q = sqlx::query(&sql);
+    for ((params, now), (kinds, token)) in claims.iter().zip(&args) {
+        // A kinds filter that cannot be encoded matches nothing here; its claim reports the
+        // error below.
+        let kinds = kinds.as_ref().ok().cloned().flatten();
+        q = bind_claim(q, ctx, &params.worker_id, &kinds, *token, *now);
+    }
+    let rows = q.fetch_all(&mut *conn).await?;
+    let mut granted: HashMap<String, sqlx::sqlite::SqliteRow> = HashMap::new();
+    for row in rows {
+        granted.insert(row.try_get("lease_token")?, row);
+    }
+    let mut out = Vec::with_capacity(claims.len());
+    for ((params, now), (kinds, token)) in claims.iter().zip(args) {
+        if let Err(e) = kinds {
+            out.push(Err(e));
+            continue;
+        }
+        let Some(row) = granted.remove(&token.to_string()) else {
+            out.push(Ok(None));
+            continue;
+        };
+        match claimed_job(ctx, &row, token, *now) {
+            Ok(job) => out.push(Ok(Some(job))),
+            Err(e) => {
+                let id: i64 = row.try_get("id")?;
+                tracing::error!(job = id, error = %e, "burying a job whose stored spec is unreadable");
+                bury_unreadable(ctx, conn, id, &e.to_string(), *now).await?;
+                out.push(claim(ctx, conn, params.clone(), *now).await);
+            }
+        }
+    }
+    Ok(out)
 }
 
 /// The claimed job of a granted lease's row.

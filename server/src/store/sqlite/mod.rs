@@ -267,11 +267,7 @@ impl Store for SqliteStore {
 
     fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Option<ClaimedJob>> {
         Box::pin(async move {
-            let job = self
-                .write(Atomicity::NothingOnError, move |conn, ctx| {
-                    Box::pin(jobs::claim(ctx, conn, params, now))
-                })
-                .await?;
+            let job = self.observe(self.writer.claim(params, now).await)?;
             if job.is_some() {
                 Metrics::add(&self.ctx.metrics.claims, 1);
             }

@@ -26,9 +26,11 @@ use std::sync::Arc;
 use sqlx::{Connection, SqliteConnection};
 use tokio::sync::{mpsc, oneshot, Mutex};
 
-use super::StoreSettings;
+use opesel_protocol::jobs::ClaimedJob;
+
+use super::{jobs, StoreSettings};
 use crate::metrics::Metrics;
-use crate::store::{StoreError, StoreResult};
+use crate::store::{ClaimParams, StoreError, StoreResult};
 
 /// Requests that may wait for the writer before senders are slowed down.
 const QUEUE_DEPTH: usize = 1024;
@@ -128,7 +130,55 @@ where
 
 enum Msg {
     Write(Box<dyn QueuedWrite>),
+    Claim(Box<QueuedClaim>),
     Close(oneshot::Sender<()>),
+}
+
+/// A queued claim. Claims are the one request the writer knows by name: all the claims of a
+/// batch run first, as one multi-statement query sent with the batch's `BEGIN IMMEDIATE`
+/// (`jobs::claim_batch`), which saves a round trip to the connection's thread per claim.
+/// Running them ahead of the batch's other requests is a valid serial order: requests in one
+/// batch were all in flight at once, and none depends on another (see the module docs).
+struct QueuedClaim {
+    queued_at: std::time::Instant,
+    params: ClaimParams,
+    now: i64,
+    outcome: Option<StoreResult<Option<ClaimedJob>>>,
+    reply: oneshot::Sender<StoreResult<Option<ClaimedJob>>>,
+}
+
+impl QueuedClaim {
+    fn finish(self, commit: Result<(), &str>) {
+        let out = match (self.outcome, commit) {
+            (Some(Ok(v)), Ok(())) => Ok(v),
+            (Some(Err(e)), _) => Err(e),
+            (Some(Ok(_)) | None, Err(m)) => Err(StoreError::Commit(m.to_owned())),
+            (None, Ok(())) => Err(StoreError::Commit("claim was not run".into())),
+        };
+        let _ = self.reply.send(out);
+    }
+}
+
+/// The requests of one write transaction.
+#[derive(Default)]
+struct Batch {
+    claims: Vec<QueuedClaim>,
+    writes: Vec<Box<dyn QueuedWrite>>,
+}
+
+impl Batch {
+    fn len(&self) -> usize {
+        self.claims.len() + self.writes.len()
+    }
+
+    fn push(&mut self, msg: Msg) -> Option<oneshot::Sender<()>> {
+        match msg {
+            Msg::Write(w) => self.writes.push(w),
+            Msg::Claim(c) => self.claims.push(*c),
+            Msg::Close(done) => return Some(done),
+        }
+        None
+    }
 }
 
 /// Handle to the writer task.
@@ -188,6 +238,28 @@ impl Writer {
             .map_err(|_| StoreError::Commit("the writer stopped before replying".into()))?
     }
 
+    /// Queues a claim at time `now` and waits until the batch it ran in has committed.
+    pub(super) async fn claim(
+        &self,
+        params: ClaimParams,
+        now: i64,
+    ) -> StoreResult<Option<ClaimedJob>> {
+        let (reply, rx) = oneshot::channel();
+        let q = QueuedClaim {
+            queued_at: std::time::Instant::now(),
+            params,
+            now,
+            outcome: None,
+            reply,
+        };
+        self.tx
+            .send(Msg::Claim(Box::new(q)))
+            .await
+            .map_err(|_| StoreError::Commit("the writer has stopped".into()))?;
+        rx.await
+            .map_err(|_| StoreError::Commit("the writer stopped before replying".into()))?
+    }
+
     /// Lets queued requests finish, then closes the connection (checkpointing the WAL).
     pub(super) async fn close(&self) {
         let (done, rx) = oneshot::channel();
@@ -202,22 +274,20 @@ impl Writer {
 
 async fn run(mut conn: SqliteConnection, ctx: Arc<WriteCtx>, mut rx: mpsc::Receiver<Msg>) {
     let max_batch = ctx.settings.max_write_batch.max(1);
-    let mut batch: Vec<Box<dyn QueuedWrite>> = Vec::with_capacity(max_batch);
+    let mut batch = Batch::default();
     let mut closing = None;
     while closing.is_none() {
         match rx.recv().await {
-            Some(Msg::Write(w)) => batch.push(w),
-            Some(Msg::Close(done)) => closing = Some(done),
+            Some(msg) => closing = batch.push(msg),
             None => break,
         }
         while closing.is_none() && batch.len() < max_batch {
             match rx.try_recv() {
-                Ok(Msg::Write(w)) => batch.push(w),
-                Ok(Msg::Close(done)) => closing = Some(done),
+                Ok(msg) => closing = batch.push(msg),
                 Err(_) => break,
             }
         }
-        if !batch.is_empty() {
+        if batch.len() > 0 {
             run_batch(&mut conn, &ctx, &mut batch).await;
         }
     }
@@ -228,16 +298,17 @@ async fn run(mut conn: SqliteConnection, ctx: Arc<WriteCtx>, mut rx: mpsc::Recei
 }
 
 /// Runs one batch and replies to each of its requests.
-async fn run_batch(
-    conn: &mut SqliteConnection,
-    ctx: &WriteCtx,
-    batch: &mut Vec<Box<dyn QueuedWrite>>,
-) {
+async fn run_batch(conn: &mut SqliteConnection, ctx: &WriteCtx, batch: &mut Batch) {
     let started = std::time::Instant::now();
-    for w in batch.iter() {
+    let queued = batch
+        .claims
+        .iter()
+        .map(|c| c.queued_at)
+        .chain(batch.writes.iter().map(|w| w.queued_at()));
+    for at in queued {
         ctx.metrics
             .write_queue_wait
-            .observe(started.saturating_duration_since(w.queued_at()));
+            .observe(started.saturating_duration_since(at));
     }
     let result = execute(conn, ctx, batch).await;
     ctx.metrics.write_transaction.observe(started.elapsed());
@@ -257,36 +328,56 @@ async fn run_batch(
             Err(e.to_string())
         }
     };
-    for w in batch.drain(..) {
-        w.finish(commit.as_ref().map(|_| ()).map_err(|m| m.as_str()));
+    let commit = commit.as_ref().map(|_| ()).map_err(|m| m.as_str());
+    for c in batch.claims.drain(..) {
+        c.finish(commit);
+    }
+    for w in batch.writes.drain(..) {
+        w.finish(commit);
     }
 }
 
-/// `BEGIN IMMEDIATE`, each request in its savepoint (when it needs one), `COMMIT`. Adjacent
-/// control statements share one round trip to the connection's thread: they wait in
-/// `control` until the next request that needs a savepoint, or the COMMIT. (Boxed with
-/// explicit lifetimes: the spawned task must be `Send` for every borrow of the connection.)
+/// `BEGIN IMMEDIATE` together with the batch's claims, then each other request in its
+/// savepoint (when it needs one), `COMMIT`. Adjacent control statements share one round trip
+/// to the connection's thread: they wait in `control` until the next request that needs a
+/// savepoint, or the COMMIT. (Boxed with explicit lifetimes: the spawned task must be `Send`
+/// for every borrow of the connection.)
 fn execute<'c>(
     conn: &'c mut SqliteConnection,
     ctx: &'c WriteCtx,
-    batch: &'c mut [Box<dyn QueuedWrite>],
+    batch: &'c mut Batch,
 ) -> Pin<Box<dyn Future<Output = StoreResult<()>> + Send + 'c>> {
     Box::pin(async move {
         // BEGIN IMMEDIATE takes the write lock up front: no read-then-write inside the batch
         // can fail with a deferred-upgrade SQLITE_BUSY, and what a request read stays true
         // until the commit (this connection is the only writer).
-        if let [single] = batch {
+        let mut begun = false;
+        if !batch.claims.is_empty() {
+            let claims: Vec<(ClaimParams, i64)> = batch
+                .claims
+                .iter()
+                .map(|c| (c.params.clone(), c.now))
+                .collect();
+            // A claim fails only before it wrote (see jobs::claim), so claims need no
+            // savepoints; an Err here is the query's, and fails the batch.
+            let outcomes = jobs::claim_batch(ctx, conn, "BEGIN IMMEDIATE", &claims).await?;
+            for (c, outcome) in batch.claims.iter_mut().zip(outcomes) {
+                c.outcome = Some(outcome);
+            }
+            begun = true;
+        }
+        if let ([single], false) = (batch.writes.as_mut_slice(), begun) {
             run_control(conn, "BEGIN IMMEDIATE").await?;
             let ok = single.run(conn, ctx).await;
             return end(conn, ctx, if ok { "COMMIT" } else { "ROLLBACK" }).await;
         }
-        let mut control = String::from("BEGIN IMMEDIATE");
+        let mut control = String::from(if begun { "" } else { "BEGIN IMMEDIATE" });
         // Whether `control` must run before the next request: BEGIN and ROLLBACK TO must
         // (the rollback must not undo the next request's writes), a bare RELEASE need not (a
         // request without a savepoint that fails wrote nothing, so running it inside the
         // previous request's released-to-be savepoint changes nothing).
-        let mut must_run = true;
-        for w in batch.iter_mut() {
+        let mut must_run = !begun;
+        for w in batch.writes.iter_mut() {
             let savepoint = w.atomicity() == Atomicity::Savepoint;
             if savepoint {
                 if !control.is_empty() {
