@@ -1,14 +1,19 @@
 //! Claim + complete throughput of the coordinator on one SQLite file.
 //!
 //! 16 concurrent clients on loopback each loop {claim, complete} over HTTP until no job is
-//! left; the same loop also runs calling the store directly (no HTTP). Each runs twice in the
-//! same process: with group commit (the default `max_write_batch`) and with
-//! `max_write_batch = 1`, the baseline where every request is its own transaction and fsync.
-//! Prints one JSON object: jobs/s, claim latency percentiles and the mean write batch of each
-//! run, and the ratios group-commit/baseline and HTTP/direct.
+//! left; the same loop also runs calling the store directly (no HTTP). In the same process:
+//! - `direct`, `http`: group commit (the default `max_write_batch`), request threads
+//!   `DEFAULT_REQUEST_THREAD_NICE` steps below the writer, as `opesel server` runs them;
+//! - `direct_unbatched`, `http_unbatched`: `max_write_batch = 1`, the baseline where every
+//!   request is its own transaction and fsync;
+//! - `http_same_priority`: group commit with the request threads at the writer's priority.
+//!
+//! Prints one JSON object: jobs/s, claim latency percentiles, the writer's figures (mean
+//! batch, busy fraction, commit share, queue wait) and CPU per job of each run, and the
+//! ratios between runs.
 //!
 //! `cargo bench -p opesel-server --bench claim_throughput` (JOBS=n to change the job count,
-//! RUNS=http,direct to run only some of the four).
+//! RUNS=http,direct to run only some of them).
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -384,49 +389,53 @@ fn main() {
     let selected: Vec<String> = std::env::var("RUNS")
         .map(|v| v.split(',').map(str::to_owned).collect())
         .unwrap_or_default();
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .expect("runtime");
-    rt.block_on(async {
-        let grouped = Config::default().max_write_batch;
-        let mut runs = serde_json::Map::new();
-        for (name, http, batch) in [
-            ("direct_unbatched", false, 1),
-            ("direct", false, grouped),
-            ("http_unbatched", true, 1),
-            ("http", true, grouped),
-        ] {
-            if !selected.is_empty() && !selected.iter().any(|s| s == name) {
-                continue;
-            }
+    let grouped = Config::default().max_write_batch;
+    let nice = opesel_server::runtime::DEFAULT_REQUEST_THREAD_NICE;
+    let mut runs = serde_json::Map::new();
+    for (name, http, batch, nice) in [
+        ("direct_unbatched", false, 1, nice),
+        ("direct", false, grouped, nice),
+        ("http_unbatched", true, 1, nice),
+        ("http_same_priority", true, grouped, 0),
+        ("http", true, grouped, nice),
+    ] {
+        if !selected.is_empty() && !selected.iter().any(|s| s == name) {
+            continue;
+        }
+        // A runtime per run, as `opesel server` builds it: the store opens on this thread
+        // (inside block_on), the request threads and the clients run `nice` steps below.
+        let rt = opesel_server::runtime::request_runtime(nice).expect("runtime");
+        let r = rt.block_on(async {
             let dir = tempfile::tempdir().expect("tempdir");
             let c = setup(dir.path(), jobs, batch).await;
-            let r = if http {
+            if http {
                 run_http(c).await
             } else {
                 run_direct(c).await
-            };
-            // The AM jobs, then the one FQE job the gate (alpha = 1) enqueues.
-            assert_eq!(r.jobs, jobs + 1, "{name}");
-            runs.insert(name.into(), summary(r));
-        }
-        let rate = |k: &str| {
-            runs.get(k)
-                .and_then(|r| r["jobs_per_second"].as_f64())
-                .unwrap_or(f64::NAN)
-        };
-        let out = json!({
-            "bench": "claim_throughput",
-            "clients": CLIENTS,
-            "synchronous": "FULL",
-            "max_write_batch": grouped,
-            "runs": runs,
-            "direct_group_commit_over_unbatched": rate("direct") / rate("direct_unbatched"),
-            "http_group_commit_over_unbatched": rate("http") / rate("http_unbatched"),
-            "http_over_direct": rate("http") / rate("direct"),
-            "target_jobs_per_second": 2000,
+            }
         });
-        println!("{}", serde_json::to_string_pretty(&out).unwrap_or_default());
+        // The AM jobs, then the one FQE job the gate (alpha = 1) enqueues.
+        assert_eq!(r.jobs, jobs + 1, "{name}");
+        runs.insert(name.into(), summary(r));
+    }
+    let rate = |k: &str| {
+        runs.get(k)
+            .and_then(|r| r["jobs_per_second"].as_f64())
+            .unwrap_or(f64::NAN)
+    };
+    let out = json!({
+        "bench": "claim_throughput",
+        "clients": CLIENTS,
+        "synchronous": "FULL",
+        "max_write_batch": grouped,
+        "runs": runs,
+        "direct_group_commit_over_unbatched": rate("direct") / rate("direct_unbatched"),
+        "http_group_commit_over_unbatched": rate("http") / rate("http_unbatched"),
+        "http_over_direct": rate("http") / rate("direct"),
+        "http_request_threads_below_writer_over_same_priority":
+            rate("http") / rate("http_same_priority"),
+        "request_thread_nice": nice,
+        "target_jobs_per_second": 2000,
     });
+    println!("{}", serde_json::to_string_pretty(&out).unwrap_or_default());
 }

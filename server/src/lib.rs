@@ -18,6 +18,7 @@ pub mod coordinator;
 pub mod metrics;
 pub mod planner;
 pub mod report;
+pub mod runtime;
 pub mod store;
 
 use std::future::Future;

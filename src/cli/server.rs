@@ -38,6 +38,11 @@ pub struct ServerArgs {
     /// Largest dataset or artifact upload, in MiB.
     #[arg(long, default_value_t = 1024)]
     pub max_upload_mib: usize,
+    /// Nice steps the request threads run below the database writer, which is the serial
+    /// path every write takes (0 runs them at the same priority).
+    #[arg(long, default_value_t = opesel_server::runtime::DEFAULT_REQUEST_THREAD_NICE,
+          value_parser = clap::value_parser!(i32).range(0..=19))]
+    pub request_thread_nice: i32,
 }
 
 /// Runs `opesel server`.
@@ -104,9 +109,9 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
         ..Config::default()
     };
 
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
+    // The store is opened inside block_on, on this thread, so the writer keeps this thread's
+    // priority while the request threads run below it (see opesel_server::runtime).
+    let runtime = opesel_server::runtime::request_runtime(args.request_thread_nice)
         .context("cannot start the async runtime")?;
     runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(listen)
