@@ -878,4 +878,14 @@ async fn metrics_export_latency_histograms() {
     assert_eq!(buckets.last().unwrap().1, count);
     assert_eq!(app.metric("opesel_write_batches_total").await, count);
     assert!(sum > 0.0);
+    // One COMMIT per transaction, inside its time; one queue wait per write request.
+    let (_, commit_sum, commits) = histogram(&text, "opesel_write_commit_seconds", "");
+    assert_eq!(commits, count);
+    assert!(
+        commit_sum > 0.0 && commit_sum <= sum,
+        "{commit_sum} of {sum}"
+    );
+    let (_, _, waits) = histogram(&text, "opesel_write_queue_wait_seconds", "");
+    assert_eq!(waits, app.metric("opesel_write_batch_requests_total").await);
+    assert!(waits >= count);
 }
