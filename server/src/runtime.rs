@@ -55,33 +55,25 @@ pub fn lower_current_thread_priority(_steps: i32) -> io::Result<()> {
 mod tests {
     use super::*;
 
+    fn own_priority() -> i32 {
+        rustix::process::getpriority_process(Some(rustix::thread::gettid())).unwrap()
+    }
+
+    /// The priority of a task's thread on `rt`.
+    fn worker_priority(rt: &tokio::runtime::Runtime) -> i32 {
+        rt.block_on(async { tokio::spawn(async { own_priority() }).await })
+            .unwrap()
+    }
+
     #[test]
     fn request_threads_run_below_the_thread_that_built_the_runtime() {
-        let base = rustix::process::getpriority_process(Some(rustix::thread::gettid())).unwrap();
-        let rt = request_runtime(2).unwrap();
-        let worker = rt
-            .block_on(async {
-                tokio::spawn(async {
-                    rustix::process::getpriority_process(Some(rustix::thread::gettid()))
-                })
-                .await
-            })
-            .unwrap()
-            .unwrap();
-        assert_eq!(worker, (base + 2).min(19));
+        let base = own_priority();
+        assert_eq!(
+            worker_priority(&request_runtime(2).unwrap()),
+            (base + 2).min(19)
+        );
         // The thread that drives the runtime keeps its priority.
-        let own = rustix::process::getpriority_process(Some(rustix::thread::gettid())).unwrap();
-        assert_eq!(own, base);
-        let same = request_runtime(0).unwrap();
-        let unchanged = same
-            .block_on(async {
-                tokio::spawn(async {
-                    rustix::process::getpriority_process(Some(rustix::thread::gettid()))
-                })
-                .await
-            })
-            .unwrap()
-            .unwrap();
-        assert_eq!(unchanged, base);
+        assert_eq!(own_priority(), base);
+        assert_eq!(worker_priority(&request_runtime(0).unwrap()), base);
     }
 }

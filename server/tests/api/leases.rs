@@ -278,10 +278,8 @@ async fn cancelling_a_study_stops_its_jobs_and_tells_the_running_worker() {
     assert_eq!(s, StatusCode::OK);
 }
 
-/// The identical completions of a plain score (recorded by the two-round-trip path) replay
-/// the first response, like those of any other job.
-#[tokio::test]
-async fn identical_score_completions_store_one_result() {
+/// [`one_job_app`] with its AM models fitted: its three AM jobs are available.
+async fn am_jobs_app() -> TestApp {
     let (app, _) = one_job_app().await;
     let fit = app.claim("w").await.unwrap();
     let h = app.put_artifact(b"the-model").await;
@@ -289,6 +287,14 @@ async fn identical_score_completions_store_one_result() {
         .complete(&fit, JobResult::FitAmModels { model: h.clone() }, vec![h])
         .await;
     assert_eq!(s, StatusCode::OK);
+    app
+}
+
+/// The identical completions of a plain score (recorded by the one-round-trip write) replay
+/// the first response, like those of any other job.
+#[tokio::test]
+async fn identical_score_completions_store_one_result() {
+    let app = am_jobs_app().await;
     let job = app.claim("w").await.unwrap();
     assert_eq!(job.kind, JobKind::Am);
     let app = std::sync::Arc::new(app);
@@ -326,13 +332,7 @@ async fn identical_score_completions_store_one_result() {
 /// claim hands out the next job instead of failing every claim after it.
 #[tokio::test]
 async fn a_job_with_an_unreadable_spec_is_buried_and_the_next_one_claimed() {
-    let (app, _) = one_job_app().await;
-    let fit = app.claim("w").await.unwrap();
-    let h = app.put_artifact(b"the-model").await;
-    let (s, _) = app
-        .complete(&fit, JobResult::FitAmModels { model: h.clone() }, vec![h])
-        .await;
-    assert_eq!(s, StatusCode::OK);
+    let app = am_jobs_app().await;
     // A second study, which reuses the fitted AM models: the dead job fails the first study
     // (a dead stage-1 job ends it), and the claim must then find the second study's jobs.
     let val = app.simulate(20, 2).await;

@@ -117,10 +117,11 @@ fn parse_study_id(s: &Option<String>) -> StoreResult<Option<StudyId>> {
 /// a damaged file cannot keep one request looping).
 const MAX_UNREADABLE_PER_CLAIM: usize = 8;
 
-/// Claims the next claimable job.
+/// Claims the next claimable job (alone; the writer runs a batch's claims together through
+/// [`claim_batch`], which comes here only to retry after burying a job).
 ///
-/// Runs without a savepoint (`Atomicity::NothingOnError`): it fails only when its lease
-/// statement failed, which SQLite undid by itself. A job whose stored spec cannot be read
+/// Needs no savepoint: it fails only when its lease statement failed, which SQLite undid by
+/// itself. A job whose stored spec cannot be read
 /// (a bug or a damaged file, never input) is not handed out and not left to wedge every later
 /// claim: it is buried, dead with the reason and no retries, and the next job is claimed.
 pub(super) async fn claim(
@@ -328,18 +329,7 @@ async fn bury_unreadable(
         .await?
         .ok_or_else(|| StoreError::Corrupt(format!("job {id} vanished under the write lock")))?;
     let message = truncate(&format!("the coordinator cannot read this job: {reason}"));
-    insert_attempt(
-        conn,
-        &job,
-        now,
-        "failed",
-        Some(&message),
-        Some(false),
-        None,
-        None,
-    )
-    .await?;
-    end_attempt_failed(ctx, conn, &job, &message, false, now).await?;
+    fail_attempt(ctx, conn, &job, &message, false, (None, None), now).await?;
     Ok(())
 }
 
@@ -842,6 +832,31 @@ async fn end_attempt_failed(
     Ok((state, retry_at))
 }
 
+/// Records the running attempt's failure in its history and ends it (retryable or dead, see
+/// [`end_attempt_failed`]); `cost` is its (CPU, wall) seconds when known.
+async fn fail_attempt(
+    ctx: &WriteCtx,
+    conn: &mut SqliteConnection,
+    job: &JobRow,
+    message: &str,
+    retryable: bool,
+    cost: (Option<f64>, Option<f64>),
+    now: i64,
+) -> StoreResult<(JobState, Option<i64>)> {
+    insert_attempt(
+        conn,
+        job,
+        now,
+        "failed",
+        Some(message),
+        Some(retryable),
+        cost.0,
+        cost.1,
+    )
+    .await?;
+    end_attempt_failed(ctx, conn, job, message, retryable, now).await
+}
+
 pub(super) async fn fail(
     ctx: &WriteCtx,
     conn: &mut SqliteConnection,
@@ -860,19 +875,16 @@ pub(super) async fn fail(
         return Err(fence_error(ctx, &job, req.attempt, &req.lease_token));
     }
     let message = truncate(&req.message);
-    insert_attempt(
+    let (state, retry_at) = fail_attempt(
+        ctx,
         conn,
         &job,
+        &message,
+        req.retryable,
+        (req.cpu_seconds, req.wall_seconds),
         now,
-        "failed",
-        Some(&message),
-        Some(req.retryable),
-        req.cpu_seconds,
-        req.wall_seconds,
     )
     .await?;
-    let (state, retry_at) =
-        end_attempt_failed(ctx, conn, &job, &message, req.retryable, now).await?;
     Ok(FailResponse {
         job_id,
         attempt: req.attempt,

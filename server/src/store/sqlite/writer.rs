@@ -1,23 +1,27 @@
-//! Group commit: the one task that owns the write connection.
+//! Group commit: the one thread that owns the write connection.
 //!
 //! Every write request is a closure over the write connection, queued on a channel. The
 //! writer takes the first queued request and everything queued behind it (up to
 //! `max_write_batch`, which bounds the latency a batch adds to its first request), and runs
-//! them in order inside ONE `BEGIN IMMEDIATE … COMMIT`, each in its own `SAVEPOINT` so that a
-//! request's error rolls back only its own work (a batch of one runs without a savepoint,
-//! exactly like a transaction of its own). A request declared [`Atomicity::NothingOnError`]
-//! (it fails only before writing anything, e.g. one statement) needs no savepoint and runs
-//! without one. Replies are sent
-//! only after the `COMMIT` returned, so a reply still means "committed and fsynced"
-//! (`synchronous = FULL`); the fsync, which dominates a small write transaction, is paid once
-//! per batch instead of once per request. While a batch is committing, new requests queue up
-//! and form the next batch: under load batches grow by themselves, and a lone request is
-//! never delayed by a timer.
+//! them inside ONE `BEGIN IMMEDIATE … COMMIT`, each in its own `SAVEPOINT` so that a request's
+//! error rolls back only its own work (a batch of one runs without a savepoint, exactly like a
+//! transaction of its own). A request declared [`Atomicity::NothingOnError`] (it fails only
+//! before writing anything, e.g. one statement) needs no savepoint and runs without one.
+//! Claims are queued as such ([`Writer::claim`]): a batch's claims run first, in one
+//! multi-statement query sent with its `BEGIN`.
+//!
+//! Replies are sent only after the `COMMIT` returned, so a reply still means "committed and
+//! fsynced" (`synchronous = FULL`); the fsync is paid once per batch instead of once per
+//! request. While a batch is committing, new requests queue up and form the next batch: under
+//! load batches grow by themselves, and a lone request is never delayed by a timer. Each
+//! statement is a round trip to the connection's thread, which is what a write costs most
+//! besides the fsync: hence the fewest statements per request, and control statements that
+//! share a round trip.
 //!
 //! Requests in one batch see each other's writes (same connection, same transaction), which
 //! is the serial order they ran in. A request never depends on another request of its own
 //! batch: its caller only sends it after the reply to anything it depends on, and that reply
-//! comes after the commit.
+//! comes after the commit. So any order of one batch's requests is a valid serial order.
 
 use std::future::Future;
 use std::pin::Pin;
@@ -108,15 +112,7 @@ where
     }
 
     fn finish(self: Box<Self>, commit: Result<(), &str>) {
-        let out = match (self.outcome, commit) {
-            (Some(Ok(v)), Ok(())) => Ok(v),
-            // Its own error stands; its work was rolled back either way.
-            (Some(Err(e)), _) => Err(e),
-            (Some(Ok(_)) | None, Err(m)) => Err(StoreError::Commit(m.to_owned())),
-            (None, Ok(())) => Err(StoreError::Commit("request was not run".into())),
-        };
-        // The caller may have gone away (client disconnected); the write stands regardless.
-        let _ = self.reply.send(out);
+        reply(self.reply, self.outcome, commit);
     }
 
     fn queued_at(&self) -> std::time::Instant {
@@ -149,14 +145,25 @@ struct QueuedClaim {
 
 impl QueuedClaim {
     fn finish(self, commit: Result<(), &str>) {
-        let out = match (self.outcome, commit) {
-            (Some(Ok(v)), Ok(())) => Ok(v),
-            (Some(Err(e)), _) => Err(e),
-            (Some(Ok(_)) | None, Err(m)) => Err(StoreError::Commit(m.to_owned())),
-            (None, Ok(())) => Err(StoreError::Commit("claim was not run".into())),
-        };
-        let _ = self.reply.send(out);
+        reply(self.reply, self.outcome, commit);
     }
+}
+
+/// Answers a request once its batch's commit (or its failure) is known.
+fn reply<T>(
+    to: oneshot::Sender<StoreResult<T>>,
+    outcome: Option<StoreResult<T>>,
+    commit: Result<(), &str>,
+) {
+    let out = match (outcome, commit) {
+        (Some(Ok(v)), Ok(())) => Ok(v),
+        // Its own error stands; its work was rolled back either way.
+        (Some(Err(e)), _) => Err(e),
+        (Some(Ok(_)) | None, Err(m)) => Err(StoreError::Commit(m.to_owned())),
+        (None, Ok(())) => Err(StoreError::Commit("request was not run".into())),
+    };
+    // The caller may have gone away (client disconnected); the write stands regardless.
+    let _ = to.send(out);
 }
 
 /// The requests of one write transaction.
@@ -230,12 +237,7 @@ impl Writer {
             outcome: None,
             reply,
         };
-        self.tx
-            .send(Msg::Write(Box::new(q)))
-            .await
-            .map_err(|_| StoreError::Commit("the writer has stopped".into()))?;
-        rx.await
-            .map_err(|_| StoreError::Commit("the writer stopped before replying".into()))?
+        self.submit(Msg::Write(Box::new(q)), rx).await
     }
 
     /// Queues a claim at time `now` and waits until the batch it ran in has committed.
@@ -252,8 +254,13 @@ impl Writer {
             outcome: None,
             reply,
         };
+        self.submit(Msg::Claim(Box::new(q)), rx).await
+    }
+
+    /// Queues `msg` and waits for its reply on `rx`.
+    async fn submit<T>(&self, msg: Msg, rx: oneshot::Receiver<StoreResult<T>>) -> StoreResult<T> {
         self.tx
-            .send(Msg::Claim(Box::new(q)))
+            .send(msg)
             .await
             .map_err(|_| StoreError::Commit("the writer has stopped".into()))?;
         rx.await
