@@ -29,6 +29,9 @@ pub enum ClientError {
         status: u16,
         /// The error message, when the body had one.
         message: String,
+        /// The wait the coordinator asked for (`Retry-After` in seconds), e.g. while it
+        /// shuts down.
+        retry_after: Option<Duration>,
     },
     /// 409: the lease is stale or the job cancelled; the worker must drop the job.
     #[error("conflict ({code}): {message}")]
@@ -61,6 +64,14 @@ impl ClientError {
             self,
             ClientError::Network(_) | ClientError::Unavailable { .. } | ClientError::Decode(_)
         )
+    }
+
+    /// The wait the coordinator asked for before the next try, if it named one.
+    pub fn retry_after(&self) -> Option<Duration> {
+        match self {
+            ClientError::Unavailable { retry_after, .. } => *retry_after,
+            _ => None,
+        }
     }
 }
 
@@ -232,6 +243,13 @@ async fn check_status(response: reqwest::Response) -> Result<reqwest::Response, 
     if status.is_success() {
         return Ok(response);
     }
+    // Only the delay-seconds form; an HTTP date is ignored (the worker's backoff applies).
+    let retry_after = response
+        .headers()
+        .get(reqwest::header::RETRY_AFTER)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok())
+        .map(|s| Duration::from_secs(s.min(3_600)));
     let text = response.text().await.unwrap_or_default();
     let (code, message) = match serde_json::from_str::<ErrorBody>(&text) {
         Ok(body) => (body.error.code, body.error.message),
@@ -242,6 +260,7 @@ async fn check_status(response: reqwest::Response) -> Result<reqwest::Response, 
             ClientError::Unavailable {
                 status: status.as_u16(),
                 message,
+                retry_after,
             }
         } else if status == StatusCode::CONFLICT {
             ClientError::Conflict { code, message }
@@ -253,4 +272,56 @@ async fn check_status(response: reqwest::Response) -> Result<reqwest::Response, 
             }
         },
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use super::*;
+
+    /// A draining coordinator refuses claims with 503 and `Retry-After`; the client keeps the
+    /// wait it asked for and classifies the refusal as transient.
+    #[tokio::test]
+    async fn a_draining_coordinators_retry_after_reaches_the_caller() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = opesel_server::Config {
+            tokens: vec!["t".into()],
+            ..opesel_server::Config::default()
+        };
+        let coordinator = opesel_server::Coordinator::open(
+            &dir.path().join("c.db"),
+            config,
+            Arc::new(opesel_server::SystemClock),
+        )
+        .await
+        .unwrap();
+        coordinator.start_draining();
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let base = format!("http://{}", listener.local_addr().unwrap());
+        let server = tokio::spawn(opesel_server::serve_with(
+            coordinator,
+            listener,
+            std::future::pending(),
+        ));
+        let client = CoordinatorClient::for_worker(&base, "t", "w").unwrap();
+        let err = client
+            .claim(&ClaimRequest {
+                worker_id: "w".into(),
+                kinds: vec![],
+                wait_ms: 0,
+            })
+            .await
+            .unwrap_err();
+        assert!(err.is_transient(), "{err}");
+        assert!(
+            matches!(err, ClientError::Unavailable { status: 503, .. }),
+            "{err}"
+        );
+        assert_eq!(
+            err.retry_after(),
+            Some(Duration::from_secs(opesel_server::api::RETRY_AFTER_SECONDS))
+        );
+        server.abort();
+    }
 }

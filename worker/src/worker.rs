@@ -370,7 +370,10 @@ async fn claim_loop(
                 if stopping {
                     return Ok(());
                 }
-                let delay = backoff.next_delay();
+                // At least the wait the coordinator asked for (it sends one while draining).
+                let delay = backoff
+                    .next_delay()
+                    .max(err.retry_after().unwrap_or_default());
                 tracing::warn!(%err, ?delay, "claim failed; backing off");
                 tokio::select! {
                     () = &mut shutdown => return Ok(()),
