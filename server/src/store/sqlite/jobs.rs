@@ -1098,7 +1098,7 @@ mod tests {
 
     use std::sync::Arc;
 
-    use opesel_protocol::jobs::{ClaimedJob, CompleteRequest, JobResult, JobSpec};
+    use opesel_protocol::jobs::{ClaimedJob, CompleteRequest, JobKind, JobResult, JobSpec};
     use opesel_protocol::studies::{
         CandidateSource, SelectionPlan, Stage1, Stage2, StudySpec, UploadedPolicy,
     };
@@ -1396,5 +1396,62 @@ mod tests {
             .await
             .unwrap();
         assert_eq!(state, "completed");
+    }
+
+    /// The claims of one batch: each gets its own job or none, by its own kinds filter, in
+    /// the order they were queued.
+    #[tokio::test]
+    async fn batched_claims_each_get_their_own_job() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = store(dir.path()).await;
+        study(&s).await;
+        let fit = claim(&s, NOW + 10).await;
+        finish(&s, &fit, Path::Auto, NOW + 11).await;
+        // Three AM jobs are available; five claims ask, one of them for FQE jobs only.
+        let params = |kinds: Vec<JobKind>, w: &str| ClaimParams {
+            worker_id: w.into(),
+            kinds,
+        };
+        let claims = vec![
+            (params(vec![JobKind::Fqe], "fqe-only"), NOW + 20),
+            (params(vec![], "a"), NOW + 20),
+            (params(vec![JobKind::Am], "b"), NOW + 20),
+            (params(vec![], "c"), NOW + 20),
+            (params(vec![], "d"), NOW + 20),
+        ];
+        let out = s
+            .writer
+            .write(Atomicity::Savepoint, move |conn, ctx| {
+                Box::pin(async move { claim_batch(ctx, conn, "", &claims).await })
+            })
+            .await
+            .unwrap();
+        let got: Vec<Option<ClaimedJob>> = out.into_iter().map(|r| r.unwrap()).collect();
+        assert!(got[0].is_none(), "no FQE job yet");
+        assert!(got[4].is_none(), "three jobs for four AM claims");
+        let ids: Vec<i64> = got[1..4]
+            .iter()
+            .map(|j| j.as_ref().expect("a job").job_id.0)
+            .collect();
+        assert!(ids.windows(2).all(|w| w[0] < w[1]), "queue order: {ids:?}");
+        for j in got[1..4].iter().flatten() {
+            assert_eq!(j.kind, JobKind::Am);
+            assert_eq!(j.attempt, 1);
+            assert_eq!(j.lease_expires_at, NOW + 20 + 60_000);
+        }
+        // Each lease is the one stored, under its own worker.
+        let leases: Vec<(i64, String, String)> = sqlx::query_as(
+            "SELECT id, worker_id, lease_token FROM jobs WHERE state = 'running' ORDER BY id",
+        )
+        .fetch_all(&s.reader)
+        .await
+        .unwrap();
+        let expected: Vec<(i64, String, String)> = got[1..4]
+            .iter()
+            .flatten()
+            .zip(["a", "b", "c"])
+            .map(|(j, w)| (j.job_id.0, w.to_owned(), j.lease_token.to_string()))
+            .collect();
+        assert_eq!(leases, expected);
     }
 }
