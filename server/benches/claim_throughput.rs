@@ -54,23 +54,14 @@ async fn setup(dir: &std::path::Path, jobs: usize, max_write_batch: usize) -> Ar
         },
     )
     .expect("simulate");
-    let bytes = ds.to_json_vec();
-    let id = sha256_hex(&bytes);
-    let info = opesel_protocol::datasets::DatasetInfo {
-        id: id.clone(),
-        episodes: ds.episodes.len() as u64,
-        steps: ds.n_steps() as u64,
-        feature_dim: ds.feature_dim as u32,
-        n_actions: ds.n_actions as u32,
-        n_states: ds.n_states.map(|n| n as u32),
-        gamma: ds.gamma,
-        bytes: bytes.len() as u64,
-        origin: opesel_protocol::datasets::DatasetOrigin::Uploaded,
-        created_at: 0,
-        created: false,
-    };
+    let dataset = NewDataset::of(
+        &ds,
+        ds.to_json_vec(),
+        opesel_protocol::datasets::DatasetOrigin::Uploaded,
+    );
+    let id = dataset.info.id.clone();
     c.store
-        .put_dataset(NewDataset { info, bytes }, c.now())
+        .put_dataset(dataset, c.now())
         .await
         .expect("dataset");
     let mut policies = Vec::new();

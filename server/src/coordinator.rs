@@ -325,9 +325,20 @@ impl Coordinator {
         bytes: Vec<u8>,
         origin: DatasetOrigin,
     ) -> Result<DatasetInfo, DatasetRejection> {
-        let id = sha256_hex(&bytes);
+        Ok(self
+            .store
+            .put_dataset(NewDataset::of(d, bytes, origin), self.now())
+            .await?)
+    }
+}
+
+impl NewDataset {
+    /// The row to store for a validated dataset `d` whose canonical bytes are `bytes`: its id
+    /// is their SHA-256, its summary read off `d` (creation time and `created` are the
+    /// store's to fill).
+    pub fn of(d: &ope::dataset::Dataset, bytes: Vec<u8>, origin: DatasetOrigin) -> NewDataset {
         let info = DatasetInfo {
-            id,
+            id: sha256_hex(&bytes),
             episodes: d.episodes.len() as u64,
             steps: d.n_steps() as u64,
             feature_dim: d.feature_dim as u32,
@@ -339,9 +350,6 @@ impl Coordinator {
             created_at: 0,
             created: false,
         };
-        Ok(self
-            .store
-            .put_dataset(NewDataset { info, bytes }, self.now())
-            .await?)
+        NewDataset { info, bytes }
     }
 }
