@@ -330,9 +330,9 @@ impl TestApp {
         v
     }
 
-    pub async fn metric(&self, name: &str) -> f64 {
-        let text = self
-            .client
+    /// The `/metrics` page.
+    pub async fn metrics_text(&self) -> String {
+        self.client
             .get(self.url("/metrics"))
             .bearer_auth(TOKEN)
             .send()
@@ -340,7 +340,11 @@ impl TestApp {
             .unwrap()
             .text()
             .await
-            .unwrap();
+            .unwrap()
+    }
+
+    pub async fn metric(&self, name: &str) -> f64 {
+        let text = self.metrics_text().await;
         text.lines()
             .find_map(|l| l.strip_prefix(name).and_then(|r| r.strip_prefix(' ')))
             .and_then(|v| v.trim().parse().ok())

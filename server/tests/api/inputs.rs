@@ -839,16 +839,7 @@ async fn metrics_export_latency_histograms() {
     assert_eq!(app.complete(&stale, r, a).await.0, StatusCode::CONFLICT);
     app.claim("w").await.unwrap();
 
-    let text = app
-        .client
-        .get(app.url("/metrics"))
-        .bearer_auth(TOKEN)
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let text = app.metrics_text().await;
     assert!(text.contains("# TYPE opesel_request_duration_seconds histogram"));
     assert!(text.contains("# TYPE opesel_write_transaction_seconds histogram"));
     for (endpoint, n) in [

@@ -8,6 +8,31 @@ use opesel_server::backoff::retry_delay_ms;
 
 use crate::helpers::*;
 
+/// Posts the same completion `n` times at once; every answer must be 200. Returns the bodies.
+async fn complete_concurrently(
+    app: &std::sync::Arc<TestApp>,
+    job: &opesel_protocol::jobs::ClaimedJob,
+    result: JobResult,
+    artifacts: Vec<opesel_protocol::ArtifactHash>,
+    n: usize,
+) -> Vec<serde_json::Value> {
+    let mut handles = Vec::new();
+    for _ in 0..n {
+        let (app, job, result, artifacts) =
+            (app.clone(), job.clone(), result.clone(), artifacts.clone());
+        handles.push(tokio::spawn(async move {
+            app.complete(&job, result, artifacts).await
+        }));
+    }
+    let mut bodies = Vec::new();
+    for hd in handles {
+        let (s, v) = hd.await.unwrap();
+        assert_eq!(s, StatusCode::OK, "{v}");
+        bodies.push(v);
+    }
+    bodies
+}
+
 /// A study whose only available job is its AM-model fit.
 async fn one_job_app() -> (TestApp, String) {
     let app = TestApp::spawn().await;
@@ -82,21 +107,15 @@ async fn twenty_identical_completions_store_one_result() {
     let (app, _) = one_job_app().await;
     let job = app.claim("w").await.unwrap();
     let h = app.put_artifact(b"the-model").await;
-    let mut handles = Vec::new();
     let app = std::sync::Arc::new(app);
-    for _ in 0..20 {
-        let (app, job, h) = (app.clone(), job.clone(), h.clone());
-        handles.push(tokio::spawn(async move {
-            app.complete(&job, JobResult::FitAmModels { model: h.clone() }, vec![h])
-                .await
-        }));
-    }
-    let mut bodies = Vec::new();
-    for hd in handles {
-        let (s, v) = hd.await.unwrap();
-        assert_eq!(s, StatusCode::OK, "{v}");
-        bodies.push(v);
-    }
+    let bodies = complete_concurrently(
+        &app,
+        &job,
+        JobResult::FitAmModels { model: h.clone() },
+        vec![h.clone()],
+        20,
+    )
+    .await;
     assert!(
         bodies.iter().all(|b| *b == bodies[0]),
         "all responses identical"
@@ -298,20 +317,7 @@ async fn identical_score_completions_store_one_result() {
     let job = app.claim("w").await.unwrap();
     assert_eq!(job.kind, JobKind::Am);
     let app = std::sync::Arc::new(app);
-    let mut handles = Vec::new();
-    for _ in 0..10 {
-        let (app, job) = (app.clone(), job.clone());
-        handles.push(tokio::spawn(async move {
-            app.complete(&job, JobResult::Am { score: 0.25 }, vec![])
-                .await
-        }));
-    }
-    let mut bodies = Vec::new();
-    for hd in handles {
-        let (s, v) = hd.await.unwrap();
-        assert_eq!(s, StatusCode::OK, "{v}");
-        bodies.push(v);
-    }
+    let bodies = complete_concurrently(&app, &job, JobResult::Am { score: 0.25 }, vec![], 10).await;
     assert!(bodies.iter().all(|b| *b == bodies[0]), "{bodies:?}");
     assert_eq!(bodies[0]["state"], "completed");
     assert_eq!(bodies[0]["promoted"], 0);

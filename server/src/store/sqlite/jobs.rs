@@ -242,7 +242,7 @@ pub(super) async fn claim_batch(
     ctx: &WriteCtx,
     conn: &mut SqliteConnection,
     prefix: &str,
-    claims: &[(ClaimParams, i64)],
+    claims: &[(&ClaimParams, i64)],
 ) -> StoreResult<Vec<StoreResult<Option<ClaimedJob>>>> {
     let mut sql = String::from(prefix);
     let mut args = Vec::with_capacity(claims.len());
@@ -281,7 +281,7 @@ pub(super) async fn claim_batch(
                 let id: i64 = row.try_get("id")?;
                 tracing::error!(job = id, error = %e, "burying a job whose stored spec is unreadable");
                 bury_unreadable(ctx, conn, id, &e.to_string(), *now).await?;
-                out.push(claim(ctx, conn, params.clone(), *now).await);
+                out.push(claim(ctx, conn, (*params).clone(), *now).await);
             }
         }
     }
@@ -1401,7 +1401,7 @@ mod tests {
             worker_id: w.into(),
             kinds,
         };
-        let claims = vec![
+        let claims = [
             (params(vec![JobKind::Fqe], "fqe-only"), NOW + 20),
             (params(vec![], "a"), NOW + 20),
             (params(vec![JobKind::Am], "b"), NOW + 20),
@@ -1411,7 +1411,11 @@ mod tests {
         let out = s
             .writer
             .write(Atomicity::Savepoint, move |conn, ctx| {
-                Box::pin(async move { claim_batch(ctx, conn, "", &claims).await })
+                Box::pin(async move {
+                    let claims: Vec<(&ClaimParams, i64)> =
+                        claims.iter().map(|(p, now)| (p, *now)).collect();
+                    claim_batch(ctx, conn, "", &claims).await
+                })
             })
             .await
             .unwrap();

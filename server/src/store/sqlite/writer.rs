@@ -360,11 +360,8 @@ fn execute<'c>(
         // until the commit (this connection is the only writer).
         let mut begun = false;
         if !batch.claims.is_empty() {
-            let claims: Vec<(ClaimParams, i64)> = batch
-                .claims
-                .iter()
-                .map(|c| (c.params.clone(), c.now))
-                .collect();
+            let claims: Vec<(&ClaimParams, i64)> =
+                batch.claims.iter().map(|c| (&c.params, c.now)).collect();
             // A claim fails only before it wrote (see jobs::claim), so claims need no
             // savepoints; an Err here is the query's, and fails the batch.
             let outcomes = jobs::claim_batch(ctx, conn, "BEGIN IMMEDIATE", &claims).await?;
