@@ -163,6 +163,8 @@ impl Scale {
                 epsilon: 0.01,
                 horizon,
                 extra_estimators: Vec::new(),
+                rule: Default::default(),
+                gate_rule: Default::default(),
             },
             ground_truth: true,
             convention: Convention::TangWiens2021,
@@ -170,6 +172,7 @@ impl Scale {
             networks,
             seed,
             max_attempts: None,
+            uncertainty: Default::default(),
         }
     }
 }

@@ -11,7 +11,8 @@
 //! - [`metrics`]: Spearman ρ, regret, regret@n and the selection rules (two-stage, …);
 //! - [`tabular`]: the discrete-state OPE pipeline (tabular FQI, WIS, AM, FQE, WDR);
 //! - [`neural`]: the function-approximation pipeline (neural FQI, WIS, AM, FQE, WDR-FQE);
-//! - [`policy`]: stochastic tabular policy tables.
+//! - [`policy`]: stochastic tabular policy tables;
+//! - [`uncertainty`]: the paired episode bootstrap, weight diagnostics, P(best) and rank intervals.
 
 pub mod dataset;
 mod linalg;
@@ -21,3 +22,4 @@ pub mod nn;
 pub mod policy;
 pub mod sepsis;
 pub mod tabular;
+pub mod uncertainty;

@@ -45,6 +45,7 @@ use uuid::Uuid;
 use crate::datasets::SimulateRequest;
 use crate::ids::{ArtifactHash, JobId, StudyId};
 use crate::networks::NetworkSettings;
+use crate::uncertainty::{BootstrapSpec, ScoreUncertainty};
 use crate::{Approximator, Convention};
 
 /// What a job computes. Workers may restrict the kinds they claim.
@@ -563,6 +564,9 @@ pub struct WisSpec {
     pub epsilon: f64,
     /// The candidates to score.
     pub candidates: Vec<CandidatePolicy>,
+    /// The paired bootstrap to run for the score's uncertainty (absent: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub uncertainty: Option<BootstrapSpec>,
 }
 
 /// Approximate-model rollouts of one candidate.
@@ -581,6 +585,9 @@ pub struct AmSpec {
     pub horizon: u32,
     /// The candidate.
     pub candidate: CandidatePolicy,
+    /// The paired bootstrap to run for the score's uncertainty (absent: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub uncertainty: Option<BootstrapSpec>,
 }
 
 /// Fitted Q evaluation of one candidate on the validation data.
@@ -602,6 +609,9 @@ pub struct FqeSpec {
     /// Size and fit settings of the Q-network (neural only).
     #[serde(default)]
     pub networks: NetworkSettings,
+    /// The paired bootstrap to run for the score's uncertainty (absent: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub uncertainty: Option<BootstrapSpec>,
 }
 
 /// Weighted doubly robust estimate of one candidate with FQE's Q̂ as the control variate.
@@ -622,6 +632,9 @@ pub struct WdrFqeSpec {
     pub epsilon: f64,
     /// The candidate.
     pub candidate: CandidatePolicy,
+    /// The paired bootstrap to run for the score's uncertainty (absent: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub uncertainty: Option<BootstrapSpec>,
 }
 
 /// Exact value of every listed candidate's (greedy) policy in the sepsis MDP, with the
@@ -658,6 +671,21 @@ pub struct CandidateScore {
     pub candidate: u32,
     /// The estimated value (higher is better); must be finite.
     pub score: f64,
+    /// Its interval, standard error, paired replicates and diagnostics, when the job's spec
+    /// asked for a bootstrap.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub uncertainty: Option<ScoreUncertainty>,
+}
+
+impl CandidateScore {
+    /// A score without uncertainty.
+    pub fn new(candidate: u32, score: f64) -> Self {
+        CandidateScore {
+            candidate,
+            score,
+            uncertainty: None,
+        }
+    }
 }
 
 /// What a job produced, one variant per [`JobKind`] (tagged by `"kind"`, which must match
@@ -695,6 +723,10 @@ pub enum JobResult {
     Am {
         /// Estimated value.
         score: f64,
+        /// Its interval, standard error, paired replicates and diagnostics, when the job's spec
+        /// asked for a bootstrap.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        uncertainty: Option<ScoreUncertainty>,
     },
     /// The FQE estimate and its Q̂ (reused by `wdr_fqe`).
     Fqe {
@@ -702,11 +734,19 @@ pub enum JobResult {
         score: f64,
         /// The fitted Q̂ artifact.
         q_model: ArtifactHash,
+        /// Its interval, standard error, paired replicates and diagnostics, when the job's spec
+        /// asked for a bootstrap.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        uncertainty: Option<ScoreUncertainty>,
     },
     /// The WDR-FQE estimate of the spec's candidate.
     WdrFqe {
         /// Estimated value.
         score: f64,
+        /// Its interval, standard error, paired replicates and diagnostics, when the job's spec
+        /// asked for a bootstrap.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        uncertainty: Option<ScoreUncertainty>,
     },
     /// The exact value of every candidate of the spec.
     GroundTruth {
@@ -763,6 +803,7 @@ mod tests {
                 policy: h.clone(),
             },
             networks: NetworkSettings::default(),
+            uncertainty: None,
         });
         let v = serde_json::to_value(&spec).unwrap();
         assert_eq!(v["kind"], "fqe");

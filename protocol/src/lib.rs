@@ -18,7 +18,9 @@
 //! - [`jobs`]: job kinds and states, claim/heartbeat/complete/fail, each kind's spec and result;
 //! - [`networks`]: the neural network settings a study carries into its jobs;
 //! - [`studies`]: the study spec, status, gate decision and report;
-//! - [`datasets`]: dataset upload and simulation requests and the dataset summary.
+//! - [`datasets`]: dataset upload and simulation requests and the dataset summary;
+//! - [`uncertainty`]: bootstrap settings, score intervals and diagnostics, selection and gate
+//!   rules.
 //!
 //! # Endpoints (all JSON, all but health under a bearer token)
 //!
@@ -48,6 +50,7 @@ pub mod ids;
 pub mod jobs;
 pub mod networks;
 pub mod studies;
+pub mod uncertainty;
 
 pub use error::{ErrorBody, ErrorDetail};
 pub use ids::{ArtifactHash, JobId, StudyId};

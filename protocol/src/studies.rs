@@ -16,6 +16,12 @@
 //! - `extra_estimators` run on every candidate, unaffected by the gate (for comparisons);
 //! - `ground_truth`: one job computing every candidate's exact value (simulated data only);
 //! - the chosen policy: the best stage-2 score among the kept candidates.
+//!
+//! Under uncertainty (see [`crate::uncertainty`]) every estimator job also runs a paired
+//! bootstrap; `selection.gate_rule = overlap` keeps every candidate whose stage-1 upper bound
+//! reaches the α-th best lower bound instead of exactly α, and `selection.rule` picks the
+//! chosen policy by the best point estimate (`argmax`), the best lower bound (`lower_bound`)
+//! or the highest P(best) (`p_best`).
 
 use std::collections::BTreeMap;
 
@@ -24,6 +30,9 @@ use serde::{Deserialize, Serialize};
 use crate::ids::{ArtifactHash, StudyId};
 use crate::jobs::{JobKind, JobState};
 use crate::networks::NetworkSettings;
+use crate::uncertainty::{
+    CandidateRanking, GateRule, ScoreUncertainty, SelectionRule, UncertaintySettings,
+};
 use crate::{Approximator, Convention};
 
 /// An estimator a selection plan can name.
@@ -114,6 +123,10 @@ pub struct StudySpec {
     /// Attempts per job before it is dead (default: the coordinator's, 3).
     #[serde(default)]
     pub max_attempts: Option<u32>,
+    /// The paired bootstrap every estimator job runs for its scores' intervals (default: 200
+    /// replicates, 90 % intervals, support threshold 0.01).
+    #[serde(default)]
+    pub uncertainty: UncertaintySettings,
 }
 
 /// The set of candidate policies.
@@ -179,6 +192,13 @@ pub struct SelectionPlan {
     /// Estimators to run on every candidate, besides the two stages (for comparisons).
     #[serde(default)]
     pub extra_estimators: Vec<Estimator>,
+    /// How the chosen policy is picked from the kept candidates' stage-2 scores (default
+    /// `argmax`).
+    #[serde(default)]
+    pub rule: SelectionRule,
+    /// Which candidates the gate keeps (default `top_alpha`).
+    #[serde(default)]
+    pub gate_rule: GateRule,
 }
 
 fn default_epsilon() -> f64 {
@@ -305,6 +325,21 @@ pub struct GateDecision {
     pub scores: Vec<f64>,
     /// When the gate ran (Unix ms).
     pub decided_at: i64,
+    /// The rule that decided (absent in decisions recorded before rules existed: `top_alpha`).
+    #[serde(default)]
+    pub rule: GateRule,
+    /// Stage-1 interval lower ends, in candidate order (empty without intervals).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub lower: Vec<f64>,
+    /// Stage-1 interval upper ends, in candidate order (empty without intervals).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub upper: Vec<f64>,
+    /// `overlap`: the α-th best lower bound that a kept candidate's upper bound reaches.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub threshold: Option<f64>,
+    /// Why these candidates were kept, in words.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
 }
 
 /// The study's answer.
@@ -319,6 +354,12 @@ pub struct ChosenPolicy {
     pub policy: Option<ArtifactHash>,
     /// The stage-2 score that chose it.
     pub stage2_score: f64,
+    /// The rule that chose it (absent in choices recorded before rules existed: `argmax`).
+    #[serde(default)]
+    pub rule: SelectionRule,
+    /// Why it was chosen, in words.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
 }
 
 /// FQI hyperparameters of a trained candidate.
@@ -357,6 +398,13 @@ pub struct CandidateReport {
     pub true_value: Option<f64>,
     /// Rank by true value (1 = best).
     pub true_rank: Option<u32>,
+    /// The interval, standard error and diagnostics of each estimate (replicates omitted).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub uncertainty: BTreeMap<Estimator, ScoreUncertainty>,
+    /// P(best) and the rank interval under each estimator with paired replicates, among the
+    /// candidates it scored.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub ranking: BTreeMap<Estimator, CandidateRanking>,
 }
 
 /// How well one estimator ranked the candidates (needs ground truth).
@@ -422,6 +470,10 @@ pub struct StudyReport {
     pub estimators: Vec<EstimatorMetrics>,
     /// Compute spent and saved.
     pub compute: ComputeReport,
+    /// Where an estimate rests on little, in words (e.g. "WIS of candidate 12 rests on 3
+    /// episodes; ESS 2.1").
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
 }
 
 #[cfg(test)]

@@ -89,6 +89,8 @@ async fn setup(dir: &std::path::Path, jobs: usize, max_write_batch: usize) -> Ar
             epsilon: 0.01,
             horizon: 20,
             extra_estimators: vec![],
+            rule: Default::default(),
+            gate_rule: Default::default(),
         },
         ground_truth: false,
         convention: Convention::Native,
@@ -96,6 +98,7 @@ async fn setup(dir: &std::path::Path, jobs: usize, max_write_batch: usize) -> Ar
         networks: Default::default(),
         seed: 0,
         max_attempts: None,
+        uncertainty: Default::default(),
     };
     c.store.create_study(spec, c.now()).await.expect("study");
     c.store
@@ -143,10 +146,12 @@ fn complete_req(
         (JobSpec::FitAmModels(_), Some(m)) => JobResult::FitAmModels { model: m.clone() },
         (JobSpec::Am(a), _) => JobResult::Am {
             score: a.candidate.candidate as f64,
+            uncertainty: None,
         },
         (JobSpec::Fqe(f), Some(q)) => JobResult::Fqe {
             score: f.candidate.candidate as f64,
             q_model: q,
+            uncertainty: None,
         },
         (other, _) => panic!("unexpected job {:?}", other.kind()),
     };

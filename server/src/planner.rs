@@ -15,6 +15,7 @@ use opesel_protocol::jobs::{
 use opesel_protocol::studies::{
     CandidateSource, Estimator, FqiCandidate, Stage, Stage1, Stage2, StudySpec,
 };
+use opesel_protocol::uncertainty::{GateRule, SelectionRule};
 use opesel_protocol::{Approximator, ArtifactHash};
 
 /// Most candidates one study may have (keeps a single spec from planning millions of jobs).
@@ -204,6 +205,9 @@ pub fn plan(spec: &StudySpec) -> Result<Plan, PlanError> {
     spec.networks
         .validate()
         .map_err(|e| bad(format!("networks.{}", e.field), e.message))?;
+    spec.uncertainty
+        .validate()
+        .map_err(|e| bad(format!("uncertainty.{}", e.field), e.message))?;
 
     let mut candidates = Vec::new();
     let configs = train_configs(spec);
@@ -540,6 +544,214 @@ pub fn choose(stage2: &[(u32, f64)]) -> Option<(u32, f64)> {
         })
 }
 
+/// What a gate rule decided: the kept and pruned candidates (each best first by stage-1
+/// score), the threshold it applied and why, in words.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GateOutcome {
+    /// Kept candidates, best first.
+    pub kept: Vec<u32>,
+    /// Pruned candidates, best first.
+    pub pruned: Vec<u32>,
+    /// `overlap`: the α-th best lower bound.
+    pub threshold: Option<f64>,
+    /// The decision in words.
+    pub reason: String,
+}
+
+/// The gate under `rule`. `intervals[k]` is candidate `k`'s stage-1 interval (`None`: a
+/// score without one, which `overlap` treats as the point `[score, score]`).
+///
+/// - `top_alpha`: the α best stage-1 scores ([`gate`]).
+/// - `overlap`: every candidate whose upper bound reaches the α-th best lower bound, so at
+///   least the α best lower bounds, and more the less stage 1 can tell them apart.
+pub fn gate_by(
+    rule: GateRule,
+    scores: &[f64],
+    intervals: &[Option<(f64, f64)>],
+    alpha: u32,
+    level: f64,
+) -> GateOutcome {
+    match rule {
+        GateRule::TopAlpha => {
+            let (kept, pruned) = gate(scores, alpha);
+            GateOutcome {
+                reason: format!(
+                    "top_alpha: kept the {} best of {} stage-1 scores",
+                    kept.len(),
+                    scores.len()
+                ),
+                kept,
+                pruned,
+                threshold: None,
+            }
+        }
+        GateRule::Overlap => {
+            let k = scores.len();
+            let bound = |i: usize| {
+                intervals
+                    .get(i)
+                    .copied()
+                    .flatten()
+                    .unwrap_or((scores[i], scores[i]))
+            };
+            let points = (0..k).filter(|&i| intervals.get(i).copied().flatten().is_none());
+            let points = points.count();
+            let mut lowers: Vec<f64> = (0..k).map(|i| bound(i).0).collect();
+            lowers.sort_by(|a, b| b.total_cmp(a));
+            let a = (alpha as usize).clamp(1, k.max(1));
+            let Some(&threshold) = lowers.get(a - 1) else {
+                return GateOutcome {
+                    kept: Vec::new(),
+                    pruned: Vec::new(),
+                    threshold: None,
+                    reason: "overlap: no candidates".into(),
+                };
+            };
+            let (kept, pruned): (Vec<u32>, Vec<u32>) = rank_desc(scores)
+                .into_iter()
+                .partition(|&c| bound(c as usize).1 >= threshold);
+            let mut reason = format!(
+                "overlap: kept the {} of {k} candidates whose {}% upper bound reaches {threshold:.4}, \
+                 the {a}-th best lower bound",
+                kept.len(),
+                percent(level)
+            );
+            if points > 0 {
+                reason.push_str(&format!(
+                    "; {points} scores without an interval counted as points"
+                ));
+            }
+            GateOutcome {
+                kept,
+                pruned,
+                threshold: Some(threshold),
+                reason,
+            }
+        }
+    }
+}
+
+/// A level as a percentage for messages (`0.9` → `90`).
+pub fn percent(level: f64) -> String {
+    let p = level * 100.0;
+    if (p - p.round()).abs() < 1e-9 {
+        format!("{}", p.round())
+    } else {
+        format!("{p}")
+    }
+}
+
+/// One kept candidate's stage-2 estimate as the selection rules see it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Stage2Entry<'a> {
+    /// Candidate index.
+    pub candidate: u32,
+    /// Point estimate.
+    pub score: f64,
+    /// Its interval, if the job computed one.
+    pub interval: Option<(f64, f64)>,
+    /// Its paired replicates (empty if none).
+    pub replicates: &'a [f64],
+}
+
+/// What a selection rule chose and why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Choice {
+    /// The chosen candidate.
+    pub candidate: u32,
+    /// Its stage-2 score.
+    pub score: f64,
+    /// The rule that actually decided (`argmax` when the asked rule lacked its inputs).
+    pub rule: SelectionRule,
+    /// Why, in words.
+    pub reason: String,
+}
+
+/// The best entry by `key` (higher first), ties to the higher score, then the lower index.
+fn best_by(entries: &[Stage2Entry<'_>], key: impl Fn(usize) -> f64) -> Option<usize> {
+    (0..entries.len()).reduce(|b, i| {
+        let ord = key(i)
+            .total_cmp(&key(b))
+            .then(entries[i].score.total_cmp(&entries[b].score))
+            .then(entries[b].candidate.cmp(&entries[i].candidate));
+        if ord.is_gt() {
+            i
+        } else {
+            b
+        }
+    })
+}
+
+/// The chosen candidate under `rule` among the kept candidates' stage-2 estimates; `None`
+/// when there is none.
+///
+/// - `argmax`: the best score ([`choose`]).
+/// - `lower_bound`: the best interval lower end (needs every entry's interval).
+/// - `p_best`: the highest P(best) over the paired replicates (needs every entry's
+///   replicates, equally many).
+///
+/// A rule whose inputs are missing falls back to `argmax` and says so.
+pub fn choose_by(rule: SelectionRule, entries: &[Stage2Entry<'_>]) -> Option<Choice> {
+    let pairs: Vec<(u32, f64)> = entries.iter().map(|e| (e.candidate, e.score)).collect();
+    let (c, score) = choose(&pairs)?;
+    let argmax = |why: String| Choice {
+        candidate: c,
+        score,
+        rule: SelectionRule::Argmax,
+        reason: why,
+    };
+    match rule {
+        SelectionRule::Argmax => Some(argmax(format!(
+            "argmax: the best stage-2 score of {} kept candidates",
+            entries.len()
+        ))),
+        SelectionRule::LowerBound => {
+            let lowers: Option<Vec<f64>> =
+                entries.iter().map(|e| e.interval.map(|i| i.0)).collect();
+            let Some(lowers) = lowers else {
+                return Some(argmax(
+                    "argmax: lower_bound was asked for but a kept candidate has no interval".into(),
+                ));
+            };
+            let i = best_by(entries, |i| lowers[i])?;
+            Some(Choice {
+                candidate: entries[i].candidate,
+                score: entries[i].score,
+                rule,
+                reason: format!(
+                    "lower_bound: the best stage-2 lower bound ({:.4}) of {} kept candidates",
+                    lowers[i],
+                    entries.len()
+                ),
+            })
+        }
+        SelectionRule::PBest => {
+            let b = entries.first().map_or(0, |e| e.replicates.len());
+            if b == 0 || entries.iter().any(|e| e.replicates.len() != b) {
+                return Some(argmax(
+                    "argmax: p_best was asked for but the kept candidates have no paired \
+                     replicates"
+                        .into(),
+                ));
+            }
+            let reps: Vec<&[f64]> = entries.iter().map(|e| e.replicates).collect();
+            let p = ope::uncertainty::p_best(&reps);
+            let i = best_by(entries, |i| p[i])?;
+            Some(Choice {
+                candidate: entries[i].candidate,
+                score: entries[i].score,
+                rule,
+                reason: format!(
+                    "p_best: the highest P(best) ({:.3}) over {b} paired replicates of {} kept \
+                     candidates",
+                    p[i],
+                    entries.len()
+                ),
+            })
+        }
+    }
+}
+
 /// Inputs a job's spec is built from, gathered by the store once its dependencies are done.
 #[derive(Debug, Clone, Default)]
 pub struct SpecInputs {
@@ -591,6 +803,8 @@ pub fn build_spec(
         (0..inputs.policies.len() as u32).map(policy_of).collect()
     };
     let candidate = || job.candidate.ok_or_else(|| miss("the candidate index"));
+    // The same seed for every estimator job of the study: their replicates pair up.
+    let bootstrap = || spec.uncertainty.bootstrap(spec.seed);
     let dataset = spec.validation_dataset.clone();
     Ok(match job.kind {
         JobKind::TrainCandidates => {
@@ -642,6 +856,7 @@ pub fn build_spec(
                 .ok_or_else(|| miss("the behaviour model"))?,
             epsilon: sel.epsilon,
             candidates: all_policies()?,
+            uncertainty: Some(bootstrap()),
         }),
         JobKind::Am => JobSpec::Am(AmSpec {
             dataset,
@@ -653,6 +868,7 @@ pub fn build_spec(
                 .ok_or_else(|| miss("the AM models"))?,
             horizon: sel.horizon,
             candidate: policy_of(candidate()?)?,
+            uncertainty: Some(bootstrap()),
         }),
         JobKind::Fqe => JobSpec::Fqe(FqeSpec {
             dataset,
@@ -662,6 +878,7 @@ pub fn build_spec(
             seed: spec.seed,
             candidate: policy_of(candidate()?)?,
             networks: spec.networks.clone(),
+            uncertainty: Some(bootstrap()),
         }),
         JobKind::WdrFqe => JobSpec::WdrFqe(WdrFqeSpec {
             dataset,
@@ -677,6 +894,7 @@ pub fn build_spec(
                 .ok_or_else(|| miss("the FQE model"))?,
             epsilon: sel.epsilon,
             candidate: policy_of(candidate()?)?,
+            uncertainty: Some(bootstrap()),
         }),
         JobKind::GroundTruth => JobSpec::GroundTruth(GroundTruthSpec {
             dataset,
@@ -727,6 +945,8 @@ mod tests {
                 epsilon: 0.01,
                 horizon: 20,
                 extra_estimators: vec![],
+                rule: Default::default(),
+                gate_rule: Default::default(),
             },
             ground_truth: true,
             convention: Convention::Native,
@@ -734,6 +954,7 @@ mod tests {
             networks: Default::default(),
             seed: 0,
             max_attempts: None,
+            uncertainty: Default::default(),
         }
     }
 
@@ -880,5 +1101,129 @@ mod tests {
         let s2 = stage2_jobs(&s, &p.candidates, &[5, 7]);
         assert_eq!(s2.len(), 2);
         assert!(s2.iter().all(|j| p.jobs.iter().any(|x| x.key == j.key)));
+    }
+
+    #[test]
+    fn overlap_keeps_what_stage1_cannot_tell_apart_from_its_alpha_best() {
+        let scores = [0.50, 0.40, 0.30, 0.20, 0.10];
+        // α = 2: the 2nd best lower bound is 0.35; candidates 2 and 3 reach it, 4 does not.
+        let iv = [
+            Some((0.45, 0.55)),
+            Some((0.35, 0.45)),
+            Some((0.20, 0.36)),
+            Some((0.05, 0.35)),
+            Some((0.00, 0.20)),
+        ];
+        let g = gate_by(GateRule::Overlap, &scores, &iv, 2, 0.9);
+        assert_eq!(g.kept, vec![0, 1, 2, 3]);
+        assert_eq!(g.pruned, vec![4]);
+        assert_eq!(g.threshold, Some(0.35));
+        assert!(g.reason.contains("90% upper bound"), "{}", g.reason);
+        // Tight intervals: overlap keeps exactly the α best, like top_alpha.
+        let tight: Vec<_> = scores.iter().map(|&x| Some((x - 0.01, x + 0.01))).collect();
+        let g = gate_by(GateRule::Overlap, &scores, &tight, 2, 0.9);
+        assert_eq!(g.kept, gate(&scores, 2).0);
+        // top_alpha ignores the intervals.
+        assert_eq!(
+            gate_by(GateRule::TopAlpha, &scores, &iv, 2, 0.9).kept,
+            vec![0, 1]
+        );
+        // Without intervals the scores are points: ties at the threshold are kept.
+        let g = gate_by(GateRule::Overlap, &[0.3, 0.5, 0.3, 0.1], &[None; 4], 2, 0.9);
+        assert_eq!(g.kept, vec![1, 0, 2]);
+        assert!(g.reason.contains("4 scores without an interval"));
+    }
+
+    #[test]
+    fn selection_rules_pick_by_score_lower_bound_or_p_best() {
+        // Candidate 1 has the best score but a wide interval; candidate 2 is surely good;
+        // replicates: 2 beats 1 in 3 of 4 paired replicates.
+        let r0 = [0.1, 0.1, 0.1, 0.1];
+        let r1 = [0.9, 0.2, 0.2, 0.2];
+        let r2 = [0.3, 0.3, 0.3, 0.3];
+        let entries = [
+            Stage2Entry {
+                candidate: 0,
+                score: 0.1,
+                interval: Some((0.05, 0.15)),
+                replicates: &r0,
+            },
+            Stage2Entry {
+                candidate: 1,
+                score: 0.5,
+                interval: Some((0.0, 1.0)),
+                replicates: &r1,
+            },
+            Stage2Entry {
+                candidate: 2,
+                score: 0.3,
+                interval: Some((0.25, 0.35)),
+                replicates: &r2,
+            },
+        ];
+        let c = choose_by(SelectionRule::Argmax, &entries).unwrap();
+        assert_eq!((c.candidate, c.rule), (1, SelectionRule::Argmax));
+        let c = choose_by(SelectionRule::LowerBound, &entries).unwrap();
+        assert_eq!((c.candidate, c.rule), (2, SelectionRule::LowerBound));
+        let c = choose_by(SelectionRule::PBest, &entries).unwrap();
+        assert_eq!((c.candidate, c.rule), (2, SelectionRule::PBest));
+        assert!(c.reason.contains("0.750"), "{}", c.reason);
+        // Missing inputs: argmax, and the reason says so.
+        let mut bare = entries;
+        bare[0].interval = None;
+        bare[0].replicates = &[];
+        for rule in [SelectionRule::LowerBound, SelectionRule::PBest] {
+            let c = choose_by(rule, &bare).unwrap();
+            assert_eq!((c.candidate, c.rule), (1, SelectionRule::Argmax));
+            assert!(c.reason.contains("was asked for"), "{}", c.reason);
+        }
+        assert_eq!(choose_by(SelectionRule::PBest, &[]), None);
+    }
+
+    #[test]
+    fn uncertainty_settings_are_validated_and_reach_every_estimator_job() {
+        for (f, set) in [
+            ("uncertainty.level", (200, 1.0, 0.01)),
+            ("uncertainty.replicates", (5, 0.9, 0.01)),
+            ("uncertainty.replicates", (1_000_000, 0.9, 0.01)),
+            ("uncertainty.tau", (200, 0.9, 2.0)),
+        ] {
+            let mut s = paper_spec();
+            s.uncertainty.replicates = set.0;
+            s.uncertainty.level = set.1;
+            s.uncertainty.tau = set.2;
+            assert_eq!(plan(&s).unwrap_err().field, f);
+        }
+        let mut s = paper_spec();
+        s.seed = 7;
+        s.uncertainty.replicates = 50;
+        let h = ArtifactHash::parse(&"c".repeat(64)).unwrap();
+        let inputs = SpecInputs {
+            policies: vec![Some(h.clone()); 96],
+            behavior_model: Some(h.clone()),
+            am_model: Some(h.clone()),
+            q_model: Some(h),
+        };
+        for (key, kind, c) in [
+            ("wis", JobKind::Wis, None),
+            ("am:3", JobKind::Am, Some(3)),
+            ("fqe:3", JobKind::Fqe, Some(3)),
+            ("wdr_fqe:3", JobKind::WdrFqe, Some(3)),
+        ] {
+            let job = PlannedJobRef {
+                key,
+                kind,
+                candidate: c,
+            };
+            let b = match build_spec(&s, &job, &inputs).unwrap() {
+                JobSpec::Wis(w) => w.uncertainty,
+                JobSpec::Am(a) => a.uncertainty,
+                JobSpec::Fqe(f) => f.uncertainty,
+                JobSpec::WdrFqe(w) => w.uncertainty,
+                other => panic!("{other:?}"),
+            }
+            .unwrap();
+            assert_eq!((b.replicates, b.seed), (50, 7), "{key}");
+        }
     }
 }

@@ -8,6 +8,7 @@ use opesel_protocol::studies::{
     CandidateReport, ChosenPolicy, ComputeReport, Estimator, EstimatorMetrics, FqiCandidate,
     GateDecision, Stage, StudyReport, StudySpec, StudyState,
 };
+use opesel_protocol::uncertainty::{CandidateRanking, ScoreUncertainty};
 use opesel_protocol::{ArtifactHash, StudyId};
 
 use crate::planner;
@@ -57,6 +58,8 @@ pub struct ReportInputs {
     pub candidates: Vec<CandidateRow>,
     /// (candidate, estimator, score) for every recorded estimate.
     pub scores: Vec<(u32, Estimator, f64)>,
+    /// (candidate, estimator, uncertainty) for every estimate recorded with one.
+    pub uncertainty: Vec<(u32, Estimator, ScoreUncertainty)>,
     /// The gate decision.
     pub gate: Option<GateDecision>,
     /// The chosen policy.
@@ -100,6 +103,17 @@ pub fn build(inp: &ReportInputs) -> StudyReport {
         r
     });
 
+    let rankings = rankings(inp, k);
+    let mut uncertainty: Vec<BTreeMap<Estimator, ScoreUncertainty>> = vec![BTreeMap::new(); k];
+    for (c, e, u) in &inp.uncertainty {
+        if let Some(m) = uncertainty.get_mut(*c as usize) {
+            // Reports carry the interval and diagnostics; the replicates stay in the store.
+            let mut u = u.clone();
+            u.replicates = Vec::new();
+            m.insert(*e, u);
+        }
+    }
+    let warnings = warnings(inp, &uncertainty);
     let candidates = inp
         .candidates
         .iter()
@@ -121,6 +135,11 @@ pub fn build(inp: &ReportInputs) -> StudyReport {
                 kept: c.kept,
                 true_value: c.true_value,
                 true_rank: true_ranks.as_ref().and_then(|r| r.get(i).copied()),
+                uncertainty: uncertainty.get(i).cloned().unwrap_or_default(),
+                ranking: rankings
+                    .iter()
+                    .filter_map(|(&e, r)| r.get(i).cloned().flatten().map(|x| (e, x)))
+                    .collect(),
             }
         })
         .collect();
@@ -171,7 +190,95 @@ pub fn build(inp: &ReportInputs) -> StudyReport {
         chosen_regret,
         estimators,
         compute: compute(inp),
+        warnings,
     }
+}
+
+/// P(best) and rank intervals per estimator, among the candidates it scored with paired
+/// replicates (all of the study's replicate count; others are left out).
+fn rankings(inp: &ReportInputs, k: usize) -> BTreeMap<Estimator, Vec<Option<CandidateRanking>>> {
+    let b = inp.spec.uncertainty.replicates as usize;
+    let mut by_est: BTreeMap<Estimator, Vec<(u32, &[f64])>> = BTreeMap::new();
+    for (c, e, u) in &inp.uncertainty {
+        if u.replicates.len() == b && (*c as usize) < k {
+            by_est.entry(*e).or_default().push((*c, &u.replicates));
+        }
+    }
+    let mut out = BTreeMap::new();
+    for (e, mut list) in by_est {
+        list.sort_by_key(|(c, _)| *c);
+        let reps: Vec<&[f64]> = list.iter().map(|(_, r)| *r).collect();
+        let p = ope::uncertainty::p_best(&reps);
+        let ranks = ope::uncertainty::rank_intervals(&reps, inp.spec.uncertainty.level);
+        let mut v = vec![None; k];
+        for (i, (c, _)) in list.iter().enumerate() {
+            v[*c as usize] = Some(CandidateRanking {
+                p_best: p[i],
+                rank_lower: ranks[i].0,
+                rank_upper: ranks[i].1,
+            });
+        }
+        out.insert(e, v);
+    }
+    out
+}
+
+/// Below these an importance-weighted estimate is called out in the report.
+const WARN_MIN_ESS: f64 = 10.0;
+const WARN_MIN_EPISODES: u32 = 10;
+const WARN_MAX_WEIGHT_SHARE: f64 = 0.5;
+const WARN_MIN_SUPPORT: f64 = 0.8;
+
+/// An estimator's name in sentences.
+pub fn estimator_label(e: Estimator) -> &'static str {
+    match e {
+        Estimator::Wis => "WIS",
+        Estimator::Am => "AM",
+        Estimator::Fqe => "FQE",
+        Estimator::WdrFqe => "WDR-FQE",
+    }
+}
+
+/// Warnings in words where an importance-weighted estimate rests on little.
+fn warnings(
+    inp: &ReportInputs,
+    per_candidate: &[BTreeMap<Estimator, ScoreUncertainty>],
+) -> Vec<String> {
+    let mut out = Vec::new();
+    for (c, m) in per_candidate.iter().enumerate() {
+        for (&e, u) in m {
+            let Some(d) = &u.diagnostics else { continue };
+            let mut why = Vec::new();
+            if d.nonzero_episodes < WARN_MIN_EPISODES || d.ess < WARN_MIN_ESS {
+                why.push(format!(
+                    "rests on {} episodes; ESS {:.1}",
+                    d.nonzero_episodes, d.ess
+                ));
+            }
+            if d.max_weight_share > WARN_MAX_WEIGHT_SHARE {
+                why.push(format!(
+                    "one episode carries {:.0} % of the weight",
+                    d.max_weight_share * 100.0
+                ));
+            }
+            if d.support < WARN_MIN_SUPPORT {
+                why.push(format!(
+                    "its actions have behaviour probability ≥ {} at only {:.0} % of validation steps",
+                    d.tau,
+                    d.support * 100.0
+                ));
+            }
+            if !why.is_empty() {
+                let name = inp.candidates.get(c).map(|r| r.idx).unwrap_or(c as u32);
+                out.push(format!(
+                    "{} of candidate {name} {}",
+                    estimator_label(e),
+                    why.join("; ")
+                ));
+            }
+        }
+    }
+    out
 }
 
 fn compute(inp: &ReportInputs) -> ComputeReport {

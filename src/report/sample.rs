@@ -9,7 +9,36 @@ use opesel_protocol::studies::{
     CandidateReport, ChosenPolicy, ComputeReport, Estimator, EstimatorMetrics, FqiCandidate,
     GateDecision, Stage1, StudyReport, StudyState,
 };
+use opesel_protocol::uncertainty::{
+    CandidateRanking, GateRule, ScoreUncertainty, SelectionRule, UncertaintyMethod,
+    WeightDiagnostics,
+};
 use opesel_protocol::StudyId;
+
+/// An interval of half-width `h` around `score`, with weight diagnostics when `ess` is given.
+fn interval(score: f64, h: f64, ess: Option<f64>) -> ScoreUncertainty {
+    ScoreUncertainty {
+        method: if ess.is_some() {
+            UncertaintyMethod::EpisodeBootstrap
+        } else {
+            UncertaintyMethod::InitialStateBootstrap
+        },
+        level: 0.9,
+        lower: score - h,
+        upper: score + h,
+        se: h / 1.645,
+        replicates: Vec::new(),
+        diagnostics: ess.map(|ess| WeightDiagnostics {
+            episodes: 1000,
+            ess,
+            ess_fraction: ess / 1000.0,
+            nonzero_episodes: (ess.ceil() as u32).max(1),
+            max_weight_share: 1.0 / ess.max(1.0),
+            support: 0.95,
+            tau: 0.01,
+        }),
+    }
+}
 
 /// K candidates on a small grid, α kept, WIS on all, FQE on the kept, ground truth on.
 pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
@@ -36,6 +65,33 @@ pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
         }
         let true_rank = 1 + truth.iter().filter(|&&t| t > truth[i as usize]).count() as u32;
         let wis_rank = 1 + order.iter().position(|&c| c == i).unwrap_or(0) as u32;
+        // Candidate 3 rests on almost nothing, so the report has a warning to show.
+        let ess = if i == 3 { 2.1 } else { 40.0 + i as f64 };
+        let mut uncertainty =
+            BTreeMap::from([(Estimator::Wis, interval(wis[i as usize], 0.1, Some(ess)))]);
+        let mut ranking = BTreeMap::from([(
+            Estimator::Wis,
+            CandidateRanking {
+                p_best: if wis_rank == 1 {
+                    0.6
+                } else {
+                    0.4 / (k - 1).max(1) as f64
+                },
+                rank_lower: wis_rank.saturating_sub(3).max(1),
+                rank_upper: (wis_rank + 3).min(k),
+            },
+        )]);
+        if is_kept {
+            uncertainty.insert(Estimator::Fqe, interval(fqe(i), 0.03, None));
+            ranking.insert(
+                Estimator::Fqe,
+                CandidateRanking {
+                    p_best: 1.0 / alpha as f64,
+                    rank_lower: 1,
+                    rank_upper: alpha,
+                },
+            );
+        }
         candidates.push(CandidateReport {
             candidate: i,
             name: format!("fqi-{i}"),
@@ -51,6 +107,8 @@ pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
             kept: Some(is_kept),
             true_value: Some(truth[i as usize]),
             true_rank: Some(true_rank),
+            uncertainty,
+            ranking,
         });
     }
     let chosen = kept
@@ -95,12 +153,23 @@ pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
             pruned,
             scores: wis.clone(),
             decided_at: 0,
+            rule: GateRule::TopAlpha,
+            lower: wis.iter().map(|w| w - 0.1).collect(),
+            upper: wis.iter().map(|w| w + 0.1).collect(),
+            threshold: None,
+            reason: Some(format!(
+                "top_alpha: kept the {alpha} best of {k} stage-1 scores"
+            )),
         }),
         chosen: Some(ChosenPolicy {
             candidate: chosen,
             name: format!("fqi-{chosen}"),
             policy: None,
             stage2_score: fqe(chosen),
+            rule: SelectionRule::Argmax,
+            reason: Some(format!(
+                "argmax: the best stage-2 score of {alpha} kept candidates"
+            )),
         }),
         chosen_regret: Some(best - truth[chosen as usize]),
         estimators: vec![wis_metrics, fqe_metrics],
@@ -120,5 +189,6 @@ pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
             stage2_all_k_estimated_cpu_seconds: Some(k as f64 * fqe_cost),
             estimated_cpu_seconds_saved: Some((k - alpha) as f64 * fqe_cost),
         },
+        warnings: vec!["WIS of candidate 3 rests on 3 episodes; ESS 2.1".into()],
     }
 }

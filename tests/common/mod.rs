@@ -135,6 +135,8 @@ pub fn tabular_spec(
             epsilon: 0.01,
             horizon: 20,
             extra_estimators: vec![],
+            rule: Default::default(),
+            gate_rule: Default::default(),
         },
         ground_truth: true,
         convention: Convention::Native,
@@ -142,5 +144,6 @@ pub fn tabular_spec(
         networks: Default::default(),
         seed: 7,
         max_attempts: None,
+        uncertainty: Default::default(),
     }
 }

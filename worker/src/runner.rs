@@ -192,6 +192,7 @@ mod tests {
                     policy: hash('d'),
                 },
             ],
+            uncertainty: None,
         });
         assert_eq!(
             spec_inputs(&spec),

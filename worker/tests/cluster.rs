@@ -198,6 +198,8 @@ impl Api {
                 epsilon: 0.01,
                 horizon: 20,
                 extra_estimators: vec![],
+                rule: Default::default(),
+                gate_rule: Default::default(),
             },
             ground_truth: true,
             convention: Convention::Native,
@@ -205,6 +207,7 @@ impl Api {
             networks: Default::default(),
             seed: 7,
             max_attempts: Some(3),
+            uncertainty: Default::default(),
         };
         self.post("/v1/studies", &spec).await
     }

@@ -112,11 +112,27 @@ pub fn am_score(
     horizon: usize,
     gamma: f64,
 ) -> f64 {
+    let total = am_values(models, policy, x_init, horizon, gamma);
+    if total.is_empty() {
+        return 0.0;
+    }
+    total.iter().sum::<f64>() / total.len() as f64
+}
+
+/// The rollout return from each initial state of `x_init` (what [`am_score`] averages, and
+/// what AM's bootstrap over initial states resamples).
+pub fn am_values(
+    models: &AmModels,
+    policy: &Mlp,
+    x_init: &[f32],
+    horizon: usize,
+    gamma: f64,
+) -> Vec<f64> {
     let d = models.dynamics.shape().inputs;
     let a = policy.shape().outputs;
     let m = x_init.len() / d.max(1);
     if m == 0 {
-        return 0.0;
+        return Vec::new();
     }
     let mut x = x_init.to_vec();
     let mut total = vec![0.0f64; m];
@@ -151,5 +167,5 @@ pub fn am_score(
         }
         disc *= gamma;
     }
-    total.iter().sum::<f64>() / m as f64
+    total
 }

@@ -7,6 +7,7 @@ use super::{check_transitions, clip, NetSettings, NeuralError, Speedups};
 use crate::dataset::{Convention, DistinctRows, Transitions};
 use crate::nn::rng::derive_seed;
 use crate::nn::Mlp;
+use crate::uncertainty::WdrTerms;
 
 /// Settings of FQE.
 #[derive(Debug, Clone, PartialEq)]
@@ -174,21 +175,32 @@ pub fn state_value_score(
     init_actions: &[u32],
     convention: Convention,
 ) -> f64 {
-    let a = q.shape().outputs;
-    let out = q.predict(x_init);
-    let n = out.len() / a;
-    if n == 0 {
+    let values = initial_state_values(q, x_init, init_actions, convention);
+    if values.is_empty() {
         return 0.0;
     }
-    let total: f64 = match convention {
+    let total: f64 = values.iter().sum();
+    total / values.len() as f64
+}
+
+/// The value of `q` at each initial state (what [`state_value_score`] averages, and what
+/// FQE's bootstrap over initial states resamples).
+pub fn initial_state_values(
+    q: &Mlp,
+    x_init: &[f32],
+    init_actions: &[u32],
+    convention: Convention,
+) -> Vec<f64> {
+    let a = q.shape().outputs;
+    let out = q.predict(x_init);
+    match convention {
         Convention::Native => out
             .chunks_exact(a)
             .zip(init_actions)
             .map(|(r, act)| r[*act as usize] as f64)
-            .sum(),
-        Convention::TangWiens2021 => row_max(&out, a).iter().sum(),
-    };
-    total / n as f64
+            .collect(),
+        Convention::TangWiens2021 => row_max(&out, a),
+    }
 }
 
 /// RMS-TDE of a Q-network: `√(mean_i w_i (Q(x_i, a_i) − [r_i + γ·[1 − done]·max_a Q(x'_i, a)])²)`
@@ -277,26 +289,86 @@ pub fn wdr(
     let mut total = 0.0;
     for (j, ep) in slots.episodes.iter().enumerate() {
         for (t, s) in ep.iter().enumerate() {
-            let row = &qx[s.row * a..(s.row + 1) * a];
-            let (v_hat, q_hat) = match convention {
-                Convention::Native => (
-                    row[greedy[s.row] as usize] as f64,
-                    row[tr.actions[s.row] as usize] as f64,
-                ),
-                Convention::TangWiens2021 => {
-                    let v = row.iter().fold(f32::NEG_INFINITY, |m, v| m.max(*v)) as f64;
-                    let qa = if s.decision {
-                        row[tr.actions[s.row] as usize]
-                    } else {
-                        row[a - 1]
-                    };
-                    (v, qa as f64)
-                }
-            };
+            let (v_hat, q_hat) = slot_values(&qx, a, s, tr, greedy, convention);
             let w_prev = if t == 0 { 1.0 } else { big_w(j, t - 1) };
             let w_t = big_w(j, t);
             total += gamma.powi(t as i32) * (w_prev * v_hat + w_t * s.reward - w_t * q_hat);
         }
     }
     Ok(total / n as f64)
+}
+
+/// `(V̂, Q̂)` of one slot: `Q̂(x, π(x))` and `Q̂(x, a)` under the native convention, the
+/// reference's `max_a Q̂(x, a)` and `Q̂(x, a)` (the last action's on terminal rows) under
+/// `tang-wiens-2021`.
+fn slot_values(
+    qx: &[f32],
+    a: usize,
+    s: &super::rows::Slot,
+    tr: &Transitions,
+    greedy: &[u32],
+    convention: Convention,
+) -> (f64, f64) {
+    let row = &qx[s.row * a..(s.row + 1) * a];
+    match convention {
+        Convention::Native => (
+            row[greedy[s.row] as usize] as f64,
+            row[tr.actions[s.row] as usize] as f64,
+        ),
+        Convention::TangWiens2021 => {
+            let v = row.iter().fold(f32::NEG_INFINITY, |m, v| m.max(*v)) as f64;
+            let qa = if s.decision {
+                row[tr.actions[s.row] as usize]
+            } else {
+                row[a - 1]
+            };
+            (v, qa as f64)
+        }
+    }
+}
+
+/// WDR's per-slot terms (discounted `V̂`, `r`, `Q̂` and the cumulative ratios) for its
+/// bootstrap, from the same inputs as [`wdr`].
+#[allow(clippy::too_many_arguments)]
+pub fn wdr_terms(
+    q: &Mlp,
+    tr: &Transitions,
+    slots: &EpisodeSlots,
+    behaviour_probs: &[f64],
+    greedy: &[u32],
+    eps: f64,
+    gamma: f64,
+    convention: Convention,
+) -> Result<WdrTerms, NeuralError> {
+    let a = q.shape().outputs;
+    if behaviour_probs.len() != tr.len() * a || greedy.len() != tr.len() {
+        return Err(NeuralError::Length {
+            what: "behaviour probabilities or greedy actions",
+            got: greedy.len(),
+            expected: tr.len(),
+        });
+    }
+    let qx = q.predict(&tr.x);
+    let ratios = slot_ratios(slots, tr, behaviour_probs, greedy, eps, a);
+    let horizon = slots.horizon();
+    let mut terms = WdrTerms::zeros(slots.episodes.len(), horizon);
+    for (j, (ep, r)) in slots.episodes.iter().zip(&ratios).enumerate() {
+        let mut rho = 1.0;
+        for t in 0..horizon {
+            if let Some(x) = r.get(t) {
+                rho *= x;
+            }
+            terms.cum[j * horizon + t] = rho;
+        }
+        terms.lengths[j] = ep.len();
+        for (t, s) in ep.iter().enumerate() {
+            let (v_hat, q_hat) = slot_values(&qx, a, s, tr, greedy, convention);
+            let disc = gamma.powi(t as i32);
+            let i = j * horizon + t;
+            terms.v[i] = disc * v_hat;
+            terms.r[i] = disc * s.reward;
+            terms.q[i] = disc * q_hat;
+        }
+    }
+    Ok(terms)
 }

@@ -30,12 +30,18 @@ mod rows;
 mod truth;
 mod wis;
 
-pub use am::{am_score, fit_am, AmModels};
-pub use fqe::{fqe, rms_tde, state_value_score, wdr, FqeConfig, FqeResult, FqeShared};
+pub use am::{am_score, am_values, fit_am, AmModels};
+pub use fqe::{
+    fqe, initial_state_values, rms_tde, state_value_score, wdr, wdr_terms, FqeConfig, FqeResult,
+    FqeShared,
+};
 pub use fqi::{fqi, CandidateSpec, FqiConfig, FqiRun, PAPER_GRID_ITERATIONS, PAPER_SNAPSHOTS};
 pub use rows::{greedy_actions, EpisodeSlots, Slot};
 pub use truth::{sepsis_feature_rows, sepsis_greedy_policy, sepsis_true_value};
-pub use wis::{fit_behaviour, softened_prob, wis, BehaviourModel, WisEstimate};
+pub use wis::{
+    candidate_behaviour_probs, fit_behaviour, softened_prob, wis, wis_episode_terms,
+    BehaviourModel, WisEstimate,
+};
 
 use crate::dataset::Transitions;
 use crate::nn::{FitConfig, FitError};

@@ -113,6 +113,34 @@ pub fn wis(
     gamma: f64,
     n_actions: usize,
 ) -> Result<WisEstimate, NeuralError> {
+    let (weights, returns) =
+        wis_episode_terms(tr, slots, behaviour_probs, greedy, eps, gamma, n_actions)?;
+    let (mut num, mut den, mut n_positive) = (0.0, 0.0, 0);
+    for (&rho, &g) in weights.iter().zip(&returns) {
+        num += rho * g;
+        den += rho;
+        if rho > 0.0 {
+            n_positive += 1;
+        }
+    }
+    Ok(WisEstimate {
+        value: if den > 0.0 { num / den } else { 0.0 },
+        n_positive,
+        sum_rho: den,
+    })
+}
+
+/// WIS's per-episode terms: the importance weight `ρ_j` and the discounted return `G_j` of
+/// every episode (what [`wis`] sums, and what its bootstrap resamples).
+pub fn wis_episode_terms(
+    tr: &Transitions,
+    slots: &EpisodeSlots,
+    behaviour_probs: &[f64],
+    greedy: &[u32],
+    eps: f64,
+    gamma: f64,
+    n_actions: usize,
+) -> Result<(Vec<f64>, Vec<f64>), NeuralError> {
     if behaviour_probs.len() != tr.len() * n_actions {
         return Err(NeuralError::Length {
             what: "behaviour probabilities",
@@ -131,23 +159,32 @@ pub fn wis(
         return Err(NeuralError::Config("ε must be in [0, 1]"));
     }
     let ratios = slot_ratios(slots, tr, behaviour_probs, greedy, eps, n_actions);
-    let (mut num, mut den, mut n_positive) = (0.0, 0.0, 0);
+    let mut weights = Vec::with_capacity(ratios.len());
+    let mut returns = Vec::with_capacity(ratios.len());
     for (ep, r) in slots.episodes.iter().zip(&ratios) {
-        let rho: f64 = r.iter().product();
-        let g: f64 = ep
-            .iter()
-            .enumerate()
-            .map(|(t, s)| gamma.powi(t as i32) * s.reward)
-            .sum();
-        num += rho * g;
-        den += rho;
-        if rho > 0.0 {
-            n_positive += 1;
-        }
+        weights.push(r.iter().product());
+        returns.push(
+            ep.iter()
+                .enumerate()
+                .map(|(t, s)| gamma.powi(t as i32) * s.reward)
+                .sum(),
+        );
     }
-    Ok(WisEstimate {
-        value: if den > 0.0 { num / den } else { 0.0 },
-        n_positive,
-        sum_rho: den,
-    })
+    Ok((weights, returns))
+}
+
+/// The estimated behaviour probability of the candidate's (greedy) action at every decision
+/// step of the validation episodes: what [`crate::uncertainty::support`] thresholds.
+pub fn candidate_behaviour_probs<'a>(
+    slots: &'a EpisodeSlots,
+    behaviour_probs: &'a [f64],
+    greedy: &'a [u32],
+    n_actions: usize,
+) -> impl Iterator<Item = f64> + 'a {
+    slots
+        .episodes
+        .iter()
+        .flatten()
+        .filter(|s| s.decision)
+        .map(move |s| behaviour_probs[s.row * n_actions + greedy[s.row] as usize])
 }

@@ -142,6 +142,15 @@ impl TabularData {
         self.episodes.iter().map(|r| &self.rows[r.clone()])
     }
 
+    /// The state of each episode's first row, in episode order (the initial states FQE's and
+    /// AM's bootstrap resamples).
+    pub fn initial_states(&self) -> Vec<u32> {
+        self.episodes
+            .iter()
+            .map(|range| self.rows[range.start].state)
+            .collect()
+    }
+
     /// The empirical initial-state distribution μ̂0: the frequency of each state as the first
     /// row of an episode.
     pub fn initial_distribution(&self, n_states: usize) -> Vec<f64> {

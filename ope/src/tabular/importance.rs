@@ -10,6 +10,7 @@ use serde::Serialize;
 use super::numeric::{np_mean, np_sum};
 use super::{Convention, TabularData, TabularError, TabularOptions};
 use crate::policy::TabularPolicy;
+use crate::uncertainty::WdrTerms;
 
 /// Number of slots of the reference's episode tensor (`NSTEPS`).
 const REFERENCE_SLOTS: usize = 20;
@@ -99,6 +100,29 @@ pub fn wis(
     pi_e: &TabularPolicy,
     opts: &TabularOptions,
 ) -> Result<WisEstimate, TabularError> {
+    let (weights, returns) = wis_terms(data, pi_b, pi_e, opts)?;
+    let weight_sum = np_sum(&weights);
+    if weight_sum == 0.0 {
+        return Err(TabularError::ZeroWeights);
+    }
+    let weighted: Vec<f64> = returns.iter().zip(&weights).map(|(g, w)| g * w).collect();
+    let squares: Vec<f64> = weights.iter().map(|w| w * w).collect();
+    Ok(WisEstimate {
+        value: np_sum(&weighted) / weight_sum,
+        nonzero_episodes: weights.iter().filter(|&&w| w > 0.0).count(),
+        weight_sum,
+        effective_sample_size: weight_sum * weight_sum / np_sum(&squares),
+    })
+}
+
+/// WIS's per-episode terms: the weight `ρ_j` and the discounted return `G_j` of every episode
+/// (what [`wis`] sums, and what its bootstrap resamples).
+pub fn wis_terms(
+    data: &TabularData,
+    pi_b: &TabularPolicy,
+    pi_e: &TabularPolicy,
+    opts: &TabularOptions,
+) -> Result<(Vec<f64>, Vec<f64>), TabularError> {
     check_policies(pi_b, pi_e, opts)?;
     let n = data.n_episodes();
     let mut weights = Vec::with_capacity(n);
@@ -114,18 +138,62 @@ pub fn wis(
         weights.push(rho);
         returns.push(g);
     }
-    let weight_sum = np_sum(&weights);
-    if weight_sum == 0.0 {
-        return Err(TabularError::ZeroWeights);
+    Ok((weights, returns))
+}
+
+/// The estimated behaviour probability `π̂_b(π(s) | s)` of the candidate's greedy action at
+/// every validation decision step (what [`crate::uncertainty::support`] thresholds).
+pub fn candidate_behaviour_probs<'a>(
+    data: &'a TabularData,
+    pi_b: &'a TabularPolicy,
+    greedy: &'a [u32],
+) -> impl Iterator<Item = f64> + 'a {
+    data.rows()
+        .iter()
+        .filter(|r| r.action.is_some())
+        .map(move |r| {
+            let s = r.state as usize;
+            pi_b.prob(s, greedy[s] as usize)
+        })
+}
+
+/// WDR's per-slot terms (discounted `V̂`, `r`, `Q̂` and the cumulative ratios) for its
+/// bootstrap, from the same inputs as [`wdr`].
+pub fn wdr_terms(
+    data: &TabularData,
+    pi_b: &TabularPolicy,
+    pi_e: &TabularPolicy,
+    q_hat: &[f64],
+    v_hat: &[f64],
+    opts: &TabularOptions,
+) -> Result<WdrTerms, TabularError> {
+    check_policies(pi_b, pi_e, opts)?;
+    if q_hat.len() != opts.n_states * opts.n_actions || v_hat.len() != opts.n_states {
+        return Err(TabularError::PolicyShape {
+            expected: opts.n_states * opts.n_actions,
+            got: q_hat.len(),
+        });
     }
-    let weighted: Vec<f64> = returns.iter().zip(&weights).map(|(g, w)| g * w).collect();
-    let squares: Vec<f64> = weights.iter().map(|w| w * w).collect();
-    Ok(WisEstimate {
-        value: np_sum(&weighted) / weight_sum,
-        nonzero_episodes: weights.iter().filter(|&&w| w > 0.0).count(),
-        weight_sum,
-        effective_sample_size: weight_sum * weight_sum / np_sum(&squares),
-    })
+    let t_slots = slots(data, opts);
+    let mut terms = WdrTerms::zeros(data.n_episodes(), t_slots);
+    terms.cum = cumulative_ratios(data, pi_b, pi_e, t_slots)?;
+    for (j, range) in data.episodes.iter().enumerate() {
+        terms.lengths[j] = range.len();
+        for (k, i) in range.clone().enumerate() {
+            let r = &data.rows()[i];
+            let s = r.state as usize;
+            let q = match r.action {
+                Some(a) => q_hat[s * opts.n_actions + a as usize],
+                None => opts.q_of_actionless_row(q_hat, v_hat, s),
+            };
+            let disc = opts.gamma.powf(r.time as f64);
+            let x = j * t_slots + k;
+            terms.v[x] = disc * v_hat[s];
+            terms.r[x] = disc * r.reward;
+            terms.q[x] = disc * q;
+        }
+    }
+    Ok(terms)
 }
 
 /// WDR in the γ^t form: `mean_j Σ_t γ^t [W_{t−1} V̂(s_t) + W_t r_t − W_t Q̂(s_t, a_t)]` with

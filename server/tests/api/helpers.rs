@@ -402,6 +402,7 @@ pub async fn scripted_result(app: &TestApp, job: &ClaimedJob) -> (JobResult, Vec
                     .map(|c| CandidateScore {
                         candidate: c.candidate,
                         score: fake_score("wis", c.candidate),
+                        uncertainty: None,
                     })
                     .collect(),
             },
@@ -410,6 +411,7 @@ pub async fn scripted_result(app: &TestApp, job: &ClaimedJob) -> (JobResult, Vec
         JobSpec::Am(a) => (
             JobResult::Am {
                 score: fake_score("am", a.candidate.candidate),
+                uncertainty: None,
             },
             vec![],
         ),
@@ -419,6 +421,7 @@ pub async fn scripted_result(app: &TestApp, job: &ClaimedJob) -> (JobResult, Vec
                 JobResult::Fqe {
                     score: fake_score("fqe", f.candidate.candidate),
                     q_model: h.clone(),
+                    uncertainty: None,
                 },
                 vec![h],
             )
@@ -426,6 +429,7 @@ pub async fn scripted_result(app: &TestApp, job: &ClaimedJob) -> (JobResult, Vec
         JobSpec::WdrFqe(w) => (
             JobResult::WdrFqe {
                 score: fake_score("wdr_fqe", w.candidate.candidate),
+                uncertainty: None,
             },
             vec![],
         ),
@@ -437,6 +441,7 @@ pub async fn scripted_result(app: &TestApp, job: &ClaimedJob) -> (JobResult, Vec
                     .map(|c| CandidateScore {
                         candidate: c.candidate,
                         score: fake_truth(c.candidate),
+                        uncertainty: None,
                     })
                     .collect(),
             },

@@ -317,7 +317,17 @@ async fn identical_score_completions_store_one_result() {
     let job = app.claim("w").await.unwrap();
     assert_eq!(job.kind, JobKind::Am);
     let app = std::sync::Arc::new(app);
-    let bodies = complete_concurrently(&app, &job, JobResult::Am { score: 0.25 }, vec![], 10).await;
+    let bodies = complete_concurrently(
+        &app,
+        &job,
+        JobResult::Am {
+            score: 0.25,
+            uncertainty: None,
+        },
+        vec![],
+        10,
+    )
+    .await;
     assert!(bodies.iter().all(|b| *b == bodies[0]), "{bodies:?}");
     assert_eq!(bodies[0]["state"], "completed");
     assert_eq!(bodies[0]["promoted"], 0);

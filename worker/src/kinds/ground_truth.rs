@@ -47,6 +47,7 @@ pub(crate) fn run(
             JobError::InvalidInput(format!("candidate {}: {e}", candidate.candidate))
         })?;
         values.push(CandidateScore {
+            uncertainty: None,
             candidate: candidate.candidate,
             score: value,
         });

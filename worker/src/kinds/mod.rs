@@ -14,6 +14,7 @@ mod generate;
 mod ground_truth;
 mod neural;
 mod tabular;
+mod uncertainty;
 
 /// Runs every job kind on the `ope` kernels.
 #[derive(Debug, Default, Clone)]

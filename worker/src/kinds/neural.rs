@@ -8,8 +8,9 @@
 
 use ope::dataset::{Convention, Dataset, DistinctRows, Transitions};
 use ope::neural::{
-    am_score, fit_am, fit_behaviour, fqe, fqi, wdr, wis, BehaviourModel, EpisodeSlots, FqeConfig,
-    FqeShared, FqiConfig, NetSettings, NeuralError, Speedups,
+    am_score, am_values, candidate_behaviour_probs, fit_am, fit_behaviour, fqe, fqi,
+    initial_state_values, wdr, wdr_terms, wis, wis_episode_terms, BehaviourModel, EpisodeSlots,
+    FqeConfig, FqeShared, FqiConfig, NetSettings, NeuralError, Speedups,
 };
 use ope::nn::{FitConfig, FitReport, Mlp};
 use opesel_protocol::jobs::{
@@ -20,6 +21,7 @@ use opesel_protocol::networks::NetworkSettings;
 use opesel_protocol::{Approximator, ArtifactHash};
 
 use super::common;
+use super::uncertainty::Bootstrap;
 use crate::artifacts::{decode_neural_am, encode_neural_am, Policy};
 use crate::runner::{JobInputs, JobOutput, OutputArtifacts};
 use crate::{CancelFlag, JobError};
@@ -267,6 +269,8 @@ pub(crate) fn wis_all(
     let probs = pi_b.probs(&p.tr.x);
     let slots = EpisodeSlots::new(&p.tr, p.convention);
     let rows = DistinctFeatures::new(&p.tr.x, p.tr.feature_dim);
+    let boot = Bootstrap::new(spec.uncertainty.as_ref(), slots.episodes.len())?;
+    let (gamma, n_actions) = (p.dataset.gamma, p.dataset.n_actions);
     let mut scores = Vec::with_capacity(spec.candidates.len());
     for c in &spec.candidates {
         cancel.check()?;
@@ -278,13 +282,32 @@ pub(crate) fn wis_all(
             &probs,
             &actions,
             spec.epsilon,
-            p.dataset.gamma,
-            p.dataset.n_actions,
+            gamma,
+            n_actions,
         )
         .map_err(invalid("WIS"))?;
+        let uncertainty = match &boot {
+            None => None,
+            Some(b) => {
+                let (weights, returns) = wis_episode_terms(
+                    &p.tr,
+                    &slots,
+                    &probs,
+                    &actions,
+                    spec.epsilon,
+                    gamma,
+                    n_actions,
+                )
+                .map_err(invalid("WIS"))?;
+                let support = candidate_behaviour_probs(&slots, &probs, &actions, n_actions);
+                // An undefined replicate is 0, as the point estimate would be.
+                Some(b.wis(&weights, &returns, support, 0.0)?)
+            }
+        };
         scores.push(CandidateScore {
             candidate: c.candidate,
             score: estimate.value,
+            uncertainty,
         });
     }
     Ok(JobOutput {
@@ -339,8 +362,21 @@ pub(crate) fn am(spec: &AmSpec, inputs: &JobInputs) -> Result<JobOutput, JobErro
             "AM rollouts diverged to a non-finite value".into(),
         ));
     }
+    let uncertainty = match Bootstrap::new(spec.uncertainty.as_ref(), p.tr.n_episodes())? {
+        None => None,
+        Some(b) => {
+            let values = am_values(
+                &models,
+                &net,
+                &p.tr.x_init,
+                spec.horizon as usize,
+                p.dataset.gamma,
+            );
+            Some(b.initial_states(&values)?)
+        }
+    };
     Ok(JobOutput {
-        result: JobResult::Am { score },
+        result: JobResult::Am { score, uncertainty },
         artifacts: OutputArtifacts::new(),
     })
 }
@@ -371,12 +407,20 @@ pub(crate) fn fqe_one(
     let next_actions = DistinctFeatures::new(&p.tr.x_next, p.tr.feature_dim).greedy(&net);
     let init_actions = DistinctFeatures::new(&p.tr.x_init, p.tr.feature_dim).greedy(&net);
     let result = fqe(&p.tr, &shared, &next_actions, &init_actions, &cfg).map_err(invalid("FQE"))?;
+    let uncertainty = match Bootstrap::new(spec.uncertainty.as_ref(), p.tr.n_episodes())? {
+        None => None,
+        Some(b) => {
+            let values = initial_state_values(&result.q, &p.tr.x_init, &init_actions, p.convention);
+            Some(b.initial_states(&values)?)
+        }
+    };
     let mut artifacts = OutputArtifacts::new();
     let q_model = artifacts.add(result.q.to_bytes());
     Ok(JobOutput {
         result: JobResult::Fqe {
             score: result.score,
             q_model,
+            uncertainty,
         },
         artifacts,
     })
@@ -414,8 +458,26 @@ pub(crate) fn wdr_fqe(spec: &WdrFqeSpec, inputs: &JobInputs) -> Result<JobOutput
             "WDR is not finite (zero importance weights)".into(),
         ));
     }
+    let uncertainty = match Bootstrap::new(spec.uncertainty.as_ref(), slots.episodes.len())? {
+        None => None,
+        Some(b) => {
+            let terms = wdr_terms(
+                &q,
+                &p.tr,
+                &slots,
+                &probs,
+                &actions,
+                spec.epsilon,
+                p.dataset.gamma,
+                p.convention,
+            )
+            .map_err(invalid("WDR"))?;
+            let support = candidate_behaviour_probs(&slots, &probs, &actions, p.dataset.n_actions);
+            Some(b.wdr(&terms, support)?)
+        }
+    };
     Ok(JobOutput {
-        result: JobResult::WdrFqe { score },
+        result: JobResult::WdrFqe { score, uncertainty },
         artifacts: OutputArtifacts::new(),
     })
 }

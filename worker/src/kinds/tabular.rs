@@ -12,7 +12,7 @@ use ope::policy::TabularPolicy;
 use ope::tabular::am::ApproximateModel;
 use ope::tabular::behavior::{behaviour_policy, softened_policy};
 use ope::tabular::fitted::{fqe, fqe_value, fqi, policy_values};
-use ope::tabular::importance::{wdr, wis};
+use ope::tabular::importance::{candidate_behaviour_probs, wdr, wdr_terms, wis, wis_terms};
 use ope::tabular::{greedy_policy, TabularData, TabularError, TabularOptions};
 use opesel_protocol::jobs::{
     AmSpec, CandidatePolicy, CandidateScore, FitModelSpec, FqeSpec, JobResult, TrainCandidatesSpec,
@@ -21,6 +21,7 @@ use opesel_protocol::jobs::{
 use opesel_protocol::{Approximator, ArtifactHash};
 
 use super::common;
+use super::uncertainty::Bootstrap;
 use crate::artifacts::{
     Policy, TabularAmArtifact, TabularBehaviorArtifact, TabularGreedyPolicy, TabularQArtifact,
 };
@@ -158,15 +159,27 @@ pub(crate) fn wis_all(
     common::check_epsilon(spec.epsilon)?;
     p.opts.epsilon = spec.epsilon;
     let pi_b = behaviour(inputs, &spec.behavior_model, &p.opts)?;
+    let boot = Bootstrap::new(spec.uncertainty.as_ref(), p.data.n_episodes())?;
     let mut scores = Vec::with_capacity(spec.candidates.len());
     for c in &spec.candidates {
         cancel.check()?;
         let actions = candidate_actions(inputs, c, &p)?;
         let pi_e = softened_policy(&actions, &p.opts).map_err(invalid("evaluation policy"))?;
         let value = wis(&p.data, &pi_b, &pi_e, &p.opts).map(|w| w.value);
+        let score = undefined_as_lowest(value, &p.opts)?;
+        let uncertainty = match &boot {
+            None => None,
+            Some(b) => {
+                let (weights, returns) =
+                    wis_terms(&p.data, &pi_b, &pi_e, &p.opts).map_err(invalid("WIS"))?;
+                let probs = candidate_behaviour_probs(&p.data, &pi_b, &actions);
+                Some(b.wis(&weights, &returns, probs, p.opts.g_min)?)
+            }
+        };
         scores.push(CandidateScore {
             candidate: c.candidate,
-            score: undefined_as_lowest(value, &p.opts)?,
+            score,
+            uncertainty,
         });
     }
     output(JobResult::Wis { scores }, OutputArtifacts::new())
@@ -198,7 +211,16 @@ pub(crate) fn am(spec: &AmSpec, inputs: &JobInputs) -> Result<JobOutput, JobErro
     let score = model
         .value(&actions, p.opts.gamma)
         .map_err(invalid("AM value"))?;
-    output(JobResult::Am { score }, OutputArtifacts::new())
+    let uncertainty = match Bootstrap::new(spec.uncertainty.as_ref(), p.data.n_episodes())? {
+        None => None,
+        Some(b) => {
+            let v = model
+                .values(&actions, p.opts.gamma)
+                .map_err(invalid("AM value"))?;
+            Some(b.initial_states(&at_initial_states(&p.data, &v))?)
+        }
+    };
+    output(JobResult::Am { score, uncertainty }, OutputArtifacts::new())
 }
 
 /// `fqe`: tabular FQE with `horizon` iterations; Q̂ is kept for WDR.
@@ -214,10 +236,24 @@ pub(crate) fn fqe_one(spec: &FqeSpec, inputs: &JobInputs) -> Result<JobOutput, J
     let q = fqe(&p.data, &p.opts, &actions).map_err(invalid("FQE"))?;
     let mu_hat = p.data.initial_distribution(p.opts.n_states);
     let score = fqe_value(&q, &actions, &mu_hat, p.opts.n_actions);
+    let uncertainty = match Bootstrap::new(spec.uncertainty.as_ref(), p.data.n_episodes())? {
+        None => None,
+        Some(b) => {
+            let v = policy_values(&q, &actions, p.opts.n_actions);
+            Some(b.initial_states(&at_initial_states(&p.data, &v))?)
+        }
+    };
     let mut artifacts = OutputArtifacts::new();
     let q_model =
         artifacts.add_json(&TabularQArtifact::new(q, p.opts.n_states, p.opts.n_actions))?;
-    output(JobResult::Fqe { score, q_model }, artifacts)
+    output(
+        JobResult::Fqe {
+            score,
+            q_model,
+            uncertainty,
+        },
+        artifacts,
+    )
 }
 
 /// `wdr_fqe`: WDR with the candidate's FQE Q̂ and `V̂ = Q̂(s, π(s))`.
@@ -234,6 +270,31 @@ pub(crate) fn wdr_fqe(spec: &WdrFqeSpec, inputs: &JobInputs) -> Result<JobOutput
     let actions = candidate_actions(inputs, &spec.candidate, &p)?;
     let pi_e = softened_policy(&actions, &p.opts).map_err(invalid("evaluation policy"))?;
     let v = policy_values(&q, &actions, p.opts.n_actions);
-    let score = undefined_as_lowest(wdr(&p.data, &pi_b, &pi_e, &q, &v, &p.opts), &p.opts)?;
-    output(JobResult::WdrFqe { score }, OutputArtifacts::new())
+    let point = wdr(&p.data, &pi_b, &pi_e, &q, &v, &p.opts);
+    let defined = point.is_ok();
+    let score = undefined_as_lowest(point, &p.opts)?;
+    let uncertainty = match Bootstrap::new(spec.uncertainty.as_ref(), p.data.n_episodes())? {
+        None => None,
+        // An undefined estimate is scored `G_min` in every replicate too.
+        Some(b) if !defined => Some(b.constant(score)?),
+        Some(b) => {
+            let terms =
+                wdr_terms(&p.data, &pi_b, &pi_e, &q, &v, &p.opts).map_err(invalid("WDR"))?;
+            let probs = candidate_behaviour_probs(&p.data, &pi_b, &actions);
+            Some(b.wdr(&terms, probs)?)
+        }
+    };
+    output(
+        JobResult::WdrFqe { score, uncertainty },
+        OutputArtifacts::new(),
+    )
+}
+
+/// Per-state values read at each episode's initial state (what FQE's and AM's bootstrap over
+/// initial states resamples).
+fn at_initial_states(data: &TabularData, values: &[f64]) -> Vec<f64> {
+    data.initial_states()
+        .iter()
+        .map(|&s| values[s as usize])
+        .collect()
 }

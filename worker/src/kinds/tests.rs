@@ -11,6 +11,7 @@ use opesel_protocol::jobs::{
     AmSpec, CandidatePolicy, FitModelSpec, FqeSpec, GenerateDatasetSpec, GroundTruthSpec,
     JobResult, JobSpec, TrainCandidatesSpec, WdrFqeSpec, WisSpec,
 };
+use opesel_protocol::uncertainty::{BootstrapSpec, ScoreUncertainty, UncertaintyMethod};
 use opesel_protocol::{Approximator, ArtifactHash, Convention};
 
 use super::OpeRunner;
@@ -24,6 +25,48 @@ fn run(store: &mut JobInputs, spec: JobSpec) -> Result<JobResult, JobError> {
         store.insert(hash.clone(), Arc::new(bytes.clone()));
     }
     Ok(result)
+}
+
+/// The bootstrap a study with seed 3 and 50 replicates asks its estimator jobs for.
+fn boot() -> Option<BootstrapSpec> {
+    Some(BootstrapSpec {
+        replicates: 50,
+        level: 0.9,
+        tau: 0.01,
+        seed: 3,
+    })
+}
+
+/// Checks the shape of a score's uncertainty: 50 finite replicates, an ordered interval that
+/// the point estimate lies in or near, and diagnostics exactly for the weighted estimators.
+fn check_uncertainty(
+    what: &str,
+    score: f64,
+    u: Option<&ScoreUncertainty>,
+    method: UncertaintyMethod,
+) {
+    let u = u.unwrap_or_else(|| panic!("{what}: no uncertainty"));
+    assert_eq!(u.method, method, "{what}");
+    assert_eq!(u.replicates.len(), 50, "{what}");
+    assert!(u.validate(Some(50)).is_ok(), "{what}: {u:?}");
+    assert!(u.se >= 0.0 && u.lower <= u.upper, "{what}: {u:?}");
+    let slack = 4.0 * u.se + 1e-9;
+    assert!(
+        u.lower - slack <= score && score <= u.upper + slack,
+        "{what}: {score} far outside [{}, {}]",
+        u.lower,
+        u.upper
+    );
+    let weighted = method == UncertaintyMethod::EpisodeBootstrap;
+    assert_eq!(u.diagnostics.is_some(), weighted, "{what}");
+    if let Some(d) = &u.diagnostics {
+        assert!(d.ess <= d.nonzero_episodes as f64 + 1e-9, "{what}: {d:?}");
+        assert!(
+            (0.0..=1.0).contains(&d.support) && d.tau == 0.01,
+            "{what}: {d:?}"
+        );
+        assert!((0.0..=1.0).contains(&d.max_weight_share), "{what}: {d:?}");
+    }
 }
 
 fn simulate(store: &mut JobInputs, seed: u32, episodes: u32) -> ArtifactHash {
@@ -102,11 +145,33 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
             behavior_model: pi_b.clone(),
             epsilon: 0.01,
             candidates: cands.clone(),
+            uncertainty: boot(),
         }),
     )
     .unwrap() else {
         panic!("wrong result")
     };
+    // Paired: a job scoring one candidate resamples the same episodes as one scoring all.
+    let JobResult::Wis { scores: alone } = run(
+        &mut store,
+        JobSpec::Wis(WisSpec {
+            dataset: val.clone(),
+            convention: Convention::Native,
+            approximator: None,
+            behavior_model: pi_b.clone(),
+            epsilon: 0.01,
+            candidates: vec![cands[2].clone()],
+            uncertainty: boot(),
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+    assert_eq!(alone[0].uncertainty, wis[2].uncertainty);
+    assert_ne!(
+        wis[1].uncertainty.as_ref().map(|u| &u.replicates),
+        wis[2].uncertainty.as_ref().map(|u| &u.replicates)
+    );
     let JobResult::GroundTruth { values: truth } = run(
         &mut store,
         JobSpec::GroundTruth(GroundTruthSpec {
@@ -146,17 +211,27 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
     for (i, c) in cands.iter().enumerate() {
         let expected = &report.candidates[snapshots[i] as usize];
         assert_eq!(wis[i].candidate, c.candidate);
+        // The bootstrap leaves every point estimate bit for bit as it was.
         assert_eq!(
             Some(wis[i].score),
             expected.scores.wis,
             "WIS of candidate {i}"
+        );
+        check_uncertainty(
+            "WIS",
+            wis[i].score,
+            wis[i].uncertainty.as_ref(),
+            UncertaintyMethod::EpisodeBootstrap,
         );
         assert_eq!(
             truth[i].score, expected.true_value,
             "truth of candidate {i}"
         );
 
-        let JobResult::Am { score: am } = run(
+        let JobResult::Am {
+            score: am,
+            uncertainty,
+        } = run(
             &mut store,
             JobSpec::Am(AmSpec {
                 dataset: val.clone(),
@@ -165,16 +240,21 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
                 am_model: am_model.clone(),
                 horizon: 20,
                 candidate: c.clone(),
+                uncertainty: boot(),
             }),
         )
-        .unwrap() else {
+        .unwrap()
+        else {
             panic!("wrong result")
         };
         assert_eq!(Some(am), expected.scores.am, "AM of candidate {i}");
+        let initial = UncertaintyMethod::InitialStateBootstrap;
+        check_uncertainty("AM", am, uncertainty.as_ref(), initial);
 
         let JobResult::Fqe {
             score: fqe,
             q_model,
+            uncertainty,
         } = run(
             &mut store,
             JobSpec::Fqe(FqeSpec {
@@ -185,6 +265,7 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
                 seed: 0,
                 candidate: c.clone(),
                 networks: Default::default(),
+                uncertainty: boot(),
             }),
         )
         .unwrap()
@@ -192,8 +273,12 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
             panic!("wrong result")
         };
         assert_eq!(Some(fqe), expected.scores.fqe, "FQE of candidate {i}");
+        check_uncertainty("FQE", fqe, uncertainty.as_ref(), initial);
 
-        let JobResult::WdrFqe { score: wdr } = run(
+        let JobResult::WdrFqe {
+            score: wdr,
+            uncertainty,
+        } = run(
             &mut store,
             JobSpec::WdrFqe(WdrFqeSpec {
                 dataset: val.clone(),
@@ -203,9 +288,11 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
                 q_model,
                 epsilon: 0.01,
                 candidate: c.clone(),
+                uncertainty: boot(),
             }),
         )
-        .unwrap() else {
+        .unwrap()
+        else {
             panic!("wrong result")
         };
         assert_eq!(
@@ -213,6 +300,13 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
             expected.scores.wdr_fqe.unwrap_or(opts.g_min),
             "WDR-FQE of candidate {i}"
         );
+        let method = UncertaintyMethod::EpisodeBootstrap;
+        if expected.scores.wdr_fqe.is_some() {
+            check_uncertainty("WDR-FQE", wdr, uncertainty.as_ref(), method);
+        } else {
+            let u = uncertainty.expect("an undefined WDR still carries its replicates");
+            assert!(u.replicates.iter().all(|r| *r == opts.g_min));
+        }
     }
 }
 
@@ -328,12 +422,17 @@ fn neural_candidates_flow_through_behaviour_wis_and_ground_truth() {
             behavior_model: pi_b,
             epsilon: 0.01,
             candidates: cands.clone(),
+            uncertainty: boot(),
         }),
     )
     .unwrap() else {
         panic!("wrong result")
     };
     assert_eq!(scores.len(), 2);
+    for s in &scores {
+        let method = UncertaintyMethod::EpisodeBootstrap;
+        check_uncertainty("neural WIS", s.score, s.uncertainty.as_ref(), method);
+    }
     assert!(
         scores.iter().all(|s| (-1.0..=1.0).contains(&s.score)),
         "{scores:?}"
@@ -451,13 +550,20 @@ fn neural_networks_take_the_sizes_the_spec_asks_for() {
             seed: 0,
             candidate: candidate.clone(),
             networks,
+            uncertainty: boot(),
         })
     };
-    let JobResult::Fqe { q_model, score } = run(&mut store, fqe_spec(small.clone())).unwrap()
+    let JobResult::Fqe {
+        q_model,
+        score,
+        uncertainty,
+    } = run(&mut store, fqe_spec(small.clone())).unwrap()
     else {
         panic!("wrong result")
     };
     assert!(score.is_finite());
+    let initial = UncertaintyMethod::InitialStateBootstrap;
+    check_uncertainty("neural FQE", score, uncertainty.as_ref(), initial);
     assert_eq!(hidden_of(&store, &q_model), vec![12, 6]);
 
     // Settings that bypassed the coordinator's validation are invalid input naming the field.

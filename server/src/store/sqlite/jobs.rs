@@ -627,10 +627,14 @@ async fn record_plain_score(
     req: &CompleteRequest,
     now: i64,
 ) -> StoreResult<Option<CompleteResponse>> {
-    let (estimator, score, q_model) = match &req.result {
-        JobResult::Am { score } => (Estimator::Am, *score, None),
-        JobResult::Fqe { score, q_model } => (Estimator::Fqe, *score, Some(q_model)),
-        JobResult::WdrFqe { score } => (Estimator::WdrFqe, *score, None),
+    let (estimator, score, q_model, uncertainty) = match &req.result {
+        JobResult::Am { score, uncertainty } => (Estimator::Am, *score, None, uncertainty),
+        JobResult::Fqe {
+            score,
+            q_model,
+            uncertainty,
+        } => (Estimator::Fqe, *score, Some(q_model), uncertainty),
+        JobResult::WdrFqe { score, uncertainty } => (Estimator::WdrFqe, *score, None, uncertainty),
         _ => return Ok(None),
     };
     let key_len = req.idempotency_key.chars().count();
@@ -638,9 +642,13 @@ async fn record_plain_score(
         || check_seconds("cpu_seconds", req.cpu_seconds).is_err()
         || check_seconds("wall_seconds", req.wall_seconds).is_err()
         || !score.is_finite()
+        || uncertainty
+            .as_ref()
+            .is_some_and(|u| u.validate(None).is_err())
     {
         return Ok(None);
     }
+    let uncertainty = uncertainty.as_ref().map(to_json).transpose()?;
     let mut referenced: Vec<&str> = req.artifacts.iter().map(|h| h.as_str()).collect();
     referenced.extend(q_model.map(|h| h.as_str()));
     referenced.sort_unstable();
@@ -688,10 +696,10 @@ async fn record_plain_score(
                               response, cpu_seconds, wall_seconds, created_at)
          SELECT id, attempt, lease_token, ?, ?, ?, ?, ?, ?, finished_at
          FROM jobs WHERE id = ? AND changes() = 1;
-         INSERT INTO scores (study_id, candidate, estimator, score, job_id)
-         SELECT study_id, candidate, ?, ?, id FROM jobs WHERE id = ? AND changes() = 1
+         INSERT INTO scores (study_id, candidate, estimator, score, uncertainty, job_id)
+         SELECT study_id, candidate, ?, ?, ?, id FROM jobs WHERE id = ? AND changes() = 1
          ON CONFLICT (study_id, candidate, estimator) DO UPDATE SET score = excluded.score,
-                                                                    job_id = excluded.job_id;
+             uncertainty = excluded.uncertainty, job_id = excluded.job_id;
          RELEASE plain_score";
     let (result, artifacts, response_json) = (
         to_json(&req.result)?,
@@ -723,6 +731,7 @@ async fn record_plain_score(
         // scores
         .bind(estimator.as_str())
         .bind(score)
+        .bind(uncertainty)
         .bind(job_id.0)
         .fetch_all(&mut *conn)
         .await;
@@ -1172,6 +1181,8 @@ mod tests {
                 epsilon: 0.01,
                 horizon: 20,
                 extra_estimators: vec![],
+                rule: Default::default(),
+                gate_rule: Default::default(),
             },
             ground_truth: false,
             convention: Convention::Native,
@@ -1179,6 +1190,7 @@ mod tests {
             networks: Default::default(),
             seed: 0,
             max_attempts: None,
+            uncertainty: Default::default(),
         };
         s.create_study(spec, NOW).await.unwrap();
     }
@@ -1204,10 +1216,12 @@ mod tests {
             // Distinct scores, so the gate's ranking is fixed: candidate 2, then 1.
             JobSpec::Am(a) => JobResult::Am {
                 score: a.candidate.candidate as f64 * 0.25,
+                uncertainty: None,
             },
             JobSpec::Fqe(f) => JobResult::Fqe {
                 score: f.candidate.candidate as f64 * 0.5,
                 q_model: sha256_hex(b"q"),
+                uncertainty: None,
             },
             other => panic!("unexpected job {:?}", other.kind()),
         }

@@ -17,6 +17,7 @@ use opesel_protocol::studies::{
     CandidateSource, ChosenPolicy, Estimator, FqiCandidate, GateDecision, Stage, StageProgress,
     StudySpec, StudyState, StudyStatus, StudySummary,
 };
+use opesel_protocol::uncertainty::ScoreUncertainty;
 use opesel_protocol::{Approximator, ArtifactHash, StudyId};
 
 use super::artifacts::read_dataset;
@@ -587,25 +588,41 @@ async fn require_artifact(
     }
 }
 
+/// Checks a score's uncertainty (finite numbers, an ordered interval), naming the field under
+/// `field` (e.g. `result.scores[3].uncertainty`).
+fn check_uncertainty(field: &str, u: Option<&ScoreUncertainty>) -> StoreResult<()> {
+    match u.map(|u| u.validate(None)) {
+        Some(Err(e)) => Err(StoreError::invalid(
+            format!("{field}.{}", e.field),
+            e.message,
+        )),
+        _ => Ok(()),
+    }
+}
+
 async fn insert_score(
     tx: &mut SqliteConnection,
     study: &str,
     candidate: u32,
     est: Estimator,
     score: f64,
+    uncertainty: Option<&ScoreUncertainty>,
     job: i64,
 ) -> StoreResult<()> {
+    let uncertainty = uncertainty.map(to_json).transpose()?;
     // Same transaction as the completion; one score per (study, candidate, estimator). An
     // extra and a stage-2 job never share a key, so a conflict would be a planner bug.
     sqlx::query(
-        "INSERT INTO scores (study_id, candidate, estimator, score, job_id) VALUES (?1, ?2, ?3, ?4, ?5)
+        "INSERT INTO scores (study_id, candidate, estimator, score, uncertainty, job_id)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6)
          ON CONFLICT (study_id, candidate, estimator) DO UPDATE SET score = excluded.score,
-                                                                    job_id = excluded.job_id",
+             uncertainty = excluded.uncertainty, job_id = excluded.job_id",
     )
     .bind(study)
     .bind(candidate as i64)
     .bind(est.as_str())
     .bind(score)
+    .bind(uncertainty)
     .bind(job)
     .execute(tx)
     .await?;
@@ -683,23 +700,38 @@ async fn record_result(
             same_candidates("result.scores", &got, &want)?;
             for (i, s) in scores.iter().enumerate() {
                 finite(&format!("result.scores[{i}].score"), s.score)?;
+                check_uncertainty(
+                    &format!("result.scores[{i}].uncertainty"),
+                    s.uncertainty.as_ref(),
+                )?;
             }
             for s in scores {
-                insert_score(tx, &study, s.candidate, Estimator::Wis, s.score, job.id).await?;
+                let u = s.uncertainty.as_ref();
+                insert_score(tx, &study, s.candidate, Estimator::Wis, s.score, u, job.id).await?;
             }
         }
-        JobResult::Am { score } => {
+        JobResult::Am { score, uncertainty } => {
             finite("result.score", *score)?;
-            insert_score(tx, &study, cand()?, Estimator::Am, *score, job.id).await?;
+            check_uncertainty("result.uncertainty", uncertainty.as_ref())?;
+            let u = uncertainty.as_ref();
+            insert_score(tx, &study, cand()?, Estimator::Am, *score, u, job.id).await?;
         }
-        JobResult::Fqe { score, q_model } => {
+        JobResult::Fqe {
+            score,
+            q_model,
+            uncertainty,
+        } => {
             finite("result.score", *score)?;
+            check_uncertainty("result.uncertainty", uncertainty.as_ref())?;
             require_artifact(tx, "result.q_model", q_model).await?;
-            insert_score(tx, &study, cand()?, Estimator::Fqe, *score, job.id).await?;
+            let u = uncertainty.as_ref();
+            insert_score(tx, &study, cand()?, Estimator::Fqe, *score, u, job.id).await?;
         }
-        JobResult::WdrFqe { score } => {
+        JobResult::WdrFqe { score, uncertainty } => {
             finite("result.score", *score)?;
-            insert_score(tx, &study, cand()?, Estimator::WdrFqe, *score, job.id).await?;
+            check_uncertainty("result.uncertainty", uncertainty.as_ref())?;
+            let u = uncertainty.as_ref();
+            insert_score(tx, &study, cand()?, Estimator::WdrFqe, *score, u, job.id).await?;
         }
         JobResult::GroundTruth { values } => {
             let want = spec_of(job, |s| match s {
@@ -785,6 +817,33 @@ async fn study_row(
     ))
 }
 
+/// Every `(candidate, score, uncertainty)` of one estimator in the study.
+async fn estimator_scores(
+    tx: &mut SqliteConnection,
+    study: &str,
+    est: Estimator,
+) -> StoreResult<Vec<(u32, f64, Option<ScoreUncertainty>)>> {
+    let rows = sqlx::query(
+        "SELECT candidate, score, uncertainty FROM scores WHERE study_id = ?1 AND estimator = ?2",
+    )
+    .bind(study)
+    .bind(est.as_str())
+    .fetch_all(&mut *tx)
+    .await?;
+    let mut out = Vec::with_capacity(rows.len());
+    for r in rows {
+        let u: Option<String> = r.try_get("uncertainty")?;
+        out.push((
+            r.try_get::<i64, _>("candidate")? as u32,
+            r.try_get::<f64, _>("score")?,
+            u.as_deref()
+                .map(|u| from_json("score uncertainty", u))
+                .transpose()?,
+        ));
+    }
+    Ok(out)
+}
+
 /// The two-stage gate, once every stage-1 job has completed (the caller checked, in this
 /// transaction, that the study is running, undecided and its stage 1 complete).
 async fn run_gate(
@@ -798,23 +857,27 @@ async fn run_gate(
     let plan = planner::plan(&spec).map_err(|e| StoreError::Corrupt(e.to_string()))?;
     let k = plan.candidates.len();
     let est = planner::stage1_estimator(spec.selection.stage1);
-    let rows =
-        sqlx::query("SELECT candidate, score FROM scores WHERE study_id = ?1 AND estimator = ?2")
-            .bind(study)
-            .bind(est.as_str())
-            .fetch_all(&mut *tx)
-            .await?;
+    let rows = estimator_scores(tx, study, est).await?;
     let mut scores = vec![None; k];
-    for r in rows {
-        let c: i64 = r.try_get("candidate")?;
+    let mut intervals = vec![None; k];
+    for (c, score, u) in rows {
         if let Some(slot) = scores.get_mut(c as usize) {
-            *slot = Some(r.try_get::<f64, _>("score")?);
+            *slot = Some(score);
+            intervals[c as usize] = u.map(|u| (u.lower, u.upper));
         }
     }
     let scores: Vec<f64> = scores.into_iter().collect::<Option<_>>().ok_or_else(|| {
         StoreError::Corrupt("stage 1 finished without scoring every candidate".into())
     })?;
-    let (kept, pruned) = planner::gate(&scores, spec.selection.alpha);
+    let sel = &spec.selection;
+    let outcome = planner::gate_by(
+        sel.gate_rule,
+        &scores,
+        &intervals,
+        sel.alpha,
+        spec.uncertainty.level,
+    );
+    let (kept, pruned) = (outcome.kept, outcome.pruned);
     // Same transaction: the decision, the kept flags and the stage-2 jobs commit together.
     sqlx::query(
         "UPDATE candidates SET kept = (idx IN (SELECT value FROM json_each(?2))) WHERE study_id = ?1",
@@ -854,6 +917,14 @@ async fn run_gate(
         }
     }
     Metrics::add(&ctx.metrics.stage2_jobs_avoided, avoided as u64);
+    let with_intervals = intervals.iter().all(Option::is_some);
+    let bound = |f: fn((f64, f64)) -> f64| -> Vec<f64> {
+        if with_intervals {
+            intervals.iter().flatten().map(|&i| f(i)).collect()
+        } else {
+            Vec::new()
+        }
+    };
     let decision = GateDecision {
         stage1: spec.selection.stage1,
         alpha: spec.selection.alpha,
@@ -861,6 +932,11 @@ async fn run_gate(
         pruned,
         scores,
         decided_at: now,
+        rule: spec.selection.gate_rule,
+        lower: bound(|i| i.0),
+        upper: bound(|i| i.1),
+        threshold: outcome.threshold,
+        reason: Some(outcome.reason),
     };
     // `gate IS NULL`: the decision is made once.
     sqlx::query("UPDATE studies SET gate = ?1 WHERE id = ?2 AND gate IS NULL")
@@ -896,20 +972,21 @@ async fn maybe_finish_study(
     let gate: GateDecision = from_json("gate", &gate)?;
     let spec = cache.get(tx, study).await?;
     let est = planner::stage2_estimator(spec.selection.stage2);
-    let rows =
-        sqlx::query("SELECT candidate, score FROM scores WHERE study_id = ?1 AND estimator = ?2")
-            .bind(study)
-            .bind(est.as_str())
-            .fetch_all(&mut *tx)
-            .await?;
-    let mut pairs = Vec::new();
-    for r in rows {
-        let c = r.try_get::<i64, _>("candidate")? as u32;
-        if gate.kept.contains(&c) {
-            pairs.push((c, r.try_get::<f64, _>("score")?));
-        }
-    }
-    let Some((c, score)) = planner::choose(&pairs) else {
+    let rows: Vec<_> = estimator_scores(tx, study, est)
+        .await?
+        .into_iter()
+        .filter(|(c, _, _)| gate.kept.contains(c))
+        .collect();
+    let entries: Vec<planner::Stage2Entry<'_>> = rows
+        .iter()
+        .map(|(c, score, u)| planner::Stage2Entry {
+            candidate: *c,
+            score: *score,
+            interval: u.as_ref().map(|u| (u.lower, u.upper)),
+            replicates: u.as_ref().map_or(&[][..], |u| &u.replicates[..]),
+        })
+        .collect();
+    let Some(choice) = planner::choose_by(spec.selection.rule, &entries) else {
         sqlx::query(
             "UPDATE studies SET state = 'failed', error = ?1, finished_at = ?2 WHERE id = ?3 AND state = 'running'",
         )
@@ -920,6 +997,7 @@ async fn maybe_finish_study(
         .await?;
         return Ok(());
     };
+    let (c, score) = (choice.candidate, choice.score);
     let r = sqlx::query("SELECT name, policy FROM candidates WHERE study_id = ?1 AND idx = ?2")
         .bind(study)
         .bind(c as i64)
@@ -933,6 +1011,8 @@ async fn maybe_finish_study(
             .map(|p| parse_hash(&p))
             .transpose()?,
         stage2_score: score,
+        rule: choice.rule,
+        reason: Some(choice.reason),
     };
     // `state = 'running'`: a study finishes once.
     sqlx::query(
@@ -1186,16 +1266,24 @@ pub(super) async fn report_inputs(
         });
     }
     let mut scores = Vec::new();
-    for r in sqlx::query("SELECT candidate, estimator, score FROM scores WHERE study_id = ?1")
-        .bind(&sid)
-        .fetch_all(&mut *tx)
-        .await?
+    let mut uncertainty = Vec::new();
+    for r in sqlx::query(
+        "SELECT candidate, estimator, score, uncertainty FROM scores WHERE study_id = ?1",
+    )
+    .bind(&sid)
+    .fetch_all(&mut *tx)
+    .await?
     {
-        scores.push((
-            r.try_get::<i64, _>("candidate")? as u32,
-            parse_estimator(&r.try_get::<String, _>("estimator")?)?,
-            r.try_get::<f64, _>("score")?,
-        ));
+        let c = r.try_get::<i64, _>("candidate")? as u32;
+        let e = parse_estimator(&r.try_get::<String, _>("estimator")?)?;
+        scores.push((c, e, r.try_get::<f64, _>("score")?));
+        if let Some(u) = r.try_get::<Option<String>, _>("uncertainty")? {
+            uncertainty.push((
+                c,
+                e,
+                from_json::<ScoreUncertainty>("score uncertainty", &u)?,
+            ));
+        }
     }
     let mut jobs = Vec::new();
     for r in sqlx::query(
@@ -1234,6 +1322,7 @@ pub(super) async fn report_inputs(
         spec: from_json("study spec", &s.try_get::<String, _>("spec")?)?,
         candidates,
         scores,
+        uncertainty,
         gate: gate.as_deref().map(|g| from_json("gate", g)).transpose()?,
         chosen: chosen
             .as_deref()
