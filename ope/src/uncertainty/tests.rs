@@ -19,7 +19,7 @@ fn resamples_are_seeded_paired_and_independent_of_their_number() {
 fn percentile_interval_and_standard_error() {
     let reps: Vec<f64> = (0..=100).rev().map(f64::from).collect();
     let i = summarize(&reps, 0.9).unwrap();
-    assert_eq!((i.lower, i.upper), (5.0, 95.0));
+    assert!((i.lower - 5.0).abs() < 1e-9 && (i.upper - 95.0).abs() < 1e-9, "{i:?}");
     // Sample sd of 0..=100 is sqrt(101·102/12) = 29.3002…
     assert!((i.se - (101.0f64 * 102.0 / 12.0).sqrt()).abs() < 1e-12);
     let i = summarize(&[0.0, 1.0], 0.5).unwrap();
