@@ -8,7 +8,7 @@ use std::time::Duration;
 use clap::Args;
 use opesel_protocol::datasets::{DatasetInfo, SimulateRequest};
 use opesel_protocol::studies::{StudyList, StudyReport, StudySpec, StudyStatus};
-use opesel_protocol::{ErrorBody, StudyId};
+use opesel_protocol::{ArtifactHash, ErrorBody, StudyId};
 use serde::de::DeserializeOwned;
 
 /// `--coordinator` and `--token`, shared by every subcommand that talks to a coordinator.
@@ -154,6 +154,12 @@ impl Client {
         &self,
         req: reqwest::RequestBuilder,
     ) -> Result<T, ClientError> {
+        let bytes = self.send_raw(req).await?;
+        serde_json::from_slice(&bytes).map_err(|e| ClientError::Decode(e.to_string()))
+    }
+
+    /// Sends `req` and returns the body of a 2xx response; any other status is an error.
+    async fn send_raw(&self, req: reqwest::RequestBuilder) -> Result<Vec<u8>, ClientError> {
         let unreachable = |e: reqwest::Error| ClientError::Unreachable {
             url: self.base.clone(),
             reason: root_cause(&e),
@@ -166,7 +172,7 @@ impl Client {
         let status = resp.status();
         let bytes = resp.bytes().await.map_err(unreachable)?;
         if status.is_success() {
-            return serde_json::from_slice(&bytes).map_err(|e| ClientError::Decode(e.to_string()));
+            return Ok(bytes.to_vec());
         }
         if status == reqwest::StatusCode::UNAUTHORIZED {
             return Err(ClientError::Unauthorized {
@@ -207,6 +213,12 @@ impl Client {
             .header(reqwest::header::CONTENT_TYPE, "application/json")
             .body(canonical_json);
         self.send(req).await
+    }
+
+    /// `GET /v1/artifacts/{sha256}`: the stored bytes (a dataset's canonical JSON, a policy).
+    pub async fn artifact(&self, hash: &ArtifactHash) -> Result<Vec<u8>, ClientError> {
+        self.send_raw(self.http.get(self.url(&format!("/v1/artifacts/{hash}"))))
+            .await
     }
 
     /// `POST /v1/datasets/simulate`.

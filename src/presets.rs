@@ -170,6 +170,7 @@ impl Scale {
             networks,
             seed,
             max_attempts: None,
+            behavior: Default::default(),
         }
     }
 }

@@ -43,6 +43,7 @@ fn build() -> Dataset {
                     state: None,
                     action: Some((next(&mut s) % 8) as u32),
                     reward: 0.0,
+                    propensity: None,
                 })
                 .collect();
             if terminated {
@@ -55,6 +56,7 @@ fn build() -> Dataset {
                     } else {
                         -1.0
                     },
+                    propensity: None,
                 });
             }
             Episode {
@@ -75,6 +77,7 @@ fn build() -> Dataset {
         gamma: 0.99,
         n_states: None,
         episodes,
+        feature_names: Vec::new(),
     }
 }
 

@@ -45,6 +45,7 @@ use uuid::Uuid;
 use crate::datasets::SimulateRequest;
 use crate::ids::{ArtifactHash, JobId, StudyId};
 use crate::networks::NetworkSettings;
+use crate::studies::BehaviorSource;
 use crate::{Approximator, Convention};
 
 /// What a job computes. Workers may restrict the kinds they claim.
@@ -543,6 +544,10 @@ pub struct FitModelSpec {
     /// Size and fit settings of the networks (neural only).
     #[serde(default)]
     pub networks: NetworkSettings,
+    /// `fit_behavior` only: fit π̂_b (`fitted`), or check the dataset's logged propensities
+    /// and write a `opesel.logged_behavior.v1` artifact that tells WIS and WDR to use them.
+    #[serde(default)]
+    pub behavior: BehaviorSource,
 }
 
 /// Weighted importance sampling of every listed candidate (stage 1 when `stage1 = wis`).

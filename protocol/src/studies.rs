@@ -114,6 +114,23 @@ pub struct StudySpec {
     /// Attempts per job before it is dead (default: the coordinator's, 3).
     #[serde(default)]
     pub max_attempts: Option<u32>,
+    /// Where WIS and WDR take the behaviour policy's probabilities from (default `fitted`).
+    #[serde(default)]
+    pub behavior: BehaviorSource,
+}
+
+/// Where the behaviour policy's probabilities in the importance ratios come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum BehaviorSource {
+    /// A behaviour model π̂_b fitted on the validation data (`fit_behavior`).
+    #[default]
+    Fitted,
+    /// The per-step `propensity` logged in the validation dataset: the probability the
+    /// behaviour policy gave the action it took, in (0, 1]. Every step with an action must
+    /// have one (checked when the study is created); neural approximator, native convention.
+    Logged,
 }
 
 /// The set of candidate policies.
@@ -422,6 +439,9 @@ pub struct StudyReport {
     pub estimators: Vec<EstimatorMetrics>,
     /// Compute spent and saved.
     pub compute: ComputeReport,
+    /// Which behaviour policy the ratio estimators used (the spec's `behavior`).
+    #[serde(default)]
+    pub behavior: BehaviorSource,
 }
 
 #[cfg(test)]

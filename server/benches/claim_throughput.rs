@@ -96,6 +96,7 @@ async fn setup(dir: &std::path::Path, jobs: usize, max_write_batch: usize) -> Ar
         networks: Default::default(),
         seed: 0,
         max_attempts: None,
+        behavior: Default::default(),
     };
     c.store.create_study(spec, c.now()).await.expect("study");
     c.store

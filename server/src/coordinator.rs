@@ -11,7 +11,8 @@ use tokio::sync::{watch, Notify};
 
 use opesel_protocol::datasets::{DatasetInfo, DatasetOrigin, SimBehavior, SimulateRequest};
 use opesel_protocol::jobs::{ClaimRequest, ClaimedJob};
-use opesel_protocol::{ArtifactHash, Convention};
+use opesel_protocol::studies::{BehaviorSource, StudySpec};
+use opesel_protocol::{ArtifactHash, Convention, StudyId};
 
 use crate::clock::Clock;
 use crate::config::Config;
@@ -317,6 +318,33 @@ impl Coordinator {
         let (dataset, bytes) = generated.map_err(|e| invalid("behavior", e.to_string()))?;
         self.store_dataset(&dataset, bytes, DatasetOrigin::Simulated { request: req })
             .await
+    }
+
+    /// Checks what a study needs of its datasets' contents (the store checks references),
+    /// then creates it. Only a logged-behaviour study reads a dataset here: every step with an
+    /// action of its validation data must carry a propensity, or the study is refused with a
+    /// 422 naming `behavior` and the first step without one.
+    pub async fn create_study(&self, spec: StudySpec) -> StoreResult<StudyId> {
+        if spec.behavior == BehaviorSource::Logged {
+            let id = spec.validation_dataset.clone();
+            // A missing dataset is reported by the store, with its field.
+            if let Some(bytes) = self.store.get_artifact(id.clone()).await? {
+                let checked = tokio::task::spawn_blocking(move || {
+                    ope::dataset::Dataset::from_json_slice(&bytes)
+                        .and_then(|d| d.transition_propensities().map(|_| ()))
+                })
+                .await
+                .map_err(|e| StoreError::Corrupt(format!("propensity check failed: {e}")))?;
+                if let Err(e) = checked {
+                    let place = e.field().map(|f| format!(" at {f}")).unwrap_or_default();
+                    return Err(StoreError::invalid(
+                        "behavior",
+                        format!("validation dataset {id}{place}: {e}"),
+                    ));
+                }
+            }
+        }
+        self.store.create_study(spec, self.now()).await
     }
 
     async fn store_dataset(

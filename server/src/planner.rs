@@ -13,9 +13,9 @@ use opesel_protocol::jobs::{
     TrainCandidatesSpec, WdrFqeSpec, WisSpec,
 };
 use opesel_protocol::studies::{
-    CandidateSource, Estimator, FqiCandidate, Stage, Stage1, Stage2, StudySpec,
+    BehaviorSource, CandidateSource, Estimator, FqiCandidate, Stage, Stage1, Stage2, StudySpec,
 };
-use opesel_protocol::{Approximator, ArtifactHash};
+use opesel_protocol::{Approximator, ArtifactHash, Convention};
 
 /// Most candidates one study may have (keeps a single spec from planning millions of jobs).
 pub const MAX_CANDIDATES: usize = 10_000;
@@ -93,6 +93,11 @@ impl AuxKey {
         });
         if spec.approximator == Approximator::Neural && !spec.networks.is_default() {
             settings["networks"] = serde_json::json!(spec.networks);
+        }
+        // Only a logged behaviour "model" is keyed by its source, so fitted models keep the
+        // keys they were stored under.
+        if kind == JobKind::FitBehavior && spec.behavior == BehaviorSource::Logged {
+            settings["behavior"] = serde_json::json!(spec.behavior);
         }
         let settings = settings.to_string();
         AuxKey {
@@ -204,6 +209,22 @@ pub fn plan(spec: &StudySpec) -> Result<Plan, PlanError> {
     spec.networks
         .validate()
         .map_err(|e| bad(format!("networks.{}", e.field), e.message))?;
+    if spec.behavior == BehaviorSource::Logged {
+        if spec.approximator != Approximator::Neural {
+            return Err(bad(
+                "behavior",
+                "logged propensities are used by the neural estimators only; the tabular ones \
+                 estimate π_b by counts (use behavior: fitted)",
+            ));
+        }
+        if spec.convention != Convention::Native {
+            return Err(bad(
+                "behavior",
+                "logged propensities need the native convention (tang-wiens-2021 replicates \
+                 terminal rows that have no logged action)",
+            ));
+        }
+    }
 
     let mut candidates = Vec::new();
     let configs = train_configs(spec);
@@ -625,6 +646,11 @@ pub fn build_spec(
                 approximator: spec.approximator,
                 seed: spec.seed,
                 networks: spec.networks.clone(),
+                behavior: if job.kind == JobKind::FitBehavior {
+                    spec.behavior
+                } else {
+                    BehaviorSource::Fitted
+                },
             };
             if job.kind == JobKind::FitBehavior {
                 JobSpec::FitBehavior(m)
@@ -734,6 +760,7 @@ mod tests {
             networks: Default::default(),
             seed: 0,
             max_attempts: None,
+            behavior: Default::default(),
         }
     }
 

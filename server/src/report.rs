@@ -171,6 +171,7 @@ pub fn build(inp: &ReportInputs) -> StudyReport {
         chosen_regret,
         estimators,
         compute: compute(inp),
+        behavior: inp.spec.behavior,
     }
 }
 

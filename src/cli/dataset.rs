@@ -5,9 +5,9 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
-use ope::dataset::{CsvOptions, Dataset, EpisodeEnd};
+use ope::dataset::{CsvColumns, CsvOptions, Dataset, EpisodeEnd, FeatureColumns, NpzOptions};
 use opesel_protocol::datasets::{DatasetInfo, SimBehavior, SimulateRequest};
-use opesel_protocol::Convention;
+use opesel_protocol::{ArtifactHash, Convention};
 
 use crate::client::{Client, ConnectArgs};
 
@@ -33,6 +33,27 @@ pub enum DatasetCommand {
     Upload(UploadArgs),
     /// Have a coordinator simulate a sepsis dataset; prints its id.
     Simulate(SimulateArgs),
+    /// Split a stored dataset by episode into training and validation datasets; prints the
+    /// two new ids (training first).
+    Split(SplitArgs),
+}
+
+/// Arguments of `opesel dataset split`.
+#[derive(Debug, Args)]
+pub struct SplitArgs {
+    /// The stored dataset to split.
+    pub id: String,
+    /// Fraction of the episodes that go to the validation part, in (0, 1).
+    #[arg(long)]
+    pub validation: f64,
+    /// Seed of the shuffle that picks the validation episodes (same seed, same split).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub connect: ConnectArgs,
+    /// Print both datasets' summaries as JSON (`{"training": …, "validation": …}`).
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Arguments of `opesel dataset check`.
@@ -45,10 +66,11 @@ pub struct CheckArgs {
     pub json: bool,
 }
 
-/// A dataset file and what a CSV file cannot say about itself.
+/// A dataset file and what a CSV or `.npz` file cannot say about itself.
 #[derive(Debug, Args)]
 pub struct SourceArgs {
-    /// Path to the dataset: `.json` (canonical format) or `.csv` (one row per step).
+    /// Path to the dataset: `.json` (canonical format), `.csv` (one row per step) or `.npz`
+    /// (d3rlpy/Minari arrays: observations, actions, rewards, terminals, timeouts).
     pub file: PathBuf,
     /// File format, when the extension does not say it.
     #[arg(long, value_enum)]
@@ -62,6 +84,85 @@ pub struct SourceArgs {
     /// Number of discrete states, when the CSV has a `state` column (CSV only).
     #[arg(long)]
     pub n_states: Option<usize>,
+    #[command(flatten)]
+    pub columns: ColumnArgs,
+}
+
+/// The column mapping of a CSV export. Giving any of these reads the file as an export:
+/// columns not mapped are ignored, the step column need only increase within an episode, and
+/// the end column may hold a done flag (1/0, true/false).
+#[derive(Debug, Args, Default)]
+pub struct ColumnArgs {
+    /// Column of the episode id (default `episode`).
+    #[arg(long)]
+    pub episode_col: Option<String>,
+    /// Column of the step index (default `step`).
+    #[arg(long)]
+    pub step_col: Option<String>,
+    /// Column of the action (default `action`).
+    #[arg(long)]
+    pub action_col: Option<String>,
+    /// Column of the reward (default `reward`).
+    #[arg(long)]
+    pub reward_col: Option<String>,
+    /// Column of the logged behaviour probability of the step's action.
+    #[arg(long)]
+    pub propensity_col: Option<String>,
+    /// Column saying how an episode ended: terminated/truncated or a done flag on its last row.
+    #[arg(long)]
+    pub end_col: Option<String>,
+    /// Column of the discrete state index.
+    #[arg(long)]
+    pub state_col: Option<String>,
+    /// Feature columns: a comma-separated list (`HR,SysBP,Lactate`), in that order, or one
+    /// prefix ending in `*` (`'lab_*'`) for every column starting with it, in file order.
+    #[arg(long, value_delimiter = ',')]
+    pub feature_cols: Vec<String>,
+}
+
+impl ColumnArgs {
+    /// The mapping, or `None` when no flag was given (the native format); `Err` for a usage
+    /// error.
+    fn mapping(&self) -> Result<Option<CsvColumns>, String> {
+        let any_role = [
+            &self.episode_col,
+            &self.step_col,
+            &self.action_col,
+            &self.reward_col,
+            &self.propensity_col,
+            &self.end_col,
+            &self.state_col,
+        ]
+        .iter()
+        .any(|c| c.is_some());
+        if !any_role && self.feature_cols.is_empty() {
+            return Ok(None);
+        }
+        let features = match self.feature_cols.as_slice() {
+            [] => FeatureColumns::Prefix("f".into()),
+            [one] if one.ends_with('*') => {
+                FeatureColumns::Prefix(one.trim_end_matches('*').to_owned())
+            }
+            list => {
+                if let Some(bad) = list.iter().find(|c| c.is_empty() || c.contains('*')) {
+                    return Err(format!(
+                        "--feature-cols {bad:?}: give column names, or one prefix ending in *"
+                    ));
+                }
+                FeatureColumns::List(list.to_vec())
+            }
+        };
+        Ok(Some(CsvColumns {
+            episode: self.episode_col.clone(),
+            step: self.step_col.clone(),
+            action: self.action_col.clone(),
+            reward: self.reward_col.clone(),
+            propensity: self.propensity_col.clone(),
+            end: self.end_col.clone(),
+            state: self.state_col.clone(),
+            features,
+        }))
+    }
 }
 
 /// Arguments of `opesel dataset upload`.
@@ -142,6 +243,8 @@ pub enum Format {
     Json,
     /// CSV, one row per step.
     Csv,
+    /// NumPy `.npz` arrays in the d3rlpy/Minari layout.
+    Npz,
 }
 
 /// Runs `opesel dataset`.
@@ -150,6 +253,7 @@ pub fn run(args: DatasetArgs) -> anyhow::Result<ExitCode> {
         DatasetCommand::Check(args) => check(args),
         DatasetCommand::Upload(args) => upload(args),
         DatasetCommand::Simulate(args) => simulate(args),
+        DatasetCommand::Split(args) => split(args),
     }
 }
 
@@ -164,6 +268,7 @@ fn format_of(path: &Path) -> Option<Format> {
     match ext.as_str() {
         "json" => Some(Format::Json),
         "csv" => Some(Format::Csv),
+        "npz" => Some(Format::Npz),
         _ => None,
     }
 }
@@ -172,11 +277,20 @@ fn format_of(path: &Path) -> Option<Format> {
 fn load(source: &SourceArgs) -> anyhow::Result<Result<Dataset, String>> {
     let Some(format) = source.format.or_else(|| format_of(&source.file)) else {
         return Ok(Err(format!(
-            "cannot tell the format of {}: name it .json or .csv, or pass --format",
+            "cannot tell the format of {}: name it .json, .csv or .npz, or pass --format",
             source.file.display()
         )));
     };
     let file = source.file.display();
+    let columns = match source.columns.mapping() {
+        Ok(c) => c,
+        Err(message) => return Ok(Err(message)),
+    };
+    if columns.is_some() && format != Format::Csv {
+        return Ok(Err(
+            "the column flags (--episode-col, --feature-cols, …) are for CSV files".into(),
+        ));
+    }
     let dataset = match format {
         Format::Json => {
             if source.n_actions.is_some() || source.gamma.is_some() || source.n_states.is_some() {
@@ -201,7 +315,24 @@ fn load(source: &SourceArgs) -> anyhow::Result<Result<Dataset, String>> {
                 gamma,
                 n_states: source.n_states,
             };
-            Dataset::from_csv_reader(reader, options).map_err(|e| anyhow::anyhow!("{file}: {e}"))?
+            match &columns {
+                None => Dataset::from_csv_reader(reader, options),
+                Some(columns) => Dataset::from_csv_reader_mapped(reader, options, columns),
+            }
+            .map_err(|e| anyhow::anyhow!("{file}: {e}"))?
+        }
+        Format::Npz => {
+            let (Some(n_actions), Some(gamma)) = (source.n_actions, source.gamma) else {
+                return Ok(Err("an .npz dataset needs --n-actions and --gamma".into()));
+            };
+            if source.n_states.is_some() {
+                return Ok(Err("--n-states is for CSV files with a state column".into()));
+            }
+            let reader = std::fs::File::open(&source.file)
+                .map_err(|e| anyhow::anyhow!("cannot read {file}: {e}"))?;
+            let options = NpzOptions { n_actions, gamma };
+            Dataset::from_npz_reader(std::io::BufReader::new(reader), options)
+                .map_err(|e| anyhow::anyhow!("{file}: {e}"))?
         }
     };
     Ok(Ok(dataset))
@@ -234,6 +365,9 @@ fn check(args: CheckArgs) -> anyhow::Result<ExitCode> {
                 "n_actions": dataset.n_actions,
                 "gamma": dataset.gamma,
                 "n_states": dataset.n_states,
+                "feature_names": dataset.feature_names,
+                "logged_propensities": dataset.episodes.iter().flat_map(|e| &e.steps)
+                    .filter(|s| s.propensity.is_some()).count(),
             })
         );
     } else {
@@ -245,6 +379,18 @@ fn check(args: CheckArgs) -> anyhow::Result<ExitCode> {
             dataset.n_actions,
             dataset.gamma
         );
+        if !dataset.feature_names.is_empty() {
+            println!("features: {}", dataset.feature_names.join(", "));
+        }
+        let logged = dataset
+            .episodes
+            .iter()
+            .flat_map(|e| &e.steps)
+            .filter(|s| s.propensity.is_some())
+            .count();
+        if logged > 0 {
+            println!("logged propensities on {logged} steps");
+        }
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -312,5 +458,47 @@ fn simulate(args: SimulateArgs) -> anyhow::Result<ExitCode> {
     };
     let info = block_on(async { Ok(client.simulate(&request).await?) })?;
     print_info(&info, args.json)?;
+    Ok(ExitCode::SUCCESS)
+}
+
+fn split(args: SplitArgs) -> anyhow::Result<ExitCode> {
+    let client = match Client::new(&args.connect) {
+        Ok(c) => c,
+        Err(e) => return usage(&e.to_string()),
+    };
+    let id = match ArtifactHash::parse(&args.id) {
+        Ok(id) => id,
+        Err(e) => return usage(&format!("dataset id {:?}: {e}", args.id)),
+    };
+    if !(args.validation > 0.0 && args.validation < 1.0) {
+        return usage("--validation must be a fraction in (0, 1)");
+    }
+    let (train, val) = block_on(async {
+        let bytes = client.artifact(&id).await?;
+        let dataset =
+            Dataset::from_json_slice(&bytes).map_err(|e| anyhow::anyhow!("dataset {id}: {e}"))?;
+        let (train, val) = dataset
+            .split_episodes(args.validation, args.seed)
+            .map_err(|e| anyhow::anyhow!("dataset {id}: {e}"))?;
+        let train = client.upload_dataset(train.to_json_vec()).await?;
+        let val = client.upload_dataset(val.to_json_vec()).await?;
+        Ok((train, val))
+    })?;
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "training": train,
+                "validation": val,
+            }))?
+        );
+    } else {
+        println!("{}", train.id);
+        println!("{}", val.id);
+        eprintln!(
+            "training {}: {} episodes; validation {}: {} episodes",
+            train.id, train.episodes, val.id, val.episodes
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }

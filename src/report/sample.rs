@@ -120,5 +120,6 @@ pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
             stage2_all_k_estimated_cpu_seconds: Some(k as f64 * fqe_cost),
             estimated_cpu_seconds_saved: Some((k - alpha) as f64 * fqe_cost),
         },
+        behavior: Default::default(),
     }
 }

@@ -5,7 +5,9 @@
 use std::fmt::Write;
 
 use opesel_protocol::jobs::JobKind;
-use opesel_protocol::studies::{CandidateReport, Estimator, FqiCandidate, StudyReport};
+use opesel_protocol::studies::{
+    BehaviorSource, CandidateReport, Estimator, FqiCandidate, StudyReport,
+};
 
 use super::curves::{stage1_estimator, stage1_order};
 
@@ -58,6 +60,14 @@ pub fn render(report: &StudyReport, stage2: Estimator) -> String {
         out,
         "Study {} — {:?}, {k} candidates",
         report.study_id, report.state
+    );
+    let _ = writeln!(
+        out,
+        "Behaviour policy in WIS/WDR: {}",
+        match report.behavior {
+            BehaviorSource::Fitted => "a model fitted on the validation data",
+            BehaviorSource::Logged => "the propensities logged in the validation data",
+        }
     );
     let _ = writeln!(out);
     match &report.chosen {

@@ -142,5 +142,6 @@ pub fn tabular_spec(
         networks: Default::default(),
         seed: 7,
         max_attempts: None,
+        behavior: Default::default(),
     }
 }

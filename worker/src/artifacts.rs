@@ -179,6 +179,36 @@ impl Policy {
     }
 }
 
+/// The `format` tag of [`LoggedBehaviorArtifact`].
+pub const LOGGED_BEHAVIOR_FORMAT: &str = "opesel.logged_behavior.v1";
+
+/// The behaviour "model" of a `behavior: logged` study: no fit, a pointer to the dataset whose
+/// logged propensities WIS and WDR use (checked to be complete when it was written).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LoggedBehaviorArtifact {
+    /// Always [`LOGGED_BEHAVIOR_FORMAT`].
+    pub format: String,
+    /// The dataset whose propensities these are.
+    pub dataset: opesel_protocol::ArtifactHash,
+}
+
+impl LoggedBehaviorArtifact {
+    /// The artifact for `dataset`.
+    pub fn new(dataset: opesel_protocol::ArtifactHash) -> Self {
+        Self {
+            format: LOGGED_BEHAVIOR_FORMAT.to_owned(),
+            dataset,
+        }
+    }
+
+    /// Reads the artifact when `bytes` are one (`None` for any other behaviour model).
+    pub fn decode(bytes: &[u8]) -> Option<Self> {
+        serde_json::from_slice::<Self>(bytes)
+            .ok()
+            .filter(|a| a.format == LOGGED_BEHAVIOR_FORMAT)
+    }
+}
+
 /// The `format` tag of [`TabularBehaviorArtifact`].
 pub const TABULAR_BEHAVIOR_FORMAT: &str = "opesel.tabular_behavior.v1";
 /// The `format` tag of [`TabularAmArtifact`].

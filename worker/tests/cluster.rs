@@ -205,6 +205,7 @@ impl Api {
             networks: Default::default(),
             seed: 7,
             max_attempts: Some(3),
+            behavior: Default::default(),
         };
         self.post("/v1/studies", &spec).await
     }

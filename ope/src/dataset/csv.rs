@@ -11,7 +11,12 @@
 //! - `f0`, `f1`, …, `f{d-1}`: the features; `feature_dim` is the number of these columns;
 //! - `state` (optional): the discrete state index, or empty;
 //! - `end` (optional): `terminated` or `truncated`, only on an episode's last row. When absent
-//!   or empty the episode is `terminated` if its last step has no action, else `truncated`.
+//!   or empty the episode is `terminated` if its last step has no action, else `truncated`;
+//! - `propensity` (optional): the logged behaviour policy's probability of the step's action,
+//!   in `(0, 1]`, or empty.
+//!
+//! Exports with other column names are read through a [`CsvColumns`] mapping
+//! ([`Dataset::from_csv_reader_mapped`]).
 //!
 //! The rows of an episode are contiguous and in step order. Fields may be quoted (RFC 4180,
 //! without line breaks inside a field); spaces around unquoted fields and blank lines are
@@ -28,6 +33,7 @@ use std::io::{BufRead, BufReader, Read, Write};
 use std::ops::Range;
 use std::str::FromStr;
 
+use super::csv_columns::CsvColumns;
 use super::error::StepField;
 use super::validate::validate_facts;
 use super::{Dataset, DatasetError, Episode, EpisodeEnd, Step, SCHEMA_VERSION};
@@ -44,19 +50,29 @@ pub struct CsvOptions {
 }
 
 /// Where each kind of column sits in a row.
-struct Header {
-    names: Vec<String>,
-    episode: usize,
-    step: usize,
-    action: usize,
-    reward: usize,
-    /// Position of `f{k}` at index `k`.
-    features: Vec<usize>,
-    state: Option<usize>,
-    end: Option<usize>,
+pub(super) struct Header {
+    pub(super) names: Vec<String>,
+    pub(super) episode: usize,
+    pub(super) step: usize,
+    pub(super) action: usize,
+    pub(super) reward: usize,
+    /// Position of feature `k` at index `k`.
+    pub(super) features: Vec<usize>,
+    pub(super) state: Option<usize>,
+    pub(super) end: Option<usize>,
+    pub(super) propensity: Option<usize>,
+    /// The features' names to keep in the dataset (empty for the native `f0, f1, …`).
+    pub(super) feature_names: Vec<String>,
+    /// Native files number steps 0, 1, 2, …; mapped exports only need them increasing (a
+    /// `bloc` column may start at 1 or skip a value).
+    pub(super) exact_steps: bool,
 }
 
-fn csv_error(line: usize, column: Option<&str>, message: impl Into<String>) -> DatasetError {
+pub(super) fn csv_error(
+    line: usize,
+    column: Option<&str>,
+    message: impl Into<String>,
+) -> DatasetError {
     DatasetError::Csv {
         line,
         column: column.map(str::to_owned),
@@ -72,6 +88,7 @@ impl Header {
         let mut reward = None;
         let mut state = None;
         let mut end = None;
+        let mut propensity = None;
         let mut features: Vec<Option<usize>> = Vec::new();
         for (pos, &name) in fields.iter().enumerate() {
             let slot =
@@ -82,6 +99,7 @@ impl Header {
                     "reward" => &mut reward,
                     "state" => &mut state,
                     "end" => &mut end,
+                    "propensity" => &mut propensity,
                     _ => match feature_index(name) {
                         // Every f_j with j <= k must be a column too, so k is below the
                         // column count; checking that first also bounds the table below.
@@ -107,7 +125,8 @@ impl Header {
                             line_no,
                             Some(name),
                             "unknown column (expected episode, step, action, reward, f0, f1, …, \
-                             and optionally state, end)",
+                             and optionally state, end, propensity; pass a column mapping to \
+                             read other names)",
                         )),
                     },
                 };
@@ -151,6 +170,9 @@ impl Header {
             features,
             state,
             end,
+            propensity,
+            feature_names: Vec::new(),
+            exact_steps: true,
         })
     }
 }
@@ -267,19 +289,43 @@ struct Builder {
     first_line: HashMap<u64, usize>,
     /// `end` given on the current episode's latest row, with its line.
     pending_end: Option<(EpisodeEnd, usize)>,
+    /// The `step` value of the latest row.
+    last_step: u64,
+    /// See [`Builder::close_episode`].
+    exit_after_terminal: bool,
 }
 
 impl Builder {
     /// Settles the current episode's end: the explicit flag, else the default rule.
+    ///
+    /// With `exit_after_terminal` (mapped exports, whose rows all carry actions), an episode
+    /// flagged terminated on a row with an action gets an action-less exit step after it
+    /// (reward 0, the last features repeated, never bootstrapped from), so that its last
+    /// transition exists and ends the episode.
     fn close_episode(&mut self) {
+        let pending = self.pending_end.take();
         if let Some(episode) = self.episodes.last_mut() {
-            episode.end = match self.pending_end.take() {
+            episode.end = match pending {
                 Some((end, _)) => end,
                 None if episode.steps.last().is_some_and(|s| s.action.is_none()) => {
                     EpisodeEnd::Terminated
                 }
                 None => EpisodeEnd::Truncated,
             };
+            if self.exit_after_terminal && episode.end == EpisodeEnd::Terminated {
+                if let Some(last) = episode.steps.last().filter(|s| s.action.is_some()) {
+                    let exit = Step {
+                        features: last.features.clone(),
+                        state: last.state,
+                        action: None,
+                        reward: 0.0,
+                        propensity: None,
+                    };
+                    episode.steps.push(exit);
+                    let line = self.step_lines.last().copied().unwrap_or(0);
+                    self.step_lines.push(line);
+                }
+            }
         }
     }
 }
@@ -290,6 +336,26 @@ impl Dataset {
         reader: R,
         options: CsvOptions,
     ) -> Result<Dataset, DatasetError> {
+        read_csv(reader, options, None)
+    }
+
+    /// Imports a CSV export whose columns are named by `columns` (see [`CsvColumns`]): other
+    /// names, feature columns by list or prefix, unmapped columns ignored.
+    pub fn from_csv_reader_mapped<R: Read>(
+        reader: R,
+        options: CsvOptions,
+        columns: &CsvColumns,
+    ) -> Result<Dataset, DatasetError> {
+        read_csv(reader, options, Some(columns))
+    }
+}
+
+fn read_csv<R: Read>(
+    reader: R,
+    options: CsvOptions,
+    columns: Option<&CsvColumns>,
+) -> Result<Dataset, DatasetError> {
+    {
         let mut reader = BufReader::new(reader);
         let mut raw = Vec::new();
         let mut line_no = 0usize;
@@ -337,7 +403,10 @@ impl Dataset {
             let fields_text = split_fields(&text, &mut ranges, &mut scratch)
                 .map_err(|m| csv_error(header_line, None, m))?;
             let names: Vec<&str> = ranges.iter().map(|r| &fields_text[r.clone()]).collect();
-            Header::parse(header_line, &names)?
+            match columns {
+                None => Header::parse(header_line, &names)?,
+                Some(columns) => columns.header(header_line, &names)?,
+            }
         };
         let d = header.features.len();
         validate_facts(options.gamma, d, options.n_actions, options.n_states)?;
@@ -349,6 +418,8 @@ impl Dataset {
             episode_offsets: Vec::new(),
             first_line: HashMap::new(),
             pending_end: None,
+            last_step: 0,
+            exit_after_terminal: !header.exact_steps,
         };
         while next_line(&mut raw, &mut line_no)? {
             let line = line_no;
@@ -371,9 +442,19 @@ impl Dataset {
                 parse_index(field(header.episode)).map_err(|m| fail(header.episode, m))?;
             let step: u64 = parse_index(field(header.step)).map_err(|m| fail(header.step, m))?;
             let continues = b.episodes.last().is_some_and(|ep| ep.id == id);
+            if continues && !header.exact_steps && step <= b.last_step {
+                return Err(fail(
+                    header.step,
+                    format!(
+                        "episode {id} has step {step} after step {}: steps must increase \
+                         within an episode",
+                        b.last_step
+                    ),
+                ));
+            }
             if continues {
                 let expected = b.episodes.last().map_or(0, |ep| ep.steps.len()) as u64;
-                if step != expected {
+                if header.exact_steps && step != expected {
                     return Err(fail(
                         header.step,
                         format!(
@@ -401,7 +482,7 @@ impl Dataset {
                         ),
                     ));
                 }
-                if step != 0 {
+                if header.exact_steps && step != 0 {
                     return Err(fail(
                         header.step,
                         format!("episode {id} starts at step {step}: steps must start at 0"),
@@ -433,19 +514,36 @@ impl Dataset {
                     Some(parse_index::<u32>(text).map_err(|m| fail(pos, m))?)
                 }
             };
+            let propensity = match header.propensity.map(|pos| (pos, field(pos))) {
+                None | Some((_, "")) => None,
+                Some((pos, text)) => Some(parse_number::<f64>(text).map_err(|m| fail(pos, m))?),
+            };
             if let Some(pos) = header.end {
                 b.pending_end = match field(pos) {
                     "" => None,
                     "terminated" => Some((EpisodeEnd::Terminated, line)),
                     "truncated" => Some((EpisodeEnd::Truncated, line)),
+                    // A done flag (0/1, true/false) as mapped exports write it.
+                    "1" | "true" | "True" | "TRUE" if !header.exact_steps => {
+                        Some((EpisodeEnd::Terminated, line))
+                    }
+                    "0" | "false" | "False" | "FALSE" if !header.exact_steps => None,
                     other => {
                         return Err(fail(
                             pos,
-                            format!("{other:?} is not \"terminated\" or \"truncated\""),
+                            if header.exact_steps {
+                                format!("{other:?} is not \"terminated\" or \"truncated\"")
+                            } else {
+                                format!(
+                                    "{other:?} is not \"terminated\", \"truncated\" or a done \
+                                     flag (1/0, true/false)"
+                                )
+                            },
                         ))
                     }
                 };
             }
+            b.last_step = step;
             b.step_lines.push(line);
             if let Some(episode) = b.episodes.last_mut() {
                 episode.steps.push(Step {
@@ -453,6 +551,7 @@ impl Dataset {
                     state,
                     action,
                     reward,
+                    propensity,
                 });
             }
         }
@@ -465,6 +564,7 @@ impl Dataset {
             gamma: options.gamma,
             n_states: options.n_states,
             episodes: b.episodes,
+            feature_names: header.feature_names.clone(),
         };
         if let Err(err) = dataset.validate() {
             let Some((episode, step, field)) = err.location() else {
@@ -484,6 +584,7 @@ impl Dataset {
                 StepField::State => header.state.unwrap_or(header.step),
                 StepField::Action => header.action,
                 StepField::Reward => header.reward,
+                StepField::Propensity => header.propensity.unwrap_or(header.action),
             };
             return Err(DatasetError::CsvRow {
                 line,
@@ -493,7 +594,9 @@ impl Dataset {
         }
         Ok(dataset)
     }
+}
 
+impl Dataset {
     /// Writes the dataset as CSV in the format [`Dataset::from_csv_reader`] reads, with an
     /// explicit `end` on every episode's last row and a `state` column when any step has one.
     /// Numbers are written in their shortest exact form, so the file reads back bit for bit.
@@ -510,6 +613,13 @@ impl Dataset {
         }
         if with_state {
             row.push_str(",state");
+        }
+        let with_propensity = self
+            .episodes
+            .iter()
+            .any(|e| e.steps.iter().any(|s| s.propensity.is_some()));
+        if with_propensity {
+            row.push_str(",propensity");
         }
         row.push_str(",end\n");
         out.write_all(row.as_bytes())?;
@@ -530,6 +640,12 @@ impl Dataset {
                     row.push(',');
                     if let Some(s) = step.state {
                         let _ = write!(row, "{s}");
+                    }
+                }
+                if with_propensity {
+                    row.push(',');
+                    if let Some(p) = step.propensity {
+                        let _ = write!(row, "{p}");
                     }
                 }
                 row.push(',');

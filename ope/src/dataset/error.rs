@@ -185,6 +185,64 @@ pub enum DatasetError {
         /// The rejected reward.
         reward: f64,
     },
+    /// A logged behaviour probability that is not a probability of an action actually
+    /// taken: NaN, infinite, ≤ 0 or > 1.
+    #[error(
+        "episode {episode} (id {id}), step {step}: logged propensity must be in (0, 1], \
+         got {value}"
+    )]
+    InvalidPropensity {
+        /// Index of the episode.
+        episode: usize,
+        /// Its id.
+        id: u64,
+        /// Index of the step in the episode.
+        step: usize,
+        /// The rejected value.
+        value: f64,
+    },
+    /// A logged propensity on a step without an action (there is nothing it is the
+    /// probability of).
+    #[error(
+        "episode {episode} (id {id}), step {step}: a logged propensity needs an action on the \
+         same step"
+    )]
+    PropensityWithoutAction {
+        /// Index of the episode.
+        episode: usize,
+        /// Its id.
+        id: u64,
+        /// Index of the step in the episode.
+        step: usize,
+    },
+    /// A step with an action has no logged propensity, but the caller needs one on every
+    /// such step (a study with `behavior: logged`).
+    #[error(
+        "episode {episode} (id {id}), step {step}: no logged propensity (logged behaviour \
+         needs one on every step with an action)"
+    )]
+    MissingPropensity {
+        /// Index of the episode.
+        episode: usize,
+        /// Its id.
+        id: u64,
+        /// Index of the step in the episode.
+        step: usize,
+    },
+    /// `feature_names` is given but does not name every feature exactly once.
+    #[error("feature_names: {message}")]
+    FeatureNames {
+        /// What is wrong.
+        message: String,
+    },
+    /// A `.npz` file is malformed or its arrays do not fit together.
+    #[error("{array}: {message}")]
+    Npz {
+        /// The array (or the archive) at fault, e.g. `observations.npy`.
+        array: String,
+        /// What is wrong.
+        message: String,
+    },
     /// A CSV file is malformed (header, field count, a value that does not parse, row order).
     #[error("line {line}{}: {message}", column_suffix(.column))]
     Csv {
@@ -241,6 +299,8 @@ pub(crate) enum StepField {
     Action,
     /// A step's `reward`.
     Reward,
+    /// A step's logged `propensity`.
+    Propensity,
 }
 
 impl DatasetError {
@@ -250,6 +310,7 @@ impl DatasetError {
             Self::Json { .. } => "invalid_json",
             Self::UnsupportedSchemaVersion { .. } => "unsupported_schema_version",
             Self::Csv { .. } => "invalid_csv",
+            Self::Npz { .. } => "invalid_npz",
             Self::CsvRow { source, .. } => source.code(),
             Self::Io { .. } => "io_error",
             _ => "invalid_dataset",
@@ -269,6 +330,8 @@ impl DatasetError {
             Self::ZeroActions => Some("n_actions".into()),
             Self::ZeroStates => Some("n_states".into()),
             Self::NoEpisodes => Some("episodes".into()),
+            Self::FeatureNames { .. } => Some("feature_names".into()),
+            Self::Npz { array, .. } => Some(array.clone()),
             Self::Csv { line, column, .. } => Some(format!("line {line}{}", column_suffix(column))),
             Self::CsvRow { line, column, .. } => Some(format!("line {line}, column {column}")),
             _ => {
@@ -285,6 +348,7 @@ impl DatasetError {
                     StepField::State => path.push_str(".state"),
                     StepField::Action => path.push_str(".action"),
                     StepField::Reward => path.push_str(".reward"),
+                    StepField::Propensity => path.push_str(".propensity"),
                 }
                 Some(path)
             }
@@ -313,6 +377,11 @@ impl DatasetError {
             Self::NonFiniteReward { episode, step, .. }
             | Self::TruncatedExitReward { episode, step, .. } => {
                 (episode, Some(step), StepField::Reward)
+            }
+            Self::InvalidPropensity { episode, step, .. }
+            | Self::PropensityWithoutAction { episode, step, .. }
+            | Self::MissingPropensity { episode, step, .. } => {
+                (episode, Some(step), StepField::Propensity)
             }
             _ => return None,
         })

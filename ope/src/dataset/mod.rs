@@ -49,6 +49,10 @@ pub struct Dataset {
     /// `None` when the state is only known through its features.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub n_states: Option<usize>,
+    /// Names of the `feature_dim` features, in order, as the source file called them (empty
+    /// when unnamed). Reports show them; estimators ignore them.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub feature_names: Vec<String>,
     /// The episodes, in their recorded order (order matters to reference-compatible fitting,
     /// which holds out the last rows).
     pub episodes: Vec<Episode>,
@@ -89,20 +93,31 @@ pub struct Step {
     pub action: Option<u32>,
     /// Reward received at this step, finite.
     pub reward: f64,
+    /// The logged behaviour policy's probability of `action` at this step, in `(0, 1]`, when
+    /// the data recorded it (only on steps with an action). Studies with `behavior: logged`
+    /// use it in the importance ratios instead of a fitted behaviour model.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub propensity: Option<f64>,
 }
 
 mod csv;
+mod csv_columns;
 mod error;
 mod grouping;
 mod json;
+mod npz;
+mod split;
 #[cfg(test)]
 mod testutil;
 mod transitions;
 mod validate;
 
 pub use csv::CsvOptions;
+pub use csv_columns::{CsvColumns, FeatureColumns};
 pub use error::DatasetError;
 pub use grouping::{DistinctRows, RowGroups};
+pub use npz::NpzOptions;
+pub use split::SplitError;
 pub use transitions::{Convention, TabularRow, Transitions};
 
 impl Dataset {

@@ -61,6 +61,11 @@ pub(crate) fn random_dataset(seed: u64, n_episodes: usize) -> Dataset {
                         state: Some((rng.next() % 9) as u32),
                         action,
                         reward,
+                        // Logged propensities on every other episode (no random draws, so
+                        // the rest of the stream is unchanged).
+                        propensity: action
+                            .filter(|_| e % 2 == 0)
+                            .map(|a| (f64::from(a) + 1.0) / 7.0),
                     }
                 })
                 .collect();
@@ -78,6 +83,7 @@ pub(crate) fn random_dataset(seed: u64, n_episodes: usize) -> Dataset {
         gamma: 0.99,
         n_states: Some(9),
         episodes,
+        feature_names: Vec::new(),
     }
 }
 

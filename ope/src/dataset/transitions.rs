@@ -8,7 +8,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{Dataset, EpisodeEnd};
+use super::{Dataset, DatasetError, EpisodeEnd};
 
 /// Which data and estimator conventions to follow.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
@@ -147,6 +147,33 @@ impl Dataset {
     }
 }
 
+impl Dataset {
+    /// The logged propensity of every row of [`Dataset::transitions`], in row order, or the
+    /// first step that gives a row but has no propensity.
+    pub fn transition_propensities(&self) -> Result<Vec<f64>, DatasetError> {
+        let mut out = Vec::new();
+        for (e, episode) in self.episodes.iter().enumerate() {
+            let n = episode.steps.len().saturating_sub(1);
+            for (t, step) in episode.steps[..n].iter().enumerate() {
+                if step.action.is_none() {
+                    continue;
+                }
+                match step.propensity {
+                    Some(p) => out.push(p),
+                    None => {
+                        return Err(DatasetError::MissingPropensity {
+                            episode: e,
+                            id: episode.id,
+                            step: t,
+                        })
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
 /// Appends exactly `d` values: the row itself when it has the declared length.
 fn push_features(buf: &mut Vec<f32>, row: &[f32], d: usize) {
     if row.len() == d {
@@ -190,6 +217,7 @@ mod tests {
             state: None,
             action,
             reward,
+            propensity: None,
         }
     }
 
@@ -201,6 +229,7 @@ mod tests {
             gamma: 0.5,
             n_states: None,
             episodes,
+            feature_names: Vec::new(),
         };
         d.validate().unwrap();
         d
@@ -274,6 +303,37 @@ mod tests {
         assert_eq!(tr.x_init, vec![1.0, -1.0, 5.0, -5.0, 7.0, -7.0, 8.0, -8.0]);
         assert_eq!(tr.x_row(2), &[8.0, -8.0]);
         assert_eq!(tr.x_next_row(0), &[2.0, -2.0]);
+    }
+
+    #[test]
+    fn transition_propensities_follow_the_rows() {
+        let mut d = dataset(vec![
+            Episode {
+                id: 1,
+                end: EpisodeEnd::Terminated,
+                steps: vec![
+                    step(1.0, Some(0), 0.0),
+                    step(2.0, Some(1), 0.0),
+                    step(3.0, None, 1.0),
+                ],
+            },
+            Episode {
+                id: 2,
+                end: EpisodeEnd::Truncated,
+                steps: vec![step(5.0, Some(0), 1.0), step(6.0, Some(1), 2.0)],
+            },
+        ]);
+        let e = d.transition_propensities().unwrap_err();
+        assert_eq!(
+            e.field().as_deref(),
+            Some("episodes[0].steps[0].propensity")
+        );
+        d.episodes[0].steps[0].propensity = Some(0.5);
+        d.episodes[0].steps[1].propensity = Some(0.25);
+        d.episodes[1].steps[0].propensity = Some(0.125);
+        // The last step of episode 2 gives no row, so it needs no propensity.
+        assert_eq!(d.transition_propensities().unwrap(), vec![0.5, 0.25, 0.125]);
+        assert_eq!(d.transitions().len(), 3);
     }
 
     #[test]

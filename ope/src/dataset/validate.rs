@@ -26,6 +26,9 @@ impl Dataset {
             return Err(DatasetError::NoEpisodes);
         }
         let d = self.feature_dim;
+        if !self.feature_names.is_empty() {
+            check_feature_names(&self.feature_names, d)?;
+        }
         let n_actions = self.n_actions;
         let mut first_index: HashMap<u64, usize> = HashMap::with_capacity(self.episodes.len());
         for (e, episode) in self.episodes.iter().enumerate() {
@@ -116,6 +119,23 @@ impl Dataset {
                         value: step.reward,
                     });
                 }
+                if let Some(value) = step.propensity {
+                    if step.action.is_none() {
+                        return Err(DatasetError::PropensityWithoutAction {
+                            episode: e,
+                            id,
+                            step: t,
+                        });
+                    }
+                    if !(value.is_finite() && value > 0.0 && value <= 1.0) {
+                        return Err(DatasetError::InvalidPropensity {
+                            episode: e,
+                            id,
+                            step: t,
+                            value,
+                        });
+                    }
+                }
                 if t == last
                     && step.action.is_none()
                     && episode.end == EpisodeEnd::Truncated
@@ -132,6 +152,35 @@ impl Dataset {
         }
         Ok(())
     }
+}
+
+/// `names` names `feature_dim` features, each once and none empty.
+pub(crate) fn check_feature_names(
+    names: &[String],
+    feature_dim: usize,
+) -> Result<(), DatasetError> {
+    if names.len() != feature_dim {
+        return Err(DatasetError::FeatureNames {
+            message: format!(
+                "{} names for feature_dim = {feature_dim} features",
+                names.len()
+            ),
+        });
+    }
+    let mut seen = std::collections::HashSet::with_capacity(names.len());
+    for (k, name) in names.iter().enumerate() {
+        if name.is_empty() {
+            return Err(DatasetError::FeatureNames {
+                message: format!("name {k} is empty"),
+            });
+        }
+        if !seen.insert(name.as_str()) {
+            return Err(DatasetError::FeatureNames {
+                message: format!("{name:?} names two features"),
+            });
+        }
+    }
+    Ok(())
 }
 
 /// The dataset-level checks, shared with the CSV importer which knows these facts before it
@@ -168,6 +217,7 @@ mod tests {
             state: None,
             action,
             reward,
+            propensity: None,
         }
     }
 
@@ -199,6 +249,7 @@ mod tests {
                     ],
                 },
             ],
+            feature_names: Vec::new(),
         }
     }
 
@@ -425,5 +476,46 @@ mod tests {
             text,
             "episode 0 (id 10), step 1: action 9 is out of range 0..3"
         );
+    }
+
+    #[test]
+    fn logged_propensities_and_feature_names() {
+        let mut d = valid();
+        d.episodes[0].steps[0].propensity = Some(1.0);
+        d.episodes[0].steps[1].propensity = Some(1e-9);
+        d.feature_names = vec!["hr".into(), "sbp".into()];
+        d.validate().unwrap();
+        for value in [0.0, -0.5, 1.0 + 1e-12, f64::NAN, f64::INFINITY] {
+            let e = err_of(|d| d.episodes[1].steps[1].propensity = Some(value));
+            assert!(
+                matches!(
+                    e,
+                    DatasetError::InvalidPropensity {
+                        episode: 1,
+                        step: 1,
+                        ..
+                    }
+                ),
+                "{value}: {e:?}"
+            );
+            assert_eq!(
+                e.field().as_deref(),
+                Some("episodes[1].steps[1].propensity")
+            );
+            assert!(e.to_string().contains("(0, 1]"), "{e}");
+        }
+        // The exit step has no action, so it cannot have a propensity.
+        let e = err_of(|d| d.episodes[1].steps[2].propensity = Some(0.5));
+        assert!(
+            matches!(e, DatasetError::PropensityWithoutAction { step: 2, .. }),
+            "{e:?}"
+        );
+        let e = err_of(|d| d.feature_names = vec!["hr".into()]);
+        assert_eq!(e.field().as_deref(), Some("feature_names"));
+        assert!(e.to_string().contains("1 names for feature_dim = 2"), "{e}");
+        let e = err_of(|d| d.feature_names = vec!["hr".into(), "hr".into()]);
+        assert!(e.to_string().contains("\"hr\" names two features"), "{e}");
+        let e = err_of(|d| d.feature_names = vec!["hr".into(), String::new()]);
+        assert!(e.to_string().contains("name 1 is empty"), "{e}");
     }
 }

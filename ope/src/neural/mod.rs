@@ -35,7 +35,9 @@ pub use fqe::{fqe, rms_tde, state_value_score, wdr, FqeConfig, FqeResult, FqeSha
 pub use fqi::{fqi, CandidateSpec, FqiConfig, FqiRun, PAPER_GRID_ITERATIONS, PAPER_SNAPSHOTS};
 pub use rows::{greedy_actions, EpisodeSlots, Slot};
 pub use truth::{sepsis_feature_rows, sepsis_greedy_policy, sepsis_true_value};
-pub use wis::{fit_behaviour, softened_prob, wis, BehaviourModel, WisEstimate};
+pub use wis::{
+    fit_behaviour, logged_behaviour_probs, softened_prob, wis, BehaviourModel, WisEstimate,
+};
 
 use crate::dataset::Transitions;
 use crate::nn::{FitConfig, FitError};

@@ -29,6 +29,7 @@ fn chain_dataset(n: usize, seed: u64) -> Dataset {
                 state: None,
                 action: Some(a),
                 reward: 0.0,
+                propensity: None,
             });
             if a == 1 {
                 steps.push(Step {
@@ -36,6 +37,7 @@ fn chain_dataset(n: usize, seed: u64) -> Dataset {
                     state: None,
                     action: None,
                     reward: -1.0,
+                    propensity: None,
                 });
                 break;
             }
@@ -46,6 +48,7 @@ fn chain_dataset(n: usize, seed: u64) -> Dataset {
                     state: None,
                     action: None,
                     reward: 1.0,
+                    propensity: None,
                 });
                 break;
             }
@@ -63,6 +66,7 @@ fn chain_dataset(n: usize, seed: u64) -> Dataset {
         gamma: G,
         n_states: None,
         episodes,
+        feature_names: Vec::new(),
     }
 }
 

@@ -55,6 +55,24 @@ pub fn fit_behaviour(
     Ok(BehaviourModel { net: model, report })
 }
 
+/// Behaviour probabilities (`rows × n_actions`) from logged propensities of the taken
+/// actions: `p_i` on row `i`'s action, the rest `(1 − p_i)/(A − 1)` on the others (the ratio
+/// estimators read only the taken action's entry).
+pub fn logged_behaviour_probs(actions: &[u32], propensities: &[f64], n_actions: usize) -> Vec<f64> {
+    let other = |p: f64| {
+        if n_actions > 1 {
+            (1.0 - p) / (n_actions - 1) as f64
+        } else {
+            0.0
+        }
+    };
+    let mut probs = Vec::with_capacity(actions.len() * n_actions);
+    for (&a, &p) in actions.iter().zip(propensities) {
+        probs.extend((0..n_actions).map(|b| if b == a as usize { p } else { other(p) }));
+    }
+    probs
+}
+
 /// π̃(a|s) of the softened greedy policy: 1 − ε on the greedy action, ε/(A − 1) elsewhere.
 pub fn softened_prob(a: u32, greedy: u32, eps: f64, n_actions: usize) -> f64 {
     if a == greedy {

@@ -61,6 +61,7 @@ pub fn empty_dataset() -> Dataset {
         n_actions: N_ACTIONS,
         gamma: GAMMA,
         n_states: Some(N_STATES),
+        feature_names: Vec::new(),
         episodes: Vec::new(),
     }
 }
@@ -71,6 +72,7 @@ fn step(state: u32, action: Option<u32>, reward: f64) -> Step {
         state: Some(state),
         action,
         reward,
+        propensity: None,
     }
 }
 

@@ -137,7 +137,7 @@ pub(super) async fn create_study(
     State(c): State<AppState>,
     AppJson(spec): AppJson<StudySpec>,
 ) -> Result<(StatusCode, Json<StudyStatus>), ApiError> {
-    let id = c.store.create_study(spec, c.now()).await?;
+    let id = c.create_study(spec).await?;
     c.notify_jobs();
     let status = c
         .store

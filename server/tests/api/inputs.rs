@@ -223,8 +223,10 @@ async fn invalid_inputs_get_4xx_naming_the_field() {
                     state: None,
                     action: Some(1),
                     reward: 1.0,
+                    propensity: None,
                 }],
             }],
+            feature_names: Vec::new(),
         };
         let (s, v) = app
             .send(Method::POST, "/v1/datasets", Some(ds.to_json_vec()))

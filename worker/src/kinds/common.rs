@@ -1,11 +1,11 @@
 //! Helpers shared by the job kinds: decoding datasets and policies from the fetched inputs.
 
 use ope::dataset::Dataset;
-use opesel_protocol::jobs::CandidatePolicy;
+use opesel_protocol::jobs::{CandidatePolicy, FitModelSpec, JobResult};
 use opesel_protocol::{Approximator, ArtifactHash};
 
-use crate::artifacts::Policy;
-use crate::runner::JobInputs;
+use crate::artifacts::{LoggedBehaviorArtifact, Policy};
+use crate::runner::{JobInputs, JobOutput, OutputArtifacts};
 use crate::JobError;
 
 /// Parses and validates the dataset artifact `hash`.
@@ -92,4 +92,26 @@ pub(crate) fn behavior_approximator(
             "behaviour model {hash} is neither a neural network nor a tabular model"
         )))
     }
+}
+
+/// `fit_behavior` of a `behavior: logged` study: checks that every step with an action of
+/// the dataset carries a logged propensity and writes the [`LoggedBehaviorArtifact`].
+pub(crate) fn logged_behavior(
+    spec: &FitModelSpec,
+    inputs: &JobInputs,
+) -> Result<JobOutput, JobError> {
+    let data = dataset(inputs, &spec.dataset)?;
+    data.transition_propensities().map_err(|e| {
+        JobError::InvalidInput(format!(
+            "dataset {}: {}: {e}",
+            spec.dataset,
+            e.field().unwrap_or_default()
+        ))
+    })?;
+    let mut artifacts = OutputArtifacts::new();
+    let model = artifacts.add_json(&LoggedBehaviorArtifact::new(spec.dataset.clone()))?;
+    Ok(JobOutput {
+        result: JobResult::FitBehavior { model },
+        artifacts,
+    })
 }

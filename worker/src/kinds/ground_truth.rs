@@ -78,6 +78,7 @@ mod tests {
             state: Some(0),
             action,
             reward: 0.0,
+            propensity: None,
         };
         Dataset {
             schema_version: SCHEMA_VERSION,
@@ -90,6 +91,7 @@ mod tests {
                 end: EpisodeEnd::Truncated,
                 steps: vec![step(Some(0)), step(None)],
             }],
+            feature_names: Vec::new(),
         }
         .to_json_vec()
     }

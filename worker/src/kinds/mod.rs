@@ -4,6 +4,7 @@
 //! have fails with the non-retryable [`JobError::Unsupported`]: never a made-up result.
 
 use opesel_protocol::jobs::JobSpec;
+use opesel_protocol::studies::BehaviorSource;
 use opesel_protocol::Approximator;
 
 use crate::runner::{JobInputs, JobOutput, JobRunner};
@@ -46,6 +47,9 @@ impl JobRunner for OpeRunner {
                 Tabular => tabular::train_candidates(s, inputs, cancel),
                 Neural => neural::train_candidates(s, inputs, cancel),
             },
+            JobSpec::FitBehavior(s) if s.behavior == BehaviorSource::Logged => {
+                common::logged_behavior(s, inputs)
+            }
             JobSpec::FitBehavior(s) => match s.approximator {
                 Tabular => tabular::fit_behavior(s, inputs),
                 Neural => neural::fit_behavior(s, inputs, cancel),

@@ -8,8 +8,8 @@
 
 use ope::dataset::{Convention, Dataset, DistinctRows, Transitions};
 use ope::neural::{
-    am_score, fit_am, fit_behaviour, fqe, fqi, wdr, wis, BehaviourModel, EpisodeSlots, FqeConfig,
-    FqeShared, FqiConfig, NetSettings, NeuralError, Speedups,
+    am_score, fit_am, fit_behaviour, fqe, fqi, logged_behaviour_probs, wdr, wis, BehaviourModel,
+    EpisodeSlots, FqeConfig, FqeShared, FqiConfig, NetSettings, NeuralError, Speedups,
 };
 use ope::nn::{FitConfig, FitReport, Mlp};
 use opesel_protocol::jobs::{
@@ -20,7 +20,7 @@ use opesel_protocol::networks::NetworkSettings;
 use opesel_protocol::{Approximator, ArtifactHash};
 
 use super::common;
-use crate::artifacts::{decode_neural_am, encode_neural_am, Policy};
+use crate::artifacts::{decode_neural_am, encode_neural_am, LoggedBehaviorArtifact, Policy};
 use crate::runner::{JobInputs, JobOutput, OutputArtifacts};
 use crate::{CancelFlag, JobError};
 
@@ -148,6 +148,31 @@ impl DistinctFeatures {
     }
 }
 
+/// π_b's probabilities (`rows × n_actions`) on the rows of `p`: the dataset's logged
+/// propensities when the behaviour artifact says so, else the fitted model's softmax.
+fn behaviour_probs(
+    inputs: &JobInputs,
+    hash: &ArtifactHash,
+    p: &Prepared,
+) -> Result<Vec<f64>, JobError> {
+    if LoggedBehaviorArtifact::decode(inputs.bytes(hash)?).is_some() {
+        if p.convention != Convention::Native {
+            return Err(JobError::InvalidInput(
+                "logged propensities need the native convention".into(),
+            ));
+        }
+        let logged = p.dataset.transition_propensities().map_err(|e| {
+            JobError::InvalidInput(format!("dataset: {}: {e}", e.field().unwrap_or_default()))
+        })?;
+        return Ok(logged_behaviour_probs(
+            &p.tr.actions,
+            &logged,
+            p.dataset.n_actions,
+        ));
+    }
+    Ok(behaviour(inputs, hash, p)?.probs(&p.tr.x))
+}
+
 fn behaviour(
     inputs: &JobInputs,
     hash: &ArtifactHash,
@@ -263,8 +288,7 @@ pub(crate) fn wis_all(
 ) -> Result<JobOutput, JobError> {
     common::check_epsilon(spec.epsilon)?;
     let p = prepare(inputs, &spec.dataset, spec.convention)?;
-    let pi_b = behaviour(inputs, &spec.behavior_model, &p)?;
-    let probs = pi_b.probs(&p.tr.x);
+    let probs = behaviour_probs(inputs, &spec.behavior_model, &p)?;
     let slots = EpisodeSlots::new(&p.tr, p.convention);
     let rows = DistinctFeatures::new(&p.tr.x, p.tr.feature_dim);
     let mut scores = Vec::with_capacity(spec.candidates.len());
@@ -386,7 +410,7 @@ pub(crate) fn fqe_one(
 pub(crate) fn wdr_fqe(spec: &WdrFqeSpec, inputs: &JobInputs) -> Result<JobOutput, JobError> {
     common::check_epsilon(spec.epsilon)?;
     let p = prepare(inputs, &spec.dataset, spec.convention)?;
-    let pi_b = behaviour(inputs, &spec.behavior_model, &p)?;
+    let probs = behaviour_probs(inputs, &spec.behavior_model, &p)?;
     let q = Mlp::from_bytes(inputs.bytes(&spec.q_model)?)
         .map_err(|e| JobError::InvalidInput(format!("Q model: {e}")))?;
     if q.shape().inputs != p.dataset.feature_dim || q.shape().outputs != p.dataset.n_actions {
@@ -395,7 +419,6 @@ pub(crate) fn wdr_fqe(spec: &WdrFqeSpec, inputs: &JobInputs) -> Result<JobOutput
         ));
     }
     let net = q_network(inputs, &spec.candidate, &p)?;
-    let probs = pi_b.probs(&p.tr.x);
     let actions = DistinctFeatures::new(&p.tr.x, p.tr.feature_dim).greedy(&net);
     let slots = EpisodeSlots::new(&p.tr, p.convention);
     let score = wdr(

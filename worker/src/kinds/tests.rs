@@ -82,6 +82,7 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
         approximator: Approximator::Tabular,
         seed: 0,
         networks: Default::default(),
+        behavior: Default::default(),
     };
     let JobResult::FitBehavior { model: pi_b } =
         run(&mut store, JobSpec::FitBehavior(fit.clone())).unwrap()
@@ -253,6 +254,7 @@ fn bad_specs_are_invalid_input_not_panics() {
             approximator: Approximator::Tabular,
             seed: 0,
             networks: Default::default(),
+            behavior: Default::default(),
         }),
     )
     .unwrap_err();
@@ -314,6 +316,7 @@ fn neural_candidates_flow_through_behaviour_wis_and_ground_truth() {
             approximator: Approximator::Neural,
             seed: 0,
             networks: Default::default(),
+            behavior: Default::default(),
         }),
     )
     .unwrap() else {
@@ -428,6 +431,7 @@ fn neural_networks_take_the_sizes_the_spec_asks_for() {
         approximator: Approximator::Neural,
         seed: 0,
         networks: small.clone(),
+        behavior: Default::default(),
     };
     let JobResult::FitBehavior { model } =
         run(&mut store, JobSpec::FitBehavior(fit.clone())).unwrap()
@@ -524,4 +528,75 @@ fn a_cancelled_neural_job_stops_inside_its_network_fits() {
         "stopped {latency:?} after the request"
     );
     eprintln!("neural job stopped {latency:?} after the cancel request");
+}
+
+/// Stores `bytes` as an artifact and returns its hash.
+fn put(store: &mut JobInputs, bytes: Vec<u8>) -> ArtifactHash {
+    let hash = crate::runner::OutputArtifacts::new().add(bytes.clone());
+    store.insert(hash.clone(), Arc::new(bytes));
+    hash
+}
+
+#[test]
+fn logged_propensities_replace_the_fitted_behaviour_model() {
+    use ope::dataset::Dataset;
+    use ope::neural::{greedy_actions, wis, EpisodeSlots};
+    use ope::nn::{Mlp, MlpShape};
+    use opesel_protocol::studies::BehaviorSource;
+
+    let mut store = JobInputs::new();
+    let plain = simulate(&mut store, 2, 60);
+    let mut data = Dataset::from_json_slice(store.bytes(&plain).unwrap()).unwrap();
+    // The simulator's behaviour is uniform: every logged action had probability 1/8.
+    for step in data.episodes.iter_mut().flat_map(|e| &mut e.steps) {
+        step.propensity = step.action.map(|_| 0.125);
+    }
+    let logged = put(&mut store, data.to_json_vec());
+    let net = Mlp::glorot(MlpShape::new(data.feature_dim, &[6], 8), 11);
+    let candidate = CandidatePolicy {
+        candidate: 0,
+        policy: put(&mut store, net.to_bytes()),
+    };
+    let fit = |dataset: &ArtifactHash| {
+        JobSpec::FitBehavior(FitModelSpec {
+            dataset: dataset.clone(),
+            convention: Convention::Native,
+            approximator: Approximator::Neural,
+            seed: 0,
+            networks: Default::default(),
+            behavior: BehaviorSource::Logged,
+        })
+    };
+    // Without propensities the logged "fit" is refused, naming the first step.
+    let err = run(&mut store, fit(&plain)).unwrap_err();
+    assert!(matches!(err, JobError::InvalidInput(_)), "{err}");
+    assert!(
+        err.to_string().contains("episodes[0].steps[0].propensity"),
+        "{err}"
+    );
+    let JobResult::FitBehavior { model } = run(&mut store, fit(&logged)).unwrap() else {
+        panic!("wrong result")
+    };
+    let JobResult::Wis { scores } = run(
+        &mut store,
+        JobSpec::Wis(WisSpec {
+            dataset: logged.clone(),
+            convention: Convention::Native,
+            approximator: Some(Approximator::Neural),
+            behavior_model: model,
+            epsilon: 0.05,
+            candidates: vec![candidate],
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+    // The same estimate computed directly with π_b = 1/8 on every row.
+    let tr = data.transitions();
+    let greedy = greedy_actions(&net.predict(&tr.x), 8);
+    let slots = EpisodeSlots::new(&tr, ope::dataset::Convention::Native);
+    let probs = vec![0.125; tr.len() * 8];
+    let expected = wis(&tr, &slots, &probs, &greedy, 0.05, data.gamma, 8).unwrap();
+    assert_eq!(scores[0].score, expected.value);
+    assert!(expected.n_positive > 0);
 }

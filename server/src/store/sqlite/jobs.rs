@@ -1179,6 +1179,7 @@ mod tests {
             networks: Default::default(),
             seed: 0,
             max_attempts: None,
+            behavior: Default::default(),
         };
         s.create_study(spec, NOW).await.unwrap();
     }
