@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use clap::Args;
 use opesel_protocol::datasets::{DatasetInfo, SimulateRequest};
+use opesel_protocol::jobs::ArtifactInfo;
 use opesel_protocol::studies::{StudyList, StudyReport, StudySpec, StudyStatus};
 use opesel_protocol::{ArtifactHash, ErrorBody, StudyId};
 use serde::de::DeserializeOwned;
@@ -219,6 +220,23 @@ impl Client {
     pub async fn artifact(&self, hash: &ArtifactHash) -> Result<Vec<u8>, ClientError> {
         self.send_raw(self.http.get(self.url(&format!("/v1/artifacts/{hash}"))))
             .await
+    }
+
+    /// `GET /v1/datasets/{id}`.
+    pub async fn dataset(&self, id: &ArtifactHash) -> Result<DatasetInfo, ClientError> {
+        self.send(self.http.get(self.url(&format!("/v1/datasets/{id}"))))
+            .await
+    }
+
+    /// `PUT /v1/artifacts/{sha256}` with `bytes` (named by their SHA-256, computed here).
+    pub async fn put_artifact(&self, bytes: Vec<u8>) -> Result<ArtifactInfo, ClientError> {
+        let hash = opesel_server::coordinator::sha256_hex(&bytes);
+        let req = self
+            .http
+            .put(self.url(&format!("/v1/artifacts/{hash}")))
+            .header(reqwest::header::CONTENT_TYPE, "application/octet-stream")
+            .body(bytes);
+        self.send(req).await
     }
 
     /// `POST /v1/datasets/simulate`.

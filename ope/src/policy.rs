@@ -176,6 +176,120 @@ impl TabularPolicy {
     }
 }
 
+/// The `format` tag of [`TabularGreedyPolicy`]; readers reject any other.
+pub const TABULAR_GREEDY_POLICY_FORMAT: &str = "opesel.tabular_greedy_policy.v1";
+
+/// A deterministic policy over discrete states as a JSON artifact: the format tabular FQI
+/// writes its candidates in and clients upload tabular candidates in.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TabularGreedyPolicy {
+    /// Always [`TABULAR_GREEDY_POLICY_FORMAT`].
+    pub format: String,
+    /// Number of discrete states (`actions.len()`).
+    pub n_states: usize,
+    /// Number of actions; every entry of `actions` is below it.
+    pub n_actions: usize,
+    /// The action taken in each state.
+    pub actions: Vec<u32>,
+}
+
+impl TabularGreedyPolicy {
+    /// The artifact of the policy taking `actions[s]` in state `s`.
+    pub fn new(actions: Vec<u32>, n_actions: usize) -> Self {
+        Self {
+            format: TABULAR_GREEDY_POLICY_FORMAT.to_owned(),
+            n_states: actions.len(),
+            n_actions,
+            actions,
+        }
+    }
+
+    /// The artifact bytes (compact JSON; equal policies give equal bytes and so one hash).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        serde_json::to_vec(self).unwrap_or_else(|_| unreachable!("plain data always encodes"))
+    }
+}
+
+/// A candidate policy artifact decoded and checked against the problem it is to be scored on.
+#[derive(Debug, Clone)]
+pub enum CandidateArtifact {
+    /// Greedy actions indexed by discrete state.
+    Tabular(TabularPolicy),
+    /// A Q network over state features (greedy policy).
+    Neural(crate::nn::Mlp),
+}
+
+/// The problem a candidate must fit: the evaluation dataset's facts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ProblemShape {
+    /// Actions of the dataset.
+    pub n_actions: usize,
+    /// Features of the dataset.
+    pub feature_dim: usize,
+    /// Discrete states, when the dataset has them.
+    pub n_states: Option<usize>,
+}
+
+impl CandidateArtifact {
+    /// Reads a candidate in the tabular (`tabular = true`, [`TabularGreedyPolicy`] JSON) or
+    /// neural (`ope::nn` bytes) format and checks it fits `problem`; the error says what is
+    /// wrong in words a user can act on. The one rule the coordinator applies at study
+    /// creation and a worker applies before scoring.
+    pub fn decode(tabular: bool, bytes: &[u8], problem: ProblemShape) -> Result<Self, String> {
+        let ProblemShape {
+            n_actions,
+            feature_dim,
+            n_states,
+        } = problem;
+        if tabular {
+            let table: TabularGreedyPolicy = serde_json::from_slice(bytes)
+                .map_err(|e| format!("not a tabular policy artifact: {e}"))?;
+            if table.format != TABULAR_GREEDY_POLICY_FORMAT {
+                return Err(format!(
+                    "tabular policy format {:?}, expected {TABULAR_GREEDY_POLICY_FORMAT:?}",
+                    table.format
+                ));
+            }
+            if table.n_states != table.actions.len() {
+                return Err(format!(
+                    "tabular policy declares {} states but lists {} actions",
+                    table.n_states,
+                    table.actions.len()
+                ));
+            }
+            if table.n_actions != n_actions {
+                return Err(format!(
+                    "tabular policy has {} actions, the data {n_actions}",
+                    table.n_actions
+                ));
+            }
+            if let Some(n) = n_states {
+                if table.n_states != n {
+                    return Err(format!(
+                        "tabular policy covers {} states, the data {n}",
+                        table.n_states
+                    ));
+                }
+            }
+            TabularPolicy::from_greedy_actions(&table.actions, n_actions)
+                .map(CandidateArtifact::Tabular)
+                .map_err(|e| format!("invalid tabular policy: {e}"))
+        } else {
+            let net = crate::nn::Mlp::from_bytes(bytes)
+                .map_err(|e| format!("not a neural policy artifact: {e}"))?;
+            let shape = net.shape();
+            if shape.inputs != feature_dim || shape.outputs != n_actions {
+                return Err(format!(
+                    "neural policy maps {} features to {} actions, the data has {feature_dim} and \
+                     {n_actions}",
+                    shape.inputs, shape.outputs
+                ));
+            }
+            Ok(CandidateArtifact::Neural(net))
+        }
+    }
+}
+
 /// Index of the first maximum (the reference's `argmax` tie rule); 0 for an empty slice.
 pub fn first_argmax(values: &[f64]) -> usize {
     let mut best = 0;

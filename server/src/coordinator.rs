@@ -9,10 +9,11 @@ use std::time::Duration;
 use sha2::{Digest, Sha256};
 use tokio::sync::{watch, Notify};
 
+use ope::policy::{CandidateArtifact, ProblemShape};
 use opesel_protocol::datasets::{DatasetInfo, DatasetOrigin, SimBehavior, SimulateRequest};
 use opesel_protocol::jobs::{ClaimRequest, ClaimedJob};
-use opesel_protocol::studies::{BehaviorSource, StudySpec};
-use opesel_protocol::{ArtifactHash, Convention, StudyId};
+use opesel_protocol::studies::{BehaviorSource, CandidateSource, StudySpec};
+use opesel_protocol::{Approximator, ArtifactHash, Convention, StudyId};
 
 use crate::clock::Clock;
 use crate::config::Config;
@@ -325,6 +326,7 @@ impl Coordinator {
     /// action of its validation data must carry a propensity, or the study is refused with a
     /// 422 naming `behavior` and the first step without one.
     pub async fn create_study(&self, spec: StudySpec) -> StoreResult<StudyId> {
+        self.check_uploaded_policies(&spec).await?;
         if spec.behavior == BehaviorSource::Logged {
             let id = spec.validation_dataset.clone();
             // A missing dataset is reported by the store, with its field.
@@ -345,6 +347,44 @@ impl Coordinator {
             }
         }
         self.store.create_study(spec, self.now()).await
+    }
+
+    /// Decodes every uploaded candidate and checks it fits the validation dataset, so that a
+    /// policy no worker could run is refused now (422 naming `candidates.policies[i].policy`,
+    /// the policy and the problem) instead of failing a job later. Missing datasets and
+    /// artifacts are left to the store, which names them.
+    async fn check_uploaded_policies(&self, spec: &StudySpec) -> StoreResult<()> {
+        let CandidateSource::Uploaded { policies } = &spec.candidates else {
+            return Ok(());
+        };
+        let Some(data) = self
+            .store
+            .get_dataset(spec.validation_dataset.clone())
+            .await?
+        else {
+            return Ok(());
+        };
+        let problem = ProblemShape {
+            n_actions: data.n_actions as usize,
+            feature_dim: data.feature_dim as usize,
+            n_states: data.n_states.map(|n| n as usize),
+        };
+        let tabular = spec.approximator == Approximator::Tabular;
+        for (i, p) in policies.iter().enumerate() {
+            let Some(bytes) = self.store.get_artifact(p.policy.clone()).await? else {
+                continue;
+            };
+            if let Err(problem) = CandidateArtifact::decode(tabular, &bytes, problem) {
+                return Err(StoreError::invalid(
+                    format!("candidates.policies[{i}].policy"),
+                    format!(
+                        "policy {:?} ({}) does not fit validation dataset {}: {problem}",
+                        p.name, p.policy, spec.validation_dataset
+                    ),
+                ));
+            }
+        }
+        Ok(())
     }
 
     async fn store_dataset(

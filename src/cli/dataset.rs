@@ -352,24 +352,32 @@ fn check(args: CheckArgs) -> anyhow::Result<ExitCode> {
     let episodes = dataset.episodes.len();
     let steps = dataset.n_steps();
     let transitions = dataset.transitions().len();
+    let logged = dataset
+        .episodes
+        .iter()
+        .flat_map(|e| &e.steps)
+        .filter(|s| s.propensity.is_some())
+        .count();
     if args.json {
-        println!(
-            "{}",
-            serde_json::json!({
-                "episodes": episodes,
-                "steps": steps,
-                "transitions": transitions,
-                "terminated": terminated,
-                "truncated": episodes - terminated,
-                "feature_dim": dataset.feature_dim,
-                "n_actions": dataset.n_actions,
-                "gamma": dataset.gamma,
-                "n_states": dataset.n_states,
-                "feature_names": dataset.feature_names,
-                "logged_propensities": dataset.episodes.iter().flat_map(|e| &e.steps)
-                    .filter(|s| s.propensity.is_some()).count(),
-            })
-        );
+        let mut summary = serde_json::json!({
+            "episodes": episodes,
+            "steps": steps,
+            "transitions": transitions,
+            "terminated": terminated,
+            "truncated": episodes - terminated,
+            "feature_dim": dataset.feature_dim,
+            "n_actions": dataset.n_actions,
+            "gamma": dataset.gamma,
+            "n_states": dataset.n_states,
+        });
+        // Present only when the data has them, so plain summaries keep their shape.
+        if !dataset.feature_names.is_empty() {
+            summary["feature_names"] = serde_json::json!(dataset.feature_names);
+        }
+        if logged > 0 {
+            summary["logged_propensities"] = serde_json::json!(logged);
+        }
+        println!("{summary}");
     } else {
         println!(
             "{file}: valid; {episodes} episodes ({terminated} terminated, {} truncated), \
@@ -382,12 +390,6 @@ fn check(args: CheckArgs) -> anyhow::Result<ExitCode> {
         if !dataset.feature_names.is_empty() {
             println!("features: {}", dataset.feature_names.join(", "));
         }
-        let logged = dataset
-            .episodes
-            .iter()
-            .flat_map(|e| &e.steps)
-            .filter(|s| s.propensity.is_some())
-            .count();
         if logged > 0 {
             println!("logged propensities on {logged} steps");
         }

@@ -15,7 +15,7 @@ pub struct Cli {
 /// Every subcommand of the binary.
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Check a dataset file (canonical JSON or CSV), or upload or simulate one on a coordinator.
+    /// Check a dataset file (canonical JSON, CSV or .npz), upload, simulate or split one.
     Dataset(dataset::DatasetArgs),
     /// Run a worker: claim jobs from a coordinator and run them until SIGTERM/SIGINT.
     Worker(worker::WorkerArgs),
@@ -29,6 +29,8 @@ pub enum Command {
     Study(study::StudyArgs),
     /// Run the coordinator: job store, study planner and REST API on a SQLite file.
     Server(server::ServerArgs),
+    /// Upload a candidate policy trained elsewhere, checked first; prints its artifact hash.
+    Policy(policy::PolicyArgs),
 }
 
 mod dataset;
@@ -37,6 +39,7 @@ mod demo;
 mod deploy_tests;
 mod experiment;
 mod experiment_main;
+mod policy;
 mod server;
 mod sim;
 mod study;
@@ -52,5 +55,6 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Demo(args) => demo::run(args),
         Command::Study(args) => study::run(args),
         Command::Server(args) => server::run(args),
+        Command::Policy(args) => policy::run(args),
     }
 }

@@ -21,7 +21,7 @@
 //! what the spec named, and no retry can change them.
 
 use ope::nn::Mlp;
-use ope::policy::TabularPolicy;
+use ope::policy::{CandidateArtifact, ProblemShape, TabularPolicy};
 use ope::tabular::am::ApproximateModel;
 use ope::tabular::TabularModel;
 use opesel_protocol::Approximator;
@@ -29,39 +29,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::JobError;
 
-/// The `format` tag of [`TabularGreedyPolicy`]; readers reject any other.
-pub const TABULAR_GREEDY_POLICY_FORMAT: &str = "opesel.tabular_greedy_policy.v1";
-
-/// A deterministic policy over discrete states, as a JSON artifact (also the format clients
-/// upload tabular candidates in).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TabularGreedyPolicy {
-    /// Always [`TABULAR_GREEDY_POLICY_FORMAT`].
-    pub format: String,
-    /// Number of discrete states (`actions.len()`).
-    pub n_states: usize,
-    /// Number of actions; every entry of `actions` is below it.
-    pub n_actions: usize,
-    /// The action taken in each state.
-    pub actions: Vec<u32>,
-}
-
-impl TabularGreedyPolicy {
-    /// The artifact of the policy taking `actions[s]` in state `s`.
-    pub fn new(actions: Vec<u32>, n_actions: usize) -> Self {
-        Self {
-            format: TABULAR_GREEDY_POLICY_FORMAT.to_owned(),
-            n_states: actions.len(),
-            n_actions,
-            actions,
-        }
-    }
-
-    /// The artifact bytes (compact JSON; equal policies give equal bytes and so one hash).
-    pub fn to_bytes(&self) -> Vec<u8> {
-        serde_json::to_vec(self).unwrap_or_else(|_| unreachable!("plain data always encodes"))
-    }
-}
+pub use ope::policy::{TabularGreedyPolicy, TABULAR_GREEDY_POLICY_FORMAT};
 
 /// A decoded candidate policy.
 #[derive(Debug, Clone)]
@@ -83,55 +51,15 @@ impl Policy {
         feature_dim: usize,
         n_states: Option<usize>,
     ) -> Result<Policy, JobError> {
-        match approximator {
-            Approximator::Tabular => {
-                let table: TabularGreedyPolicy = serde_json::from_slice(bytes).map_err(|e| {
-                    JobError::InvalidInput(format!("not a tabular policy artifact: {e}"))
-                })?;
-                if table.format != TABULAR_GREEDY_POLICY_FORMAT {
-                    return Err(JobError::InvalidInput(format!(
-                        "tabular policy format {:?}, expected {TABULAR_GREEDY_POLICY_FORMAT:?}",
-                        table.format
-                    )));
-                }
-                if table.n_states != table.actions.len() {
-                    return Err(JobError::InvalidInput(format!(
-                        "tabular policy declares {} states but lists {} actions",
-                        table.n_states,
-                        table.actions.len()
-                    )));
-                }
-                if table.n_actions != n_actions {
-                    return Err(JobError::InvalidInput(format!(
-                        "tabular policy has {} actions, the data {n_actions}",
-                        table.n_actions
-                    )));
-                }
-                if let Some(n) = n_states {
-                    if table.n_states != n {
-                        return Err(JobError::InvalidInput(format!(
-                            "tabular policy covers {} states, the data {n}",
-                            table.n_states
-                        )));
-                    }
-                }
-                TabularPolicy::from_greedy_actions(&table.actions, n_actions)
-                    .map(Policy::Tabular)
-                    .map_err(|e| JobError::InvalidInput(format!("invalid tabular policy: {e}")))
-            }
-            Approximator::Neural => {
-                let net = Mlp::from_bytes(bytes).map_err(|e| {
-                    JobError::InvalidInput(format!("not a neural policy artifact: {e}"))
-                })?;
-                let shape = net.shape();
-                if shape.inputs != feature_dim || shape.outputs != n_actions {
-                    return Err(JobError::InvalidInput(format!(
-                        "neural policy maps {} features to {} actions, the data has {feature_dim} and {n_actions}",
-                        shape.inputs, shape.outputs
-                    )));
-                }
-                Ok(Policy::Neural(net))
-            }
+        let problem = ProblemShape {
+            n_actions,
+            feature_dim,
+            n_states,
+        };
+        match CandidateArtifact::decode(approximator == Approximator::Tabular, bytes, problem) {
+            Ok(CandidateArtifact::Tabular(table)) => Ok(Policy::Tabular(table)),
+            Ok(CandidateArtifact::Neural(net)) => Ok(Policy::Neural(net)),
+            Err(message) => Err(JobError::InvalidInput(message)),
         }
     }
 

@@ -476,9 +476,10 @@ pub fn grid_study(train: &str, val: &str, alpha: u32, stage2: &str, ground_truth
 pub async fn uploaded_am_study(app: &TestApp, val: &str, k: u32, alpha: u32) -> Value {
     let mut policies = Vec::new();
     for i in 0..k {
-        let h = app
-            .put_artifact(format!("uploaded-policy-{i}").as_bytes())
-            .await;
+        // Real networks of the simulator's shape: the coordinator decodes uploaded
+        // candidates against the validation data when the study is created.
+        let net = ope::nn::Mlp::glorot(ope::nn::MlpShape::new(21, &[2], 8), u64::from(i));
+        let h = app.put_artifact(&net.to_bytes()).await;
         policies.push(json!({"name": format!("p{i}"), "policy": h}));
     }
     json!({

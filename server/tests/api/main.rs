@@ -3,6 +3,7 @@
 
 mod helpers;
 
+mod byo;
 mod dag;
 mod inputs;
 mod leases;

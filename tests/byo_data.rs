@@ -1,0 +1,325 @@
+//! Bring-your-own data through the real binary: a cohort-style CSV export (other column names,
+//! metadata columns, a `bloc` from 1, a done flag, logged propensities) and the same data as
+//! `.npz` arrays are read with a column mapping; the export is uploaded to an `opesel server`
+//! process, split by episode, and a `behavior: logged` study over two policies uploaded with
+//! `opesel policy upload` runs to completion on an `opesel worker` process.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Output, Stdio};
+use std::time::Duration;
+
+use opesel_protocol::studies::{BehaviorSource, Estimator, StudyReport, StudyState};
+
+const TOKEN: &str = "byo-test-token";
+
+fn bin() -> &'static str {
+    env!("CARGO_BIN_EXE_opesel")
+}
+
+/// A child that is killed when dropped, so a failing test leaves no process behind.
+struct Proc(Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn start_server(db: &Path) -> (Proc, String) {
+    let mut child = Command::new(bin())
+        .args([
+            "server",
+            "--db",
+            db.to_str().unwrap(),
+            "--listen",
+            "127.0.0.1:0",
+        ])
+        .args(["--token", TOKEN])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("opesel server starts");
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let mut line = String::new();
+        let _ = BufReader::new(stdout).read_line(&mut line);
+        let _ = tx.send(line);
+    });
+    let line = rx
+        .recv_timeout(Duration::from_secs(30))
+        .expect("the server prints its address");
+    let url = line
+        .split_whitespace()
+        .find(|w| w.starts_with("http://"))
+        .unwrap_or_else(|| panic!("no URL in {line:?}"))
+        .to_owned();
+    (Proc(child), url)
+}
+
+fn start_worker(url: &str, cache: &Path) -> Proc {
+    let child = Command::new(bin())
+        .args(["worker", "--coordinator", url, "--token", TOKEN])
+        .args(["--concurrency", "1", "--grace-seconds", "2"])
+        .args(["--cache-dir", cache.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("opesel worker starts");
+    Proc(child)
+}
+
+fn cli(url: &str, args: &[&str]) -> Output {
+    Command::new(bin())
+        .args(args)
+        .env("OPESEL_COORDINATOR", url)
+        .env("OPESEL_TOKEN", TOKEN)
+        .output()
+        .expect("the CLI runs")
+}
+
+fn stdout_of(out: &Output) -> String {
+    assert!(
+        out.status.success(),
+        "exit {:?}: {}",
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).trim().to_owned()
+}
+
+/// A seeded cohort export: 120 stays of 3 to 5 four-hour blocks, two actions, the behaviour
+/// policy's probability of each logged action in `prob`, a death flag on the last block.
+fn export(rows: &mut Vec<String>) {
+    rows.push("icustay_id,bloc,charttime,HR,SysBP,gender,act,reward,prob,died".into());
+    let mut s: u64 = 42;
+    let mut next = move || {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (s >> 33) as f64 / (1u64 << 31) as f64
+    };
+    for stay in 0..120u32 {
+        let len = 3 + (next() * 3.0) as u32;
+        let mut hr = 80.0 + 20.0 * next();
+        for bloc in 1..=len {
+            let sbp = 120.0 - 0.3 * hr;
+            // Behaviour: treat (action 1) with probability 0.3 when HR > 90, else 0.6.
+            let p1 = if hr > 90.0 { 0.3 } else { 0.6 };
+            let act = u32::from(next() < p1);
+            let prob = if act == 1 { p1 } else { 1.0 - p1 };
+            let last = bloc == len;
+            let died = last && hr > 95.0;
+            let reward = if last {
+                if died {
+                    -1.0
+                } else {
+                    1.0
+                }
+            } else {
+                0.0
+            };
+            rows.push(format!(
+                "{},{bloc},{},{hr:.2},{sbp:.2},{},{act},{reward},{prob},{}",
+                200_000 + stay,
+                1_000 * bloc,
+                stay % 2,
+                u8::from(died)
+            ));
+            hr += if act == 1 { -4.0 } else { 3.0 } + 4.0 * (next() - 0.5);
+        }
+    }
+}
+
+const MAPPING: [&str; 16] = [
+    "--n-actions",
+    "2",
+    "--gamma",
+    "0.9",
+    "--episode-col",
+    "icustay_id",
+    "--step-col",
+    "bloc",
+    "--action-col",
+    "act",
+    "--propensity-col",
+    "prob",
+    "--end-col",
+    "died",
+    "--feature-cols",
+    "HR,SysBP",
+];
+
+#[test]
+fn a_cohort_export_runs_a_logged_behaviour_study_end_to_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut rows = Vec::new();
+    export(&mut rows);
+    let csv = dir.path().join("cohort.csv");
+    std::fs::write(&csv, rows.join("\n") + "\n").unwrap();
+    let csv = csv.to_str().unwrap();
+
+    // Checked locally: names kept, propensities counted, metadata columns ignored.
+    let out = Command::new(bin())
+        .args(["dataset", "check", csv, "--json"])
+        .args(MAPPING)
+        .output()
+        .unwrap();
+    let summary: serde_json::Value = serde_json::from_str(&stdout_of(&out)).unwrap();
+    assert_eq!(summary["episodes"], 120);
+    assert_eq!(summary["feature_names"], serde_json::json!(["HR", "SysBP"]));
+    assert_eq!(summary["logged_propensities"], rows.len() - 1);
+
+    // A missing value names its line and column, and nothing else runs.
+    let mut broken = rows.clone();
+    let fields: Vec<&str> = broken[7].split(',').collect();
+    broken[7] = [&fields[..4], &[""], &fields[5..]].concat().join(",");
+    let bad = dir.path().join("broken.csv");
+    std::fs::write(&bad, broken.join("\n") + "\n").unwrap();
+    let out = Command::new(bin())
+        .args(["dataset", "check", bad.to_str().unwrap()])
+        .args(MAPPING)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("line 8, column SysBP"), "{err}");
+
+    let (_server, url) = start_server(&dir.path().join("opesel.db"));
+    let _worker = start_worker(&url, &dir.path().join("cache"));
+    let mut upload = vec!["dataset", "upload", csv];
+    upload.extend(MAPPING);
+    let all = stdout_of(&cli(&url, &upload));
+    let split = cli(
+        &url,
+        &[
+            "dataset",
+            "split",
+            &all,
+            "--validation",
+            "0.5",
+            "--seed",
+            "3",
+            "--json",
+        ],
+    );
+    let parts: serde_json::Value = serde_json::from_str(&stdout_of(&split)).unwrap();
+    assert_eq!(parts["training"]["episodes"], 60);
+    assert_eq!(parts["validation"]["episodes"], 60);
+    let train = parts["training"]["id"].as_str().unwrap().to_owned();
+    let val = parts["validation"]["id"].as_str().unwrap().to_owned();
+    // The same seed gives the same split (and so the same ids).
+    let again: serde_json::Value = serde_json::from_str(&stdout_of(&cli(
+        &url,
+        &[
+            "dataset",
+            "split",
+            &all,
+            "--validation",
+            "0.5",
+            "--seed",
+            "3",
+            "--json",
+        ],
+    )))
+    .unwrap();
+    assert_eq!(again["validation"]["id"], parts["validation"]["id"]);
+
+    // Two Q networks in opesel's format, checked against the dataset before upload.
+    let mut policies = Vec::new();
+    for seed in [1u64, 2] {
+        let net = ope::nn::Mlp::glorot(ope::nn::MlpShape::new(2, &[4], 2), seed);
+        let path = dir.path().join(format!("q{seed}.opesel"));
+        std::fs::write(&path, net.to_bytes()).unwrap();
+        let hash = stdout_of(&cli(
+            &url,
+            &[
+                "policy",
+                "upload",
+                path.to_str().unwrap(),
+                "--format",
+                "opesel",
+                "--dataset",
+                &val,
+                "--name",
+                &format!("q{seed}"),
+            ],
+        ));
+        policies.push(serde_json::json!({"name": format!("q{seed}"), "policy": hash}));
+    }
+    let wrong = ope::nn::Mlp::glorot(ope::nn::MlpShape::new(3, &[4], 2), 1);
+    let path = dir.path().join("wrong.opesel");
+    std::fs::write(&path, wrong.to_bytes()).unwrap();
+    let out = cli(
+        &url,
+        &[
+            "policy",
+            "upload",
+            path.to_str().unwrap(),
+            "--format",
+            "opesel",
+            "--dataset",
+            &val,
+        ],
+    );
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("maps 3 features to 2 actions"), "{err}");
+    std::fs::write(&path, b"not a network").unwrap();
+    let out = cli(
+        &url,
+        &[
+            "policy",
+            "upload",
+            path.to_str().unwrap(),
+            "--format",
+            "opesel",
+        ],
+    );
+    assert_eq!(out.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("not an opesel network"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
+    let spec = serde_json::json!({
+        "name": "cohort",
+        "training_dataset": train,
+        "validation_dataset": val,
+        "candidates": {"type": "uploaded", "policies": policies},
+        "selection": {"stage1": "wis", "stage2": "fqe", "alpha": 1, "horizon": 3},
+        "behavior": "logged",
+        "networks": {"auxiliary_hidden": [8], "auxiliary_max_epochs": 3, "patience": 2},
+        "seed": 5,
+    });
+    let spec_path = dir.path().join("spec.json");
+    std::fs::write(&spec_path, spec.to_string()).unwrap();
+    let id = stdout_of(&cli(
+        &url,
+        &["study", "submit", spec_path.to_str().unwrap()],
+    ));
+    let watch = cli(&url, &["study", "watch", &id, "--timeout", "120"]);
+    assert!(
+        watch.status.success(),
+        "watch: {}",
+        String::from_utf8_lossy(&watch.stderr)
+    );
+    let report: StudyReport =
+        serde_json::from_str(&stdout_of(&cli(&url, &["study", "report", &id, "--json"]))).unwrap();
+    assert_eq!(report.state, StudyState::Completed);
+    assert_eq!(report.behavior, BehaviorSource::Logged);
+    for c in &report.candidates {
+        let wis = c.scores[&Estimator::Wis];
+        // Rewards are ±1 at the end of 3–5 blocks: every WIS value lies in [−1, 1].
+        assert!((-1.0..=1.0).contains(&wis), "{c:?}");
+    }
+    assert!(report.chosen.is_some());
+    let text = stdout_of(&cli(&url, &["study", "report", &id]));
+    assert!(
+        text.contains("Behaviour policy in WIS/WDR: the propensities logged"),
+        "{text}"
+    );
+}
