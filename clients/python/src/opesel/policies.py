@@ -1,0 +1,162 @@
+"""Candidate policies as the artifact bytes the coordinator's workers read.
+
+Policies are uploaded as content-addressed artifacts (``PUT /v1/artifacts/{sha256}``) and
+named in a study spec by that hash. The format must match the study's ``approximator``:
+
+- **tabular**: ``opesel.tabular_greedy_policy.v1`` JSON, the greedy action of every discrete
+  state (:meth:`Policy.from_actions`, or :meth:`Policy.from_probabilities` for a table whose
+  rows are one-hot);
+- **neural**: opesel's own network bytes (``ope::nn``: magic ``OPNN``, version 1, the layer
+  widths, float32 parameters, an FNV-1a 64 checksum), a ReLU MLP from features to one Q-value
+  (or logit) per action whose greedy action is the policy (:meth:`Policy.from_layers`, or
+  :meth:`Policy.from_torch` for a PyTorch ``nn.Sequential`` of ``Linear`` and ``ReLU``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import struct
+from dataclasses import dataclass
+from typing import Literal, Sequence, Tuple
+
+import numpy as np
+
+from .errors import DataError
+
+TABULAR_GREEDY_POLICY_FORMAT = "opesel.tabular_greedy_policy.v1"
+MODEL_MAGIC = b"OPNN"
+MODEL_FORMAT_VERSION = 1
+
+
+def _fnv1a64(data: bytes) -> int:
+    h = 0xCBF29CE484222325
+    for b in data:
+        h ^= b
+        h = (h * 0x100000001B3) & 0xFFFFFFFFFFFFFFFF
+    return h
+
+
+@dataclass(frozen=True)
+class Policy:
+    """A policy artifact: its bytes and the approximator whose studies can use it."""
+
+    data: bytes
+    approximator: Literal["tabular", "neural"]
+
+    @property
+    def sha256(self) -> str:
+        """The artifact's hash, under which it is uploaded and named in a study spec."""
+        return hashlib.sha256(self.data).hexdigest()
+
+    @classmethod
+    def from_actions(cls, actions, n_actions: int) -> "Policy":
+        """The deterministic tabular policy taking ``actions[s]`` in discrete state ``s``."""
+        a = np.asarray(actions)
+        if a.ndim != 1 or a.size == 0:
+            raise DataError(f"actions must be a non-empty 1-d array, got shape {a.shape}", "actions")
+        if a.dtype.kind == "f" and np.all(np.isfinite(a)) and np.all(a == np.round(a)):
+            a = a.astype(np.int64)
+        if a.dtype.kind not in "iu":
+            raise DataError(f"actions must be integers, got dtype {a.dtype}", "actions")
+        if not isinstance(n_actions, (int, np.integer)) or n_actions < 1:
+            raise DataError(f"n_actions must be a positive integer, got {n_actions!r}", "n_actions")
+        bad = (a < 0) | (a >= n_actions)
+        if bad.any():
+            s = int(np.argmax(bad))
+            raise DataError(f"action {a[s]} of state {s} is not in 0..{n_actions}", f"actions[{s}]")
+        body = {
+            "format": TABULAR_GREEDY_POLICY_FORMAT,
+            "n_states": int(a.size),
+            "n_actions": int(n_actions),
+            "actions": [int(x) for x in a.tolist()],
+        }
+        return cls(json.dumps(body, separators=(",", ":")).encode(), "tabular")
+
+    @classmethod
+    def from_probabilities(cls, probs) -> "Policy":
+        """A tabular policy from an action-probability table of shape (n_states, n_actions).
+
+        The coordinator evaluates tabular candidates as deterministic today, so every row
+        must be one-hot (a stochastic row is refused rather than silently made greedy).
+        """
+        p = np.asarray(probs, dtype=np.float64)
+        if p.ndim != 2 or p.shape[0] == 0 or p.shape[1] == 0:
+            raise DataError(f"probabilities must have shape (n_states, n_actions), got {p.shape}", "probs")
+        if not np.all(np.isfinite(p)) or np.any(p < 0):
+            s = int(np.argmax((~np.isfinite(p) | (p < 0)).any(axis=1)))
+            raise DataError("probabilities must be finite and non-negative", f"probs[{s}]")
+        sums = p.sum(axis=1)
+        off = np.abs(sums - 1.0) > 1e-6
+        if off.any():
+            s = int(np.argmax(off))
+            raise DataError(f"row {s} sums to {sums[s]}, not 1", f"probs[{s}]")
+        greedy = p.argmax(axis=1)
+        stochastic = p.max(axis=1) < 1.0 - 1e-6
+        if stochastic.any():
+            s = int(np.argmax(stochastic))
+            raise DataError(
+                f"row {s} is stochastic; this coordinator accepts deterministic (one-hot) tables only",
+                f"probs[{s}]",
+            )
+        return cls.from_actions(greedy, p.shape[1])
+
+    @classmethod
+    def from_layers(cls, layers: Sequence[Tuple[np.ndarray, np.ndarray]]) -> "Policy":
+        """A neural policy from its dense layers ``[(W, b), …]``, input first; ReLU between
+        layers, linear output, one output per action (the greedy action is the policy).
+        ``W`` has PyTorch's ``nn.Linear`` shape (out, in)."""
+        if not layers:
+            raise DataError("a network needs at least one layer", "layers")
+        widths = []
+        params = []
+        for i, (w, b) in enumerate(layers):
+            w = np.asarray(w, dtype=np.float32)
+            b = np.asarray(b, dtype=np.float32)
+            if w.ndim != 2 or b.shape != (w.shape[0],):
+                raise DataError(f"layer {i}: weight (out, in) and bias (out,) expected, got {w.shape} and {b.shape}", f"layers[{i}]")
+            if widths and widths[-1] != w.shape[1]:
+                raise DataError(f"layer {i} takes {w.shape[1]} inputs, the previous layer gives {widths[-1]}", f"layers[{i}]")
+            if not (np.all(np.isfinite(w)) and np.all(np.isfinite(b))):
+                raise DataError(f"layer {i} has a non-finite parameter", f"layers[{i}]")
+            if not widths:
+                widths.append(w.shape[1])
+            widths.append(w.shape[0])
+            # ope::nn stores each layer's weights as an (in × out) row-major block, then biases.
+            params.append(np.ascontiguousarray(w.T).reshape(-1))
+            params.append(b)
+        out = bytearray(MODEL_MAGIC)
+        out += struct.pack("<II", MODEL_FORMAT_VERSION, len(widths))
+        out += struct.pack(f"<{len(widths)}I", *widths)
+        out += np.concatenate(params).astype("<f4").tobytes()
+        out += struct.pack("<Q", _fnv1a64(bytes(out)))
+        return cls(bytes(out), "neural")
+
+    @classmethod
+    def from_torch(cls, module) -> "Policy":
+        """A neural policy from a PyTorch ``nn.Sequential`` of ``nn.Linear`` layers with
+        ``nn.ReLU`` between them (the torch extra). Anything else is refused, naming the
+        layer, since the worker could not run it."""
+        try:
+            import torch.nn as nn
+        except ImportError:  # pragma: no cover - depends on the environment
+            raise ImportError("Policy.from_torch needs PyTorch: pip install 'opesel[torch]'") from None
+        mods = list(module.children()) if isinstance(module, nn.Sequential) else [module]
+        layers = []
+        expect_linear = True
+        for i, m in enumerate(mods):
+            if isinstance(m, nn.Linear) and expect_linear:
+                w = m.weight.detach().cpu().numpy()
+                b = m.bias.detach().cpu().numpy() if m.bias is not None else np.zeros(w.shape[0], np.float32)
+                layers.append((w, b))
+                expect_linear = False
+            elif isinstance(m, nn.ReLU) and not expect_linear and i != len(mods) - 1:
+                expect_linear = True
+            else:
+                raise DataError(
+                    f"layer {i} ({type(m).__name__}) is not supported: only Linear layers with ReLU between them",
+                    f"module[{i}]",
+                )
+        if expect_linear:
+            raise DataError("the module must end with a Linear layer", "module")
+        return cls.from_layers(layers)
