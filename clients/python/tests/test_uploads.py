@@ -217,3 +217,17 @@ def test_torch_sequential_converts_like_its_layers():
     assert opesel.Policy.from_torch(net).data == opesel.Policy.from_layers(layers).data
     with pytest.raises(opesel.DataError, match="Tanh"):
         opesel.Policy.from_torch(torch.nn.Sequential(torch.nn.Linear(21, 6), torch.nn.Tanh(), torch.nn.Linear(6, 8)))
+
+
+def test_values_reach_the_coordinator_bit_for_bit(client):
+    """float32 features (extremes, subnormals, negative zero) and float64 rewards survive the
+    upload exactly, and the same values give the same id whatever their source."""
+    f32 = np.finfo(np.float32)
+    feats = np.array([[f32.max, -f32.max], [f32.tiny, 1e-45], [-0.0, 1 / 3], [0.1, 123456.789]], np.float32)
+    rewards = np.array([0.1 + 0.2, -1e-300, 1 / 3, 0.0])
+    up = client.upload_arrays(observations=feats, actions=[0, 1, 0, 1], rewards=rewards, timeouts=[0, 0, 0, 1], gamma=1.0)
+    back = client.download_dataset(up.id)
+    np.testing.assert_array_equal(back.features.view(np.uint32), feats.view(np.uint32))
+    np.testing.assert_array_equal(back.rewards.view(np.uint64), rewards.view(np.uint64))
+    again = client.upload_dataframe(back.to_dataframe(), gamma=1.0, n_actions=2, step="step", end="end")
+    assert (again.id, again.created) == (up.id, False)

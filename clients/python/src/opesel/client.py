@@ -191,12 +191,13 @@ class Client:
     # --- datasets -------------------------------------------------------------------------
 
     def upload_dataset(self, dataset: Union[Dataset, Dict[str, Any], bytes]) -> DatasetInfo:
-        """Uploads a dataset (a :class:`Dataset`, its canonical dict, or canonical JSON bytes);
-        uploads are idempotent (``created`` is False when it was stored already)."""
+        """Uploads a dataset (a :class:`Dataset`, or canonical JSON as a dict or bytes, sent
+        as given: the coordinator validates it); uploads are idempotent (``created`` is False
+        when it was stored already)."""
         if isinstance(dataset, Dataset):
             body = dataset.to_json_bytes()
         elif isinstance(dataset, dict):
-            body = Dataset(dataset).to_json_bytes()
+            body = json.dumps(dataset, separators=(",", ":"), allow_nan=False).encode()
         elif isinstance(dataset, (bytes, bytearray)):
             body = bytes(dataset)
         else:

@@ -10,8 +10,9 @@ episode stopped at, reward 0). The coordinator validates every upload again and 
 offending step; the checks here catch what a conversion gets wrong before the bytes travel,
 naming the DataFrame row or array index instead.
 
-Features are sent as float32 values and rewards as float64, exactly: the same data always give
-the same bytes and so the same dataset id.
+A :class:`Dataset` keeps its steps as columns (numpy arrays), so large exports convert and
+serialise without a Python object per value. Features are float32 and rewards float64: the
+same data always give the same canonical bytes on the coordinator and so the same dataset id.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Union
+from typing import Any, Callable, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 
@@ -28,76 +29,122 @@ from .errors import DataError
 
 SCHEMA_VERSION = 1
 
+#: Rows serialised per chunk by ``to_json_bytes`` (bounds the temporary Python objects).
+_CHUNK = 20_000
+
 _FEATURE_COLUMN = re.compile(r"^f(\d+)$")
 
-
-def _finite(values: np.ndarray, what: str, where) -> None:
-    bad = ~np.isfinite(values)
-    if bad.any():
-        i = int(np.argmax(bad.reshape(len(values), -1).any(axis=1))) if values.ndim > 1 else int(np.argmax(bad))
-        raise DataError(f"{what} is missing or not finite", where(i))
-
-
-def _missing(v) -> bool:
-    """None, NaN, or pandas' NA/NaT."""
-    if v is None or type(v).__name__ in ("NAType", "NaTType"):
-        return True
-    return isinstance(v, float) and v != v
-
-
-def _as_int_column(values: np.ndarray, what: str, where, allow_missing: bool = False):
-    """Integers (or None where missing, when allowed) from a numeric or object column."""
-    out: List[Optional[int]] = []
-    for i, v in enumerate(values.tolist()):
-        if _missing(v):
-            if not allow_missing:
-                raise DataError(f"{what} is missing", where(i))
-            out.append(None)
-            continue
-        try:
-            ok = not isinstance(v, bool) and float(v).is_integer() and float(v) >= 0
-        except (TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise DataError(f"{what} must be a non-negative integer, got {v!r}", where(i))
-        out.append(int(float(v)))
-    return out
+#: ``actions`` / ``states`` value meaning "none" (an exit step's action, a step without state).
+NONE = -1
 
 
 @dataclass
 class Dataset:
-    """A dataset in the canonical format, ready to upload (``Client.upload_dataset``)."""
+    """A dataset in the canonical format, held as columns, ready to upload
+    (``Client.upload_dataset``). Build one with :meth:`from_dataframe`, :meth:`from_arrays`
+    or :meth:`from_file`."""
 
-    #: The canonical JSON object.
-    data: Dict[str, Any]
+    feature_dim: int
+    n_actions: int
+    gamma: float
+    n_states: Optional[int]
+    #: (N, feature_dim) float32, the steps of every episode in order.
+    features: np.ndarray
+    #: (N,) int64, :data:`NONE` on an action-less final step.
+    actions: np.ndarray
+    #: (N,) float64.
+    rewards: np.ndarray
+    #: (N,) int64 discrete states (:data:`NONE` where a step has none), or None.
+    states: Optional[np.ndarray]
+    #: (E,) int64 episode ids.
+    episode_ids: np.ndarray
+    #: (E + 1,) offsets: episode e is rows ``episode_starts[e]:episode_starts[e + 1]``.
+    episode_starts: np.ndarray
+    #: (E,) bool: True for ``terminated``, False for ``truncated``.
+    terminated: np.ndarray
 
     @property
-    def n_actions(self) -> int:
-        return self.data["n_actions"]
-
-    @property
-    def feature_dim(self) -> int:
-        return self.data["feature_dim"]
-
-    @property
-    def n_states(self) -> Optional[int]:
-        return self.data.get("n_states")
-
-    @property
-    def gamma(self) -> float:
-        return self.data["gamma"]
-
-    @property
-    def episodes(self) -> List[Dict[str, Any]]:
-        return self.data["episodes"]
+    def n_episodes(self) -> int:
+        return len(self.episode_ids)
 
     @property
     def n_steps(self) -> int:
-        return sum(len(e["steps"]) for e in self.episodes)
+        return len(self.rewards)
+
+    @property
+    def episodes(self) -> List[Dict[str, Any]]:
+        """The episodes as canonical JSON objects (for inspection; built on each call)."""
+        feats = self.features.astype(np.float64).tolist()
+        acts = self.actions.tolist()
+        rews = self.rewards.tolist()
+        sts = self.states.tolist() if self.states is not None else None
+        out = []
+        for e in range(self.n_episodes):
+            steps = []
+            for i in range(int(self.episode_starts[e]), int(self.episode_starts[e + 1])):
+                s: Dict[str, Any] = {"features": feats[i]}
+                if sts is not None and sts[i] != NONE:
+                    s["state"] = sts[i]
+                if acts[i] != NONE:
+                    s["action"] = acts[i]
+                s["reward"] = rews[i]
+                steps.append(s)
+            out.append({"id": int(self.episode_ids[e]), "end": "terminated" if self.terminated[e] else "truncated",
+                        "steps": steps})
+        return out
+
+    # --- JSON -----------------------------------------------------------------------------
+
+    def _header(self) -> Dict[str, Any]:
+        h: Dict[str, Any] = {
+            "schema_version": SCHEMA_VERSION,
+            "feature_dim": int(self.feature_dim),
+            "n_actions": int(self.n_actions),
+            "gamma": float(self.gamma),
+        }
+        if self.n_states is not None:
+            h["n_states"] = int(self.n_states)
+        return h
 
     def to_json_bytes(self) -> bytes:
-        """Compact JSON, as uploaded."""
-        return json.dumps(self.data, separators=(",", ":"), allow_nan=False).encode()
+        """Compact canonical JSON, as uploaded. Features are written with 9 significant
+        digits, which read back as float32 give exactly the stored values; rewards in their
+        shortest exact form."""
+        head = json.dumps(self._header(), separators=(",", ":"))[:-1]
+        out = [head.encode(), b',"episodes":[']
+        feat_fmt = '{"features":[' + ",".join(["%.9g"] * self.feature_dim) + "]"
+        # One format per step, by which optional fields it has: (state?, action?).
+        templates = {
+            (False, False): feat_fmt + ',"reward":%r}',
+            (False, True): feat_fmt + ',"action":%d,"reward":%r}',
+            (True, False): feat_fmt + ',"state":%d,"reward":%r}',
+            (True, True): feat_fmt + ',"state":%d,"action":%d,"reward":%r}',
+        }
+        starts = set(self.episode_starts[:-1].tolist())
+        headers = [
+            ("]}," if e else "") + f'{{"id":{i},"end":"{"terminated" if t else "truncated"}","steps":['
+            for e, (i, t) in enumerate(zip(self.episode_ids.tolist(), self.terminated.tolist()))
+        ]
+        e = 0
+        for lo in range(0, self.n_steps, _CHUNK):
+            hi = min(lo + _CHUNK, self.n_steps)
+            feats = self.features[lo:hi].astype(np.float64).tolist()
+            acts = self.actions[lo:hi].tolist()
+            rews = self.rewards[lo:hi].tolist()
+            sts = self.states[lo:hi].tolist() if self.states is not None else [NONE] * (hi - lo)
+            parts: List[str] = []
+            for k in range(hi - lo):
+                if lo + k in starts:  # episodes are never empty
+                    parts.append(headers[e])
+                    e += 1
+                else:
+                    parts.append(",")
+                a, st = acts[k], sts[k]
+                extra = tuple(v for v in (st, a) if v != NONE)
+                parts.append(templates[(st != NONE, a != NONE)] % (*feats[k], *extra, rews[k]))
+            out.append("".join(parts).encode())
+        out.append(b"]}]}")
+        return b"".join(out)
 
     @classmethod
     def from_json_bytes(cls, raw: bytes) -> "Dataset":
@@ -106,11 +153,33 @@ class Dataset:
             data = json.loads(raw)
         except ValueError as e:
             raise DataError(f"not JSON: {e}") from None
+        return cls.from_canonical(data)
+
+    @classmethod
+    def from_canonical(cls, data: Dict[str, Any]) -> "Dataset":
+        """From the canonical JSON object (a dict)."""
         if not isinstance(data, dict) or data.get("schema_version") != SCHEMA_VERSION:
-            raise DataError(
-                f"not a canonical dataset (schema_version {SCHEMA_VERSION} expected)", "schema_version"
+            raise DataError(f"not a canonical dataset (schema_version {SCHEMA_VERSION} expected)", "schema_version")
+        try:
+            episodes = data["episodes"]
+            steps = [s for ep in episodes for s in ep["steps"]]
+            lengths = [len(ep["steps"]) for ep in episodes]
+            n_states = data.get("n_states")
+            return cls._assemble(
+                features=np.array([s["features"] for s in steps], dtype=np.float64).reshape(len(steps), data["feature_dim"]),
+                actions=np.array([s.get("action", NONE) for s in steps], dtype=np.int64),
+                rewards=np.array([s["reward"] for s in steps], dtype=np.float64),
+                states=np.array([s.get("state", NONE) for s in steps], dtype=np.int64) if n_states is not None else None,
+                episode_ids=np.array([ep["id"] for ep in episodes], dtype=np.int64),
+                episode_starts=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
+                ends=[ep["end"] for ep in episodes],
+                gamma=data["gamma"],
+                n_actions=data["n_actions"],
+                n_states=n_states,
+                where=lambda i, col: f"step {i}, {col}",
             )
-        return cls(data)
+        except (KeyError, TypeError, ValueError) as e:
+            raise DataError(f"not a canonical dataset: {e}") from None
 
     # --- builders ---------------------------------------------------------------------------
 
@@ -133,7 +202,8 @@ class Dataset:
         """One row per step; the mapping names the columns, every other column is ignored.
 
         - ``episode``: episode id column (non-negative integers are kept as ids; any other
-          values are numbered 0, 1, … in order of first appearance);
+          values are numbered 0, 1, … in order of first appearance); episodes are kept in
+          order of their first row;
         - ``step``: optional step index within the episode; when given, rows are ordered by
           it and it must run 0, 1, 2, …; otherwise the DataFrame's row order is the time order
           and each episode's rows must be contiguous;
@@ -150,6 +220,8 @@ class Dataset:
 
         Missing values are refused with the row (the DataFrame's index label) and column.
         """
+        import pandas as pd
+
         columns = list(df.columns)
         for role, col in (("episode", episode), ("action", action), ("reward", reward)):
             if col not in columns:
@@ -158,71 +230,62 @@ class Dataset:
             if col is not None and col not in columns:
                 raise DataError(f"no column {col!r} for the {role}", role)
         feature_cols = _feature_columns(columns, features)
-        labels = list(df.index)
+        labels = df.index
 
-        def row(i: int) -> str:
-            return f"row {labels[i]!r}"
+        def at(col: str, order=None) -> Callable[[int], str]:
+            return lambda i: f"row {labels[int(order[i]) if order is not None else i]!r}, column {col!r}"
 
-        ep_raw = df[episode].to_numpy()
-        missing = [i for i, v in enumerate(ep_raw.tolist()) if _missing(v)]
-        if missing:
-            raise DataError("episode is missing", f"{row(missing[0])}, column {episode!r}")
-        # Ordering: by first appearance of the episode, then by step (stable).
-        first_seen: Dict[Any, int] = {}
-        for i, v in enumerate(ep_raw.tolist()):
-            first_seen.setdefault(v, i)
-        ep_rank = np.array([first_seen[v] for v in ep_raw.tolist()])
+        codes, uniques = pd.factorize(df[episode], sort=False)
+        if (codes < 0).any():
+            raise DataError("episode is missing", at(episode)(int(np.argmax(codes < 0))))
         if step is not None:
-            steps = np.array(_as_int_column(df[step].to_numpy(), f"column {step!r}", lambda i: row(i)))
-            order = np.lexsort((steps, ep_rank))
+            steps = _int_column(df[step], at(step), allow_missing=False)
+            order = np.lexsort((steps, codes))
         else:
-            order = np.argsort(ep_rank, kind="stable")
-            if np.any(order != np.arange(len(order))):
-                i = int(np.argmax(order != np.arange(len(order))))
+            order = np.argsort(codes, kind="stable")
+            moved = order != np.arange(len(order))
+            if moved.any():
+                i = int(order[int(np.argmax(moved))])
                 raise DataError(
-                    f"the rows of episode {ep_raw[order[i]]!r} are not contiguous (give step= to order them)",
-                    row(int(order[i])),
+                    f"the rows of episode {df[episode].iloc[i]!r} are not contiguous (give step= to order them)",
+                    at(episode)(i),
                 )
-        def at(col: str):
-            return lambda i: f"{row(int(order[i]))}, column {col!r}"
-
+        codes = codes[order]
+        starts = np.flatnonzero(np.r_[True, codes[1:] != codes[:-1]]) if len(codes) else np.zeros(0, np.int64)
+        episode_starts = np.r_[starts, len(codes)].astype(np.int64)
+        if step is not None:
+            steps = steps[order]
+            expected = np.arange(len(codes)) - np.repeat(starts, np.diff(episode_starts))
+            wrong = steps != expected
+            if wrong.any():
+                i = int(np.argmax(wrong))
+                raise DataError(
+                    f"step {steps[i]} where step {expected[i]} belongs (steps of an episode run 0, 1, 2, …)",
+                    at(step, order)(i),
+                )
         x = _numeric(df, feature_cols, "feature")[order]
         bad = ~np.isfinite(x)
         if bad.any():
             r, c = np.argwhere(bad)[0]
-            raise DataError("feature is missing or not finite", at(feature_cols[c])(r))
-        r_vals = _numeric(df, [reward], "reward")[order, 0]
-        _finite(r_vals, "reward", at(reward))
-        acts = _as_int_column(df[action].to_numpy(dtype=object)[order], "action", at(action), allow_missing=True)
-        states = (
-            _as_int_column(df[state].to_numpy(dtype=object)[order], "state", at(state), allow_missing=True)
-            if state is not None
-            else None
-        )
-        ends = df[end].to_numpy(dtype=object)[order].tolist() if end is not None else None
-        if step is not None:
-            steps = steps[order]
-        ep_sorted = ep_raw[order].tolist()
-        # Non-negative integer ids are kept (also when pandas made the column float); any
-        # other ids are numbered in order of first appearance.
-        int_ids = all(
-            isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and float(v).is_integer() and v >= 0
-            for v in first_seen
-        )
+            raise DataError("feature is missing or not finite", at(feature_cols[c], order)(r))
+        rewards = _numeric(df, [reward], "reward")[order, 0]
+        acts = _int_column(df[action].iloc[order], at(action, order), allow_missing=True)
+        states = _int_column(df[state].iloc[order], at(state, order), allow_missing=True) if state is not None else None
+        ends = df[end].iloc[order].tolist() if end is not None else None
+        ids = _episode_ids(uniques)
+        col_of = {"action": action, "reward": reward, "state": state or "state", "end": end or "end"}
         return cls._assemble(
-            episode_keys=ep_sorted,
-            ids=(lambda k: int(k)) if int_ids else {k: n for n, k in enumerate(first_seen)}.__getitem__,
             features=x,
             actions=acts,
-            rewards=r_vals,
+            rewards=rewards,
             states=states,
+            episode_ids=ids,
+            episode_starts=episode_starts,
             ends=ends,
-            steps=steps if step is not None else None,
             gamma=gamma,
             n_actions=n_actions,
             n_states=n_states,
-            where=lambda i, col: at(col)(i),
-            columns={"action": action, "end": end or "end", "step": step or "step", "state": state or "state"},
+            where=lambda i, col: at(col_of.get(col, col), order)(i),
         )
 
     @classmethod
@@ -257,82 +320,69 @@ class Dataset:
         if obs.ndim != 2:
             raise DataError(f"observations must have shape (N, d), got {obs.shape}", "observations")
         n = obs.shape[0]
+        if n == 0:
+            raise DataError("no transitions", "observations")
 
-        def flat(a, name, dtype=np.float64):
+        def flat(a, name):
             a = np.asarray(a)
             if a.ndim == 2 and a.shape[1] == 1:
                 a = a[:, 0]
             if a.shape != (n,):
                 raise DataError(f"{name} must have shape ({n},), got {a.shape}", name)
-            return a.astype(dtype) if dtype is not None else a
+            return a
 
-        def index(name):
-            return lambda i, col=None: f"{name}[{i}]"
+        bad = ~np.isfinite(obs).all(axis=1)
+        if bad.any():
+            raise DataError("observation is not finite", f"observations[{int(np.argmax(bad))}]")
+        act = _int_array(flat(actions, "actions"), "actions")
+        rew = flat(rewards, "rewards").astype(np.float64)
+        term = flat(terminals, "terminals").astype(bool) if terminals is not None else np.zeros(n, bool)
+        tout = flat(timeouts, "timeouts").astype(bool) if timeouts is not None else np.zeros(n, bool)
+        st = _int_array(flat(states, "states"), "states") if states is not None else None
+        if st is not None and term.any() and terminal_state is None:
+            raise DataError("terminated episodes need terminal_state= (the state of their final step)", "terminal_state")
+        last = np.flatnonzero(term | tout)
+        if len(last) == 0 or last[-1] != n - 1:
+            last = np.append(last, n - 1)
+        first = np.r_[0, last[:-1] + 1]
+        # Row i of the dataset is transition source[i]; each terminated episode gets one extra
+        # row (source = its last transition) marked as an exit step.
+        ended = term[last]
+        lengths = last - first + 1 + ended
+        episode_starts = np.r_[0, np.cumsum(lengths)].astype(np.int64)
+        total = int(episode_starts[-1])
+        exit_rows = episode_starts[1:][ended] - 1
+        is_exit = np.zeros(total, bool)
+        is_exit[exit_rows] = True
+        source = np.empty(total, np.int64)
+        source[~is_exit] = np.arange(n)
+        source[is_exit] = last[ended]
+        actions_out = act[source]
+        actions_out[is_exit] = NONE
+        rewards_out = rew[source]
+        rewards_out[is_exit] = 0.0
+        states_out = None
+        if st is not None:
+            states_out = st[source]
+            states_out[is_exit] = terminal_state
+        names = {"action": "actions", "reward": "rewards", "state": "states", "end": "terminals"}
 
-        _finite(obs, "observation", index("observations"))
-        act = flat(actions, "actions", None)
-        if act.dtype.kind == "f":
-            if not np.all(np.isfinite(act)) or not np.all(act == np.round(act)):
-                i = int(np.argmax(~np.isfinite(act) | (act != np.round(act))))
-                raise DataError(f"actions must be integers (discrete actions), got {act[i]!r}", f"actions[{i}]")
-        elif act.dtype.kind not in "iu":
-            raise DataError(f"actions must be integers, got dtype {act.dtype}", "actions")
-        if np.any(act < 0):
-            i = int(np.argmax(act < 0))
-            raise DataError(f"action {act[i]} is negative", f"actions[{i}]")
-        act = act.astype(np.int64)
-        rew = flat(rewards, "rewards")
-        _finite(rew, "reward", index("rewards"))
-        term = flat(terminals, "terminals", bool) if terminals is not None else np.zeros(n, bool)
-        tout = flat(timeouts, "timeouts", bool) if timeouts is not None else np.zeros(n, bool)
-        st = None
-        if states is not None:
-            st = flat(states, "states", None)
-            if st.dtype.kind not in "iu" or np.any(st < 0):
-                raise DataError("states must be non-negative integers", "states")
-            if term.any() and terminal_state is None:
-                raise DataError("terminated episodes need terminal_state= (the state of their final step)", "terminal_state")
-        if n == 0:
-            raise DataError("no transitions", "observations")
-        ends_at = np.flatnonzero(term | tout)
-        if len(ends_at) == 0 or ends_at[-1] != n - 1:
-            ends_at = np.append(ends_at, n - 1)
-        features, acts, rws, sts, keys, ends, source = [], [], [], [], [], [], []
-        start = 0
-        for e, last in enumerate(ends_at.tolist()):
-            for i in range(start, last + 1):
-                features.append(obs[i])
-                acts.append(int(act[i]))
-                rws.append(rew[i])
-                sts.append(None if st is None else int(st[i]))
-                keys.append(e)
-                ends.append(None)
-                source.append(i)
-            if term[last]:
-                features.append(obs[last])
-                acts.append(None)
-                rws.append(0.0)
-                sts.append(None if st is None else int(terminal_state))
-                keys.append(e)
-                ends.append("terminated")
-                source.append(None)
-            else:
-                ends[-1] = "truncated"
-            start = last + 1
+        def where(i: int, col: str) -> str:
+            name = names.get(col, col)
+            return f"{name}[{source[i]}]" + (" (the final step after it)" if is_exit[i] else "")
+
         return cls._assemble(
-            episode_keys=keys,
-            ids=int,
-            features=np.array(features),
-            actions=acts,
-            rewards=np.array(rws),
-            states=sts if st is not None else None,
-            ends=ends,
-            steps=None,
+            features=obs[source],
+            actions=actions_out,
+            rewards=rewards_out,
+            states=states_out,
+            episode_ids=np.arange(len(last), dtype=np.int64),
+            episode_starts=episode_starts,
+            ends=["terminated" if t else "truncated" for t in ended.tolist()],
             gamma=gamma,
             n_actions=n_actions,
             n_states=n_states,
-            where=lambda i, col: f"{col}[{source[i]}]" if source[i] is not None else f"{col}: the final step after transition {source[i - 1]}",
-            columns={"action": "actions", "end": "terminals", "step": "step", "state": "states"},
+            where=where,
         )
 
     @classmethod
@@ -350,11 +400,9 @@ class Dataset:
             import pandas as pd
 
             df = pd.read_csv(p) if ext == ".csv" else pd.read_parquet(p)
-            if ext == ".csv":
-                cols = set(df.columns)
-                options.setdefault("step", "step" if "step" in cols else None)
-                options.setdefault("state", "state" if "state" in cols else None)
-                options.setdefault("end", "end" if "end" in cols else None)
+            cols = set(df.columns)
+            for name in ("step", "state", "end"):
+                options.setdefault(name, name if name in cols else None)
             return cls.from_dataframe(df, **options)
         if ext == ".npz":
             with np.load(p, allow_pickle=False) as z:
@@ -362,134 +410,192 @@ class Dataset:
                 missing = {"observations", "actions", "rewards"} - names
                 if missing:
                     raise DataError(f"{p.name} lacks the arrays {sorted(missing)}", str(p))
-                arrays = {k: z[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts", "states") if k in names}
+                arrays = {k: z[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts", "states")
+                          if k in names}
             return cls.from_arrays(**arrays, **options)
         raise DataError(f"{p.name}: unknown extension {ext!r} (json, csv, parquet or npz)", str(p))
 
     def to_dataframe(self):
         """One row per step: ``episode, step, action, reward, f0…, state, end`` (opesel's CSV
-        columns; ``end`` on each episode's last row)."""
+        columns; ``action`` and ``state`` are nullable integers, ``end`` is set on each
+        episode's last row)."""
         import pandas as pd
 
-        rows: Dict[str, list] = {"episode": [], "step": [], "action": [], "reward": []}
-        feats: List[list] = []
-        states: List[Optional[int]] = []
-        ends: List[Optional[str]] = []
-        for ep in self.episodes:
-            n = len(ep["steps"])
-            for t, s in enumerate(ep["steps"]):
-                rows["episode"].append(ep["id"])
-                rows["step"].append(t)
-                rows["action"].append(s.get("action"))
-                rows["reward"].append(s["reward"])
-                feats.append(s["features"])
-                states.append(s.get("state"))
-                ends.append(ep["end"] if t == n - 1 else None)
-        df = pd.DataFrame(rows)
-        df["action"] = pd.array(df["action"].tolist(), dtype="Int64")
-        f = np.asarray(feats, dtype=np.float32).reshape(len(feats), self.feature_dim)
+        lengths = np.diff(self.episode_starts)
+        n = self.n_steps
+        step = np.arange(n) - np.repeat(self.episode_starts[:-1], lengths)
+        cols: Dict[str, Any] = {
+            "episode": np.repeat(self.episode_ids, lengths),
+            "step": step,
+            "action": pd.array(np.where(self.actions == NONE, 0, self.actions), dtype="Int64"),
+            "reward": self.rewards,
+        }
+        cols["action"][self.actions == NONE] = pd.NA
         for k in range(self.feature_dim):
-            df[f"f{k}"] = f[:, k]
-        if self.n_states is not None:
-            df["state"] = pd.array(states, dtype="Int64")
-        df["end"] = ends
-        return df
+            cols[f"f{k}"] = self.features[:, k]
+        if self.states is not None:
+            s = pd.array(np.where(self.states == NONE, 0, self.states), dtype="Int64")
+            s[self.states == NONE] = pd.NA
+            cols["state"] = s
+        end = np.full(n, None, dtype=object)
+        end[self.episode_starts[1:] - 1] = np.where(self.terminated, "terminated", "truncated")
+        cols["end"] = end
+        return pd.DataFrame(cols)
 
-    # --- the one place that builds episodes -------------------------------------------------
+    # --- the one place that checks a dataset ------------------------------------------------
 
     @classmethod
     def _assemble(
         cls,
         *,
-        episode_keys: list,
-        ids,
-        features: Optional[np.ndarray],
-        actions: List[Optional[int]],
+        features: np.ndarray,
+        actions: np.ndarray,
         rewards: np.ndarray,
-        states: Optional[List[Optional[int]]],
+        states: Optional[np.ndarray],
+        episode_ids: np.ndarray,
+        episode_starts: np.ndarray,
         ends: Optional[list],
-        steps,
         gamma: float,
         n_actions: Optional[int],
         n_states: Optional[int],
-        where,
-        columns: Dict[str, str],
+        where: Callable[[int, str], str],
     ) -> "Dataset":
-        n = len(episode_keys)
+        """Checks the invariants of the canonical format (the coordinator checks them again)
+        and builds the dataset; ``where(row, column)`` names a row for an error."""
+        n = len(rewards)
         if n == 0:
             raise DataError("no rows", "episodes")
-        if not (isinstance(gamma, (int, float)) and 0.0 <= gamma <= 1.0):
+        if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0.0 <= gamma <= 1.0:
             raise DataError(f"gamma must be in [0, 1], got {gamma!r}", "gamma")
-        if features is None or features.shape[1] == 0:
+        if features.ndim != 2 or features.shape[1] == 0:
             raise DataError("no feature columns", "features")
-        # float32 exactly, sent as the float64 equal to it (the shortest repr round-trips).
         f32 = features.astype(np.float32)
-        if not np.all(np.isfinite(f32)):
-            r, _ = np.argwhere(~np.isfinite(f32))[0]
-            raise DataError("feature overflows float32", where(int(r), "features"))
-        feat_rows = f32.astype(np.float64).tolist()
-        seen_actions = [a for a in actions if a is not None]
+        overflow = ~np.isfinite(f32).all(axis=1)
+        if overflow.any():
+            raise DataError("feature overflows float32", where(int(np.argmax(overflow)), "features"))
+        lengths = np.diff(episode_starts)
+        if len(lengths) == 0 or (lengths <= 0).any():
+            raise DataError("every episode needs at least one step", "episodes")
+        last_rows = episode_starts[1:] - 1
+        is_last = np.zeros(n, bool)
+        is_last[last_rows] = True
+        acted = actions != NONE
         if n_actions is None:
-            n_actions = (max(seen_actions) + 1) if seen_actions else 1
-        if states is not None and n_states is None:
-            seen_states = [s for s in states if s is not None]
-            n_states = (max(seen_states) + 1) if seen_states else None
-        episodes: List[Dict[str, Any]] = []
-        ids_seen = set()
-        i = 0
-        while i < n:
-            key = episode_keys[i]
-            j = i
-            while j + 1 < n and episode_keys[j + 1] == key:
-                j += 1
-            ep_id = ids(key)
-            if ep_id in ids_seen:
-                raise DataError(f"episode id {ep_id} appears twice", where(i, columns["action"]))
-            ids_seen.add(ep_id)
-            ep_steps = []
-            for t in range(i, j + 1):
-                if steps is not None and steps[t] != t - i:
-                    raise DataError(
-                        f"episode {key!r} has step {steps[t]} where step {t - i} belongs (steps run 0, 1, 2, …)",
-                        where(t, columns["step"]),
-                    )
-                a = actions[t]
-                if a is None and t != j:
-                    raise DataError("action is missing (only an episode's last row may have none)", where(t, columns["action"]))
-                if a is not None and a >= n_actions:
-                    raise DataError(f"action {a} is not below n_actions = {n_actions}", where(t, columns["action"]))
-                s: Dict[str, Any] = {"features": feat_rows[t]}
-                if states is not None and states[t] is not None:
-                    if n_states is not None and states[t] >= n_states:
-                        raise DataError(f"state {states[t]} is not below n_states = {n_states}", where(t, columns["state"]))
-                    s["state"] = states[t]
-                if a is not None:
-                    s["action"] = a
-                s["reward"] = float(rewards[t])
-                ep_steps.append(s)
-                if ends is not None and t != j and not _missing(ends[t]) and ends[t] != "":
-                    raise DataError("end is only allowed on an episode's last row", where(t, columns["end"]))
-            end_value = ends[j] if ends is not None else None
-            if _missing(end_value) or end_value == "":
-                end_value = "terminated" if actions[j] is None else "truncated"
-            if end_value not in ("terminated", "truncated"):
-                raise DataError(f"end must be 'terminated' or 'truncated', got {end_value!r}", where(j, columns["end"]))
-            if end_value == "truncated" and actions[j] is None and ep_steps[-1]["reward"] != 0.0:
-                raise DataError(
-                    "the final observation of a truncated episode must have reward 0", where(j, "reward")
-                )
-            episodes.append({"id": ep_id, "end": end_value, "steps": ep_steps})
-            i = j + 1
-        data: Dict[str, Any] = {
-            "schema_version": SCHEMA_VERSION,
-            "feature_dim": int(f32.shape[1]),
-            "n_actions": int(n_actions),
-            "gamma": float(gamma),
-        }
-        if n_states is not None:
-            data["n_states"] = int(n_states)
-        data["episodes"] = episodes
-        return cls(data)
+            n_actions = int(actions[acted].max()) + 1 if acted.any() else 1
+        if (~acted & ~is_last).any():
+            i = int(np.argmax(~acted & ~is_last))
+            raise DataError("action is missing (only an episode's last row may have none)", where(i, "action"))
+        high = acted & (actions >= n_actions)
+        if high.any():
+            i = int(np.argmax(high))
+            raise DataError(f"action {actions[i]} is not below n_actions = {n_actions}", where(i, "action"))
+        if states is not None:
+            has = states != NONE
+            if n_states is None:
+                n_states = int(states[has].max()) + 1 if has.any() else None
+            if n_states is not None:
+                high = has & (states >= n_states)
+                if high.any():
+                    i = int(np.argmax(high))
+                    raise DataError(f"state {states[i]} is not below n_states = {n_states}", where(i, "state"))
+            if n_states is None:
+                states = None
+        if ends is None:
+            terminated = ~acted[last_rows]
+        else:
+            ends_arr = np.array([_text(v) for v in ends], dtype=object)
+            if len(ends_arr) == n:
+                inner = (ends_arr != "") & ~is_last
+                if inner.any():
+                    i = int(np.argmax(inner))
+                    raise DataError("end is only allowed on an episode's last row", where(i, "end"))
+                ends_arr = ends_arr[last_rows]
+            terminated = np.empty(len(last_rows), bool)
+            for e, v in enumerate(ends_arr.tolist()):
+                if v == "":
+                    terminated[e] = not acted[last_rows[e]]
+                elif v in ("terminated", "truncated"):
+                    terminated[e] = v == "terminated"
+                else:
+                    raise DataError(f"end must be 'terminated' or 'truncated', got {v!r}", where(int(last_rows[e]), "end"))
+        exit_reward = ~terminated & ~acted[last_rows] & (rewards[last_rows] != 0.0)
+        if exit_reward.any():
+            i = int(last_rows[int(np.argmax(exit_reward))])
+            raise DataError("the final observation of a truncated episode must have reward 0", where(i, "reward"))
+        if len(np.unique(episode_ids)) != len(episode_ids):
+            raise DataError("episode ids repeat", "episode")
+        return cls(
+            feature_dim=int(f32.shape[1]),
+            n_actions=int(n_actions),
+            gamma=float(gamma),
+            n_states=int(n_states) if n_states is not None else None,
+            features=f32,
+            actions=actions.astype(np.int64),
+            rewards=rewards.astype(np.float64),
+            states=states.astype(np.int64) if states is not None else None,
+            episode_ids=episode_ids.astype(np.int64),
+            episode_starts=episode_starts.astype(np.int64),
+            terminated=np.asarray(terminated, bool),
+        )
+
+
+def _text(v) -> str:
+    return "" if _missing(v) else str(v)
+
+
+def _missing(v) -> bool:
+    """None, NaN, or pandas' NA/NaT."""
+    if v is None or type(v).__name__ in ("NAType", "NaTType"):
+        return True
+    return isinstance(v, float) and v != v
+
+
+def _int_column(series, where: Callable[[int], str], allow_missing: bool) -> np.ndarray:
+    """Non-negative integers from a column (:data:`NONE` where missing, when allowed)."""
+    import pandas as pd
+
+    missing = series.isna().to_numpy()
+    values = pd.to_numeric(series, errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
+    not_numeric = np.isnan(values) & ~missing
+    if not_numeric.any():
+        i = int(np.argmax(not_numeric))
+        raise DataError(f"must be a non-negative integer, got {series.iloc[i]!r}", where(i))
+    if missing.any() and not allow_missing:
+        raise DataError("is missing", where(int(np.argmax(missing))))
+    ok = missing | ((values >= 0) & (values == np.round(values)) & (values < 2**53))
+    if not ok.all():
+        i = int(np.argmax(~ok))
+        raise DataError(f"must be a non-negative integer, got {series.iloc[i]!r}", where(i))
+    out = np.where(missing, NONE, np.nan_to_num(values)).astype(np.int64)
+    return out
+
+
+def _int_array(a: np.ndarray, name: str) -> np.ndarray:
+    """Non-negative integers from an array (integer-valued floats accepted)."""
+    if a.dtype.kind == "f":
+        bad = ~np.isfinite(a) | (a != np.round(a))
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise DataError(f"must be integers (discrete values), got {a[i]!r}", f"{name}[{i}]")
+    elif a.dtype.kind not in "iub":
+        raise DataError(f"must be integers, got dtype {a.dtype}", name)
+    a = a.astype(np.int64)
+    if (a < 0).any():
+        i = int(np.argmax(a < 0))
+        raise DataError(f"{a[i]} is negative", f"{name}[{i}]")
+    return a
+
+
+def _episode_ids(uniques) -> np.ndarray:
+    """Non-negative integer ids are kept (also when pandas made the column float); any other
+    ids are numbered in order of first appearance."""
+    vals = list(uniques)
+    if all(
+        isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and float(v).is_integer() and v >= 0
+        for v in vals
+    ):
+        return np.array([int(v) for v in vals], dtype=np.int64)
+    return np.arange(len(vals), dtype=np.int64)
 
 
 def _numeric(df, cols: List[str], what: str) -> np.ndarray:
@@ -508,9 +614,7 @@ def _numeric(df, cols: List[str], what: str) -> np.ndarray:
 
 def _feature_columns(columns: List[str], features) -> List[str]:
     if features is None:
-        numbered = sorted(
-            ((int(m.group(1)), c) for c in columns if isinstance(c, str) and (m := _FEATURE_COLUMN.match(c))),
-        )
+        numbered = sorted((int(m.group(1)), c) for c in columns if isinstance(c, str) and (m := _FEATURE_COLUMN.match(c)))
         picked = [c for _, c in numbered]
         if not picked:
             raise DataError("no feature columns f0, f1, … (pass features= a list or a prefix)", "features")

@@ -146,11 +146,12 @@ def cost_vs_alpha(report: StudyReport):
             label="estimated from the measured mean stage-2 cost")
     all_k = report.compute.stage2_all_k_estimated_cpu_seconds
     if all_k is not None:
-        ax.axhline(all_k + s1, color="#7f7f7f", ls="--", lw=1, label=f"stage 2 on all K: {all_k + s1:.1f} CPU-s")
+        ax.axhline(all_k + s1, color="#7f7f7f", ls="--", lw=1, label=f"stage 2 on all K: {all_k + s1:.3g} CPU-s")
     if report.gate is not None:
         measured = s1 + report.compute.stage2_cpu_seconds
         ax.scatter([report.gate.alpha], [measured], s=120, facecolors="none", edgecolors="black",
-                   label=f"measured at α = {report.gate.alpha}: {measured:.1f} CPU-s")
+                   label=f"measured at α = {report.gate.alpha}: {measured:.3g} CPU-s")
+        ax.axvline(report.gate.alpha, color="#7f7f7f", ls=":", lw=1)
     ax.set_ylim(bottom=0.0)
     ax.set_title("Selection compute by α")
     ax.set_xlabel("α (candidates kept for stage 2)")
