@@ -87,6 +87,10 @@ def test_local_input_is_refused_with_row_and_column(client):
         opesel.Dataset.from_dataframe(df, gamma=0.9)
     with pytest.raises(opesel.DataError, match="no column 'reward_x'"):
         opesel.Dataset.from_dataframe(df, gamma=0.9, reward="reward_x")
+    twice = pd.DataFrame({"episode": [1, 1], "t": [4, 4], "action": [0, 1], "reward": [0.0] * 2, "f0": [0.0] * 2})
+    with pytest.raises(opesel.DataError, match="step 4 appears twice") as e:
+        opesel.Dataset.from_dataframe(twice, gamma=0.9, step="t")
+    assert e.value.field == "row 1, column 't'"
     interleaved = pd.DataFrame({"episode": [1, 2, 1], "action": [0, 1, 0], "reward": [0.0] * 3, "f0": [0.0] * 3})
     with pytest.raises(opesel.DataError, match="not contiguous"):
         opesel.Dataset.from_dataframe(interleaved, gamma=0.9)

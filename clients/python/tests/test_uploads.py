@@ -32,6 +32,7 @@ def test_a_dataframe_with_a_column_mapping_gives_back_the_same_dataset(client, s
     export = df.rename(columns={"episode": "icustay_id", "step": "bloc", "action": "treatment", "reward": "outcome",
                                 "state": "state_idx", "end": "discharge"})
     export = export.rename(columns={f"f{k}": f"x_{k:02d}" for k in range(info.feature_dim)})
+    export["bloc"] += 1  # exports count hours from 1
     export["propensity_unused"] = 0.125
     export["note"] = "kept out"
     # Steps of an episode in any order (`bloc` orders them); episodes in order of first row.

@@ -204,9 +204,10 @@ class Dataset:
         - ``episode``: episode id column (non-negative integers are kept as ids; any other
           values are numbered 0, 1, … in order of first appearance); episodes are kept in
           order of their first row;
-        - ``step``: optional step index within the episode; when given, rows are ordered by
-          it and it must run 0, 1, 2, …; otherwise the DataFrame's row order is the time order
-          and each episode's rows must be contiguous;
+        - ``step``: optional step index within the episode (any increasing numbers: an
+          export's ``bloc`` may start at 1); when given, rows are ordered by it; otherwise
+          the DataFrame's row order is the time order and each episode's rows must be
+          contiguous;
         - ``action``: integer action; missing (NaN/None) only on an episode's last row, which
           is then its final observation;
         - ``reward``: the step's reward;
@@ -255,14 +256,12 @@ class Dataset:
         episode_starts = np.r_[starts, len(codes)].astype(np.int64)
         if step is not None:
             steps = steps[order]
-            expected = np.arange(len(codes)) - np.repeat(starts, np.diff(episode_starts))
-            wrong = steps != expected
-            if wrong.any():
-                i = int(np.argmax(wrong))
-                raise DataError(
-                    f"step {steps[i]} where step {expected[i]} belongs (steps of an episode run 0, 1, 2, …)",
-                    at(step, order)(i),
-                )
+            first_of_episode = np.zeros(len(codes), bool)
+            first_of_episode[starts] = True
+            repeated = ~first_of_episode & (np.r_[-1, steps[:-1]] == steps)
+            if repeated.any():
+                i = int(np.argmax(repeated))
+                raise DataError(f"step {steps[i]} appears twice in its episode", at(step, order)(i))
         x = _numeric(df, feature_cols, "feature")[order]
         bad = ~np.isfinite(x)
         if bad.any():

@@ -43,10 +43,6 @@ def plot(
     defaults to the study's. With ``save_dir`` each figure is also written there as
     ``<name>.<fmt>`` (the CLI's file names with ``fmt="svg"``)."""
     try:
-        import matplotlib
-
-        if matplotlib.get_backend().lower() not in ("agg",) and not _interactive():
-            matplotlib.use("Agg")
         import matplotlib.pyplot as plt  # noqa: F401
     except ImportError:  # pragma: no cover - depends on the environment
         raise ImportError("plot() needs matplotlib: pip install 'opesel[plot]'") from None
@@ -67,15 +63,6 @@ def plot(
         for name, fig in figs.items():
             fig.savefig(d / f"{name}.{fmt}", bbox_inches="tight")
     return figs
-
-
-def _interactive() -> bool:
-    try:
-        from IPython import get_ipython  # type: ignore
-
-        return get_ipython() is not None
-    except ImportError:
-        return False
 
 
 def scores_vs_truth(report: StudyReport):
