@@ -326,6 +326,9 @@ impl Coordinator {
     /// action of its validation data must carry a propensity, or the study is refused with a
     /// 422 naming `behavior` and the first step without one.
     pub async fn create_study(&self, spec: StudySpec) -> StoreResult<StudyId> {
+        // The spec's own rules first (the store plans it again inside its transaction), so a
+        // bad spec is reported as such before any content is read.
+        crate::planner::plan(&spec).map_err(|e| StoreError::invalid(e.field, e.message))?;
         self.check_uploaded_policies(&spec).await?;
         if spec.behavior == BehaviorSource::Logged {
             let id = spec.validation_dataset.clone();

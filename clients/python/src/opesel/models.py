@@ -17,6 +17,9 @@ Approximator = Literal["neural", "tabular"]
 Estimator = Literal["wis", "am", "fqe", "wdr_fqe"]
 Stage1 = Literal["wis", "am"]
 Stage2 = Literal["fqe", "wdr_fqe"]
+#: Where WIS and WDR take the behaviour policy from: a fitted model, or the dataset's logged
+#: per-step propensities.
+BehaviorSource = Literal["fitted", "logged"]
 StudyState = Literal["running", "completed", "failed", "cancelled"]
 Stage = Literal["train", "aux", "stage1", "stage2", "extra", "truth"]
 JobState = Literal["pending", "available", "running", "completed", "retryable", "dead", "cancelled"]
@@ -201,6 +204,7 @@ class StudySpec:
     networks: NetworkSettings = field(default_factory=NetworkSettings)
     seed: int = 0
     max_attempts: Optional[int] = None
+    behavior: BehaviorSource = "fitted"
     SCHEMA: ClassVar[str] = "StudySpec"
 
 
@@ -352,6 +356,7 @@ class StudyReport:
     chosen_regret: Optional[float]
     estimators: List[EstimatorMetrics]
     compute: ComputeReport
+    behavior: BehaviorSource = "fitted"
     SCHEMA: ClassVar[str] = "StudyReport"
 
 
