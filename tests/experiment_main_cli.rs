@@ -111,3 +111,125 @@ fn bad_run_ranges_are_usage_errors() {
     let out = opesel(&["experiment", "main", "--runs", "0", "--scale", "huge"]);
     assert_eq!(out.status.code(), Some(2));
 }
+
+fn run_ok(args: &[&str]) -> std::process::Output {
+    let out = opesel(args);
+    assert!(
+        out.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn read(path: &std::path::Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(path).expect("read")).expect("JSON")
+}
+
+/// `--out` keeps each run with its provenance, a kept run is read instead of recomputed, a run
+/// interrupted after some FQI settings resumes from them to the same numbers, results of other
+/// numerics are refused, and `summarize` prints the paper's table and writes its figures.
+#[test]
+fn kept_runs_resume_and_summarize() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let full = tmp.path().join("full");
+    let base = [
+        "experiment",
+        "main",
+        "--scale",
+        "smoke",
+        "--threads",
+        "2",
+        "--runs",
+        "0..2",
+        "--out",
+    ];
+    let mut args = base.to_vec();
+    args.push(full.to_str().unwrap());
+    run_ok(&args);
+    let run0 = read(&full.join("run-0.json"));
+    assert_eq!(run0["run"], 0);
+    assert_eq!(run0["key"]["scale"], "smoke");
+    assert!(run0["provenance"]["command"]
+        .as_str()
+        .unwrap()
+        .contains("--scale smoke"));
+    assert_eq!(run0["provenance"]["version"], env!("CARGO_PKG_VERSION"));
+    let settings = run0["settings"].as_array().unwrap();
+    assert_eq!(
+        settings.len(),
+        2,
+        "smoke: 1 layer × 1 width × 2 learning rates"
+    );
+    let c = &settings[1]["candidates"][0];
+    assert_eq!(c["learning_rate"], 1e-4);
+    assert_eq!(c["scores"].as_array().unwrap().len(), 6);
+    assert_eq!(c["seconds"].as_array().unwrap().len(), 6);
+    assert!(!full.join("run-0.partial").exists());
+
+    // A second invocation reads the kept runs.
+    let again = run_ok(&args);
+    assert!(String::from_utf8_lossy(&again.stderr).contains("not recomputed"));
+
+    // Resume: a directory holding setting 0 of run 1 as an unfinished run computes setting 1
+    // only and ends with the same numbers.
+    let part = tmp.path().join("part");
+    let run1 = read(&full.join("run-1.json"));
+    std::fs::create_dir_all(part.join("run-1.partial")).unwrap();
+    let partial = serde_json::json!({
+        "format": run1["format"], "key": run1["key"], "run": 1, "index": 0,
+        "provenance": run1["provenance"], "result": run1["settings"][0],
+    });
+    let setting0 = part.join("run-1.partial").join("setting-00.json");
+    std::fs::write(&setting0, serde_json::to_vec(&partial).unwrap()).unwrap();
+    let mut args2 = base.to_vec();
+    args2[7] = "1";
+    args2.push(part.to_str().unwrap());
+    let out = run_ok(&args2);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("1 of 2 FQI settings kept"));
+    let resumed = read(&part.join("run-1.json"));
+    assert_eq!(
+        resumed["settings"][1]["candidates"][0]["scores"],
+        run1["settings"][1]["candidates"][0]["scores"]
+    );
+    assert_eq!(resumed["report"]["methods"], run1["report"]["methods"]);
+
+    // Results of other shared models are not mixed in.
+    std::fs::remove_file(part.join("run-1.json")).unwrap();
+    std::fs::create_dir_all(part.join("run-1.partial")).unwrap();
+    let mut bad = partial.clone();
+    bad["provenance"]["shared_models"] = "0000000000000000".into();
+    std::fs::write(&setting0, serde_json::to_vec(&bad).unwrap()).unwrap();
+    let out = opesel(&args2);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("numerics changed"));
+
+    // The summary: one row per estimator beside the paper's ρ, and the three figures.
+    let out = run_ok(&["experiment", "summarize", full.to_str().unwrap(), "--json"]);
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    assert_eq!(doc["runs"], serde_json::json!([0, 1]));
+    let methods = doc["methods"].as_array().unwrap();
+    assert_eq!(methods[0]["method"], "FQE");
+    assert_eq!(methods[0]["paper_spearman"][0], 0.89);
+    let r1: Vec<f64> = [&run0, &run1]
+        .iter()
+        .map(|r| r["report"]["methods"][1]["regret1"].as_f64().unwrap())
+        .collect();
+    assert!((methods[1]["regret1"][0].as_f64().unwrap() - (r1[0] + r1[1]) / 2.0).abs() < 1e-12);
+    let alphas = doc["alphas"].as_array().unwrap();
+    assert_eq!(alphas.first().unwrap()["alpha"], 1);
+    assert_eq!(alphas.last().unwrap()["alpha"], 4);
+    // α = K costs WIS plus FQE on every candidate: more than FQE on all K alone.
+    assert!(alphas.last().unwrap()["relative_cost"][0].as_f64().unwrap() > 1.0);
+    for f in [
+        "scores_vs_truth.svg",
+        "regret_vs_alpha.svg",
+        "cost_vs_alpha.svg",
+    ] {
+        let svg = std::fs::read_to_string(full.join(f)).expect(f);
+        roxmltree::Document::parse(&svg).expect("well-formed SVG");
+    }
+    let text = run_ok(&["experiment", "summarize", full.to_str().unwrap()]);
+    let text = String::from_utf8_lossy(&text.stdout);
+    assert!(text.contains("0.89 ± 0.05"), "{text}");
+}

@@ -26,6 +26,8 @@ pub enum ExperimentCommand {
     /// The main experiment with neural candidates: the FQI grid on run R's training data,
     /// FQE, WIS, AM, WDR-FQE, FQI value and RMS-TDE on its validation data, exact true values.
     Main(super::experiment_main::MainArgs),
+    /// The paper's table and figures from runs kept by `experiment main --out DIR`.
+    Summarize(super::experiment_summary::SummarizeArgs),
 }
 
 /// Which data the estimators see.
@@ -85,6 +87,7 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<ExitCode> {
     match args.command {
         ExperimentCommand::Tabular(a) => tabular(a),
         ExperimentCommand::Main(a) => super::experiment_main::run(a),
+        ExperimentCommand::Summarize(a) => super::experiment_summary::run(a),
     }
 }
 

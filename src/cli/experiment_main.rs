@@ -4,15 +4,15 @@
 
 use std::process::ExitCode;
 
-use anyhow::Context;
 use clap::{Args, ValueEnum};
 use serde::Serialize;
 
 use ope::dataset::Convention;
-use ope::neural::experiment::{mean_std, run_main, MainConfig, RunReport, ScaleSizes, METHODS};
+use ope::neural::experiment::{mean_std, MainConfig, RunReport, ScaleSizes, METHODS};
 use ope::neural::Speedups;
 
 use super::experiment::ConventionArg;
+use super::experiment_runs::{compute_run, convention_name, speedups_name, RunStore};
 
 /// Sizes of the study.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -34,9 +34,10 @@ pub struct MainArgs {
     /// Study sizes.
     #[arg(long, value_enum, default_value = "paper")]
     pub scale: ScaleArg,
-    /// Data and estimator conventions.
-    #[arg(long, value_enum, default_value = "native")]
-    pub convention: ConventionArg,
+    /// Data and estimator conventions [default: tang-wiens-2021 at the paper's scale, so the
+    /// output compares with the paper's table; native otherwise].
+    #[arg(long, value_enum)]
+    pub convention: Option<ConventionArg>,
     /// Worker threads (one network per thread); defaults to the available cores.
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=256))]
     pub threads: Option<u32>,
@@ -49,6 +50,11 @@ pub struct MainArgs {
     /// Print JSON instead of tables.
     #[arg(long)]
     pub json: bool,
+    /// Keep every run as `run-N.json` in this directory (and every finished FQI setting of an
+    /// unfinished run under `run-N.partial/`): runs already there are read, not recomputed, so
+    /// a long reproduction can be produced over several sittings.
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<std::path::PathBuf>,
 }
 
 fn parse_runs(s: &str) -> Result<(u32, u32), String> {
@@ -103,6 +109,17 @@ struct SpeedupsOut {
     warm_start: bool,
 }
 
+/// The convention of a run: the one asked for, else the paper's at the paper's scale (so its
+/// output compares with the published table) and the native one at the reduced scales.
+fn convention_of(scale: ScaleArg, asked: Option<ConventionArg>) -> Convention {
+    match asked {
+        Some(ConventionArg::TangWiens2021) => Convention::TangWiens2021,
+        Some(ConventionArg::Native) => Convention::Native,
+        None if scale == ScaleArg::Paper => Convention::TangWiens2021,
+        None => Convention::Native,
+    }
+}
+
 /// Runs `opesel experiment main`.
 pub fn run(args: MainArgs) -> anyhow::Result<ExitCode> {
     let sizes = match args.scale {
@@ -110,10 +127,7 @@ pub fn run(args: MainArgs) -> anyhow::Result<ExitCode> {
         ScaleArg::Quick => ScaleSizes::quick(),
         ScaleArg::Smoke => ScaleSizes::smoke(),
     };
-    let convention = match args.convention {
-        ConventionArg::TangWiens2021 => Convention::TangWiens2021,
-        ConventionArg::Native => Convention::Native,
-    };
+    let convention = convention_of(args.scale, args.convention);
     let threads = args
         .threads
         .map(|t| t as usize)
@@ -130,12 +144,24 @@ pub fn run(args: MainArgs) -> anyhow::Result<ExitCode> {
         threads,
         eps: 0.01,
     };
-    eprintln!("{}", sizes.describe());
+    eprintln!(
+        "{}; convention {}; {}",
+        sizes.describe(),
+        convention_name(convention),
+        speedups_name(&speedups)
+    );
+    let store = args
+        .out
+        .as_deref()
+        .map(|dir| RunStore::open(dir, &cfg))
+        .transpose()?;
     let mut reports = Vec::new();
     for r in args.runs.0..args.runs.1 {
         let t = std::time::Instant::now();
-        let rep = run_main(r as usize, &cfg)
-            .with_context(|| format!("main experiment run {r} failed"))?;
+        let rep = match &store {
+            Some(store) => store.run(r as usize, &cfg)?,
+            None => compute_run(r as usize, &cfg, Vec::new(), |_| Ok(()), |_, _| Ok(()))?.report,
+        };
         eprintln!("run {r} done in {:.1} s", t.elapsed().as_secs_f64());
         if !args.json {
             print_run(&rep);
@@ -206,7 +232,11 @@ pub fn run(args: MainArgs) -> anyhow::Result<ExitCode> {
         };
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
-        println!("{}", sizes.describe());
+        println!(
+            "{}; convention {}",
+            sizes.describe(),
+            convention_name(convention)
+        );
         println!("across {} run(s), mean ± std (population):", reports.len());
         println!(
             "{:<9}{:>18}{:>18}{:>18}{:>18}",
@@ -270,4 +300,23 @@ fn print_run(r: &RunReport) {
         r.seconds.estimators,
         r.seconds.truth
     );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_paper_scale_defaults_to_the_papers_convention() {
+        assert_eq!(
+            convention_of(ScaleArg::Paper, None),
+            Convention::TangWiens2021
+        );
+        assert_eq!(
+            convention_of(ScaleArg::Paper, Some(ConventionArg::Native)),
+            Convention::Native
+        );
+        assert_eq!(convention_of(ScaleArg::Quick, None), Convention::Native);
+        assert_eq!(convention_of(ScaleArg::Smoke, None), Convention::Native);
+    }
 }

@@ -37,6 +37,8 @@ mod demo;
 mod deploy_tests;
 mod experiment;
 mod experiment_main;
+mod experiment_runs;
+mod experiment_summary;
 mod server;
 mod sim;
 mod study;

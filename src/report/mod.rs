@@ -3,6 +3,7 @@
 //! render a report fetched from any coordinator.
 
 pub mod curves;
+pub mod experiment_svg;
 #[cfg(test)]
 pub mod sample;
 pub mod svg;

@@ -95,7 +95,7 @@ fn fmt_tick(v: f64) -> String {
 }
 
 /// Data range padded by 5 % (and widened when flat) so points never sit on the frame.
-fn padded(values: impl Iterator<Item = f64>) -> (f64, f64) {
+pub(crate) fn padded(values: impl Iterator<Item = f64>) -> (f64, f64) {
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for v in values.filter(|v| v.is_finite()) {
         lo = lo.min(v);
@@ -113,7 +113,7 @@ fn padded(values: impl Iterator<Item = f64>) -> (f64, f64) {
 }
 
 /// One chart area: maps data coordinates to pixels and draws into an SVG group.
-struct Panel {
+pub(crate) struct Panel {
     x0: f64,
     y0: f64,
     xr: (f64, f64),
@@ -122,7 +122,7 @@ struct Panel {
 }
 
 impl Panel {
-    fn new(col: usize, row: usize, xr: (f64, f64), yr: (f64, f64)) -> Self {
+    pub(crate) fn new(col: usize, row: usize, xr: (f64, f64), yr: (f64, f64)) -> Self {
         Panel {
             x0: col as f64 * (MARGIN_L + PANEL_W + MARGIN_R) + MARGIN_L,
             y0: row as f64 * (MARGIN_T + PANEL_H + MARGIN_B) + MARGIN_T,
@@ -140,7 +140,7 @@ impl Panel {
         self.y0 + PANEL_H - (y - self.yr.0) / (self.yr.1 - self.yr.0) * PANEL_H
     }
 
-    fn frame(&mut self, title: &str, xlabel: &str, ylabel: &str) {
+    pub(crate) fn frame(&mut self, title: &str, xlabel: &str, ylabel: &str) {
         let (x0, y0) = (self.x0, self.y0);
         let b = &mut self.body;
         let _ = write!(
@@ -191,7 +191,7 @@ impl Panel {
         }
     }
 
-    fn point(&mut self, x: f64, y: f64, fill: &str, label: &str) {
+    pub(crate) fn point(&mut self, x: f64, y: f64, fill: &str, label: &str) {
         let (cx, cy) = (self.px(x), self.py(y));
         let _ = write!(
             self.body,
@@ -200,7 +200,7 @@ impl Panel {
         );
     }
 
-    fn ring(&mut self, x: f64, y: f64, label: &str) {
+    pub(crate) fn ring(&mut self, x: f64, y: f64, label: &str) {
         let (cx, cy) = (self.px(x), self.py(y));
         let _ = write!(
             self.body,
@@ -209,7 +209,7 @@ impl Panel {
         );
     }
 
-    fn polyline(&mut self, pts: &[(f64, f64)], stroke: &str, dashed: bool) {
+    pub(crate) fn polyline(&mut self, pts: &[(f64, f64)], stroke: &str, dashed: bool) {
         if pts.len() < 2 {
             return;
         }
@@ -229,7 +229,7 @@ impl Panel {
         );
     }
 
-    fn vline(&mut self, x: f64, label: &str) {
+    pub(crate) fn vline(&mut self, x: f64, label: &str) {
         let px = self.px(x);
         // The label sits at the panel's foot, where legends never are, and on whichever side
         // of the line keeps it inside the panel.
@@ -248,7 +248,7 @@ impl Panel {
         );
     }
 
-    fn legend(&mut self, row: usize, text: &str, color: &str) {
+    pub(crate) fn legend(&mut self, row: usize, text: &str, color: &str) {
         let (x, y) = (self.x0 + 8.0, self.y0 + 14.0 + 14.0 * row as f64);
         let _ = write!(
             self.body,
@@ -260,7 +260,7 @@ impl Panel {
         );
     }
 
-    fn finish(self, id: &str, out: &mut String) {
+    pub(crate) fn finish(self, id: &str, out: &mut String) {
         let _ = write!(
             out,
             r#"<g class="panel" data-panel="{}">{}</g>"#,
@@ -270,7 +270,7 @@ impl Panel {
     }
 }
 
-fn document(cols: usize, rows: usize, title: &str, panels: &str) -> String {
+pub(crate) fn document(cols: usize, rows: usize, title: &str, panels: &str) -> String {
     let w = cols as f64 * (MARGIN_L + PANEL_W + MARGIN_R);
     let h = rows as f64 * (MARGIN_T + PANEL_H + MARGIN_B) + 24.0;
     format!(
@@ -285,7 +285,7 @@ fn document(cols: usize, rows: usize, title: &str, panels: &str) -> String {
     )
 }
 
-const COLORS: [&str; 4] = ["#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e"];
+pub(crate) const COLORS: [&str; 4] = ["#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e"];
 
 /// One panel per estimator that scored a candidate with a known true value: its score (y)
 /// against the true value (x), the chosen policy ringed. None without ground truth.

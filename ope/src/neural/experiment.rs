@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 use std::time::Instant;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::fqi::{fqi, CandidateSpec, FqiConfig};
 use super::rows::{greedy_actions, EpisodeSlots};
@@ -15,9 +15,9 @@ use super::{
     am_score, fit_am, fit_behaviour, fqe, rms_tde, sepsis_feature_rows, sepsis_true_value,
     state_value_score, wdr, wis, FqeConfig, FqeShared, NetSettings, NeuralError, Speedups,
 };
-use crate::dataset::Convention;
+use crate::dataset::{Convention, Transitions};
 use crate::metrics::{self, MetricError};
-use crate::nn::{FitConfig, Mlp};
+use crate::nn::FitConfig;
 use crate::sepsis::{self, Behavior, GenerateOptions, SepsisError, SepsisMdp};
 
 /// Episodes per replication block (spec §2.2).
@@ -218,8 +218,8 @@ pub struct RunReport {
     pub seconds: PhaseSeconds,
 }
 
-/// Wall-clock seconds of the phases of a run.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+/// Seconds of the phases of a run (see [`PhaseSeconds::of`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct PhaseSeconds {
     /// Simulation and views.
     pub data: f64,
@@ -290,8 +290,82 @@ fn method_metrics(
     })
 }
 
-/// Runs replication `run` of the main experiment.
-pub fn run_main(run: usize, cfg: &MainConfig) -> Result<RunReport, ExperimentError> {
+/// One FQI run of the grid, `(layers, units, learning rate)`: its snapshots are candidates.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FqiSetting {
+    /// Hidden layers.
+    pub layers: usize,
+    /// Units per hidden layer.
+    pub units: usize,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+}
+
+impl ScaleSizes {
+    /// The FQI runs of the grid in canonical order (layers, then units, then learning rate),
+    /// so concatenating their snapshots gives [`ScaleSizes::grid`]'s order.
+    pub fn fqi_settings(&self) -> Vec<FqiSetting> {
+        let mut out = Vec::new();
+        for &layers in &self.layers {
+            for &units in &self.units {
+                for &learning_rate in &self.learning_rates {
+                    out.push(FqiSetting {
+                        layers,
+                        units,
+                        learning_rate,
+                    });
+                }
+            }
+        }
+        out
+    }
+}
+
+/// The candidate-independent part of one run: its data and the models every candidate shares
+/// (behaviour policy, AM models, FQE's zero fit). Every FQI setting is scored against the same
+/// context, so a run can be computed one setting at a time, over several sittings.
+pub struct RunContext {
+    run: usize,
+    mdp: SepsisMdp,
+    rows: Vec<f32>,
+    train: Transitions,
+    val: Transitions,
+    am: super::AmModels,
+    f0: FqeShared,
+    fqe_cfg: FqeConfig,
+    probs: Vec<f64>,
+    slots: EpisodeSlots,
+    fingerprint: u64,
+    /// Wall seconds of the data and of the shared models.
+    pub data_seconds: f64,
+    /// Wall seconds of the shared models.
+    pub shared_seconds: f64,
+}
+
+impl RunContext {
+    /// A digest of the shared models' parameters and behaviour probabilities: results computed
+    /// in another sitting may be combined with this context's only when the digests agree.
+    pub fn fingerprint(&self) -> u64 {
+        self.fingerprint
+    }
+
+    /// The replication index.
+    pub fn run(&self) -> usize {
+        self.run
+    }
+}
+
+/// FNV-1a over the bit patterns of some numbers.
+fn fnv1a(hash: u64, bits: impl Iterator<Item = u64>) -> u64 {
+    bits.fold(hash, |h, b| {
+        b.to_le_bytes().iter().fold(h, |h, byte| {
+            (h ^ u64::from(*byte)).wrapping_mul(0x0100_0000_01b3)
+        })
+    })
+}
+
+/// Simulates run `run`'s blocks and fits the models every candidate shares.
+pub fn prepare_run(run: usize, cfg: &MainConfig) -> Result<RunContext, ExperimentError> {
     let sizes = &cfg.sizes;
     let conv = cfg.convention;
     let t0 = Instant::now();
@@ -311,44 +385,8 @@ pub fn run_main(run: usize, cfg: &MainConfig) -> Result<RunReport, ExperimentErr
     };
     let train = block(1, sizes.train_episodes)?;
     let val = block(2, sizes.val_episodes)?;
-    let mut seconds = PhaseSeconds {
-        data: t0.elapsed().as_secs_f64(),
-        ..Default::default()
-    };
+    let data_seconds = t0.elapsed().as_secs_f64();
 
-    // FQI: one run per (layers, units, lr), all snapshots are candidates.
-    let t = Instant::now();
-    let mut runs = Vec::new();
-    for &l in &sizes.layers {
-        for &u in &sizes.units {
-            for &lr in &sizes.learning_rates {
-                runs.push((l, u, lr));
-            }
-        }
-    }
-    let fitted = par_map(&runs, cfg.threads, |&(l, u, lr)| {
-        let mut c = FqiConfig::paper(vec![u; l], lr, conv);
-        c.net.fit.max_epochs = sizes.max_epochs;
-        c.iterations = sizes.snapshots.iter().copied().max().unwrap_or(0);
-        c.snapshots = sizes.snapshots.clone();
-        c.speedups = cfg.speedups;
-        fqi(&train, &c)
-    });
-    let mut candidates: Vec<Mlp> = Vec::new();
-    for r in fitted {
-        candidates.extend(r?.snapshots.into_iter().map(|(_, m)| m));
-    }
-    seconds.fqi = t.elapsed().as_secs_f64();
-
-    let t = Instant::now();
-    let rows = sepsis_feature_rows();
-    let truth: Vec<f64> = candidates
-        .iter()
-        .map(|q| sepsis_true_value(&mdp, q, &rows))
-        .collect::<Result<_, _>>()?;
-    seconds.truth = t.elapsed().as_secs_f64();
-
-    // Candidate-independent models on the validation data.
     let t = Instant::now();
     let aux = net(sizes.aux_units, 1e-3, sizes.max_epochs);
     let mut fqe_cfg = FqeConfig::paper(conv);
@@ -375,34 +413,163 @@ pub fn run_main(run: usize, cfg: &MainConfig) -> Result<RunReport, ExperimentErr
     let (behaviour, am, f0) = (b?, am?, f0?);
     let probs = behaviour.probs(&val.x);
     let slots = EpisodeSlots::new(&val, conv);
-    seconds.shared_models = t.elapsed().as_secs_f64();
-
-    // Every estimator on every candidate.
-    let t = Instant::now();
-    let scored = par_map(
-        &candidates,
-        cfg.threads,
-        |q| -> Result<[f64; 6], NeuralError> {
-            let greedy_x = greedy_actions(&q.predict(&val.x), 8);
-            let greedy_next = greedy_actions(&q.predict(&val.x_next), 8);
-            let greedy_init = greedy_actions(&q.predict(&val.x_init), 8);
-            let w = wis(&val, &slots, &probs, &greedy_x, cfg.eps, 0.99, 8)?.value;
-            let a = am_score(&am, q, &val.x_init, sizes.am_horizon, 0.99);
-            let f = fqe(&val, &f0, &greedy_next, &greedy_init, &fqe_cfg)?;
-            let d = wdr(&f.q, &val, &slots, &probs, &greedy_x, cfg.eps, 0.99, conv)?;
-            let v = state_value_score(q, &val.x_init, &greedy_init, conv);
-            let e = rms_tde(q, &val, 0.99, conv);
-            Ok([f.score, w, a, d, v, -e])
-        },
-    );
-    let mut scores = vec![Vec::with_capacity(candidates.len()); METHODS.len()];
-    for s in scored {
-        for (m, v) in s?.iter().enumerate() {
-            scores[m].push(*v);
-        }
+    let mut fingerprint = fnv1a(0xcbf2_9ce4_8422_2325, probs.iter().map(|p| p.to_bits()));
+    for m in [&behaviour.net, &am.dynamics, &am.reward, f0.zero_fit()] {
+        fingerprint = fnv1a(
+            fingerprint,
+            m.params().iter().map(|p| u64::from(p.to_bits())),
+        );
     }
-    seconds.estimators = t.elapsed().as_secs_f64();
+    Ok(RunContext {
+        run,
+        mdp,
+        rows: sepsis_feature_rows(),
+        train,
+        val,
+        am,
+        f0,
+        fqe_cfg,
+        probs,
+        slots,
+        fingerprint,
+        data_seconds,
+        shared_seconds: t.elapsed().as_secs_f64(),
+    })
+}
 
+/// One candidate's true value, every estimator's score and what each cost.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CandidateResult {
+    /// Canonical grid index.
+    pub index: usize,
+    /// Hidden layers of the Q-network.
+    pub layers: usize,
+    /// Units per hidden layer.
+    pub units: usize,
+    /// Adam learning rate of FQI.
+    pub learning_rate: f64,
+    /// FQI iteration of the snapshot.
+    pub iteration: usize,
+    /// Exact value of the greedy policy.
+    pub true_value: f64,
+    /// Score of each estimator, [`METHODS`] order.
+    pub scores: Vec<f64>,
+    /// Seconds of each estimator on this candidate (by the caller's clock), [`METHODS`] order.
+    pub seconds: Vec<f64>,
+}
+
+/// The candidates of one FQI setting.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SettingResult {
+    /// The setting.
+    pub setting: FqiSetting,
+    /// Seconds of its FQI run (by the caller's clock).
+    pub fqi_seconds: f64,
+    /// Seconds of the exact true values of its snapshots.
+    pub truth_seconds: f64,
+    /// Its snapshots, in iteration order.
+    pub candidates: Vec<CandidateResult>,
+}
+
+/// Trains FQI setting `index` of the grid on the context's training block and scores each
+/// snapshot with every estimator on one thread. `clock` gives the seconds the caller wants
+/// costs in (thread CPU time in the CLI; wall time in [`run_main`]).
+pub fn run_setting(
+    ctx: &RunContext,
+    cfg: &MainConfig,
+    index: usize,
+    clock: &dyn Fn() -> f64,
+) -> Result<SettingResult, ExperimentError> {
+    let sizes = &cfg.sizes;
+    let conv = cfg.convention;
+    let settings = sizes.fqi_settings();
+    let setting = settings[index];
+    let t = clock();
+    let mut c = FqiConfig::paper(
+        vec![setting.units; setting.layers],
+        setting.learning_rate,
+        conv,
+    );
+    c.net.fit.max_epochs = sizes.max_epochs;
+    c.iterations = sizes.snapshots.iter().copied().max().unwrap_or(0);
+    c.snapshots = sizes.snapshots.clone();
+    c.speedups = cfg.speedups;
+    let snapshots = fqi(&ctx.train, &c)?.snapshots;
+    let fqi_seconds = clock() - t;
+    let val = &ctx.val;
+    let mut truth_seconds = 0.0;
+    let mut candidates = Vec::with_capacity(snapshots.len());
+    for (k, (iteration, q)) in snapshots.iter().enumerate() {
+        let t = clock();
+        let true_value = sepsis_true_value(&ctx.mdp, q, &ctx.rows)?;
+        truth_seconds += clock() - t;
+        let mut seconds = Vec::with_capacity(METHODS.len());
+        let mut timed = |f: &mut dyn FnMut() -> Result<f64, NeuralError>| {
+            let t = clock();
+            let v = f();
+            seconds.push(clock() - t);
+            v
+        };
+        let t = clock();
+        let greedy_x = greedy_actions(&q.predict(&val.x), 8);
+        let greedy_next = greedy_actions(&q.predict(&val.x_next), 8);
+        let greedy_init = greedy_actions(&q.predict(&val.x_init), 8);
+        let greedy_seconds = clock() - t;
+        let mut fqe_q = None;
+        let f = timed(&mut || {
+            let r = fqe(val, &ctx.f0, &greedy_next, &greedy_init, &ctx.fqe_cfg)?;
+            let score = r.score;
+            fqe_q = Some(r.q);
+            Ok(score)
+        })?;
+        let w = timed(&mut || {
+            Ok(wis(val, &ctx.slots, &ctx.probs, &greedy_x, cfg.eps, 0.99, 8)?.value)
+        })?;
+        let a = timed(&mut || Ok(am_score(&ctx.am, q, &val.x_init, sizes.am_horizon, 0.99)))?;
+        let fq = fqe_q.expect("the FQE closure ran");
+        let d = timed(&mut || {
+            wdr(
+                &fq, val, &ctx.slots, &ctx.probs, &greedy_x, cfg.eps, 0.99, conv,
+            )
+        })?;
+        let v = timed(&mut || Ok(state_value_score(q, &val.x_init, &greedy_init, conv)))?;
+        let e = timed(&mut || Ok(rms_tde(q, val, 0.99, conv)))?;
+        // The greedy actions serve FQE, WIS and WDR alike: their cost is FQE's.
+        seconds[0] += greedy_seconds;
+        let spec = &sizes.grid()[index * sizes.snapshots.len() + k];
+        debug_assert_eq!(spec.iteration, *iteration);
+        candidates.push(CandidateResult {
+            index: spec.index,
+            layers: setting.layers,
+            units: setting.units,
+            learning_rate: setting.learning_rate,
+            iteration: *iteration,
+            true_value,
+            scores: vec![f, w, a, d, v, -e],
+            seconds,
+        });
+    }
+    Ok(SettingResult {
+        setting,
+        fqi_seconds,
+        truth_seconds,
+        candidates,
+    })
+}
+
+/// Ranking and selection metrics of a run from its settings' results (every setting of the
+/// grid, in canonical order).
+pub fn assemble(
+    run: usize,
+    sizes: &ScaleSizes,
+    settings: &[SettingResult],
+    seconds: PhaseSeconds,
+) -> Result<RunReport, ExperimentError> {
+    let cands: Vec<&CandidateResult> = settings.iter().flat_map(|s| &s.candidates).collect();
+    let truth: Vec<f64> = cands.iter().map(|c| c.true_value).collect();
+    let scores: Vec<Vec<f64>> = (0..METHODS.len())
+        .map(|m| cands.iter().map(|c| c.scores[m]).collect())
+        .collect();
     let methods = METHODS
         .iter()
         .zip(&scores)
@@ -421,7 +588,7 @@ pub fn run_main(run: usize, cfg: &MainConfig) -> Result<RunReport, ExperimentErr
         .collect::<Result<Vec<_>, MetricError>>()?;
     Ok(RunReport {
         run,
-        k: candidates.len(),
+        k: cands.len(),
         average_score_regret: metrics::regret_of(&truth, metrics::average_score(wis_s, fqe_s)?)?,
         average_rank_regret: metrics::regret_of(&truth, metrics::average_rank(wis_s, fqe_s)?)?,
         true_values: truth,
@@ -430,6 +597,38 @@ pub fn run_main(run: usize, cfg: &MainConfig) -> Result<RunReport, ExperimentErr
         two_stage,
         seconds,
     })
+}
+
+/// Runs replication `run` of the main experiment in one go, the FQI settings spread over
+/// `cfg.threads` threads; costs are wall seconds of each thread.
+pub fn run_main(run: usize, cfg: &MainConfig) -> Result<RunReport, ExperimentError> {
+    let ctx = prepare_run(run, cfg)?;
+    let t = Instant::now();
+    let wall = || t.elapsed().as_secs_f64();
+    let indices: Vec<usize> = (0..cfg.sizes.fqi_settings().len()).collect();
+    let settings = par_map(&indices, cfg.threads, |&i| run_setting(&ctx, cfg, i, &wall))
+        .into_iter()
+        .collect::<Result<Vec<_>, _>>()?;
+    let seconds = PhaseSeconds::of(&ctx, &settings);
+    assemble(run, &cfg.sizes, &settings, seconds)
+}
+
+impl PhaseSeconds {
+    /// The phases of a run: data and shared models in wall seconds, the rest summed over the
+    /// settings (by the clock they were measured with).
+    pub fn of(ctx: &RunContext, settings: &[SettingResult]) -> Self {
+        PhaseSeconds {
+            data: ctx.data_seconds,
+            shared_models: ctx.shared_seconds,
+            fqi: settings.iter().map(|s| s.fqi_seconds).sum(),
+            truth: settings.iter().map(|s| s.truth_seconds).sum(),
+            estimators: settings
+                .iter()
+                .flat_map(|s| &s.candidates)
+                .flat_map(|c| &c.seconds)
+                .sum(),
+        }
+    }
 }
 
 /// Mean and population standard deviation (numpy's default, ddof = 0) of some values.

@@ -60,6 +60,11 @@ pub struct FqeShared {
 }
 
 impl FqeShared {
+    /// The zero fit (`Q_0`), e.g. to digest a run's shared models.
+    pub fn zero_fit(&self) -> &Mlp {
+        &self.q0
+    }
+
     /// Fits the zero network and indexes the rows.
     pub fn new(tr: &Transitions, cfg: &FqeConfig) -> Result<Self, NeuralError> {
         check_transitions(tr, cfg.n_actions)?;
