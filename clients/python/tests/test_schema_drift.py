@@ -17,7 +17,7 @@ from opesel import _wire
 from opesel.client import ROUTES
 from opesel.models import WIRE_CLASSES
 
-from schema_check import REF, SchemaCheck
+from schema_check import REF
 
 PRIMITIVES = {int: "integer", float: "number", bool: "boolean", str: "string"}
 
@@ -149,7 +149,6 @@ def test_every_dataclass_matches_its_schema(schema, cls):
 
 
 def test_every_route_matches_the_document(schema):
-    doc = schema.doc
     for method, route, request, response in ROUTES:
         op = schema.operation(method, route)
         where = f"{method.upper()} {route}"

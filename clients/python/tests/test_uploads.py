@@ -8,7 +8,6 @@ import json
 import subprocess
 
 import numpy as np
-import pandas as pd
 import pytest
 
 import opesel

@@ -11,11 +11,12 @@ completed stage-2 job for the third), as in the CLI.
 
 from __future__ import annotations
 
+import importlib.util
 import math
 from pathlib import Path
 from typing import Dict, Optional, Union
 
-from .models import StudyReport, StudyStatus
+from .models import StudyReport
 from .report import cost_by_alpha, regret_by_alpha, stage1_cpu_seconds, stage2_estimator
 
 COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"]
@@ -42,10 +43,8 @@ def plot(
     ``report`` is the DataFrame of ``Client.report`` or a :class:`StudyReport`; ``stage2``
     defaults to the study's. With ``save_dir`` each figure is also written there as
     ``<name>.<fmt>`` (the CLI's file names with ``fmt="svg"``)."""
-    try:
-        import matplotlib.pyplot as plt  # noqa: F401
-    except ImportError:  # pragma: no cover - depends on the environment
-        raise ImportError("plot() needs matplotlib: pip install 'opesel[plot]'") from None
+    if importlib.util.find_spec("matplotlib") is None:
+        raise ImportError("plot() needs matplotlib: pip install 'opesel[plot]'")
     rep, status = _unpack(report)
     stage2 = stage2 or stage2_estimator(rep, status)
     figs = {}
