@@ -39,6 +39,8 @@ mod demo;
 mod deploy_tests;
 mod experiment;
 mod experiment_main;
+mod experiment_runs;
+mod experiment_summary;
 mod policy;
 mod server;
 mod sim;
