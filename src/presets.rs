@@ -173,6 +173,7 @@ impl Scale {
             seed,
             max_attempts: None,
             uncertainty: Default::default(),
+            behavior: Default::default(),
         }
     }
 }

@@ -99,6 +99,7 @@ async fn setup(dir: &std::path::Path, jobs: usize, max_write_batch: usize) -> Ar
         seed: 0,
         max_attempts: None,
         uncertainty: Default::default(),
+        behavior: Default::default(),
     };
     c.store.create_study(spec, c.now()).await.expect("study");
     c.store

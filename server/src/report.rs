@@ -191,6 +191,7 @@ pub fn build(inp: &ReportInputs) -> StudyReport {
         estimators,
         compute: compute(inp),
         warnings,
+        behavior: inp.spec.behavior,
     }
 }
 

@@ -190,5 +190,6 @@ pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
             estimated_cpu_seconds_saved: Some((k - alpha) as f64 * fqe_cost),
         },
         warnings: vec!["WIS of candidate 3 rests on 3 episodes; ESS 2.1".into()],
+        behavior: Default::default(),
     }
 }

@@ -145,5 +145,6 @@ pub fn tabular_spec(
         seed: 7,
         max_attempts: None,
         uncertainty: Default::default(),
+        behavior: Default::default(),
     }
 }

@@ -208,6 +208,7 @@ impl Api {
             seed: 7,
             max_attempts: Some(3),
             uncertainty: Default::default(),
+            behavior: Default::default(),
         };
         self.post("/v1/studies", &spec).await
     }

@@ -39,8 +39,8 @@ pub use fqi::{fqi, CandidateSpec, FqiConfig, FqiRun, PAPER_GRID_ITERATIONS, PAPE
 pub use rows::{greedy_actions, EpisodeSlots, Slot};
 pub use truth::{sepsis_feature_rows, sepsis_greedy_policy, sepsis_true_value};
 pub use wis::{
-    candidate_behaviour_probs, fit_behaviour, softened_prob, wis, wis_episode_terms,
-    BehaviourModel, WisEstimate,
+    candidate_behaviour_probs, fit_behaviour, logged_behaviour_probs, softened_prob, wis,
+    wis_episode_terms, BehaviourModel, WisEstimate,
 };
 
 use crate::dataset::Transitions;

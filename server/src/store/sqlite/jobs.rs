@@ -1191,6 +1191,7 @@ mod tests {
             seed: 0,
             max_attempts: None,
             uncertainty: Default::default(),
+            behavior: Default::default(),
         };
         s.create_study(spec, NOW).await.unwrap();
     }
