@@ -4,6 +4,8 @@
 /// P(best) of each candidate: the share of replicates in which it has the highest value (ties
 /// to the lower index, as every other rule). `replicates[k]` holds candidate `k`'s paired
 /// replicates; replicates beyond the shortest list are ignored. Empty input gives zeros.
+// Replicate `i` is read across every candidate's list, so the index is the natural loop.
+#[allow(clippy::needless_range_loop)]
 pub fn p_best(replicates: &[&[f64]]) -> Vec<f64> {
     let k = replicates.len();
     let b = replicates.iter().map(|r| r.len()).min().unwrap_or(0);
@@ -26,6 +28,7 @@ pub fn p_best(replicates: &[&[f64]]) -> Vec<f64> {
 
 /// The rank interval of each candidate (1 = best): the `(1 − level)/2` and `(1 + level)/2`
 /// quantiles (nearest rank) of its rank across the paired replicates.
+#[allow(clippy::needless_range_loop)]
 pub fn rank_intervals(replicates: &[&[f64]], level: f64) -> Vec<(u32, u32)> {
     let k = replicates.len();
     let b = replicates.iter().map(|r| r.len()).min().unwrap_or(0);
