@@ -249,6 +249,67 @@ fn a_cohort_export_runs_a_logged_behaviour_study_end_to_end() {
         ));
         policies.push(serde_json::json!({"name": format!("q{seed}"), "policy": hash}));
     }
+    // The first network again, as an action table read off `opesel dataset states`: the same
+    // policy, so it must get the same WIS (with ε = 0) and FQE scores.
+    let states = stdout_of(&cli(&url, &["dataset", "states", &val]));
+    let mut lines = states.lines();
+    assert_eq!(lines.next(), Some("row,episode,step,action,HR,SysBP"));
+    let q1 = ope::nn::Mlp::glorot(ope::nn::MlpShape::new(2, &[4], 2), 1);
+    let mut table = String::from("episode,step,p0,p1\n");
+    let mut n_rows = 0;
+    for line in lines {
+        let f: Vec<&str> = line.split(',').collect();
+        let x: Vec<f32> = f[4..].iter().map(|v| v.parse().unwrap()).collect();
+        let greedy = ope::neural::greedy_actions(&q1.predict(&x), 2)[0];
+        let (p0, p1) = if greedy == 0 { (1, 0) } else { (0, 1) };
+        table.push_str(&format!("{},{},{p0},{p1}\n", f[1], f[2]));
+        n_rows += 1;
+    }
+    assert_eq!(n_rows, parts["validation"]["steps"].as_u64().unwrap());
+    let table_path = dir.path().join("q1-table.csv");
+    std::fs::write(&table_path, &table).unwrap();
+    let upload_table = |path: &Path| {
+        cli(
+            &url,
+            &[
+                "policy",
+                "upload",
+                path.to_str().unwrap(),
+                "--format",
+                "action-table",
+                "--dataset",
+                &val,
+            ],
+        )
+    };
+    let hash = stdout_of(&upload_table(&table_path));
+    policies.push(serde_json::json!({"name": "q1-table", "policy": hash}));
+    // A row out of order (its episode/step columns are checked) and a row that is not a
+    // distribution are refused with the line.
+    let swapped: Vec<&str> = table.lines().collect();
+    let mut bad = swapped.clone();
+    bad.swap(1, 2);
+    std::fs::write(&table_path, bad.join("\n")).unwrap();
+    let out = upload_table(&table_path);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("line 2: episode"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut bad = swapped.clone();
+    let first = bad[1].rsplitn(3, ',').last().unwrap().to_owned();
+    let replaced = format!("{first},0.5,0.6");
+    bad[1] = &replaced;
+    std::fs::write(&table_path, bad.join("\n")).unwrap();
+    let out = upload_table(&table_path);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("table row 0 sums to 1.1"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
     let wrong = ope::nn::Mlp::glorot(ope::nn::MlpShape::new(3, &[4], 2), 1);
     let path = dir.path().join("wrong.opesel");
     std::fs::write(&path, wrong.to_bytes()).unwrap();
@@ -290,7 +351,7 @@ fn a_cohort_export_runs_a_logged_behaviour_study_end_to_end() {
         "training_dataset": train,
         "validation_dataset": val,
         "candidates": {"type": "uploaded", "policies": policies},
-        "selection": {"stage1": "wis", "stage2": "fqe", "alpha": 1, "horizon": 3},
+        "selection": {"stage1": "wis", "stage2": "fqe", "alpha": 3, "horizon": 3, "epsilon": 0.0},
         "behavior": "logged",
         "networks": {"auxiliary_hidden": [8], "auxiliary_max_epochs": 3, "patience": 2},
         "seed": 5,
@@ -317,9 +378,15 @@ fn a_cohort_export_runs_a_logged_behaviour_study_end_to_end() {
         assert!((-1.0..=1.0).contains(&wis), "{c:?}");
     }
     assert!(report.chosen.is_some());
+    let (q1, q1_table) = (&report.candidates[0], &report.candidates[2]);
+    assert_eq!(q1_table.name, "q1-table");
+    assert_eq!(q1.scores[&Estimator::Wis], q1_table.scores[&Estimator::Wis]);
+    assert_eq!(q1.scores[&Estimator::Fqe], q1_table.scores[&Estimator::Fqe]);
+    assert!(report.behavior_value.is_some());
     let text = stdout_of(&cli(&url, &["study", "report", &id]));
     assert!(
         text.contains("Behaviour policy in WIS/WDR: the propensities logged"),
         "{text}"
     );
+    assert!(text.contains("Behaviour policy's own value"), "{text}");
 }

@@ -210,6 +210,121 @@ impl TabularGreedyPolicy {
     }
 }
 
+/// The `format` tag of [`ActionTable`].
+pub const ACTION_TABLE_FORMAT: &str = "opesel.action_table.v1";
+
+/// A stochastic (or deterministic: one-hot rows) candidate given by its action probabilities
+/// on every state of one evaluation dataset, the SCOPE-RL/OBP convention: one row per step of
+/// the dataset in dataset order (episode by episode, the action-less final observation of an
+/// episode included; `opesel dataset states ID` lists them). Rows are non-negative and sum to
+/// 1 within 1e-6.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ActionTable {
+    /// Always [`ACTION_TABLE_FORMAT`].
+    pub format: String,
+    /// Rows: the number of steps of the dataset.
+    pub n_rows: usize,
+    /// Columns.
+    pub n_actions: usize,
+    /// `n_rows × n_actions` probabilities, row-major.
+    pub probs: Vec<f64>,
+}
+
+impl ActionTable {
+    /// Tolerance of a row's sum.
+    pub const SUM_TOLERANCE: f64 = 1e-6;
+
+    /// A checked table from row-major probabilities; the error names the first bad row.
+    pub fn new(n_actions: usize, probs: Vec<f64>) -> Result<Self, String> {
+        if n_actions == 0 {
+            return Err("an action table needs at least one column".into());
+        }
+        if !probs.len().is_multiple_of(n_actions) {
+            return Err(format!(
+                "{} probabilities do not make rows of {n_actions}",
+                probs.len()
+            ));
+        }
+        let table = ActionTable {
+            format: ACTION_TABLE_FORMAT.to_owned(),
+            n_rows: probs.len() / n_actions,
+            n_actions,
+            probs,
+        };
+        table.check()?;
+        Ok(table)
+    }
+
+    /// Checks the shape and that every row is a distribution.
+    pub fn check(&self) -> Result<(), String> {
+        if self.format != ACTION_TABLE_FORMAT {
+            return Err(format!(
+                "action table format {:?}, expected {ACTION_TABLE_FORMAT:?}",
+                self.format
+            ));
+        }
+        if self.n_actions == 0 || self.probs.len() != self.n_rows * self.n_actions {
+            return Err(format!(
+                "action table declares {} × {} but holds {} probabilities",
+                self.n_rows,
+                self.n_actions,
+                self.probs.len()
+            ));
+        }
+        for (r, row) in self.probs.chunks_exact(self.n_actions).enumerate() {
+            if let Some((a, p)) = row
+                .iter()
+                .enumerate()
+                .find(|(_, p)| !(p.is_finite() && **p >= 0.0))
+            {
+                return Err(format!("row {r}: p{a} = {p} is not a probability"));
+            }
+            let sum: f64 = row.iter().sum();
+            if (sum - 1.0).abs() > Self::SUM_TOLERANCE {
+                return Err(format!("row {r} sums to {sum}, not 1 (within 1e-6)"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Row `r`.
+    pub fn row(&self, r: usize) -> &[f64] {
+        &self.probs[r * self.n_actions..(r + 1) * self.n_actions]
+    }
+
+    /// The rows at `steps`, concatenated (`steps.len() × n_actions`).
+    pub fn gather(&self, steps: &[usize]) -> Vec<f64> {
+        let mut out = Vec::with_capacity(steps.len() * self.n_actions);
+        for &s in steps {
+            out.extend_from_slice(self.row(s));
+        }
+        out
+    }
+
+    /// The artifact bytes (compact JSON).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        serde_json::to_vec(self).unwrap_or_else(|_| unreachable!("plain data always encodes"))
+    }
+
+    /// Reads the artifact when `bytes` are one: `None` for any other format, `Some(Err)` for
+    /// an action table that is not valid.
+    pub fn decode(bytes: &[u8]) -> Option<Result<Self, String>> {
+        #[derive(serde::Deserialize)]
+        struct Probe {
+            format: String,
+        }
+        let probe: Probe = serde_json::from_slice(bytes).ok()?;
+        if probe.format != ACTION_TABLE_FORMAT {
+            return None;
+        }
+        Some(
+            serde_json::from_slice::<ActionTable>(bytes)
+                .map_err(|e| format!("not an action table: {e}"))
+                .and_then(|t| t.check().map(|()| t)),
+        )
+    }
+}
+
 /// A candidate policy artifact decoded and checked against the problem it is to be scored on.
 #[derive(Debug, Clone)]
 pub enum CandidateArtifact {
@@ -217,6 +332,8 @@ pub enum CandidateArtifact {
     Tabular(TabularPolicy),
     /// A Q network over state features (greedy policy).
     Neural(crate::nn::Mlp),
+    /// Action probabilities on every step of the evaluation dataset (used as given).
+    Table(ActionTable),
 }
 
 /// The problem a candidate must fit: the evaluation dataset's facts.
@@ -228,11 +345,15 @@ pub struct ProblemShape {
     pub feature_dim: usize,
     /// Discrete states, when the dataset has them.
     pub n_states: Option<usize>,
+    /// Steps of the dataset (an action table has one row per step); `None` where the caller
+    /// has no dataset, and then no action table is accepted.
+    pub n_steps: Option<usize>,
 }
 
 impl CandidateArtifact {
-    /// Reads a candidate in the tabular (`tabular = true`, [`TabularGreedyPolicy`] JSON) or
-    /// neural (`ope::nn` bytes) format and checks it fits `problem`; the error says what is
+    /// Reads a candidate — an [`ActionTable`] in any study, else the tabular
+    /// (`tabular = true`, [`TabularGreedyPolicy`] JSON) or neural (`ope::nn` bytes) format —
+    /// and checks it fits `problem`; the error says what is
     /// wrong in words a user can act on. The one rule the coordinator applies at study
     /// creation and a worker applies before scoring.
     pub fn decode(tabular: bool, bytes: &[u8], problem: ProblemShape) -> Result<Self, String> {
@@ -240,7 +361,28 @@ impl CandidateArtifact {
             n_actions,
             feature_dim,
             n_states,
+            n_steps,
         } = problem;
+        if let Some(table) = ActionTable::decode(bytes) {
+            let table = table?;
+            if table.n_actions != n_actions {
+                return Err(format!(
+                    "action table has {} actions, the data {n_actions}",
+                    table.n_actions
+                ));
+            }
+            let Some(n_steps) = n_steps else {
+                return Err("an action table is only meaningful with its dataset".into());
+            };
+            if table.n_rows != n_steps {
+                return Err(format!(
+                    "action table has {} rows, the dataset {n_steps} steps (one row per step, \
+                     in the order `opesel dataset states` lists)",
+                    table.n_rows
+                ));
+            }
+            return Ok(CandidateArtifact::Table(table));
+        }
         if tabular {
             let table: TabularGreedyPolicy = serde_json::from_slice(bytes)
                 .map_err(|e| format!("not a tabular policy artifact: {e}"))?;
@@ -304,6 +446,37 @@ pub fn first_argmax(values: &[f64]) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn action_tables_are_checked_row_by_row() {
+        let t = ActionTable::new(2, vec![0.25, 0.75, 1.0, 0.0]).unwrap();
+        assert_eq!((t.n_rows, t.row(1)), (2, &[1.0, 0.0][..]));
+        assert_eq!(t.gather(&[1, 0, 1]), vec![1.0, 0.0, 0.25, 0.75, 1.0, 0.0]);
+        let back = ActionTable::decode(&t.to_bytes()).unwrap().unwrap();
+        assert_eq!(back, t);
+        assert!(ActionTable::decode(b"OPNN....").is_none());
+        let e = ActionTable::new(2, vec![0.5, 0.5, 0.5, 0.6]).unwrap_err();
+        assert!(e.starts_with("row 1 sums to 1.1"), "{e}");
+        let e = ActionTable::new(2, vec![-0.5, 1.5]).unwrap_err();
+        assert!(e.contains("row 0: p0 = -0.5"), "{e}");
+        assert!(ActionTable::new(2, vec![0.5, 0.5 + 1e-7]).is_ok());
+        let problem = ProblemShape {
+            n_actions: 2,
+            feature_dim: 3,
+            n_states: None,
+            n_steps: Some(3),
+        };
+        let e = CandidateArtifact::decode(false, &t.to_bytes(), problem).unwrap_err();
+        assert!(e.contains("2 rows, the dataset 3 steps"), "{e}");
+        let problem = ProblemShape {
+            n_steps: Some(2),
+            ..problem
+        };
+        assert!(matches!(
+            CandidateArtifact::decode(false, &t.to_bytes(), problem),
+            Ok(CandidateArtifact::Table(_))
+        ));
+    }
 
     #[test]
     fn greedy_uniform_and_softened_tables() {

@@ -442,6 +442,10 @@ pub struct StudyReport {
     /// Which behaviour policy the ratio estimators used (the spec's `behavior`).
     #[serde(default)]
     pub behavior: BehaviorSource,
+    /// The behaviour policy's own value, estimated on-policy: the mean discounted return of
+    /// the validation episodes, to read beside the candidates' scores.
+    #[serde(default)]
+    pub behavior_value: Option<f64>,
 }
 
 #[cfg(test)]

@@ -1,9 +1,10 @@
 //! The coordinator service: the store plus the clock, configuration, counters and the
 //! wake-up signal for long-polling claimers. Handlers call into this; it owns no HTTP.
 
+use std::collections::HashMap;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, OnceLock};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Duration;
 
 use sha2::{Digest, Sha256};
@@ -12,7 +13,7 @@ use tokio::sync::{watch, Notify};
 use ope::policy::{CandidateArtifact, ProblemShape};
 use opesel_protocol::datasets::{DatasetInfo, DatasetOrigin, SimBehavior, SimulateRequest};
 use opesel_protocol::jobs::{ClaimRequest, ClaimedJob};
-use opesel_protocol::studies::{BehaviorSource, CandidateSource, StudySpec};
+use opesel_protocol::studies::{BehaviorSource, CandidateSource, Estimator, Stage1, StudySpec};
 use opesel_protocol::{Approximator, ArtifactHash, Convention, StudyId};
 
 use crate::clock::Clock;
@@ -68,6 +69,8 @@ pub struct Coordinator {
     draining: AtomicBool,
     /// The sepsis MDP, built on first use (simulation needs π* for ε-greedy behaviour).
     sepsis: OnceLock<Arc<ope::sepsis::SepsisMdp>>,
+    /// Mean discounted return of each dataset a report has asked about.
+    behavior_values: Mutex<HashMap<ArtifactHash, f64>>,
 }
 
 /// The content hash of bytes.
@@ -109,6 +112,7 @@ impl Coordinator {
             started_at,
             draining: AtomicBool::new(false),
             sepsis: OnceLock::new(),
+            behavior_values: Mutex::new(HashMap::new()),
         })
     }
 
@@ -352,6 +356,35 @@ impl Coordinator {
         self.store.create_study(spec, self.now()).await
     }
 
+    /// The mean discounted return of a stored dataset's episodes (the behaviour policy's own
+    /// value), computed once per dataset and remembered: datasets never change.
+    pub async fn behavior_value(&self, id: &ArtifactHash) -> StoreResult<Option<f64>> {
+        if let Some(v) = self.lock_values().get(id) {
+            return Ok(Some(*v));
+        }
+        let Some(bytes) = self.store.get_artifact(id.clone()).await? else {
+            return Ok(None);
+        };
+        let value = tokio::task::spawn_blocking(move || {
+            ope::dataset::Dataset::from_json_slice(&bytes)
+                .ok()
+                .map(|d| d.mean_discounted_return())
+        })
+        .await
+        .map_err(|e| StoreError::Corrupt(format!("behaviour value task failed: {e}")))?;
+        if let Some(v) = value {
+            self.lock_values().insert(id.clone(), v);
+        }
+        Ok(value)
+    }
+
+    fn lock_values(&self) -> std::sync::MutexGuard<'_, HashMap<ArtifactHash, f64>> {
+        // A poisoned cache only holds finished values: keep using it.
+        self.behavior_values
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
     /// Decodes every uploaded candidate and checks it fits the validation dataset, so that a
     /// policy no worker could run is refused now (422 naming `candidates.policies[i].policy`,
     /// the policy and the problem) instead of failing a job later. Missing datasets and
@@ -371,20 +404,46 @@ impl Coordinator {
             n_actions: data.n_actions as usize,
             feature_dim: data.feature_dim as usize,
             n_states: data.n_states.map(|n| n as usize),
+            n_steps: Some(data.steps as usize),
         };
+        let sel = &spec.selection;
+        let uses_am = sel.stage1 == Stage1::Am || sel.extra_estimators.contains(&Estimator::Am);
         let tabular = spec.approximator == Approximator::Tabular;
         for (i, p) in policies.iter().enumerate() {
             let Some(bytes) = self.store.get_artifact(p.policy.clone()).await? else {
                 continue;
             };
-            if let Err(problem) = CandidateArtifact::decode(tabular, &bytes, problem) {
-                return Err(StoreError::invalid(
+            let refuse = |problem: String| {
+                StoreError::invalid(
                     format!("candidates.policies[{i}].policy"),
                     format!(
                         "policy {:?} ({}) does not fit validation dataset {}: {problem}",
                         p.name, p.policy, spec.validation_dataset
                     ),
-                ));
+                )
+            };
+            match CandidateArtifact::decode(tabular, &bytes, problem) {
+                Err(problem) => return Err(refuse(problem)),
+                Ok(CandidateArtifact::Table(_)) => {
+                    let why = if tabular {
+                        Some("action tables are scored by the neural estimators (approximator: neural)")
+                    } else if uses_am {
+                        Some(
+                            "AM rolls a policy out in its fitted model, reaching states an \
+                             action table does not cover: score tables with WIS, FQE and WDR",
+                        )
+                    } else if spec.convention != Convention::Native {
+                        Some("action tables need the native convention")
+                    } else if spec.ground_truth {
+                        Some("ground truth evaluates policies on every simulator state, which an action table does not cover")
+                    } else {
+                        None
+                    };
+                    if let Some(why) = why {
+                        return Err(refuse(why.to_owned()));
+                    }
+                }
+                Ok(_) => {}
             }
         }
         Ok(())

@@ -172,6 +172,7 @@ pub fn build(inp: &ReportInputs) -> StudyReport {
         estimators,
         compute: compute(inp),
         behavior: inp.spec.behavior,
+        behavior_value: None,
     }
 }
 

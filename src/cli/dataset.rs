@@ -36,6 +36,18 @@ pub enum DatasetCommand {
     /// Split a stored dataset by episode into training and validation datasets; prints the
     /// two new ids (training first).
     Split(SplitArgs),
+    /// List the states of a stored dataset in the order an action-table candidate gives its
+    /// rows: one CSV row per step, episode by episode (action-less final steps included).
+    States(StatesArgs),
+}
+
+/// Arguments of `opesel dataset states`.
+#[derive(Debug, Args)]
+pub struct StatesArgs {
+    /// The stored dataset.
+    pub id: String,
+    #[command(flatten)]
+    pub connect: ConnectArgs,
 }
 
 /// Arguments of `opesel dataset split`.
@@ -254,6 +266,7 @@ pub fn run(args: DatasetArgs) -> anyhow::Result<ExitCode> {
         DatasetCommand::Upload(args) => upload(args),
         DatasetCommand::Simulate(args) => simulate(args),
         DatasetCommand::Split(args) => split(args),
+        DatasetCommand::States(args) => states(args),
     }
 }
 
@@ -502,5 +515,39 @@ fn split(args: SplitArgs) -> anyhow::Result<ExitCode> {
             train.id, train.episodes, val.id, val.episodes
         );
     }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn states(args: StatesArgs) -> anyhow::Result<ExitCode> {
+    let client = match Client::new(&args.connect) {
+        Ok(c) => c,
+        Err(e) => return usage(&e.to_string()),
+    };
+    let id = match ArtifactHash::parse(&args.id) {
+        Ok(id) => id,
+        Err(e) => return usage(&format!("dataset id {:?}: {e}", args.id)),
+    };
+    let data = block_on(async {
+        let bytes = client.artifact(&id).await?;
+        Dataset::from_json_slice(&bytes).map_err(|e| anyhow::anyhow!("dataset {id}: {e}"))
+    })?;
+    use std::io::Write as _;
+    let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+    let names: Vec<String> = if data.feature_names.is_empty() {
+        (0..data.feature_dim).map(|k| format!("f{k}")).collect()
+    } else {
+        data.feature_names.clone()
+    };
+    writeln!(out, "row,episode,step,action,{}", names.join(","))?;
+    let mut row = 0usize;
+    for e in &data.episodes {
+        for (t, s) in e.steps.iter().enumerate() {
+            let action = s.action.map(|a| a.to_string()).unwrap_or_default();
+            let features: Vec<String> = s.features.iter().map(|v| v.to_string()).collect();
+            writeln!(out, "{row},{},{t},{action},{}", e.id, features.join(","))?;
+            row += 1;
+        }
+    }
+    out.flush()?;
     Ok(ExitCode::SUCCESS)
 }

@@ -121,5 +121,6 @@ pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
             estimated_cpu_seconds_saved: Some((k - alpha) as f64 * fqe_cost),
         },
         behavior: Default::default(),
+        behavior_value: Some(0.2),
     }
 }

@@ -69,6 +69,13 @@ pub fn render(report: &StudyReport, stage2: Estimator) -> String {
             BehaviorSource::Logged => "the propensities logged in the validation data",
         }
     );
+    if let Some(v) = report.behavior_value {
+        let _ = writeln!(
+            out,
+            "Behaviour policy's own value (mean discounted return of the validation episodes): \
+             {v:.4}"
+        );
+    }
     let _ = writeln!(out);
     match &report.chosen {
         Some(ch) => {

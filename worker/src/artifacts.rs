@@ -21,7 +21,7 @@
 //! what the spec named, and no retry can change them.
 
 use ope::nn::Mlp;
-use ope::policy::{CandidateArtifact, ProblemShape, TabularPolicy};
+use ope::policy::{ActionTable, CandidateArtifact, ProblemShape, TabularPolicy};
 use ope::tabular::am::ApproximateModel;
 use ope::tabular::TabularModel;
 use opesel_protocol::Approximator;
@@ -38,6 +38,8 @@ pub enum Policy {
     Tabular(TabularPolicy),
     /// A Q network over state features.
     Neural(Mlp),
+    /// Action probabilities on every step of the evaluation dataset.
+    Table(ActionTable),
 }
 
 impl Policy {
@@ -55,10 +57,36 @@ impl Policy {
             n_actions,
             feature_dim,
             n_states,
+            n_steps: None,
         };
+        Self::decode_as(approximator, bytes, problem)
+    }
+
+    /// Reads a policy artifact that is to be scored on `data`: as [`Policy::decode`], and an
+    /// action table must have one row per step of `data`.
+    pub fn decode_for(
+        approximator: Approximator,
+        bytes: &[u8],
+        data: &ope::dataset::Dataset,
+    ) -> Result<Policy, JobError> {
+        let problem = ProblemShape {
+            n_actions: data.n_actions,
+            feature_dim: data.feature_dim,
+            n_states: data.n_states,
+            n_steps: Some(data.n_steps()),
+        };
+        Self::decode_as(approximator, bytes, problem)
+    }
+
+    fn decode_as(
+        approximator: Approximator,
+        bytes: &[u8],
+        problem: ProblemShape,
+    ) -> Result<Policy, JobError> {
         match CandidateArtifact::decode(approximator == Approximator::Tabular, bytes, problem) {
             Ok(CandidateArtifact::Tabular(table)) => Ok(Policy::Tabular(table)),
             Ok(CandidateArtifact::Neural(net)) => Ok(Policy::Neural(net)),
+            Ok(CandidateArtifact::Table(table)) => Ok(Policy::Table(table)),
             Err(message) => Err(JobError::InvalidInput(message)),
         }
     }
@@ -103,6 +131,11 @@ impl Policy {
                 }
                 Ok(ope::neural::greedy_actions(&net.predict(features), outputs))
             }
+            Policy::Table(_) => Err(JobError::InvalidInput(
+                "an action table gives probabilities on its dataset's steps only, not on \
+                 other states"
+                    .into(),
+            )),
         }
     }
 }

@@ -118,11 +118,33 @@ pub use error::DatasetError;
 pub use grouping::{DistinctRows, RowGroups};
 pub use npz::NpzOptions;
 pub use split::SplitError;
-pub use transitions::{Convention, TabularRow, Transitions};
+pub use transitions::{Convention, StepRows, TabularRow, Transitions};
 
 impl Dataset {
     /// Total number of steps over all episodes.
     pub fn n_steps(&self) -> usize {
         self.episodes.iter().map(|e| e.steps.len()).sum()
+    }
+
+    /// The mean over episodes of the discounted return `Σ_t γ^t r_t`: the on-policy estimate
+    /// of the value of the policy that collected the data (0 without episodes).
+    pub fn mean_discounted_return(&self) -> f64 {
+        if self.episodes.is_empty() {
+            return 0.0;
+        }
+        let total: f64 = self
+            .episodes
+            .iter()
+            .map(|e| {
+                let mut discount = 1.0;
+                let mut g = 0.0;
+                for step in &e.steps {
+                    g += discount * step.reward;
+                    discount *= self.gamma;
+                }
+                g
+            })
+            .sum();
+        total / self.episodes.len() as f64
     }
 }

@@ -147,7 +147,37 @@ impl Dataset {
     }
 }
 
+/// Where the rows of [`Dataset::transitions`] come from: indices of steps in dataset order
+/// (episode by episode, every step counted, action-less final steps included).
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct StepRows {
+    /// The step of each row's state `x`.
+    pub x: Vec<usize>,
+    /// The step of each row's successor `x'`.
+    pub x_next: Vec<usize>,
+    /// The first step of each episode (`x_init`).
+    pub init: Vec<usize>,
+}
+
 impl Dataset {
+    /// The step index behind every row of [`Dataset::transitions`] (see [`StepRows`]): what an
+    /// action table with one row per step is gathered with.
+    pub fn transition_step_rows(&self) -> StepRows {
+        let mut out = StepRows::default();
+        let mut offset = 0;
+        for episode in &self.episodes {
+            out.init.push(offset);
+            for (t, pair) in episode.steps.windows(2).enumerate() {
+                if pair[0].action.is_some() {
+                    out.x.push(offset + t);
+                    out.x_next.push(offset + t + 1);
+                }
+            }
+            offset += episode.steps.len();
+        }
+        out
+    }
+
     /// The logged propensity of every row of [`Dataset::transitions`], in row order, or the
     /// first step that gives a row but has no propensity.
     pub fn transition_propensities(&self) -> Result<Vec<f64>, DatasetError> {
@@ -334,6 +364,41 @@ mod tests {
         // The last step of episode 2 gives no row, so it needs no propensity.
         assert_eq!(d.transition_propensities().unwrap(), vec![0.5, 0.25, 0.125]);
         assert_eq!(d.transitions().len(), 3);
+    }
+
+    #[test]
+    fn step_rows_locate_every_transition() {
+        let d = dataset(vec![
+            Episode {
+                id: 1,
+                end: EpisodeEnd::Terminated,
+                steps: vec![
+                    step(1.0, Some(0), 0.0),
+                    step(2.0, Some(1), 0.0),
+                    step(3.0, None, 1.0),
+                ],
+            },
+            Episode {
+                id: 2,
+                end: EpisodeEnd::Truncated,
+                steps: vec![step(5.0, Some(0), 1.0), step(6.0, Some(1), 2.0)],
+            },
+        ]);
+        let rows = d.transition_step_rows();
+        assert_eq!(rows.x, vec![0, 1, 3]);
+        assert_eq!(rows.x_next, vec![1, 2, 4]);
+        assert_eq!(rows.init, vec![0, 3]);
+        let tr = d.transitions();
+        let all: Vec<&[f32]> = d
+            .episodes
+            .iter()
+            .flat_map(|e| &e.steps)
+            .map(|s| &s.features[..])
+            .collect();
+        for (i, (&s, &n)) in rows.x.iter().zip(&rows.x_next).enumerate() {
+            assert_eq!(tr.x_row(i), all[s]);
+            assert_eq!(tr.x_next_row(i), all[n]);
+        }
     }
 
     #[test]

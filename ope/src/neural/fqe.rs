@@ -2,7 +2,7 @@
 
 use super::fqi::{fit_q_net, split_at};
 use super::rows::{predict_rows, row_max, EpisodeSlots, MergedRows};
-use super::wis::slot_ratios;
+use super::wis::{slot_ratios, slot_ratios_with};
 use super::{check_transitions, clip, NetSettings, NeuralError, Speedups};
 use crate::dataset::{Convention, DistinctRows, Transitions};
 use crate::nn::rng::derive_seed;
@@ -117,17 +117,78 @@ pub fn fqe(
     init_actions: &[u32],
     cfg: &FqeConfig,
 ) -> Result<FqeResult, NeuralError> {
-    if next_actions.len() != tr.len() {
+    fqe_of(
+        tr,
+        shared,
+        PolicyRows::Actions(next_actions),
+        PolicyRows::Actions(init_actions),
+        cfg,
+    )
+}
+
+/// A candidate's choice on a set of rows: one action per row (a deterministic policy), or
+/// `rows × n_actions` probabilities (a stochastic one).
+#[derive(Debug, Clone, Copy)]
+pub enum PolicyRows<'a> {
+    /// The action taken on each row.
+    Actions(&'a [u32]),
+    /// The action distribution on each row, row-major.
+    Probs(&'a [f64]),
+}
+
+impl PolicyRows<'_> {
+    fn rows(&self, n_actions: usize) -> usize {
+        match self {
+            PolicyRows::Actions(a) => a.len(),
+            PolicyRows::Probs(p) => p.len() / n_actions.max(1),
+        }
+    }
+
+    /// `Σ_a π(a | row) · q[a]`: `q` at the action, or its expectation under the row's
+    /// distribution.
+    fn value(&self, row: usize, q: &[f32]) -> f64 {
+        match self {
+            PolicyRows::Actions(a) => q[a[row] as usize] as f64,
+            PolicyRows::Probs(p) => {
+                let n = q.len();
+                p[row * n..(row + 1) * n]
+                    .iter()
+                    .zip(q)
+                    .map(|(p, q)| p * *q as f64)
+                    .sum()
+            }
+        }
+    }
+}
+
+/// FQE of a deterministic or stochastic policy (`next` on every row's successor, `init` on
+/// every episode's initial state): targets `clip(r + γ·[1 − done]·E_π[Q_{h−1}(x', ·)])`. A
+/// stochastic policy needs the native convention (its score is `mean_j E_π[Q(x_0, ·)]`).
+pub fn fqe_of(
+    tr: &Transitions,
+    shared: &FqeShared,
+    next: PolicyRows<'_>,
+    init: PolicyRows<'_>,
+    cfg: &FqeConfig,
+) -> Result<FqeResult, NeuralError> {
+    if matches!(next, PolicyRows::Probs(_)) && cfg.convention != Convention::Native {
+        return Err(NeuralError::Config(
+            "a stochastic policy needs the native convention",
+        ));
+    }
+    let next_actions_len = next.rows(cfg.n_actions);
+    let init_len = init.rows(cfg.n_actions);
+    if next_actions_len != tr.len() {
         return Err(NeuralError::Length {
             what: "successor actions",
-            got: next_actions.len(),
+            got: next_actions_len,
             expected: tr.len(),
         });
     }
-    if init_actions.len() != tr.n_episodes() {
+    if init_len != tr.n_episodes() {
         return Err(NeuralError::Length {
             what: "initial actions",
-            got: init_actions.len(),
+            got: init_len,
             expected: tr.n_episodes(),
         });
     }
@@ -142,7 +203,7 @@ pub fn fqe(
     for h in 1..=cfg.iterations {
         for i in 0..tr.len() {
             let mask = cfg.convention == Convention::Native && tr.done[i];
-            let v = q_next[i * a + next_actions[i] as usize] as f64;
+            let v = next.value(i, &q_next[i * a..(i + 1) * a]);
             let boot = if mask { 0.0 } else { cfg.gamma * v };
             y[i] = clip(tr.rewards[i] + boot, cfg.clip);
         }
@@ -166,7 +227,23 @@ pub fn fqe(
         q = Some(model);
     }
     let q = q.ok_or(NeuralError::Config("FQE needs at least one iteration"))?;
-    let score = state_value_score(&q, &tr.x_init, init_actions, cfg.convention);
+    let score = match init {
+        PolicyRows::Actions(init_actions) => {
+            state_value_score(&q, &tr.x_init, init_actions, cfg.convention)
+        }
+        PolicyRows::Probs(_) => {
+            let out = q.predict(&tr.x_init);
+            let n = out.len() / a;
+            let total: f64 = (0..n)
+                .map(|j| init.value(j, &out[j * a..(j + 1) * a]))
+                .sum();
+            if n == 0 {
+                0.0
+            } else {
+                total / n as f64
+            }
+        }
+    };
     Ok(FqeResult { q, score, epochs })
 }
 
@@ -245,12 +322,67 @@ pub fn wdr(
             expected: tr.len(),
         });
     }
-    let qx = q.predict(&tr.x);
     let ratios = slot_ratios(slots, tr, behaviour_probs, greedy, eps, a);
+    Ok(wdr_of_ratios(
+        q,
+        tr,
+        slots,
+        &ratios,
+        PolicyRows::Actions(greedy),
+        gamma,
+        convention,
+    ))
+}
+
+/// WDR of a stochastic policy given by its action probabilities on every row
+/// (`target_probs`, `rows × n_actions`, used as they are: no softening) under the native
+/// convention: ratios `π(a|x)/π̂_b(a|x)` and `V̂(x) = E_π[Q̂(x, ·)]`.
+pub fn wdr_stochastic(
+    q: &Mlp,
+    tr: &Transitions,
+    slots: &EpisodeSlots,
+    behaviour_probs: &[f64],
+    target_probs: &[f64],
+    gamma: f64,
+) -> Result<f64, NeuralError> {
+    let a = q.shape().outputs;
+    if behaviour_probs.len() != tr.len() * a || target_probs.len() != tr.len() * a {
+        return Err(NeuralError::Length {
+            what: "behaviour or target probabilities",
+            got: target_probs.len(),
+            expected: tr.len() * a,
+        });
+    }
+    let ratios = slot_ratios_with(slots, tr, behaviour_probs, a, |row, act| {
+        target_probs[row * a + act as usize]
+    });
+    Ok(wdr_of_ratios(
+        q,
+        tr,
+        slots,
+        &ratios,
+        PolicyRows::Probs(target_probs),
+        gamma,
+        Convention::Native,
+    ))
+}
+
+/// The WDR sum given the per-step ratios and the policy that defines `V̂` (native) .
+fn wdr_of_ratios(
+    q: &Mlp,
+    tr: &Transitions,
+    slots: &EpisodeSlots,
+    ratios: &[Vec<f64>],
+    policy: PolicyRows<'_>,
+    gamma: f64,
+    convention: Convention,
+) -> f64 {
+    let a = q.shape().outputs;
+    let qx = q.predict(&tr.x);
     let n = slots.episodes.len();
     let horizon = slots.horizon();
     if n == 0 {
-        return Ok(0.0);
+        return 0.0;
     }
     // Cumulative ρ_{1:t}, carried past each episode's end.
     let mut cum = vec![0.0; n * horizon];
@@ -285,7 +417,7 @@ pub fn wdr(
             let row = &qx[s.row * a..(s.row + 1) * a];
             let (v_hat, q_hat) = match convention {
                 Convention::Native => (
-                    row[greedy[s.row] as usize] as f64,
+                    policy.value(s.row, row),
                     row[tr.actions[s.row] as usize] as f64,
                 ),
                 Convention::TangWiens2021 => {
@@ -303,5 +435,5 @@ pub fn wdr(
             total += gamma.powi(t as i32) * (w_prev * v_hat + w_t * s.reward - w_t * q_hat);
         }
     }
-    Ok(total / n as f64)
+    total / n as f64
 }

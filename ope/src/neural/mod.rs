@@ -31,12 +31,16 @@ mod truth;
 mod wis;
 
 pub use am::{am_score, fit_am, AmModels};
-pub use fqe::{fqe, rms_tde, state_value_score, wdr, FqeConfig, FqeResult, FqeShared};
+pub use fqe::{
+    fqe, fqe_of, rms_tde, state_value_score, wdr, wdr_stochastic, FqeConfig, FqeResult, FqeShared,
+    PolicyRows,
+};
 pub use fqi::{fqi, CandidateSpec, FqiConfig, FqiRun, PAPER_GRID_ITERATIONS, PAPER_SNAPSHOTS};
 pub use rows::{greedy_actions, EpisodeSlots, Slot};
 pub use truth::{sepsis_feature_rows, sepsis_greedy_policy, sepsis_true_value};
 pub use wis::{
-    fit_behaviour, logged_behaviour_probs, softened_prob, wis, BehaviourModel, WisEstimate,
+    fit_behaviour, logged_behaviour_probs, softened_prob, wis, wis_stochastic, BehaviourModel,
+    WisEstimate,
 };
 
 use crate::dataset::Transitions;

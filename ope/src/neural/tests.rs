@@ -434,3 +434,94 @@ fn main_experiment_runs_end_to_end_and_does_not_depend_on_the_thread_count() {
     assert_eq!(a.scores, b.scores);
     assert_eq!(a.true_values, b.true_values);
 }
+
+/// One-hot rows of `actions`.
+fn one_hot(actions: &[u32], n_actions: usize) -> Vec<f64> {
+    let mut p = vec![0.0; actions.len() * n_actions];
+    for (i, &a) in actions.iter().enumerate() {
+        p[i * n_actions + a as usize] = 1.0;
+    }
+    p
+}
+
+#[test]
+fn stochastic_estimators_of_one_hot_rows_equal_the_deterministic_ones() {
+    let ds = chain_dataset(600, 6);
+    let tr = ds.transitions();
+    let conv = Convention::Native;
+    let slots = EpisodeSlots::new(&tr, conv);
+    let probs: Vec<f64> = (0..tr.len())
+        .flat_map(|i| [0.3 + 0.4 * (i % 2) as f64, 0.7 - 0.4 * (i % 2) as f64])
+        .collect();
+    // A policy that takes 1 on odd rows, 0 on even rows.
+    let greedy: Vec<u32> = (0..tr.len() as u32).map(|i| i % 2).collect();
+    let det = wis(&tr, &slots, &probs, &greedy, 0.0, G, 2).unwrap();
+    let sto = wis_stochastic(&tr, &slots, &probs, &one_hot(&greedy, 2), G, 2).unwrap();
+    assert_eq!(det, sto);
+    // ε-softening is a stochastic policy too: its table gives the softened numbers.
+    let eps = 0.2;
+    let soft: Vec<f64> = greedy
+        .iter()
+        .flat_map(|&g| [softened_prob(0, g, eps, 2), softened_prob(1, g, eps, 2)])
+        .collect();
+    let det = wis(&tr, &slots, &probs, &greedy, eps, G, 2).unwrap();
+    assert_eq!(
+        det,
+        wis_stochastic(&tr, &slots, &probs, &soft, G, 2).unwrap()
+    );
+
+    let cfg = fqe_cfg(conv);
+    let shared = FqeShared::new(&tr, &cfg).unwrap();
+    let next = policy_actions(&tr.x_next, 1);
+    let init = policy_actions(&tr.x_init, 1);
+    let a = fqe(&tr, &shared, &next, &init, &cfg).unwrap();
+    let (next_p, init_p) = (one_hot(&next, 2), one_hot(&init, 2));
+    let b = fqe_of(
+        &tr,
+        &shared,
+        PolicyRows::Probs(&next_p),
+        PolicyRows::Probs(&init_p),
+        &cfg,
+    )
+    .unwrap();
+    assert_eq!(a.score, b.score);
+    assert_eq!(a.q.params(), b.q.params(), "bit-identical fits");
+    let w_det = wdr(&a.q, &tr, &slots, &probs, &greedy, 0.0, G, conv).unwrap();
+    let w_sto = wdr_stochastic(&a.q, &tr, &slots, &probs, &one_hot(&greedy, 2), G).unwrap();
+    assert_eq!(w_det, w_sto);
+    // A genuinely stochastic policy lies between the two deterministic ones' FQE values.
+    let half = vec![0.5; next.len() * 2];
+    let half_init = vec![0.5; init.len() * 2];
+    let mix = fqe_of(
+        &tr,
+        &shared,
+        PolicyRows::Probs(&half),
+        PolicyRows::Probs(&half_init),
+        &cfg,
+    )
+    .unwrap();
+    let zero = fqe(
+        &tr,
+        &shared,
+        &policy_actions(&tr.x_next, 0),
+        &policy_actions(&tr.x_init, 0),
+        &cfg,
+    )
+    .unwrap();
+    let (lo, hi) = (a.score.min(zero.score), a.score.max(zero.score));
+    assert!(
+        lo - 0.1 <= mix.score && mix.score <= hi + 0.1,
+        "{lo} {} {hi}",
+        mix.score
+    );
+    // The reference convention has no stochastic FQE.
+    let tang = fqe_cfg(Convention::TangWiens2021);
+    assert!(fqe_of(
+        &tr,
+        &shared,
+        PolicyRows::Probs(&next_p),
+        PolicyRows::Probs(&init_p),
+        &tang
+    )
+    .is_err());
+}

@@ -102,6 +102,20 @@ pub(crate) fn slot_ratios(
     eps: f64,
     n_actions: usize,
 ) -> Vec<Vec<f64>> {
+    slot_ratios_with(slots, tr, behaviour_probs, n_actions, |row, a| {
+        softened_prob(a, greedy[row], eps, n_actions)
+    })
+}
+
+/// Per-step ratios `π(a|x)/π̂_b(a|x)` of every decision slot with `target(row, a)` the
+/// evaluated policy's probability of the row's action; `1` on non-decision slots.
+pub(crate) fn slot_ratios_with(
+    slots: &EpisodeSlots,
+    tr: &Transitions,
+    behaviour_probs: &[f64],
+    n_actions: usize,
+    target: impl Fn(usize, u32) -> f64,
+) -> Vec<Vec<f64>> {
     slots
         .episodes
         .iter()
@@ -113,11 +127,17 @@ pub(crate) fn slot_ratios(
                     }
                     let a = tr.actions[s.row];
                     let pb = behaviour_probs[s.row * n_actions + a as usize];
-                    softened_prob(a, greedy[s.row], eps, n_actions) / pb
+                    target(s.row, a) / pb
                 })
                 .collect()
         })
         .collect()
+}
+
+/// The probability the stochastic policy `target_probs` (`rows × n_actions`) gives each row's
+/// own action, as a ratio numerator.
+fn stochastic_target(target_probs: &[f64], n_actions: usize) -> impl Fn(usize, u32) -> f64 + '_ {
+    move |row, a| target_probs[row * n_actions + a as usize]
 }
 
 /// WIS of the ε-softened greedy policy whose greedy action on row `i`'s state is `greedy[i]`,
@@ -149,8 +169,40 @@ pub fn wis(
         return Err(NeuralError::Config("ε must be in [0, 1]"));
     }
     let ratios = slot_ratios(slots, tr, behaviour_probs, greedy, eps, n_actions);
+    Ok(wis_of_ratios(slots, &ratios, gamma))
+}
+
+/// WIS of a stochastic policy given by its action probabilities on every row
+/// (`target_probs`, `rows × n_actions`), used as they are: no softening.
+pub fn wis_stochastic(
+    tr: &Transitions,
+    slots: &EpisodeSlots,
+    behaviour_probs: &[f64],
+    target_probs: &[f64],
+    gamma: f64,
+    n_actions: usize,
+) -> Result<WisEstimate, NeuralError> {
+    for (what, got) in [
+        ("behaviour probabilities", behaviour_probs.len()),
+        ("target probabilities", target_probs.len()),
+    ] {
+        if got != tr.len() * n_actions {
+            return Err(NeuralError::Length {
+                what,
+                got,
+                expected: tr.len() * n_actions,
+            });
+        }
+    }
+    let target = stochastic_target(target_probs, n_actions);
+    let ratios = slot_ratios_with(slots, tr, behaviour_probs, n_actions, target);
+    Ok(wis_of_ratios(slots, &ratios, gamma))
+}
+
+/// `Σ ρ_j G_j / Σ ρ_j` over the episodes' per-step ratios.
+fn wis_of_ratios(slots: &EpisodeSlots, ratios: &[Vec<f64>], gamma: f64) -> WisEstimate {
     let (mut num, mut den, mut n_positive) = (0.0, 0.0, 0);
-    for (ep, r) in slots.episodes.iter().zip(&ratios) {
+    for (ep, r) in slots.episodes.iter().zip(ratios) {
         let rho: f64 = r.iter().product();
         let g: f64 = ep
             .iter()
@@ -163,9 +215,9 @@ pub fn wis(
             n_positive += 1;
         }
     }
-    Ok(WisEstimate {
+    WisEstimate {
         value: if den > 0.0 { num / den } else { 0.0 },
         n_positive,
         sum_rho: den,
-    })
+    }
 }

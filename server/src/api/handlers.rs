@@ -199,7 +199,9 @@ pub(super) async fn study_report(
         .report_inputs(id)
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("study {id} not found")))?;
-    Ok(Json(report::build(&inputs)))
+    let mut report = report::build(&inputs);
+    report.behavior_value = c.behavior_value(&inputs.spec.validation_dataset).await?;
+    Ok(Json(report))
 }
 
 pub(super) async fn cancel_study(

@@ -120,6 +120,9 @@ async fn logged_behaviour_is_checked_at_upload_and_at_study_creation() {
     let (s, report) = app.get(&format!("/v1/studies/{id}/report")).await;
     assert_eq!(s, StatusCode::OK, "{report}");
     assert_eq!(report["behavior"], "logged");
+    // Both episodes return γ² · 1 (the exit reward at step 2).
+    let value = report["behavior_value"].as_f64().unwrap();
+    assert!((value - 0.81).abs() < 1e-12, "{report}");
 
     // A fitted-behaviour study of the same data keys its model apart from the logged one.
     let mut fitted = wis_study(&logged, policy.as_str());
@@ -179,4 +182,42 @@ async fn uploaded_policies_are_decoded_against_the_dataset_at_study_creation() {
     let (_, list) = app.get("/v1/studies").await;
     assert_eq!(list["studies"].as_array().unwrap().len(), 0, "{list}");
     create_study(&app, &spec(fits.as_str())).await;
+}
+
+#[tokio::test]
+async fn action_tables_are_checked_against_the_dataset_and_the_plan() {
+    let app = TestApp::spawn().await;
+    let (s, v) = app
+        .send(Method::POST, "/v1/datasets", Some(logged_dataset(0.5)))
+        .await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    let val = v["id"].as_str().unwrap().to_owned();
+    assert_eq!(v["steps"], 6);
+    let table = |rows: usize| {
+        ope::policy::ActionTable::new(2, [0.25, 0.75].repeat(rows))
+            .unwrap()
+            .to_bytes()
+    };
+    let fits = app.put_artifact(&table(6)).await;
+    let short = app.put_artifact(&table(5)).await;
+    let spec = |policy: &str, stage1: &str| {
+        json!({
+            "training_dataset": val,
+            "validation_dataset": val,
+            "candidates": {"type": "uploaded", "policies": [{"name": "t", "policy": policy}]},
+            "selection": {"stage1": stage1, "stage2": "wdr_fqe", "alpha": 1},
+        })
+    };
+    let refused = |v: &Value, want: &str| {
+        assert_eq!(v["error"]["field"], "candidates.policies[0].policy", "{v}");
+        let message = v["error"]["message"].as_str().unwrap();
+        assert!(message.contains(want), "{message}");
+    };
+    let (s, v) = app.post("/v1/studies", &spec(short.as_str(), "wis")).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+    refused(&v, "5 rows, the dataset 6 steps");
+    let (s, v) = app.post("/v1/studies", &spec(fits.as_str(), "am")).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+    refused(&v, "does not cover");
+    create_study(&app, &spec(fits.as_str(), "wis")).await;
 }

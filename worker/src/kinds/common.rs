@@ -21,14 +21,7 @@ pub(crate) fn policy(
     approximator: Approximator,
     data: &Dataset,
 ) -> Result<Policy, JobError> {
-    Policy::decode(
-        approximator,
-        inputs.bytes(&candidate.policy)?,
-        data.n_actions,
-        data.feature_dim,
-        data.n_states,
-    )
-    .map_err(|e| match e {
+    Policy::decode_for(approximator, inputs.bytes(&candidate.policy)?, data).map_err(|e| match e {
         JobError::InvalidInput(m) => {
             JobError::InvalidInput(format!("candidate {}: {m}", candidate.candidate))
         }

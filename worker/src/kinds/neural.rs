@@ -8,10 +8,12 @@
 
 use ope::dataset::{Convention, Dataset, DistinctRows, Transitions};
 use ope::neural::{
-    am_score, fit_am, fit_behaviour, fqe, fqi, logged_behaviour_probs, wdr, wis, BehaviourModel,
-    EpisodeSlots, FqeConfig, FqeShared, FqiConfig, NetSettings, NeuralError, Speedups,
+    am_score, fit_am, fit_behaviour, fqe, fqe_of, fqi, logged_behaviour_probs, wdr, wdr_stochastic,
+    wis, wis_stochastic, BehaviourModel, EpisodeSlots, FqeConfig, FqeShared, FqiConfig,
+    NetSettings, NeuralError, PolicyRows, Speedups,
 };
 use ope::nn::{FitConfig, FitReport, Mlp};
+use ope::policy::ActionTable;
 use opesel_protocol::jobs::{
     AmSpec, CandidatePolicy, CandidateScore, FitModelSpec, FqeSpec, JobResult, TrainCandidatesSpec,
     TrainedPolicy, WdrFqeSpec, WisSpec,
@@ -118,16 +120,43 @@ fn prepare(
     })
 }
 
-fn q_network(
+/// A neural study's candidate: a Q network (its greedy policy, ε-softened in the ratios) or
+/// an action table (used as given).
+enum Candidate {
+    Greedy(Mlp),
+    Table(ActionTable),
+}
+
+fn candidate(
     inputs: &JobInputs,
     candidate: &CandidatePolicy,
     p: &Prepared,
-) -> Result<Mlp, JobError> {
+) -> Result<Candidate, JobError> {
     match common::policy(inputs, candidate, Approximator::Neural, &p.dataset)? {
-        Policy::Neural(net) => Ok(net),
+        Policy::Neural(net) => Ok(Candidate::Greedy(net)),
+        Policy::Table(table) => {
+            if p.convention != Convention::Native {
+                return Err(JobError::InvalidInput(format!(
+                    "candidate {}: action tables need the native convention",
+                    candidate.candidate
+                )));
+            }
+            Ok(Candidate::Table(table))
+        }
         Policy::Tabular(_) => Err(JobError::Internal(
             "neural policy decoded as tabular".into(),
         )),
+    }
+}
+
+fn q_network(inputs: &JobInputs, c: &CandidatePolicy, p: &Prepared) -> Result<Mlp, JobError> {
+    match candidate(inputs, c, p)? {
+        Candidate::Greedy(net) => Ok(net),
+        Candidate::Table(_) => Err(JobError::InvalidInput(format!(
+            "candidate {}: AM rolls a policy out in its fitted model, reaching states an \
+             action table does not cover",
+            c.candidate
+        ))),
     }
 }
 
@@ -291,20 +320,29 @@ pub(crate) fn wis_all(
     let probs = behaviour_probs(inputs, &spec.behavior_model, &p)?;
     let slots = EpisodeSlots::new(&p.tr, p.convention);
     let rows = DistinctFeatures::new(&p.tr.x, p.tr.feature_dim);
+    let steps = p.dataset.transition_step_rows();
     let mut scores = Vec::with_capacity(spec.candidates.len());
     for c in &spec.candidates {
         cancel.check()?;
-        let net = q_network(inputs, c, &p)?;
-        let actions = rows.greedy(&net);
-        let estimate = wis(
-            &p.tr,
-            &slots,
-            &probs,
-            &actions,
-            spec.epsilon,
-            p.dataset.gamma,
-            p.dataset.n_actions,
-        )
+        let estimate = match candidate(inputs, c, &p)? {
+            Candidate::Greedy(net) => wis(
+                &p.tr,
+                &slots,
+                &probs,
+                &rows.greedy(&net),
+                spec.epsilon,
+                p.dataset.gamma,
+                p.dataset.n_actions,
+            ),
+            Candidate::Table(table) => wis_stochastic(
+                &p.tr,
+                &slots,
+                &probs,
+                &table.gather(&steps.x),
+                p.dataset.gamma,
+                p.dataset.n_actions,
+            ),
+        }
         .map_err(invalid("WIS"))?;
         scores.push(CandidateScore {
             candidate: c.candidate,
@@ -382,7 +420,7 @@ pub(crate) fn fqe_one(
     }
     check_networks(&spec.networks)?;
     let p = prepare(inputs, &spec.dataset, spec.convention)?;
-    let net = q_network(inputs, &spec.candidate, &p)?;
+    let cand = candidate(inputs, &spec.candidate, &p)?;
     let mut cfg = FqeConfig::paper(p.convention);
     cfg.net = aux_net(&spec.networks, 0, cancel);
     cfg.speedups = speedups(&spec.networks);
@@ -392,9 +430,27 @@ pub(crate) fn fqe_one(
     cfg.seed = spec.seed;
     let shared = FqeShared::new(&p.tr, &cfg).map_err(invalid("FQE"))?;
     cancel.check()?;
-    let next_actions = DistinctFeatures::new(&p.tr.x_next, p.tr.feature_dim).greedy(&net);
-    let init_actions = DistinctFeatures::new(&p.tr.x_init, p.tr.feature_dim).greedy(&net);
-    let result = fqe(&p.tr, &shared, &next_actions, &init_actions, &cfg).map_err(invalid("FQE"))?;
+    let result = match cand {
+        Candidate::Greedy(net) => {
+            let next_actions = DistinctFeatures::new(&p.tr.x_next, p.tr.feature_dim).greedy(&net);
+            let init_actions = DistinctFeatures::new(&p.tr.x_init, p.tr.feature_dim).greedy(&net);
+            fqe(&p.tr, &shared, &next_actions, &init_actions, &cfg)
+        }
+        Candidate::Table(table) => {
+            // π at x' is the table's row of the successor step.
+            let steps = p.dataset.transition_step_rows();
+            let next = table.gather(&steps.x_next);
+            let init = table.gather(&steps.init);
+            fqe_of(
+                &p.tr,
+                &shared,
+                PolicyRows::Probs(&next),
+                PolicyRows::Probs(&init),
+                &cfg,
+            )
+        }
+    }
+    .map_err(invalid("FQE"))?;
     let mut artifacts = OutputArtifacts::new();
     let q_model = artifacts.add(result.q.to_bytes());
     Ok(JobOutput {
@@ -418,19 +474,26 @@ pub(crate) fn wdr_fqe(spec: &WdrFqeSpec, inputs: &JobInputs) -> Result<JobOutput
             "Q model does not fit the data".into(),
         ));
     }
-    let net = q_network(inputs, &spec.candidate, &p)?;
-    let actions = DistinctFeatures::new(&p.tr.x, p.tr.feature_dim).greedy(&net);
     let slots = EpisodeSlots::new(&p.tr, p.convention);
-    let score = wdr(
-        &q,
-        &p.tr,
-        &slots,
-        &probs,
-        &actions,
-        spec.epsilon,
-        p.dataset.gamma,
-        p.convention,
-    )
+    let score = match candidate(inputs, &spec.candidate, &p)? {
+        Candidate::Greedy(net) => {
+            let actions = DistinctFeatures::new(&p.tr.x, p.tr.feature_dim).greedy(&net);
+            wdr(
+                &q,
+                &p.tr,
+                &slots,
+                &probs,
+                &actions,
+                spec.epsilon,
+                p.dataset.gamma,
+                p.convention,
+            )
+        }
+        Candidate::Table(table) => {
+            let target = table.gather(&p.dataset.transition_step_rows().x);
+            wdr_stochastic(&q, &p.tr, &slots, &probs, &target, p.dataset.gamma)
+        }
+    }
     .map_err(invalid("WDR"))?;
     if !score.is_finite() {
         return Err(JobError::InvalidInput(

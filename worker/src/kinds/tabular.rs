@@ -77,6 +77,9 @@ fn candidate_actions(
 ) -> Result<Vec<u32>, JobError> {
     match common::policy(inputs, candidate, Approximator::Tabular, &prepared.dataset)? {
         Policy::Tabular(table) => Ok(table.greedy_actions()),
+        Policy::Table(_) => Err(JobError::InvalidInput(
+            "the tabular estimators do not take action tables (use the neural approximator)".into(),
+        )),
         Policy::Neural(_) => Err(JobError::Internal(
             "tabular policy decoded as neural".into(),
         )),

@@ -600,3 +600,169 @@ fn logged_propensities_replace_the_fitted_behaviour_model() {
     assert_eq!(scores[0].score, expected.value);
     assert!(expected.n_positive > 0);
 }
+
+#[test]
+fn an_action_table_scores_as_the_network_it_was_read_off() {
+    use ope::dataset::Dataset;
+    use ope::nn::{Mlp, MlpShape};
+    use ope::policy::ActionTable;
+    use opesel_protocol::studies::BehaviorSource;
+
+    let mut store = JobInputs::new();
+    let val = simulate(&mut store, 3, 80);
+    let data = Dataset::from_json_slice(store.bytes(&val).unwrap()).unwrap();
+    let net = Mlp::glorot(MlpShape::new(data.feature_dim, &[6], 8), 5);
+    // The network's greedy action on every step, as one-hot rows: the same policy.
+    let x: Vec<f32> = data
+        .episodes
+        .iter()
+        .flat_map(|e| &e.steps)
+        .flat_map(|s| s.features.clone())
+        .collect();
+    let greedy = ope::neural::greedy_actions(&net.predict(&x), 8);
+    let mut probs = vec![0.0; greedy.len() * 8];
+    for (i, &a) in greedy.iter().enumerate() {
+        probs[i * 8 + a as usize] = 1.0;
+    }
+    let table = ActionTable::new(8, probs).unwrap();
+    let as_net = CandidatePolicy {
+        candidate: 0,
+        policy: put(&mut store, net.to_bytes()),
+    };
+    let as_table = CandidatePolicy {
+        candidate: 1,
+        policy: put(&mut store, table.to_bytes()),
+    };
+    let JobResult::FitBehavior { model } = run(
+        &mut store,
+        JobSpec::FitBehavior(FitModelSpec {
+            dataset: val.clone(),
+            convention: Convention::Native,
+            approximator: Approximator::Neural,
+            seed: 0,
+            networks: opesel_protocol::networks::NetworkSettings {
+                auxiliary_hidden: vec![8],
+                auxiliary_max_epochs: 2,
+                ..Default::default()
+            },
+            behavior: BehaviorSource::Fitted,
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+    // WIS with ε = 0: the network's ratios are its greedy indicator, as the table's are.
+    let JobResult::Wis { scores } = run(
+        &mut store,
+        JobSpec::Wis(WisSpec {
+            dataset: val.clone(),
+            convention: Convention::Native,
+            approximator: Some(Approximator::Neural),
+            behavior_model: model.clone(),
+            epsilon: 0.0,
+            candidates: vec![as_net.clone(), as_table.clone()],
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+    assert_eq!(scores[0].score, scores[1].score);
+    let fqe = |store: &mut JobInputs, c: &CandidatePolicy| {
+        let JobResult::Fqe { score, q_model } = run(
+            store,
+            JobSpec::Fqe(FqeSpec {
+                dataset: val.clone(),
+                convention: Convention::Native,
+                approximator: Approximator::Neural,
+                horizon: 2,
+                seed: 1,
+                candidate: c.clone(),
+                networks: opesel_protocol::networks::NetworkSettings {
+                    auxiliary_hidden: vec![8],
+                    auxiliary_max_epochs: 2,
+                    ..Default::default()
+                },
+            }),
+        )
+        .unwrap() else {
+            panic!("wrong result")
+        };
+        (score, q_model)
+    };
+    let (net_fqe, net_q) = fqe(&mut store, &as_net);
+    let (table_fqe, table_q) = fqe(&mut store, &as_table);
+    assert_eq!(net_fqe, table_fqe);
+    assert_eq!(net_q, table_q, "the same fitted Q network, byte for byte");
+    let wdr = |store: &mut JobInputs, c: &CandidatePolicy, q: &ArtifactHash| {
+        let JobResult::WdrFqe { score } = run(
+            store,
+            JobSpec::WdrFqe(WdrFqeSpec {
+                dataset: val.clone(),
+                convention: Convention::Native,
+                approximator: Approximator::Neural,
+                behavior_model: model.clone(),
+                q_model: q.clone(),
+                epsilon: 0.0,
+                candidate: c.clone(),
+            }),
+        )
+        .unwrap() else {
+            panic!("wrong result")
+        };
+        score
+    };
+    assert_eq!(
+        wdr(&mut store, &as_net, &net_q),
+        wdr(&mut store, &as_table, &table_q)
+    );
+    // AM cannot roll a table out; a table of the wrong length is refused.
+    let JobResult::FitAmModels { model: am_model } = run(
+        &mut store,
+        JobSpec::FitAmModels(FitModelSpec {
+            dataset: val.clone(),
+            convention: Convention::Native,
+            approximator: Approximator::Neural,
+            seed: 0,
+            networks: opesel_protocol::networks::NetworkSettings {
+                auxiliary_hidden: vec![8],
+                auxiliary_max_epochs: 1,
+                ..Default::default()
+            },
+            behavior: BehaviorSource::Fitted,
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+    let err = run(
+        &mut store,
+        JobSpec::Am(AmSpec {
+            dataset: val.clone(),
+            convention: Convention::Native,
+            approximator: Approximator::Neural,
+            am_model,
+            horizon: 3,
+            candidate: as_table.clone(),
+        }),
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("does not cover"), "{err}");
+    let short = ActionTable::new(8, vec![0.125; 8 * 3]).unwrap();
+    let short = CandidatePolicy {
+        candidate: 2,
+        policy: put(&mut store, short.to_bytes()),
+    };
+    let err = run(
+        &mut store,
+        JobSpec::Wis(WisSpec {
+            dataset: val,
+            convention: Convention::Native,
+            approximator: Some(Approximator::Neural),
+            behavior_model: model,
+            epsilon: 0.0,
+            candidates: vec![short],
+        }),
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("3 rows, the dataset"), "{err}");
+}

@@ -357,6 +357,7 @@ class StudyReport:
     estimators: List[EstimatorMetrics]
     compute: ComputeReport
     behavior: BehaviorSource = "fitted"
+    behavior_value: Optional[float] = None
     SCHEMA: ClassVar[str] = "StudyReport"
 
 
