@@ -1,6 +1,7 @@
 """Datasets in the coordinator's canonical JSON format, built from what Python users have:
 a pandas DataFrame with a column mapping, numpy arrays in the d3rlpy/Minari flat layout, or a
-file (canonical JSON, CSV, ``.npz``, Parquet).
+file (canonical JSON, CSV, ``.npz``); other formats through pandas
+(``Dataset.from_dataframe(pd.read_parquet(path), …)``).
 
 The canonical format (``schema_version`` 1, see ``ope::dataset``) is a list of episodes, each
 a list of steps ``{features, action, reward, state?}`` and an ``end`` (``terminated`` or
@@ -386,7 +387,7 @@ class Dataset:
 
     @classmethod
     def from_file(cls, path: Union[str, Path], **options) -> "Dataset":
-        """By extension: ``.json`` (canonical), ``.csv`` and ``.parquet`` (one row per step,
+        """By extension: ``.json`` (canonical), ``.csv`` (one row per step,
         read with pandas; ``options`` are those of :meth:`from_dataframe`, whose defaults are
         opesel's CSV columns ``episode, step, action, reward, f0…, state, end``), ``.npz``
         (the arrays of :meth:`from_arrays`: ``observations, actions, rewards, terminals,
@@ -395,10 +396,10 @@ class Dataset:
         ext = p.suffix.lower()
         if ext == ".json":
             return cls.from_json_bytes(p.read_bytes())
-        if ext in (".csv", ".parquet"):
+        if ext == ".csv":
             import pandas as pd
 
-            df = pd.read_csv(p) if ext == ".csv" else pd.read_parquet(p)
+            df = pd.read_csv(p)
             cols = set(df.columns)
             for name in ("step", "state", "end"):
                 options.setdefault(name, name if name in cols else None)
@@ -412,7 +413,7 @@ class Dataset:
                 arrays = {k: z[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts", "states")
                           if k in names}
             return cls.from_arrays(**arrays, **options)
-        raise DataError(f"{p.name}: unknown extension {ext!r} (json, csv, parquet or npz)", str(p))
+        raise DataError(f"{p.name}: unknown extension {ext!r} (json, csv or npz)", str(p))
 
     def to_dataframe(self):
         """One row per step: ``episode, step, action, reward, f0…, state, end`` (opesel's CSV
