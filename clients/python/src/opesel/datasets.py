@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Union
 
@@ -62,6 +62,11 @@ class Dataset:
     episode_starts: np.ndarray
     #: (E,) bool: True for ``terminated``, False for ``truncated``.
     terminated: np.ndarray
+    #: (N,) float64 logged behaviour probability of each step's action (NaN where none was
+    #: logged), or None.
+    propensities: Optional[np.ndarray] = None
+    #: Names of the features, in order (empty: unnamed); reports show them.
+    feature_names: List[str] = field(default_factory=list)
 
     @property
     def n_episodes(self) -> int:
@@ -78,6 +83,7 @@ class Dataset:
         acts = self.actions.tolist()
         rews = self.rewards.tolist()
         sts = self.states.tolist() if self.states is not None else None
+        props = self.propensities.tolist() if self.propensities is not None else None
         out = []
         for e in range(self.n_episodes):
             steps = []
@@ -88,6 +94,8 @@ class Dataset:
                 if acts[i] != NONE:
                     s["action"] = acts[i]
                 s["reward"] = rews[i]
+                if props is not None and props[i] == props[i]:
+                    s["propensity"] = props[i]
                 steps.append(s)
             out.append({"id": int(self.episode_ids[e]), "end": "terminated" if self.terminated[e] else "truncated",
                         "steps": steps})
@@ -104,6 +112,8 @@ class Dataset:
         }
         if self.n_states is not None:
             h["n_states"] = int(self.n_states)
+        if self.feature_names:
+            h["feature_names"] = list(self.feature_names)
         return h
 
     def to_json_bytes(self) -> bytes:
@@ -113,12 +123,11 @@ class Dataset:
         head = json.dumps(self._header(), separators=(",", ":"))[:-1]
         out = [head.encode(), b',"episodes":[']
         feat_fmt = '{"features":[' + ",".join(["%.9g"] * self.feature_dim) + "]"
-        # One format per step, by which optional fields it has: (state?, action?).
+        # One format per step, by which optional fields it has: (state?, action?, propensity?).
         templates = {
-            (False, False): feat_fmt + ',"reward":%r}',
-            (False, True): feat_fmt + ',"action":%d,"reward":%r}',
-            (True, False): feat_fmt + ',"state":%d,"reward":%r}',
-            (True, True): feat_fmt + ',"state":%d,"action":%d,"reward":%r}',
+            (st, ac, pr): feat_fmt + (',"state":%d' if st else "") + (',"action":%d' if ac else "")
+            + ',"reward":%r' + (',"propensity":%r' if pr else "") + "}"
+            for st in (False, True) for ac in (False, True) for pr in (False, True)
         }
         starts = set(self.episode_starts[:-1].tolist())
         headers = [
@@ -132,6 +141,7 @@ class Dataset:
             acts = self.actions[lo:hi].tolist()
             rews = self.rewards[lo:hi].tolist()
             sts = self.states[lo:hi].tolist() if self.states is not None else [NONE] * (hi - lo)
+            props = self.propensities[lo:hi].tolist() if self.propensities is not None else [None] * (hi - lo)
             parts: List[str] = []
             for k in range(hi - lo):
                 if lo + k in starts:  # episodes are never empty
@@ -139,9 +149,11 @@ class Dataset:
                     e += 1
                 else:
                     parts.append(",")
-                a, st = acts[k], sts[k]
+                a, st, p = acts[k], sts[k], props[k]
+                has_p = p is not None and p == p
                 extra = tuple(v for v in (st, a) if v != NONE)
-                parts.append(templates[(st != NONE, a != NONE)] % (*feats[k], *extra, rews[k]))
+                tail = (rews[k], p) if has_p else (rews[k],)
+                parts.append(templates[(st != NONE, a != NONE, has_p)] % (*feats[k], *extra, *tail))
             out.append("".join(parts).encode())
         out.append(b"]}]}")
         return b"".join(out)
@@ -170,6 +182,9 @@ class Dataset:
                 actions=np.array([s.get("action", NONE) for s in steps], dtype=np.int64),
                 rewards=np.array([s["reward"] for s in steps], dtype=np.float64),
                 states=np.array([s.get("state", NONE) for s in steps], dtype=np.int64) if n_states is not None else None,
+                propensities=(np.array([s.get("propensity", np.nan) for s in steps], dtype=np.float64)
+                              if any("propensity" in s for s in steps) else None),
+                feature_names=list(data.get("feature_names", [])),
                 episode_ids=np.array([ep["id"] for ep in episodes], dtype=np.int64),
                 episode_starts=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
                 ends=[ep["end"] for ep in episodes],
@@ -197,7 +212,9 @@ class Dataset:
         step: Optional[str] = None,
         state: Optional[str] = None,
         end: Optional[str] = None,
+        propensity: Optional[str] = None,
         n_states: Optional[int] = None,
+        feature_names: Union[None, bool, Sequence[str]] = None,
     ) -> "Dataset":
         """One row per step; the mapping names the columns, every other column is ignored.
 
@@ -217,7 +234,13 @@ class Dataset:
         - ``end``: optional column with ``terminated``/``truncated`` on an episode's last row
           (elsewhere empty); default: ``terminated`` if the last row has no action, else
           ``truncated``;
-        - ``n_actions`` / ``n_states``: default one more than the largest value seen.
+        - ``propensity``: optional logged behaviour probability of the step's action, in
+          (0, 1] (empty on steps without one; studies with ``behavior="logged"`` need it on
+          every step with an action);
+        - ``n_actions`` / ``n_states``: default one more than the largest value seen;
+        - ``feature_names``: the names the dataset carries for its features (reports show
+          them): by default the feature columns' names unless they are opesel's unnamed
+          ``f0, f1, …``; True always keeps them, False never, or give a list.
 
         Missing values are refused with the row (the DataFrame's index label) and column.
         """
@@ -227,7 +250,7 @@ class Dataset:
         for role, col in (("episode", episode), ("action", action), ("reward", reward)):
             if col not in columns:
                 raise DataError(f"no column {col!r} for the {role} (columns: {columns[:20]})", role)
-        for role, col in (("step", step), ("state", state), ("end", end)):
+        for role, col in (("step", step), ("state", state), ("end", end), ("propensity", propensity)):
             if col is not None and col not in columns:
                 raise DataError(f"no column {col!r} for the {role}", role)
         feature_cols = _feature_columns(columns, features)
@@ -271,8 +294,19 @@ class Dataset:
         acts = _int_column(df[action].iloc[order], at(action, order), allow_missing=True)
         states = _int_column(df[state].iloc[order], at(state, order), allow_missing=True) if state is not None else None
         ends = df[end].iloc[order].tolist() if end is not None else None
+        props = _numeric(df, [propensity], "propensity")[order, 0] if propensity is not None else None
         ids = _episode_ids(uniques)
-        col_of = {"action": action, "reward": reward, "state": state or "state", "end": end or "end"}
+        if feature_names is None:
+            unnamed = all(isinstance(c, str) and c == f"f{k}" for k, c in enumerate(feature_cols))
+            names = [] if unnamed else [str(c) for c in feature_cols]
+        elif feature_names is True:
+            names = [str(c) for c in feature_cols]
+        elif feature_names is False:
+            names = []
+        else:
+            names = list(feature_names)
+        col_of = {"action": action, "reward": reward, "state": state or "state", "end": end or "end",
+                  "propensity": propensity or "propensity"}
         return cls._assemble(
             features=x,
             actions=acts,
@@ -285,6 +319,8 @@ class Dataset:
             n_actions=n_actions,
             n_states=n_states,
             where=lambda i, col: at(col_of.get(col, col), order)(i),
+            propensities=props,
+            feature_names=names,
         )
 
     @classmethod
@@ -301,6 +337,8 @@ class Dataset:
         states=None,
         n_states: Optional[int] = None,
         terminal_state: Optional[int] = None,
+        propensities=None,
+        feature_names: Optional[Sequence[str]] = None,
     ) -> "Dataset":
         """The d3rlpy ``MDPDataset`` / Minari flat layout: N transitions in time order,
         ``observations`` (N, d), discrete ``actions`` (N,), ``rewards`` (N,), and the flags
@@ -311,7 +349,8 @@ class Dataset:
         observation and are never bootstrapped from; with ``states`` its state is
         ``terminal_state``), so the last action's reward is a transition into a terminal
         state, as in d3rlpy. A timeout (or the end of the arrays) ends it as ``truncated``;
-        its last transition has no recorded successor.
+        its last transition has no recorded successor. ``propensities`` (N,) are the logged
+        behaviour probabilities of the actions (NaN where none was logged).
         """
         obs = np.asarray(observations, dtype=np.float64)
         if obs.ndim == 1:
@@ -360,11 +399,16 @@ class Dataset:
         actions_out[is_exit] = NONE
         rewards_out = rew[source]
         rewards_out[is_exit] = 0.0
+        props_out = None
+        if propensities is not None:
+            props_out = flat(propensities, "propensities").astype(np.float64)[source]
+            props_out[is_exit] = np.nan
         states_out = None
         if st is not None:
             states_out = st[source]
             states_out[is_exit] = terminal_state
-        names = {"action": "actions", "reward": "rewards", "state": "states", "end": "terminals"}
+        names = {"action": "actions", "reward": "rewards", "state": "states", "end": "terminals",
+                 "propensity": "propensities"}
 
         def where(i: int, col: str) -> str:
             name = names.get(col, col)
@@ -382,15 +426,17 @@ class Dataset:
             n_actions=n_actions,
             n_states=n_states,
             where=where,
+            propensities=props_out,
+            feature_names=list(feature_names or []),
         )
 
     @classmethod
     def from_file(cls, path: Union[str, Path], **options) -> "Dataset":
         """By extension: ``.json`` (canonical), ``.csv`` and ``.parquet`` (one row per step,
         read with pandas; ``options`` are those of :meth:`from_dataframe`, whose defaults are
-        opesel's CSV columns ``episode, step, action, reward, f0…, state, end``), ``.npz``
-        (the arrays of :meth:`from_arrays`: ``observations, actions, rewards, terminals,
-        timeouts`` and optionally ``states``)."""
+        opesel's CSV columns ``episode, step, action, reward, f0…, state, end, propensity``),
+        ``.npz`` (the arrays of :meth:`from_arrays`: ``observations, actions, rewards,
+        terminals, timeouts`` and optionally ``states``, ``propensities``)."""
         p = Path(path)
         ext = p.suffix.lower()
         if ext == ".json":
@@ -400,7 +446,7 @@ class Dataset:
 
             df = pd.read_csv(p) if ext == ".csv" else pd.read_parquet(p)
             cols = set(df.columns)
-            for name in ("step", "state", "end"):
+            for name in ("step", "state", "end", "propensity"):
                 options.setdefault(name, name if name in cols else None)
             return cls.from_dataframe(df, **options)
         if ext == ".npz":
@@ -409,15 +455,17 @@ class Dataset:
                 missing = {"observations", "actions", "rewards"} - names
                 if missing:
                     raise DataError(f"{p.name} lacks the arrays {sorted(missing)}", str(p))
-                arrays = {k: z[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts", "states")
+                arrays = {k: z[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts", "states",
+                                            "propensities")
                           if k in names}
             return cls.from_arrays(**arrays, **options)
         raise DataError(f"{p.name}: unknown extension {ext!r} (json, csv, parquet or npz)", str(p))
 
     def to_dataframe(self):
-        """One row per step: ``episode, step, action, reward, f0…, state, end`` (opesel's CSV
-        columns; ``action`` and ``state`` are nullable integers, ``end`` is set on each
-        episode's last row)."""
+        """One row per step: ``episode, step, action, reward, f0…, state, end, propensity``
+        (opesel's CSV columns; the features under their names when the dataset has them;
+        ``action`` and ``state`` are nullable integers, ``end`` is set on each episode's last
+        row, ``propensity`` is NaN where none was logged)."""
         import pandas as pd
 
         lengths = np.diff(self.episode_starts)
@@ -430,8 +478,9 @@ class Dataset:
             "reward": self.rewards,
         }
         cols["action"][self.actions == NONE] = pd.NA
-        for k in range(self.feature_dim):
-            cols[f"f{k}"] = self.features[:, k]
+        names = self.feature_names or [f"f{k}" for k in range(self.feature_dim)]
+        for k, name in enumerate(names):
+            cols[name] = self.features[:, k]
         if self.states is not None:
             s = pd.array(np.where(self.states == NONE, 0, self.states), dtype="Int64")
             s[self.states == NONE] = pd.NA
@@ -439,6 +488,8 @@ class Dataset:
         end = np.full(n, None, dtype=object)
         end[self.episode_starts[1:] - 1] = np.where(self.terminated, "terminated", "truncated")
         cols["end"] = end
+        if self.propensities is not None:
+            cols["propensity"] = self.propensities
         return pd.DataFrame(cols)
 
     # --- the one place that checks a dataset ------------------------------------------------
@@ -458,6 +509,8 @@ class Dataset:
         n_actions: Optional[int],
         n_states: Optional[int],
         where: Callable[[int, str], str],
+        propensities: Optional[np.ndarray] = None,
+        feature_names: Sequence[str] = (),
     ) -> "Dataset":
         """Checks the invariants of the canonical format (the coordinator checks them again)
         and builds the dataset; ``where(row, column)`` names a row for an error."""
@@ -523,6 +576,23 @@ class Dataset:
             raise DataError("the final observation of a truncated episode must have reward 0", where(i, "reward"))
         if len(np.unique(episode_ids)) != len(episode_ids):
             raise DataError("episode ids repeat", "episode")
+        if propensities is not None:
+            logged = ~np.isnan(propensities)
+            if (logged & ~acted).any():
+                i = int(np.argmax(logged & ~acted))
+                raise DataError("a step without an action cannot have a propensity", where(i, "propensity"))
+            bad = logged & ~((propensities > 0.0) & (propensities <= 1.0))
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise DataError(f"propensity {propensities[i]!r} is not in (0, 1]", where(i, "propensity"))
+            if not logged.any():
+                propensities = None
+        names = [str(n) for n in feature_names]
+        if names:
+            if len(names) != f32.shape[1]:
+                raise DataError(f"{len(names)} names for feature_dim = {f32.shape[1]} features", "feature_names")
+            if any(not n for n in names) or len(set(names)) != len(names):
+                raise DataError("feature names must be non-empty and distinct", "feature_names")
         return cls(
             feature_dim=int(f32.shape[1]),
             n_actions=int(n_actions),
@@ -535,6 +605,8 @@ class Dataset:
             episode_ids=episode_ids.astype(np.int64),
             episode_starts=episode_starts.astype(np.int64),
             terminated=np.asarray(terminated, bool),
+            propensities=propensities,
+            feature_names=names,
         )
 
 

@@ -17,6 +17,8 @@ Approximator = Literal["neural", "tabular"]
 Estimator = Literal["wis", "am", "fqe", "wdr_fqe"]
 Stage1 = Literal["wis", "am"]
 Stage2 = Literal["fqe", "wdr_fqe"]
+#: Where WIS and WDR take the behaviour policy's probabilities from.
+BehaviorSource = Literal["fitted", "logged"]
 StudyState = Literal["running", "completed", "failed", "cancelled"]
 Stage = Literal["train", "aux", "stage1", "stage2", "extra", "truth"]
 JobState = Literal["pending", "available", "running", "completed", "retryable", "dead", "cancelled"]
@@ -201,6 +203,9 @@ class StudySpec:
     networks: NetworkSettings = field(default_factory=NetworkSettings)
     seed: int = 0
     max_attempts: Optional[int] = None
+    #: ``logged``: the validation dataset's per-step propensities in the importance ratios
+    #: (every step with an action needs one); ``fitted``: a behaviour model fitted on it.
+    behavior: BehaviorSource = "fitted"
     SCHEMA: ClassVar[str] = "StudySpec"
 
 
@@ -352,6 +357,8 @@ class StudyReport:
     chosen_regret: Optional[float]
     estimators: List[EstimatorMetrics]
     compute: ComputeReport
+    #: Which behaviour policy the ratio estimators used (the spec's ``behavior``).
+    behavior: BehaviorSource = "fitted"
     SCHEMA: ClassVar[str] = "StudyReport"
 
 
