@@ -25,8 +25,7 @@ def logged(client, sim_pair):
 
 
 def test_propensities_and_feature_names_upload_as_the_cli_reads_them(service, client, logged, tmp_path):
-    ds = opesel.Dataset.from_dataframe(logged, gamma=0.99, n_actions=8, step="step", end="end", propensity="mu",
-                                       features="x_")
+    ds = opesel.Dataset.from_dataframe(logged, gamma=0.99, n_actions=8, n_states=1442, propensity="mu", features="x_")
     assert ds.feature_names == [f"x_{k:02d}" for k in range(21)]
     up = client.upload_dataset(ds)
     back = client.download_dataset(up.id)
@@ -36,12 +35,12 @@ def test_propensities_and_feature_names_upload_as_the_cli_reads_them(service, cl
     logged.to_csv(tmp_path / "export.csv", index=False)
     out = subprocess.run(
         [service.bin, "dataset", "upload", str(tmp_path / "export.csv"), "--n-actions", "8", "--gamma", "0.99",
-         "--propensity-col", "mu", "--feature-cols", "x_*", "--end-col", "end",
+         "--n-states", "1442", "--propensity-col", "mu", "--feature-cols", "x_*",
          "--coordinator", service.url, "--token", service.token],
         capture_output=True,
     )
     assert out.returncode == 0, out.stderr.decode()
-    assert up.id in out.stdout.decode()
+    assert out.stdout.decode().split()[0] == up.id
 
 
 def numpy_wis(ds: opesel.Dataset, greedy: int) -> float:

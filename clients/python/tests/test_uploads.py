@@ -6,8 +6,10 @@ from __future__ import annotations
 
 import json
 import subprocess
+import sys
 
 import numpy as np
+import pandas as pd
 import pytest
 
 import opesel
@@ -40,12 +42,22 @@ def test_a_dataframe_with_a_column_mapping_gives_back_the_same_dataset(client, s
     ds = opesel.Dataset.from_dataframe(
         export, gamma=info.gamma, n_actions=info.n_actions, n_states=info.n_states,
         episode="icustay_id", step="bloc", action="treatment", reward="outcome", features="x_",
-        state="state_idx", end="discharge",
+        state="state_idx", end="discharge", feature_names=False,
     )
     up = client.upload_dataset(ds)
     assert up.id == info.id, "the conversion changed the data"
     assert up.created is False
     assert (up.episodes, up.steps, up.feature_dim) == (info.episodes, info.steps, info.feature_dim)
+    # By default the dataset keeps the columns' names: the same numbers, another dataset.
+    named = opesel.Dataset.from_dataframe(
+        export, gamma=info.gamma, n_actions=info.n_actions, n_states=info.n_states,
+        episode="icustay_id", step="bloc", action="treatment", reward="outcome", features="x_",
+        state="state_idx", end="discharge",
+    )
+    assert named.feature_names == [f"x_{k:02d}" for k in range(info.feature_dim)]
+    up_named = client.upload_dataset(named)
+    assert up_named.id != info.id
+    assert client.download_dataset(up_named.id).feature_names == named.feature_names
 
 
 def test_a_dataframe_without_states_is_a_new_dataset(client, sim_frame):
@@ -123,6 +135,45 @@ def test_d3rlpy_arrays_and_npz(client, tmp_path):
         start = last + 1
     np.savez(tmp_path / "data.npz", **arrays)
     assert client.upload_file(tmp_path / "data.npz", gamma=0.9).id == up.id
+    # The CLI reads the same file to the same dataset.
+    assert cli_upload(client, tmp_path / "data.npz", "--n-actions", "4", "--gamma", "0.9") == up.id
+
+
+def cli_upload(client, path, *flags) -> str:
+    """`opesel dataset upload PATH FLAGS…` against the client's coordinator; the printed id."""
+    out = subprocess.run(
+        [opesel_cli(client), "dataset", "upload", str(path), *flags,
+         "--coordinator", client.url, "--token", client._http.headers["Authorization"].split()[1]],
+        capture_output=True,
+    )
+    assert out.returncode == 0, out.stderr.decode()
+    return out.stdout.decode().split()[0]
+
+
+def test_an_export_with_done_flags_reads_as_the_cli_reads_its_csv(client, tmp_path):
+    """Rows that all carry an action, a done flag on the last row of each stay, hours from 1:
+    a terminated stay gets an exit step after its last row, in both readers."""
+    rng = np.random.default_rng(5)
+    rows = []
+    for stay in range(30):
+        length = int(rng.integers(1, 6))
+        for hour in range(1, length + 1):
+            rows.append({"icustay_id": 1000 + stay, "bloc": hour, "iv": int(rng.integers(3)),
+                         "outcome": float(rng.normal()), "hr": float(rng.normal()), "sbp": float(rng.normal()),
+                         "died": int(hour == length and stay % 3 == 0), "charttime": f"t{hour}"})
+    df = pd.DataFrame(rows)
+    mapping = dict(episode="icustay_id", step="bloc", action="iv", reward="outcome", features=["hr", "sbp"], end="died")
+    up = client.upload_dataframe(df, gamma=0.95, n_actions=3, **mapping)
+    stored = client.download_dataset(up.id)
+    assert stored.feature_names == ["hr", "sbp"]
+    ends = stored.terminated
+    assert ends.sum() == 10 and up.steps == len(df) + 10
+    assert (stored.actions[stored.episode_starts[1:][ends] - 1] == -1).all()
+    df.to_csv(tmp_path / "export.csv", index=False)
+    cli = cli_upload(client, tmp_path / "export.csv", "--n-actions", "3", "--gamma", "0.95",
+                     "--episode-col", "icustay_id", "--step-col", "bloc", "--action-col", "iv",
+                     "--reward-col", "outcome", "--feature-cols", "hr,sbp", "--end-col", "died")
+    assert cli == up.id
 
 
 def exact_value(service, policy: str) -> float:
@@ -231,3 +282,17 @@ def test_values_reach_the_coordinator_bit_for_bit(client):
     np.testing.assert_array_equal(back.rewards.view(np.uint64), rewards.view(np.uint64))
     again = client.upload_dataframe(back.to_dataframe(), gamma=1.0, n_actions=2, step="step", end="end")
     assert (again.id, again.created) == (up.id, False)
+
+
+def test_network_bytes_equal_the_converter_scripts(tmp_path):
+    """Policy.from_layers writes the bytes tools/torch_to_opesel.py writes for the same layers."""
+    from conftest import REPO
+
+    rng = np.random.default_rng(2)
+    layers = [(rng.normal(size=(5, 3)).astype(np.float32), rng.normal(size=5).astype(np.float32)),
+              (rng.normal(size=(4, 5)).astype(np.float32), rng.normal(size=4).astype(np.float32))]
+    spec = [{"weight": w.astype(np.float64).tolist(), "bias": b.astype(np.float64).tolist()} for w, b in layers]
+    (tmp_path / "layers.json").write_text(json.dumps(spec))
+    subprocess.run([sys.executable, str(REPO / "tools" / "torch_to_opesel.py"), "--from-json",
+                    str(tmp_path / "layers.json"), str(tmp_path / "q.opesel")], check=True, capture_output=True)
+    assert opesel.Policy.from_layers(layers).data == (tmp_path / "q.opesel").read_bytes()

@@ -39,6 +39,16 @@ _FEATURE_COLUMN = re.compile(r"^f(\d+)$")
 NONE = -1
 
 
+class _Native:
+    """The default of an optional column role: the column of the role's own name, if any."""
+
+    def __repr__(self) -> str:
+        return "NATIVE"
+
+
+NATIVE = _Native()
+
+
 @dataclass
 class Dataset:
     """A dataset in the canonical format, held as columns, ready to upload
@@ -210,18 +220,24 @@ class Dataset:
         action: str = "action",
         reward: str = "reward",
         features: Union[None, str, Sequence[str]] = None,
-        step: Optional[str] = None,
-        state: Optional[str] = None,
-        end: Optional[str] = None,
-        propensity: Optional[str] = None,
+        step: Optional[str] = NATIVE,
+        state: Optional[str] = NATIVE,
+        end: Optional[str] = NATIVE,
+        propensity: Optional[str] = NATIVE,
         n_states: Optional[int] = None,
         feature_names: Union[None, bool, Sequence[str]] = None,
+        exit_after_terminal: bool = True,
     ) -> "Dataset":
-        """One row per step; the mapping names the columns, every other column is ignored.
+        """One row per step; the mapping names the columns, every other column is ignored
+        (the rules of ``opesel dataset upload`` with a column mapping, so a DataFrame and its
+        CSV give the same dataset).
 
         - ``episode``: episode id column (non-negative integers are kept as ids; any other
           values are numbered 0, 1, … in order of first appearance); episodes are kept in
           order of their first row;
+        The optional roles (``step``, ``state``, ``end``, ``propensity``) use the column of
+        their own name when there is one, unless given another column or None.
+
         - ``step``: optional step index within the episode (any increasing numbers: an
           export's ``bloc`` may start at 1); when given, rows are ordered by it; otherwise
           the DataFrame's row order is the time order and each episode's rows must be
@@ -232,9 +248,13 @@ class Dataset:
         - ``features``: a list of columns, or a prefix (``"x_"`` takes every column starting
           with it, in DataFrame order); default: the columns ``f0, f1, …`` in numeric order;
         - ``state``: optional discrete state index (tabular studies need it);
-        - ``end``: optional column with ``terminated``/``truncated`` on an episode's last row
-          (elsewhere empty); default: ``terminated`` if the last row has no action, else
-          ``truncated``;
+        - ``end``: optional column with ``terminated``/``truncated`` or a done flag
+          (1/true ends the episode as terminated; 0/false or empty says nothing) on an
+          episode's last row; default: ``terminated`` if the last row has no action, else
+          ``truncated``. With ``exit_after_terminal`` (the default), an episode that ends
+          terminated on a row with an action gets an action-less exit step after it (reward
+          0, the last features and state repeated, never bootstrapped from), so its last
+          reward is a transition into a terminal state;
         - ``propensity``: optional logged behaviour probability of the step's action, in
           (0, 1] (empty on steps without one; studies with ``behavior="logged"`` need it on
           every step with an action);
@@ -248,6 +268,11 @@ class Dataset:
         import pandas as pd
 
         columns = list(df.columns)
+        # The optional roles default to their native column when the frame has one.
+        step, state, end, propensity = (
+            (name if name in columns else None) if col is NATIVE else col
+            for name, col in (("step", step), ("state", state), ("end", end), ("propensity", propensity))
+        )
         for role, col in (("episode", episode), ("action", action), ("reward", reward)):
             if col not in columns:
                 raise DataError(f"no column {col!r} for the {role} (columns: {columns[:20]})", role)
@@ -322,6 +347,7 @@ class Dataset:
             where=lambda i, col: at(col_of.get(col, col), order)(i),
             propensities=props,
             feature_names=names,
+            exit_after_terminal=exit_after_terminal,
         )
 
     @classmethod
@@ -337,21 +363,19 @@ class Dataset:
         n_actions: Optional[int] = None,
         states=None,
         n_states: Optional[int] = None,
-        terminal_state: Optional[int] = None,
         propensities=None,
         feature_names: Optional[Sequence[str]] = None,
     ) -> "Dataset":
-        """The d3rlpy ``MDPDataset`` / Minari flat layout: N transitions in time order,
-        ``observations`` (N, d), discrete ``actions`` (N,), ``rewards`` (N,), and the flags
-        ``terminals`` / ``timeouts`` (N,) marking each episode's last transition.
+        """The d3rlpy ``MDPDataset`` / Minari flat layout (as ``opesel dataset upload
+        x.npz`` reads it): N transitions in time order, ``observations`` (N, d), discrete
+        ``actions`` (N,), ``rewards`` (N,), and the flags ``terminals`` / ``timeouts`` (N,)
+        marking each episode's last transition; optionally ``states`` (N,) and the logged
+        behaviour probabilities ``propensities`` (N,) (NaN where none was logged).
 
-        A transition flagged terminal ends its episode as ``terminated``: a final
-        action-less step with reward 0 is appended after it (its features repeat the last
-        observation and are never bootstrapped from; with ``states`` its state is
-        ``terminal_state``), so the last action's reward is a transition into a terminal
-        state, as in d3rlpy. A timeout (or the end of the arrays) ends it as ``truncated``;
-        its last transition has no recorded successor. ``propensities`` (N,) are the logged
-        behaviour probabilities of the actions (NaN where none was logged).
+        A transition flagged terminal ends its episode as ``terminated`` and gets an
+        action-less exit step after it (see :meth:`from_dataframe`), so the last action's
+        reward is a transition into a terminal state, as in d3rlpy. A timeout (or the end of
+        the arrays) ends it as ``truncated``; its last transition has no recorded successor.
         """
         obs = np.asarray(observations, dtype=np.float64)
         if obs.ndim == 1:
@@ -373,62 +397,28 @@ class Dataset:
         bad = ~np.isfinite(obs).all(axis=1)
         if bad.any():
             raise DataError("observation is not finite", f"observations[{int(np.argmax(bad))}]")
-        act = _int_array(flat(actions, "actions"), "actions")
-        rew = flat(rewards, "rewards").astype(np.float64)
         term = flat(terminals, "terminals").astype(bool) if terminals is not None else np.zeros(n, bool)
         tout = flat(timeouts, "timeouts").astype(bool) if timeouts is not None else np.zeros(n, bool)
-        st = _int_array(flat(states, "states"), "states") if states is not None else None
-        if st is not None and term.any() and terminal_state is None:
-            raise DataError("terminated episodes need terminal_state= (the state of their final step)", "terminal_state")
         last = np.flatnonzero(term | tout)
         if len(last) == 0 or last[-1] != n - 1:
             last = np.append(last, n - 1)
-        first = np.r_[0, last[:-1] + 1]
-        # Row i of the dataset is transition source[i]; each terminated episode gets one extra
-        # row (source = its last transition) marked as an exit step.
-        ended = term[last]
-        lengths = last - first + 1 + ended
-        episode_starts = np.r_[0, np.cumsum(lengths)].astype(np.int64)
-        total = int(episode_starts[-1])
-        exit_rows = episode_starts[1:][ended] - 1
-        is_exit = np.zeros(total, bool)
-        is_exit[exit_rows] = True
-        source = np.empty(total, np.int64)
-        source[~is_exit] = np.arange(n)
-        source[is_exit] = last[ended]
-        actions_out = act[source]
-        actions_out[is_exit] = NONE
-        rewards_out = rew[source]
-        rewards_out[is_exit] = 0.0
-        props_out = None
-        if propensities is not None:
-            props_out = flat(propensities, "propensities").astype(np.float64)[source]
-            props_out[is_exit] = np.nan
-        states_out = None
-        if st is not None:
-            states_out = st[source]
-            states_out[is_exit] = terminal_state
         names = {"action": "actions", "reward": "rewards", "state": "states", "end": "terminals",
                  "propensity": "propensities"}
-
-        def where(i: int, col: str) -> str:
-            name = names.get(col, col)
-            return f"{name}[{source[i]}]" + (" (the final step after it)" if is_exit[i] else "")
-
         return cls._assemble(
-            features=obs[source],
-            actions=actions_out,
-            rewards=rewards_out,
-            states=states_out,
+            features=obs,
+            actions=_int_array(flat(actions, "actions"), "actions"),
+            rewards=flat(rewards, "rewards").astype(np.float64),
+            states=_int_array(flat(states, "states"), "states") if states is not None else None,
             episode_ids=np.arange(len(last), dtype=np.int64),
-            episode_starts=episode_starts,
-            ends=["terminated" if t else "truncated" for t in ended.tolist()],
+            episode_starts=np.r_[0, last + 1].astype(np.int64),
+            ends=["terminated" if t else "truncated" for t in term[last].tolist()],
             gamma=gamma,
             n_actions=n_actions,
             n_states=n_states,
-            where=where,
-            propensities=props_out,
+            where=lambda i, col: f"{names.get(col, col)}[{i}]",
+            propensities=flat(propensities, "propensities").astype(np.float64) if propensities is not None else None,
             feature_names=list(feature_names or []),
+            exit_after_terminal=True,
         )
 
     @classmethod
@@ -445,11 +435,7 @@ class Dataset:
         if ext == ".csv":
             import pandas as pd
 
-            df = pd.read_csv(p)
-            cols = set(df.columns)
-            for name in ("step", "state", "end", "propensity"):
-                options.setdefault(name, name if name in cols else None)
-            return cls.from_dataframe(df, **options)
+            return cls.from_dataframe(pd.read_csv(p), **options)
         if ext == ".npz":
             with np.load(p, allow_pickle=False) as z:
                 names = set(z.files)
@@ -512,9 +498,12 @@ class Dataset:
         where: Callable[[int, str], str],
         propensities: Optional[np.ndarray] = None,
         feature_names: Sequence[str] = (),
+        exit_after_terminal: bool = False,
     ) -> "Dataset":
         """Checks the invariants of the canonical format (the coordinator checks them again)
-        and builds the dataset; ``where(row, column)`` names a row for an error."""
+        and builds the dataset; ``where(row, column)`` names a row for an error. With
+        ``exit_after_terminal``, a terminated episode whose last row has an action gets an
+        action-less exit step (reward 0, features and state repeated) appended."""
         n = len(rewards)
         if n == 0:
             raise DataError("no rows", "episodes")
@@ -556,7 +545,7 @@ class Dataset:
         if ends is None:
             terminated = ~acted[last_rows]
         else:
-            ends_arr = np.array([_text(v) for v in ends], dtype=object)
+            ends_arr = np.array([_end_text(v) for v in ends], dtype=object)
             if len(ends_arr) == n:
                 inner = (ends_arr != "") & ~is_last
                 if inner.any():
@@ -570,7 +559,10 @@ class Dataset:
                 elif v in ("terminated", "truncated"):
                     terminated[e] = v == "terminated"
                 else:
-                    raise DataError(f"end must be 'terminated' or 'truncated', got {v!r}", where(int(last_rows[e]), "end"))
+                    raise DataError(
+                        f"end must be 'terminated', 'truncated' or a done flag (1/0, true/false), got {v!r}",
+                        where(int(last_rows[e]), "end"),
+                    )
         exit_reward = ~terminated & ~acted[last_rows] & (rewards[last_rows] != 0.0)
         if exit_reward.any():
             i = int(last_rows[int(np.argmax(exit_reward))])
@@ -594,6 +586,23 @@ class Dataset:
                 raise DataError(f"{len(names)} names for feature_dim = {f32.shape[1]} features", "feature_names")
             if any(not n for n in names) or len(set(names)) != len(names):
                 raise DataError("feature names must be non-empty and distinct", "feature_names")
+        if exit_after_terminal:
+            need = np.asarray(terminated, bool) & acted[last_rows]
+            if need.any():
+                after = last_rows[need]
+                src = np.insert(np.arange(n), after + 1, after)
+                is_exit = np.zeros(len(src), bool)
+                is_exit[after + 1 + np.arange(len(after))] = True
+                f32, actions, rewards = f32[src], actions[src], rewards[src]
+                actions[is_exit] = NONE
+                rewards[is_exit] = 0.0
+                if states is not None:
+                    states = states[src]
+                if propensities is not None:
+                    propensities = propensities[src]
+                    propensities[is_exit] = np.nan
+                episode_starts = episode_starts.copy()
+                episode_starts[1:] += np.cumsum(need)
         return cls(
             feature_dim=int(f32.shape[1]),
             n_actions=int(n_actions),
@@ -611,8 +620,20 @@ class Dataset:
         )
 
 
-def _text(v) -> str:
-    return "" if _missing(v) else str(v)
+def _end_text(v) -> str:
+    """An end cell as ``terminated``, ``truncated`` or "" (nothing said); done flags mapped."""
+    if _missing(v):
+        return ""
+    if isinstance(v, (bool, np.bool_)):
+        return "terminated" if v else ""
+    if isinstance(v, (int, float, np.integer, np.floating)) and v in (0, 1):
+        return "terminated" if v == 1 else ""
+    text = str(v)
+    if text in ("1", "true", "True", "TRUE"):
+        return "terminated"
+    if text in ("0", "false", "False", "FALSE"):
+        return ""
+    return text
 
 
 def _missing(v) -> bool:
