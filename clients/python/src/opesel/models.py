@@ -204,6 +204,8 @@ class StudySpec:
     networks: NetworkSettings = field(default_factory=NetworkSettings)
     seed: int = 0
     max_attempts: Optional[int] = None
+    #: ``logged``: the validation dataset's per-step propensities in the importance ratios
+    #: (every step with an action needs one); ``fitted``: a behaviour model fitted on it.
     behavior: BehaviorSource = "fitted"
     SCHEMA: ClassVar[str] = "StudySpec"
 
@@ -356,6 +358,7 @@ class StudyReport:
     chosen_regret: Optional[float]
     estimators: List[EstimatorMetrics]
     compute: ComputeReport
+    #: Which behaviour policy the ratio estimators used (the spec's ``behavior``).
     behavior: BehaviorSource = "fitted"
     behavior_value: Optional[float] = None
     SCHEMA: ClassVar[str] = "StudyReport"
