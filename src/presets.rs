@@ -171,6 +171,7 @@ impl Scale {
             seed,
             max_attempts: None,
             behavior: Default::default(),
+            behavior_table: None,
         }
     }
 }

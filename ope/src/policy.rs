@@ -287,6 +287,41 @@ impl ActionTable {
         Ok(())
     }
 
+    /// Reads `bytes` as a behaviour policy's table for `data`: a valid action table with one
+    /// row per step and `data`'s actions that gives every logged action a probability in
+    /// (0, 1]; the error names the first step where it does not (message prefixed `: `).
+    pub fn behaviour_of(bytes: &[u8], data: &crate::dataset::Dataset) -> Result<Self, String> {
+        let table = match Self::decode(bytes) {
+            Some(t) => t.map_err(|m| format!(": {m}"))?,
+            None => return Err(": not an opesel.action_table.v1 artifact".into()),
+        };
+        if table.n_actions != data.n_actions || table.n_rows != data.n_steps() {
+            return Err(format!(
+                ": the behaviour table is {} × {}, the dataset has {} steps and {} actions",
+                table.n_rows,
+                table.n_actions,
+                data.n_steps(),
+                data.n_actions
+            ));
+        }
+        let mut row = 0;
+        for (e, episode) in data.episodes.iter().enumerate() {
+            for (t, step) in episode.steps.iter().enumerate() {
+                if let Some(a) = step.action {
+                    let p = table.row(row)[a as usize];
+                    if p <= 0.0 {
+                        return Err(format!(
+                            " at episodes[{e}].steps[{t}]: the behaviour table gives the logged \
+                             action {a} probability {p}, which must be in (0, 1]"
+                        ));
+                    }
+                }
+                row += 1;
+            }
+        }
+        Ok(table)
+    }
+
     /// Row `r`.
     pub fn row(&self, r: usize) -> &[f64] {
         &self.probs[r * self.n_actions..(r + 1) * self.n_actions]

@@ -548,6 +548,10 @@ pub struct FitModelSpec {
     /// and write a `opesel.logged_behavior.v1` artifact that tells WIS and WDR to use them.
     #[serde(default)]
     pub behavior: BehaviorSource,
+    /// `fit_behavior` with `behavior: logged` only: the behaviour policy's action table, used
+    /// instead of the dataset's propensities (it becomes the behaviour model artifact).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub behavior_table: Option<ArtifactHash>,
 }
 
 /// Weighted importance sampling of every listed candidate (stage 1 when `stage1 = wis`).

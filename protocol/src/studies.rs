@@ -117,6 +117,11 @@ pub struct StudySpec {
     /// Where WIS and WDR take the behaviour policy's probabilities from (default `fitted`).
     #[serde(default)]
     pub behavior: BehaviorSource,
+    /// With `behavior: logged`: the behaviour policy as a full action-probability table (an
+    /// `opesel.action_table.v1` artifact, one row per step of the validation dataset, the
+    /// layout of action-table candidates) instead of the dataset's per-step propensities.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub behavior_table: Option<ArtifactHash>,
 }
 
 /// Where the behaviour policy's probabilities in the importance ratios come from.

@@ -97,6 +97,7 @@ async fn setup(dir: &std::path::Path, jobs: usize, max_write_batch: usize) -> Ar
         seed: 0,
         max_attempts: None,
         behavior: Default::default(),
+        behavior_table: None,
     };
     c.store.create_study(spec, c.now()).await.expect("study");
     c.store

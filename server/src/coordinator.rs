@@ -336,19 +336,33 @@ impl Coordinator {
         self.check_uploaded_policies(&spec).await?;
         if spec.behavior == BehaviorSource::Logged {
             let id = spec.validation_dataset.clone();
+            let table = match &spec.behavior_table {
+                None => None,
+                Some(t) => Some(self.store.get_artifact(t.clone()).await?.ok_or_else(|| {
+                    StoreError::invalid("behavior_table", format!("artifact {t} was not uploaded"))
+                })?),
+            };
             // A missing dataset is reported by the store, with its field.
             if let Some(bytes) = self.store.get_artifact(id.clone()).await? {
                 let checked = tokio::task::spawn_blocking(move || {
-                    ope::dataset::Dataset::from_json_slice(&bytes)
-                        .and_then(|d| d.transition_propensities().map(|_| ()))
+                    let data = ope::dataset::Dataset::from_json_slice(&bytes)
+                        .map_err(|e| ("behavior", e.to_string()))?;
+                    match table {
+                        Some(t) => ope::policy::ActionTable::behaviour_of(&t, &data)
+                            .map(|_| ())
+                            .map_err(|m| ("behavior_table", m)),
+                        None => data.transition_propensities().map(|_| ()).map_err(|e| {
+                            let place = e.field().map(|f| format!(" at {f}")).unwrap_or_default();
+                            ("behavior", format!("{place}: {e}"))
+                        }),
+                    }
                 })
                 .await
                 .map_err(|e| StoreError::Corrupt(format!("propensity check failed: {e}")))?;
-                if let Err(e) = checked {
-                    let place = e.field().map(|f| format!(" at {f}")).unwrap_or_default();
+                if let Err((field, message)) = checked {
                     return Err(StoreError::invalid(
-                        "behavior",
-                        format!("validation dataset {id}{place}: {e}"),
+                        field,
+                        format!("validation dataset {id}{message}"),
                     ));
                 }
             }

@@ -98,6 +98,9 @@ impl AuxKey {
         // keys they were stored under.
         if kind == JobKind::FitBehavior && spec.behavior == BehaviorSource::Logged {
             settings["behavior"] = serde_json::json!(spec.behavior);
+            if let Some(t) = &spec.behavior_table {
+                settings["behavior_table"] = serde_json::json!(t);
+            }
         }
         let settings = settings.to_string();
         AuxKey {
@@ -209,6 +212,12 @@ pub fn plan(spec: &StudySpec) -> Result<Plan, PlanError> {
     spec.networks
         .validate()
         .map_err(|e| bad(format!("networks.{}", e.field), e.message))?;
+    if spec.behavior_table.is_some() && spec.behavior != BehaviorSource::Logged {
+        return Err(bad(
+            "behavior_table",
+            "a behaviour table is the logged behaviour policy: it needs behavior: logged",
+        ));
+    }
     if spec.behavior == BehaviorSource::Logged {
         if spec.approximator != Approximator::Neural {
             return Err(bad(
@@ -651,6 +660,11 @@ pub fn build_spec(
                 } else {
                     BehaviorSource::Fitted
                 },
+                behavior_table: if job.kind == JobKind::FitBehavior {
+                    spec.behavior_table.clone()
+                } else {
+                    None
+                },
             };
             if job.kind == JobKind::FitBehavior {
                 JobSpec::FitBehavior(m)
@@ -761,6 +775,7 @@ mod tests {
             seed: 0,
             max_attempts: None,
             behavior: Default::default(),
+            behavior_table: None,
         }
     }
 

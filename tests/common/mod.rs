@@ -143,5 +143,6 @@ pub fn tabular_spec(
         seed: 7,
         max_attempts: None,
         behavior: Default::default(),
+        behavior_table: None,
     }
 }

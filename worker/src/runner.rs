@@ -133,7 +133,10 @@ pub fn spec_inputs(spec: &JobSpec) -> Vec<ArtifactHash> {
     match spec {
         JobSpec::GenerateDataset(_) => {}
         JobSpec::TrainCandidates(s) => hashes.push(&s.dataset),
-        JobSpec::FitBehavior(s) | JobSpec::FitAmModels(s) => hashes.push(&s.dataset),
+        JobSpec::FitBehavior(s) | JobSpec::FitAmModels(s) => {
+            hashes.push(&s.dataset);
+            hashes.extend(&s.behavior_table);
+        }
         JobSpec::Wis(s) => {
             hashes.extend([&s.dataset, &s.behavior_model]);
             hashes.extend(s.candidates.iter().map(|c| &c.policy));

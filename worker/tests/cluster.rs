@@ -206,6 +206,7 @@ impl Api {
             seed: 7,
             max_attempts: Some(3),
             behavior: Default::default(),
+            behavior_table: None,
         };
         self.post("/v1/studies", &spec).await
     }

@@ -221,3 +221,73 @@ async fn action_tables_are_checked_against_the_dataset_and_the_plan() {
     refused(&v, "does not cover");
     create_study(&app, &spec(fits.as_str(), "wis")).await;
 }
+
+#[tokio::test]
+async fn a_behaviour_table_is_checked_like_logged_propensities() {
+    let app = TestApp::spawn().await;
+    let (_, v) = app
+        .send(Method::POST, "/v1/datasets", Some(logged_dataset(0.5)))
+        .await;
+    let val = v["id"].as_str().unwrap().to_owned();
+    let policy = app
+        .put_artifact(&ope::nn::Mlp::glorot(ope::nn::MlpShape::new(2, &[3], 2), 1).to_bytes())
+        .await;
+    let table = |rows: Vec<f64>| ope::policy::ActionTable::new(2, rows).unwrap().to_bytes();
+    // Steps 0 and 1 of each episode take actions 1 and 0; step 2 is the exit (no action).
+    let good = app
+        .put_artifact(&table([0.2, 0.8, 0.6, 0.4, 0.5, 0.5].repeat(2)))
+        .await;
+    // Gives the logged action of episode 1, step 1 (action 0) probability 0.
+    let mut zero = [0.2, 0.8, 0.6, 0.4, 0.5, 0.5].repeat(2);
+    zero[8] = 0.0;
+    zero[9] = 1.0;
+    let zero = app.put_artifact(&table(zero)).await;
+    let short = app.put_artifact(&table(vec![0.5; 10])).await;
+    let spec = |behavior: &str, t: &str| {
+        let mut s = wis_study(&val, policy.as_str());
+        s["behavior"] = json!(behavior);
+        s["behavior_table"] = json!(t);
+        s
+    };
+    for (label, s, field, want) in [
+        (
+            "fitted",
+            spec("fitted", good.as_str()),
+            "behavior_table",
+            "needs behavior: logged",
+        ),
+        (
+            "zero",
+            spec("logged", zero.as_str()),
+            "behavior_table",
+            "episodes[1].steps[1]",
+        ),
+        (
+            "short",
+            spec("logged", short.as_str()),
+            "behavior_table",
+            "5 × 2",
+        ),
+        (
+            "missing",
+            spec("logged", &"e".repeat(64)),
+            "behavior_table",
+            "was not uploaded",
+        ),
+    ] {
+        let (status, v) = app.post("/v1/studies", &s).await;
+        assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{label}: {v}");
+        assert_eq!(v["error"]["field"], field, "{label}: {v}");
+        let message = v["error"]["message"].as_str().unwrap();
+        assert!(message.contains(want), "{label}: {message}");
+    }
+    create_study(&app, &spec("logged", good.as_str())).await;
+    let job = app.claim("w").await.expect("the behaviour job");
+    match &job.spec {
+        JobSpec::FitBehavior(m) => {
+            assert_eq!(m.behavior, BehaviorSource::Logged);
+            assert_eq!(m.behavior_table.as_ref(), Some(&good));
+        }
+        other => panic!("expected fit_behavior first, got {other:?}"),
+    }
+}

@@ -94,6 +94,22 @@ pub(crate) fn logged_behavior(
     inputs: &JobInputs,
 ) -> Result<JobOutput, JobError> {
     let data = dataset(inputs, &spec.dataset)?;
+    if let Some(t) = &spec.behavior_table {
+        // The table itself is the behaviour model WIS and WDR read.
+        let table =
+            ope::policy::ActionTable::behaviour_of(inputs.bytes(t)?, &data).map_err(|m| {
+                JobError::InvalidInput(format!(
+                    "behaviour table {t} for dataset {}{m}",
+                    spec.dataset
+                ))
+            })?;
+        let mut artifacts = OutputArtifacts::new();
+        let model = artifacts.add(table.to_bytes());
+        return Ok(JobOutput {
+            result: JobResult::FitBehavior { model },
+            artifacts,
+        });
+    }
     data.transition_propensities().map_err(|e| {
         JobError::InvalidInput(format!(
             "dataset {}: {}: {e}",

@@ -184,7 +184,19 @@ fn behaviour_probs(
     hash: &ArtifactHash,
     p: &Prepared,
 ) -> Result<Vec<f64>, JobError> {
-    if LoggedBehaviorArtifact::decode(inputs.bytes(hash)?).is_some() {
+    let bytes = inputs.bytes(hash)?;
+    if let Some(table) = ActionTable::decode(bytes) {
+        // A logged behaviour table: its rows at each transition's state.
+        let table = table.map_err(|m| JobError::InvalidInput(format!("behaviour table: {m}")))?;
+        if p.convention != Convention::Native || table.n_rows != p.dataset.n_steps() {
+            return Err(JobError::InvalidInput(
+                "the behaviour table does not fit the dataset (native convention, one row per step)"
+                    .into(),
+            ));
+        }
+        return Ok(table.gather(&p.dataset.transition_step_rows().x));
+    }
+    if LoggedBehaviorArtifact::decode(bytes).is_some() {
         if p.convention != Convention::Native {
             return Err(JobError::InvalidInput(
                 "logged propensities need the native convention".into(),

@@ -83,6 +83,7 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
         seed: 0,
         networks: Default::default(),
         behavior: Default::default(),
+        behavior_table: None,
     };
     let JobResult::FitBehavior { model: pi_b } =
         run(&mut store, JobSpec::FitBehavior(fit.clone())).unwrap()
@@ -255,6 +256,7 @@ fn bad_specs_are_invalid_input_not_panics() {
             seed: 0,
             networks: Default::default(),
             behavior: Default::default(),
+            behavior_table: None,
         }),
     )
     .unwrap_err();
@@ -317,6 +319,7 @@ fn neural_candidates_flow_through_behaviour_wis_and_ground_truth() {
             seed: 0,
             networks: Default::default(),
             behavior: Default::default(),
+            behavior_table: None,
         }),
     )
     .unwrap() else {
@@ -432,6 +435,7 @@ fn neural_networks_take_the_sizes_the_spec_asks_for() {
         seed: 0,
         networks: small.clone(),
         behavior: Default::default(),
+        behavior_table: None,
     };
     let JobResult::FitBehavior { model } =
         run(&mut store, JobSpec::FitBehavior(fit.clone())).unwrap()
@@ -565,6 +569,7 @@ fn logged_propensities_replace_the_fitted_behaviour_model() {
             seed: 0,
             networks: Default::default(),
             behavior: BehaviorSource::Logged,
+            behavior_table: None,
         })
     };
     // Without propensities the logged "fit" is refused, naming the first step.
@@ -646,6 +651,7 @@ fn an_action_table_scores_as_the_network_it_was_read_off() {
                 ..Default::default()
             },
             behavior: BehaviorSource::Fitted,
+            behavior_table: None,
         }),
     )
     .unwrap() else {
@@ -729,6 +735,7 @@ fn an_action_table_scores_as_the_network_it_was_read_off() {
                 ..Default::default()
             },
             behavior: BehaviorSource::Fitted,
+            behavior_table: None,
         }),
     )
     .unwrap() else {
@@ -765,4 +772,73 @@ fn an_action_table_scores_as_the_network_it_was_read_off() {
     )
     .unwrap_err();
     assert!(err.to_string().contains("3 rows, the dataset"), "{err}");
+}
+
+#[test]
+fn a_behaviour_table_gives_the_ratios_its_logged_probabilities_give() {
+    use ope::dataset::Dataset;
+    use ope::nn::{Mlp, MlpShape};
+    use ope::policy::ActionTable;
+    use opesel_protocol::studies::BehaviorSource;
+
+    let mut store = JobInputs::new();
+    let plain = simulate(&mut store, 4, 50);
+    let mut data = Dataset::from_json_slice(store.bytes(&plain).unwrap()).unwrap();
+    // A behaviour table whose taken-action column is 1/8 and whose other columns differ
+    // (only the taken action's probability enters the ratios).
+    let mut rows = Vec::new();
+    for step in data.episodes.iter().flat_map(|e| &e.steps) {
+        let mut row = vec![0.875 / 7.0; 8];
+        if let Some(a) = step.action {
+            row = vec![0.0; 8];
+            row[a as usize] = 0.125;
+            row[(a as usize + 1) % 8] = 0.875;
+        }
+        rows.extend(row);
+    }
+    let table = put(&mut store, ActionTable::new(8, rows).unwrap().to_bytes());
+    for step in data.episodes.iter_mut().flat_map(|e| &mut e.steps) {
+        step.propensity = step.action.map(|_| 0.125);
+    }
+    let logged = put(&mut store, data.to_json_vec());
+    let net = Mlp::glorot(MlpShape::new(data.feature_dim, &[6], 8), 3);
+    let candidate = CandidatePolicy {
+        candidate: 0,
+        policy: put(&mut store, net.to_bytes()),
+    };
+    let wis_with = |store: &mut JobInputs, dataset: &ArtifactHash, t: Option<ArtifactHash>| {
+        let JobResult::FitBehavior { model } = run(
+            store,
+            JobSpec::FitBehavior(FitModelSpec {
+                dataset: dataset.clone(),
+                convention: Convention::Native,
+                approximator: Approximator::Neural,
+                seed: 0,
+                networks: Default::default(),
+                behavior: BehaviorSource::Logged,
+                behavior_table: t,
+            }),
+        )
+        .unwrap() else {
+            panic!("wrong result")
+        };
+        let JobResult::Wis { scores } = run(
+            store,
+            JobSpec::Wis(WisSpec {
+                dataset: dataset.clone(),
+                convention: Convention::Native,
+                approximator: Some(Approximator::Neural),
+                behavior_model: model,
+                epsilon: 0.1,
+                candidates: vec![candidate.clone()],
+            }),
+        )
+        .unwrap() else {
+            panic!("wrong result")
+        };
+        scores[0].score
+    };
+    let from_table = wis_with(&mut store, &plain, Some(table));
+    let from_propensities = wis_with(&mut store, &logged, None);
+    assert_eq!(from_table, from_propensities);
 }

@@ -1180,6 +1180,7 @@ mod tests {
             seed: 0,
             max_attempts: None,
             behavior: Default::default(),
+            behavior_table: None,
         };
         s.create_study(spec, NOW).await.unwrap();
     }
