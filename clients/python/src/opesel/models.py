@@ -207,6 +207,9 @@ class StudySpec:
     #: ``logged``: the validation dataset's per-step propensities in the importance ratios
     #: (every step with an action needs one); ``fitted``: a behaviour model fitted on it.
     behavior: BehaviorSource = "fitted"
+    #: With ``behavior="logged"``: the artifact hash of the behaviour policy's action table
+    #: (one row per validation step), used instead of the per-step propensities.
+    behavior_table: Optional[str] = None
     SCHEMA: ClassVar[str] = "StudySpec"
 
 
