@@ -20,6 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -145,6 +146,17 @@ def sim_pair(service, schema):
     """Small simulated training and validation datasets (tabular sepsis, uniform behaviour)."""
     c = opesel.Client(service.url, service.token, on_exchange=schema.check_exchange)
     return c.simulate_dataset(300, seed=1), c.simulate_dataset(300, seed=2)
+
+
+@pytest.fixture(scope="session")
+def logged(client, sim_pair):
+    """The uniform-behaviour validation data as an export: named features, the known
+    behaviour probability 1/8 of every action logged."""
+    _, val = sim_pair
+    df = client.download_dataset(val.id).to_dataframe()
+    df = df.rename(columns={f"f{k}": f"x_{k:02d}" for k in range(21)})
+    df["mu"] = np.where(df["action"].isna(), np.nan, 0.125)
+    return df
 
 
 def wait_until(predicate, timeout: float = 10.0, interval: float = 0.05):

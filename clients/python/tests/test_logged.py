@@ -13,17 +13,6 @@ import opesel
 EPS = 0.01  # the spec's softening of greedy candidates
 
 
-@pytest.fixture(scope="module")
-def logged(client, sim_pair):
-    """The uniform-behaviour validation data as an export: named features, the known
-    behaviour probability 1/8 of every action logged."""
-    _, val = sim_pair
-    df = client.download_dataset(val.id).to_dataframe()
-    df = df.rename(columns={f"f{k}": f"x_{k:02d}" for k in range(21)})
-    df["mu"] = np.where(df["action"].isna(), np.nan, 0.125)
-    return df
-
-
 def test_propensities_and_feature_names_upload_as_the_cli_reads_them(service, client, logged, tmp_path):
     ds = opesel.Dataset.from_dataframe(logged, gamma=0.99, n_actions=8, n_states=1442, propensity="mu", features="x_")
     assert ds.feature_names == [f"x_{k:02d}" for k in range(21)]

@@ -6,6 +6,10 @@ named in a study spec by that hash. The format must match the study's ``approxim
 - **tabular**: ``opesel.tabular_greedy_policy.v1`` JSON, the greedy action of every discrete
   state (:meth:`Policy.from_actions`, or :meth:`Policy.from_probabilities` for a table whose
   rows are one-hot);
+- **any study**: an action table (``opesel.action_table.v1`` JSON), the candidate's action
+  probabilities on every step of the study's validation dataset, one row per step in dataset
+  order (the SCOPE-RL/OBP convention; :meth:`Policy.from_action_table`); stochastic rows are
+  evaluated as stochastic (not by AM, whose rollouts leave the dataset's states);
 - **neural**: opesel's own network bytes (``ope::nn``: magic ``OPNN``, version 1, the layer
   widths, float32 parameters, an FNV-1a 64 checksum), a ReLU MLP from features to one Q-value
   (or logit) per action whose greedy action is the policy (:meth:`Policy.from_layers`, or
@@ -25,6 +29,7 @@ import numpy as np
 from .errors import DataError
 
 TABULAR_GREEDY_POLICY_FORMAT = "opesel.tabular_greedy_policy.v1"
+ACTION_TABLE_FORMAT = "opesel.action_table.v1"
 MODEL_MAGIC = b"OPNN"
 MODEL_FORMAT_VERSION = 1
 
@@ -42,7 +47,8 @@ class Policy:
     """A policy artifact: its bytes and the approximator whose studies can use it."""
 
     data: bytes
-    approximator: Literal["tabular", "neural"]
+    #: The studies that can use it (an action table fits any study on its dataset).
+    approximator: Literal["tabular", "neural", "any"]
 
     @property
     def sha256(self) -> str:
@@ -74,11 +80,43 @@ class Policy:
         return cls(json.dumps(body, separators=(",", ":")).encode(), "tabular")
 
     @classmethod
+    def from_action_table(cls, probs, dataset=None) -> "Policy":
+        """A candidate given by its action probabilities ``probs`` of shape (n_rows,
+        n_actions): row ``i`` is the policy at step ``i`` of the validation dataset (dataset
+        order, the action-less final steps included: ``Dataset.features[i]`` is that step's
+        state). Rows must be non-negative and sum to 1 within 1e-6; a one-hot row is a
+        deterministic step. With ``dataset`` (a :class:`~opesel.Dataset`) the shape is
+        checked against it here; the coordinator checks it at study creation in any case."""
+        p = np.asarray(probs, dtype=np.float64)
+        if p.ndim != 2 or p.shape[0] == 0 or p.shape[1] == 0:
+            raise DataError(f"an action table has shape (n_rows, n_actions), got {p.shape}", "probs")
+        bad = ~np.isfinite(p) | (p < 0)
+        if bad.any():
+            r, a = np.argwhere(bad)[0]
+            raise DataError(f"p{a} = {p[r, a]} is not a probability", f"probs[{r}]")
+        sums = p.sum(axis=1)
+        off = np.abs(sums - 1.0) > 1e-6
+        if off.any():
+            r = int(np.argmax(off))
+            raise DataError(f"row {r} sums to {sums[r]}, not 1 (within 1e-6)", f"probs[{r}]")
+        if dataset is not None:
+            if p.shape != (dataset.n_steps, dataset.n_actions):
+                raise DataError(
+                    f"the table is {p.shape[0]} × {p.shape[1]}, the dataset has {dataset.n_steps} steps and "
+                    f"{dataset.n_actions} actions (one row per step, in dataset order)",
+                    "probs",
+                )
+        body = {"format": ACTION_TABLE_FORMAT, "n_rows": int(p.shape[0]), "n_actions": int(p.shape[1]),
+                "probs": p.reshape(-1).tolist()}
+        return cls(json.dumps(body, separators=(",", ":"), allow_nan=False).encode(), "any")
+
+    @classmethod
     def from_probabilities(cls, probs) -> "Policy":
         """A tabular policy from an action-probability table of shape (n_states, n_actions).
 
-        The coordinator evaluates tabular candidates as deterministic today, so every row
-        must be one-hot (a stochastic row is refused rather than silently made greedy).
+        A greedy table over discrete states is deterministic, so every row must be one-hot
+        (a stochastic row is refused rather than silently made greedy); a stochastic policy
+        is an action table over the dataset's steps (:meth:`from_action_table`).
         """
         p = np.asarray(probs, dtype=np.float64)
         if p.ndim != 2 or p.shape[0] == 0 or p.shape[1] == 0:
@@ -96,7 +134,8 @@ class Policy:
         if stochastic.any():
             s = int(np.argmax(stochastic))
             raise DataError(
-                f"row {s} is stochastic; this coordinator accepts deterministic (one-hot) tables only",
+                f"row {s} is stochastic; a state table must be one-hot (use Policy.from_action_table "
+                "for a stochastic policy on the dataset's steps)",
                 f"probs[{s}]",
             )
         return cls.from_actions(greedy, p.shape[1])
