@@ -360,6 +360,7 @@ class StudyReport:
     compute: ComputeReport
     #: Which behaviour policy the ratio estimators used (the spec's ``behavior``).
     behavior: BehaviorSource = "fitted"
+    behavior_value: Optional[float] = None
     SCHEMA: ClassVar[str] = "StudyReport"
 
 
