@@ -74,3 +74,33 @@ def test_a_table_of_the_wrong_shape(client, sim_pair, logged_data):
         client.submit(spec)
     assert e.value.status == 422 and e.value.field.startswith("candidates.policies[0]")
     assert "rows" in e.value.message
+
+
+def test_a_behaviour_table_replaces_the_logged_propensities(client, sim_pair, logged_data):
+    """behavior="logged" with behavior_table: the ratios divide by the table's probability of
+    each logged action, on data that carries no propensities at all."""
+    train, _ = sim_pair
+    ds, _ = logged_data
+    bare = opesel.Dataset.from_dataframe(client.download_dataset(logged_data[1].id).to_dataframe().drop(
+        columns=["propensity"]), gamma=0.99, n_actions=8, n_states=1442, features="x_")
+    assert bare.propensities is None
+    data = client.upload_dataset(bare)
+    rng = np.random.default_rng(4)
+    behaviour = rng.dirichlet(np.full(8, 5.0), size=bare.n_steps)
+    target = rng.dirichlet(np.ones(8), size=bare.n_steps)
+    candidates = client.upload_policies({"random": opesel.Policy.from_action_table(target, dataset=bare)})
+    spec = opesel.StudySpec(
+        training_dataset=train.id, validation_dataset=data.id, candidates=candidates,
+        selection=opesel.SelectionPlan(stage1="wis", stage2="fqe", alpha=1, horizon=2),
+        approximator="neural", behavior="logged",
+        behavior_table=client.upload_policy(opesel.Policy.from_action_table(behaviour, dataset=bare)),
+        networks=opesel.NetworkSettings(auxiliary_hidden=[8], auxiliary_max_epochs=1, fqi_max_epochs=1, patience=1,
+                                        batch_size=256, merge_rows=True),
+    )
+    status = client.watch(client.submit(spec), timeout=180, progress=False)
+    assert status.state == "completed", status.error
+    df = client.report(status.id)
+    # The same WIS as with the table's probability of each logged action as its propensity.
+    logged_mu = np.where(bare.actions >= 0, behaviour[np.arange(bare.n_steps), np.maximum(bare.actions, 0)], np.nan)
+    as_logged = opesel.Dataset(**{**bare.__dict__, "propensities": logged_mu})
+    assert df.loc[0, "score_wis"] == pytest.approx(wis(as_logged, target), rel=1e-9)
