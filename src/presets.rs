@@ -174,6 +174,7 @@ impl Scale {
             max_attempts: None,
             uncertainty: Default::default(),
             behavior: Default::default(),
+            behavior_table: None,
         }
     }
 }

@@ -100,6 +100,7 @@ async fn setup(dir: &std::path::Path, jobs: usize, max_write_batch: usize) -> Ar
         max_attempts: None,
         uncertainty: Default::default(),
         behavior: Default::default(),
+        behavior_table: None,
     };
     c.store.create_study(spec, c.now()).await.expect("study");
     c.store

@@ -99,6 +99,9 @@ impl AuxKey {
         // keys they were stored under.
         if kind == JobKind::FitBehavior && spec.behavior == BehaviorSource::Logged {
             settings["behavior"] = serde_json::json!(spec.behavior);
+            if let Some(t) = &spec.behavior_table {
+                settings["behavior_table"] = serde_json::json!(t);
+            }
         }
         let settings = settings.to_string();
         AuxKey {
@@ -213,6 +216,12 @@ pub fn plan(spec: &StudySpec) -> Result<Plan, PlanError> {
     spec.uncertainty
         .validate()
         .map_err(|e| bad(format!("uncertainty.{}", e.field), e.message))?;
+    if spec.behavior_table.is_some() && spec.behavior != BehaviorSource::Logged {
+        return Err(bad(
+            "behavior_table",
+            "a behaviour table is the logged behaviour policy: it needs behavior: logged",
+        ));
+    }
     if spec.behavior == BehaviorSource::Logged {
         if spec.approximator != Approximator::Neural {
             return Err(bad(
@@ -865,6 +874,11 @@ pub fn build_spec(
                 } else {
                     BehaviorSource::Fitted
                 },
+                behavior_table: if job.kind == JobKind::FitBehavior {
+                    spec.behavior_table.clone()
+                } else {
+                    None
+                },
             };
             if job.kind == JobKind::FitBehavior {
                 JobSpec::FitBehavior(m)
@@ -982,6 +996,7 @@ mod tests {
             max_attempts: None,
             uncertainty: Default::default(),
             behavior: Default::default(),
+            behavior_table: None,
         }
     }
 

@@ -192,6 +192,7 @@ pub fn build(inp: &ReportInputs) -> StudyReport {
         compute: compute(inp),
         warnings,
         behavior: inp.spec.behavior,
+        behavior_value: None,
     }
 }
 

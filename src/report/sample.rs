@@ -191,5 +191,6 @@ pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
         },
         warnings: vec!["WIS of candidate 3 rests on 3 episodes; ESS 2.1".into()],
         behavior: Default::default(),
+        behavior_value: Some(0.2),
     }
 }

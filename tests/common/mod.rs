@@ -146,5 +146,6 @@ pub fn tabular_spec(
         max_attempts: None,
         uncertainty: Default::default(),
         behavior: Default::default(),
+        behavior_table: None,
     }
 }

@@ -209,6 +209,7 @@ impl Api {
             max_attempts: Some(3),
             uncertainty: Default::default(),
             behavior: Default::default(),
+            behavior_table: None,
         };
         self.post("/v1/studies", &spec).await
     }

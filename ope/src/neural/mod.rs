@@ -32,15 +32,15 @@ mod wis;
 
 pub use am::{am_score, am_values, fit_am, AmModels};
 pub use fqe::{
-    fqe, initial_state_values, rms_tde, state_value_score, wdr, wdr_terms, FqeConfig, FqeResult,
-    FqeShared,
+    fqe, fqe_of, initial_state_values, rms_tde, state_value_score, wdr, wdr_stochastic, wdr_terms,
+    FqeConfig, FqeResult, FqeShared, PolicyRows,
 };
 pub use fqi::{fqi, CandidateSpec, FqiConfig, FqiRun, PAPER_GRID_ITERATIONS, PAPER_SNAPSHOTS};
 pub use rows::{greedy_actions, EpisodeSlots, Slot};
 pub use truth::{sepsis_feature_rows, sepsis_greedy_policy, sepsis_true_value};
 pub use wis::{
     candidate_behaviour_probs, fit_behaviour, logged_behaviour_probs, softened_prob, wis,
-    wis_episode_terms, BehaviourModel, WisEstimate,
+    wis_episode_terms, wis_stochastic, BehaviourModel, WisEstimate,
 };
 
 use crate::dataset::Transitions;

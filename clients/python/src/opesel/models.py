@@ -221,8 +221,13 @@ class StudySpec:
     networks: NetworkSettings = field(default_factory=NetworkSettings)
     seed: int = 0
     max_attempts: Optional[int] = None
+    #: ``logged``: the validation dataset's per-step propensities in the importance ratios
+    #: (every step with an action needs one); ``fitted``: a behaviour model fitted on it.
     behavior: BehaviorSource = "fitted"
     uncertainty: UncertaintySettings = field(default_factory=UncertaintySettings)
+    #: With ``behavior="logged"``: the artifact hash of the behaviour policy's action table
+    #: (one row per validation step), used instead of the per-step propensities.
+    behavior_table: Optional[str] = None
     SCHEMA: ClassVar[str] = "StudySpec"
 
 
@@ -421,8 +426,10 @@ class StudyReport:
     chosen_regret: Optional[float]
     estimators: List[EstimatorMetrics]
     compute: ComputeReport
+    #: Which behaviour policy the ratio estimators used (the spec's ``behavior``).
     behavior: BehaviorSource = "fitted"
     warnings: List[str] = field(default_factory=list)
+    behavior_value: Optional[float] = None
     SCHEMA: ClassVar[str] = "StudyReport"
 
 

@@ -1192,6 +1192,7 @@ mod tests {
             max_attempts: None,
             uncertainty: Default::default(),
             behavior: Default::default(),
+            behavior_table: None,
         };
         s.create_study(spec, NOW).await.unwrap();
     }
