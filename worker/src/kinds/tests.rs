@@ -781,6 +781,7 @@ fn an_action_table_scores_as_the_network_it_was_read_off() {
             behavior_model: model.clone(),
             epsilon: 0.0,
             candidates: vec![as_net.clone(), as_table.clone()],
+            uncertainty: None,
         }),
     )
     .unwrap() else {
@@ -788,7 +789,7 @@ fn an_action_table_scores_as_the_network_it_was_read_off() {
     };
     assert_eq!(scores[0].score, scores[1].score);
     let fqe = |store: &mut JobInputs, c: &CandidatePolicy| {
-        let JobResult::Fqe { score, q_model } = run(
+        let JobResult::Fqe { score, q_model, .. } = run(
             store,
             JobSpec::Fqe(FqeSpec {
                 dataset: val.clone(),
@@ -802,6 +803,7 @@ fn an_action_table_scores_as_the_network_it_was_read_off() {
                     auxiliary_max_epochs: 2,
                     ..Default::default()
                 },
+                uncertainty: None,
             }),
         )
         .unwrap() else {
@@ -814,7 +816,7 @@ fn an_action_table_scores_as_the_network_it_was_read_off() {
     assert_eq!(net_fqe, table_fqe);
     assert_eq!(net_q, table_q, "the same fitted Q network, byte for byte");
     let wdr = |store: &mut JobInputs, c: &CandidatePolicy, q: &ArtifactHash| {
-        let JobResult::WdrFqe { score } = run(
+        let JobResult::WdrFqe { score, .. } = run(
             store,
             JobSpec::WdrFqe(WdrFqeSpec {
                 dataset: val.clone(),
@@ -824,6 +826,7 @@ fn an_action_table_scores_as_the_network_it_was_read_off() {
                 q_model: q.clone(),
                 epsilon: 0.0,
                 candidate: c.clone(),
+                uncertainty: None,
             }),
         )
         .unwrap() else {
@@ -864,6 +867,7 @@ fn an_action_table_scores_as_the_network_it_was_read_off() {
             am_model,
             horizon: 3,
             candidate: as_table.clone(),
+            uncertainty: None,
         }),
     )
     .unwrap_err();
@@ -882,6 +886,7 @@ fn an_action_table_scores_as_the_network_it_was_read_off() {
             behavior_model: model,
             epsilon: 0.0,
             candidates: vec![short],
+            uncertainty: None,
         }),
     )
     .unwrap_err();
@@ -945,6 +950,7 @@ fn a_behaviour_table_gives_the_ratios_its_logged_probabilities_give() {
                 behavior_model: model,
                 epsilon: 0.1,
                 candidates: vec![candidate.clone()],
+                uncertainty: None,
             }),
         )
         .unwrap() else {
