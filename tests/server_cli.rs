@@ -118,3 +118,100 @@ fn serves_and_keeps_data_across_restarts() {
     });
     stop(child);
 }
+
+/// Runs `opesel server` on `db` expecting it to refuse to start: returns its exit code,
+/// stdout and stderr.
+fn refused(db: &str, extra: &[&str]) -> (Option<i32>, String, String) {
+    let mut child = opesel()
+        .args([
+            "server",
+            "--db",
+            db,
+            "--listen",
+            "127.0.0.1:0",
+            "--token",
+            "t",
+        ])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // A coordinator that started anyway would serve forever: give it a bounded time.
+    let started = std::time::Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if started.elapsed() > std::time::Duration::from_secs(30) {
+            let _ = child.kill();
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let out = child.wait_with_output().unwrap();
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn a_second_coordinator_on_the_same_file_refuses_to_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("c.db");
+    let db = db.to_str().unwrap();
+    let (first, url) = start(db);
+    let (code, stdout, stderr) = refused(db, &[]);
+    assert_eq!(code, Some(1), "{stdout} {stderr}");
+    assert!(!stdout.contains("listening"), "{stdout}");
+    assert!(
+        stderr.contains("another coordinator is already serving"),
+        "{stderr}"
+    );
+    // The first one is unaffected.
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let r = reqwest::get(format!("{url}/readyz")).await.unwrap();
+        assert_eq!(r.status(), 200);
+    });
+    stop(first);
+    // Once it stopped, the file can be served again.
+    let (again, _) = start(db);
+    stop(again);
+}
+
+#[test]
+fn a_damaged_database_is_refused_at_start_with_a_clear_message() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("c.db");
+    let db = db.to_str().unwrap();
+    let (child, url) = start(db);
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let client = reqwest::Client::new();
+        // Enough rows that the file has many pages of b-tree.
+        for seed in 1..=12 {
+            let r = client
+                .post(format!("{url}/v1/datasets/simulate"))
+                .bearer_auth("secret")
+                .json(&serde_json::json!({"behavior": {"type": "uniform"}, "episodes": 50, "seed": seed}))
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(r.status(), 201);
+        }
+    });
+    stop(child);
+    // Overwrite pages in the middle of the file (not the header page) with garbage.
+    let mut bytes = std::fs::read(db).unwrap();
+    let pages = bytes.len() / 4096;
+    assert!(pages > 8, "{pages} pages");
+    for page in [pages / 3, pages / 2, 2 * pages / 3] {
+        bytes[page * 4096..(page + 1) * 4096].fill(0xA7);
+    }
+    std::fs::write(db, &bytes).unwrap();
+    let (code, stdout, stderr) = refused(db, &[]);
+    assert_eq!(code, Some(1), "{stdout} {stderr}");
+    assert!(!stdout.contains("listening"), "{stdout}");
+    assert!(stderr.contains("is damaged"), "{stderr}");
+    assert!(stderr.contains("--skip-quick-check"), "{stderr}");
+}

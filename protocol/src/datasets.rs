@@ -13,6 +13,7 @@ use crate::Convention;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(tag = "type", rename_all = "snake_case")]
+#[serde(deny_unknown_fields)]
 pub enum SimBehavior {
     /// Each of the 8 actions with probability 1/8 (the reference study's training data).
     Uniform,
@@ -32,6 +33,7 @@ pub enum SimBehavior {
 /// The same request always yields the same dataset (and so the same id).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
 pub struct SimulateRequest {
     /// Who chooses the actions.
     pub behavior: SimBehavior,

@@ -34,6 +34,9 @@ pub mod codes {
     pub const INVALID_DATASET: &str = "invalid_dataset";
     /// 401: missing or wrong bearer token.
     pub const UNAUTHORIZED: &str = "unauthorized";
+    /// 403: the token is valid but its role may not use this operation (a worker token
+    /// creating a study, a client token posting a job result).
+    pub const FORBIDDEN: &str = "forbidden";
     /// 404: no such study, job, dataset or artifact.
     pub const NOT_FOUND: &str = "not_found";
     /// 409: the (attempt, lease_token) pair is not the job's current lease; nothing changed.

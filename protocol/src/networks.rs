@@ -21,6 +21,7 @@ pub const MAX_BATCH_SIZE: u32 = 1 << 20;
 /// Network sizes and fit settings of a neural study (ignored by tabular studies).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
 pub struct NetworkSettings {
     /// Hidden-layer widths of every auxiliary network: the behaviour model π̂_b, AM's dynamics
     /// and reward models and FQE's Q̂ (default `[1000]`). The candidates' own architectures

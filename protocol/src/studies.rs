@@ -83,6 +83,7 @@ pub enum Stage2 {
 /// `POST /v1/studies`: everything needed to plan a selection study.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
 pub struct StudySpec {
     /// Free-form label.
     #[serde(default)]
@@ -120,6 +121,7 @@ pub struct StudySpec {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(tag = "type", rename_all = "snake_case")]
+#[serde(deny_unknown_fields)]
 pub enum CandidateSource {
     /// Train candidates by FQI over a hyperparameter grid.
     FqiGrid(FqiGrid),
@@ -134,6 +136,7 @@ pub enum CandidateSource {
 /// candidates (tabular: K = |snapshots|, and layers/units/learning_rates must be empty).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
 pub struct FqiGrid {
     /// Hidden-layer counts, e.g. `[1, 2]`.
     #[serde(default)]
@@ -153,6 +156,7 @@ pub struct FqiGrid {
 /// A policy the client uploaded (`PUT /v1/artifacts/{sha256}`) to be a candidate.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
 pub struct UploadedPolicy {
     /// Label shown in reports.
     pub name: String,
@@ -163,6 +167,7 @@ pub struct UploadedPolicy {
 /// How to score and select.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
 pub struct SelectionPlan {
     /// The cheap first stage.
     pub stage1: Stage1,

@@ -26,11 +26,23 @@ impl Default for Backoff {
     }
 }
 
+/// SQLite's largest string or blob (its default `SQLITE_MAX_LENGTH`): an artifact is one blob,
+/// so an upload over this could never be stored.
+pub const SQLITE_MAX_BLOB_BYTES: usize = 1_000_000_000;
+
+/// The default upload limit: 512 MiB, well below [`SQLITE_MAX_BLOB_BYTES`].
+pub const DEFAULT_MAX_UPLOAD_BYTES: usize = 512 << 20;
+
 /// Everything the coordinator needs to know besides its database and clock.
 #[derive(Debug, Clone)]
 pub struct Config {
-    /// Bearer tokens accepted on every endpoint but health (several, for rotation).
+    /// Bearer tokens accepted on every endpoint but health, in both roles (several, for
+    /// rotation).
     pub tokens: Vec<String>,
+    /// Tokens of the worker role only: claim, heartbeat, complete, fail, release, artifacts.
+    pub worker_tokens: Vec<String>,
+    /// Tokens of the client role only: datasets, studies, reports, cancel, artifacts.
+    pub client_tokens: Vec<String>,
     /// How long a lease lasts without a heartbeat.
     pub lease_ttl_ms: i64,
     /// Heartbeat period suggested to workers (a fraction of the lease).
@@ -46,12 +58,16 @@ pub struct Config {
     pub startup_grace_ms: i64,
     /// Longest long-poll a claim may ask for.
     pub max_claim_wait_ms: u64,
-    /// Body limit of dataset and artifact uploads.
+    /// Body limit of dataset and artifact uploads, and the largest dataset stored. Must stay
+    /// below SQLite's blob limit ([`SQLITE_MAX_BLOB_BYTES`]), which every stored artifact is.
     pub max_upload_bytes: usize,
     /// Body limit of every other request.
     pub max_body_bytes: usize,
     /// Largest simulation a `POST /v1/datasets/simulate` may ask for.
     pub max_simulated_episodes: u32,
+    /// Largest cost of one simulation, `skip + 4 · episodes` (see
+    /// [`crate::coordinator::simulation_cost`]): about 1.5 µs of coordinator CPU per unit.
+    pub max_simulation_cost: u64,
     /// Most write requests committed together in one transaction (group commit); 1 gives
     /// every request its own transaction and fsync.
     pub max_write_batch: usize,
@@ -72,12 +88,20 @@ pub struct Config {
     /// Then, once new connections are refused, how long (real time) requests still in flight
     /// get to finish; after it `serve` returns anyway and the database is closed.
     pub close_timeout_ms: u64,
+    /// Largest size of the database file in bytes (rounded down to 4 KiB pages); a write that
+    /// would grow it further is answered like a full disk (503). `None`: no limit but the
+    /// disk's.
+    pub max_db_bytes: Option<u64>,
+    /// Skip the integrity check (`PRAGMA quick_check`) of the database at start.
+    pub skip_quick_check: bool,
 }
 
 impl Default for Config {
     fn default() -> Self {
         Config {
             tokens: Vec::new(),
+            worker_tokens: Vec::new(),
+            client_tokens: Vec::new(),
             lease_ttl_ms: 60_000,
             heartbeat_interval_ms: 15_000,
             default_max_attempts: 3,
@@ -85,9 +109,10 @@ impl Default for Config {
             reaper_interval_ms: 1_000,
             startup_grace_ms: 60_000,
             max_claim_wait_ms: 30_000,
-            max_upload_bytes: 1 << 30,
+            max_upload_bytes: DEFAULT_MAX_UPLOAD_BYTES,
             max_body_bytes: 4 << 20,
             max_simulated_episodes: 1_000_000,
+            max_simulation_cost: 4_000_000,
             max_write_batch: 64,
             retention_ms: 7 * 24 * 3_600_000,
             maintenance_interval_ms: 60_000,
@@ -96,6 +121,8 @@ impl Default for Config {
             // between SIGTERM and SIGKILL, with room for the close.
             drain_timeout_ms: 10_000,
             close_timeout_ms: 5_000,
+            max_db_bytes: None,
+            skip_quick_check: false,
         }
     }
 }

@@ -34,6 +34,12 @@ pub enum DatasetRejection {
         /// Where.
         field: Option<String>,
     },
+    /// The dataset's canonical form is over the upload limit.
+    #[error("the dataset is over the limit of {limit} bytes")]
+    TooLarge {
+        /// The limit, in bytes.
+        limit: usize,
+    },
     /// Storing failed.
     #[error(transparent)]
     Store(#[from] StoreError),
@@ -85,6 +91,8 @@ impl Coordinator {
             backoff: config.backoff,
             max_write_batch: config.max_write_batch,
             wal_size_limit_bytes: config.wal_size_limit_bytes,
+            max_db_pages: config.max_db_bytes.map(|b| (b / 4096).max(16)),
+            skip_quick_check: config.skip_quick_check,
         };
         let store = SqliteStore::open(db, settings, metrics.clone()).await?;
         Ok(Self::with_store(Arc::new(store), config, clock, metrics))
@@ -246,6 +254,13 @@ impl Coordinator {
             message: e.to_string(),
             field: e.field(),
         })?;
+        // The canonical form can be longer than what was sent (`1` becomes `1.0`); it is
+        // what is stored, so it is what the limit holds.
+        if canonical.len() > self.config.max_upload_bytes {
+            return Err(DatasetRejection::TooLarge {
+                limit: self.config.max_upload_bytes,
+            });
+        }
         self.store_dataset(&dataset, canonical, DatasetOrigin::Uploaded)
             .await
     }
@@ -270,8 +285,16 @@ impl Coordinator {
                 format!("must be in 1..={}", self.config.max_simulated_episodes),
             ));
         }
-        if req.skip > 100_000_000 {
-            return Err(invalid("skip", "must be at most 100000000".into()));
+        let cost = simulation_cost(&req);
+        if cost > self.config.max_simulation_cost {
+            return Err(invalid(
+                "skip",
+                format!(
+                    "the simulation costs skip + {EPISODE_COST} × episodes = {cost} episode \
+                     steps of the stream; this coordinator simulates at most {} per request",
+                    self.config.max_simulation_cost
+                ),
+            ));
         }
         let behavior = match req.behavior {
             SimBehavior::Uniform => ope::sepsis::Behavior::Uniform,
@@ -306,15 +329,37 @@ impl Coordinator {
             .sepsis
             .get_or_init(|| Arc::new(ope::sepsis::SepsisMdp::new()))
             .clone();
+        // Dropped with this future when the client goes away: the simulation then stops
+        // within a few milliseconds instead of running to its end for nobody.
+        let cancel = CancelOnDrop(ope::nn::CancelToken::new());
+        let token = cancel.0.clone();
         let generated = tokio::task::spawn_blocking(move || {
-            ope::sepsis::convert::generate(&mdp, &options).map(|d| {
+            let generated = ope::sepsis::convert::generate_cancellable(&mdp, &options, &token);
+            generated.map(|d| {
                 let bytes = d.to_json_vec();
                 (d, bytes)
             })
-        })
-        .await
+        });
+        let generated = {
+            let abandoned = AbandonedCount(&self.metrics, &cancel.0);
+            let generated = generated.await;
+            std::mem::forget(abandoned);
+            generated
+        }
         .map_err(|e| StoreError::Corrupt(format!("simulation task failed: {e}")))?;
+        drop(cancel);
         let (dataset, bytes) = generated.map_err(|e| invalid("behavior", e.to_string()))?;
+        if bytes.len() > self.config.max_upload_bytes {
+            return Err(invalid(
+                "episodes",
+                format!(
+                    "the dataset would be {} bytes, over the limit of {} bytes; simulate fewer \
+                     episodes",
+                    bytes.len(),
+                    self.config.max_upload_bytes
+                ),
+            ));
+        }
         self.store_dataset(&dataset, bytes, DatasetOrigin::Simulated { request: req })
             .await
     }
@@ -332,6 +377,38 @@ impl Coordinator {
     }
 }
 
+/// What one simulated episode costs, in skipped episodes: generating an episode also
+/// converts, serializes, hashes and stores it.
+pub const EPISODE_COST: u64 = 4;
+
+/// The cost of a simulation request in skipped-episode units (`skip + EPISODE_COST ·
+/// episodes`), which bounds the coordinator CPU it takes (about 1.5 µs per unit).
+pub fn simulation_cost(req: &SimulateRequest) -> u64 {
+    req.skip
+        .saturating_add(EPISODE_COST.saturating_mul(u64::from(req.episodes)))
+}
+
+/// Cancels its token when dropped.
+struct CancelOnDrop(ope::nn::CancelToken);
+
+impl Drop for CancelOnDrop {
+    fn drop(&mut self) {
+        self.0.cancel();
+    }
+}
+
+/// Counts a simulation whose request future was dropped before it finished (the client
+/// left); forgotten when it finishes.
+struct AbandonedCount<'a>(&'a Metrics, &'a ope::nn::CancelToken);
+
+impl Drop for AbandonedCount<'_> {
+    fn drop(&mut self) {
+        self.1.cancel();
+        Metrics::add(&self.0.simulations_abandoned, 1);
+        tracing::info!("simulation stopped: its client left");
+    }
+}
+
 impl NewDataset {
     /// The row to store for a validated dataset `d` whose canonical bytes are `bytes`: its id
     /// is their SHA-256, its summary read off `d` (creation time and `created` are the
@@ -341,9 +418,10 @@ impl NewDataset {
             id: sha256_hex(&bytes),
             episodes: d.episodes.len() as u64,
             steps: d.n_steps() as u64,
-            feature_dim: d.feature_dim as u32,
-            n_actions: d.n_actions as u32,
-            n_states: d.n_states.map(|n| n as u32),
+            // Validation bounds these far below u32::MAX; saturate rather than wrap regardless.
+            feature_dim: u32::try_from(d.feature_dim).unwrap_or(u32::MAX),
+            n_actions: u32::try_from(d.n_actions).unwrap_or(u32::MAX),
+            n_states: d.n_states.map(|n| u32::try_from(n).unwrap_or(u32::MAX)),
             gamma: d.gamma,
             bytes: bytes.len() as u64,
             origin,

@@ -15,6 +15,7 @@ pub mod backoff;
 pub mod clock;
 pub mod config;
 pub mod coordinator;
+pub mod dblock;
 pub mod metrics;
 pub mod planner;
 pub mod report;
@@ -33,15 +34,43 @@ pub use config::Config;
 pub use coordinator::Coordinator;
 
 /// Opens the database and serves the API on `listener` until `shutdown` resolves, then shuts
-/// down gracefully (see [`serve_with`]).
+/// down gracefully (see [`serve_with`]). Holds the database's lock ([`dblock`]) throughout.
 pub async fn serve(
     db: &Path,
     config: Config,
     listener: tokio::net::TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
+    let opened = open_exclusive(db, config).await?;
+    opened.serve(listener, shutdown).await
+}
+
+/// A coordinator whose database is open (checked and migrated) and locked for this process.
+pub struct Opened {
+    /// The service.
+    pub coordinator: Arc<Coordinator>,
+    lock: dblock::DbLock,
+}
+
+impl Opened {
+    /// Serves it (see [`serve_with`]), releasing the lock once the database is closed.
+    pub async fn serve(
+        self,
+        listener: tokio::net::TcpListener,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> Result<(), ServeError> {
+        let served = serve_with(self.coordinator, listener, shutdown).await;
+        drop(self.lock);
+        served
+    }
+}
+
+/// Takes the database's lock (refusing if another coordinator holds it), then opens it: the
+/// integrity check unless `config.skip_quick_check`, then migrations. Nothing listens yet.
+pub async fn open_exclusive(db: &Path, config: Config) -> Result<Opened, ServeError> {
+    let lock = dblock::DbLock::acquire(db)?;
     let coordinator = Coordinator::open(db, config, Arc::new(SystemClock)).await?;
-    serve_with(coordinator, listener, shutdown).await
+    Ok(Opened { coordinator, lock })
 }
 
 /// Serves an already built coordinator (tests inject a fake clock this way).
@@ -143,6 +172,9 @@ pub enum ServeError {
     /// Opening the database failed.
     #[error(transparent)]
     Store(#[from] store::StoreError),
+    /// Another coordinator holds the database.
+    #[error(transparent)]
+    Locked(#[from] dblock::LockError),
     /// The listener failed.
     #[error("server i/o: {0}")]
     Io(#[from] std::io::Error),

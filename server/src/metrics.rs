@@ -110,6 +110,8 @@ pub struct Metrics {
     pub write_batch_requests: AtomicU64,
     /// Terminal jobs whose bulky data maintenance pruned.
     pub pruned_jobs: AtomicU64,
+    /// Simulations stopped because their client left before they finished.
+    pub simulations_abandoned: AtomicU64,
     /// How long the worker endpoints took to answer.
     pub request_latency: RequestLatency,
     /// How long each group-committed write transaction held the write lock, from
@@ -132,7 +134,7 @@ impl Metrics {
     /// Renders the counters, and the given per-state job counts, as Prometheus text.
     pub fn render(&self, jobs_by_state: &[(String, u64)]) -> String {
         let mut out = String::new();
-        let counters: [(&str, &str, &AtomicU64); 13] = [
+        let counters: [(&str, &str, &AtomicU64); 14] = [
             ("opesel_claims_total", "Jobs leased.", &self.claims),
             (
                 "opesel_completions_total",
@@ -193,6 +195,11 @@ impl Metrics {
                 "opesel_pruned_jobs_total",
                 "Terminal jobs whose specs and attempt error texts were pruned.",
                 &self.pruned_jobs,
+            ),
+            (
+                "opesel_simulations_abandoned_total",
+                "Simulations stopped because their client left.",
+                &self.simulations_abandoned,
             ),
         ];
         for (name, help, c) in counters {

@@ -22,6 +22,18 @@ pub struct ServerArgs {
     /// comma-separated OPESEL_TOKENS environment variable.
     #[arg(long = "token")]
     pub tokens: Vec<String>,
+    /// A token of the worker role only (claim, heartbeat, results, artifacts); repeatable.
+    /// Falls back to OPESEL_WORKER_TOKENS (comma-separated).
+    #[arg(long = "worker-token")]
+    pub worker_tokens: Vec<String>,
+    /// A token of the client role only (datasets, studies, reports, cancel, artifacts);
+    /// repeatable. Falls back to OPESEL_CLIENT_TOKENS (comma-separated).
+    #[arg(long = "client-token")]
+    pub client_tokens: Vec<String>,
+    /// A file of tokens, one a line, so they need not appear on the command line: `TOKEN`
+    /// (both roles), `worker:TOKEN` or `client:TOKEN`; blank lines and `#` comments skipped.
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
     /// Lease duration in milliseconds; workers must heartbeat within it.
     #[arg(long, default_value_t = 60_000)]
     pub lease_ttl_ms: i64,
@@ -35,14 +47,19 @@ pub struct ServerArgs {
     /// are refused with 503) while jobs are still running, before closing.
     #[arg(long, default_value_t = 10_000)]
     pub drain_timeout_ms: u64,
-    /// Largest dataset or artifact upload, in MiB.
-    #[arg(long, default_value_t = 1024)]
+    /// Largest dataset or artifact upload, in MiB (at most 953: every artifact is one SQLite
+    /// blob, whose limit is 10^9 bytes).
+    #[arg(long, default_value_t = 512)]
     pub max_upload_mib: usize,
     /// Nice steps the request threads run below the database writer, which is the serial
     /// path every write takes (0 runs them at the same priority).
     #[arg(long, default_value_t = opesel_server::runtime::DEFAULT_REQUEST_THREAD_NICE,
           value_parser = clap::value_parser!(i32).range(0..=19))]
     pub request_thread_nice: i32,
+    /// Skip the integrity check (`PRAGMA quick_check`) of the database at start, which reads
+    /// the whole file (minutes on a very large one). A damaged file is refused without it.
+    #[arg(long)]
+    pub skip_quick_check: bool,
 }
 
 /// Runs `opesel server`.
@@ -68,15 +85,18 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
             ))
         }
     };
-    let mut tokens: Vec<String> = args.tokens.iter().map(|t| t.trim().to_owned()).collect();
-    if tokens.is_empty() {
-        if let Ok(env) = std::env::var("OPESEL_TOKENS") {
-            tokens = env.split(',').map(|t| t.trim().to_owned()).collect();
-        }
-    }
-    tokens.retain(|t| !t.is_empty());
-    if tokens.is_empty() {
-        return usage("at least one --token (or OPESEL_TOKENS) is required");
+    let mut sets = match TokenSets::gather(&args) {
+        Ok(t) => t,
+        Err(m) => return usage(&m),
+    };
+    sets.tokens.retain(|t| !t.is_empty());
+    sets.worker.retain(|t| !t.is_empty());
+    sets.client.retain(|t| !t.is_empty());
+    if sets.tokens.is_empty() && sets.worker.is_empty() && sets.client.is_empty() {
+        return usage(
+            "at least one --token, --worker-token, --client-token or --token-file (or \
+             OPESEL_TOKENS) is required",
+        );
     }
     if args.lease_ttl_ms < 1_000 {
         return usage("--lease-ttl-ms must be at least 1000");
@@ -87,8 +107,12 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
     if args.startup_grace_ms < 0 {
         return usage("--startup-grace-ms must not be negative");
     }
-    if args.max_upload_mib == 0 {
-        return usage("--max-upload-mib must be at least 1");
+    let blob_mib = opesel_server::config::SQLITE_MAX_BLOB_BYTES >> 20;
+    if args.max_upload_mib == 0 || args.max_upload_mib > blob_mib {
+        return usage(&format!(
+            "--max-upload-mib must be in 1..={blob_mib} (SQLite stores each upload as one blob \
+             of at most 10^9 bytes)"
+        ));
     }
     if let Some(dir) = args.db.parent().filter(|d| !d.as_os_str().is_empty()) {
         if !dir.is_dir() {
@@ -99,13 +123,16 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
         }
     }
     let config = Config {
-        tokens,
+        tokens: sets.tokens,
+        worker_tokens: sets.worker,
+        client_tokens: sets.client,
         lease_ttl_ms: args.lease_ttl_ms,
         heartbeat_interval_ms: (args.lease_ttl_ms / 4).max(250),
         default_max_attempts: args.max_attempts,
         startup_grace_ms: args.startup_grace_ms,
         max_upload_bytes: args.max_upload_mib.saturating_mul(1 << 20),
         drain_timeout_ms: args.drain_timeout_ms,
+        skip_quick_check: args.skip_quick_check,
         ..Config::default()
     };
 
@@ -118,12 +145,22 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
             .await
             .with_context(|| format!("cannot listen on {listen}"))?;
         let addr = listener.local_addr().context("listener address")?;
+        // Lock, check and migrate the database before saying so: "listening" means ready.
+        let opened = match opesel_server::open_exclusive(&args.db, config).await {
+            Ok(o) => o,
+            Err(e) => {
+                eprintln!("error: cannot open {}: {e}", args.db.display());
+                return Ok(ExitCode::FAILURE);
+            }
+        };
+        let shutdown = shutdown_signal();
         // The one line a script waits for (stdout), then logs (stderr).
         println!(
             "opesel server listening on http://{addr} (db {})",
             args.db.display()
         );
-        opesel_server::serve(&args.db, config, listener, shutdown_signal())
+        opened
+            .serve(listener, shutdown)
             .await
             .with_context(|| format!("coordinator on {}", args.db.display()))?;
         tracing::info!("coordinator stopped");
@@ -131,26 +168,97 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
     })
 }
 
-/// Resolves on the first SIGTERM or SIGINT.
-async fn shutdown_signal() {
-    let ctrl_c = async {
+/// The tokens of the three kinds, from the flags, the environment and the token file.
+struct TokenSets {
+    tokens: Vec<String>,
+    worker: Vec<String>,
+    client: Vec<String>,
+}
+
+impl TokenSets {
+    fn gather(args: &ServerArgs) -> Result<TokenSets, String> {
+        let trimmed = |v: &[String]| v.iter().map(|t| t.trim().to_owned()).collect::<Vec<_>>();
+        let env = |name: &str| -> Vec<String> {
+            std::env::var(name)
+                .map(|v| v.split(',').map(|t| t.trim().to_owned()).collect())
+                .unwrap_or_default()
+        };
+        let or_env = |flags: Vec<String>, name: &str| {
+            if flags.is_empty() {
+                env(name)
+            } else {
+                flags
+            }
+        };
+        let mut sets = TokenSets {
+            tokens: or_env(trimmed(&args.tokens), "OPESEL_TOKENS"),
+            worker: or_env(trimmed(&args.worker_tokens), "OPESEL_WORKER_TOKENS"),
+            client: or_env(trimmed(&args.client_tokens), "OPESEL_CLIENT_TOKENS"),
+        };
+        if let Some(path) = &args.token_file {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| format!("cannot read --token-file {}: {e}", path.display()))?;
+            for (n, line) in text.lines().enumerate() {
+                let line = line.trim();
+                if line.is_empty() || line.starts_with('#') {
+                    continue;
+                }
+                let (set, token) = match line.split_once(':') {
+                    Some(("worker", t)) => (&mut sets.worker, t),
+                    Some(("client", t)) => (&mut sets.client, t),
+                    Some((role, _))
+                        if !role.is_empty()
+                            && !role.contains(char::is_whitespace)
+                            && role.chars().all(|c| c.is_ascii_lowercase()) =>
+                    {
+                        return Err(format!(
+                            "--token-file {} line {}: unknown role {role:?} (worker or client)",
+                            path.display(),
+                            n + 1
+                        ))
+                    }
+                    _ => (&mut sets.tokens, line),
+                };
+                let token = token.trim();
+                if token.is_empty() {
+                    return Err(format!(
+                        "--token-file {} line {}: empty token",
+                        path.display(),
+                        n + 1
+                    ));
+                }
+                set.push(token.to_owned());
+            }
+        }
+        Ok(sets)
+    }
+}
+
+/// Resolves on the first SIGTERM or SIGINT. The handlers are installed when this is called,
+/// not when the future is first polled, so a signal sent as soon as "listening" is printed
+/// is not lost (it would otherwise kill the process).
+fn shutdown_signal() -> impl std::future::Future<Output = ()> + Send + 'static {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        let term = signal(SignalKind::terminate());
+        let int = signal(SignalKind::interrupt());
+        async move {
+            match (term, int) {
+                (Ok(mut term), Ok(mut int)) => {
+                    tokio::select! {
+                        _ = term.recv() => {},
+                        _ = int.recv() => {},
+                    }
+                }
+                _ => std::future::pending::<()>().await,
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    async {
         if tokio::signal::ctrl_c().await.is_err() {
             std::future::pending::<()>().await;
         }
-    };
-    #[cfg(unix)]
-    let terminate = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
-        }
-    };
-    #[cfg(not(unix))]
-    let terminate = std::future::pending::<()>();
-    tokio::select! {
-        _ = ctrl_c => {},
-        _ = terminate => {},
     }
 }

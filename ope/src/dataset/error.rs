@@ -22,6 +22,26 @@ pub enum DatasetError {
         /// What serde found wrong.
         message: String,
     },
+    /// Well-formed JSON of the wrong shape (a missing field, a negative action, an unknown
+    /// enum value or field), located by its JSON path.
+    #[error("{path}: {message}")]
+    Shape {
+        /// JSON path of the offending value, e.g. `episodes[0].steps[3].action`.
+        path: String,
+        /// What serde found wrong.
+        message: String,
+    },
+    /// A size (`feature_dim`, `n_actions`, `n_states`) is above what this build accepts: the
+    /// estimators allocate tables and networks by these sizes, so they are bounded here.
+    #[error("{field} must be at most {max}, got {value}")]
+    TooLarge {
+        /// `feature_dim`, `n_actions` or `n_states`.
+        field: &'static str,
+        /// The declared size.
+        value: u64,
+        /// The bound.
+        max: u64,
+    },
     /// The file declares a format version this build does not read.
     #[error("unsupported schema_version {found}: this build reads version {supported}")]
     UnsupportedSchemaVersion {
@@ -264,6 +284,8 @@ impl DatasetError {
         match self {
             Self::Json { .. } | Self::Io { .. } => None,
             Self::UnsupportedSchemaVersion { .. } => Some("schema_version".into()),
+            Self::Shape { path, .. } => Some(path.clone()),
+            Self::TooLarge { field, .. } => Some((*field).into()),
             Self::InvalidGamma { .. } => Some("gamma".into()),
             Self::ZeroFeatureDim => Some("feature_dim".into()),
             Self::ZeroActions => Some("n_actions".into()),

@@ -14,6 +14,45 @@ struct VersionProbe {
     schema_version: u64,
 }
 
+/// The error of a failed parse: a syntax error keeps serde's line and column; a shape error
+/// (well-formed JSON, wrong type or value, missing or unknown field) is parsed again, only now
+/// that it failed, with path tracking, so it names the JSON path of the offending value.
+fn locate(bytes: &[u8], err: serde_json::Error) -> DatasetError {
+    let json_error = |err: &serde_json::Error| DatasetError::Json {
+        line: err.line(),
+        column: err.column(),
+        message: err.to_string(),
+    };
+    if err.is_syntax() || err.is_eof() {
+        return json_error(&err);
+    }
+    let mut de = serde_json::Deserializer::from_slice(bytes);
+    match serde_path_to_error::deserialize::<_, Dataset>(&mut de) {
+        Err(located) if located.inner().is_data() => {
+            let message = located.inner().to_string();
+            let path = field_path(&located.path().to_string(), &message);
+            DatasetError::Shape { path, message }
+        }
+        _ => json_error(&err),
+    }
+}
+
+/// The path of the value serde complained about: `serde_path_to_error` reports a missing or
+/// unknown field at its parent, so the field's own name is appended.
+fn field_path(parent: &str, message: &str) -> String {
+    let named = ["missing field `", "unknown field `"]
+        .iter()
+        .find_map(|p| message.strip_prefix(p))
+        .and_then(|rest| rest.split('`').next());
+    match (parent, named) {
+        (".", Some(f)) => f.to_owned(),
+        (p, Some(f)) if p.ends_with(&format!(".{f}")) || p == f => p.to_owned(),
+        (p, Some(f)) => format!("{p}.{f}"),
+        (".", None) => "(root)".to_owned(),
+        (p, None) => p.to_owned(),
+    }
+}
+
 impl Dataset {
     /// Parses and validates a dataset in the canonical JSON format.
     ///
@@ -33,11 +72,7 @@ impl Dataset {
                         });
                     }
                 }
-                return Err(DatasetError::Json {
-                    line: err.line(),
-                    column: err.column(),
-                    message: err.to_string(),
-                });
+                return Err(locate(bytes, err));
             }
         };
         dataset.validate()?;
@@ -93,16 +128,64 @@ mod tests {
         assert!(e
             .to_string()
             .starts_with("invalid JSON at line 3, column 16: "));
-        // A shape error (a string where a number belongs) is reported the same way.
+        // A shape error (a string where a number belongs) names the field instead.
         let text = br#"{"schema_version":1,"feature_dim":"two"}"#;
         let e = Dataset::from_json_slice(text).unwrap_err();
-        assert!(matches!(e, DatasetError::Json { line: 1, .. }), "{e:?}");
-        // NaN written by a careless producer arrives as null and is rejected at its place.
-        let text = br#"{"schema_version":1,"feature_dim":1,"n_actions":2,"gamma":0.5,
+        assert_eq!(e.field().as_deref(), Some("feature_dim"), "{e:?}");
+        assert_eq!(e.code(), "invalid_dataset");
+    }
+
+    #[test]
+    fn shape_errors_name_the_field() {
+        let good = br#"{"schema_version":1,"feature_dim":1,"n_actions":2,"gamma":0.5,
             "episodes":[{"id":4,"end":"terminated","steps":[
-              {"features":[null],"action":1,"reward":0.0}]}]}"#;
-        let e = Dataset::from_json_slice(text).unwrap_err();
-        assert!(matches!(e, DatasetError::Json { line: 3, .. }), "{e:?}");
+              {"features":[0.25],"action":1,"reward":0.0}]}]}"#;
+        let good = std::str::from_utf8(good).unwrap();
+        Dataset::from_json_slice(good.as_bytes()).unwrap();
+        let cases = [
+            ("\"schema_version\":1,", "", "schema_version"),
+            (
+                "\"action\":1",
+                "\"action\":-1",
+                "episodes[0].steps[0].action",
+            ),
+            ("\"terminated\"", "\"exploded\"", "episodes[0].end"),
+            // NaN written by a careless producer arrives as null.
+            ("[0.25]", "[null]", "episodes[0].steps[0].features[0]"),
+            (
+                "\"gamma\":0.5",
+                "\"gamma\":0.5,\"ground_truht\":true",
+                "ground_truht",
+            ),
+            (
+                "\"reward\":0.0",
+                "\"reward\":0.0,\"rewrd\":1",
+                "episodes[0].steps[0].rewrd",
+            ),
+        ];
+        for (from, to, field) in cases {
+            let text = good.replacen(from, to, 1);
+            assert_ne!(text, good);
+            let e = Dataset::from_json_slice(text.as_bytes()).unwrap_err();
+            assert_eq!(e.field().as_deref(), Some(field), "{text}: {e:?}");
+            assert_eq!(e.code(), "invalid_dataset", "{e:?}");
+        }
+    }
+
+    #[test]
+    fn sizes_are_bounded_not_truncated() {
+        for (field, value) in [
+            ("n_actions", 4_294_967_299u64),
+            ("feature_dim", 1 << 40),
+            ("n_states", 1 << 33),
+        ] {
+            let mut v: serde_json::Value =
+                serde_json::from_slice(&random_dataset(2, 3).to_json_vec()).unwrap();
+            v[field] = value.into();
+            let e = Dataset::from_json_slice(&serde_json::to_vec(&v).unwrap()).unwrap_err();
+            assert_eq!(e.field().as_deref(), Some(field), "{e:?}");
+            assert!(e.to_string().contains("must be at most"), "{e}");
+        }
     }
 
     #[test]

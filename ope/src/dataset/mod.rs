@@ -36,6 +36,7 @@ pub const SCHEMA_VERSION: u32 = 1;
 
 /// A set of episodes with the facts every estimator needs to interpret them.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Dataset {
     /// Format version; must equal [`SCHEMA_VERSION`].
     pub schema_version: u32,
@@ -56,6 +57,7 @@ pub struct Dataset {
 
 /// One trajectory from an initial state to termination or truncation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Episode {
     /// Caller-chosen identifier (e.g. the simulator's patient id), kept for error messages and
     /// provenance.
@@ -78,6 +80,7 @@ pub enum EpisodeEnd {
 
 /// One time step of an episode.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Step {
     /// State features, `feature_dim` finite values.
     pub features: Vec<f32>,
@@ -104,6 +107,7 @@ pub use csv::CsvOptions;
 pub use error::DatasetError;
 pub use grouping::{DistinctRows, RowGroups};
 pub use transitions::{Convention, TabularRow, Transitions};
+pub use validate::{MAX_ACTIONS, MAX_FEATURE_DIM, MAX_STATES, MAX_STATE_ACTIONS};
 
 impl Dataset {
     /// Total number of steps over all episodes.

@@ -7,6 +7,17 @@ use std::collections::HashMap;
 
 use super::{Dataset, DatasetError, EpisodeEnd, SCHEMA_VERSION};
 
+/// Largest accepted `feature_dim`: a network's first layer has one weight per feature and
+/// unit, so this bounds it (with the networks' own width bound) before anything allocates.
+pub const MAX_FEATURE_DIM: usize = 65_536;
+/// Largest accepted `n_actions`: every network has one output per action.
+pub const MAX_ACTIONS: usize = 4_096;
+/// Largest accepted `n_states`.
+pub const MAX_STATES: usize = 4_000_000;
+/// Largest accepted `n_states · n_actions`: the tabular methods keep several f64 tables of
+/// that many entries (16M entries: 128 MB each).
+pub const MAX_STATE_ACTIONS: usize = 16 << 20;
+
 impl Dataset {
     /// Checks every invariant an estimator relies on and returns the first violation.
     ///
@@ -153,6 +164,24 @@ pub(crate) fn validate_facts(
     }
     if n_states == Some(0) {
         return Err(DatasetError::ZeroStates);
+    }
+    let bound = |field, value: usize, max: usize| {
+        if value > max {
+            Err(DatasetError::TooLarge {
+                field,
+                value: value as u64,
+                max: max as u64,
+            })
+        } else {
+            Ok(())
+        }
+    };
+    bound("feature_dim", feature_dim, MAX_FEATURE_DIM)?;
+    bound("n_actions", n_actions, MAX_ACTIONS)?;
+    if let Some(n) = n_states {
+        bound("n_states", n, MAX_STATES)?;
+        // Tabular methods keep tables of one value per (state, action) pair.
+        bound("n_states", n.saturating_mul(n_actions), MAX_STATE_ACTIONS)?;
     }
     Ok(())
 }

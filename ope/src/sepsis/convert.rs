@@ -10,6 +10,7 @@ use super::{SepsisError, SepsisMdp, GAMMA, N_ACTIONS, N_STATES};
 use crate::dataset::{
     Convention, Dataset, Episode, EpisodeEnd, Step, TabularRow, Transitions, SCHEMA_VERSION,
 };
+use crate::nn::CancelToken;
 
 /// What to generate: the behaviour policy, which slice of which seed's stream, and how to
 /// record it.
@@ -43,13 +44,44 @@ pub fn simulate(
 
 /// Generates a dataset as the options say.
 pub fn generate(mdp: &SepsisMdp, options: &GenerateOptions) -> Result<Dataset, SepsisError> {
-    let raw = simulate(
-        mdp,
-        &options.behavior,
-        options.seed,
-        options.skip,
-        options.episodes,
-    )?;
+    generate_cancellable(mdp, options, &CancelToken::new())
+}
+
+/// Episodes simulated between two looks at the cancel token (a few milliseconds).
+const CANCEL_CHECK_EPISODES: u64 = 4_096;
+
+/// [`generate`], returning [`SepsisError::Cancelled`] soon after `cancel` is set (it is
+/// looked at every few thousand episodes, skipped or kept), so a caller that no longer wants
+/// the dataset (its client left) stops paying for it. Same options, same dataset.
+pub fn generate_cancellable(
+    mdp: &SepsisMdp,
+    options: &GenerateOptions,
+    cancel: &CancelToken,
+) -> Result<Dataset, SepsisError> {
+    let table = options.behavior.table(mdp)?;
+    let mut sampler = Sampler::new(options.seed, &table)?;
+    let check = || {
+        if cancel.is_cancelled() {
+            Err(SepsisError::Cancelled)
+        } else {
+            Ok(())
+        }
+    };
+    let mut left = options.skip;
+    while left > 0 {
+        check()?;
+        let n = left.min(CANCEL_CHECK_EPISODES);
+        sampler.skip(n);
+        left -= n;
+    }
+    let mut raw = Vec::with_capacity(options.episodes.min(1 << 20) as usize);
+    for i in 0..options.episodes {
+        if i % CANCEL_CHECK_EPISODES == 0 {
+            check()?;
+        }
+        raw.push(sampler.next_episode());
+    }
+    check()?;
     Ok(to_dataset(&raw, options.convention))
 }
 
@@ -354,6 +386,30 @@ pub fn summarize(raw: &[RawEpisode]) -> GenerationSummary {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn cancellable_generation_is_the_same_stream_and_stops_when_cancelled() {
+        let mdp = SepsisMdp::new();
+        let options = GenerateOptions {
+            behavior: Behavior::Uniform,
+            episodes: 5_000,
+            seed: 3,
+            skip: 9_000,
+            convention: Convention::Native,
+        };
+        let raw = simulate(&mdp, &Behavior::Uniform, 3, 9_000, 5_000).unwrap();
+        let expected = to_dataset(&raw, Convention::Native);
+        assert_eq!(
+            generate_cancellable(&mdp, &options, &CancelToken::new()).unwrap(),
+            expected
+        );
+        let cancel = CancelToken::new();
+        cancel.cancel();
+        assert!(matches!(
+            generate_cancellable(&mdp, &options, &cancel),
+            Err(SepsisError::Cancelled)
+        ));
+    }
 
     fn raw(states: &[u32], actions: &[u32], outcome: i8) -> RawEpisode {
         RawEpisode {

@@ -66,4 +66,7 @@ pub enum SepsisError {
     /// Policy iteration did not settle (cannot happen on this MDP; guards the loop).
     #[error("policy iteration did not converge")]
     NoConvergence,
+    /// The caller stopped the simulation ([`convert::generate_cancellable`]).
+    #[error("the simulation was cancelled")]
+    Cancelled,
 }

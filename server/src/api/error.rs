@@ -18,6 +18,10 @@ use crate::store::StoreError;
 /// takes over once connections are refused.
 pub const RETRY_AFTER_SECONDS: u64 = 1;
 
+/// The `Retry-After` of a 503 for a full disk, in seconds: space is freed by an operator or a
+/// cleanup job, not in milliseconds, so clients back off for longer.
+pub const FULL_RETRY_AFTER_SECONDS: u64 = 30;
+
 /// An error answer of the API.
 #[derive(Debug, thiserror::Error)]
 pub enum ApiError {
@@ -44,6 +48,9 @@ pub enum ApiError {
     /// Missing or wrong credentials (401).
     #[error("missing or invalid bearer token")]
     Unauthorized,
+    /// A valid token whose role may not use the operation (403).
+    #[error("{0}")]
+    Forbidden(&'static str),
     /// No such resource (404).
     #[error("{0}")]
     NotFound(String),
@@ -57,8 +64,11 @@ pub enum ApiError {
     #[error("{0}")]
     Conflict(String),
     /// The body is over the limit (413).
-    #[error("request body too large")]
-    PayloadTooLarge,
+    #[error("the request body is over this coordinator's limit of {limit} bytes")]
+    PayloadTooLarge {
+        /// The limit, in bytes.
+        limit: usize,
+    },
     /// Uploaded bytes do not match the hash in the URL (422).
     #[error("the body hashes to {actual}, not {expected}")]
     HashMismatch {
@@ -71,6 +81,10 @@ pub enum ApiError {
     /// `Retry-After`, see [`RETRY_AFTER_SECONDS`]).
     #[error("{0}")]
     Unavailable(String),
+    /// The disk (or the database's size limit) is full: nothing was written (503, with
+    /// [`FULL_RETRY_AFTER_SECONDS`]).
+    #[error("the coordinator's storage is full; nothing was written, retry later")]
+    StorageFull,
     /// A fault of the coordinator (500); the detail is logged only.
     #[error("internal error")]
     Internal(String),
@@ -103,13 +117,14 @@ impl ApiError {
             ApiError::BadJson { .. } => StatusCode::BAD_REQUEST,
             ApiError::Invalid { status, .. } => *status,
             ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
+            ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
             ApiError::StaleLease(_) | ApiError::JobCancelled(_) | ApiError::Conflict(_) => {
                 StatusCode::CONFLICT
             }
-            ApiError::PayloadTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
+            ApiError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::HashMismatch { .. } => StatusCode::UNPROCESSABLE_ENTITY,
-            ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Unavailable(_) | ApiError::StorageFull => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -119,13 +134,14 @@ impl ApiError {
             ApiError::BadJson { .. } => codes::INVALID_JSON,
             ApiError::Invalid { code, .. } => code,
             ApiError::Unauthorized => codes::UNAUTHORIZED,
+            ApiError::Forbidden(_) => codes::FORBIDDEN,
             ApiError::NotFound(_) => codes::NOT_FOUND,
             ApiError::StaleLease(_) => codes::STALE_LEASE,
             ApiError::JobCancelled(_) => codes::JOB_CANCELLED,
             ApiError::Conflict(_) => codes::CONFLICT,
-            ApiError::PayloadTooLarge => codes::PAYLOAD_TOO_LARGE,
+            ApiError::PayloadTooLarge { .. } => codes::PAYLOAD_TOO_LARGE,
             ApiError::HashMismatch { .. } => codes::HASH_MISMATCH,
-            ApiError::Unavailable(_) => codes::UNAVAILABLE,
+            ApiError::Unavailable(_) | ApiError::StorageFull => codes::UNAVAILABLE,
             ApiError::Internal(_) => codes::INTERNAL,
         }
     }
@@ -134,6 +150,7 @@ impl ApiError {
         match self {
             ApiError::BadJson { field, .. } | ApiError::Invalid { field, .. } => field.clone(),
             ApiError::HashMismatch { .. } => Some("sha256".into()),
+            ApiError::PayloadTooLarge { .. } => Some("body".into()),
             _ => None,
         }
     }
@@ -147,6 +164,13 @@ impl IntoResponse for ApiError {
         }
         let body = ErrorBody::new(self.code(), self.to_string(), self.field());
         let mut resp = (status, Json(body)).into_response();
+        if matches!(self, ApiError::StorageFull) {
+            tracing::error!("a write failed: the database or its disk is full");
+            resp.headers_mut().insert(
+                header::RETRY_AFTER,
+                HeaderValue::from(FULL_RETRY_AFTER_SECONDS),
+            );
+        }
         if matches!(self, ApiError::Unauthorized) {
             resp.headers_mut()
                 .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
@@ -159,6 +183,9 @@ impl From<StoreError> for ApiError {
     fn from(e: StoreError) -> Self {
         if e.is_busy() {
             return ApiError::Unavailable("the database is busy; retry".into());
+        }
+        if e.is_full() {
+            return ApiError::StorageFull;
         }
         match e {
             StoreError::NotFound { what, id } => {
@@ -190,6 +217,7 @@ impl From<DatasetRejection> for ApiError {
                 message,
                 field,
             },
+            DatasetRejection::TooLarge { limit } => ApiError::PayloadTooLarge { limit },
             DatasetRejection::Store(s) => s.into(),
         }
     }

@@ -2,7 +2,7 @@
 
 use std::time::Instant;
 
-use axum::extract::{Path, RawQuery, State};
+use axum::extract::{RawQuery, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -18,25 +18,47 @@ use opesel_protocol::studies::{StudyList, StudyReport, StudySpec, StudyStatus};
 use opesel_protocol::{ArtifactHash, JobId, StudyId};
 
 use super::error::ApiError;
-use super::extract::{AppBytes, AppJson};
+use super::extract::{AppBytes, AppJson, PathParam};
 use super::{openapi, AppState};
 use crate::coordinator::sha256_hex;
 use crate::metrics::Histogram;
 use crate::report;
 
 fn study_id(s: &str) -> Result<StudyId, ApiError> {
-    s.parse()
-        .map_err(|_| ApiError::bad_param("id", format!("{s:?} is not a study id (a UUID)")))
+    // The one spelling the coordinator writes: hyphenated lowercase (the uuid crate also
+    // parses braces, URNs, uppercase and unhyphenated forms).
+    s.parse::<StudyId>()
+        .ok()
+        .filter(|id| id.to_string() == s)
+        .ok_or_else(|| {
+            ApiError::bad_param(
+                "id",
+                format!("{s:?} is not a study id (a hyphenated lowercase UUID)"),
+            )
+        })
 }
 
 fn job_id(s: &str) -> Result<JobId, ApiError> {
-    s.parse::<i64>()
-        .ok()
-        .filter(|&n| n > 0)
+    // Canonical decimal only: no sign, no leading zero, so `+1` and `01` name no job.
+    let canonical = !s.is_empty() && !s.starts_with('0') && s.bytes().all(|b| b.is_ascii_digit());
+    canonical
+        .then(|| s.parse::<i64>().ok())
+        .flatten()
         .map(JobId)
         .ok_or_else(|| {
-            ApiError::bad_param("id", format!("{s:?} is not a job id (a positive integer)"))
+            ApiError::bad_param(
+                "id",
+                format!(
+                    "{:?} is not a job id (a positive integer, no sign or leading zero)",
+                    shown(s)
+                ),
+            )
         })
+}
+
+/// At most 80 characters of a rejected parameter, for the message.
+fn shown(s: &str) -> String {
+    s.chars().take(80).collect()
 }
 
 fn hash(field: &str, s: &str) -> Result<ArtifactHash, ApiError> {
@@ -123,7 +145,7 @@ pub(super) async fn simulate_dataset(
 
 pub(super) async fn get_dataset(
     State(c): State<AppState>,
-    Path(id): Path<String>,
+    PathParam { value: id, .. }: PathParam,
 ) -> Result<Json<DatasetInfo>, ApiError> {
     let id = hash("id", &id)?;
     c.store
@@ -179,7 +201,7 @@ pub(super) async fn list_studies(
 
 pub(super) async fn get_study(
     State(c): State<AppState>,
-    Path(id): Path<String>,
+    PathParam { value: id, .. }: PathParam,
 ) -> Result<Json<StudyStatus>, ApiError> {
     let id = study_id(&id)?;
     c.store
@@ -191,7 +213,7 @@ pub(super) async fn get_study(
 
 pub(super) async fn study_report(
     State(c): State<AppState>,
-    Path(id): Path<String>,
+    PathParam { value: id, .. }: PathParam,
 ) -> Result<Json<StudyReport>, ApiError> {
     let id = study_id(&id)?;
     let inputs = c
@@ -204,7 +226,7 @@ pub(super) async fn study_report(
 
 pub(super) async fn cancel_study(
     State(c): State<AppState>,
-    Path(id): Path<String>,
+    PathParam { value: id, .. }: PathParam,
 ) -> Result<Json<StudyStatus>, ApiError> {
     let id = study_id(&id)?;
     if !c.store.cancel_study(id, c.now()).await? {
@@ -262,7 +284,7 @@ async fn claim_in(c: &AppState, req: ClaimRequest) -> Result<Json<ClaimResponse>
 
 pub(super) async fn get_job(
     State(c): State<AppState>,
-    Path(id): Path<String>,
+    PathParam { value: id, .. }: PathParam,
 ) -> Result<Json<JobInfo>, ApiError> {
     let id = job_id(&id)?;
     c.store
@@ -274,7 +296,7 @@ pub(super) async fn get_job(
 
 pub(super) async fn heartbeat(
     State(c): State<AppState>,
-    Path(id): Path<String>,
+    PathParam { value: id, .. }: PathParam,
     AppJson(req): AppJson<HeartbeatRequest>,
 ) -> Result<Json<HeartbeatResponse>, ApiError> {
     let _timer = Timer::start(&c.metrics.request_latency.heartbeat);
@@ -297,7 +319,7 @@ fn job_span(op: &'static str, job: JobId, attempt: u32) -> tracing::Span {
 
 pub(super) async fn complete(
     State(c): State<AppState>,
-    Path(id): Path<String>,
+    PathParam { value: id, .. }: PathParam,
     AppJson(req): AppJson<CompleteRequest>,
 ) -> Result<Json<CompleteResponse>, ApiError> {
     let _timer = Timer::start(&c.metrics.request_latency.complete);
@@ -317,7 +339,7 @@ pub(super) async fn complete(
 
 pub(super) async fn fail(
     State(c): State<AppState>,
-    Path(id): Path<String>,
+    PathParam { value: id, .. }: PathParam,
     AppJson(req): AppJson<FailRequest>,
 ) -> Result<Json<FailResponse>, ApiError> {
     let _timer = Timer::start(&c.metrics.request_latency.fail);
@@ -337,7 +359,7 @@ pub(super) async fn fail(
 
 pub(super) async fn release(
     State(c): State<AppState>,
-    Path(id): Path<String>,
+    PathParam { value: id, .. }: PathParam,
     AppJson(req): AppJson<ReleaseRequest>,
 ) -> Result<Json<ReleaseResponse>, ApiError> {
     let id = job_id(&id)?;
@@ -354,7 +376,7 @@ pub(super) async fn release(
 
 pub(super) async fn put_artifact(
     State(c): State<AppState>,
-    Path(sha): Path<String>,
+    PathParam { value: sha, .. }: PathParam,
     AppBytes(body): AppBytes,
 ) -> Result<(StatusCode, Json<ArtifactInfo>), ApiError> {
     let expected = hash("sha256", &sha)?;
@@ -379,7 +401,7 @@ pub(super) async fn put_artifact(
 
 pub(super) async fn get_artifact(
     State(c): State<AppState>,
-    Path(sha): Path<String>,
+    PathParam { value: sha, .. }: PathParam,
 ) -> Result<Response, ApiError> {
     let h = hash("sha256", &sha)?;
     let bytes = c

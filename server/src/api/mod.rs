@@ -15,7 +15,9 @@ use tracing::Instrument;
 
 use crate::coordinator::Coordinator;
 use crate::metrics::Metrics;
+use auth::{Access, Roles, Tokens};
 
+pub mod auth;
 pub mod error;
 pub mod extract;
 mod handlers;
@@ -30,8 +32,8 @@ pub type AppState = Arc<Coordinator>;
 struct Operation {
     method: &'static str,
     path: &'static str,
-    /// Whether a bearer token is required.
-    auth: bool,
+    /// Who may call it.
+    access: Access,
     handler: MethodRouter<AppState>,
 }
 
@@ -39,48 +41,55 @@ struct Operation {
 /// [`served_routes`] is exactly what the router answers.
 fn operations(upload_limit: DefaultBodyLimit) -> Vec<Operation> {
     use openapi::paths as p;
-    let op = |method, path, auth, handler| Operation {
+    use Access::{Any, Client, Open, Worker};
+    let op = |method, path, access, handler| Operation {
         method,
         path,
-        auth,
+        access,
         handler,
     };
     vec![
         op(
             "post",
             p::DATASETS,
-            true,
+            Client,
             post(handlers::upload_dataset).layer(upload_limit),
         ),
         op(
             "post",
             p::DATASETS_SIMULATE,
-            true,
+            Client,
             post(handlers::simulate_dataset),
         ),
-        op("get", p::DATASET, true, get(handlers::get_dataset)),
-        op("post", p::STUDIES, true, post(handlers::create_study)),
-        op("get", p::STUDIES, true, get(handlers::list_studies)),
-        op("get", p::STUDY, true, get(handlers::get_study)),
-        op("get", p::STUDY_REPORT, true, get(handlers::study_report)),
-        op("post", p::STUDY_CANCEL, true, post(handlers::cancel_study)),
-        op("post", p::JOBS_CLAIM, true, post(handlers::claim)),
-        op("get", p::JOB, true, get(handlers::get_job)),
-        op("post", p::JOB_HEARTBEAT, true, post(handlers::heartbeat)),
-        op("post", p::JOB_COMPLETE, true, post(handlers::complete)),
-        op("post", p::JOB_FAIL, true, post(handlers::fail)),
-        op("post", p::JOB_RELEASE, true, post(handlers::release)),
+        op("get", p::DATASET, Any, get(handlers::get_dataset)),
+        op("post", p::STUDIES, Client, post(handlers::create_study)),
+        op("get", p::STUDIES, Client, get(handlers::list_studies)),
+        op("get", p::STUDY, Client, get(handlers::get_study)),
+        op("get", p::STUDY_REPORT, Client, get(handlers::study_report)),
+        op(
+            "post",
+            p::STUDY_CANCEL,
+            Client,
+            post(handlers::cancel_study),
+        ),
+        op("post", p::JOBS_CLAIM, Worker, post(handlers::claim)),
+        op("get", p::JOB, Any, get(handlers::get_job)),
+        op("post", p::JOB_HEARTBEAT, Worker, post(handlers::heartbeat)),
+        op("post", p::JOB_COMPLETE, Worker, post(handlers::complete)),
+        op("post", p::JOB_FAIL, Worker, post(handlers::fail)),
+        op("post", p::JOB_RELEASE, Worker, post(handlers::release)),
+        // Workers store what they compute; clients upload the policies of their studies.
         op(
             "put",
             p::ARTIFACT,
-            true,
+            Any,
             put(handlers::put_artifact).layer(upload_limit),
         ),
-        op("get", p::ARTIFACT, true, get(handlers::get_artifact)),
-        op("get", p::METRICS, true, get(handlers::metrics)),
-        op("get", p::HEALTHZ, false, get(handlers::healthz)),
-        op("get", p::READYZ, false, get(handlers::readyz)),
-        op("get", p::OPENAPI, false, get(handlers::openapi)),
+        op("get", p::ARTIFACT, Any, get(handlers::get_artifact)),
+        op("get", p::METRICS, Any, get(handlers::metrics)),
+        op("get", p::HEALTHZ, Open, get(handlers::healthz)),
+        op("get", p::READYZ, Open, get(handlers::readyz)),
+        op("get", p::OPENAPI, Open, get(handlers::openapi)),
     ]
 }
 
@@ -88,27 +97,36 @@ fn operations(upload_limit: DefaultBodyLimit) -> Vec<Operation> {
 pub fn served_routes() -> Vec<(&'static str, &'static str, bool)> {
     operations(DefaultBodyLimit::disable())
         .into_iter()
-        .map(|o| (o.method, o.path, o.auth))
+        .map(|o| (o.method, o.path, o.access != Access::Open))
+        .collect()
+}
+
+/// `(method, path, who may call it)` of every operation the router serves.
+pub fn route_access() -> Vec<(&'static str, &'static str, Access)> {
+    operations(DefaultBodyLimit::disable())
+        .into_iter()
+        .map(|o| (o.method, o.path, o.access))
         .collect()
 }
 
 /// Builds the router from [`operations`]; paths are [`openapi::paths`] constants, and a test
 /// checks every served operation against `/openapi.json` and requests every documented one.
 pub fn app(state: AppState) -> Router {
-    let mut protected = Router::new();
+    let tokens = Arc::new(Tokens::of(&state.config));
     let mut open = Router::new();
     for o in operations(DefaultBodyLimit::max(state.config.max_upload_bytes)) {
-        // Two operations on one path merge into one method router.
-        if o.auth {
-            protected = protected.route(o.path, o.handler);
+        // Two operations on one path merge into one method router; each keeps its own check.
+        let handler = if o.access == Access::Open {
+            o.handler
         } else {
-            open = open.route(o.path, o.handler);
-        }
+            o.handler.route_layer(middleware::from_fn_with_state(
+                (tokens.clone(), o.access),
+                require_token,
+            ))
+        };
+        open = open.route(o.path, handler);
     }
-    let protected =
-        protected.route_layer(middleware::from_fn_with_state(state.clone(), require_token));
-    open.merge(protected)
-        .fallback(no_route)
+    open.fallback(no_route)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(state.config.max_body_bytes))
         .layer(middleware::from_fn_with_state(state.clone(), request_id))
@@ -128,34 +146,58 @@ async fn method_not_allowed() -> Response {
     (StatusCode::METHOD_NOT_ALLOWED, axum::Json(body)).into_response()
 }
 
-/// Compares in time independent of where the strings differ, so a token cannot be guessed
-/// byte by byte from response times.
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    if a.len() != b.len() {
-        return false;
+/// Lets a request through when its bearer token grants a role that may use the operation
+/// (see [`auth`]): 401 without a valid token, 403 with a valid one of the wrong role. With no
+/// token configured nothing is accepted.
+async fn require_token(
+    State((tokens, access)): State<(Arc<Tokens>, Access)>,
+    req: Request,
+    next: Next,
+) -> Response {
+    let roles = tokens.roles(req.headers());
+    if roles.allow(access) {
+        return next.run(req).await;
     }
-    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+    if roles == Roles::default() {
+        ApiError::Unauthorized.into_response()
+    } else {
+        ApiError::Forbidden(match access {
+            Access::Worker => "this operation needs a worker token",
+            _ => "this operation needs a client token",
+        })
+        .into_response()
+    }
 }
 
-/// Accepts a request whose `Authorization: Bearer T` names any configured token (several are
-/// accepted so tokens can be rotated without downtime). With no token configured nothing is
-/// accepted.
-async fn require_token(State(state): State<AppState>, req: Request, next: Next) -> Response {
-    let presented = req
+/// Rewrites an error answer that is not JSON (a rejection produced by a layer or extractor
+/// outside our own types) into the JSON error shape, so clients parse one shape only.
+fn json_errors(resp: Response) -> Response {
+    let status = resp.status();
+    let is_json = resp
         .headers()
-        .get(header::AUTHORIZATION)
+        .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
-        .map(str::trim);
-    let ok = presented.is_some_and(|t| {
-        state.config.tokens.iter().fold(false, |acc, known| {
-            acc | constant_time_eq(known.as_bytes(), t.as_bytes())
-        })
-    });
-    if !ok {
-        return ApiError::Unauthorized.into_response();
+        .is_some_and(|v| v.starts_with("application/json"));
+    if !(status.is_client_error() || status.is_server_error()) || is_json {
+        return resp;
     }
-    next.run(req).await
+    let code = match status {
+        StatusCode::NOT_FOUND => opesel_protocol::error::codes::NOT_FOUND,
+        StatusCode::PAYLOAD_TOO_LARGE => opesel_protocol::error::codes::PAYLOAD_TOO_LARGE,
+        StatusCode::SERVICE_UNAVAILABLE => opesel_protocol::error::codes::UNAVAILABLE,
+        s if s.is_server_error() => opesel_protocol::error::codes::INTERNAL,
+        _ => opesel_protocol::error::codes::INVALID_INPUT,
+    };
+    let message = status.canonical_reason().unwrap_or("error").to_lowercase();
+    let (mut parts, _) = resp.into_parts();
+    let body = opesel_protocol::ErrorBody::new(code, message, None);
+    let mut fresh = (status, axum::Json(body)).into_response();
+    for (name, value) in parts.headers.drain().filter_map(|(n, v)| Some((n?, v))) {
+        if name != header::CONTENT_TYPE && name != header::CONTENT_LENGTH {
+            fresh.headers_mut().insert(name, value);
+        }
+    }
+    fresh
 }
 
 /// Gives every response an `x-request-id` (the client's, or a fresh one), every 503 a
@@ -188,7 +230,7 @@ async fn request_id(State(state): State<AppState>, req: Request, next: Next) -> 
     {
         span.record("worker_id", worker);
     }
-    let mut resp = next.run(req).instrument(span).await;
+    let mut resp = json_errors(next.run(req).instrument(span).await);
     if resp.status().is_server_error() {
         Metrics::add(&state.metrics.server_errors, 1);
     }

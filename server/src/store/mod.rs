@@ -68,6 +68,9 @@ pub enum StoreError {
     /// The write transaction this request ran in did not commit (its effects are gone).
     #[error("write not committed: {0}")]
     Commit(String),
+    /// The database file failed its integrity check at start.
+    #[error("{0}")]
+    Damaged(String),
 }
 
 impl StoreError {
@@ -89,6 +92,31 @@ impl StoreError {
                 )
             }
             _ => false,
+        }
+    }
+}
+
+impl StoreError {
+    /// True when SQLite reports the disk (or the database's size limit) full: SQLITE_FULL,
+    /// whether it came back as the statement's error or as the message of a failed commit.
+    pub fn is_full(&self) -> bool {
+        self.sqlite_code().as_deref() == Some("13")
+            || self.to_string().contains("database or disk is full")
+    }
+
+    /// True when SQLite found a damaged page (SQLITE_CORRUPT, "database disk image is
+    /// malformed"): the file needs attention, so readiness fails from then on.
+    pub fn is_malformed(&self) -> bool {
+        matches!(self.sqlite_code().as_deref(), Some("11") | Some("267"))
+            || self
+                .to_string()
+                .contains("database disk image is malformed")
+    }
+
+    fn sqlite_code(&self) -> Option<String> {
+        match self {
+            StoreError::Database(sqlx::Error::Database(e)) => e.code().map(|c| c.into_owned()),
+            _ => None,
         }
     }
 }

@@ -16,6 +16,10 @@ pub use opesel_server::Clock;
 use opesel_server::{Coordinator, FakeClock};
 
 pub const TOKEN: &str = "test-token";
+/// A token of the worker role only.
+pub const WORKER_TOKEN: &str = "worker-token";
+/// A token of the client role only.
+pub const CLIENT_TOKEN: &str = "client-token";
 
 thread_local! {
     /// Where this thread's log lines go, while a test captures them.
@@ -68,6 +72,8 @@ pub const TTL: i64 = 10_000;
 pub fn test_config() -> Config {
     Config {
         tokens: vec![TOKEN.into(), "rotated-token".into()],
+        worker_tokens: vec![WORKER_TOKEN.into()],
+        client_tokens: vec![CLIENT_TOKEN.into()],
         lease_ttl_ms: TTL,
         heartbeat_interval_ms: TTL / 4,
         default_max_attempts: 3,
@@ -84,6 +90,7 @@ pub fn test_config() -> Config {
         max_upload_bytes: 8 << 20,
         max_body_bytes: 256 << 10,
         max_simulated_episodes: 10_000,
+        max_simulation_cost: 100_000_000,
         max_write_batch: 64,
         retention_ms: 24 * 3_600_000,
         // Tests call `maintain()` themselves.
@@ -92,6 +99,8 @@ pub fn test_config() -> Config {
         // Real time; a drain normally ends as soon as no lease is outstanding.
         drain_timeout_ms: 30_000,
         close_timeout_ms: 5_000,
+        max_db_bytes: None,
+        skip_quick_check: false,
     }
 }
 

@@ -476,6 +476,15 @@ async fn bodies_over_the_limit_get_413() {
     assert_eq!(resp.status(), StatusCode::PAYLOAD_TOO_LARGE);
     let v: Value = resp.json().await.unwrap();
     assert_eq!(v["error"]["code"], "payload_too_large");
+    // The answer names the limit, so a client knows what would fit.
+    assert_eq!(v["error"]["field"], "body");
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("limit of 4096 bytes"),
+        "{v}"
+    );
     // Uploads may be larger than ordinary bodies.
     let blob = vec![7u8; 3000];
     let h = opesel_server::coordinator::sha256_hex(&blob);

@@ -9,5 +9,8 @@ mod leases;
 mod load;
 mod logs;
 mod maintenance;
+mod refusals;
 mod restart;
+mod roles;
 mod shutdown;
+mod storage;

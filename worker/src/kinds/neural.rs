@@ -96,6 +96,48 @@ fn speedups(n: &NetworkSettings) -> Speedups {
     }
 }
 
+/// Most weights and biases of one network a job may build: 2^28 f32 parameters are 1 GiB,
+/// and Adam keeps two more copies. A bigger network (a huge `n_actions` or `feature_dim` in a
+/// dataset, or the widest layers stacked deep) fails its job with this message instead of
+/// aborting the worker on an allocation it cannot satisfy.
+pub(crate) const MAX_NETWORK_PARAMS: u64 = 1 << 28;
+/// Most activations of one minibatch (rows × the sum of the layer widths), 4 GiB of f32.
+pub(crate) const MAX_BATCH_ACTIVATIONS: u64 = 1 << 30;
+
+/// Checks, before anything is allocated, that a network with `hidden` layers on this data's
+/// features and actions fits the bounds. Inputs and outputs are both taken as
+/// `feature_dim + n_actions`, the largest any of the study's networks has (AM's dynamics
+/// model reads features and a one-hot action and predicts features).
+fn check_size(p: &Prepared, hidden: &[usize], batch_size: u32) -> Result<(), JobError> {
+    let io = (p.dataset.feature_dim as u64).saturating_add(p.dataset.n_actions as u64);
+    let mut widths = vec![io];
+    widths.extend(hidden.iter().map(|&h| h as u64));
+    widths.push(io);
+    let params = widths
+        .windows(2)
+        .map(|w| w[0].saturating_mul(w[1]).saturating_add(w[1]))
+        .fold(0u64, u64::saturating_add);
+    let activations = widths
+        .iter()
+        .fold(0u64, |a, &w| a.saturating_add(w))
+        .saturating_mul(u64::from(batch_size).max(1));
+    if params > MAX_NETWORK_PARAMS || activations > MAX_BATCH_ACTIVATIONS {
+        return Err(JobError::InvalidInput(format!(
+            "a network of hidden widths {hidden:?} on {} features and {} actions needs {params} \
+             parameters and {activations} activations per minibatch; the worker builds at most \
+             {MAX_NETWORK_PARAMS} and {MAX_BATCH_ACTIVATIONS}",
+            p.dataset.feature_dim, p.dataset.n_actions
+        )));
+    }
+    Ok(())
+}
+
+/// [`check_size`] for the auxiliary networks of the spec.
+fn check_aux_size(p: &Prepared, n: &NetworkSettings) -> Result<(), JobError> {
+    let hidden: Vec<usize> = n.auxiliary_hidden.iter().map(|&u| u as usize).collect();
+    check_size(p, &hidden, n.batch_size)
+}
+
 struct Prepared {
     dataset: Dataset,
     tr: Transitions,
@@ -194,6 +236,11 @@ pub(crate) fn train_candidates(
     }
     check_networks(&spec.networks)?;
     let p = prepare(inputs, &spec.dataset, spec.convention)?;
+    check_size(
+        &p,
+        &vec![spec.units as usize; spec.layers as usize],
+        spec.networks.batch_size,
+    )?;
     cancel.check()?;
     let mut cfg = FqiConfig::paper(
         vec![spec.units as usize; spec.layers as usize],
@@ -241,6 +288,7 @@ pub(crate) fn fit_behavior(
 ) -> Result<JobOutput, JobError> {
     check_networks(&spec.networks)?;
     let p = prepare(inputs, &spec.dataset, spec.convention)?;
+    check_aux_size(&p, &spec.networks)?;
     let model = fit_behaviour(
         &p.tr,
         p.dataset.n_actions,
@@ -301,6 +349,7 @@ pub(crate) fn fit_am_models(
 ) -> Result<JobOutput, JobError> {
     check_networks(&spec.networks)?;
     let p = prepare(inputs, &spec.dataset, spec.convention)?;
+    check_aux_size(&p, &spec.networks)?;
     let models = fit_am(
         &p.tr,
         p.dataset.n_actions,
@@ -358,6 +407,7 @@ pub(crate) fn fqe_one(
     }
     check_networks(&spec.networks)?;
     let p = prepare(inputs, &spec.dataset, spec.convention)?;
+    check_aux_size(&p, &spec.networks)?;
     let net = q_network(inputs, &spec.candidate, &p)?;
     let mut cfg = FqeConfig::paper(p.convention);
     cfg.net = aux_net(&spec.networks, 0, cancel);

@@ -525,3 +525,52 @@ fn a_cancelled_neural_job_stops_inside_its_network_fits() {
     );
     eprintln!("neural job stopped {latency:?} after the cancel request");
 }
+
+#[test]
+fn a_network_too_big_to_allocate_is_a_job_error_not_an_abort() {
+    use opesel_protocol::networks::NetworkSettings;
+    let mut store = JobInputs::new();
+    let val = simulate(&mut store, 2, 20);
+    // Within every bound of the spec (16,384 units, 16 layers) but 805M parameters: the
+    // worker would otherwise try to allocate gigabytes and be killed.
+    let huge = NetworkSettings {
+        auxiliary_hidden: vec![16_384; 4],
+        ..NetworkSettings::default()
+    };
+    assert!(huge.validate().is_ok());
+    let spec = FitModelSpec {
+        dataset: val.clone(),
+        convention: Convention::Native,
+        approximator: Approximator::Neural,
+        seed: 0,
+        networks: huge,
+    };
+    for job in [
+        JobSpec::FitBehavior(spec.clone()),
+        JobSpec::FitAmModels(spec.clone()),
+    ] {
+        match run(&mut store, job) {
+            Err(JobError::InvalidInput(m)) => {
+                assert!(m.contains("the worker builds at most"), "{m}")
+            }
+            other => panic!("expected an input error, got {other:?}"),
+        }
+    }
+    let candidates = JobSpec::TrainCandidates(TrainCandidatesSpec {
+        dataset: val,
+        convention: Convention::Native,
+        approximator: Approximator::Neural,
+        layers: 16,
+        units: 16_384,
+        learning_rate: 1e-3,
+        iterations: 1,
+        snapshots: vec![1],
+        candidates: vec![0],
+        seed: 0,
+        networks: Default::default(),
+    });
+    match run(&mut store, candidates) {
+        Err(JobError::InvalidInput(m)) => assert!(m.contains("the worker builds at most"), "{m}"),
+        other => panic!("expected an input error, got {other:?}"),
+    }
+}

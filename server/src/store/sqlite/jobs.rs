@@ -426,7 +426,8 @@ fn check_seconds(field: &str, v: f64) -> StoreResult<()> {
 static COMPLETION_LOOK: std::sync::LazyLock<String> = std::sync::LazyLock::new(|| {
     format!(
         "SELECT {JOB_COLUMNS}, r.attempt AS r_attempt, r.lease_token AS r_lease_token,
-                r.idempotency_key AS r_idempotency_key, r.response AS r_response
+                r.idempotency_key AS r_idempotency_key, r.response AS r_response,
+                r.result AS r_result, r.artifacts AS r_artifacts
          FROM jobs j LEFT JOIN results r ON r.job_id = j.id WHERE j.id = ?1"
     )
 });
@@ -497,6 +498,19 @@ async fn complete_general(
                 .as_deref()
                 == Some(req.idempotency_key.as_str())
         {
+            // A replay must repeat the request, not only its key: the same key with another
+            // result is a client bug that the first response would hide.
+            let same_body = row.try_get::<Option<String>, _>("r_result")?.as_deref()
+                == Some(to_json(&req.result)?.as_str())
+                && row.try_get::<Option<String>, _>("r_artifacts")?.as_deref()
+                    == Some(to_json(&req.artifacts)?.as_str());
+            if !same_body {
+                return Err(StoreError::Conflict(format!(
+                    "job {} was already completed with this idempotency key and another \
+                     result or artifacts",
+                    job.id
+                )));
+            }
             let resp: String = row
                 .try_get::<Option<String>, _>("r_response")?
                 .unwrap_or_default();
@@ -1121,6 +1135,8 @@ mod tests {
             backoff: Backoff::default(),
             max_write_batch: 64,
             wal_size_limit_bytes: 1 << 20,
+            max_db_pages: None,
+            skip_quick_check: false,
         };
         SqliteStore::open(&dir.join("s.db"), settings, Arc::new(Metrics::default()))
             .await

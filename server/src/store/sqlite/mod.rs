@@ -78,6 +78,11 @@ pub struct StoreSettings {
     /// Size the write-ahead log is truncated to when it is reset (`journal_size_limit`), and
     /// above which a checkpoint truncates it.
     pub wal_size_limit_bytes: u64,
+    /// Largest size of the database file, in pages of 4 KiB (`max_page_count`); writes that
+    /// would grow it further fail as a full disk does. `None`: SQLite's own limit.
+    pub max_db_pages: Option<u64>,
+    /// Skip `PRAGMA quick_check` at open (it reads the whole file: minutes on a huge one).
+    pub skip_quick_check: bool,
 }
 
 /// The SQLite store.
@@ -121,8 +126,15 @@ impl SqliteStore {
             .max_connections(1)
             .connect_with(writable.clone())
             .await?;
+        if !settings.skip_quick_check {
+            quick_check(&setup, path).await?;
+        }
         MIGRATOR.run(&setup).await?;
         setup.close().await;
+        let writable = match settings.max_db_pages {
+            Some(pages) => writable.pragma("max_page_count", pages.to_string()),
+            None => writable,
+        };
         let conn = writable.connect().await?;
         // A short busy timeout: a truncating checkpoint holds off writers while it waits for
         // readers, so it gives up quickly (and is retried next time) rather than stall them.
@@ -138,7 +150,11 @@ impl SqliteStore {
             .acquire_timeout(Duration::from_secs(30))
             .connect_with(base.read_only(true))
             .await?;
-        let ctx = Arc::new(WriteCtx { settings, metrics });
+        let ctx = Arc::new(WriteCtx {
+            settings,
+            metrics,
+            health: Health::default(),
+        });
         Ok(SqliteStore {
             writer: Writer::spawn(conn, ctx.clone()).map_err(sqlx::Error::Io)?,
             reader,
@@ -173,17 +189,112 @@ impl SqliteStore {
             + Send
             + 'static,
     {
-        self.observe(self.writer.write(atomicity, op).await)
+        let r = self.observe(self.writer.write(atomicity, op).await);
+        if r.is_ok() {
+            self.ctx.health.write_succeeded();
+        }
+        r
     }
 
-    /// Counts busy errors on the way out, so the metric proves the single-writer claim.
+    /// Counts busy errors on the way out, so the metric proves the single-writer claim, and
+    /// notes a full disk or a damaged file for readiness.
     fn observe<T>(&self, r: StoreResult<T>) -> StoreResult<T> {
         if let Err(e) = &r {
             if e.is_busy() {
                 Metrics::add(&self.ctx.metrics.sqlite_busy, 1);
             }
+            if e.is_full() {
+                self.ctx.health.write_failed();
+            }
+            if e.is_malformed() {
+                self.ctx.health.damaged();
+            }
         }
         r
+    }
+}
+
+/// Refuses a file that fails `PRAGMA quick_check` (a damaged page would otherwise surface as
+/// a 500 on whichever request first reads it).
+async fn quick_check(pool: &SqlitePool, path: &Path) -> StoreResult<()> {
+    let damaged = |detail: String| {
+        StoreError::Damaged(format!(
+            "the database file {} is damaged ({detail}); restore it from a backup, or pass \
+             --skip-quick-check to serve it as it is",
+            path.display()
+        ))
+    };
+    let rows = sqlx::query("PRAGMA quick_check(20)")
+        .fetch_all(pool)
+        .await
+        .map_err(|e| damaged(format!("quick_check failed: {e}")))?;
+    let found: Vec<String> = rows
+        .iter()
+        .filter_map(|r| r.try_get::<String, _>(0).ok())
+        .filter(|line| line != "ok")
+        .collect();
+    if found.is_empty() {
+        Ok(())
+    } else {
+        Err(damaged(format!("quick_check: {}", found.join("; "))))
+    }
+}
+
+/// What readiness knows of the file beyond "it answers": whether writes are failing for want
+/// of space (until the next write succeeds) and whether a damaged page was seen (until a
+/// restart, which checks the file).
+#[derive(Debug, Default)]
+pub(crate) struct Health {
+    /// Milliseconds since the Unix epoch of the last write that failed for space; 0 when the
+    /// last write after it succeeded.
+    full_since: std::sync::atomic::AtomicU64,
+    damaged: std::sync::atomic::AtomicBool,
+}
+
+/// How long after a write failed for space readiness stays down unless a write succeeds: long
+/// enough for a balancer to notice, short enough that a quiet coordinator becomes ready again
+/// once space may have been freed (its next write tells).
+const FULL_NOT_READY_MS: u64 = 30_000;
+
+fn wall_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(1, |d| d.as_millis() as u64)
+        .max(1)
+}
+
+impl Health {
+    fn write_failed(&self) {
+        self.full_since
+            .store(wall_ms(), std::sync::atomic::Ordering::Relaxed);
+    }
+
+    fn write_succeeded(&self) {
+        self.full_since
+            .store(0, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    fn damaged(&self) {
+        self.damaged
+            .store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Why the store is not ready, if it is not.
+    fn problem(&self) -> Option<StoreError> {
+        if self.damaged.load(std::sync::atomic::Ordering::Relaxed) {
+            return Some(StoreError::Damaged(
+                "a damaged database page was read (database disk image is malformed); \
+                 restart to check the file"
+                    .into(),
+            ));
+        }
+        let full = self.full_since.load(std::sync::atomic::Ordering::Relaxed);
+        if full != 0 && wall_ms().saturating_sub(full) < FULL_NOT_READY_MS {
+            return Some(StoreError::Commit(
+                "writes are failing: database or disk is full".into(),
+            ));
+        }
+        None
     }
 }
 
@@ -208,10 +319,14 @@ fn parse_hash(s: &str) -> StoreResult<ArtifactHash> {
 impl Store for SqliteStore {
     fn ready(&self) -> StoreFuture<'_, ()> {
         Box::pin(async move {
+            if let Some(problem) = self.ctx.health.problem() {
+                return Err(problem);
+            }
             // Read pool only; proves the file opens and the schema is there.
-            sqlx::query("SELECT COUNT(*) FROM _sqlx_migrations")
+            let r = sqlx::query("SELECT COUNT(*) FROM _sqlx_migrations")
                 .fetch_one(&self.reader)
-                .await?;
+                .await;
+            self.observe(r.map_err(StoreError::from))?;
             Ok(())
         })
     }

@@ -46,6 +46,8 @@ pub(crate) struct WriteCtx {
     pub settings: StoreSettings,
     /// Event counters.
     pub metrics: Arc<Metrics>,
+    /// Full disk and damaged pages, for readiness.
+    pub(crate) health: super::Health,
 }
 
 /// The future a write request runs on the write connection.
@@ -462,8 +464,11 @@ mod tests {
                 backoff: Backoff::default(),
                 max_write_batch: 64,
                 wal_size_limit_bytes: 1 << 20,
+                max_db_pages: None,
+                skip_quick_check: false,
             },
             metrics: Arc::new(Metrics::default()),
+            health: Default::default(),
         });
         (
             Writer::spawn(conn, ctx.clone()).expect("writer thread"),

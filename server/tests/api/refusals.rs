@@ -1,0 +1,219 @@
+//! Inputs that were accepted or answered in the wrong shape, now refused with the right 4xx:
+//! unknown fields, dataset shape errors, reused idempotency keys, non-canonical ids, and
+//! every error (routing, methods, percent-encoding) in the JSON error shape.
+
+use reqwest::{Method, StatusCode};
+use serde_json::{json, Value};
+
+use crate::helpers::*;
+
+fn assert_refused(label: &str, status: StatusCode, body: &Value, want: StatusCode, field: &str) {
+    assert_eq!(status, want, "{label}: {body}");
+    assert!(body["error"]["code"].is_string(), "{label}: {body}");
+    assert!(body["error"]["message"].is_string(), "{label}: {body}");
+    assert_eq!(body["error"]["field"], field, "{label}: {body}");
+}
+
+/// An edit of a valid study spec.
+type Edit<'a> = &'a dyn Fn(&mut Value);
+
+#[tokio::test]
+async fn unknown_fields_get_422_naming_the_field() {
+    let app = TestApp::spawn().await;
+    let train = app.simulate(10, 1).await;
+    let val = app.simulate(10, 2).await;
+    let good = grid_study(&train, &val, 2, "fqe", false);
+    let (s, v) = app.post("/v1/studies", &good).await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+
+    let edits: [(&str, Edit); 4] = [
+        ("ground_truht", &|s| s["ground_truht"] = json!(true)),
+        ("selection.alhpa", &|s| s["selection"]["alhpa"] = json!(2)),
+        ("candidates.layerz", &|s| {
+            s["candidates"]["layerz"] = json!([1])
+        }),
+        ("networks.patiense", &|s| {
+            s["networks"] = json!({"patiense": 3})
+        }),
+    ];
+    for (field, edit) in edits {
+        let mut spec = good.clone();
+        edit(&mut spec);
+        let (s, v) = app.post("/v1/studies", &spec).await;
+        assert_refused(field, s, &v, StatusCode::UNPROCESSABLE_ENTITY, field);
+    }
+    let (s, v) = app
+        .post(
+            "/v1/datasets/simulate",
+            &json!({"behavior": {"type": "uniform"}, "episodes": 5, "seed": 1, "skp": 3}),
+        )
+        .await;
+    assert_refused("simulate", s, &v, StatusCode::UNPROCESSABLE_ENTITY, "skp");
+}
+
+/// A small valid dataset in the canonical format, as text to edit.
+const DATASET: &str = r#"{"schema_version":1,"feature_dim":1,"n_actions":2,"gamma":0.5,"episodes":[{"id":4,"end":"terminated","steps":[{"features":[0.25],"action":1,"reward":0.0},{"features":[1.0],"reward":-1.0}]}]}"#;
+
+#[tokio::test]
+async fn dataset_shape_errors_and_sizes_get_422_naming_the_field() {
+    let app = TestApp::spawn().await;
+    let upload = |text: String| {
+        let app = &app;
+        async move {
+            app.send(Method::POST, "/v1/datasets", Some(text.into_bytes()))
+                .await
+        }
+    };
+    let (s, v) = upload(DATASET.to_owned()).await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    let cases = [
+        ("\"schema_version\":1,", "", "schema_version"),
+        (
+            "\"action\":1",
+            "\"action\":-1",
+            "episodes[0].steps[0].action",
+        ),
+        ("\"terminated\"", "\"exploded\"", "episodes[0].end"),
+        (
+            "\"gamma\":0.5",
+            "\"gamma\":0.5,\"ground_truht\":true",
+            "ground_truht",
+        ),
+        (
+            "\"reward\":0.0",
+            "\"reward\":0.0,\"rewrd\":0",
+            "episodes[0].steps[0].rewrd",
+        ),
+        // Far above the bound, and above u32::MAX: refused, never truncated to 3.
+        ("\"n_actions\":2", "\"n_actions\":4294967299", "n_actions"),
+        (
+            "\"feature_dim\":1",
+            "\"feature_dim\":1099511627776",
+            "feature_dim",
+        ),
+        (
+            "\"gamma\":0.5",
+            "\"gamma\":0.5,\"n_states\":8589934592",
+            "n_states",
+        ),
+    ];
+    for (from, to, field) in cases {
+        let text = DATASET.replacen(from, to, 1);
+        assert_ne!(text, DATASET);
+        let (s, v) = upload(text).await;
+        assert_refused(field, s, &v, StatusCode::UNPROCESSABLE_ENTITY, field);
+    }
+    let (s, v) = upload(DATASET.replacen("\"n_actions\":2", "\"n_actions\":4294967299", 1)).await;
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("at most 4096"),
+        "{s}: {v}"
+    );
+    // A syntax error stays a 400 invalid_json, with its line and column.
+    let (s, v) = upload(DATASET.replacen('}', "", 1)).await;
+    assert_eq!(s, StatusCode::BAD_REQUEST, "{v}");
+    assert_eq!(v["error"]["code"], "invalid_json");
+}
+
+#[tokio::test]
+async fn an_idempotency_key_reused_with_another_result_is_a_conflict() {
+    let app = TestApp::spawn().await;
+    let val = app.simulate(10, 2).await;
+    let spec = uploaded_am_study(&app, &val, 2, 1).await;
+    create_study(&app, &spec).await;
+    let job = app.claim("w").await.expect("a job");
+    let (result, artifacts) = scripted_result(&app, &job).await;
+    let other = app.put_artifact(b"another model").await;
+    let (s, first) = app.complete(&job, result.clone(), artifacts.clone()).await;
+    assert_eq!(s, StatusCode::OK, "{first}");
+    // The identical request is replayed...
+    let (s, again) = app.complete(&job, result.clone(), artifacts.clone()).await;
+    assert_eq!((s, &again), (StatusCode::OK, &first));
+    // ...but the same key with another body is refused, not answered with the first response.
+    let mut more = artifacts.clone();
+    more.push(other);
+    let (s, v) = app.complete(&job, result, more).await;
+    assert_eq!(s, StatusCode::CONFLICT, "{v}");
+    assert_eq!(v["error"]["code"], "conflict");
+}
+
+#[tokio::test]
+async fn every_error_is_json_and_ids_are_canonical() {
+    let app = TestApp::spawn().await;
+    let val = app.simulate(10, 2).await;
+    let spec = uploaded_am_study(&app, &val, 2, 1).await;
+    let study = create_study(&app, &spec).await;
+    let (s, v) = app.get("/v1/jobs/1").await;
+    assert_eq!(s, StatusCode::OK, "job 1 exists: {v}");
+    let (s, _) = app.get(&format!("/v1/studies/{study}")).await;
+    assert_eq!(s, StatusCode::OK);
+
+    let bad = StatusCode::BAD_REQUEST;
+    let cases: Vec<(Method, String, StatusCode, Option<&str>)> = vec![
+        (Method::GET, "/v1/jobs/+1".into(), bad, Some("id")),
+        (Method::GET, "/v1/jobs/01".into(), bad, Some("id")),
+        (Method::GET, "/v1/jobs/%31".into(), bad, Some("id")),
+        (Method::GET, "/v1/jobs/1%20".into(), bad, Some("id")),
+        (Method::GET, "/v1/artifacts/%ff%fe".into(), bad, None),
+        (
+            Method::GET,
+            format!("/v1/studies/{}", study.to_uppercase()),
+            bad,
+            Some("id"),
+        ),
+        (
+            Method::GET,
+            format!("/v1/studies/{}", study.replace('-', "")),
+            bad,
+            Some("id"),
+        ),
+        (
+            Method::GET,
+            format!("/v1/studies/{{{study}}}"),
+            bad,
+            Some("id"),
+        ),
+        (
+            Method::GET,
+            "/v1/no-such-route".into(),
+            StatusCode::NOT_FOUND,
+            None,
+        ),
+        (
+            Method::DELETE,
+            "/v1/studies".into(),
+            StatusCode::METHOD_NOT_ALLOWED,
+            None,
+        ),
+    ];
+    for (method, path, want, field) in cases {
+        let resp = app
+            .client
+            .request(method.clone(), app.url(&path))
+            .bearer_auth(TOKEN)
+            .send()
+            .await
+            .unwrap();
+        let status = resp.status();
+        let ctype = resp
+            .headers()
+            .get("content-type")
+            .map(|v| v.to_str().unwrap().to_owned())
+            .unwrap_or_default();
+        let text = resp.text().await.unwrap();
+        let label = format!("{method} {path}");
+        assert_eq!(status, want, "{label}: {text}");
+        assert!(
+            ctype.starts_with("application/json"),
+            "{label}: {ctype} {text}"
+        );
+        let v: Value = serde_json::from_str(&text).unwrap_or_else(|_| panic!("{label}: {text}"));
+        assert!(v["error"]["code"].is_string(), "{label}: {v}");
+        assert!(v["error"]["message"].is_string(), "{label}: {v}");
+        if let Some(f) = field {
+            assert_eq!(v["error"]["field"], f, "{label}: {v}");
+        }
+    }
+}
