@@ -94,6 +94,11 @@ pub struct Config {
     pub max_db_bytes: Option<u64>,
     /// Skip the integrity check (`PRAGMA quick_check`) of the database at start.
     pub skip_quick_check: bool,
+    /// Longest wait for a request's head, and the idle time after which a keep-alive
+    /// connection is closed (real time).
+    pub header_read_timeout_ms: u64,
+    /// Most client connections open at once; more wait in the listen backlog.
+    pub max_connections: usize,
 }
 
 impl Default for Config {
@@ -123,6 +128,8 @@ impl Default for Config {
             close_timeout_ms: 5_000,
             max_db_bytes: None,
             skip_quick_check: false,
+            header_read_timeout_ms: 20_000,
+            max_connections: 4_096,
         }
     }
 }

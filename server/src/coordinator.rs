@@ -335,7 +335,9 @@ impl Coordinator {
         // within a few milliseconds instead of running to its end for nobody.
         let cancel = CancelOnDrop(ope::nn::CancelToken::new());
         let token = cancel.0.clone();
+        let running = Running::start(self.metrics.clone());
         let generated = tokio::task::spawn_blocking(move || {
+            let _running = running;
             let generated = ope::sepsis::convert::generate_cancellable(&mdp, &options, &token);
             generated.map(|d| {
                 let bytes = d.to_json_vec();
@@ -457,6 +459,25 @@ pub const EPISODE_COST: u64 = 4;
 pub fn simulation_cost(req: &SimulateRequest) -> u64 {
     req.skip
         .saturating_add(EPISODE_COST.saturating_mul(u64::from(req.episodes)))
+}
+
+/// Counts a simulation in `simulations_running` for as long as it is alive (it moves into
+/// the blocking task, so the gauge says whether the CPU is still being spent).
+struct Running(Arc<Metrics>);
+
+impl Running {
+    fn start(metrics: Arc<Metrics>) -> Running {
+        Metrics::add(&metrics.simulations_running, 1);
+        Running(metrics)
+    }
+}
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        self.0
+            .simulations_running
+            .fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
+    }
 }
 
 /// Cancels its token when dropped.

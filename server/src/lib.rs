@@ -16,6 +16,7 @@ pub mod clock;
 pub mod config;
 pub mod coordinator;
 pub mod dblock;
+pub mod listen;
 pub mod metrics;
 pub mod planner;
 pub mod report;
@@ -23,8 +24,6 @@ pub mod runtime;
 pub mod store;
 
 use std::future::Future;
-use std::future::IntoFuture;
-use std::net::SocketAddr;
 use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
@@ -94,40 +93,38 @@ pub async fn serve_with(
 ) -> Result<(), ServeError> {
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let reaper = coordinator.spawn_reaper(stop_rx);
-    let app = api::app(coordinator.clone()).into_make_service_with_connect_info::<SocketAddr>();
+    let app = api::app(coordinator.clone());
     let (closing_tx, closing_rx) = tokio::sync::oneshot::channel::<()>();
     let c2 = coordinator.clone();
-    let server = axum::serve(listener, app)
-        .with_graceful_shutdown(async move {
-            shutdown.await;
-            tracing::info!("shutdown requested: refusing claims, draining leases");
-            c2.start_draining();
-            drain_leases(&c2).await;
-            let _ = closing_tx.send(());
-        })
-        .into_future();
+    let limits = listen::Limits {
+        header_read_timeout: Duration::from_millis(coordinator.config.header_read_timeout_ms),
+        max_connections: coordinator.config.max_connections,
+    };
+    let server = listen::serve(listener, app, limits, async move {
+        shutdown.await;
+        tracing::info!("shutdown requested: refusing claims, draining leases");
+        c2.start_draining();
+        drain_leases(&c2).await;
+        let _ = closing_tx.send(());
+    });
     tokio::pin!(server);
-    let served = tokio::select! {
-        served = &mut server => served,
+    tokio::select! {
+        () = &mut server => {}
         // Sent (or dropped) once the drain of leases is over and the listener closes.
         _ = closing_rx => {
             let limit = Duration::from_millis(coordinator.config.close_timeout_ms);
-            match tokio::time::timeout(limit, &mut server).await {
-                Ok(served) => served,
-                Err(_) => {
-                    tracing::warn!(?limit, "requests still in flight after the close timeout; dropping them");
-                    Ok(())
-                }
+            if tokio::time::timeout(limit, &mut server).await.is_err() {
+                tracing::warn!(?limit, "requests still in flight after the close timeout; dropping them");
             }
         }
-    };
+    }
     let _ = stop_tx.send(true);
     let _ = reaper.await;
     if let Err(e) = coordinator.store.close().await {
         tracing::warn!(error = %e, "closing the database");
     }
     tracing::info!("coordinator stopped");
-    served.map_err(ServeError::Io)
+    Ok(())
 }
 
 /// Waits until no job is running (every lease was reported), or `drain_timeout_ms`.

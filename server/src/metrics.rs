@@ -112,6 +112,8 @@ pub struct Metrics {
     pub pruned_jobs: AtomicU64,
     /// Simulations stopped because their client left before they finished.
     pub simulations_abandoned: AtomicU64,
+    /// Simulations computing now (a gauge).
+    pub simulations_running: AtomicU64,
     /// How long the worker endpoints took to answer.
     pub request_latency: RequestLatency,
     /// How long each group-committed write transaction held the write lock, from
@@ -206,6 +208,11 @@ impl Metrics {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter");
             let _ = writeln!(out, "{name} {}", c.load(Ordering::Relaxed));
         }
+        let _ = writeln!(
+            out,
+            "# HELP opesel_simulations_running Simulations computing now.\n# TYPE opesel_simulations_running gauge\nopesel_simulations_running {}",
+            self.simulations_running.load(Ordering::Relaxed)
+        );
         let _ = writeln!(
             out,
             "# HELP opesel_jobs Jobs by state.\n# TYPE opesel_jobs gauge"

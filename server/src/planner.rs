@@ -19,6 +19,11 @@ use opesel_protocol::{Approximator, ArtifactHash, Convention};
 
 /// Most candidates one study may have (keeps a single spec from planning millions of jobs).
 pub const MAX_CANDIDATES: usize = 10_000;
+/// Most jobs one study may plan: those created with it plus the most its stage 2 can add
+/// (α candidates, two jobs each for WDR-FQE). Creating a study is one write transaction, and
+/// each planned job costs the single writer about a millisecond, so this bounds how long a
+/// submission can hold off heartbeats and claims (a few seconds at most).
+pub const MAX_PLANNED_JOBS: usize = 5_000;
 /// Longest FQI run / horizon accepted.
 pub const MAX_ITERATIONS: u32 = 10_000;
 
@@ -457,6 +462,27 @@ pub fn plan(spec: &StudySpec) -> Result<Plan, PlanError> {
             candidate: None,
             deps: all_train.clone(),
         });
+    }
+    let stage2_most = sel.alpha as usize
+        * match sel.stage2 {
+            Stage2::Fqe => 1,
+            Stage2::WdrFqe => 2,
+        };
+    let planned = jobs.len() + aux.len() + stage2_most;
+    if planned > MAX_PLANNED_JOBS {
+        let field = if sel.extra_estimators.is_empty() {
+            "candidates"
+        } else {
+            "selection.extra_estimators"
+        };
+        return Err(bad(
+            field,
+            format!(
+                "the study would plan {planned} jobs ({k} candidates); at most \
+                 {MAX_PLANNED_JOBS} per study: fewer candidates or extra estimators, or \
+                 several studies"
+            ),
+        ));
     }
     Ok(Plan {
         candidates,

@@ -60,6 +60,14 @@ pub struct ServerArgs {
     /// the whole file (minutes on a very large one). A damaged file is refused without it.
     #[arg(long)]
     pub skip_quick_check: bool,
+    /// Most client connections open at once (more wait in the listen backlog); capped below
+    /// the process's open-file limit, which is raised to its hard limit at start.
+    #[arg(long, default_value_t = 4096)]
+    pub max_connections: usize,
+    /// Longest wait for a request's head, in milliseconds; a keep-alive connection idle that
+    /// long is closed too.
+    #[arg(long, default_value_t = 20_000)]
+    pub header_read_timeout_ms: u64,
 }
 
 /// Runs `opesel server`.
@@ -108,6 +116,12 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
         return usage("--startup-grace-ms must not be negative");
     }
     let blob_mib = opesel_server::config::SQLITE_MAX_BLOB_BYTES >> 20;
+    if args.max_connections == 0 {
+        return usage("--max-connections must be at least 1");
+    }
+    if args.header_read_timeout_ms < 100 {
+        return usage("--header-read-timeout-ms must be at least 100");
+    }
     if args.max_upload_mib == 0 || args.max_upload_mib > blob_mib {
         return usage(&format!(
             "--max-upload-mib must be in 1..={blob_mib} (SQLite stores each upload as one blob \
@@ -133,6 +147,8 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
         max_upload_bytes: args.max_upload_mib.saturating_mul(1 << 20),
         drain_timeout_ms: args.drain_timeout_ms,
         skip_quick_check: args.skip_quick_check,
+        max_connections: connection_limit(args.max_connections),
+        header_read_timeout_ms: args.header_read_timeout_ms,
         ..Config::default()
     };
 
@@ -166,6 +182,25 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
         tracing::info!("coordinator stopped");
         Ok(ExitCode::SUCCESS)
     })
+}
+
+/// `--max-connections`, capped so that connections leave room under the open-file limit
+/// (raised to its hard limit first) for the database and the logs.
+fn connection_limit(asked: usize) -> usize {
+    const RESERVED_FDS: u64 = 256;
+    match opesel_server::listen::raise_fd_limit() {
+        Some(fds) if (fds.saturating_sub(RESERVED_FDS) as usize) < asked => {
+            let capped = (fds.saturating_sub(RESERVED_FDS) as usize).max(16);
+            tracing::warn!(
+                asked,
+                capped,
+                open_file_limit = fds,
+                "--max-connections capped below the open-file limit"
+            );
+            capped
+        }
+        _ => asked,
+    }
 }
 
 /// The tokens of the three kinds, from the flags, the environment and the token file.

@@ -304,22 +304,58 @@ fn content(type_name: &str) -> Value {
     }
 }
 
+/// Whether an operation answers 201 when it stores something new (200 when it was there).
+fn creates(route: &RouteDoc) -> bool {
+    matches!(
+        (route.method, route.path),
+        ("post", paths::DATASETS)
+            | ("post", paths::DATASETS_SIMULATE)
+            | ("post", paths::STUDIES)
+            | ("put", paths::ARTIFACT)
+    )
+}
+
+/// The one spelling of a path's id (anything else is a 400): a job number without sign or
+/// leading zero, a hyphenated lowercase UUID, or a lowercase SHA-256.
+fn param_pattern(path: &str) -> &'static str {
+    if path.starts_with("/v1/jobs/") {
+        "^[1-9][0-9]{0,18}$"
+    } else if path.starts_with("/v1/studies/") {
+        "^[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}$"
+    } else {
+        "^[0-9a-f]{64}$"
+    }
+}
+
 /// The OpenAPI 3.1 document.
 pub fn document() -> Value {
     let mut paths = Map::new();
     let error_ref = json!({ "$ref": "#/components/schemas/ErrorBody" });
     for route in ROUTES {
+        let error = json!({ "description": "error", "content": { "application/json": { "schema": error_ref } } });
         let mut op = json!({
             "summary": route.summary,
             "responses": {
                 "200": { "description": "success", "content": content(route.response) },
-                "4XX": { "description": "error", "content": { "application/json": { "schema": error_ref } } },
+                "4XX": error,
+                "503": {
+                    "description": "shutting down, storage full or database unavailable; retry after the header's seconds",
+                    "headers": { "Retry-After": { "schema": { "type": "integer", "minimum": 1 } } },
+                    "content": { "application/json": { "schema": error_ref } },
+                },
             },
         });
+        if creates(route) {
+            op["responses"]["201"] =
+                json!({ "description": "created", "content": content(route.response) });
+        }
         let params: Vec<Value> = ["id", "sha256"]
             .iter()
             .filter(|p| route.path.contains(&format!("{{{p}}}")))
-            .map(|p| json!({ "name": p, "in": "path", "required": true, "schema": { "type": "string" } }))
+            .map(|p| {
+                json!({ "name": p, "in": "path", "required": true,
+                        "schema": { "type": "string", "pattern": param_pattern(route.path) } })
+            })
             .collect();
         if !params.is_empty() {
             op["parameters"] = Value::Array(params);

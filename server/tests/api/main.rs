@@ -4,6 +4,7 @@
 mod helpers;
 
 mod byo;
+mod connections;
 mod dag;
 mod inputs;
 mod leases;
@@ -14,4 +15,5 @@ mod refusals;
 mod restart;
 mod roles;
 mod shutdown;
+mod simulate;
 mod storage;

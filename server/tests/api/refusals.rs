@@ -217,3 +217,72 @@ async fn every_error_is_json_and_ids_are_canonical() {
         }
     }
 }
+
+#[tokio::test]
+async fn a_study_planning_too_many_jobs_is_refused_naming_the_limit() {
+    let app = TestApp::spawn().await;
+    let val = app.simulate(10, 2).await;
+    let net = ope::nn::Mlp::glorot(ope::nn::MlpShape::new(21, &[2], 8), 0);
+    let h = app.put_artifact(&net.to_bytes()).await;
+    let policies: Vec<Value> = (0..2_000)
+        .map(|i| json!({"name": format!("p{i}"), "policy": h}))
+        .collect();
+    let mut spec = json!({
+        "training_dataset": val,
+        "validation_dataset": val,
+        "candidates": {"type": "uploaded", "policies": policies},
+        "selection": {"stage1": "am", "stage2": "fqe", "alpha": 10,
+                      "extra_estimators": ["fqe", "wdr_fqe"]},
+    });
+    let (s, v) = app.post("/v1/studies", &spec).await;
+    assert_refused(
+        "too many jobs",
+        s,
+        &v,
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "selection.extra_estimators",
+    );
+    let message = v["error"]["message"].as_str().unwrap();
+    assert!(message.contains("at most 5000 per study"), "{message}");
+    // The same candidates without the extra estimators fit.
+    spec["selection"]["extra_estimators"] = json!([]);
+    let (s, v) = app.post("/v1/studies", &spec).await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+}
+
+#[tokio::test]
+async fn the_openapi_document_lists_201_503_and_id_patterns() {
+    let app = TestApp::spawn().await;
+    let doc: Value = app
+        .client
+        .get(app.url("/openapi.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let paths = doc["paths"].as_object().unwrap();
+    for (method, path) in [
+        ("post", "/v1/datasets"),
+        ("post", "/v1/datasets/simulate"),
+        ("post", "/v1/studies"),
+        ("put", "/v1/artifacts/{sha256}"),
+    ] {
+        assert!(
+            paths[path][method]["responses"]["201"].is_object(),
+            "{method} {path}"
+        );
+    }
+    for (path, ops) in paths {
+        for (method, op) in ops.as_object().unwrap() {
+            assert!(op["responses"]["503"].is_object(), "{method} {path}");
+            for p in op["parameters"].as_array().into_iter().flatten() {
+                let pattern = p["schema"]["pattern"].as_str().unwrap_or_default();
+                assert!(pattern.starts_with('^'), "{method} {path}: {p}");
+            }
+        }
+    }
+    let job = paths["/v1/jobs/{id}"]["get"]["parameters"][0]["schema"]["pattern"].clone();
+    assert_eq!(job, "^[1-9][0-9]{0,18}$");
+}

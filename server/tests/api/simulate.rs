@@ -25,7 +25,10 @@ async fn a_simulation_over_its_cost_is_refused_naming_the_bound() {
     assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
     assert_eq!(v["error"]["field"], "skip");
     assert!(
-        v["error"]["message"].as_str().unwrap().contains("at most 4000000"),
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("at most 4000000"),
         "{v}"
     );
     // Within the bound it runs.
@@ -42,7 +45,8 @@ async fn a_simulation_over_its_cost_is_refused_naming_the_bound() {
 async fn a_simulation_stops_when_its_client_leaves() {
     let app = TestApp::spawn().await;
     // About a minute of CPU if it ran to its end.
-    let body = json!({"behavior": {"type": "uniform"}, "episodes": 10, "seed": 1, "skip": 60_000_000});
+    let body =
+        json!({"behavior": {"type": "uniform"}, "episodes": 10, "seed": 1, "skip": 60_000_000});
     let gone = app
         .client
         .post(app.url("/v1/datasets/simulate"))

@@ -548,6 +548,7 @@ fn a_network_too_big_to_allocate_is_a_job_error_not_an_abort() {
         approximator: Approximator::Neural,
         seed: 0,
         networks: huge,
+        behavior: Default::default(),
     };
     for job in [
         JobSpec::FitBehavior(spec.clone()),
