@@ -1,6 +1,7 @@
 """Datasets in the coordinator's canonical JSON format, built from what Python users have:
 a pandas DataFrame with a column mapping, numpy arrays in the d3rlpy/Minari flat layout, or a
-file (canonical JSON, CSV, ``.npz``, Parquet).
+file (canonical JSON, CSV, ``.npz``); other formats through pandas
+(``Dataset.from_dataframe(pd.read_parquet(path), …)``).
 
 The canonical format (``schema_version`` 1, see ``ope::dataset``) is a list of episodes, each
 a list of steps ``{features, action, reward, state?}`` and an ``end`` (``terminated`` or
@@ -19,7 +20,7 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Union
 
@@ -36,6 +37,16 @@ _FEATURE_COLUMN = re.compile(r"^f(\d+)$")
 
 #: ``actions`` / ``states`` value meaning "none" (an exit step's action, a step without state).
 NONE = -1
+
+
+class _Native:
+    """The default of an optional column role: the column of the role's own name, if any."""
+
+    def __repr__(self) -> str:
+        return "NATIVE"
+
+
+NATIVE = _Native()
 
 
 @dataclass
@@ -62,6 +73,11 @@ class Dataset:
     episode_starts: np.ndarray
     #: (E,) bool: True for ``terminated``, False for ``truncated``.
     terminated: np.ndarray
+    #: (N,) float64 logged behaviour probability of each step's action (NaN where none was
+    #: logged), or None.
+    propensities: Optional[np.ndarray] = None
+    #: Names of the features, in order (empty: unnamed); reports show them.
+    feature_names: List[str] = field(default_factory=list)
 
     @property
     def n_episodes(self) -> int:
@@ -78,6 +94,7 @@ class Dataset:
         acts = self.actions.tolist()
         rews = self.rewards.tolist()
         sts = self.states.tolist() if self.states is not None else None
+        props = self.propensities.tolist() if self.propensities is not None else None
         out = []
         for e in range(self.n_episodes):
             steps = []
@@ -88,6 +105,8 @@ class Dataset:
                 if acts[i] != NONE:
                     s["action"] = acts[i]
                 s["reward"] = rews[i]
+                if props is not None and props[i] == props[i]:
+                    s["propensity"] = props[i]
                 steps.append(s)
             out.append({"id": int(self.episode_ids[e]), "end": "terminated" if self.terminated[e] else "truncated",
                         "steps": steps})
@@ -104,6 +123,8 @@ class Dataset:
         }
         if self.n_states is not None:
             h["n_states"] = int(self.n_states)
+        if self.feature_names:
+            h["feature_names"] = list(self.feature_names)
         return h
 
     def to_json_bytes(self) -> bytes:
@@ -113,12 +134,11 @@ class Dataset:
         head = json.dumps(self._header(), separators=(",", ":"))[:-1]
         out = [head.encode(), b',"episodes":[']
         feat_fmt = '{"features":[' + ",".join(["%.9g"] * self.feature_dim) + "]"
-        # One format per step, by which optional fields it has: (state?, action?).
+        # One format per step, by which optional fields it has: (state?, action?, propensity?).
         templates = {
-            (False, False): feat_fmt + ',"reward":%r}',
-            (False, True): feat_fmt + ',"action":%d,"reward":%r}',
-            (True, False): feat_fmt + ',"state":%d,"reward":%r}',
-            (True, True): feat_fmt + ',"state":%d,"action":%d,"reward":%r}',
+            (st, ac, pr): feat_fmt + (',"state":%d' if st else "") + (',"action":%d' if ac else "")
+            + ',"reward":%r' + (',"propensity":%r' if pr else "") + "}"
+            for st in (False, True) for ac in (False, True) for pr in (False, True)
         }
         starts = set(self.episode_starts[:-1].tolist())
         headers = [
@@ -132,6 +152,7 @@ class Dataset:
             acts = self.actions[lo:hi].tolist()
             rews = self.rewards[lo:hi].tolist()
             sts = self.states[lo:hi].tolist() if self.states is not None else [NONE] * (hi - lo)
+            props = self.propensities[lo:hi].tolist() if self.propensities is not None else [None] * (hi - lo)
             parts: List[str] = []
             for k in range(hi - lo):
                 if lo + k in starts:  # episodes are never empty
@@ -139,9 +160,11 @@ class Dataset:
                     e += 1
                 else:
                     parts.append(",")
-                a, st = acts[k], sts[k]
+                a, st, p = acts[k], sts[k], props[k]
+                has_p = p is not None and p == p
                 extra = tuple(v for v in (st, a) if v != NONE)
-                parts.append(templates[(st != NONE, a != NONE)] % (*feats[k], *extra, rews[k]))
+                tail = (rews[k], p) if has_p else (rews[k],)
+                parts.append(templates[(st != NONE, a != NONE, has_p)] % (*feats[k], *extra, *tail))
             out.append("".join(parts).encode())
         out.append(b"]}]}")
         return b"".join(out)
@@ -170,6 +193,9 @@ class Dataset:
                 actions=np.array([s.get("action", NONE) for s in steps], dtype=np.int64),
                 rewards=np.array([s["reward"] for s in steps], dtype=np.float64),
                 states=np.array([s.get("state", NONE) for s in steps], dtype=np.int64) if n_states is not None else None,
+                propensities=(np.array([s.get("propensity", np.nan) for s in steps], dtype=np.float64)
+                              if any("propensity" in s for s in steps) else None),
+                feature_names=list(data.get("feature_names", [])),
                 episode_ids=np.array([ep["id"] for ep in episodes], dtype=np.int64),
                 episode_starts=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
                 ends=[ep["end"] for ep in episodes],
@@ -194,16 +220,24 @@ class Dataset:
         action: str = "action",
         reward: str = "reward",
         features: Union[None, str, Sequence[str]] = None,
-        step: Optional[str] = None,
-        state: Optional[str] = None,
-        end: Optional[str] = None,
+        step: Optional[str] = NATIVE,
+        state: Optional[str] = NATIVE,
+        end: Optional[str] = NATIVE,
+        propensity: Optional[str] = NATIVE,
         n_states: Optional[int] = None,
+        feature_names: Union[None, bool, Sequence[str]] = None,
+        exit_after_terminal: bool = True,
     ) -> "Dataset":
-        """One row per step; the mapping names the columns, every other column is ignored.
+        """One row per step; the mapping names the columns, every other column is ignored
+        (the rules of ``opesel dataset upload`` with a column mapping, so a DataFrame and its
+        CSV give the same dataset).
 
         - ``episode``: episode id column (non-negative integers are kept as ids; any other
           values are numbered 0, 1, … in order of first appearance); episodes are kept in
           order of their first row;
+        The optional roles (``step``, ``state``, ``end``, ``propensity``) use the column of
+        their own name when there is one, unless given another column or None.
+
         - ``step``: optional step index within the episode (any increasing numbers: an
           export's ``bloc`` may start at 1); when given, rows are ordered by it; otherwise
           the DataFrame's row order is the time order and each episode's rows must be
@@ -214,20 +248,35 @@ class Dataset:
         - ``features``: a list of columns, or a prefix (``"x_"`` takes every column starting
           with it, in DataFrame order); default: the columns ``f0, f1, …`` in numeric order;
         - ``state``: optional discrete state index (tabular studies need it);
-        - ``end``: optional column with ``terminated``/``truncated`` on an episode's last row
-          (elsewhere empty); default: ``terminated`` if the last row has no action, else
-          ``truncated``;
-        - ``n_actions`` / ``n_states``: default one more than the largest value seen.
+        - ``end``: optional column with ``terminated``/``truncated`` or a done flag
+          (1/true ends the episode as terminated; 0/false or empty says nothing) on an
+          episode's last row; default: ``terminated`` if the last row has no action, else
+          ``truncated``. With ``exit_after_terminal`` (the default), an episode that ends
+          terminated on a row with an action gets an action-less exit step after it (reward
+          0, the last features and state repeated, never bootstrapped from), so its last
+          reward is a transition into a terminal state;
+        - ``propensity``: optional logged behaviour probability of the step's action, in
+          (0, 1] (empty on steps without one; studies with ``behavior="logged"`` need it on
+          every step with an action);
+        - ``n_actions`` / ``n_states``: default one more than the largest value seen;
+        - ``feature_names``: the names the dataset carries for its features (reports show
+          them): by default the feature columns' names unless they are opesel's unnamed
+          ``f0, f1, …``; True always keeps them, False never, or give a list.
 
         Missing values are refused with the row (the DataFrame's index label) and column.
         """
         import pandas as pd
 
         columns = list(df.columns)
+        # The optional roles default to their native column when the frame has one.
+        step, state, end, propensity = (
+            (name if name in columns else None) if col is NATIVE else col
+            for name, col in (("step", step), ("state", state), ("end", end), ("propensity", propensity))
+        )
         for role, col in (("episode", episode), ("action", action), ("reward", reward)):
             if col not in columns:
                 raise DataError(f"no column {col!r} for the {role} (columns: {columns[:20]})", role)
-        for role, col in (("step", step), ("state", state), ("end", end)):
+        for role, col in (("step", step), ("state", state), ("end", end), ("propensity", propensity)):
             if col is not None and col not in columns:
                 raise DataError(f"no column {col!r} for the {role}", role)
         feature_cols = _feature_columns(columns, features)
@@ -271,8 +320,19 @@ class Dataset:
         acts = _int_column(df[action].iloc[order], at(action, order), allow_missing=True)
         states = _int_column(df[state].iloc[order], at(state, order), allow_missing=True) if state is not None else None
         ends = df[end].iloc[order].tolist() if end is not None else None
+        props = _numeric(df, [propensity], "propensity")[order, 0] if propensity is not None else None
         ids = _episode_ids(uniques)
-        col_of = {"action": action, "reward": reward, "state": state or "state", "end": end or "end"}
+        if feature_names is None:
+            unnamed = all(isinstance(c, str) and c == f"f{k}" for k, c in enumerate(feature_cols))
+            names = [] if unnamed else [str(c) for c in feature_cols]
+        elif feature_names is True:
+            names = [str(c) for c in feature_cols]
+        elif feature_names is False:
+            names = []
+        else:
+            names = list(feature_names)
+        col_of = {"action": action, "reward": reward, "state": state or "state", "end": end or "end",
+                  "propensity": propensity or "propensity"}
         return cls._assemble(
             features=x,
             actions=acts,
@@ -285,6 +345,9 @@ class Dataset:
             n_actions=n_actions,
             n_states=n_states,
             where=lambda i, col: at(col_of.get(col, col), order)(i),
+            propensities=props,
+            feature_names=names,
+            exit_after_terminal=exit_after_terminal,
         )
 
     @classmethod
@@ -300,18 +363,19 @@ class Dataset:
         n_actions: Optional[int] = None,
         states=None,
         n_states: Optional[int] = None,
-        terminal_state: Optional[int] = None,
+        propensities=None,
+        feature_names: Optional[Sequence[str]] = None,
     ) -> "Dataset":
-        """The d3rlpy ``MDPDataset`` / Minari flat layout: N transitions in time order,
-        ``observations`` (N, d), discrete ``actions`` (N,), ``rewards`` (N,), and the flags
-        ``terminals`` / ``timeouts`` (N,) marking each episode's last transition.
+        """The d3rlpy ``MDPDataset`` / Minari flat layout (as ``opesel dataset upload
+        x.npz`` reads it): N transitions in time order, ``observations`` (N, d), discrete
+        ``actions`` (N,), ``rewards`` (N,), and the flags ``terminals`` / ``timeouts`` (N,)
+        marking each episode's last transition; optionally ``states`` (N,) and the logged
+        behaviour probabilities ``propensities`` (N,) (NaN where none was logged).
 
-        A transition flagged terminal ends its episode as ``terminated``: a final
-        action-less step with reward 0 is appended after it (its features repeat the last
-        observation and are never bootstrapped from; with ``states`` its state is
-        ``terminal_state``), so the last action's reward is a transition into a terminal
-        state, as in d3rlpy. A timeout (or the end of the arrays) ends it as ``truncated``;
-        its last transition has no recorded successor.
+        A transition flagged terminal ends its episode as ``terminated`` and gets an
+        action-less exit step after it (see :meth:`from_dataframe`), so the last action's
+        reward is a transition into a terminal state, as in d3rlpy. A timeout (or the end of
+        the arrays) ends it as ``truncated``; its last transition has no recorded successor.
         """
         obs = np.asarray(observations, dtype=np.float64)
         if obs.ndim == 1:
@@ -333,91 +397,62 @@ class Dataset:
         bad = ~np.isfinite(obs).all(axis=1)
         if bad.any():
             raise DataError("observation is not finite", f"observations[{int(np.argmax(bad))}]")
-        act = _int_array(flat(actions, "actions"), "actions")
-        rew = flat(rewards, "rewards").astype(np.float64)
         term = flat(terminals, "terminals").astype(bool) if terminals is not None else np.zeros(n, bool)
         tout = flat(timeouts, "timeouts").astype(bool) if timeouts is not None else np.zeros(n, bool)
-        st = _int_array(flat(states, "states"), "states") if states is not None else None
-        if st is not None and term.any() and terminal_state is None:
-            raise DataError("terminated episodes need terminal_state= (the state of their final step)", "terminal_state")
         last = np.flatnonzero(term | tout)
         if len(last) == 0 or last[-1] != n - 1:
             last = np.append(last, n - 1)
-        first = np.r_[0, last[:-1] + 1]
-        # Row i of the dataset is transition source[i]; each terminated episode gets one extra
-        # row (source = its last transition) marked as an exit step.
-        ended = term[last]
-        lengths = last - first + 1 + ended
-        episode_starts = np.r_[0, np.cumsum(lengths)].astype(np.int64)
-        total = int(episode_starts[-1])
-        exit_rows = episode_starts[1:][ended] - 1
-        is_exit = np.zeros(total, bool)
-        is_exit[exit_rows] = True
-        source = np.empty(total, np.int64)
-        source[~is_exit] = np.arange(n)
-        source[is_exit] = last[ended]
-        actions_out = act[source]
-        actions_out[is_exit] = NONE
-        rewards_out = rew[source]
-        rewards_out[is_exit] = 0.0
-        states_out = None
-        if st is not None:
-            states_out = st[source]
-            states_out[is_exit] = terminal_state
-        names = {"action": "actions", "reward": "rewards", "state": "states", "end": "terminals"}
-
-        def where(i: int, col: str) -> str:
-            name = names.get(col, col)
-            return f"{name}[{source[i]}]" + (" (the final step after it)" if is_exit[i] else "")
-
+        names = {"action": "actions", "reward": "rewards", "state": "states", "end": "terminals",
+                 "propensity": "propensities"}
         return cls._assemble(
-            features=obs[source],
-            actions=actions_out,
-            rewards=rewards_out,
-            states=states_out,
+            features=obs,
+            actions=_int_array(flat(actions, "actions"), "actions"),
+            rewards=flat(rewards, "rewards").astype(np.float64),
+            states=_int_array(flat(states, "states"), "states") if states is not None else None,
             episode_ids=np.arange(len(last), dtype=np.int64),
-            episode_starts=episode_starts,
-            ends=["terminated" if t else "truncated" for t in ended.tolist()],
+            episode_starts=np.r_[0, last + 1].astype(np.int64),
+            ends=["terminated" if t else "truncated" for t in term[last].tolist()],
             gamma=gamma,
             n_actions=n_actions,
             n_states=n_states,
-            where=where,
+            where=lambda i, col: f"{names.get(col, col)}[{i}]",
+            propensities=flat(propensities, "propensities").astype(np.float64) if propensities is not None else None,
+            feature_names=list(feature_names or []),
+            exit_after_terminal=True,
         )
 
     @classmethod
     def from_file(cls, path: Union[str, Path], **options) -> "Dataset":
-        """By extension: ``.json`` (canonical), ``.csv`` and ``.parquet`` (one row per step,
+        """By extension: ``.json`` (canonical), ``.csv`` (one row per step,
         read with pandas; ``options`` are those of :meth:`from_dataframe`, whose defaults are
-        opesel's CSV columns ``episode, step, action, reward, f0…, state, end``), ``.npz``
-        (the arrays of :meth:`from_arrays`: ``observations, actions, rewards, terminals,
-        timeouts`` and optionally ``states``)."""
+        opesel's CSV columns ``episode, step, action, reward, f0…, state, end, propensity``),
+        ``.npz`` (the arrays of :meth:`from_arrays`: ``observations, actions, rewards,
+        terminals, timeouts`` and optionally ``states``, ``propensities``)."""
         p = Path(path)
         ext = p.suffix.lower()
         if ext == ".json":
             return cls.from_json_bytes(p.read_bytes())
-        if ext in (".csv", ".parquet"):
+        if ext == ".csv":
             import pandas as pd
 
-            df = pd.read_csv(p) if ext == ".csv" else pd.read_parquet(p)
-            cols = set(df.columns)
-            for name in ("step", "state", "end"):
-                options.setdefault(name, name if name in cols else None)
-            return cls.from_dataframe(df, **options)
+            return cls.from_dataframe(pd.read_csv(p), **options)
         if ext == ".npz":
             with np.load(p, allow_pickle=False) as z:
                 names = set(z.files)
                 missing = {"observations", "actions", "rewards"} - names
                 if missing:
                     raise DataError(f"{p.name} lacks the arrays {sorted(missing)}", str(p))
-                arrays = {k: z[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts", "states")
+                arrays = {k: z[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts", "states",
+                                            "propensities")
                           if k in names}
             return cls.from_arrays(**arrays, **options)
-        raise DataError(f"{p.name}: unknown extension {ext!r} (json, csv, parquet or npz)", str(p))
+        raise DataError(f"{p.name}: unknown extension {ext!r} (json, csv or npz)", str(p))
 
     def to_dataframe(self):
-        """One row per step: ``episode, step, action, reward, f0…, state, end`` (opesel's CSV
-        columns; ``action`` and ``state`` are nullable integers, ``end`` is set on each
-        episode's last row)."""
+        """One row per step: ``episode, step, action, reward, f0…, state, end, propensity``
+        (opesel's CSV columns; the features under their names when the dataset has them;
+        ``action`` and ``state`` are nullable integers, ``end`` is set on each episode's last
+        row, ``propensity`` is NaN where none was logged)."""
         import pandas as pd
 
         lengths = np.diff(self.episode_starts)
@@ -430,8 +465,9 @@ class Dataset:
             "reward": self.rewards,
         }
         cols["action"][self.actions == NONE] = pd.NA
-        for k in range(self.feature_dim):
-            cols[f"f{k}"] = self.features[:, k]
+        names = self.feature_names or [f"f{k}" for k in range(self.feature_dim)]
+        for k, name in enumerate(names):
+            cols[name] = self.features[:, k]
         if self.states is not None:
             s = pd.array(np.where(self.states == NONE, 0, self.states), dtype="Int64")
             s[self.states == NONE] = pd.NA
@@ -439,6 +475,8 @@ class Dataset:
         end = np.full(n, None, dtype=object)
         end[self.episode_starts[1:] - 1] = np.where(self.terminated, "terminated", "truncated")
         cols["end"] = end
+        if self.propensities is not None:
+            cols["propensity"] = self.propensities
         return pd.DataFrame(cols)
 
     # --- the one place that checks a dataset ------------------------------------------------
@@ -458,9 +496,14 @@ class Dataset:
         n_actions: Optional[int],
         n_states: Optional[int],
         where: Callable[[int, str], str],
+        propensities: Optional[np.ndarray] = None,
+        feature_names: Sequence[str] = (),
+        exit_after_terminal: bool = False,
     ) -> "Dataset":
         """Checks the invariants of the canonical format (the coordinator checks them again)
-        and builds the dataset; ``where(row, column)`` names a row for an error."""
+        and builds the dataset; ``where(row, column)`` names a row for an error. With
+        ``exit_after_terminal``, a terminated episode whose last row has an action gets an
+        action-less exit step (reward 0, features and state repeated) appended."""
         n = len(rewards)
         if n == 0:
             raise DataError("no rows", "episodes")
@@ -502,7 +545,7 @@ class Dataset:
         if ends is None:
             terminated = ~acted[last_rows]
         else:
-            ends_arr = np.array([_text(v) for v in ends], dtype=object)
+            ends_arr = np.array([_end_text(v) for v in ends], dtype=object)
             if len(ends_arr) == n:
                 inner = (ends_arr != "") & ~is_last
                 if inner.any():
@@ -516,13 +559,50 @@ class Dataset:
                 elif v in ("terminated", "truncated"):
                     terminated[e] = v == "terminated"
                 else:
-                    raise DataError(f"end must be 'terminated' or 'truncated', got {v!r}", where(int(last_rows[e]), "end"))
+                    raise DataError(
+                        f"end must be 'terminated', 'truncated' or a done flag (1/0, true/false), got {v!r}",
+                        where(int(last_rows[e]), "end"),
+                    )
         exit_reward = ~terminated & ~acted[last_rows] & (rewards[last_rows] != 0.0)
         if exit_reward.any():
             i = int(last_rows[int(np.argmax(exit_reward))])
             raise DataError("the final observation of a truncated episode must have reward 0", where(i, "reward"))
         if len(np.unique(episode_ids)) != len(episode_ids):
             raise DataError("episode ids repeat", "episode")
+        if propensities is not None:
+            logged = ~np.isnan(propensities)
+            if (logged & ~acted).any():
+                i = int(np.argmax(logged & ~acted))
+                raise DataError("a step without an action cannot have a propensity", where(i, "propensity"))
+            bad = logged & ~((propensities > 0.0) & (propensities <= 1.0))
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise DataError(f"propensity {propensities[i]!r} is not in (0, 1]", where(i, "propensity"))
+            if not logged.any():
+                propensities = None
+        names = [str(n) for n in feature_names]
+        if names:
+            if len(names) != f32.shape[1]:
+                raise DataError(f"{len(names)} names for feature_dim = {f32.shape[1]} features", "feature_names")
+            if any(not n for n in names) or len(set(names)) != len(names):
+                raise DataError("feature names must be non-empty and distinct", "feature_names")
+        if exit_after_terminal:
+            need = np.asarray(terminated, bool) & acted[last_rows]
+            if need.any():
+                after = last_rows[need]
+                src = np.insert(np.arange(n), after + 1, after)
+                is_exit = np.zeros(len(src), bool)
+                is_exit[after + 1 + np.arange(len(after))] = True
+                f32, actions, rewards = f32[src], actions[src], rewards[src]
+                actions[is_exit] = NONE
+                rewards[is_exit] = 0.0
+                if states is not None:
+                    states = states[src]
+                if propensities is not None:
+                    propensities = propensities[src]
+                    propensities[is_exit] = np.nan
+                episode_starts = episode_starts.copy()
+                episode_starts[1:] += np.cumsum(need)
         return cls(
             feature_dim=int(f32.shape[1]),
             n_actions=int(n_actions),
@@ -535,11 +615,25 @@ class Dataset:
             episode_ids=episode_ids.astype(np.int64),
             episode_starts=episode_starts.astype(np.int64),
             terminated=np.asarray(terminated, bool),
+            propensities=propensities,
+            feature_names=names,
         )
 
 
-def _text(v) -> str:
-    return "" if _missing(v) else str(v)
+def _end_text(v) -> str:
+    """An end cell as ``terminated``, ``truncated`` or "" (nothing said); done flags mapped."""
+    if _missing(v):
+        return ""
+    if isinstance(v, (bool, np.bool_)):
+        return "terminated" if v else ""
+    if isinstance(v, (int, float, np.integer, np.floating)) and v in (0, 1):
+        return "terminated" if v == 1 else ""
+    text = str(v)
+    if text in ("1", "true", "True", "TRUE"):
+        return "terminated"
+    if text in ("0", "false", "False", "FALSE"):
+        return ""
+    return text
 
 
 def _missing(v) -> bool:
