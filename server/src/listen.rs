@@ -124,7 +124,7 @@ pub fn raise_fd_limit() -> Option<u64> {
     if let (Some(cur), Some(max)) = (limit.current, limit.maximum) {
         if cur < max {
             limit.current = Some(max);
-            if let Err(e) = setrlimit(Resource::Nofile, limit.clone()) {
+            if let Err(e) = setrlimit(Resource::Nofile, limit) {
                 tracing::info!(error = %e, "cannot raise the open-file limit");
                 return Some(cur);
             }
