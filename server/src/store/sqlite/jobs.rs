@@ -1196,6 +1196,7 @@ mod tests {
             seed: 0,
             max_attempts: None,
             behavior: Default::default(),
+            behavior_table: None,
         };
         s.create_study(spec, NOW).await.unwrap();
     }
