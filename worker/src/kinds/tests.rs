@@ -553,6 +553,7 @@ fn a_network_too_big_to_allocate_is_a_job_error_not_an_abort() {
         seed: 0,
         networks: huge,
         behavior: Default::default(),
+        behavior_table: None,
     };
     for job in [
         JobSpec::FitBehavior(spec.clone()),
