@@ -204,7 +204,21 @@ fn kept_runs_resume_and_summarize() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("numerics changed"));
 
-    // The summary: one row per estimator beside the paper's ρ, and the three figures.
+    // The summary: one row per estimator beside the paper's ρ, and the three figures. Thread
+    // CPU time advances only at scheduler events, so smoke-sized estimators can measure 0: the
+    // costs in the kept files are set to known values (1 s per WIS, 10 s per FQE) to check the
+    // summary's cost arithmetic exactly.
+    for r in 0..2 {
+        let path = full.join(format!("run-{r}.json"));
+        let mut doc = read(&path);
+        for s in doc["settings"].as_array_mut().unwrap() {
+            for c in s["candidates"].as_array_mut().unwrap() {
+                c["seconds"][0] = 10.0.into();
+                c["seconds"][1] = 1.0.into();
+            }
+        }
+        std::fs::write(&path, serde_json::to_vec(&doc).unwrap()).unwrap();
+    }
     let out = run_ok(&["experiment", "summarize", full.to_str().unwrap(), "--json"]);
     let doc: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
     assert_eq!(doc["runs"], serde_json::json!([0, 1]));
@@ -216,11 +230,21 @@ fn kept_runs_resume_and_summarize() {
         .map(|r| r["report"]["methods"][1]["regret1"].as_f64().unwrap())
         .collect();
     assert!((methods[1]["regret1"][0].as_f64().unwrap() - (r1[0] + r1[1]) / 2.0).abs() < 1e-12);
-    let alphas = doc["alphas"].as_array().unwrap();
-    assert_eq!(alphas.first().unwrap()["alpha"], 1);
-    assert_eq!(alphas.last().unwrap()["alpha"], 4);
-    // α = K costs WIS plus FQE on every candidate: more than FQE on all K alone.
-    assert!(alphas.last().unwrap()["relative_cost"][0].as_f64().unwrap() > 1.0);
+    // K = 4: α = 1 is WIS alone (4 s), α = 2 adds two FQE (24 s), α = 4 all four (44 s);
+    // relative to FQE on all K (40 s).
+    let alphas: Vec<(u64, f64, f64)> = doc["alphas"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| {
+            (
+                a["alpha"].as_u64().unwrap(),
+                a["cpu_seconds"][0].as_f64().unwrap(),
+                a["relative_cost"][0].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(alphas, [(1, 4.0, 0.1), (2, 24.0, 0.6), (4, 44.0, 1.1)]);
     for f in [
         "scores_vs_truth.svg",
         "regret_vs_alpha.svg",
