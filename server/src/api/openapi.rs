@@ -277,6 +277,7 @@ fn schemas() -> Map<String, Value> {
         },
         _ => Map::new(),
     };
+    inline_tagged_variants(&mut schemas);
     schemas.insert(
         "Dataset".into(),
         json!({
@@ -294,6 +295,61 @@ fn schemas() -> Map<String, Value> {
         json!({ "type": "object", "description": "An OpenAPI 3.1 document" }),
     );
     schemas
+}
+
+/// An internally tagged enum's newtype variant is derived as `allOf: [{$ref: S}, {the tag}]`.
+/// When `S` refuses unknown fields (`additionalProperties: false`), the tag itself is unknown to
+/// it and no body validates; so each such variant becomes a copy of `S` with the tag's
+/// properties and requirements added, which is exactly what the server accepts.
+fn inline_tagged_variants(schemas: &mut Map<String, Value>) {
+    let originals = schemas.clone();
+    for schema in schemas.values_mut() {
+        let Some(Value::Array(variants)) = schema.get_mut("oneOf") else {
+            continue;
+        };
+        for variant in variants.iter_mut() {
+            let Some(Value::Array(parts)) = variant.get("allOf") else {
+                continue;
+            };
+            let [Value::Object(first), Value::Object(tag)] = parts.as_slice() else {
+                continue;
+            };
+            let Some(name) = first
+                .get("$ref")
+                .and_then(Value::as_str)
+                .and_then(|r| r.strip_prefix("#/components/schemas/"))
+            else {
+                continue;
+            };
+            let Some(Value::Object(mut merged)) = originals.get(name).cloned() else {
+                continue;
+            };
+            if merged.get("additionalProperties") != Some(&Value::Bool(false)) {
+                continue;
+            }
+            if let (Some(Value::Object(props)), Some(Value::Object(extra))) =
+                (merged.get_mut("properties"), tag.get("properties"))
+            {
+                props.extend(extra.clone());
+            }
+            let mut required: Vec<Value> = merged
+                .get("required")
+                .and_then(Value::as_array)
+                .cloned()
+                .unwrap_or_default();
+            required.extend(
+                tag.get("required")
+                    .and_then(Value::as_array)
+                    .cloned()
+                    .unwrap_or_default(),
+            );
+            merged.insert("required".into(), Value::Array(required));
+            if let Some(d) = variant.get("description").cloned() {
+                merged.insert("description".into(), d);
+            }
+            *variant = Value::Object(merged);
+        }
+    }
 }
 
 fn content(type_name: &str) -> Value {
