@@ -15,6 +15,8 @@ pub mod backoff;
 pub mod clock;
 pub mod config;
 pub mod coordinator;
+pub mod dblock;
+pub mod listen;
 pub mod metrics;
 pub mod planner;
 pub mod report;
@@ -22,8 +24,6 @@ pub mod runtime;
 pub mod store;
 
 use std::future::Future;
-use std::future::IntoFuture;
-use std::net::SocketAddr;
 use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
@@ -33,15 +33,43 @@ pub use config::Config;
 pub use coordinator::Coordinator;
 
 /// Opens the database and serves the API on `listener` until `shutdown` resolves, then shuts
-/// down gracefully (see [`serve_with`]).
+/// down gracefully (see [`serve_with`]). Holds the database's lock ([`dblock`]) throughout.
 pub async fn serve(
     db: &Path,
     config: Config,
     listener: tokio::net::TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
+    let opened = open_exclusive(db, config).await?;
+    opened.serve(listener, shutdown).await
+}
+
+/// A coordinator whose database is open (checked and migrated) and locked for this process.
+pub struct Opened {
+    /// The service.
+    pub coordinator: Arc<Coordinator>,
+    lock: dblock::DbLock,
+}
+
+impl Opened {
+    /// Serves it (see [`serve_with`]), releasing the lock once the database is closed.
+    pub async fn serve(
+        self,
+        listener: tokio::net::TcpListener,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> Result<(), ServeError> {
+        let served = serve_with(self.coordinator, listener, shutdown).await;
+        drop(self.lock);
+        served
+    }
+}
+
+/// Takes the database's lock (refusing if another coordinator holds it), then opens it: the
+/// integrity check unless `config.skip_quick_check`, then migrations. Nothing listens yet.
+pub async fn open_exclusive(db: &Path, config: Config) -> Result<Opened, ServeError> {
+    let lock = dblock::DbLock::acquire(db)?;
     let coordinator = Coordinator::open(db, config, Arc::new(SystemClock)).await?;
-    serve_with(coordinator, listener, shutdown).await
+    Ok(Opened { coordinator, lock })
 }
 
 /// Serves an already built coordinator (tests inject a fake clock this way).
@@ -65,40 +93,38 @@ pub async fn serve_with(
 ) -> Result<(), ServeError> {
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let reaper = coordinator.spawn_reaper(stop_rx);
-    let app = api::app(coordinator.clone()).into_make_service_with_connect_info::<SocketAddr>();
+    let app = api::app(coordinator.clone());
     let (closing_tx, closing_rx) = tokio::sync::oneshot::channel::<()>();
     let c2 = coordinator.clone();
-    let server = axum::serve(listener, app)
-        .with_graceful_shutdown(async move {
-            shutdown.await;
-            tracing::info!("shutdown requested: refusing claims, draining leases");
-            c2.start_draining();
-            drain_leases(&c2).await;
-            let _ = closing_tx.send(());
-        })
-        .into_future();
+    let limits = listen::Limits {
+        header_read_timeout: Duration::from_millis(coordinator.config.header_read_timeout_ms),
+        max_connections: coordinator.config.max_connections,
+    };
+    let server = listen::serve(listener, app, limits, async move {
+        shutdown.await;
+        tracing::info!("shutdown requested: refusing claims, draining leases");
+        c2.start_draining();
+        drain_leases(&c2).await;
+        let _ = closing_tx.send(());
+    });
     tokio::pin!(server);
-    let served = tokio::select! {
-        served = &mut server => served,
+    tokio::select! {
+        () = &mut server => {}
         // Sent (or dropped) once the drain of leases is over and the listener closes.
         _ = closing_rx => {
             let limit = Duration::from_millis(coordinator.config.close_timeout_ms);
-            match tokio::time::timeout(limit, &mut server).await {
-                Ok(served) => served,
-                Err(_) => {
-                    tracing::warn!(?limit, "requests still in flight after the close timeout; dropping them");
-                    Ok(())
-                }
+            if tokio::time::timeout(limit, &mut server).await.is_err() {
+                tracing::warn!(?limit, "requests still in flight after the close timeout; dropping them");
             }
         }
-    };
+    }
     let _ = stop_tx.send(true);
     let _ = reaper.await;
     if let Err(e) = coordinator.store.close().await {
         tracing::warn!(error = %e, "closing the database");
     }
     tracing::info!("coordinator stopped");
-    served.map_err(ServeError::Io)
+    Ok(())
 }
 
 /// Waits until no job is running (every lease was reported), or `drain_timeout_ms`.
@@ -143,6 +169,9 @@ pub enum ServeError {
     /// Opening the database failed.
     #[error(transparent)]
     Store(#[from] store::StoreError),
+    /// Another coordinator holds the database.
+    #[error(transparent)]
+    Locked(#[from] dblock::LockError),
     /// The listener failed.
     #[error("server i/o: {0}")]
     Io(#[from] std::io::Error),

@@ -277,6 +277,7 @@ fn schemas() -> Map<String, Value> {
         },
         _ => Map::new(),
     };
+    inline_tagged_variants(&mut schemas);
     schemas.insert(
         "Dataset".into(),
         json!({
@@ -296,6 +297,61 @@ fn schemas() -> Map<String, Value> {
     schemas
 }
 
+/// An internally tagged enum's newtype variant is derived as `allOf: [{$ref: S}, {the tag}]`.
+/// When `S` refuses unknown fields (`additionalProperties: false`), the tag itself is unknown to
+/// it and no body validates; so each such variant becomes a copy of `S` with the tag's
+/// properties and requirements added, which is exactly what the server accepts.
+fn inline_tagged_variants(schemas: &mut Map<String, Value>) {
+    let originals = schemas.clone();
+    for schema in schemas.values_mut() {
+        let Some(Value::Array(variants)) = schema.get_mut("oneOf") else {
+            continue;
+        };
+        for variant in variants.iter_mut() {
+            let Some(Value::Array(parts)) = variant.get("allOf") else {
+                continue;
+            };
+            let [Value::Object(first), Value::Object(tag)] = parts.as_slice() else {
+                continue;
+            };
+            let Some(name) = first
+                .get("$ref")
+                .and_then(Value::as_str)
+                .and_then(|r| r.strip_prefix("#/components/schemas/"))
+            else {
+                continue;
+            };
+            let Some(Value::Object(mut merged)) = originals.get(name).cloned() else {
+                continue;
+            };
+            if merged.get("additionalProperties") != Some(&Value::Bool(false)) {
+                continue;
+            }
+            if let (Some(Value::Object(props)), Some(Value::Object(extra))) =
+                (merged.get_mut("properties"), tag.get("properties"))
+            {
+                props.extend(extra.clone());
+            }
+            let mut required: Vec<Value> = merged
+                .get("required")
+                .and_then(Value::as_array)
+                .cloned()
+                .unwrap_or_default();
+            required.extend(
+                tag.get("required")
+                    .and_then(Value::as_array)
+                    .cloned()
+                    .unwrap_or_default(),
+            );
+            merged.insert("required".into(), Value::Array(required));
+            if let Some(d) = variant.get("description").cloned() {
+                merged.insert("description".into(), d);
+            }
+            *variant = Value::Object(merged);
+        }
+    }
+}
+
 fn content(type_name: &str) -> Value {
     if type_name.contains('/') {
         json!({ type_name: { "schema": { "type": "string", "format": "binary" } } })
@@ -304,22 +360,58 @@ fn content(type_name: &str) -> Value {
     }
 }
 
+/// Whether an operation answers 201 when it stores something new (200 when it was there).
+fn creates(route: &RouteDoc) -> bool {
+    matches!(
+        (route.method, route.path),
+        ("post", paths::DATASETS)
+            | ("post", paths::DATASETS_SIMULATE)
+            | ("post", paths::STUDIES)
+            | ("put", paths::ARTIFACT)
+    )
+}
+
+/// The one spelling of a path's id (anything else is a 400): a job number without sign or
+/// leading zero, a hyphenated lowercase UUID, or a lowercase SHA-256.
+fn param_pattern(path: &str) -> &'static str {
+    if path.starts_with("/v1/jobs/") {
+        "^[1-9][0-9]{0,18}$"
+    } else if path.starts_with("/v1/studies/") {
+        "^[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}$"
+    } else {
+        "^[0-9a-f]{64}$"
+    }
+}
+
 /// The OpenAPI 3.1 document.
 pub fn document() -> Value {
     let mut paths = Map::new();
     let error_ref = json!({ "$ref": "#/components/schemas/ErrorBody" });
     for route in ROUTES {
+        let error = json!({ "description": "error", "content": { "application/json": { "schema": error_ref } } });
         let mut op = json!({
             "summary": route.summary,
             "responses": {
                 "200": { "description": "success", "content": content(route.response) },
-                "4XX": { "description": "error", "content": { "application/json": { "schema": error_ref } } },
+                "4XX": error,
+                "503": {
+                    "description": "shutting down, storage full or database unavailable; retry after the header's seconds",
+                    "headers": { "Retry-After": { "schema": { "type": "integer", "minimum": 1 } } },
+                    "content": { "application/json": { "schema": error_ref } },
+                },
             },
         });
+        if creates(route) {
+            op["responses"]["201"] =
+                json!({ "description": "created", "content": content(route.response) });
+        }
         let params: Vec<Value> = ["id", "sha256"]
             .iter()
             .filter(|p| route.path.contains(&format!("{{{p}}}")))
-            .map(|p| json!({ "name": p, "in": "path", "required": true, "schema": { "type": "string" } }))
+            .map(|p| {
+                json!({ "name": p, "in": "path", "required": true,
+                        "schema": { "type": "string", "pattern": param_pattern(route.path) } })
+            })
             .collect();
         if !params.is_empty() {
             op["parameters"] = Value::Array(params);
