@@ -1,7 +1,8 @@
 //! The whole service in one test process: a coordinator on a fresh SQLite file and two workers
 //! with the real kernels, talking HTTP on 127.0.0.1, run a small tabular study. Checked: the
 //! gate kept the α best by stage 1 and exactly α FQE jobs ran, the chosen policy is the
-//! stage-2 argmax among the kept, and the metrics agree with the candidates' scores.
+//! stage-2 argmax among the kept, the metrics agree with the candidates' scores, and every
+//! score carries its interval (and P(best) its paired replicates).
 
 mod common;
 
@@ -10,6 +11,7 @@ use std::time::Duration;
 
 use opesel_protocol::jobs::{JobKind, JobState};
 use opesel_protocol::studies::{Estimator, Stage, Stage1, StudyState};
+use opesel_protocol::uncertainty::{GateRule, SelectionRule, UncertaintyMethod};
 use opesel_server::Config;
 use opesel_worker::kinds::OpeRunner;
 use opesel_worker::{Worker, WorkerConfig};
@@ -150,6 +152,49 @@ async fn two_workers_run_a_two_stage_study_to_a_consistent_report() {
         .find(|m| m.estimator == Estimator::Fqe)
         .expect("FQE metrics");
     assert_eq!(fqe_m.scored, alpha);
+
+    // Every score carries the uncertainty its job computed: WIS an episode bootstrap with
+    // weight diagnostics, FQE the initial-state bootstrap; intervals at the spec's level.
+    let level = spec.uncertainty.level;
+    for c in &report.candidates {
+        let u = &c.uncertainty[&Estimator::Wis];
+        assert_eq!(u.method, UncertaintyMethod::EpisodeBootstrap);
+        assert_eq!(u.level, level);
+        assert!(u.lower <= u.upper && u.se >= 0.0, "{u:?}");
+        assert!(u.replicates.is_empty(), "reports omit the replicates");
+        let d = u.diagnostics.as_ref().expect("WIS diagnostics");
+        assert_eq!(d.episodes, 400);
+        assert!(
+            d.ess > 0.0 && d.ess <= f64::from(d.nonzero_episodes) + 1e-9,
+            "{d:?}"
+        );
+        assert!((d.ess_fraction - d.ess / 400.0).abs() < 1e-12);
+        assert!((0.0..=1.0).contains(&d.support) && (0.0..=1.0).contains(&d.max_weight_share));
+        if let Some(u) = c.uncertainty.get(&Estimator::Fqe) {
+            assert_eq!(u.method, UncertaintyMethod::InitialStateBootstrap);
+            assert!(u.lower <= u.upper);
+        }
+    }
+    // P(best) over the paired WIS replicates is a distribution over the K candidates, and
+    // each rank interval holds a rank in 1..=K.
+    let p_best: f64 = report
+        .candidates
+        .iter()
+        .map(|c| c.ranking[&Estimator::Wis].p_best)
+        .sum();
+    assert!((p_best - 1.0).abs() < 1e-9, "{p_best}");
+    for c in &report.candidates {
+        let r = &c.ranking[&Estimator::Wis];
+        assert!(1 <= r.rank_lower && r.rank_lower <= r.rank_upper && r.rank_upper <= k);
+    }
+    // The gate and the choice say which rule decided, and why.
+    assert_eq!(gate.rule, GateRule::TopAlpha);
+    assert_eq!(
+        (gate.lower.len(), gate.upper.len()),
+        (k as usize, k as usize)
+    );
+    assert!(gate.reason.as_deref().unwrap().starts_with("top_alpha"));
+    assert_eq!(chosen.rule, SelectionRule::Argmax);
 
     // No kernel ran twice for one job.
     let _ = stop_tx.send(true);

@@ -19,6 +19,7 @@ pub const MAX_REPLICATES: u32 = 5_000;
 /// The study spec's `uncertainty` block (every field optional).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
 pub struct UncertaintySettings {
     /// Bootstrap replicates B, in `10..=5000` (default 200).
     #[serde(default = "default_replicates")]
@@ -263,6 +264,8 @@ mod tests {
         assert_eq!(s, UncertaintySettings::default());
         assert_eq!((s.replicates, s.level, s.tau), (200, 0.9, 0.01));
         assert!(s.validate().is_ok());
+        // A misspelt setting is refused rather than silently defaulted.
+        assert!(serde_json::from_str::<UncertaintySettings>(r#"{"levl":0.5}"#).is_err());
         for (json, field) in [
             (r#"{"level":1.0}"#, "level"),
             (r#"{"level":0}"#, "level"),

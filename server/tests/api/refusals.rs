@@ -286,3 +286,51 @@ async fn the_openapi_document_lists_201_503_and_id_patterns() {
     let job = paths["/v1/jobs/{id}"]["get"]["parameters"][0]["schema"]["pattern"].clone();
     assert_eq!(job, "^[1-9][0-9]{0,18}$");
 }
+
+#[tokio::test]
+async fn bad_uncertainty_settings_and_rules_get_422_naming_the_field() {
+    let app = TestApp::spawn().await;
+    let train = app.simulate(10, 1).await;
+    let val = app.simulate(10, 2).await;
+    let mut good = grid_study(&train, &val, 2, "fqe", false);
+    good["uncertainty"] = json!({"replicates": 50, "level": 0.8, "tau": 0.05});
+    good["selection"]["rule"] = json!("p_best");
+    good["selection"]["gate_rule"] = json!("overlap");
+    let (s, v) = app.post("/v1/studies", &good).await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+
+    let cases: [(&str, Value, &str); 11] = [
+        ("level 1", json!({"level": 1.0}), "uncertainty.level"),
+        ("level 0", json!({"level": 0.0}), "uncertainty.level"),
+        ("level -0.5", json!({"level": -0.5}), "uncertainty.level"),
+        ("B 9", json!({"replicates": 9}), "uncertainty.replicates"),
+        ("B 0", json!({"replicates": 0}), "uncertainty.replicates"),
+        (
+            "B huge",
+            json!({"replicates": 100_000}),
+            "uncertainty.replicates",
+        ),
+        (
+            "B negative",
+            json!({"replicates": -3}),
+            "uncertainty.replicates",
+        ),
+        ("tau 1.5", json!({"tau": 1.5}), "uncertainty.tau"),
+        ("tau -0.1", json!({"tau": -0.1}), "uncertainty.tau"),
+        ("level text", json!({"level": "high"}), "uncertainty.level"),
+        ("misspelt", json!({"levle": 0.9}), "uncertainty.levle"),
+    ];
+    for (label, block, field) in cases {
+        let mut spec = good.clone();
+        spec["uncertainty"] = block;
+        let (s, v) = app.post("/v1/studies", &spec).await;
+        assert_refused(label, s, &v, StatusCode::UNPROCESSABLE_ENTITY, field);
+    }
+    for (key, value) in [("rule", "best"), ("gate_rule", "top")] {
+        let mut spec = good.clone();
+        spec["selection"][key] = json!(value);
+        let (s, v) = app.post("/v1/studies", &spec).await;
+        let field = format!("selection.{key}");
+        assert_refused(&field, s, &v, StatusCode::UNPROCESSABLE_ENTITY, &field);
+    }
+}

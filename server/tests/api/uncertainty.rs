@@ -1,0 +1,186 @@
+//! Selection under uncertainty through the coordinator: scores arrive with intervals and
+//! paired replicates, the `overlap` gate keeps what stage 1 cannot tell apart from its α best,
+//! `lower_bound` chooses by the stage-2 lower bound, and a malformed interval is refused with
+//! a 422 naming the field.
+
+use reqwest::StatusCode;
+use serde_json::json;
+
+use opesel_protocol::jobs::{ClaimedJob, CompleteRequest, JobResult, JobSpec};
+use opesel_protocol::studies::{Estimator, StudyReport};
+use opesel_protocol::uncertainty::{GateRule, ScoreUncertainty, SelectionRule, UncertaintyMethod};
+
+use crate::helpers::*;
+
+const B: usize = 10;
+
+fn interval(method: UncertaintyMethod, lower: f64, upper: f64, reps: Vec<f64>) -> ScoreUncertainty {
+    ScoreUncertainty {
+        method,
+        level: 0.9,
+        lower,
+        upper,
+        se: (upper - lower) / 3.3,
+        replicates: reps,
+        diagnostics: None,
+    }
+}
+
+async fn complete_with_key(
+    app: &TestApp,
+    job: &ClaimedJob,
+    key: &str,
+    result: JobResult,
+) -> (StatusCode, serde_json::Value) {
+    let req = CompleteRequest {
+        attempt: job.attempt,
+        lease_token: job.lease_token,
+        idempotency_key: key.into(),
+        result,
+        artifacts: vec![],
+        cpu_seconds: 1.0,
+        wall_seconds: 1.0,
+    };
+    app.post(
+        &format!("/v1/jobs/{}/complete", job.job_id),
+        &serde_json::to_value(req).unwrap(),
+    )
+    .await
+}
+
+#[tokio::test]
+async fn overlap_gate_and_lower_bound_rule_decide_from_the_intervals() {
+    let app = TestApp::spawn().await;
+    let val = app.simulate(20, 2).await;
+    let mut spec = uploaded_am_study(&app, &val, 4, 1).await;
+    spec["selection"]["gate_rule"] = json!("overlap");
+    spec["selection"]["rule"] = json!("lower_bound");
+    spec["uncertainty"] = json!({"replicates": B});
+    let study = create_study(&app, &spec).await;
+
+    // Stage 1 (AM): 0 and 1 overlap the best lower bound 0.40; 2 just misses it (0.39).
+    let am = [
+        (0.50, 0.40, 0.60),
+        (0.45, 0.30, 0.55),
+        (0.20, 0.10, 0.39),
+        (0.10, 0.00, 0.20),
+    ];
+    // Stage 2 (FQE): 0 has the better score, 1 the better lower bound; in 7 of 10 paired
+    // replicates 1 beats 0.
+    let fqe_reps = |c: u32| -> Vec<f64> {
+        (0..B)
+            .map(|b| match (c, b < 7) {
+                (0, true) => 0.5,
+                (0, false) => 1.2,
+                (_, _) => 0.8,
+            })
+            .collect()
+    };
+    let fqe = [(0.9, 0.1, 1.5), (0.8, 0.7, 0.9)];
+    let mut refused_once = false;
+    let mut fqe_candidates = Vec::new();
+    while let Some(job) = app.claim("w").await {
+        let result = match &job.spec {
+            JobSpec::Am(a) => {
+                let c = a.candidate.candidate as usize;
+                if !refused_once {
+                    refused_once = true;
+                    // An interval whose ends are swapped is refused, naming the field.
+                    let bad = JobResult::Am {
+                        score: am[c].0,
+                        uncertainty: Some(interval(
+                            UncertaintyMethod::InitialStateBootstrap,
+                            am[c].2,
+                            am[c].1,
+                            vec![],
+                        )),
+                    };
+                    let (s, v) = complete_with_key(&app, &job, "bad", bad).await;
+                    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+                    assert_eq!(v["error"]["field"], "result.uncertainty.lower", "{v}");
+                }
+                JobResult::Am {
+                    score: am[c].0,
+                    uncertainty: Some(interval(
+                        UncertaintyMethod::InitialStateBootstrap,
+                        am[c].1,
+                        am[c].2,
+                        vec![am[c].0; B],
+                    )),
+                }
+            }
+            JobSpec::Fqe(f) => {
+                let c = f.candidate.candidate;
+                fqe_candidates.push(c);
+                let h = app.put_artifact(format!("q{c}").as_bytes()).await;
+                let (s, v) = app
+                    .complete(
+                        &job,
+                        JobResult::Fqe {
+                            score: fqe[c as usize].0,
+                            q_model: h.clone(),
+                            uncertainty: Some(interval(
+                                UncertaintyMethod::InitialStateBootstrap,
+                                fqe[c as usize].1,
+                                fqe[c as usize].2,
+                                fqe_reps(c),
+                            )),
+                        },
+                        vec![h],
+                    )
+                    .await;
+                assert_eq!(s, StatusCode::OK, "{v}");
+                continue;
+            }
+            _ => {
+                let (result, arts) = scripted_result(&app, &job).await;
+                let (s, v) = app.complete(&job, result, arts).await;
+                assert_eq!(s, StatusCode::OK, "{v}");
+                continue;
+            }
+        };
+        let (s, v) = app.complete(&job, result, vec![]).await;
+        assert_eq!(s, StatusCode::OK, "{v}");
+    }
+    assert!(refused_once);
+    fqe_candidates.sort();
+    assert_eq!(
+        fqe_candidates,
+        [0, 1],
+        "stage 2 ran on the kept candidates only"
+    );
+
+    let (s, v) = app.get(&format!("/v1/studies/{study}/report")).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let report: StudyReport = serde_json::from_value(v).unwrap();
+    let gate = report.gate.as_ref().expect("gate decision");
+    assert_eq!(gate.rule, GateRule::Overlap);
+    assert_eq!(
+        (gate.kept.clone(), gate.pruned.clone()),
+        (vec![0, 1], vec![2, 3])
+    );
+    assert_eq!(gate.threshold, Some(0.40));
+    assert_eq!(gate.lower, [0.40, 0.30, 0.10, 0.00]);
+    assert!(gate
+        .reason
+        .as_deref()
+        .unwrap()
+        .starts_with("overlap: kept the 2 of 4"));
+    let chosen = report.chosen.as_ref().expect("a chosen policy");
+    assert_eq!(
+        (chosen.candidate, chosen.rule),
+        (1, SelectionRule::LowerBound)
+    );
+    assert_eq!(chosen.stage2_score, 0.8);
+    assert!(
+        chosen.reason.as_deref().unwrap().contains("0.7000"),
+        "{chosen:?}"
+    );
+    // The report carries the intervals (not the replicates) and P(best) from the replicates.
+    let u = &report.candidates[2].uncertainty[&Estimator::Am];
+    assert_eq!((u.lower, u.upper), (0.10, 0.39));
+    assert!(u.replicates.is_empty());
+    let p = |c: usize| report.candidates[c].ranking[&Estimator::Fqe].p_best;
+    assert!((p(0) - 0.3).abs() < 1e-12 && (p(1) - 0.7).abs() < 1e-12);
+    assert!(!report.candidates[2].ranking.contains_key(&Estimator::Fqe));
+}
