@@ -18,7 +18,8 @@
 //! - [`jobs`]: job kinds and states, claim/heartbeat/complete/fail, each kind's spec and result;
 //! - [`networks`]: the neural network settings a study carries into its jobs;
 //! - [`studies`]: the study spec, status, gate decision and report;
-//! - [`datasets`]: dataset upload and simulation requests and the dataset summary.
+//! - [`datasets`]: dataset upload and simulation requests and the dataset summary;
+//! - [`views`]: read-only views for the dashboard (dataset statistics, workers, figures).
 //!
 //! # Endpoints (all JSON, all but health under a bearer token)
 //!
@@ -27,11 +28,14 @@
 //! | `POST /v1/datasets` | canonical dataset JSON (`ope::dataset::Dataset`) | [`datasets::DatasetInfo`] |
 //! | `POST /v1/datasets/simulate` | [`datasets::SimulateRequest`] | [`datasets::DatasetInfo`] |
 //! | `GET /v1/datasets/{id}` | | [`datasets::DatasetInfo`] |
+//! | `GET /v1/datasets/{id}/stats` | | [`views::DatasetStats`] |
 //! | `POST /v1/studies` | [`studies::StudySpec`] | [`studies::StudyStatus`] (201) |
-//! | `GET /v1/studies` | | [`studies::StudyList`] |
+//! | `GET /v1/studies` | `?limit=&offset=` | [`studies::StudyList`] |
 //! | `GET /v1/studies/{id}` | | [`studies::StudyStatus`] |
 //! | `GET /v1/studies/{id}/report` | | [`studies::StudyReport`] |
+//! | `GET /v1/studies/{id}/figures` | | [`views::StudyFigures`] |
 //! | `POST /v1/studies/{id}/cancel` | | [`studies::StudyStatus`] |
+//! | `GET /v1/workers` | `?window_ms=` | [`views::WorkerList`] |
 //! | `POST /v1/jobs/claim` | [`jobs::ClaimRequest`] | [`jobs::ClaimResponse`] |
 //! | `POST /v1/jobs/{id}/heartbeat` | [`jobs::HeartbeatRequest`] | [`jobs::HeartbeatResponse`] |
 //! | `POST /v1/jobs/{id}/complete` | [`jobs::CompleteRequest`] | [`jobs::CompleteResponse`] |
@@ -48,6 +52,7 @@ pub mod ids;
 pub mod jobs;
 pub mod networks;
 pub mod studies;
+pub mod views;
 
 pub use error::{ErrorBody, ErrorDetail};
 pub use ids::{ArtifactHash, JobId, StudyId};

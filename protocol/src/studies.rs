@@ -271,6 +271,9 @@ pub struct StudyStatus {
 pub struct StudyList {
     /// Studies, newest first.
     pub studies: Vec<StudySummary>,
+    /// How many studies there are in all (for paging with `?offset=`).
+    #[serde(default)]
+    pub total: Option<u32>,
 }
 
 /// One line of the study list.
@@ -287,6 +290,15 @@ pub struct StudySummary {
     pub candidates: u32,
     /// Creation time (Unix ms).
     pub created_at: i64,
+    /// Jobs planned so far (stage 2 is planned by the gate).
+    #[serde(default)]
+    pub jobs_total: Option<u32>,
+    /// Jobs completed so far.
+    #[serde(default)]
+    pub jobs_completed: Option<u32>,
+    /// The chosen policy, once the study is complete.
+    #[serde(default)]
+    pub chosen: Option<ChosenPolicy>,
 }
 
 /// The two-stage gate's recorded decision.

@@ -11,6 +11,7 @@ use tokio::sync::{watch, Notify};
 
 use opesel_protocol::datasets::{DatasetInfo, DatasetOrigin, SimBehavior, SimulateRequest};
 use opesel_protocol::jobs::{ClaimRequest, ClaimedJob};
+use opesel_protocol::views::{DatasetStats, WorkerList, WorkerView};
 use opesel_protocol::{ArtifactHash, Convention};
 
 use crate::clock::Clock;
@@ -20,6 +21,8 @@ use crate::store::sqlite::{SqliteStore, StoreSettings};
 use crate::store::{
     CheckpointStats, ClaimParams, NewDataset, ReapStats, Store, StoreError, StoreResult,
 };
+use crate::views::dataset::{dataset_stats, StatsCache};
+use crate::views::sightings::Sightings;
 
 /// Why a dataset upload or simulation was refused.
 #[derive(Debug, thiserror::Error)]
@@ -66,6 +69,10 @@ pub struct Coordinator {
     draining: AtomicBool,
     /// The sepsis MDP, built on first use (simulation needs π* for ε-greedy behaviour).
     sepsis: OnceLock<Arc<ope::sepsis::SepsisMdp>>,
+    /// When each worker last claimed (idle workers hold no lease).
+    sightings: Sightings,
+    /// Statistics of the datasets looked at last.
+    dataset_stats: StatsCache,
 }
 
 /// The content hash of bytes.
@@ -107,6 +114,8 @@ impl Coordinator {
             started_at,
             draining: AtomicBool::new(false),
             sepsis: OnceLock::new(),
+            sightings: Sightings::default(),
+            dataset_stats: StatsCache::default(),
         })
     }
 
@@ -139,6 +148,7 @@ impl Coordinator {
     pub async fn claim(&self, req: ClaimRequest) -> StoreResult<Option<ClaimedJob>> {
         let wait = Duration::from_millis(req.wait_ms.min(self.config.max_claim_wait_ms));
         let deadline = tokio::time::Instant::now() + wait;
+        self.sightings.saw(&req.worker_id, self.now());
         let params = ClaimParams {
             worker_id: req.worker_id,
             kinds: req.kinds,
@@ -229,6 +239,57 @@ impl Coordinator {
                 }
             }
         })
+    }
+
+    /// The workers seen in the last `window_ms`: those holding leases or with attempts
+    /// finished in the window (from the store) and those that only claimed (from memory).
+    pub async fn workers(&self, window_ms: i64) -> StoreResult<WorkerList> {
+        let now = self.now();
+        let since = now.saturating_sub(window_ms);
+        let mut workers = self.store.workers(since).await?;
+        for (id, at) in self.sightings.since(since) {
+            match workers.iter_mut().find(|w| w.worker_id == id) {
+                Some(w) => w.last_seen_at = w.last_seen_at.max(at),
+                None => workers.push(WorkerView {
+                    worker_id: id,
+                    last_seen_at: at,
+                    last_heartbeat_at: None,
+                    running: Vec::new(),
+                    attempts_completed: 0,
+                    attempts_failed: 0,
+                    cpu_seconds: 0.0,
+                }),
+            }
+        }
+        workers.sort_by(|a, b| {
+            b.last_seen_at
+                .cmp(&a.last_seen_at)
+                .then(a.worker_id.cmp(&b.worker_id))
+        });
+        Ok(WorkerList { since, workers })
+    }
+
+    /// A dataset's statistics (None when there is no such dataset), computed from its stored
+    /// bytes on a blocking thread and cached.
+    pub async fn dataset_stats(&self, id: ArtifactHash) -> StoreResult<Option<Arc<DatasetStats>>> {
+        if let Some(s) = self.dataset_stats.get(&id) {
+            return Ok(Some(s));
+        }
+        if self.store.get_dataset(id.clone()).await?.is_none() {
+            return Ok(None);
+        }
+        let Some(bytes) = self.store.get_artifact(id.clone()).await? else {
+            return Ok(None);
+        };
+        let stats = tokio::task::spawn_blocking(move || {
+            ope::dataset::Dataset::from_json_slice(&bytes).map(|d| dataset_stats(&d))
+        })
+        .await
+        .map_err(|e| StoreError::Corrupt(format!("dataset statistics task: {e}")))?
+        .map_err(|e| StoreError::Corrupt(format!("stored dataset {id}: {e}")))?;
+        let stats = Arc::new(stats);
+        self.dataset_stats.put(id, stats.clone());
+        Ok(Some(stats))
     }
 
     /// Validates an uploaded dataset (canonical JSON) and stores it under its content hash.

@@ -5,7 +5,8 @@
 //! - [`planner`]: pure functions expanding a study into jobs, the two-stage gate, selection;
 //! - [`report`]: the study report, from what the store recorded;
 //! - [`coordinator`]: the service tying store, clock, config and long-polling together;
-//! - [`api`]: the axum router ([`api::app`]);
+//! - [`views`]: read-only views for the dashboard (dataset statistics, figures, workers);
+//! - [`api`]: the axum router ([`api::app`]) and the dashboard it serves at `/`;
 //! - [`clock`], [`config`], [`backoff`], [`metrics`]: the small pieces they share.
 //!
 //! [`serve`] runs it all until a shutdown signal.
@@ -20,6 +21,7 @@ pub mod planner;
 pub mod report;
 pub mod runtime;
 pub mod store;
+pub mod views;
 
 use std::future::Future;
 use std::future::IntoFuture;

@@ -43,6 +43,9 @@ pub struct DemoArgs {
     /// Replication of the simulated data (the reference's seed blocks).
     #[arg(long, default_value_t = 0)]
     pub run: u32,
+    /// After the report, keep the coordinator (and its dashboard) up until Ctrl-C.
+    #[arg(long)]
+    pub serve: bool,
 }
 
 /// The approximator of the demo's study.
@@ -83,6 +86,22 @@ fn fresh_token() -> String {
     let a = h.finish();
     h.write_u64(a);
     format!("demo-{a:016x}{:016x}", h.finish())
+}
+
+/// Writes the demo's token where only this user can read it (the dashboard's sign-in asks
+/// for it; it is never printed).
+fn write_token(dir: &std::path::Path, token: &str) -> anyhow::Result<PathBuf> {
+    let path = dir.join("dashboard-token");
+    let mut options = std::fs::OpenOptions::new();
+    options.write(true).create(true).truncate(true);
+    #[cfg(unix)]
+    std::os::unix::fs::OpenOptionsExt::mode(&mut options, 0o600);
+    let mut file = options
+        .open(&path)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    std::io::Write::write_all(&mut file, format!("{token}\n").as_bytes())
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(path)
 }
 
 /// Runs `opesel demo`.
@@ -142,6 +161,11 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
             "coordinator: {url}; {} workers × {concurrency} jobs",
             args.workers
         );
+        let token_file = write_token(&dir, &token)?;
+        println!(
+            "dashboard: {url}/ (sign in with the token in {})",
+            token_file.display()
+        );
 
         let mut workers = Vec::new();
         for i in 0..args.workers {
@@ -154,6 +178,10 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
         }
 
         let outcome = drive(&url, &token, args.scale, approximator, args.run, &dir).await;
+        if args.serve && outcome.is_ok() {
+            println!("serving the dashboard at {url}/ until Ctrl-C");
+            let _ = tokio::signal::ctrl_c().await;
+        }
         let _ = stop_tx.send(true);
         for w in workers {
             match w.await {

@@ -123,6 +123,7 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
             "opesel server listening on http://{addr} (db {})",
             args.db.display()
         );
+        tracing::info!("dashboard at http://{addr}/ (sign in with one of the tokens)");
         opesel_server::serve(&args.db, config, listener, shutdown_signal())
             .await
             .with_context(|| format!("coordinator on {}", args.db.display()))?;

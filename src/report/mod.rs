@@ -1,9 +1,7 @@
-//! Presenting a study's report: the plain-text summary, the SVG figures, and the what-if
-//! curves over α both draw on. Pure functions of an `opesel_protocol` report, so the CLI can
-//! render a report fetched from any coordinator.
+//! Presenting a study's report: the plain-text summary here, the SVG figures and the what-if
+//! curves over α from the shared `opesel_figures` crate (the coordinator's dashboard draws the
+//! same figures). Pure functions of an `opesel_protocol` report, so the CLI can render a
+//! report fetched from any coordinator.
 
-pub mod curves;
-#[cfg(test)]
-pub mod sample;
-pub mod svg;
+pub use opesel_figures::{curves, svg};
 pub mod text;

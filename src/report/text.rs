@@ -7,7 +7,7 @@ use std::fmt::Write;
 use opesel_protocol::jobs::JobKind;
 use opesel_protocol::studies::{CandidateReport, Estimator, FqiCandidate, StudyReport};
 
-use super::curves::{stage1_estimator, stage1_order};
+use opesel_figures::curves::{stage1_estimator, stage1_order};
 
 fn hyper(h: &Option<FqiCandidate>) -> String {
     match h {
@@ -206,7 +206,7 @@ pub fn render(report: &StudyReport, stage2: Estimator) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::report::sample::sample_report;
+    use opesel_figures::sample::sample_report;
 
     #[test]
     fn report_names_the_chosen_policy_and_lists_the_kept_first() {

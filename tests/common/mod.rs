@@ -11,6 +11,8 @@ use opesel_protocol::studies::{
 };
 use opesel_protocol::{Approximator, Convention, StudyId};
 
+pub mod processes;
+
 /// The study API over real HTTP.
 pub struct Api {
     pub base: String,

@@ -24,7 +24,7 @@ use crate::coordinator::sha256_hex;
 use crate::metrics::Histogram;
 use crate::report;
 
-fn study_id(s: &str) -> Result<StudyId, ApiError> {
+pub(super) fn study_id(s: &str) -> Result<StudyId, ApiError> {
     s.parse()
         .map_err(|_| ApiError::bad_param("id", format!("{s:?} is not a study id (a UUID)")))
 }
@@ -39,7 +39,7 @@ fn job_id(s: &str) -> Result<JobId, ApiError> {
         })
 }
 
-fn hash(field: &str, s: &str) -> Result<ArtifactHash, ApiError> {
+pub(super) fn hash(field: &str, s: &str) -> Result<ArtifactHash, ApiError> {
     ArtifactHash::parse(s).map_err(|e| ApiError::bad_param(field, e.to_string()))
 }
 
@@ -152,13 +152,8 @@ pub(super) async fn list_studies(
     RawQuery(q): RawQuery,
 ) -> Result<Json<StudyList>, ApiError> {
     let mut limit = 100u32;
-    for pair in q
-        .as_deref()
-        .unwrap_or("")
-        .split('&')
-        .filter(|p| !p.is_empty())
-    {
-        let (k, v) = pair.split_once('=').unwrap_or((pair, ""));
+    let mut offset = 0u32;
+    for (k, v) in query_pairs(q.as_deref()) {
         match k {
             "limit" => {
                 limit = v
@@ -169,12 +164,24 @@ pub(super) async fn list_studies(
                         ApiError::bad_param("limit", "must be an integer in 1..=1000")
                     })?;
             }
+            "offset" => {
+                offset = v
+                    .parse()
+                    .map_err(|_| ApiError::bad_param("offset", "must be a non-negative integer"))?;
+            }
             other => return Err(ApiError::bad_param(other, "unknown query parameter")),
         }
     }
-    Ok(Json(StudyList {
-        studies: c.store.list_studies(limit).await?,
-    }))
+    Ok(Json(c.store.list_studies(limit, offset).await?))
+}
+
+/// The `key=value` pairs of a query string (values are not percent-decoded: every parameter
+/// the API takes is a number).
+pub(super) fn query_pairs(q: Option<&str>) -> impl Iterator<Item = (&str, &str)> {
+    q.unwrap_or("")
+        .split('&')
+        .filter(|p| !p.is_empty())
+        .map(|pair| pair.split_once('=').unwrap_or((pair, "")))
 }
 
 pub(super) async fn get_study(

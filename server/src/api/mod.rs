@@ -16,10 +16,12 @@ use tracing::Instrument;
 use crate::coordinator::Coordinator;
 use crate::metrics::Metrics;
 
+mod dashboard;
 pub mod error;
 pub mod extract;
 mod handlers;
 pub mod openapi;
+mod views;
 
 pub use error::{ApiError, RETRY_AFTER_SECONDS};
 
@@ -59,11 +61,14 @@ fn operations(upload_limit: DefaultBodyLimit) -> Vec<Operation> {
             post(handlers::simulate_dataset),
         ),
         op("get", p::DATASET, true, get(handlers::get_dataset)),
+        op("get", p::DATASET_STATS, true, get(views::dataset_stats)),
         op("post", p::STUDIES, true, post(handlers::create_study)),
         op("get", p::STUDIES, true, get(handlers::list_studies)),
         op("get", p::STUDY, true, get(handlers::get_study)),
         op("get", p::STUDY_REPORT, true, get(handlers::study_report)),
+        op("get", p::STUDY_FIGURES, true, get(views::study_figures)),
         op("post", p::STUDY_CANCEL, true, post(handlers::cancel_study)),
+        op("get", p::WORKERS, true, get(views::workers)),
         op("post", p::JOBS_CLAIM, true, post(handlers::claim)),
         op("get", p::JOB, true, get(handlers::get_job)),
         op("post", p::JOB_HEARTBEAT, true, post(handlers::heartbeat)),
@@ -108,6 +113,7 @@ pub fn app(state: AppState) -> Router {
     let protected =
         protected.route_layer(middleware::from_fn_with_state(state.clone(), require_token));
     open.merge(protected)
+        .merge(dashboard::routes())
         .fallback(no_route)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(state.config.max_body_bytes))

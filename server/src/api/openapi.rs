@@ -6,7 +6,7 @@
 use serde_json::{json, Map, Value};
 use utoipa::OpenApi;
 
-use opesel_protocol::{datasets, error, jobs, studies};
+use opesel_protocol::{datasets, error, jobs, studies, views};
 
 /// Every path the API serves (the router is built from these constants).
 pub mod paths {
@@ -16,14 +16,20 @@ pub mod paths {
     pub const DATASETS_SIMULATE: &str = "/v1/datasets/simulate";
     /// One dataset.
     pub const DATASET: &str = "/v1/datasets/{id}";
+    /// A dataset's statistics.
+    pub const DATASET_STATS: &str = "/v1/datasets/{id}/stats";
     /// Create / list studies.
     pub const STUDIES: &str = "/v1/studies";
     /// One study.
     pub const STUDY: &str = "/v1/studies/{id}";
     /// A study's report.
     pub const STUDY_REPORT: &str = "/v1/studies/{id}/report";
+    /// A study's figures.
+    pub const STUDY_FIGURES: &str = "/v1/studies/{id}/figures";
     /// Cancel a study.
     pub const STUDY_CANCEL: &str = "/v1/studies/{id}/cancel";
+    /// The workers seen recently.
+    pub const WORKERS: &str = "/v1/workers";
     /// Claim a job.
     pub const JOBS_CLAIM: &str = "/v1/jobs/claim";
     /// One job.
@@ -111,6 +117,14 @@ pub const ROUTES: &[RouteDoc] = &[
         true,
     ),
     r(
+        "get",
+        paths::DATASET_STATS,
+        "A dataset's episodes, steps, length histogram, action counts and reward summary",
+        None,
+        "DatasetStats",
+        true,
+    ),
+    r(
         "post",
         paths::STUDIES,
         "Create a study; its jobs are planned at once",
@@ -121,7 +135,7 @@ pub const ROUTES: &[RouteDoc] = &[
     r(
         "get",
         paths::STUDIES,
-        "The newest studies (?limit=1..1000)",
+        "The newest studies with their progress (?limit=1..1000&offset=N)",
         None,
         "StudyList",
         true,
@@ -143,11 +157,27 @@ pub const ROUTES: &[RouteDoc] = &[
         true,
     ),
     r(
+        "get",
+        paths::STUDY_FIGURES,
+        "The report's figures as SVG (score against truth, regret and compute by alpha)",
+        None,
+        "StudyFigures",
+        true,
+    ),
+    r(
         "post",
         paths::STUDY_CANCEL,
         "Cancel a study's unfinished jobs",
         None,
         "StudyStatus",
+        true,
+    ),
+    r(
+        "get",
+        paths::WORKERS,
+        "Workers seen in the last window_ms (default an hour): leases held, attempts, CPU-seconds",
+        None,
+        "WorkerList",
         true,
     ),
     r(
@@ -263,6 +293,9 @@ pub const ROUTES: &[RouteDoc] = &[
     jobs::ReleaseResponse,
     jobs::ArtifactInfo,
     jobs::JobInfo,
+    views::DatasetStats,
+    views::WorkerList,
+    views::StudyFigures,
     error::ErrorBody,
 )))]
 struct ProtocolSchemas;

@@ -21,7 +21,8 @@ use opesel_protocol::jobs::{
     HeartbeatRequest, HeartbeatResponse, JobInfo, JobKind, JobState, ReleaseRequest,
     ReleaseResponse,
 };
-use opesel_protocol::studies::{StudySpec, StudyStatus, StudySummary};
+use opesel_protocol::studies::{StudyList, StudySpec, StudyStatus};
+use opesel_protocol::views::WorkerView;
 use opesel_protocol::{ArtifactHash, JobId, StudyId};
 
 use crate::report::ReportInputs;
@@ -163,8 +164,8 @@ pub trait Store: Send + Sync + 'static {
     fn create_study(&self, spec: StudySpec, now: i64) -> StoreFuture<'_, StudyId>;
     /// A study's status and progress.
     fn study_status(&self, id: StudyId) -> StoreFuture<'_, Option<StudyStatus>>;
-    /// The newest studies.
-    fn list_studies(&self, limit: u32) -> StoreFuture<'_, Vec<StudySummary>>;
+    /// Studies `offset..offset + limit`, newest first, with their progress and the total.
+    fn list_studies(&self, limit: u32, offset: u32) -> StoreFuture<'_, StudyList>;
     /// Everything the report is computed from.
     fn report_inputs(&self, id: StudyId) -> StoreFuture<'_, Option<ReportInputs>>;
     /// Cancels a study's unfinished jobs; false when there is no such study.
@@ -210,6 +211,9 @@ pub trait Store: Send + Sync + 'static {
     fn job_info(&self, job: JobId) -> StoreFuture<'_, Option<JobInfo>>;
     /// Number of jobs in each state.
     fn job_counts(&self) -> StoreFuture<'_, Vec<(JobState, u64)>>;
+    /// Workers holding a lease now or with an attempt finished at or after `since`, most
+    /// recently seen first.
+    fn workers(&self, since: i64) -> StoreFuture<'_, Vec<WorkerView>>;
 
     /// Lets queued writes commit, then closes every connection (at shutdown, so the next
     /// start finds a checkpointed file). Later calls fail.

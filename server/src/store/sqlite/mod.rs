@@ -43,7 +43,8 @@ use opesel_protocol::jobs::{
     ArtifactInfo, ClaimedJob, CompleteRequest, CompleteResponse, FailRequest, FailResponse,
     HeartbeatRequest, HeartbeatResponse, JobInfo, JobState, ReleaseRequest, ReleaseResponse,
 };
-use opesel_protocol::studies::{StudySpec, StudyStatus, StudySummary};
+use opesel_protocol::studies::{StudyList, StudySpec, StudyStatus};
+use opesel_protocol::views::WorkerView;
 use opesel_protocol::{ArtifactHash, JobId, StudyId};
 
 use super::{
@@ -57,6 +58,7 @@ use crate::report::ReportInputs;
 mod artifacts;
 mod jobs;
 mod studies;
+mod views;
 mod writer;
 
 pub(crate) use writer::WriteCtx;
@@ -251,8 +253,10 @@ impl Store for SqliteStore {
         Box::pin(async move { self.observe(studies::study_status(&self.reader, id).await) })
     }
 
-    fn list_studies(&self, limit: u32) -> StoreFuture<'_, Vec<StudySummary>> {
-        Box::pin(async move { self.observe(studies::list_studies(&self.reader, limit).await) })
+    fn list_studies(&self, limit: u32, offset: u32) -> StoreFuture<'_, StudyList> {
+        Box::pin(
+            async move { self.observe(views::list_studies(&self.reader, limit, offset).await) },
+        )
     }
 
     fn report_inputs(&self, id: StudyId) -> StoreFuture<'_, Option<ReportInputs>> {
@@ -399,6 +403,10 @@ impl Store for SqliteStore {
 
     fn job_counts(&self) -> StoreFuture<'_, Vec<(JobState, u64)>> {
         Box::pin(async move { self.observe(jobs::job_counts(&self.reader).await) })
+    }
+
+    fn workers(&self, since: i64) -> StoreFuture<'_, Vec<WorkerView>> {
+        Box::pin(async move { self.observe(views::workers(&self.reader, since).await) })
     }
 
     fn close(&self) -> StoreFuture<'_, ()> {

@@ -15,7 +15,7 @@ use opesel_protocol::datasets::DatasetOrigin;
 use opesel_protocol::jobs::{JobKind, JobResult, JobSpec, JobState};
 use opesel_protocol::studies::{
     CandidateSource, ChosenPolicy, Estimator, FqiCandidate, GateDecision, Stage, StageProgress,
-    StudySpec, StudyState, StudyStatus, StudySummary,
+    StudySpec, StudyState, StudyStatus,
 };
 use opesel_protocol::{Approximator, ArtifactHash, StudyId};
 
@@ -1117,34 +1117,6 @@ pub(super) async fn study_status(
         finished_at: r.try_get("finished_at")?,
         spec: from_json("study spec", &r.try_get::<String, _>("spec")?)?,
     }))
-}
-
-pub(super) async fn list_studies(
-    reader: &SqlitePool,
-    limit: u32,
-) -> StoreResult<Vec<StudySummary>> {
-    // Read pool; newest first.
-    let rows = sqlx::query(
-        "SELECT id, name, state, n_candidates, created_at FROM studies
-         ORDER BY created_at DESC, id LIMIT ?1",
-    )
-    .bind(limit as i64)
-    .fetch_all(reader)
-    .await?;
-    rows.iter()
-        .map(|r| {
-            Ok(StudySummary {
-                id: r
-                    .try_get::<String, _>("id")?
-                    .parse()
-                    .map_err(|e| StoreError::Corrupt(format!("study id: {e}")))?,
-                name: r.try_get("name")?,
-                state: parse_study_state(&r.try_get::<String, _>("state")?)?,
-                candidates: r.try_get::<i64, _>("n_candidates")? as u32,
-                created_at: r.try_get("created_at")?,
-            })
-        })
-        .collect()
 }
 
 pub(super) async fn report_inputs(

@@ -93,7 +93,7 @@ pub fn stage1_cpu_seconds(report: &StudyReport) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::report::sample::sample_report;
+    use crate::sample::sample_report;
 
     #[test]
     fn regret_curve_follows_the_stage1_order_and_ends_at_the_chosen_policy() {

@@ -13,7 +13,7 @@ use std::fmt::Write;
 
 use opesel_protocol::studies::{Estimator, StudyReport};
 
-use super::curves::{cost_by_alpha, regret_by_alpha, stage1_cpu_seconds};
+use crate::curves::{cost_by_alpha, regret_by_alpha, stage1_cpu_seconds};
 
 /// One figure ready to be written to a file.
 #[derive(Debug, Clone)]
@@ -363,7 +363,7 @@ pub fn regret_vs_alpha(report: &StudyReport, stage2: Estimator) -> Option<String
     let stage1 = report
         .gate
         .as_ref()
-        .map(|g| super::curves::stage1_estimator(g.stage1).as_str())
+        .map(|g| crate::curves::stage1_estimator(g.stage1).as_str())
         .unwrap_or("stage 1");
     panel.frame(
         &format!("Regret of {stage1} → {} by α", stage2.as_str()),
@@ -441,7 +441,7 @@ pub fn cost_vs_alpha(report: &StudyReport) -> Option<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::report::sample::sample_report;
+    use crate::sample::sample_report;
 
     fn panels(svg: &str) -> Vec<(String, usize, usize)> {
         let doc = roxmltree::Document::parse(svg).expect("well-formed XML");
