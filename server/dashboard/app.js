@@ -637,6 +637,13 @@
         h('td', { class: 'n', text: int(r.positive) }), h('td', { class: 'n', text: int(r.negative) }))], { id });
   }
 
+  function behaviour(b) {
+    if (!b || !b.type) return String(b);
+    if (b.epsilon !== undefined) return b.type.replace(/_/g, '-') + ' \u03b5 = ' + b.epsilon;
+    if (b.action !== undefined) return b.type + ' action ' + b.action;
+    return b.type;
+  }
+
   async function datasetPage(id) {
     setTitle('Dataset');
     const info = await api('/v1/datasets/' + encodeURIComponent(id));
@@ -644,7 +651,7 @@
     setTitle('Dataset ' + short(info.id));
     const o = info.origin || {};
     const origin = o.type === 'simulated' && o.request
-      ? 'simulated (' + JSON.stringify(o.request.behavior) + ' behaviour, seed ' + o.request.seed + ', ' + o.request.convention + ')'
+      ? 'simulated (' + behaviour(o.request.behavior) + ' behaviour, seed ' + o.request.seed + ', ' + o.request.convention + ' convention)'
       : o.type || '—';
     const lengths = stats.length_histogram.map((b) => ({ label: b.lo === b.hi ? String(b.lo) : b.lo + '\u2013' + b.hi, value: b.count }));
     const actions = stats.action_counts.map((n, a) => ({ label: String(a), value: n }));

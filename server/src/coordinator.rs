@@ -9,10 +9,12 @@ use std::time::Duration;
 use sha2::{Digest, Sha256};
 use tokio::sync::{watch, Notify};
 
+use ope::policy::{CandidateArtifact, ProblemShape};
 use opesel_protocol::datasets::{DatasetInfo, DatasetOrigin, SimBehavior, SimulateRequest};
 use opesel_protocol::jobs::{ClaimRequest, ClaimedJob};
+use opesel_protocol::studies::{BehaviorSource, CandidateSource, StudySpec};
 use opesel_protocol::views::{DatasetStats, WorkerList, WorkerView};
-use opesel_protocol::{ArtifactHash, Convention};
+use opesel_protocol::{Approximator, ArtifactHash, Convention, StudyId};
 
 use crate::clock::Clock;
 use crate::config::Config;
@@ -378,6 +380,75 @@ impl Coordinator {
         let (dataset, bytes) = generated.map_err(|e| invalid("behavior", e.to_string()))?;
         self.store_dataset(&dataset, bytes, DatasetOrigin::Simulated { request: req })
             .await
+    }
+
+    /// Checks what a study needs of its datasets' contents (the store checks references),
+    /// then creates it. Only a logged-behaviour study reads a dataset here: every step with an
+    /// action of its validation data must carry a propensity, or the study is refused with a
+    /// 422 naming `behavior` and the first step without one.
+    pub async fn create_study(&self, spec: StudySpec) -> StoreResult<StudyId> {
+        // The spec's own rules first (the store plans it again inside its transaction), so a
+        // bad spec is reported as such before any content is read.
+        crate::planner::plan(&spec).map_err(|e| StoreError::invalid(e.field, e.message))?;
+        self.check_uploaded_policies(&spec).await?;
+        if spec.behavior == BehaviorSource::Logged {
+            let id = spec.validation_dataset.clone();
+            // A missing dataset is reported by the store, with its field.
+            if let Some(bytes) = self.store.get_artifact(id.clone()).await? {
+                let checked = tokio::task::spawn_blocking(move || {
+                    ope::dataset::Dataset::from_json_slice(&bytes)
+                        .and_then(|d| d.transition_propensities().map(|_| ()))
+                })
+                .await
+                .map_err(|e| StoreError::Corrupt(format!("propensity check failed: {e}")))?;
+                if let Err(e) = checked {
+                    let place = e.field().map(|f| format!(" at {f}")).unwrap_or_default();
+                    return Err(StoreError::invalid(
+                        "behavior",
+                        format!("validation dataset {id}{place}: {e}"),
+                    ));
+                }
+            }
+        }
+        self.store.create_study(spec, self.now()).await
+    }
+
+    /// Decodes every uploaded candidate and checks it fits the validation dataset, so that a
+    /// policy no worker could run is refused now (422 naming `candidates.policies[i].policy`,
+    /// the policy and the problem) instead of failing a job later. Missing datasets and
+    /// artifacts are left to the store, which names them.
+    async fn check_uploaded_policies(&self, spec: &StudySpec) -> StoreResult<()> {
+        let CandidateSource::Uploaded { policies } = &spec.candidates else {
+            return Ok(());
+        };
+        let Some(data) = self
+            .store
+            .get_dataset(spec.validation_dataset.clone())
+            .await?
+        else {
+            return Ok(());
+        };
+        let problem = ProblemShape {
+            n_actions: data.n_actions as usize,
+            feature_dim: data.feature_dim as usize,
+            n_states: data.n_states.map(|n| n as usize),
+        };
+        let tabular = spec.approximator == Approximator::Tabular;
+        for (i, p) in policies.iter().enumerate() {
+            let Some(bytes) = self.store.get_artifact(p.policy.clone()).await? else {
+                continue;
+            };
+            if let Err(problem) = CandidateArtifact::decode(tabular, &bytes, problem) {
+                return Err(StoreError::invalid(
+                    format!("candidates.policies[{i}].policy"),
+                    format!(
+                        "policy {:?} ({}) does not fit validation dataset {}: {problem}",
+                        p.name, p.policy, spec.validation_dataset
+                    ),
+                ));
+            }
+        }
+        Ok(())
     }
 
     async fn store_dataset(

@@ -158,6 +158,7 @@ mod tests {
             state: None,
             action,
             reward,
+            propensity: None,
         }
     }
 
@@ -169,6 +170,7 @@ mod tests {
             n_actions: 3,
             gamma: 0.9,
             n_states: None,
+            feature_names: vec![],
             episodes: vec![
                 Episode {
                     id: 0,
@@ -215,6 +217,7 @@ mod tests {
             n_actions: 1,
             gamma: 0.9,
             n_states: None,
+            feature_names: vec![],
             episodes: vec![],
         };
         let stats = Arc::new(dataset_stats(&d));
