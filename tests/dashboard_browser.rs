@@ -173,8 +173,21 @@ impl Browser {
         }
     }
 
+    /// The text of the element matching `css`, read again when the page redrew it between
+    /// finding and reading (live pages replace their sections as they poll).
     async fn text(&self, css: &str) -> String {
-        self.wait_for(css).await.text().await.unwrap()
+        let mut tries = 0;
+        loop {
+            match self.wait_for(css).await.text().await {
+                Ok(t) => return t,
+                Err(e) if tries < 10 => {
+                    tries += 1;
+                    let _ = e;
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                }
+                Err(e) => panic!("cannot read {css}: {e}"),
+            }
+        }
     }
 
     async fn js(&self, script: &str) -> Value {
