@@ -1,9 +1,10 @@
 //! The coordinator service: the store plus the clock, configuration, counters and the
 //! wake-up signal for long-polling claimers. Handlers call into this; it owns no HTTP.
 
+use std::collections::HashMap;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, OnceLock};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Duration;
 
 use sha2::{Digest, Sha256};
@@ -12,7 +13,7 @@ use tokio::sync::{watch, Notify};
 use ope::policy::{CandidateArtifact, ProblemShape};
 use opesel_protocol::datasets::{DatasetInfo, DatasetOrigin, SimBehavior, SimulateRequest};
 use opesel_protocol::jobs::{ClaimRequest, ClaimedJob};
-use opesel_protocol::studies::{BehaviorSource, CandidateSource, StudySpec};
+use opesel_protocol::studies::{BehaviorSource, CandidateSource, Estimator, Stage1, StudySpec};
 use opesel_protocol::views::{DatasetStats, WorkerList, WorkerView};
 use opesel_protocol::{Approximator, ArtifactHash, Convention, StudyId};
 
@@ -75,6 +76,8 @@ pub struct Coordinator {
     sightings: Sightings,
     /// Statistics of the datasets looked at last.
     dataset_stats: StatsCache,
+    /// Mean discounted return of each dataset a report has asked about.
+    behavior_values: Mutex<HashMap<ArtifactHash, f64>>,
 }
 
 /// The content hash of bytes.
@@ -118,6 +121,7 @@ impl Coordinator {
             sepsis: OnceLock::new(),
             sightings: Sightings::default(),
             dataset_stats: StatsCache::default(),
+            behavior_values: Mutex::new(HashMap::new()),
         })
     }
 
@@ -393,24 +397,67 @@ impl Coordinator {
         self.check_uploaded_policies(&spec).await?;
         if spec.behavior == BehaviorSource::Logged {
             let id = spec.validation_dataset.clone();
+            let table = match &spec.behavior_table {
+                None => None,
+                Some(t) => Some(self.store.get_artifact(t.clone()).await?.ok_or_else(|| {
+                    StoreError::invalid("behavior_table", format!("artifact {t} was not uploaded"))
+                })?),
+            };
             // A missing dataset is reported by the store, with its field.
             if let Some(bytes) = self.store.get_artifact(id.clone()).await? {
                 let checked = tokio::task::spawn_blocking(move || {
-                    ope::dataset::Dataset::from_json_slice(&bytes)
-                        .and_then(|d| d.transition_propensities().map(|_| ()))
+                    let data = ope::dataset::Dataset::from_json_slice(&bytes)
+                        .map_err(|e| ("behavior", e.to_string()))?;
+                    match table {
+                        Some(t) => ope::policy::ActionTable::behaviour_of(&t, &data)
+                            .map(|_| ())
+                            .map_err(|m| ("behavior_table", m)),
+                        None => data.transition_propensities().map(|_| ()).map_err(|e| {
+                            let place = e.field().map(|f| format!(" at {f}")).unwrap_or_default();
+                            ("behavior", format!("{place}: {e}"))
+                        }),
+                    }
                 })
                 .await
                 .map_err(|e| StoreError::Corrupt(format!("propensity check failed: {e}")))?;
-                if let Err(e) = checked {
-                    let place = e.field().map(|f| format!(" at {f}")).unwrap_or_default();
+                if let Err((field, message)) = checked {
                     return Err(StoreError::invalid(
-                        "behavior",
-                        format!("validation dataset {id}{place}: {e}"),
+                        field,
+                        format!("validation dataset {id}{message}"),
                     ));
                 }
             }
         }
         self.store.create_study(spec, self.now()).await
+    }
+
+    /// The mean discounted return of a stored dataset's episodes (the behaviour policy's own
+    /// value), computed once per dataset and remembered: datasets never change.
+    pub async fn behavior_value(&self, id: &ArtifactHash) -> StoreResult<Option<f64>> {
+        if let Some(v) = self.lock_values().get(id) {
+            return Ok(Some(*v));
+        }
+        let Some(bytes) = self.store.get_artifact(id.clone()).await? else {
+            return Ok(None);
+        };
+        let value = tokio::task::spawn_blocking(move || {
+            ope::dataset::Dataset::from_json_slice(&bytes)
+                .ok()
+                .map(|d| d.mean_discounted_return())
+        })
+        .await
+        .map_err(|e| StoreError::Corrupt(format!("behaviour value task failed: {e}")))?;
+        if let Some(v) = value {
+            self.lock_values().insert(id.clone(), v);
+        }
+        Ok(value)
+    }
+
+    fn lock_values(&self) -> std::sync::MutexGuard<'_, HashMap<ArtifactHash, f64>> {
+        // A poisoned cache only holds finished values: keep using it.
+        self.behavior_values
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
     /// Decodes every uploaded candidate and checks it fits the validation dataset, so that a
@@ -432,20 +479,46 @@ impl Coordinator {
             n_actions: data.n_actions as usize,
             feature_dim: data.feature_dim as usize,
             n_states: data.n_states.map(|n| n as usize),
+            n_steps: Some(data.steps as usize),
         };
+        let sel = &spec.selection;
+        let uses_am = sel.stage1 == Stage1::Am || sel.extra_estimators.contains(&Estimator::Am);
         let tabular = spec.approximator == Approximator::Tabular;
         for (i, p) in policies.iter().enumerate() {
             let Some(bytes) = self.store.get_artifact(p.policy.clone()).await? else {
                 continue;
             };
-            if let Err(problem) = CandidateArtifact::decode(tabular, &bytes, problem) {
-                return Err(StoreError::invalid(
+            let refuse = |problem: String| {
+                StoreError::invalid(
                     format!("candidates.policies[{i}].policy"),
                     format!(
                         "policy {:?} ({}) does not fit validation dataset {}: {problem}",
                         p.name, p.policy, spec.validation_dataset
                     ),
-                ));
+                )
+            };
+            match CandidateArtifact::decode(tabular, &bytes, problem) {
+                Err(problem) => return Err(refuse(problem)),
+                Ok(CandidateArtifact::Table(_)) => {
+                    let why = if tabular {
+                        Some("action tables are scored by the neural estimators (approximator: neural)")
+                    } else if uses_am {
+                        Some(
+                            "AM rolls a policy out in its fitted model, reaching states an \
+                             action table does not cover: score tables with WIS, FQE and WDR",
+                        )
+                    } else if spec.convention != Convention::Native {
+                        Some("action tables need the native convention")
+                    } else if spec.ground_truth {
+                        Some("ground truth evaluates policies on every simulator state, which an action table does not cover")
+                    } else {
+                        None
+                    };
+                    if let Some(why) = why {
+                        return Err(refuse(why.to_owned()));
+                    }
+                }
+                Ok(_) => {}
             }
         }
         Ok(())

@@ -204,7 +204,12 @@ class StudySpec:
     networks: NetworkSettings = field(default_factory=NetworkSettings)
     seed: int = 0
     max_attempts: Optional[int] = None
+    #: ``logged``: the validation dataset's per-step propensities in the importance ratios
+    #: (every step with an action needs one); ``fitted``: a behaviour model fitted on it.
     behavior: BehaviorSource = "fitted"
+    #: With ``behavior="logged"``: the artifact hash of the behaviour policy's action table
+    #: (one row per validation step), used instead of the per-step propensities.
+    behavior_table: Optional[str] = None
     SCHEMA: ClassVar[str] = "StudySpec"
 
 
@@ -360,7 +365,9 @@ class StudyReport:
     chosen_regret: Optional[float]
     estimators: List[EstimatorMetrics]
     compute: ComputeReport
+    #: Which behaviour policy the ratio estimators used (the spec's ``behavior``).
     behavior: BehaviorSource = "fitted"
+    behavior_value: Optional[float] = None
     SCHEMA: ClassVar[str] = "StudyReport"
 
 
