@@ -4,11 +4,16 @@
 mod helpers;
 
 mod byo;
+mod connections;
 mod dag;
 mod inputs;
 mod leases;
 mod load;
 mod logs;
 mod maintenance;
+mod refusals;
 mod restart;
+mod roles;
 mod shutdown;
+mod simulate;
+mod storage;
