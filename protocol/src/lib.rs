@@ -21,6 +21,7 @@
 //! - [`datasets`]: dataset upload and simulation requests and the dataset summary;
 //! - [`uncertainty`]: bootstrap settings, score intervals and diagnostics, selection and gate
 //!   rules.
+//! - [`views`]: read-only views for the dashboard (dataset statistics, workers, figures).
 //!
 //! # Endpoints (all JSON, all but health under a bearer token)
 //!
@@ -29,11 +30,14 @@
 //! | `POST /v1/datasets` | canonical dataset JSON (`ope::dataset::Dataset`) | [`datasets::DatasetInfo`] |
 //! | `POST /v1/datasets/simulate` | [`datasets::SimulateRequest`] | [`datasets::DatasetInfo`] |
 //! | `GET /v1/datasets/{id}` | | [`datasets::DatasetInfo`] |
+//! | `GET /v1/datasets/{id}/stats` | | [`views::DatasetStats`] |
 //! | `POST /v1/studies` | [`studies::StudySpec`] | [`studies::StudyStatus`] (201) |
-//! | `GET /v1/studies` | | [`studies::StudyList`] |
+//! | `GET /v1/studies` | `?limit=&offset=` | [`studies::StudyList`] |
 //! | `GET /v1/studies/{id}` | | [`studies::StudyStatus`] |
 //! | `GET /v1/studies/{id}/report` | | [`studies::StudyReport`] |
+//! | `GET /v1/studies/{id}/figures` | | [`views::StudyFigures`] |
 //! | `POST /v1/studies/{id}/cancel` | | [`studies::StudyStatus`] |
+//! | `GET /v1/workers` | `?window_ms=` | [`views::WorkerList`] |
 //! | `POST /v1/jobs/claim` | [`jobs::ClaimRequest`] | [`jobs::ClaimResponse`] |
 //! | `POST /v1/jobs/{id}/heartbeat` | [`jobs::HeartbeatRequest`] | [`jobs::HeartbeatResponse`] |
 //! | `POST /v1/jobs/{id}/complete` | [`jobs::CompleteRequest`] | [`jobs::CompleteResponse`] |
@@ -51,6 +55,7 @@ pub mod jobs;
 pub mod networks;
 pub mod studies;
 pub mod uncertainty;
+pub mod views;
 
 pub use error::{ErrorBody, ErrorDetail};
 pub use ids::{ArtifactHash, JobId, StudyId};

@@ -18,10 +18,12 @@ use crate::metrics::Metrics;
 use auth::{Access, Roles, Tokens};
 
 pub mod auth;
+mod dashboard;
 pub mod error;
 pub mod extract;
 mod handlers;
 pub mod openapi;
+mod views;
 
 pub use error::{ApiError, RETRY_AFTER_SECONDS};
 
@@ -62,16 +64,19 @@ fn operations(upload_limit: DefaultBodyLimit) -> Vec<Operation> {
             post(handlers::simulate_dataset),
         ),
         op("get", p::DATASET, Any, get(handlers::get_dataset)),
+        op("get", p::DATASET_STATS, Client, get(views::dataset_stats)),
         op("post", p::STUDIES, Client, post(handlers::create_study)),
         op("get", p::STUDIES, Client, get(handlers::list_studies)),
         op("get", p::STUDY, Client, get(handlers::get_study)),
         op("get", p::STUDY_REPORT, Client, get(handlers::study_report)),
+        op("get", p::STUDY_FIGURES, Client, get(views::study_figures)),
         op(
             "post",
             p::STUDY_CANCEL,
             Client,
             post(handlers::cancel_study),
         ),
+        op("get", p::WORKERS, Client, get(views::workers)),
         op("post", p::JOBS_CLAIM, Worker, post(handlers::claim)),
         op("get", p::JOB, Any, get(handlers::get_job)),
         op("post", p::JOB_HEARTBEAT, Worker, post(handlers::heartbeat)),
@@ -126,7 +131,8 @@ pub fn app(state: AppState) -> Router {
         };
         open = open.route(o.path, handler);
     }
-    open.fallback(no_route)
+    open.merge(dashboard::routes())
+        .fallback(no_route)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(state.config.max_body_bytes))
         .layer(middleware::from_fn_with_state(state.clone(), request_id))

@@ -308,6 +308,9 @@ class StudySummary:
     state: StudyState
     candidates: int
     created_at: int
+    jobs_total: Optional[int]
+    jobs_completed: Optional[int]
+    chosen: Optional[ChosenPolicy]
     SCHEMA: ClassVar[str] = "StudySummary"
 
 
@@ -316,6 +319,7 @@ class StudyList:
     """``GET /v1/studies``, newest first."""
 
     studies: List[StudySummary]
+    total: Optional[int]
     SCHEMA: ClassVar[str] = "StudyList"
 
 
