@@ -16,6 +16,7 @@ pub mod clock;
 pub mod config;
 pub mod coordinator;
 pub mod dblock;
+pub mod dburl;
 pub mod listen;
 pub mod metrics;
 pub mod planner;
