@@ -175,6 +175,7 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
             "opesel server listening on http://{addr} (db {})",
             args.db.display()
         );
+        tracing::info!("dashboard at http://{addr}/ (sign in with one of the tokens)");
         opened
             .serve(listener, shutdown)
             .await
