@@ -27,6 +27,8 @@ use common::{sim, tabular_spec, Api};
 use opesel_protocol::studies::{Stage1, StudyState};
 
 const TOKEN: &str = "dashboard-browser-token";
+const ENTER: char = '\u{e007}';
+const ESCAPE: char = '\u{e00c}';
 const CHROMIUM_FLAGS: &[&str] = &[
     "--headless",
     "--no-sandbox",
@@ -244,6 +246,67 @@ impl Browser {
             "console errors on the {page} page: {bad:#?}"
         );
     }
+
+    /// Everything checked on every page: a clean console (but for `expected` failed loads),
+    /// no request to another origin, a name for every control a keyboard can reach, and
+    /// nothing wider than the window.
+    async fn check_page(&self, page: &str, expected: &[&str]) {
+        self.assert_clean_console(page, expected).await;
+        let foreign = self
+            .js(
+                "return performance.getEntriesByType('resource').map(e => e.name)\
+                 .filter(n => !n.startsWith(location.origin + '/'));",
+            )
+            .await;
+        assert_eq!(
+            foreign,
+            json!([]),
+            "third-party requests on the {page} page"
+        );
+        let unnamed = self
+            .js("const named = (el) => [el.getAttribute('aria-label'), \
+                   (el.getAttribute('aria-labelledby') || '').split(/\\s+/).filter(Boolean)\
+                     .map(i => (document.getElementById(i) || {}).textContent || '').join(' '), \
+                   el.labels ? Array.from(el.labels).map(l => l.textContent).join(' ') : '', \
+                   el.textContent, el.getAttribute('title')].some(x => x && x.trim()); \
+                 return Array.from(document.querySelectorAll(\
+                   'a[href], button, input, select, textarea, summary, [tabindex]:not([tabindex=\"-1\"])'))\
+                   .filter(el => !el.closest('[hidden]') && !el.closest('dialog:not([open])'))\
+                   .filter(el => !named(el)).map(el => el.outerHTML.slice(0, 160));")
+            .await;
+        assert_eq!(
+            unnamed,
+            json!([]),
+            "controls without a name on the {page} page"
+        );
+        let overflow = self
+            .js("return document.documentElement.scrollWidth - document.documentElement.clientWidth")
+            .await;
+        assert!(
+            overflow.as_i64().unwrap_or(1) <= 0,
+            "the {page} page is wider than the window by {overflow} px"
+        );
+    }
+
+    /// When the page (since it was opened) started each request to `path`, in ms.
+    async fn request_times(&self, path: &str) -> Vec<f64> {
+        let v = self
+            .js(&format!(
+                "return performance.getEntriesByType('resource')\
+                 .filter(e => e.name === location.origin + {path:?}).map(e => e.startTime);"
+            ))
+            .await;
+        serde_json::from_value(v).expect("request times")
+    }
+}
+
+/// Fails unless consecutive requests were at least a second apart (a little timer slack).
+fn assert_at_most_once_a_second(what: &str, times: &[f64]) {
+    let gaps: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
+    assert!(
+        gaps.iter().all(|g| *g >= 990.0),
+        "{what} was requested more than once a second: gaps {gaps:?} ms"
+    );
 }
 
 /// Rows of the ranking table as the page shows them: candidate and the text of each cell.
@@ -267,7 +330,8 @@ async fn the_dashboard_in_headless_chromium() {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
-    let (_server, url) = start_server(&dir.path().join("opesel.db"), TOKEN);
+    let log = dir.path().join("server.log");
+    let (_server, url) = start_server(&dir.path().join("opesel.db"), TOKEN, &log);
     let api = Api::new(&url, TOKEN);
     let train = api.simulate(&sim(300, 1)).await.unwrap();
     let val = api.simulate(&sim(300, 2)).await.unwrap();
@@ -302,7 +366,7 @@ async fn the_dashboard_in_headless_chromium() {
         true
     );
     b.screenshot("sign-in-rejected").await;
-    b.assert_clean_console("rejected sign-in", &["401"]).await;
+    b.check_page("rejected sign-in", &["401"]).await;
 
     // The right token, typed and submitted from the keyboard: the studies list.
     let input = b.wait_for("#token").await;
@@ -317,7 +381,7 @@ async fn the_dashboard_in_headless_chromium() {
         .await;
     assert_eq!(stored, true, "the token is kept for the tab only");
     b.screenshot("studies").await;
-    b.assert_clean_console("studies", &[]).await;
+    b.check_page("studies", &[]).await;
 
     // The study page, with the workers started only now so progress is seen advancing: the
     // first takes the training and stage-1 jobs only, so the study stops part way (the page
@@ -407,7 +471,7 @@ async fn the_dashboard_in_headless_chromium() {
     // Sorting by true rank (a button in the header, so the keyboard can use it too).
     b.wait_for("#ranking button[data-key=\"true_rank\"]")
         .await
-        .click()
+        .send_keys(&ENTER.to_string())
         .await
         .unwrap();
     let by_rank = ranking_rows(&b).await;
@@ -431,48 +495,186 @@ async fn the_dashboard_in_headless_chromium() {
         .await;
     assert!(points.as_u64().unwrap_or(0) >= 10, "points drawn: {points}");
     b.screenshot("study").await;
-    b.assert_clean_console("study", &[]).await;
+    b.check_page("study", &[]).await;
+    // The page polled the study at most once a second, and its report no more often.
+    let status_path = format!("/v1/studies/{}", study.id);
+    let polls = b.request_times(&status_path).await;
+    assert!(polls.len() >= 3, "the page polled the study: {polls:?}");
+    assert_at_most_once_a_second("the study's status", &polls);
+    let reports = b.request_times(&format!("{status_path}/report")).await;
+    assert!(
+        reports.len() >= 2,
+        "the report was read again as jobs finished"
+    );
+    assert_at_most_once_a_second("the study's report", &reports);
 
-    // The validation dataset.
+    // The validation dataset: its counts, histogram and reward summary as the API has them.
     b.goto(&format!("/datasets/{}", val.id)).await;
+    let stats = api
+        .get_json(&format!("/v1/datasets/{}/stats", val.id))
+        .await
+        .unwrap();
     let count = |s: String| s.replace(',', "").parse::<u64>().expect("a count");
     assert_eq!(count(b.text("#episodes").await), val.episodes);
     assert_eq!(count(b.text("#steps").await), val.steps);
     let actions = b
-        .js("return document.querySelectorAll('#actions tbody tr').length")
+        .js(
+            "return Array.from(document.querySelectorAll('#actions tbody tr'))\
+             .map(tr => Number(tr.cells[1].textContent.replace(/,/g, '')));",
+        )
         .await;
-    assert_eq!(actions, val.n_actions);
-    b.wait_for("#step-reward").await;
+    assert_eq!(actions, stats["action_counts"]);
+    let lengths = b
+        .js(
+            "return Array.from(document.querySelectorAll('#lengths tbody tr'))\
+             .map(tr => Number(tr.cells[1].textContent.replace(/,/g, '')));",
+        )
+        .await;
+    let bins: Vec<u64> = serde_json::from_value(lengths).unwrap();
+    let histogram = stats["length_histogram"].as_array().unwrap();
+    assert_eq!(bins.len(), histogram.len());
+    assert_eq!(bins.iter().sum::<u64>(), val.episodes);
+    let reward = b.text("#step-reward tbody tr").await;
+    let r = &stats["step_reward"];
+    let want = [
+        count_text(r["count"].as_u64().unwrap()),
+        fixed4(r["mean"].as_f64()),
+        fixed4(r["min"].as_f64()),
+        fixed4(r["max"].as_f64()),
+    ];
+    let cells: Vec<&str> = reward.split_whitespace().collect();
+    assert_eq!(
+        &cells[..4],
+        &want.iter().map(String::as_str).collect::<Vec<_>>()[..]
+    );
+    assert_eq!(
+        b.js("return document.querySelectorAll('svg.chart rect.bar').length")
+            .await,
+        json!(histogram.len() + stats["action_counts"].as_array().unwrap().len()),
+        "a bar per length bin and per action"
+    );
     b.screenshot("dataset").await;
-    b.assert_clean_console("dataset", &[]).await;
+    b.check_page("dataset", &[]).await;
 
-    // The workers page names the worker and what its attempts cost.
+    // A second study (no worker left to run it), one of its jobs held by a lease the test
+    // takes, so the workers page has something running to show.
+    drop(_first);
+    drop(_second);
+    let second = api.submit(&spec).await.unwrap();
+    let claim = api
+        .post_json("/v1/jobs/claim", &json!({ "worker_id": "held-by-test" }))
+        .await
+        .unwrap();
+    let held = &claim["job"];
+    assert!(held["job_id"].is_i64(), "a job to hold: {claim}");
+
+    // The workers page: what each runs, its CPU-seconds and last heartbeat.
     b.goto("/workers").await;
     let row = b.text("#workers tr[data-worker=\"browser-worker\"]").await;
-    assert!(row.contains("browser-worker"), "{row}");
     let cpu: f64 = b
         .text("#workers tr[data-worker=\"browser-worker\"] td:nth-of-type(2)")
         .await
         .parse()
         .expect("CPU-seconds");
+    let workers = api.get_json("/v1/workers").await.unwrap();
+    let listed = workers["workers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|w| w["worker_id"] == "browser-worker")
+        .expect("browser-worker in /v1/workers");
     assert!(cpu > 0.0, "{row}");
-    b.screenshot("workers").await;
-    b.assert_clean_console("workers", &[]).await;
-
-    // A second study (no worker left to run it), cancelled through the confirmation dialog.
-    drop(_first);
-    drop(_second);
-    let second = api.submit(&spec).await.unwrap();
-    b.goto(&format!("/studies/{}", second.id)).await;
-    b.wait_for("#cancel").await.click().await.unwrap();
     assert_eq!(
-        b.js("return document.getElementById('cancel-dialog').open")
-            .await,
-        true
+        format!("{:.3}", listed["cpu_seconds"].as_f64().unwrap()),
+        format!("{cpu:.3}")
     );
+    let running = b
+        .text("#workers tr[data-worker=\"held-by-test\"] td:nth-of-type(1)")
+        .await;
+    let kind = held["kind"].as_str().unwrap();
+    assert!(
+        running.contains(kind) && running.contains(&format!("job {}", held["job_id"])),
+        "{running}"
+    );
+    let heartbeat = b
+        .text("#workers tr[data-worker=\"held-by-test\"] td:nth-of-type(4)")
+        .await;
+    assert!(heartbeat.ends_with("s ago"), "{heartbeat}");
+    // A job of a study links to it (jobs shared by studies name none).
+    if let Some(of) = held["study_id"].as_str() {
+        assert_eq!(of, second.id.to_string(), "study 1 has no job left");
+        let link = b
+            .wait_for("#workers tr[data-worker=\"held-by-test\"] a")
+            .await;
+        assert_eq!(
+            link.attr("href").await.unwrap(),
+            Some(format!("/studies/{of}"))
+        );
+    }
+    b.screenshot("workers").await;
+    b.check_page("workers", &[]).await;
+
+    // The studies list, one a page: newest first, and the pager works from the keyboard.
+    b.goto("/?per=1").await;
+    let first_page = b.wait_for("#studies tbody a").await;
+    assert_eq!(
+        first_page.attr("href").await.unwrap(),
+        Some(format!("/studies/{}", second.id)),
+        "the newest study first"
+    );
+    assert!(b.text("#studies caption").await.contains("page 1 of 2"));
+    assert_eq!(
+        b.js("return document.querySelectorAll('#studies tbody tr').length")
+            .await,
+        1
+    );
+    b.check_page("studies, first page", &[]).await;
+    b.wait_for("a[rel=\"next\"]")
+        .await
+        .send_keys(&ENTER.to_string())
+        .await
+        .unwrap();
+    let start = Instant::now();
+    loop {
+        let href = b
+            .js("const a = document.querySelector('#studies tbody a'); \
+                 return a ? a.getAttribute('href') : null;")
+            .await;
+        if href == json!(format!("/studies/{}", study.id)) {
+            break;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(20),
+            "page 2 shows {href}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert!(b.text("#studies caption").await.contains("page 2 of 2"));
+    assert!(b.text("a[rel=\"prev\"]").await.contains("Newer"));
+    b.screenshot("studies-page-2").await;
+    b.check_page("studies, second page", &[]).await;
+
+    // The second study cancelled through the confirmation dialog, opened from the keyboard.
+    b.goto(&format!("/studies/{}", second.id)).await;
+    let dialog_open = "return document.getElementById('cancel-dialog').open";
+    b.wait_for("#cancel")
+        .await
+        .send_keys(&ENTER.to_string())
+        .await
+        .unwrap();
+    assert_eq!(b.js(dialog_open).await, true);
     b.screenshot("cancel-dialog").await;
-    // Keeping it running closes the dialog and changes nothing.
+    // Escape closes it, and so does "Keep it running"; neither changes anything.
+    b.wait_for("#keep-running")
+        .await
+        .send_keys(&ESCAPE.to_string())
+        .await
+        .unwrap();
+    assert_eq!(b.js(dialog_open).await, false);
+    b.wait_for("#cancel").await.click().await.unwrap();
+    assert_eq!(b.js(dialog_open).await, true);
     b.wait_for("#keep-running").await.click().await.unwrap();
+    assert_eq!(b.js(dialog_open).await, false);
     assert_eq!(
         api.status(second.id).await.unwrap().state,
         StudyState::Running
@@ -488,32 +690,44 @@ async fn the_dashboard_in_headless_chromium() {
         api.status(second.id).await.unwrap().state,
         StudyState::Cancelled
     );
+    assert_eq!(
+        b.js("return document.querySelectorAll('#cancel').length")
+            .await,
+        0,
+        "no cancel button on a cancelled study"
+    );
     b.screenshot("study-cancelled").await;
-    b.assert_clean_console("cancelled study", &[]).await;
+    b.check_page("cancelled study", &[]).await;
 
     // Unknown ids show the not-found page (the API's 404 or 400 is the only logged failure).
     b.goto("/studies/00000000-0000-4000-8000-000000000000")
         .await;
     assert!(b.text("#not-found").await.contains("not found"));
     b.screenshot("not-found").await;
-    b.assert_clean_console("unknown study", &["404"]).await;
+    b.check_page("unknown study", &["404"]).await;
     b.goto("/studies/not-a-study").await;
     assert!(b.text("#not-found").await.contains("Not found"));
-    b.assert_clean_console("malformed study id", &["400"]).await;
+    b.check_page("malformed study id", &["400"]).await;
+    b.goto(&format!("/datasets/{}", "0".repeat(64))).await;
+    assert!(b.text("#not-found").await.contains("not found"));
+    b.check_page("unknown dataset", &["404"]).await;
 
-    // A narrow screen: nothing wider than the viewport (tables scroll in their own box).
+    // A narrow screen: every page fits its width (tables scroll in their own box).
     b.client.set_window_size(390, 844).await.unwrap();
-    b.goto(&format!("/studies/{}", study.id)).await;
-    b.wait_for("#ranking").await;
-    let overflow = b
-        .js("return document.documentElement.scrollWidth - document.documentElement.clientWidth")
-        .await;
-    assert!(
-        overflow.as_i64().unwrap_or(1) <= 0,
-        "the page is wider than a narrow screen by {overflow} px"
-    );
-    b.screenshot("study-narrow").await;
-    b.assert_clean_console("narrow study", &[]).await;
+    let study_page = format!("/studies/{}", study.id);
+    let dataset_page = format!("/datasets/{}", val.id);
+    let narrow = [
+        ("/", "#studies", "studies-narrow"),
+        (study_page.as_str(), "#ranking", "study-narrow"),
+        (dataset_page.as_str(), "#actions", "dataset-narrow"),
+        ("/workers", "#workers", "workers-narrow"),
+    ];
+    for (path, ready, name) in narrow {
+        b.goto(path).await;
+        b.wait_for(ready).await;
+        b.screenshot(name).await;
+        b.check_page(name, &[]).await;
+    }
 
     // Signing out forgets the token.
     b.wait_for("#sign-out").await.click().await.unwrap();
@@ -522,5 +736,25 @@ async fn the_dashboard_in_headless_chromium() {
         b.js("return sessionStorage.getItem('opesel.token')").await,
         Value::Null
     );
+    b.screenshot("sign-in-narrow").await;
+    b.check_page("sign-in, narrow", &[]).await;
     b.client.close().await.unwrap();
+
+    // The server logged where the dashboard is, and never a token (right or wrong).
+    let logged = std::fs::read_to_string(&log).unwrap();
+    assert!(logged.contains(&format!("dashboard at {url}/")), "{logged}");
+    assert!(!logged.contains(TOKEN) && !logged.contains("not-the-token"));
+}
+
+/// A count as the page writes it (thousands separated by commas).
+fn count_text(n: u64) -> String {
+    let digits = n.to_string();
+    let mut out = String::new();
+    for (i, ch) in digits.chars().enumerate() {
+        if i > 0 && (digits.len() - i).is_multiple_of(3) {
+            out.push(',');
+        }
+        out.push(ch);
+    }
+    out
 }

@@ -249,13 +249,16 @@
     setTitle('Studies');
     const params = new URLSearchParams(location.search);
     const page = Math.max(1, parseInt(params.get('page') || '1', 10) || 1);
+    // `?per=N` (1 to 100) sets the page size; links keep it.
+    const per = Math.min(100, Math.max(1, parseInt(params.get('per') || String(PAGE_SIZE), 10) || PAGE_SIZE));
+    const perQuery = per === PAGE_SIZE ? '' : '&per=' + per;
     const body = h('div', {});
     show(h('h1', { text: 'Studies' }), problemBox(), body);
     async function load() {
-      const list = await api('/v1/studies?limit=' + PAGE_SIZE + '&offset=' + (page - 1) * PAGE_SIZE);
+      const list = await api('/v1/studies?limit=' + per + '&offset=' + (page - 1) * per);
       clearProblem();
       const total = list.total === null || list.total === undefined ? list.studies.length : list.total;
-      const pages = Math.max(1, Math.ceil(total / PAGE_SIZE));
+      const pages = Math.max(1, Math.ceil(total / per));
       const rows = list.studies.map((st) => h('tr', {},
         h('td', {}, h('a', { href: '/studies/' + st.id }, st.name || short(st.id)),
           h('div', { class: 'sub', text: short(st.id) })),
@@ -272,8 +275,8 @@
           ['Study', 'State', 'Candidates', 'Progress', 'Chosen policy', 'Created'], rows, { id: 'studies' }));
       }
       const pager = h('nav', { class: 'pager', 'aria-label': 'Pages' });
-      if (page > 1) pager.append(h('a', { href: '/?page=' + (page - 1), rel: 'prev', text: '\u2190 Newer' }));
-      if (page < pages) pager.append(h('a', { href: '/?page=' + (page + 1), rel: 'next', text: 'Older \u2192' }));
+      if (page > 1) pager.append(h('a', { href: '/?page=' + (page - 1) + perQuery, rel: 'prev', text: '\u2190 Newer' }));
+      if (page < pages) pager.append(h('a', { href: '/?page=' + (page + 1) + perQuery, rel: 'next', text: 'Older \u2192' }));
       content.push(pager);
       body.replaceChildren(...content);
       return list.studies.some((st) => st.state === 'running');
@@ -330,10 +333,12 @@
   }
 
   function interval(c, est) {
-    // Intervals are drawn when the report carries them ({estimator: {lo, hi}}).
-    const iv = c.intervals && c.intervals[est];
-    if (!iv || !Number.isFinite(iv.lo) || !Number.isFinite(iv.hi)) return null;
-    return h('div', { class: 'sub', text: '[' + num(iv.lo) + ', ' + num(iv.hi) + ']' });
+    // Intervals are drawn when the report carries them
+    // (`uncertainty: {estimator: {level, lower, upper, ...}}`).
+    const iv = c.uncertainty && c.uncertainty[est];
+    if (!iv || !Number.isFinite(iv.lower) || !Number.isFinite(iv.upper)) return null;
+    const level = Number.isFinite(iv.level) ? Math.round(100 * iv.level) + ' % ' : '';
+    return h('div', { class: 'sub interval', text: level + '[' + num(iv.lower) + ', ' + num(iv.upper) + ']' });
   }
 
   function rankingTable(report, spec, sortState, rerender) {
@@ -577,8 +582,9 @@
       figures.replaceChildren(h('h2', { id: 'h-figures', text: 'Figures' }), figuresSection(state.figures));
     }
 
-    async function refresh() {
-      const st = await api('/v1/studies/' + encodeURIComponent(id));
+    /** One poll: `fresh` is a status just read (the page's first), so no second request. */
+    async function refresh(fresh) {
+      const st = fresh || await api('/v1/studies/' + encodeURIComponent(id));
       clearProblem();
       state.status = st;
       const completed = (st.jobs_by_state || {}).completed || 0;
@@ -598,7 +604,7 @@
 
     drawStatus();
     drawFigures();
-    if (await refresh()) poll(refresh, 1000);
+    if (await refresh(status0)) poll(() => refresh(null), 1000);
   }
 
   // ---- a dataset -----------------------------------------------------------------------

@@ -49,6 +49,22 @@ impl Api {
         serde_json::from_str(&text).map_err(|e| format!("{e}: {text}"))
     }
 
+    /// GET `path` (e.g. `/v1/workers`) as JSON.
+    pub async fn get_json(&self, path: &str) -> Result<serde_json::Value, String> {
+        self.send(self.http.get(format!("{}{path}", self.base)))
+            .await
+    }
+
+    /// POST `body` to `path` as JSON.
+    pub async fn post_json(
+        &self,
+        path: &str,
+        body: &serde_json::Value,
+    ) -> Result<serde_json::Value, String> {
+        self.send(self.http.post(format!("{}{path}", self.base)).json(body))
+            .await
+    }
+
     pub async fn simulate(&self, req: &SimulateRequest) -> Result<DatasetInfo, String> {
         self.send(
             self.http

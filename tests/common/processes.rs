@@ -22,9 +22,12 @@ impl Drop for Proc {
     }
 }
 
-/// Starts `opesel server` on a free loopback port; returns it with its base URL.
-pub fn start_server(db: &Path, token: &str) -> (Proc, String) {
+/// Starts `opesel server` on a free loopback port, its log (at debug level) written to `log`;
+/// returns it with its base URL.
+pub fn start_server(db: &Path, token: &str, log: &Path) -> (Proc, String) {
+    let log = std::fs::File::create(log).expect("a server log file");
     let mut child = Command::new(bin())
+        .env("RUST_LOG", "debug")
         .args([
             "server",
             "--db",
@@ -34,7 +37,7 @@ pub fn start_server(db: &Path, token: &str) -> (Proc, String) {
         ])
         .args(["--token", token])
         .stdout(Stdio::piped())
-        .stderr(Stdio::null())
+        .stderr(log)
         .spawn()
         .expect("opesel server starts");
     let stdout = child.stdout.take().unwrap();
