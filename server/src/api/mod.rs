@@ -18,7 +18,7 @@ use crate::metrics::Metrics;
 use auth::{Access, Roles, Tokens};
 
 pub mod auth;
-mod dashboard;
+pub mod dashboard;
 pub mod error;
 pub mod extract;
 mod handlers;

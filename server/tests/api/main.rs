@@ -17,3 +17,4 @@ mod roles;
 mod shutdown;
 mod simulate;
 mod storage;
+mod views;
