@@ -421,8 +421,32 @@ async fn the_dashboard_in_headless_chromium() {
     assert!(stage1_row.contains("1 / 1"), "{stage1_row}");
     assert!(b.text("#gate").await.contains("3 best went on to stage 2"));
     b.screenshot("study-running").await;
-    let _second = start_worker(&url, TOKEN, &dir.path().join("c2"), "browser-worker", &[]);
-    let mut seen = vec![0, part_way];
+    // Stage 2 by a second worker, and the ground truth only by a third, so the page is seen
+    // at one more point part way (one poll a second could miss a fast stage 2 otherwise).
+    let _second = start_worker(
+        &url,
+        TOKEN,
+        &dir.path().join("c2"),
+        "browser-worker",
+        &["--kinds", "fqe"],
+    );
+    let start = Instant::now();
+    let stage2_done = loop {
+        let n = done().await;
+        if n >= part_way + 3 {
+            break n;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "stage 2 did not complete on the page ({n} jobs done)"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    assert_eq!(b.text("h1 .badge").await, "running");
+    let stage2_row = b.text("#progress tr[data-stage=\"stage2\"]").await;
+    assert!(stage2_row.contains("3 / 3"), "{stage2_row}");
+    let _third = start_worker(&url, TOKEN, &dir.path().join("c3"), "truth-worker", &[]);
+    let mut seen = vec![0, part_way, stage2_done];
     let start = Instant::now();
     loop {
         let n = done().await;
@@ -459,7 +483,14 @@ async fn the_dashboard_in_headless_chromium() {
     let wis = opesel_protocol::studies::Estimator::Wis;
     for (candidate, cells) in &rows {
         let c = &report.candidates[*candidate as usize];
+        assert_eq!(cells[0].trim_end_matches("chosen"), candidate.to_string());
         assert_eq!(cells[1], c.name);
+        let iteration = c
+            .hyperparameters
+            .as_ref()
+            .expect("FQI candidates")
+            .iteration;
+        assert_eq!(cells[2], format!("tabular, iter {iteration}"));
         assert_eq!(cells[3], fixed4(c.scores.get(&wis).copied()), "{candidate}");
         assert_eq!(cells[4], fixed4(c.scores.get(&fqe).copied()), "{candidate}");
         assert_eq!(cells[5], if c.kept == Some(true) { "yes" } else { "no" });
@@ -482,13 +513,18 @@ async fn the_dashboard_in_headless_chromium() {
     let saved = b.text("#saved").await;
     let expected_saved = report.compute.estimated_cpu_seconds_saved.unwrap();
     assert_eq!(saved, format!("{expected_saved:.1} CPU-s"));
+    let spent = b.text("#spent").await;
+    assert_eq!(
+        spent,
+        format!("{:.1} CPU-s", report.compute.cpu_seconds_total)
+    );
     assert!(b.text("#gate").await.contains("3 best went on to stage 2"));
 
     // A figure opens as inline SVG with its points.
     let summary = b
         .wait_for("details[data-figure=\"scores_vs_truth.svg\"] summary")
         .await;
-    summary.click().await.unwrap();
+    summary.send_keys(&ENTER.to_string()).await.unwrap();
     b.wait_for("details[open] svg").await;
     let points = b
         .js("return document.querySelectorAll('details[open] svg circle.point').length")
@@ -560,6 +596,7 @@ async fn the_dashboard_in_headless_chromium() {
     // takes, so the workers page has something running to show.
     drop(_first);
     drop(_second);
+    drop(_third);
     let second = api.submit(&spec).await.unwrap();
     let claim = api
         .post_json("/v1/jobs/claim", &json!({ "worker_id": "held-by-test" }))
@@ -757,4 +794,84 @@ fn count_text(n: u64) -> String {
         out.push(ch);
     }
     out
+}
+
+/// `opesel demo --serve` prints the dashboard's URL and where its token is (never the token),
+/// keeps the token readable by this user only, and serves the dashboard over the finished
+/// study until stopped.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_demo_prints_the_dashboard_url_and_serves_it() {
+    use std::io::{BufRead, BufReader};
+    let dir = tempfile::tempdir().unwrap();
+    let demo_dir = dir.path().join("demo");
+    let mut child = Command::new(common::processes::bin())
+        .args([
+            "demo",
+            "--approximator",
+            "tabular",
+            "--workers",
+            "1",
+            "--serve",
+        ])
+        .arg("--dir")
+        .arg(&demo_dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("opesel demo starts");
+    let stdout = child.stdout.take().unwrap();
+    let _demo = Proc(child);
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    let mut printed = Vec::new();
+    let start = Instant::now();
+    while !printed
+        .last()
+        .is_some_and(|l: &String| l.starts_with("serving the dashboard at"))
+    {
+        let left = Duration::from_secs(180).saturating_sub(start.elapsed());
+        match rx.recv_timeout(left) {
+            Ok(line) => printed.push(line),
+            Err(e) => panic!("the demo did not finish ({e}); it printed {printed:#?}"),
+        }
+    }
+    let line = printed
+        .iter()
+        .find(|l| l.starts_with("dashboard: http://"))
+        .unwrap_or_else(|| panic!("no dashboard line in {printed:#?}"));
+    let url = line
+        .split_whitespace()
+        .nth(1)
+        .expect("the URL")
+        .trim_end_matches('/')
+        .to_owned();
+    let token_file = demo_dir.join("dashboard-token");
+    assert!(line.contains(&token_file.display().to_string()), "{line}");
+    let token = std::fs::read_to_string(&token_file).unwrap();
+    let token = token.trim();
+    assert!(!token.is_empty());
+    assert!(
+        !printed.iter().any(|l| l.contains(token)),
+        "the token is never printed"
+    );
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(&token_file).unwrap().permissions().mode();
+        assert_eq!(mode & 0o077, 0, "the token file is private: {mode:o}");
+    }
+    let http = reqwest::Client::new();
+    let page = http.get(format!("{url}/")).send().await.unwrap();
+    assert!(page.status().is_success());
+    assert!(page.headers().contains_key("content-security-policy"));
+    let api = Api::new(&url, token);
+    let list = api.get_json("/v1/studies").await.unwrap();
+    assert_eq!(list["total"], 1, "{list}");
+    assert_eq!(list["studies"][0]["state"], "completed", "{list}");
 }

@@ -420,7 +420,7 @@
     const kinds = Object.entries(c.cpu_seconds_by_kind || {});
     return h('div', { id: 'compute' },
       dl([
-        ['CPU-seconds spent', num(c.cpu_seconds_total, 1)],
+        ['CPU-seconds spent', h('span', { id: 'spent', text: num(c.cpu_seconds_total, 1) + ' CPU-s' })],
         ['of which stage 2', num(c.stage2_cpu_seconds, 1) + ' on ' + c.stage2_candidates + ' candidates'],
         ['Stage 2 on every candidate (estimated)', num(c.stage2_all_k_estimated_cpu_seconds, 1)],
         ['Saved by the gate (estimated)', h('strong', { id: 'saved', text: num(c.estimated_cpu_seconds_saved, 1) + ' CPU-s' })],
