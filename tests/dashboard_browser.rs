@@ -419,6 +419,10 @@ async fn the_dashboard_in_headless_chromium() {
     assert_eq!(b.text("h1 .badge").await, "running");
     let stage1_row = b.text("#progress tr[data-stage=\"stage1\"]").await;
     assert!(stage1_row.contains("1 / 1"), "{stage1_row}");
+    assert!(
+        stage1_row.ends_with("done"),
+        "ETA of a finished stage: {stage1_row}"
+    );
     assert!(b.text("#gate").await.contains("3 best went on to stage 2"));
     b.screenshot("study-running").await;
     // Stage 2 by a second worker, and the ground truth only by a third, so the page is seen
@@ -691,8 +695,48 @@ async fn the_dashboard_in_headless_chromium() {
     b.screenshot("studies-page-2").await;
     b.check_page("studies, second page", &[]).await;
 
-    // The second study cancelled through the confirmation dialog, opened from the keyboard.
+    // The held job fails (to be retried): the study page counts it under its stage's failures,
+    // as the API does.
+    let failed = api
+        .post_json(
+            &format!("/v1/jobs/{}/fail", held["job_id"]),
+            &json!({ "attempt": held["attempt"], "lease_token": held["lease_token"],
+                     "message": "failed by the test", "retryable": true }),
+        )
+        .await;
+    assert!(failed.is_ok(), "{failed:?}");
     b.goto(&format!("/studies/{}", second.id)).await;
+    b.wait_for("#progress").await;
+    let status = api.status(second.id).await.unwrap();
+    let page_failed = b
+        .js(
+            "return Object.fromEntries(Array.from(document.querySelectorAll('#progress tbody tr'))\
+             .map(tr => [tr.dataset.stage, Number(tr.cells[3].textContent)]));",
+        )
+        .await;
+    let mut api_failed = serde_json::Map::new();
+    for p in &status.stages {
+        let by = serde_json::to_value(&p.by_state).unwrap();
+        let n = by["retryable"].as_u64().unwrap_or(0) + by["dead"].as_u64().unwrap_or(0);
+        api_failed.insert(
+            serde_json::to_value(p.stage)
+                .unwrap()
+                .as_str()
+                .unwrap()
+                .to_owned(),
+            json!(n),
+        );
+    }
+    assert_eq!(page_failed, Value::Object(api_failed));
+    let total: u64 = page_failed
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(total, 1, "one failed job: {page_failed}");
+
+    // The second study cancelled through the confirmation dialog, opened from the keyboard.
     let dialog_open = "return document.getElementById('cancel-dialog').open";
     b.wait_for("#cancel")
         .await
