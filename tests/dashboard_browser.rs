@@ -495,8 +495,19 @@ async fn the_dashboard_in_headless_chromium() {
             .expect("FQI candidates")
             .iteration;
         assert_eq!(cells[2], format!("tabular, iter {iteration}"));
-        assert_eq!(cells[3], fixed4(c.scores.get(&wis).copied()), "{candidate}");
-        assert_eq!(cells[4], fixed4(c.scores.get(&fqe).copied()), "{candidate}");
+        // A score cell: the score, then its interval when the report carries one.
+        let score_cell = |e| {
+            let iv = c.uncertainty.get(&e).map_or(String::new(), |u| {
+                format!("{:.0} % [{:.4}, {:.4}]", u.level * 100.0, u.lower, u.upper)
+            });
+            format!("{}{iv}", fixed4(c.scores.get(&e).copied()))
+        };
+        assert!(
+            c.uncertainty.contains_key(&wis),
+            "every WIS score has its interval"
+        );
+        assert_eq!(cells[3], score_cell(wis), "{candidate}");
+        assert_eq!(cells[4], score_cell(fqe), "{candidate}");
         assert_eq!(cells[5], if c.kept == Some(true) { "yes" } else { "no" });
         assert_eq!(cells[6], fixed4(c.true_value), "{candidate}");
         assert_eq!(cells[7], c.true_rank.unwrap().to_string(), "{candidate}");
