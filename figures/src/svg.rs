@@ -4,7 +4,8 @@
 //! - `scores_vs_truth.svg`: each estimator's score against the true value, one panel per
 //!   estimator, the chosen policy ringed;
 //! - `regret_vs_alpha.svg`: the regret two-stage selection would have had for each α;
-//! - `cost_vs_alpha.svg`: the CPU-seconds of selection for each α, against stage 2 on all K.
+//! - `cost_vs_alpha.svg`: the CPU-seconds of selection for each α, against stage 2 on all K;
+//! - and the figures that need no ground truth ([`crate::uncertainty`]).
 //!
 //! Every data point is a `<circle class="point">` inside a `<g class="panel">`, so tests (and
 //! scripts) can count what was drawn.
@@ -25,7 +26,7 @@ pub struct Figure {
 }
 
 /// Every figure the report has data for (score panels need true values, the α curves need a
-/// gate and completed stage-2 jobs).
+/// gate and completed stage-2 jobs, the uncertainty figures need intervals).
 pub fn figures(report: &StudyReport, stage2: Estimator) -> Vec<Figure> {
     let mut out = Vec::new();
     if let Some(svg) = scores_vs_truth(report) {
@@ -46,6 +47,7 @@ pub fn figures(report: &StudyReport, stage2: Estimator) -> Vec<Figure> {
             svg,
         });
     }
+    out.extend(crate::uncertainty::figures(report, stage2));
     out
 }
 
@@ -57,7 +59,7 @@ const MARGIN_T: f64 = 34.0;
 const MARGIN_B: f64 = 46.0;
 
 /// Escapes text for XML content and attribute values.
-fn esc(s: &str) -> String {
+pub(crate) fn esc(s: &str) -> String {
     s.replace('&', "&amp;")
         .replace('<', "&lt;")
         .replace('>', "&gt;")
@@ -196,6 +198,50 @@ impl Panel {
         let _ = write!(
             self.body,
             r#"<circle class="point" cx="{cx:.2}" cy="{cy:.2}" r="3" fill="{fill}" fill-opacity="0.75"><title>{}</title></circle>"#,
+            esc(label)
+        );
+    }
+
+    /// A vertical interval bar from `lo` to `hi` at `x`.
+    pub fn errbar(&mut self, x: f64, lo: f64, hi: f64, stroke: &str) {
+        let (px, y1, y2) = (self.px(x), self.py(lo), self.py(hi));
+        let _ = write!(
+            self.body,
+            r#"<line class="interval" x1="{px:.2}" y1="{y1:.2}" x2="{px:.2}" y2="{y2:.2}" stroke="{stroke}" stroke-opacity="0.6"/>"#
+        );
+    }
+
+    /// A horizontal interval bar from `lo` to `hi` at `y`.
+    pub fn hbar(&mut self, y: f64, lo: f64, hi: f64, stroke: &str) {
+        let (py, x1, x2) = (self.py(y), self.px(lo), self.px(hi));
+        let _ = write!(
+            self.body,
+            r#"<line class="interval" x1="{x1:.2}" y1="{py:.2}" x2="{x2:.2}" y2="{py:.2}" stroke="{stroke}" stroke-opacity="0.6"/>"#
+        );
+    }
+
+    /// A known true value: an open square at `(x, y)`.
+    pub fn truth(&mut self, x: f64, y: f64, label: &str) {
+        let (cx, cy) = (self.px(x), self.py(y));
+        let _ = write!(
+            self.body,
+            r##"<rect class="truth" x="{:.2}" y="{:.2}" width="6" height="6" fill="none" stroke="#d62728"><title>{}</title></rect>"##,
+            cx - 3.0,
+            cy - 3.0,
+            esc(label)
+        );
+    }
+
+    /// A dashed horizontal reference line at `y`, labelled at the right.
+    pub fn hline(&mut self, y: f64, label: &str) {
+        let py = self.py(y);
+        let _ = write!(
+            self.body,
+            r##"<line x1="{:.1}" y1="{py:.1}" x2="{:.1}" y2="{py:.1}" stroke="#888" stroke-dasharray="3,3"/><text x="{:.1}" y="{:.1}" text-anchor="end" font-size="10" fill="#666">{}</text>"##,
+            self.x0,
+            self.x0 + PANEL_W,
+            self.x0 + PANEL_W - 3.0,
+            py - 3.0,
             esc(label)
         );
     }
@@ -489,7 +535,7 @@ mod tests {
         let all = figures(&report, Estimator::Fqe);
         let names: Vec<_> = all.iter().map(|f| f.file_name).collect();
         assert_eq!(
-            names,
+            names[..3],
             [
                 "scores_vs_truth.svg",
                 "regret_vs_alpha.svg",
@@ -505,6 +551,31 @@ mod tests {
             c.true_value = None;
         }
         report.compute.stage2_mean_cpu_seconds_per_candidate = None;
+        let needing_truth = [
+            "scores_vs_truth.svg",
+            "regret_vs_alpha.svg",
+            "cost_vs_alpha.svg",
+        ];
+        let drawn = figures(&report, Estimator::Fqe);
+        assert!(
+            !drawn.is_empty(),
+            "the uncertainty figures need no ground truth"
+        );
+        assert!(drawn.iter().all(|f| !needing_truth.contains(&f.file_name)));
+        for c in &mut report.candidates {
+            c.uncertainty.clear();
+            c.ranking.clear();
+        }
+        // Without intervals only the stage-1 against stage-2 scatter (as points) is left...
+        let names: Vec<_> = figures(&report, Estimator::Fqe)
+            .iter()
+            .map(|f| f.file_name)
+            .collect();
+        assert_eq!(names, ["stage1_vs_stage2.svg"]);
+        // ...and without stage-2 scores nothing.
+        for c in &mut report.candidates {
+            c.scores.remove(&Estimator::Fqe);
+        }
         assert!(figures(&report, Estimator::Fqe).is_empty());
         assert_eq!(esc(r#"a<b & "c">"#), "a&lt;b &amp; &quot;c&quot;&gt;");
     }

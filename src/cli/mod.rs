@@ -38,6 +38,7 @@ mod demo;
 #[cfg(test)]
 mod deploy_tests;
 mod experiment;
+mod experiment_calibration;
 mod experiment_main;
 mod experiment_runs;
 mod experiment_summary;

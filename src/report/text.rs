@@ -1,6 +1,7 @@
-//! The study report for people: the chosen policy and its hyperparameters, the ten best
-//! candidates by stage 2, each estimator's ranking quality, the selection's regret and what
-//! the gate saved.
+//! The study report for people: the chosen policy and its hyperparameters and why it was
+//! chosen, the ten best candidates by stage 2 with their intervals and P(best), each
+//! estimator's ranking quality, what the intervals are and where an estimate rests on little,
+//! the selection's regret and what the gate saved.
 
 use std::fmt::Write;
 
@@ -8,6 +9,7 @@ use opesel_protocol::jobs::JobKind;
 use opesel_protocol::studies::{
     BehaviorSource, CandidateReport, Estimator, FqiCandidate, StudyReport,
 };
+use opesel_protocol::uncertainty::UncertaintyMethod;
 
 use opesel_figures::curves::{stage1_estimator, stage1_order};
 
@@ -96,6 +98,9 @@ pub fn render(report: &StudyReport, stage2: Estimator) -> String {
                 cand.and_then(|c| c.true_rank)
                     .map_or_else(|| "—".into(), |r| format!("{r} of {k}")),
             );
+            if let Some(reason) = &ch.reason {
+                let _ = writeln!(out, "  chosen by {reason}");
+            }
             if let Some(p) = &ch.policy {
                 let _ = writeln!(out, "  policy artifact {p}");
             }
@@ -106,6 +111,10 @@ pub fn render(report: &StudyReport, stage2: Estimator) -> String {
     }
     let _ = writeln!(out);
 
+    if let Some(reason) = report.gate.as_ref().and_then(|g| g.reason.as_ref()) {
+        let _ = writeln!(out, "Gate: {reason}");
+        let _ = writeln!(out);
+    }
     let kept = report.gate.as_ref().map(|g| g.kept.len());
     let _ = writeln!(
         out,
@@ -119,8 +128,16 @@ pub fn render(report: &StudyReport, stage2: Estimator) -> String {
     let (s1, s2) = (stage1.as_str(), stage2.as_str());
     let _ = writeln!(
         out,
-        "  {:>4}  {:>5}  {:<38}  {:>9}  {:>9}  {:>9}  {:>9}",
-        "#", "cand", "hyperparameters", s1, s2, "true", "true rank"
+        "  {:>4}  {:>5}  {:<38}  {:>9}  {:>9}  {:>9}  {:>9}  {:>19}  {:>7}",
+        "#",
+        "cand",
+        "hyperparameters",
+        s1,
+        s2,
+        "true",
+        "true rank",
+        format!("{s2} interval"),
+        "P(best)"
     );
     for (i, c) in top_candidates(report, stage2, 10).into_iter().enumerate() {
         let mark = if report.chosen.as_ref().map(|ch| ch.candidate) == Some(c.candidate) {
@@ -130,7 +147,7 @@ pub fn render(report: &StudyReport, stage2: Estimator) -> String {
         };
         let _ = writeln!(
             out,
-            "{mark} {:>4}  {:>5}  {:<38}  {:>9}  {:>9}  {:>9}  {:>9}",
+            "{mark} {:>4}  {:>5}  {:<38}  {:>9}  {:>9}  {:>9}  {:>9}  {:>19}  {:>7}",
             i + 1,
             c.candidate,
             hyper(&c.hyperparameters),
@@ -138,6 +155,13 @@ pub fn render(report: &StudyReport, stage2: Estimator) -> String {
             num(c.scores.get(&stage2).copied()),
             num(c.true_value),
             c.true_rank.map_or_else(|| "—".into(), |r| r.to_string()),
+            c.uncertainty.get(&stage2).map_or_else(
+                || "—".into(),
+                |u| format!("[{:.4}, {:.4}]", u.lower, u.upper)
+            ),
+            c.ranking
+                .get(&stage2)
+                .map_or_else(|| "—".into(), |r| format!("{:.3}", r.p_best)),
         );
     }
     let _ = writeln!(out);
@@ -174,6 +198,8 @@ pub fn render(report: &StudyReport, stage2: Estimator) -> String {
         num(report.chosen_regret)
     );
     let _ = writeln!(out);
+
+    uncertainty_section(&mut out, report, stage1, stage2);
 
     let c = &report.compute;
     let by = |kinds: &[JobKind]| -> f64 {
@@ -220,6 +246,79 @@ pub fn render(report: &StudyReport, stage2: Estimator) -> String {
     out
 }
 
+/// Most warnings printed (the JSON report has them all).
+const MAX_WARNINGS: usize = 10;
+
+/// What the intervals are, the stage-1 diagnostics in brief, and the warnings.
+fn uncertainty_section(
+    out: &mut String,
+    report: &StudyReport,
+    stage1: Estimator,
+    stage2: Estimator,
+) {
+    let any = |e: Estimator| report.candidates.iter().find_map(|c| c.uncertainty.get(&e));
+    let Some(u1) = any(stage1) else {
+        return;
+    };
+    let _ = writeln!(
+        out,
+        "Uncertainty: {:.0} % percentile intervals of a paired bootstrap ({} resamples the \
+         episodes{}).",
+        u1.level * 100.0,
+        stage1.as_str(),
+        any(stage2).map_or_else(String::new, |u2| match u2.method {
+            UncertaintyMethod::InitialStateBootstrap => format!(
+                "; {} only the initial states, with its fit held fixed, so its intervals \
+                 are too narrow",
+                stage2.as_str()
+            ),
+            UncertaintyMethod::EpisodeBootstrap => {
+                format!("; so does {}", stage2.as_str())
+            }
+        })
+    );
+    let ess: Vec<f64> = report
+        .candidates
+        .iter()
+        .filter_map(|c| {
+            c.uncertainty
+                .get(&stage1)?
+                .diagnostics
+                .as_ref()
+                .map(|d| d.ess)
+        })
+        .collect();
+    if !ess.is_empty() {
+        let mut sorted = ess.clone();
+        sorted.sort_by(f64::total_cmp);
+        let _ = writeln!(
+            out,
+            "  {} effective sample size over {} candidates: min {:.1}, median {:.1}, max {:.1}",
+            stage1.as_str(),
+            ess.len(),
+            sorted[0],
+            sorted[sorted.len() / 2],
+            sorted[sorted.len() - 1]
+        );
+    }
+    if report.warnings.is_empty() {
+        let _ = writeln!(out, "  no warnings");
+    } else {
+        let _ = writeln!(out, "Warnings ({}):", report.warnings.len());
+        for w in report.warnings.iter().take(MAX_WARNINGS) {
+            let _ = writeln!(out, "  - {w}");
+        }
+        if report.warnings.len() > MAX_WARNINGS {
+            let _ = writeln!(
+                out,
+                "  … and {} more (see the JSON report)",
+                report.warnings.len() - MAX_WARNINGS
+            );
+        }
+    }
+    let _ = writeln!(out);
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -248,5 +347,34 @@ mod tests {
         let rho = report.estimators[0].spearman.unwrap();
         assert!(text.contains(&format!("{rho:.3}")), "{text}");
         assert!(text.contains("saved 45.0 CPU-s (75 %)"), "{text}");
+    }
+
+    #[test]
+    fn report_states_intervals_reasons_and_warnings_in_words() {
+        let report = sample_report(24, 6);
+        let text = render(&report, Estimator::Fqe);
+        let chosen = report.chosen.as_ref().unwrap().candidate;
+        let c = &report.candidates[chosen as usize];
+        let u = &c.uncertainty[&Estimator::Fqe];
+        assert!(
+            text.contains(&format!("[{:.4}, {:.4}]", u.lower, u.upper)),
+            "the chosen row shows its FQE interval:\n{text}"
+        );
+        assert!(
+            text.contains("chosen by argmax: the best stage-2 score"),
+            "{text}"
+        );
+        assert!(
+            text.contains("Gate: top_alpha: kept the 6 best of 24"),
+            "{text}"
+        );
+        assert!(text.contains("90 % percentile intervals"), "{text}");
+        assert!(text.contains("fqe only the initial states"), "{text}");
+        assert!(text.contains("Warnings (1):"), "{text}");
+        assert!(
+            text.contains("WIS of candidate 3 rests on 3 episodes; ESS 2.1"),
+            "{text}"
+        );
+        assert!(text.contains("min 2.1"), "{text}");
     }
 }

@@ -30,6 +30,7 @@
 pub mod am;
 pub mod baselines;
 pub mod behavior;
+pub mod calibration;
 pub mod data;
 pub mod experiment;
 pub mod fitted;

@@ -27,6 +27,22 @@ pub const DEFAULT_LEVEL: f64 = 0.9;
 /// Default support threshold τ on the estimated behaviour probability.
 pub const DEFAULT_TAU: f64 = 0.01;
 
+/// The index of the highest `keys[i]`, ties to the higher `scores[i]`, then to the lower index
+/// (the tie rule of every selection); `None` when empty. Only the first
+/// `min(keys.len(), scores.len())` entries are read.
+pub fn best_index(keys: &[f64], scores: &[f64]) -> Option<usize> {
+    (0..keys.len().min(scores.len())).reduce(|b, i| {
+        let ord = keys[i]
+            .total_cmp(&keys[b])
+            .then(scores[i].total_cmp(&scores[b]));
+        if ord.is_gt() {
+            i
+        } else {
+            b
+        }
+    })
+}
+
 /// A percentile interval and the bootstrap standard error of one estimate.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Interval {

@@ -221,3 +221,12 @@ fn the_bootstrap_interval_of_a_mean_covers_about_as_often_as_it_says() {
     let rate = covered as f64 / 300.0;
     assert!((0.83..=0.95).contains(&rate), "coverage {rate}");
 }
+
+#[test]
+fn best_index_breaks_ties_by_score_then_lower_index() {
+    assert_eq!(best_index(&[], &[]), None);
+    assert_eq!(best_index(&[0.1, 0.3, 0.2], &[0.0, 0.0, 0.0]), Some(1));
+    // Equal keys: the higher score wins; equal both: the lower index.
+    assert_eq!(best_index(&[0.3, 0.3], &[0.1, 0.2]), Some(1));
+    assert_eq!(best_index(&[0.3, 0.3, 0.3], &[0.2, 0.2, 0.2]), Some(0));
+}

@@ -28,6 +28,10 @@ fn title(file_name: &str) -> &'static str {
         "scores_vs_truth.svg" => "Each estimator's score against the true value",
         "regret_vs_alpha.svg" => "Regret of two-stage selection for each α",
         "cost_vs_alpha.svg" => "Compute of two-stage selection for each α",
+        "scores_with_intervals.svg" => "Every candidate's score with its interval, sorted",
+        "stage1_vs_stage2.svg" => "Stage-2 against stage-1 score, with both intervals",
+        "p_best.svg" => "P(best) of the leading candidates",
+        "ess_overview.svg" => "Effective sample size of the stage-1 weights",
         _ => "Figure",
     }
 }
