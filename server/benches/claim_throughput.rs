@@ -60,18 +60,12 @@ async fn setup(dir: &std::path::Path, jobs: usize, max_write_batch: usize) -> Ar
         opesel_protocol::datasets::DatasetOrigin::Uploaded,
     );
     let id = dataset.info.id.clone();
-    c.store
-        .put_dataset(dataset, c.now())
-        .await
-        .expect("dataset");
+    c.put_dataset(dataset).await.expect("dataset");
     let mut policies = Vec::new();
     for i in 0..jobs {
         let b = format!("policy-{i}").into_bytes();
         let h = sha256_hex(&b);
-        c.store
-            .put_artifact(h.clone(), b, c.now())
-            .await
-            .expect("artifact");
+        c.put_artifact(h.clone(), b).await.expect("artifact");
         policies.push(UploadedPolicy {
             name: format!("p{i}"),
             policy: h,
@@ -99,9 +93,8 @@ async fn setup(dir: &std::path::Path, jobs: usize, max_write_batch: usize) -> Ar
         behavior: Default::default(),
         behavior_table: None,
     };
-    c.store.create_study(spec, c.now()).await.expect("study");
-    c.store
-        .put_artifact(q_model(), b"q-model".to_vec(), c.now())
+    c.create_study(spec).await.expect("study");
+    c.put_artifact(q_model(), b"q-model".to_vec())
         .await
         .expect("q model");
     let fit = c
@@ -115,18 +108,13 @@ async fn setup(dir: &std::path::Path, jobs: usize, max_write_batch: usize) -> Ar
         .expect("fit job");
     let model = b"am-model".to_vec();
     let h = sha256_hex(&model);
-    c.store
-        .put_artifact(h.clone(), model, c.now())
-        .await
-        .expect("model");
-    c.store
-        .complete(
-            fit.job_id,
-            complete_req(&fit.spec, fit.attempt, fit.lease_token, Some(h)),
-            c.now(),
-        )
-        .await
-        .expect("fit complete");
+    c.put_artifact(h.clone(), model).await.expect("model");
+    c.complete(
+        fit.job_id,
+        complete_req(&fit.spec, fit.attempt, fit.lease_token, Some(h)),
+    )
+    .await
+    .expect("fit complete");
     c
 }
 
@@ -330,8 +318,7 @@ async fn run_direct(c: Arc<Coordinator>) -> Run {
                 lat.push(t.elapsed());
                 let Some(job) = job else { break };
                 let req = complete_req(&job.spec, job.attempt, job.lease_token, Some(q_model()));
-                c.store
-                    .complete(JobId(job.job_id.0), req, c.now())
+                c.complete(JobId(job.job_id.0), req)
                     .await
                     .expect("complete");
                 n += 1;

@@ -12,8 +12,14 @@ use tokio::sync::{watch, Notify};
 
 use ope::policy::{CandidateArtifact, ProblemShape};
 use opesel_protocol::datasets::{DatasetInfo, DatasetOrigin, SimBehavior, SimulateRequest};
-use opesel_protocol::jobs::{ClaimRequest, ClaimedJob};
+use opesel_protocol::jobs::{
+    ArtifactInfo, ClaimRequest, ClaimedJob, CompleteRequest, CompleteResponse, FailRequest,
+    FailResponse, HeartbeatRequest, HeartbeatResponse, JobInfo, JobState, ReleaseRequest,
+    ReleaseResponse,
+};
 use opesel_protocol::studies::{BehaviorSource, CandidateSource, Estimator, Stage1, StudySpec};
+use opesel_protocol::studies::{StudyStatus, StudySummary};
+use opesel_protocol::JobId;
 use opesel_protocol::{Approximator, ArtifactHash, Convention, StudyId};
 
 use crate::clock::Clock;
@@ -59,8 +65,8 @@ pub struct MaintenanceStats {
 
 /// Shared state of a running coordinator.
 pub struct Coordinator {
-    /// Durable state.
-    pub store: Arc<dyn Store>,
+    /// Durable state; only the coordinator talks to it.
+    store: Arc<dyn Store>,
     /// The time source of every lease and backoff decision.
     pub clock: Arc<dyn Clock>,
     /// Tunables.
@@ -166,7 +172,10 @@ impl Coordinator {
             let notified = self.jobs_ready.notified();
             tokio::pin!(notified);
             notified.as_mut().enable();
-            if let Some(job) = self.store.claim(params.clone(), self.now()).await? {
+            let claimed = self.store.claim(params.clone(), self.now()).await?;
+            claimed.effects.record(&self.metrics);
+            if let Some(job) = claimed.value {
+                Metrics::add(&self.metrics.claims, 1);
                 return Ok(Some(job));
             }
             let now = tokio::time::Instant::now();
@@ -178,13 +187,137 @@ impl Coordinator {
         }
     }
 
+    /// Extends a lease (the holder of a cancelled job learns it here).
+    pub async fn heartbeat(
+        &self,
+        job: JobId,
+        req: HeartbeatRequest,
+    ) -> StoreResult<HeartbeatResponse> {
+        let r = self.store.heartbeat(job, req, self.now()).await;
+        self.count_fenced(r)
+    }
+
+    /// Records a completion (its dependents, the gate, the study's end), then wakes claimers
+    /// when it made jobs available. Counters are recorded after the commit.
+    pub async fn complete(
+        &self,
+        job: JobId,
+        req: CompleteRequest,
+    ) -> StoreResult<CompleteResponse> {
+        let applied = self.count_fenced(self.store.complete(job, req, self.now()).await)?;
+        applied.effects.record(&self.metrics);
+        let (resp, fresh) = applied.value;
+        if fresh {
+            Metrics::add(&self.metrics.completions, 1);
+            Metrics::add(&self.metrics.promotions, resp.promoted as u64);
+        }
+        if resp.promoted > 0 {
+            self.notify_jobs();
+        }
+        Ok(resp)
+    }
+
+    /// Records a failed attempt; wakes claimers when the job is retryable.
+    pub async fn fail(&self, job: JobId, req: FailRequest) -> StoreResult<FailResponse> {
+        let applied = self.count_fenced(self.store.fail(job, req, self.now()).await)?;
+        applied.effects.record(&self.metrics);
+        if applied.value.state == JobState::Retryable {
+            self.notify_jobs();
+        }
+        Ok(applied.value)
+    }
+
+    /// Gives a job back without using up an attempt; wakes claimers.
+    pub async fn release(&self, job: JobId, req: ReleaseRequest) -> StoreResult<ReleaseResponse> {
+        let resp = self.count_fenced(self.store.release(job, req, self.now()).await)?;
+        self.notify_jobs();
+        Ok(resp)
+    }
+
+    /// Counts a write refused by the lease fence.
+    fn count_fenced<T>(&self, r: StoreResult<T>) -> StoreResult<T> {
+        if let Err(StoreError::StaleLease(_) | StoreError::JobCancelled(_)) = &r {
+            Metrics::add(&self.metrics.fenced_writes, 1);
+        }
+        r
+    }
+
+    /// Cancels a study's unfinished jobs; false when there is no such study.
+    pub async fn cancel_study(&self, id: StudyId) -> StoreResult<bool> {
+        self.store.cancel_study(id, self.now()).await
+    }
+
+    /// Checks the database answers (readiness).
+    pub async fn ready(&self) -> StoreResult<()> {
+        self.store.ready().await
+    }
+
+    /// Number of jobs in each state.
+    pub async fn job_counts(&self) -> StoreResult<Vec<(JobState, u64)>> {
+        self.store.job_counts().await
+    }
+
+    /// A job's state and history.
+    pub async fn job_info(&self, job: JobId) -> StoreResult<Option<JobInfo>> {
+        self.store.job_info(job).await
+    }
+
+    /// Stores bytes under their (already verified) hash; idempotent.
+    pub async fn put_artifact(
+        &self,
+        hash: ArtifactHash,
+        bytes: Vec<u8>,
+    ) -> StoreResult<ArtifactInfo> {
+        self.store.put_artifact(hash, bytes, self.now()).await
+    }
+
+    /// Stores a validated dataset (and its bytes as an artifact); idempotent.
+    pub async fn put_dataset(&self, dataset: NewDataset) -> StoreResult<DatasetInfo> {
+        self.store.put_dataset(dataset, self.now()).await
+    }
+
+    /// An artifact's bytes.
+    pub async fn get_artifact(&self, hash: ArtifactHash) -> StoreResult<Option<Vec<u8>>> {
+        self.store.get_artifact(hash).await
+    }
+
+    /// A dataset's summary.
+    pub async fn get_dataset(&self, id: ArtifactHash) -> StoreResult<Option<DatasetInfo>> {
+        self.store.get_dataset(id).await
+    }
+
+    /// A study's status and progress.
+    pub async fn study_status(&self, id: StudyId) -> StoreResult<Option<StudyStatus>> {
+        self.store.study_status(id).await
+    }
+
+    /// The newest studies.
+    pub async fn list_studies(&self, limit: u32) -> StoreResult<Vec<StudySummary>> {
+        self.store.list_studies(limit).await
+    }
+
+    /// Everything a study's report is computed from.
+    pub async fn report_inputs(
+        &self,
+        id: StudyId,
+    ) -> StoreResult<Option<crate::report::ReportInputs>> {
+        self.store.report_inputs(id).await
+    }
+
+    /// Lets queued writes commit, then closes the store (at shutdown).
+    pub async fn close_store(&self) -> StoreResult<()> {
+        self.store.close().await
+    }
+
     /// One reaper pass, unless still within the startup grace period.
     pub async fn reap(&self) -> StoreResult<ReapStats> {
         let now = self.now();
         if now < self.started_at + self.config.startup_grace_ms {
             return Ok(ReapStats::default());
         }
-        let stats = self.store.reap_expired(now).await?;
+        let reaped = self.store.reap_expired(now).await?;
+        reaped.effects.record(&self.metrics);
+        let stats = reaped.value;
         if stats.retried > 0 {
             self.notify_jobs();
         }

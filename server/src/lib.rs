@@ -22,6 +22,7 @@ pub mod planner;
 pub mod report;
 pub mod runtime;
 pub mod store;
+pub mod workflow;
 
 use std::future::Future;
 use std::path::Path;
@@ -120,7 +121,7 @@ pub async fn serve_with(
     }
     let _ = stop_tx.send(true);
     let _ = reaper.await;
-    if let Err(e) = coordinator.store.close().await {
+    if let Err(e) = coordinator.close_store().await {
         tracing::warn!(error = %e, "closing the database");
     }
     tracing::info!("coordinator stopped");
@@ -132,7 +133,7 @@ async fn drain_leases(coordinator: &Coordinator) {
     let limit = Duration::from_millis(coordinator.config.drain_timeout_ms);
     let deadline = tokio::time::Instant::now() + limit;
     loop {
-        let running = match coordinator.store.job_counts().await {
+        let running = match coordinator.job_counts().await {
             Ok(counts) => counts
                 .iter()
                 .find(|(s, _)| *s == opesel_protocol::jobs::JobState::Running)

@@ -11,8 +11,7 @@ use tracing::Instrument;
 use opesel_protocol::datasets::{DatasetInfo, SimulateRequest};
 use opesel_protocol::jobs::{
     ArtifactInfo, ClaimRequest, ClaimResponse, CompleteRequest, CompleteResponse, FailRequest,
-    FailResponse, HeartbeatRequest, HeartbeatResponse, JobInfo, JobState, ReleaseRequest,
-    ReleaseResponse,
+    FailResponse, HeartbeatRequest, HeartbeatResponse, JobInfo, ReleaseRequest, ReleaseResponse,
 };
 use opesel_protocol::studies::{StudyList, StudyReport, StudySpec, StudyStatus};
 use opesel_protocol::{ArtifactHash, JobId, StudyId};
@@ -70,7 +69,7 @@ pub(super) async fn healthz() -> Json<serde_json::Value> {
 }
 
 pub(super) async fn readyz(State(c): State<AppState>) -> Response {
-    match c.store.ready().await {
+    match c.ready().await {
         Ok(()) if !c.is_draining() => {
             Json(serde_json::json!({ "status": "ready" })).into_response()
         }
@@ -105,7 +104,7 @@ impl Drop for Timer<'_> {
 }
 
 pub(super) async fn metrics(State(c): State<AppState>) -> Result<Response, ApiError> {
-    let counts = c.store.job_counts().await?;
+    let counts = c.job_counts().await?;
     let counts: Vec<(String, u64)> = counts
         .into_iter()
         .map(|(s, n)| (s.as_str().to_owned(), n))
@@ -148,8 +147,7 @@ pub(super) async fn get_dataset(
     PathParam { value: id, .. }: PathParam,
 ) -> Result<Json<DatasetInfo>, ApiError> {
     let id = hash("id", &id)?;
-    c.store
-        .get_dataset(id.clone())
+    c.get_dataset(id.clone())
         .await?
         .map(Json)
         .ok_or_else(|| ApiError::NotFound(format!("dataset {id} not found")))
@@ -162,7 +160,6 @@ pub(super) async fn create_study(
     let id = c.create_study(spec).await?;
     c.notify_jobs();
     let status = c
-        .store
         .study_status(id)
         .await?
         .ok_or_else(|| ApiError::Internal(format!("study {id} vanished after creation")))?;
@@ -195,7 +192,7 @@ pub(super) async fn list_studies(
         }
     }
     Ok(Json(StudyList {
-        studies: c.store.list_studies(limit).await?,
+        studies: c.list_studies(limit).await?,
     }))
 }
 
@@ -204,8 +201,7 @@ pub(super) async fn get_study(
     PathParam { value: id, .. }: PathParam,
 ) -> Result<Json<StudyStatus>, ApiError> {
     let id = study_id(&id)?;
-    c.store
-        .study_status(id)
+    c.study_status(id)
         .await?
         .map(Json)
         .ok_or_else(|| ApiError::NotFound(format!("study {id} not found")))
@@ -217,7 +213,6 @@ pub(super) async fn study_report(
 ) -> Result<Json<StudyReport>, ApiError> {
     let id = study_id(&id)?;
     let inputs = c
-        .store
         .report_inputs(id)
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("study {id} not found")))?;
@@ -231,11 +226,10 @@ pub(super) async fn cancel_study(
     PathParam { value: id, .. }: PathParam,
 ) -> Result<Json<StudyStatus>, ApiError> {
     let id = study_id(&id)?;
-    if !c.store.cancel_study(id, c.now()).await? {
+    if !c.cancel_study(id).await? {
         return Err(ApiError::NotFound(format!("study {id} not found")));
     }
-    c.store
-        .study_status(id)
+    c.study_status(id)
         .await?
         .map(Json)
         .ok_or_else(|| ApiError::NotFound(format!("study {id} not found")))
@@ -289,8 +283,7 @@ pub(super) async fn get_job(
     PathParam { value: id, .. }: PathParam,
 ) -> Result<Json<JobInfo>, ApiError> {
     let id = job_id(&id)?;
-    c.store
-        .job_info(id)
+    c.job_info(id)
         .await?
         .map(Json)
         .ok_or_else(|| ApiError::NotFound(format!("job {id} not found")))
@@ -305,7 +298,7 @@ pub(super) async fn heartbeat(
     let id = job_id(&id)?;
     let span = job_span("heartbeat", id, req.attempt);
     async {
-        let resp = c.store.heartbeat(id, req, c.now()).await?;
+        let resp = c.heartbeat(id, req).await?;
         tracing::debug!(cancelled = resp.cancelled, "lease extended");
         Ok(Json(resp))
     }
@@ -328,10 +321,7 @@ pub(super) async fn complete(
     let id = job_id(&id)?;
     let span = job_span("complete", id, req.attempt);
     async {
-        let resp = c.store.complete(id, req, c.now()).await?;
-        if resp.promoted > 0 {
-            c.notify_jobs();
-        }
+        let resp = c.complete(id, req).await?;
         tracing::debug!(promoted = resp.promoted, "job completed");
         Ok(Json(resp))
     }
@@ -348,10 +338,7 @@ pub(super) async fn fail(
     let id = job_id(&id)?;
     let span = job_span("fail", id, req.attempt);
     async {
-        let resp = c.store.fail(id, req, c.now()).await?;
-        if resp.state == JobState::Retryable {
-            c.notify_jobs();
-        }
+        let resp = c.fail(id, req).await?;
         tracing::debug!(state = resp.state.as_str(), "attempt failed");
         Ok(Json(resp))
     }
@@ -367,8 +354,7 @@ pub(super) async fn release(
     let id = job_id(&id)?;
     let span = job_span("release", id, req.attempt);
     async {
-        let resp = c.store.release(id, req, c.now()).await?;
-        c.notify_jobs();
+        let resp = c.release(id, req).await?;
         tracing::debug!(state = resp.state.as_str(), "job released");
         Ok(Json(resp))
     }
@@ -389,10 +375,7 @@ pub(super) async fn put_artifact(
             actual: actual.to_string(),
         });
     }
-    let info = c
-        .store
-        .put_artifact(expected, body.to_vec(), c.now())
-        .await?;
+    let info = c.put_artifact(expected, body.to_vec()).await?;
     let status = if info.created {
         StatusCode::CREATED
     } else {
@@ -407,7 +390,6 @@ pub(super) async fn get_artifact(
 ) -> Result<Response, ApiError> {
     let h = hash("sha256", &sha)?;
     let bytes = c
-        .store
         .get_artifact(h.clone())
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("artifact {h} not found")))?;

@@ -25,7 +25,9 @@ use opesel_protocol::studies::{StudySpec, StudyStatus, StudySummary};
 use opesel_protocol::{ArtifactHash, JobId, StudyId};
 
 use crate::report::ReportInputs;
+use crate::workflow::model::Applied;
 
+pub mod codec;
 pub mod sqlite;
 
 /// Errors of the store, classified so the API can pick the status code.
@@ -199,7 +201,7 @@ pub trait Store: Send + Sync + 'static {
     fn cancel_study(&self, id: StudyId, now: i64) -> StoreFuture<'_, bool>;
 
     /// Leases the next claimable job, if any.
-    fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Option<ClaimedJob>>;
+    fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Applied<Option<ClaimedJob>>>;
     /// Extends a lease.
     fn heartbeat(
         &self,
@@ -207,15 +209,21 @@ pub trait Store: Send + Sync + 'static {
         req: HeartbeatRequest,
         now: i64,
     ) -> StoreFuture<'_, HeartbeatResponse>;
-    /// Records a result, promotes dependents, runs the gate, finishes the study.
+    /// Records a result, promotes dependents, runs the gate, finishes the study. The flag says
+    /// whether it was recorded now (false for the replay of an identical completion).
     fn complete(
         &self,
         job: JobId,
         req: CompleteRequest,
         now: i64,
-    ) -> StoreFuture<'_, CompleteResponse>;
+    ) -> StoreFuture<'_, Applied<(CompleteResponse, bool)>>;
     /// Records a failed attempt.
-    fn fail(&self, job: JobId, req: FailRequest, now: i64) -> StoreFuture<'_, FailResponse>;
+    fn fail(
+        &self,
+        job: JobId,
+        req: FailRequest,
+        now: i64,
+    ) -> StoreFuture<'_, Applied<FailResponse>>;
     /// Gives a job back without using up an attempt.
     fn release(
         &self,
@@ -224,7 +232,7 @@ pub trait Store: Send + Sync + 'static {
         now: i64,
     ) -> StoreFuture<'_, ReleaseResponse>;
     /// Returns expired leases to `retryable` or `dead`.
-    fn reap_expired(&self, now: i64) -> StoreFuture<'_, ReapStats>;
+    fn reap_expired(&self, now: i64) -> StoreFuture<'_, Applied<ReapStats>>;
     /// Drops the bulky data of terminal jobs that finished before `finished_before` and
     /// whose study is no longer running: their specs and per-attempt error texts. Studies,
     /// candidates, scores, gate decisions, results and attempt outcomes and costs (all a

@@ -6,7 +6,7 @@ use opesel_protocol::datasets::{DatasetInfo, DatasetOrigin};
 use opesel_protocol::jobs::ArtifactInfo;
 use opesel_protocol::ArtifactHash;
 
-use super::{from_json, to_json};
+use crate::store::codec::{from_json, to_json};
 use crate::store::{NewDataset, StoreResult};
 
 pub(super) async fn put_artifact(

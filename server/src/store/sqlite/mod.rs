@@ -29,7 +29,6 @@
 //! and "the same transaction" there mean the request's savepoint inside the batch.
 
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -53,12 +52,17 @@ use super::{
 use crate::config::Backoff;
 use crate::metrics::Metrics;
 use crate::report::ReportInputs;
+use crate::workflow::{self, model::Applied, Effects, Rules};
 
 mod artifacts;
-mod jobs;
-mod studies;
+mod claims;
+mod maintenance;
+mod reads;
+mod rows;
+mod tx;
 mod writer;
 
+use tx::SqliteTx;
 pub(crate) use writer::WriteCtx;
 use writer::{Atomicity, WriteFuture, Writer};
 
@@ -83,6 +87,18 @@ pub struct StoreSettings {
     pub max_db_pages: Option<u64>,
     /// Skip `PRAGMA quick_check` at open (it reads the whole file: minutes on a huge one).
     pub skip_quick_check: bool,
+}
+
+impl StoreSettings {
+    /// The scheduling part, which the workflow applies.
+    pub fn rules(&self) -> Rules {
+        Rules {
+            lease_ttl_ms: self.lease_ttl_ms,
+            heartbeat_interval_ms: self.heartbeat_interval_ms,
+            default_max_attempts: self.default_max_attempts,
+            backoff: self.backoff,
+        }
+    }
 }
 
 /// The SQLite store.
@@ -151,6 +167,7 @@ impl SqliteStore {
             .connect_with(base.read_only(true))
             .await?;
         let ctx = Arc::new(WriteCtx {
+            rules: settings.rules(),
             settings,
             metrics,
             health: Health::default(),
@@ -298,24 +315,6 @@ impl Health {
     }
 }
 
-/// Parses stored JSON, mapping failure to [`StoreError::Corrupt`].
-fn from_json<T: serde::de::DeserializeOwned>(what: &str, s: &str) -> StoreResult<T> {
-    serde_json::from_str(s).map_err(|e| StoreError::Corrupt(format!("{what}: {e}")))
-}
-
-/// Serializes for storage (cannot fail for our types; mapped to Corrupt just in case).
-fn to_json<T: serde::Serialize>(v: &T) -> StoreResult<String> {
-    serde_json::to_string(v).map_err(|e| StoreError::Corrupt(format!("serialize: {e}")))
-}
-
-fn parse_state(s: &str) -> StoreResult<JobState> {
-    JobState::from_str(s).map_err(StoreError::Corrupt)
-}
-
-fn parse_hash(s: &str) -> StoreResult<ArtifactHash> {
-    ArtifactHash::parse(s).map_err(|e| StoreError::Corrupt(e.to_string()))
-}
-
 impl Store for SqliteStore {
     fn ready(&self) -> StoreFuture<'_, ()> {
         Box::pin(async move {
@@ -358,36 +357,34 @@ impl Store for SqliteStore {
 
     fn create_study(&self, spec: StudySpec, now: i64) -> StoreFuture<'_, StudyId> {
         Box::pin(self.write(Atomicity::Savepoint, move |conn, ctx| {
-            Box::pin(studies::create_study(ctx, conn, spec, now))
+            Box::pin(async move {
+                workflow::creation::create_study(&mut SqliteTx(conn), &ctx.rules, spec, now).await
+            })
         }))
     }
 
     fn study_status(&self, id: StudyId) -> StoreFuture<'_, Option<StudyStatus>> {
-        Box::pin(async move { self.observe(studies::study_status(&self.reader, id).await) })
+        Box::pin(async move { self.observe(reads::study_status(&self.reader, id).await) })
     }
 
     fn list_studies(&self, limit: u32) -> StoreFuture<'_, Vec<StudySummary>> {
-        Box::pin(async move { self.observe(studies::list_studies(&self.reader, limit).await) })
+        Box::pin(async move { self.observe(reads::list_studies(&self.reader, limit).await) })
     }
 
     fn report_inputs(&self, id: StudyId) -> StoreFuture<'_, Option<ReportInputs>> {
-        Box::pin(async move { self.observe(studies::report_inputs(&self.reader, id).await) })
+        Box::pin(async move { self.observe(reads::report_inputs(&self.reader, id).await) })
     }
 
     fn cancel_study(&self, id: StudyId, now: i64) -> StoreFuture<'_, bool> {
         Box::pin(self.write(Atomicity::Savepoint, move |conn, _| {
-            Box::pin(studies::cancel_study(conn, id, now))
+            Box::pin(
+                async move { workflow::cascade::cancel_study(&mut SqliteTx(conn), id, now).await },
+            )
         }))
     }
 
-    fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Option<ClaimedJob>> {
-        Box::pin(async move {
-            let job = self.observe(self.writer.claim(params, now).await)?;
-            if job.is_some() {
-                Metrics::add(&self.ctx.metrics.claims, 1);
-            }
-            Ok(job)
-        })
+    fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Applied<Option<ClaimedJob>>> {
+        Box::pin(async move { self.observe(self.writer.claim(params, now).await) })
     }
 
     fn heartbeat(
@@ -398,7 +395,9 @@ impl Store for SqliteStore {
     ) -> StoreFuture<'_, HeartbeatResponse> {
         // One fenced UPDATE; when it matches nothing, only reads follow.
         Box::pin(self.write(Atomicity::NothingOnError, move |conn, ctx| {
-            Box::pin(jobs::heartbeat(ctx, conn, job, req, now))
+            Box::pin(async move {
+                workflow::leases::heartbeat(&mut SqliteTx(conn), &ctx.rules, job, &req, now).await
+            })
         }))
     }
 
@@ -407,25 +406,31 @@ impl Store for SqliteStore {
         job: JobId,
         req: CompleteRequest,
         now: i64,
-    ) -> StoreFuture<'_, CompleteResponse> {
-        Box::pin(async move {
-            let (resp, fresh) = self
-                // Writes all or nothing by itself (see jobs::complete).
-                .write(Atomicity::NothingOnError, move |conn, ctx| {
-                    Box::pin(jobs::complete(ctx, conn, job, req, now))
-                })
-                .await?;
-            if fresh {
-                Metrics::add(&self.ctx.metrics.completions, 1);
-                Metrics::add(&self.ctx.metrics.promotions, resp.promoted as u64);
-            }
-            Ok(resp)
-        })
+    ) -> StoreFuture<'_, Applied<(CompleteResponse, bool)>> {
+        Box::pin(self.write(Atomicity::Savepoint, move |conn, ctx| {
+            Box::pin(async move {
+                let mut fx = Effects::default();
+                let tx = &mut SqliteTx(conn);
+                let value =
+                    workflow::completion::complete(tx, &ctx.rules, &mut fx, job, &req, now).await?;
+                Ok(Applied { value, effects: fx })
+            })
+        }))
     }
 
-    fn fail(&self, job: JobId, req: FailRequest, now: i64) -> StoreFuture<'_, FailResponse> {
+    fn fail(
+        &self,
+        job: JobId,
+        req: FailRequest,
+        now: i64,
+    ) -> StoreFuture<'_, Applied<FailResponse>> {
         Box::pin(self.write(Atomicity::Savepoint, move |conn, ctx| {
-            Box::pin(jobs::fail(ctx, conn, job, req, now))
+            Box::pin(async move {
+                let mut fx = Effects::default();
+                let tx = &mut SqliteTx(conn);
+                let value = workflow::leases::fail(tx, &ctx.rules, &mut fx, job, &req, now).await?;
+                Ok(Applied { value, effects: fx })
+            })
         }))
     }
 
@@ -435,26 +440,39 @@ impl Store for SqliteStore {
         req: ReleaseRequest,
         now: i64,
     ) -> StoreFuture<'_, ReleaseResponse> {
-        Box::pin(self.write(Atomicity::Savepoint, move |conn, ctx| {
-            Box::pin(jobs::release(ctx, conn, job, req, now))
+        Box::pin(self.write(Atomicity::Savepoint, move |conn, _| {
+            Box::pin(
+                async move { workflow::leases::release(&mut SqliteTx(conn), job, &req, now).await },
+            )
         }))
     }
 
-    fn reap_expired(&self, now: i64) -> StoreFuture<'_, ReapStats> {
+    fn reap_expired(&self, now: i64) -> StoreFuture<'_, Applied<ReapStats>> {
         Box::pin(async move {
             // One bounded batch per write request, so a large backlog of expired leases never
             // holds up other writers for long.
             let mut stats = ReapStats::default();
+            let mut effects = Effects::default();
             loop {
-                let (batch, more) = self
+                let (batch, fx, more) = self
                     .write(Atomicity::Savepoint, move |conn, ctx| {
-                        Box::pin(jobs::reap_expired_batch(ctx, conn, now))
+                        Box::pin(async move {
+                            let mut fx = Effects::default();
+                            let tx = &mut SqliteTx(conn);
+                            let (stats, more) =
+                                workflow::leases::reap_batch(tx, &ctx.rules, &mut fx, now).await?;
+                            Ok((stats, fx, more))
+                        })
                     })
                     .await?;
                 stats.retried += batch.retried;
                 stats.dead += batch.dead;
+                effects.absorb(fx);
                 if !more {
-                    return Ok(stats);
+                    return Ok(Applied {
+                        value: stats,
+                        effects,
+                    });
                 }
             }
         })
@@ -466,7 +484,11 @@ impl Store for SqliteStore {
             loop {
                 let (n, more) = self
                     .write(Atomicity::Savepoint, move |conn, _| {
-                        Box::pin(jobs::prune_terminal_batch(conn, finished_before, now))
+                        Box::pin(maintenance::prune_terminal_batch(
+                            conn,
+                            finished_before,
+                            now,
+                        ))
                     })
                     .await?;
                 pruned += n;
@@ -509,11 +531,11 @@ impl Store for SqliteStore {
     }
 
     fn job_info(&self, job: JobId) -> StoreFuture<'_, Option<JobInfo>> {
-        Box::pin(async move { self.observe(jobs::job_info(&self.reader, job).await) })
+        Box::pin(async move { self.observe(reads::job_info(&self.reader, job).await) })
     }
 
     fn job_counts(&self) -> StoreFuture<'_, Vec<(JobState, u64)>> {
-        Box::pin(async move { self.observe(jobs::job_counts(&self.reader).await) })
+        Box::pin(async move { self.observe(reads::job_counts(&self.reader).await) })
     }
 
     fn close(&self) -> StoreFuture<'_, ()> {

@@ -32,9 +32,10 @@ use tokio::sync::{mpsc, oneshot, Mutex};
 
 use opesel_protocol::jobs::ClaimedJob;
 
-use super::{jobs, StoreSettings};
+use super::{claims, StoreSettings};
 use crate::metrics::Metrics;
 use crate::store::{ClaimParams, StoreError, StoreResult};
+use crate::workflow::model::Applied;
 
 /// Requests that may wait for the writer before senders are slowed down.
 const QUEUE_DEPTH: usize = 1024;
@@ -42,7 +43,9 @@ const QUEUE_DEPTH: usize = 1024;
 /// What every write request may use besides the connection: the scheduling settings and the
 /// counters.
 pub(crate) struct WriteCtx {
-    /// Lease, heartbeat, attempt and retry settings.
+    /// The scheduling rules the workflow applies.
+    pub rules: crate::workflow::Rules,
+    /// Every setting of the store.
     pub settings: StoreSettings,
     /// Event counters.
     pub metrics: Arc<Metrics>,
@@ -134,15 +137,15 @@ enum Msg {
 
 /// A queued claim. Claims are the one request the writer knows by name: all the claims of a
 /// batch run first, as one multi-statement query sent with the batch's `BEGIN IMMEDIATE`
-/// (`jobs::claim_batch`), which saves a round trip to the connection's thread per claim.
+/// (`claims::claim_batch`), which saves a round trip to the connection's thread per claim.
 /// Running them ahead of the batch's other requests is a valid serial order: requests in one
 /// batch were all in flight at once, and none depends on another (see the module docs).
 struct QueuedClaim {
     queued_at: std::time::Instant,
     params: ClaimParams,
     now: i64,
-    outcome: Option<StoreResult<Option<ClaimedJob>>>,
-    reply: oneshot::Sender<StoreResult<Option<ClaimedJob>>>,
+    outcome: Option<StoreResult<Applied<Option<ClaimedJob>>>>,
+    reply: oneshot::Sender<StoreResult<Applied<Option<ClaimedJob>>>>,
 }
 
 impl QueuedClaim {
@@ -247,7 +250,7 @@ impl Writer {
         &self,
         params: ClaimParams,
         now: i64,
-    ) -> StoreResult<Option<ClaimedJob>> {
+    ) -> StoreResult<Applied<Option<ClaimedJob>>> {
         let (reply, rx) = oneshot::channel();
         let q = QueuedClaim {
             queued_at: std::time::Instant::now(),
@@ -364,9 +367,10 @@ fn execute<'c>(
         if !batch.claims.is_empty() {
             let claims: Vec<(&ClaimParams, i64)> =
                 batch.claims.iter().map(|c| (&c.params, c.now)).collect();
-            // A claim fails only before it wrote (see jobs::claim), so claims need no
+            // A claim fails only before it wrote (see claims::claim_batch), so claims need no
             // savepoints; an Err here is the query's, and fails the batch.
-            let outcomes = jobs::claim_batch(ctx, conn, "BEGIN IMMEDIATE", &claims).await?;
+            let outcomes =
+                claims::claim_batch(&ctx.rules, conn, "BEGIN IMMEDIATE", &claims).await?;
             for (c, outcome) in batch.claims.iter_mut().zip(outcomes) {
                 c.outcome = Some(outcome);
             }
@@ -456,17 +460,19 @@ mod tests {
             .execute(&mut conn)
             .await
             .unwrap();
+        let settings = StoreSettings {
+            lease_ttl_ms: 1_000,
+            heartbeat_interval_ms: 250,
+            default_max_attempts: 3,
+            backoff: Backoff::default(),
+            max_write_batch: 64,
+            wal_size_limit_bytes: 1 << 20,
+            max_db_pages: None,
+            skip_quick_check: false,
+        };
         let ctx = Arc::new(WriteCtx {
-            settings: StoreSettings {
-                lease_ttl_ms: 1_000,
-                heartbeat_interval_ms: 250,
-                default_max_attempts: 3,
-                backoff: Backoff::default(),
-                max_write_batch: 64,
-                wal_size_limit_bytes: 1 << 20,
-                max_db_pages: None,
-                skip_quick_check: false,
-            },
+            rules: settings.rules(),
+            settings,
             metrics: Arc::new(Metrics::default()),
             health: Default::default(),
         });

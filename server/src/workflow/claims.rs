@@ -1,0 +1,108 @@
+//! Claims: a lease the backend granted becomes a claimed job, unless its stored spec cannot be
+//! read (a bug or a damaged file, never input): such a job is not handed out and not left to
+//! wedge every later claim; it is buried, dead with the reason and no retries, and the next job
+//! is claimed.
+
+use uuid::Uuid;
+
+use opesel_protocol::jobs::{ClaimedJob, JobSpec};
+use opesel_protocol::JobId;
+
+use super::leases::{fail_attempt, truncate};
+use super::model::{Effects, GrantedLease, Rules};
+use super::Tx;
+use crate::store::codec::{from_json, parse_study_id};
+use crate::store::{ClaimParams, StoreError, StoreResult};
+
+/// Most jobs with an unreadable stored spec one claim buries before it gives up (a bound, so
+/// a damaged file cannot keep one request looping).
+pub const MAX_UNREADABLE_PER_CLAIM: usize = 8;
+
+/// Leases the next claimable job to the caller, if any.
+pub async fn claim<T: Tx>(
+    tx: &mut T,
+    rules: &Rules,
+    fx: &mut Effects,
+    params: &ClaimParams,
+    now: i64,
+) -> StoreResult<Option<ClaimedJob>> {
+    for _ in 0..MAX_UNREADABLE_PER_CLAIM {
+        let token = Uuid::new_v4();
+        let expires = now + rules.lease_ttl_ms;
+        let Some(lease) = tx
+            .grant_lease(&params.worker_id, &params.kinds, token, expires, now)
+            .await?
+        else {
+            return Ok(None);
+        };
+        if let Some(job) = hand_out(tx, rules, fx, &lease, token, now).await? {
+            return Ok(Some(job));
+        }
+    }
+    Ok(None)
+}
+
+/// The claimed job of a granted lease, or `None` when its spec could not be read and the job
+/// was buried (the caller claims again).
+pub async fn hand_out<T: Tx>(
+    tx: &mut T,
+    rules: &Rules,
+    fx: &mut Effects,
+    lease: &GrantedLease,
+    token: Uuid,
+    now: i64,
+) -> StoreResult<Option<ClaimedJob>> {
+    match claimed_job(rules, lease, token, now) {
+        Ok(job) => Ok(Some(job)),
+        Err(e) => {
+            tracing::error!(job = lease.id, error = %e, "burying a job whose stored spec is unreadable");
+            bury_unreadable(tx, rules, fx, lease.id, &e.to_string(), now).await?;
+            Ok(None)
+        }
+    }
+}
+
+fn claimed_job(
+    rules: &Rules,
+    lease: &GrantedLease,
+    token: Uuid,
+    now: i64,
+) -> StoreResult<ClaimedJob> {
+    let spec: JobSpec = from_json(
+        "job spec",
+        lease
+            .spec
+            .as_deref()
+            .ok_or_else(|| StoreError::Corrupt("available job without a spec".into()))?,
+    )?;
+    Ok(ClaimedJob {
+        job_id: JobId(lease.id),
+        kind: lease.kind.parse().map_err(StoreError::Corrupt)?,
+        study_id: parse_study_id(&lease.study_id)?,
+        attempt: lease.attempt,
+        lease_token: token,
+        lease_expires_at: now + rules.lease_ttl_ms,
+        lease_ttl_ms: rules.lease_ttl_ms as u64,
+        heartbeat_interval_ms: rules.heartbeat_interval_ms as u64,
+        spec,
+    })
+}
+
+/// Ends the attempt just granted on a job that cannot be handed out: dead, not retryable
+/// (every retry would read the same bytes), its dependents cancelled as for any dead job.
+async fn bury_unreadable<T: Tx>(
+    tx: &mut T,
+    rules: &Rules,
+    fx: &mut Effects,
+    id: i64,
+    reason: &str,
+    now: i64,
+) -> StoreResult<()> {
+    let job = tx
+        .job(id)
+        .await?
+        .ok_or_else(|| StoreError::Corrupt(format!("job {id} vanished in its transaction")))?;
+    let message = truncate(&format!("the coordinator cannot read this job: {reason}"));
+    fail_attempt(tx, rules, fx, &job, &message, false, (None, None), now).await?;
+    Ok(())
+}

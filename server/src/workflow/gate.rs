@@ -1,0 +1,122 @@
+//! The two-stage gate and the study's final choice.
+//!
+//! Once every stage-1 job completed, the gate ranks the candidates by their stage-1 score and
+//! keeps the top α (ties by candidate order, see [`planner::gate`]); only the kept candidates
+//! get stage-2 jobs, and the jobs not planned are counted. Once nothing is left to run, the
+//! study chooses the kept candidate with the best stage-2 score.
+
+use opesel_protocol::studies::{ChosenPolicy, GateDecision, StudyState};
+
+use super::creation::insert_planned;
+use super::model::{Effects, Rules, SpecCache};
+use super::Tx;
+use crate::planner;
+use crate::store::codec::{from_json, to_json};
+use crate::store::{StoreError, StoreResult};
+
+/// Runs the gate (the caller checked, in this transaction, that the study is running,
+/// undecided and its stage 1 complete). Returns how many stage-2 jobs became available.
+pub async fn run_gate<T: Tx>(
+    tx: &mut T,
+    rules: &Rules,
+    fx: &mut Effects,
+    cache: &mut SpecCache,
+    study: &str,
+    now: i64,
+) -> StoreResult<u32> {
+    let spec = cache.get(tx, study).await?;
+    let plan = planner::plan(&spec).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+    let k = plan.candidates.len();
+    let est = planner::stage1_estimator(spec.selection.stage1);
+    let mut scores = vec![None; k];
+    for (c, score) in tx.scores(study, est).await? {
+        if let Some(slot) = scores.get_mut(c as usize) {
+            *slot = Some(score);
+        }
+    }
+    let scores: Vec<f64> = scores.into_iter().collect::<Option<_>>().ok_or_else(|| {
+        StoreError::Corrupt("stage 1 finished without scoring every candidate".into())
+    })?;
+    let (kept, pruned) = planner::gate(&scores, spec.selection.alpha);
+    tx.set_kept(study, &kept).await?;
+    let max_attempts = match spec.max_attempts {
+        Some(m) => m,
+        None => tx
+            .study_max_attempts(study)
+            .await?
+            .unwrap_or(rules.default_max_attempts),
+    };
+    let mut promoted = 0;
+    for job in planner::stage2_jobs(&spec, &plan.candidates, &kept) {
+        if insert_planned(tx, cache, study, &job, None, max_attempts, now).await? {
+            promoted += 1;
+        }
+    }
+    for &p in &pruned {
+        for kind in planner::stage2_kinds(spec.selection.stage2) {
+            let key = format!("{}:{p}", kind.as_str());
+            if tx.job_id_by_key(study, &key).await?.is_none() {
+                fx.stage2_jobs_avoided += 1;
+            }
+        }
+    }
+    let decision = GateDecision {
+        stage1: spec.selection.stage1,
+        alpha: spec.selection.alpha,
+        kept,
+        pruned,
+        scores,
+        decided_at: now,
+    };
+    tx.record_gate(study, &to_json(&decision)?).await?;
+    Ok(promoted)
+}
+
+/// Finishes the study if it is running, gated and has nothing left to run: completed with the
+/// kept candidate of the best stage-2 score, or failed when no kept candidate has one.
+pub async fn finish_if_done<T: Tx>(
+    tx: &mut T,
+    cache: &mut SpecCache,
+    study: &str,
+    now: i64,
+) -> StoreResult<()> {
+    let Some(head) = tx.study_head(study).await? else {
+        return Ok(());
+    };
+    let Some(gate) = head.gate else {
+        return Ok(());
+    };
+    if head.state != StudyState::Running || tx.study_unfinished(study).await? {
+        return Ok(());
+    }
+    let gate: GateDecision = from_json("gate", &gate)?;
+    let spec = cache.get(tx, study).await?;
+    let est = planner::stage2_estimator(spec.selection.stage2);
+    let pairs: Vec<(u32, f64)> = tx
+        .scores(study, est)
+        .await?
+        .into_iter()
+        .filter(|(c, _)| gate.kept.contains(c))
+        .collect();
+    let Some((c, score)) = planner::choose(&pairs) else {
+        let error = "no stage-2 score was recorded for any kept candidate";
+        return tx
+            .end_study(study, StudyState::Failed, None, Some(error), now)
+            .await;
+    };
+    let (name, policy) = tx.candidate(study, c).await?;
+    let chosen = ChosenPolicy {
+        candidate: c,
+        name,
+        policy,
+        stage2_score: score,
+    };
+    tx.end_study(
+        study,
+        StudyState::Completed,
+        Some(&to_json(&chosen)?),
+        None,
+        now,
+    )
+    .await
+}

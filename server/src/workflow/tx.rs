@@ -1,0 +1,303 @@
+//! The narrow transactional interface a backend implements for the workflow.
+//!
+//! Every method runs inside the one transaction the caller opened, sees that transaction's own
+//! earlier writes, and decides nothing: conditions that make a write safe on its own (the lease
+//! fence, "only a pending job is promoted", "the gate is recorded once") are part of the
+//! primitive's contract and written into its statement, so a backend where reads do not lock
+//! stays correct. Primitives that change a leased job return whether they matched.
+
+use std::future::Future;
+
+use opesel_protocol::datasets::DatasetInfo;
+use opesel_protocol::jobs::JobKind;
+use opesel_protocol::studies::{Estimator, StudyState};
+use opesel_protocol::ArtifactHash;
+use uuid::Uuid;
+
+use super::model::{
+    AttemptEnd, GrantedLease, JobRow, NewJob, NewResult, ReadyJob, StoredResult, StudyHead,
+    StudyProgress,
+};
+use crate::planner::AuxKey;
+use crate::store::StoreResult;
+
+/// One transaction of a backend, as the workflow uses it.
+pub trait Tx: Send {
+    // ----- jobs: reads -------------------------------------------------------------------
+
+    /// A job by id.
+    fn job(&mut self, id: i64) -> impl Future<Output = StoreResult<Option<JobRow>>> + Send;
+    /// A job and its result, if it has one.
+    fn job_with_result(
+        &mut self,
+        id: i64,
+    ) -> impl Future<Output = StoreResult<Option<(JobRow, Option<StoredResult>)>>> + Send;
+    /// The id of a study's job by key.
+    fn job_id_by_key(
+        &mut self,
+        study: &str,
+        key: &str,
+    ) -> impl Future<Output = StoreResult<Option<i64>>> + Send;
+    /// A study's highest `max_attempts`.
+    fn study_max_attempts(
+        &mut self,
+        study: &str,
+    ) -> impl Future<Output = StoreResult<Option<u32>>> + Send;
+    /// The live (not completed, dead or cancelled) job carrying this sharing key.
+    fn live_job_by_dedup_key(
+        &mut self,
+        dedup_key: &str,
+    ) -> impl Future<Output = StoreResult<Option<i64>>> + Send;
+    /// Running jobs whose lease expired before `now`, oldest first, at most `limit`.
+    fn expired_leases(
+        &mut self,
+        now: i64,
+        limit: i64,
+    ) -> impl Future<Output = StoreResult<Vec<JobRow>>> + Send;
+    /// Pending dependents of `job` whose dependencies are all completed.
+    fn ready_dependents(
+        &mut self,
+        job: i64,
+    ) -> impl Future<Output = StoreResult<Vec<ReadyJob>>> + Send;
+
+    // ----- jobs: lease writes (fenced) -----------------------------------------------------
+
+    /// Leases the first claimable job (available, or retryable with `retry_at <= now`, of one
+    /// of `kinds` or any when empty, in (priority, id) order): `running`, attempt + 1, this
+    /// token, worker and expiry. Concurrent claims never get the same job.
+    fn grant_lease(
+        &mut self,
+        worker_id: &str,
+        kinds: &[JobKind],
+        token: Uuid,
+        expires_at: i64,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<Option<GrantedLease>>> + Send;
+    /// Extends the lease if `(attempt, token)` still holds it (running).
+    fn extend_lease(
+        &mut self,
+        id: i64,
+        attempt: u32,
+        token: &str,
+        expires_at: i64,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<bool>> + Send;
+    /// `running → completed` if `(attempt, token)` still holds the lease.
+    fn set_completed(
+        &mut self,
+        id: i64,
+        attempt: u32,
+        token: &str,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<bool>> + Send;
+    /// Ends a running attempt as `retryable` (with its `retry_at`) or `dead` (finished now).
+    fn set_failed(
+        &mut self,
+        id: i64,
+        attempt: u32,
+        dead: bool,
+        retry_at: Option<i64>,
+        message: &str,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<bool>> + Send;
+    /// `running → available` if `(attempt, token)` holds the lease, refunding the attempt.
+    fn set_released(
+        &mut self,
+        id: i64,
+        attempt: u32,
+        token: &str,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<bool>> + Send;
+    /// The history row of the job's current attempt (written once per attempt).
+    fn record_attempt(
+        &mut self,
+        job: &JobRow,
+        end: AttemptEnd<'_>,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+
+    // ----- jobs: DAG writes ----------------------------------------------------------------
+
+    /// Inserts a pending job; `None` when the study already has its key.
+    fn insert_job(
+        &mut self,
+        job: NewJob<'_>,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<Option<i64>>> + Send;
+    /// Adds a dependency edge (idempotent) and returns whether the dependency is completed.
+    fn add_dependency(
+        &mut self,
+        job: i64,
+        depends_on: i64,
+    ) -> impl Future<Output = StoreResult<bool>> + Send;
+    /// `pending → available` with its spec (a job that is not pending is left alone).
+    fn set_available(
+        &mut self,
+        id: i64,
+        spec: &str,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+    /// Cancels the pending direct dependents of `job`, returning each with its study.
+    fn cancel_pending_dependents(
+        &mut self,
+        job: i64,
+        reason: &str,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<Vec<(i64, Option<String>)>>> + Send;
+    /// Cancels a study's unfinished jobs (closing the history of running ones), sparing shared
+    /// auxiliary jobs that a live job of another study still waits for.
+    fn cancel_study_jobs(
+        &mut self,
+        study: &str,
+        reason: &str,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+
+    // ----- results and artifacts -----------------------------------------------------------
+
+    /// Whether an artifact with this hash is stored.
+    fn artifact_exists(
+        &mut self,
+        hash: &ArtifactHash,
+    ) -> impl Future<Output = StoreResult<bool>> + Send;
+    /// Inserts a job's result (a second one for the same job is an error).
+    fn insert_result(
+        &mut self,
+        result: NewResult<'_>,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+    /// Stores the response replayed to identical re-posts of the completion.
+    fn set_result_response(
+        &mut self,
+        job: i64,
+        response: &str,
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+    /// The result (JSON) of a study's job by key.
+    fn result_by_key(
+        &mut self,
+        study: &str,
+        key: &str,
+    ) -> impl Future<Output = StoreResult<Option<String>>> + Send;
+    /// Records the first fit of an auxiliary model (later ones are ignored).
+    fn put_aux_model(
+        &mut self,
+        aux: (&str, &str, &str),
+        artifact: &ArtifactHash,
+        job: i64,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+    /// The stored artifact of an auxiliary model.
+    fn aux_model(
+        &mut self,
+        aux: &AuxKey,
+    ) -> impl Future<Output = StoreResult<Option<ArtifactHash>>> + Send;
+
+    // ----- studies -------------------------------------------------------------------------
+
+    /// A dataset's summary.
+    fn dataset(
+        &mut self,
+        id: &ArtifactHash,
+    ) -> impl Future<Output = StoreResult<Option<DatasetInfo>>> + Send;
+    /// Inserts a running study.
+    fn insert_study(
+        &mut self,
+        id: &str,
+        name: Option<&str>,
+        spec: &str,
+        n_candidates: u32,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+    /// Inserts a candidate of a study.
+    fn insert_candidate(
+        &mut self,
+        study: &str,
+        idx: u32,
+        name: &str,
+        hyper: Option<&str>,
+        train_key: Option<&str>,
+        policy: Option<&ArtifactHash>,
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+    /// A study's spec (JSON).
+    fn study_spec(&mut self, study: &str) -> impl Future<Output = StoreResult<String>> + Send;
+    /// A study's state and gate.
+    fn study_head(
+        &mut self,
+        study: &str,
+    ) -> impl Future<Output = StoreResult<Option<StudyHead>>> + Send;
+    /// What a completion needs to decide the study's follow-up (with this transaction's
+    /// writes counted).
+    fn study_progress(
+        &mut self,
+        study: &str,
+    ) -> impl Future<Output = StoreResult<StudyProgress>> + Send;
+    /// Whether some job of the study is not terminal.
+    fn study_unfinished(&mut self, study: &str) -> impl Future<Output = StoreResult<bool>> + Send;
+    /// A study's number of candidates.
+    fn n_candidates(&mut self, study: &str) -> impl Future<Output = StoreResult<u32>> + Send;
+    /// The policies of a study's candidates (one candidate, or all), by index.
+    fn candidate_policies(
+        &mut self,
+        study: &str,
+        only: Option<u32>,
+    ) -> impl Future<Output = StoreResult<Vec<(u32, Option<ArtifactHash>)>>> + Send;
+    /// A candidate's name and policy.
+    fn candidate(
+        &mut self,
+        study: &str,
+        idx: u32,
+    ) -> impl Future<Output = StoreResult<(String, Option<ArtifactHash>)>> + Send;
+    /// Sets a candidate's policy.
+    fn set_candidate_policy(
+        &mut self,
+        study: &str,
+        idx: u32,
+        policy: &ArtifactHash,
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+    /// Sets a candidate's true value.
+    fn set_true_value(
+        &mut self,
+        study: &str,
+        idx: u32,
+        value: f64,
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+    /// Records (or replaces) a candidate's score by one estimator.
+    fn upsert_score(
+        &mut self,
+        study: &str,
+        candidate: u32,
+        estimator: Estimator,
+        score: f64,
+        job: i64,
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+    /// Every `(candidate, score)` of one estimator in the study.
+    fn scores(
+        &mut self,
+        study: &str,
+        estimator: Estimator,
+    ) -> impl Future<Output = StoreResult<Vec<(u32, f64)>>> + Send;
+    /// Marks the kept candidates (the others unkept).
+    fn set_kept(
+        &mut self,
+        study: &str,
+        kept: &[u32],
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+    /// Records the gate decision (JSON) unless one is recorded.
+    fn record_gate(
+        &mut self,
+        study: &str,
+        decision: &str,
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+    /// Ends a running study: its state, the chosen policy (JSON) or the error (a study that is
+    /// not running is left alone).
+    fn end_study(
+        &mut self,
+        study: &str,
+        state: StudyState,
+        chosen: Option<&str>,
+        error: Option<&str>,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+    /// Whether the study exists.
+    fn study_exists(&mut self, study: &str) -> impl Future<Output = StoreResult<bool>> + Send;
+}

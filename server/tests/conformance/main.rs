@@ -1,0 +1,11 @@
+//! The store conformance suite: every guarantee the coordinator's storage makes, as one test
+//! body per guarantee, run once per backend.
+//!
+//! The bodies talk to a [`Coordinator`] built over the backend under test (in process, with a
+//! fake clock), so they exercise the workflow layer and the backend's primitives together,
+//! exactly as the HTTP handlers do. [`conformance!`] expands each body into one `#[tokio::test]`
+//! per backend of [`backends`]; adding a backend means adding it there.
+
+mod backends;
+mod fixtures;
+mod guarantees;
