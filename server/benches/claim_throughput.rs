@@ -63,7 +63,9 @@ async fn setup(dir: &std::path::Path, jobs: usize, max_write_batch: usize) -> Ar
     c.put_dataset(dataset).await.expect("dataset");
     let mut policies = Vec::new();
     for i in 0..jobs {
-        let b = format!("policy-{i}").into_bytes();
+        // Real networks of the simulator's shape: the coordinator checks uploaded candidates
+        // against the validation data when the study is created.
+        let b = ope::nn::Mlp::glorot(ope::nn::MlpShape::new(21, &[2], 8), i as u64).to_bytes();
         let h = sha256_hex(&b);
         c.put_artifact(h.clone(), b).await.expect("artifact");
         policies.push(UploadedPolicy {

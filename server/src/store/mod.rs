@@ -21,7 +21,8 @@ use opesel_protocol::jobs::{
     HeartbeatRequest, HeartbeatResponse, JobInfo, JobKind, JobState, ReleaseRequest,
     ReleaseResponse,
 };
-use opesel_protocol::studies::{StudySpec, StudyStatus, StudySummary};
+use opesel_protocol::studies::{StudyList, StudySpec, StudyStatus};
+use opesel_protocol::views::WorkerView;
 use opesel_protocol::{ArtifactHash, JobId, StudyId};
 
 use crate::report::ReportInputs;
@@ -73,6 +74,12 @@ pub enum StoreError {
     /// The database file failed its integrity check at start.
     #[error("{0}")]
     Damaged(String),
+    /// The database cannot take the request now (locked, connection lost): retry later.
+    #[error("the database is unavailable: {0}")]
+    Unavailable(String),
+    /// The database (or its disk, or its size limit) is full: writes fail until space frees.
+    #[error("the database is full: {0}")]
+    Full(String),
 }
 
 impl StoreError {
@@ -81,44 +88,6 @@ impl StoreError {
         StoreError::Invalid {
             field: field.into(),
             message: message.into(),
-        }
-    }
-
-    /// True for SQLITE_BUSY / SQLITE_LOCKED, which the single-writer design should never see.
-    pub fn is_busy(&self) -> bool {
-        match self {
-            StoreError::Database(sqlx::Error::Database(e)) => {
-                matches!(
-                    e.code().as_deref(),
-                    Some("5") | Some("6") | Some("517") | Some("262")
-                )
-            }
-            _ => false,
-        }
-    }
-}
-
-impl StoreError {
-    /// True when SQLite reports the disk (or the database's size limit) full: SQLITE_FULL,
-    /// whether it came back as the statement's error or as the message of a failed commit.
-    pub fn is_full(&self) -> bool {
-        self.sqlite_code().as_deref() == Some("13")
-            || self.to_string().contains("database or disk is full")
-    }
-
-    /// True when SQLite found a damaged page (SQLITE_CORRUPT, "database disk image is
-    /// malformed"): the file needs attention, so readiness fails from then on.
-    pub fn is_malformed(&self) -> bool {
-        matches!(self.sqlite_code().as_deref(), Some("11") | Some("267"))
-            || self
-                .to_string()
-                .contains("database disk image is malformed")
-    }
-
-    fn sqlite_code(&self) -> Option<String> {
-        match self {
-            StoreError::Database(sqlx::Error::Database(e)) => e.code().map(|c| c.into_owned()),
-            _ => None,
         }
     }
 }
@@ -156,13 +125,14 @@ pub struct ReapStats {
     pub dead: u32,
 }
 
-/// What one WAL checkpoint did.
+/// What one pass over the backend's write-ahead log did (SQLite copies its WAL back into the
+/// database; a backend that manages its own log reports zeros and `complete`).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct CheckpointStats {
-    /// Size of the write-ahead log before the checkpoint, in bytes.
-    pub wal_bytes_before: u64,
+pub struct LogStats {
+    /// Size of the log before the pass, in bytes.
+    pub log_bytes_before: u64,
     /// Its size after.
-    pub wal_bytes_after: u64,
+    pub log_bytes_after: u64,
     /// Whether every frame was copied back (false while a reader still needs old frames).
     pub complete: bool,
     /// Whether the log was truncated (it had outgrown its size limit).
@@ -193,8 +163,8 @@ pub trait Store: Send + Sync + 'static {
     fn create_study(&self, spec: StudySpec, now: i64) -> StoreFuture<'_, StudyId>;
     /// A study's status and progress.
     fn study_status(&self, id: StudyId) -> StoreFuture<'_, Option<StudyStatus>>;
-    /// The newest studies.
-    fn list_studies(&self, limit: u32) -> StoreFuture<'_, Vec<StudySummary>>;
+    /// Studies `offset..offset + limit`, newest first, with their progress and the total.
+    fn list_studies(&self, limit: u32, offset: u32) -> StoreFuture<'_, StudyList>;
     /// Everything the report is computed from.
     fn report_inputs(&self, id: StudyId) -> StoreFuture<'_, Option<ReportInputs>>;
     /// Cancels a study's unfinished jobs; false when there is no such study.
@@ -238,14 +208,17 @@ pub trait Store: Send + Sync + 'static {
     /// candidates, scores, gate decisions, results and attempt outcomes and costs (all a
     /// report or a replayed completion reads) are kept. Returns how many jobs were pruned.
     fn prune_terminal(&self, finished_before: i64, now: i64) -> StoreFuture<'_, u64>;
-    /// Copies the write-ahead log back into the database so it cannot grow without bound;
-    /// truncates it when it has outgrown its limit.
-    fn checkpoint(&self) -> StoreFuture<'_, CheckpointStats>;
+    /// Keeps the backend's write-ahead log from growing without bound (SQLite: copies it back
+    /// into the database, truncating it when it has outgrown its limit).
+    fn compact_log(&self) -> StoreFuture<'_, LogStats>;
 
     /// A job's state and history.
     fn job_info(&self, job: JobId) -> StoreFuture<'_, Option<JobInfo>>;
     /// Number of jobs in each state.
     fn job_counts(&self) -> StoreFuture<'_, Vec<(JobState, u64)>>;
+    /// Workers holding a lease now or with an attempt finished at or after `since`, most
+    /// recently seen first.
+    fn workers(&self, since: i64) -> StoreFuture<'_, Vec<WorkerView>>;
 
     /// Lets queued writes commit, then closes every connection (at shutdown, so the next
     /// start finds a checkpointed file). Later calls fail.

@@ -42,12 +42,12 @@ use opesel_protocol::jobs::{
     ArtifactInfo, ClaimedJob, CompleteRequest, CompleteResponse, FailRequest, FailResponse,
     HeartbeatRequest, HeartbeatResponse, JobInfo, JobState, ReleaseRequest, ReleaseResponse,
 };
-use opesel_protocol::studies::{StudySpec, StudyStatus, StudySummary};
+use opesel_protocol::studies::{StudyList, StudySpec, StudyStatus};
+use opesel_protocol::views::WorkerView;
 use opesel_protocol::{ArtifactHash, JobId, StudyId};
 
 use super::{
-    CheckpointStats, ClaimParams, NewDataset, ReapStats, Store, StoreError, StoreFuture,
-    StoreResult,
+    ClaimParams, LogStats, NewDataset, ReapStats, Store, StoreError, StoreFuture, StoreResult,
 };
 use crate::config::Backoff;
 use crate::metrics::Metrics;
@@ -56,10 +56,12 @@ use crate::workflow::{self, model::Applied, Effects, Rules};
 
 mod artifacts;
 mod claims;
+mod errors;
 mod maintenance;
 mod reads;
 mod rows;
 mod tx;
+mod views;
 mod writer;
 
 use tx::SqliteTx;
@@ -216,18 +218,18 @@ impl SqliteStore {
     /// Counts busy errors on the way out, so the metric proves the single-writer claim, and
     /// notes a full disk or a damaged file for readiness.
     fn observe<T>(&self, r: StoreResult<T>) -> StoreResult<T> {
-        if let Err(e) = &r {
-            if e.is_busy() {
+        r.map_err(|e| {
+            if errors::is_busy(&e) {
                 Metrics::add(&self.ctx.metrics.sqlite_busy, 1);
             }
-            if e.is_full() {
+            if errors::is_full(&e) {
                 self.ctx.health.write_failed();
             }
-            if e.is_malformed() {
+            if errors::is_malformed(&e) {
                 self.ctx.health.damaged();
             }
-        }
-        r
+            errors::classify(e)
+        })
     }
 }
 
@@ -367,8 +369,10 @@ impl Store for SqliteStore {
         Box::pin(async move { self.observe(reads::study_status(&self.reader, id).await) })
     }
 
-    fn list_studies(&self, limit: u32) -> StoreFuture<'_, Vec<StudySummary>> {
-        Box::pin(async move { self.observe(reads::list_studies(&self.reader, limit).await) })
+    fn list_studies(&self, limit: u32, offset: u32) -> StoreFuture<'_, StudyList> {
+        Box::pin(
+            async move { self.observe(views::list_studies(&self.reader, limit, offset).await) },
+        )
     }
 
     fn report_inputs(&self, id: StudyId) -> StoreFuture<'_, Option<ReportInputs>> {
@@ -499,7 +503,7 @@ impl Store for SqliteStore {
         })
     }
 
-    fn checkpoint(&self) -> StoreFuture<'_, CheckpointStats> {
+    fn compact_log(&self) -> StoreFuture<'_, LogStats> {
         Box::pin(async move {
             let mut guard = self.checkpointer.lock().await;
             let conn = guard
@@ -521,9 +525,9 @@ impl Store for SqliteStore {
             let busy: i64 = r.try_get(0)?;
             let log: i64 = r.try_get(1)?;
             let copied: i64 = r.try_get(2)?;
-            Ok(CheckpointStats {
-                wal_bytes_before: before,
-                wal_bytes_after: self.wal_bytes(),
+            Ok(LogStats {
+                log_bytes_before: before,
+                log_bytes_after: self.wal_bytes(),
                 complete: busy == 0 && log == copied,
                 truncated: truncate && busy == 0,
             })
@@ -536,6 +540,10 @@ impl Store for SqliteStore {
 
     fn job_counts(&self) -> StoreFuture<'_, Vec<(JobState, u64)>> {
         Box::pin(async move { self.observe(reads::job_counts(&self.reader).await) })
+    }
+
+    fn workers(&self, since: i64) -> StoreFuture<'_, Vec<WorkerView>> {
+        Box::pin(async move { self.observe(views::workers(&self.reader, since).await) })
     }
 
     fn close(&self) -> StoreFuture<'_, ()> {

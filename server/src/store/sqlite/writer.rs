@@ -331,7 +331,7 @@ async fn run_batch(conn: &mut SqliteConnection, ctx: &WriteCtx, batch: &mut Batc
             Ok(())
         }
         Err(e) => {
-            if e.is_busy() {
+            if super::errors::is_busy(e) {
                 Metrics::add(&ctx.metrics.sqlite_busy, 1);
             }
             tracing::error!(error = %e, requests = batch.len(), "write batch failed");
