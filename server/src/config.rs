@@ -94,6 +94,9 @@ pub struct Config {
     pub max_db_bytes: Option<u64>,
     /// Skip the integrity check (`PRAGMA quick_check`) of the database at start.
     pub skip_quick_check: bool,
+    /// Record plain score completions in one step (the default). Off, every completion takes
+    /// the general path: the store conformance suite compares the two.
+    pub one_step_scores: bool,
     /// Longest wait for a request's head, and the idle time after which a keep-alive
     /// connection is closed (real time).
     pub header_read_timeout_ms: u64,
@@ -128,6 +131,7 @@ impl Default for Config {
             close_timeout_ms: 5_000,
             max_db_bytes: None,
             skip_quick_check: false,
+            one_step_scores: true,
             header_read_timeout_ms: 20_000,
             max_connections: 4_096,
         }

@@ -109,6 +109,7 @@ impl Coordinator {
             wal_size_limit_bytes: config.wal_size_limit_bytes,
             max_db_pages: config.max_db_bytes.map(|b| (b / 4096).max(16)),
             skip_quick_check: config.skip_quick_check,
+            one_step_scores: config.one_step_scores,
         };
         let store = SqliteStore::open(db, settings, metrics.clone()).await?;
         Ok(Self::with_store(Arc::new(store), config, clock, metrics))

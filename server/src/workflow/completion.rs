@@ -15,7 +15,10 @@ use opesel_protocol::{ArtifactHash, JobId};
 
 use super::gate::{finish_if_done, run_gate};
 use super::leases::{check_seconds, fence_error, holds_lease};
-use super::model::{AttemptEnd, Effects, JobRow, NewResult, Rules, SpecCache, StoredResult};
+use super::model::{
+    Effects, JobRow, NewResult, PlainScore, ReadyJob, Recorded, Rules, SpecCache, StoredResult,
+    StudyProgress,
+};
 use super::Tx;
 use crate::planner::PlannedJobRef;
 use crate::store::codec::{from_json, to_json};
@@ -23,7 +26,95 @@ use crate::store::{StoreError, StoreResult};
 
 /// Records a completion. Returns the response and whether it was recorded now (false for the
 /// replay of an identical earlier completion).
+///
+/// A score completion that passes the request's own checks is first tried in one step
+/// ([`Tx::record_score_completion`]), which writes only when the database agrees too; the
+/// study's follow-up is then decided here as for any completion. Anything else, and every
+/// completion that will be refused or replayed, takes the general path.
 pub async fn complete<T: Tx>(
+    tx: &mut T,
+    rules: &Rules,
+    fx: &mut Effects,
+    job_id: JobId,
+    req: &CompleteRequest,
+    now: i64,
+) -> StoreResult<(CompleteResponse, bool)> {
+    if rules.one_step_scores {
+        if let Some(done) = complete_score(tx, rules, fx, job_id, req, now).await? {
+            return Ok((done, true));
+        }
+    }
+    complete_general(tx, rules, fx, job_id, req, now).await
+}
+
+/// A plain score completion in one step, or `None` when it is not one (nothing written).
+async fn complete_score<T: Tx>(
+    tx: &mut T,
+    rules: &Rules,
+    fx: &mut Effects,
+    job_id: JobId,
+    req: &CompleteRequest,
+    now: i64,
+) -> StoreResult<Option<CompleteResponse>> {
+    let (estimator, score, model) = match &req.result {
+        JobResult::Am { score } => (Estimator::Am, *score, None),
+        JobResult::Fqe { score, q_model } => (Estimator::Fqe, *score, Some(q_model)),
+        JobResult::WdrFqe { score } => (Estimator::WdrFqe, *score, None),
+        _ => return Ok(None),
+    };
+    let key_len = req.idempotency_key.chars().count();
+    if !(1..=128).contains(&key_len)
+        || check_seconds("cpu_seconds", req.cpu_seconds).is_err()
+        || check_seconds("wall_seconds", req.wall_seconds).is_err()
+        || !score.is_finite()
+    {
+        return Ok(None);
+    }
+    let mut artifacts: Vec<&str> = req.artifacts.iter().map(|h| h.as_str()).collect();
+    artifacts.extend(model.map(|h| h.as_str()));
+    artifacts.sort_unstable();
+    artifacts.dedup();
+    let plain = PlainScore {
+        kind: req.result.kind(),
+        estimator,
+        score,
+        artifacts,
+    };
+    let token = req.lease_token.to_string();
+    let (result, listed) = (to_json(&req.result)?, to_json(&req.artifacts)?);
+    let row = NewResult {
+        job_id: job_id.0,
+        attempt: req.attempt,
+        lease_token: &token,
+        idempotency_key: &req.idempotency_key,
+        result: &result,
+        artifacts: &listed,
+        cpu_seconds: req.cpu_seconds,
+        wall_seconds: req.wall_seconds,
+    };
+    let mut response = CompleteResponse {
+        job_id,
+        attempt: req.attempt,
+        state: JobState::Completed,
+        promoted: 0,
+    };
+    let Some((at, ready, progress)) = tx
+        .record_score_completion(row, plain, &to_json(&response)?, now)
+        .await?
+    else {
+        return Ok(None);
+    };
+    response.promoted = follow_up(tx, rules, fx, &at, ready, progress, now).await?;
+    if response.promoted > 0 {
+        tx.set_result_response(job_id.0, &to_json(&response)?)
+            .await?;
+    }
+    Ok(Some(response))
+}
+
+/// The general completion path: replays, refusals, and every completion with more to record
+/// than a score.
+async fn complete_general<T: Tx>(
     tx: &mut T,
     rules: &Rules,
     fx: &mut Effects,
@@ -46,20 +137,9 @@ pub async fn complete<T: Tx>(
     }
     check_request(tx, &job, req).await?;
 
+    // The result row with the transition (dependents' specs read it, e.g. wdr_fqe needs
+    // fqe's Q̂); a job has at most one.
     let token = req.lease_token.to_string();
-    if !tx.set_completed(job.id, req.attempt, &token, now).await? {
-        return Err(fence_error(&job, req.attempt, &req.lease_token));
-    }
-    let end = AttemptEnd {
-        outcome: "completed",
-        error: None,
-        retryable: None,
-        cpu_seconds: Some(req.cpu_seconds),
-        wall_seconds: Some(req.wall_seconds),
-    };
-    tx.record_attempt(&job, end, now).await?;
-    // The result row first (dependents' specs read it, e.g. wdr_fqe needs fqe's Q̂); a job has
-    // at most one.
     let (result, artifacts) = (to_json(&req.result)?, to_json(&req.artifacts)?);
     let row = NewResult {
         job_id: job.id,
@@ -71,7 +151,9 @@ pub async fn complete<T: Tx>(
         cpu_seconds: req.cpu_seconds,
         wall_seconds: req.wall_seconds,
     };
-    tx.insert_result(row, now).await?;
+    if !tx.record_completion(row, now).await? {
+        return Err(fence_error(&job, req.attempt, &req.lease_token));
+    }
 
     let promoted = apply_result(tx, rules, fx, &job, &req.result, now).await?;
     let response = CompleteResponse {
@@ -155,14 +237,34 @@ async fn apply_result<T: Tx>(
     now: i64,
 ) -> StoreResult<u32> {
     record_result(tx, job, result, now).await?;
+    // One read gives the dependents now ready and the study's progress: the common
+    // completion (nothing to promote, more work left) costs this single look.
+    let (ready, progress) = tx.after_completion(job.id).await?;
+    let at = Recorded {
+        stage: job.stage,
+        study_id: job.study_id.clone(),
+    };
+    follow_up(tx, rules, fx, &at, ready, progress, now).await
+}
+
+/// What every recorded completion owes, on either path: its ready dependents promoted, the
+/// gate once the last stage-1 job completed, the study's end once nothing is left. Returns how
+/// many jobs became available.
+async fn follow_up<T: Tx>(
+    tx: &mut T,
+    rules: &Rules,
+    fx: &mut Effects,
+    at: &Recorded,
+    ready: Vec<ReadyJob>,
+    progress: Option<StudyProgress>,
+    now: i64,
+) -> StoreResult<u32> {
     let mut cache = SpecCache::default();
-    let mut promoted = promote_dependents(tx, &mut cache, job.id, now).await?;
-    let Some(study) = &job.study_id else {
+    let mut promoted = promote(tx, &mut cache, ready, now).await?;
+    let (Some(study), Some(progress)) = (&at.study_id, progress) else {
         return Ok(promoted);
     };
-    // One look at the study decides whether the gate or the study's completion is due; the
-    // common completion (more work left) costs this single read.
-    let due = tx.study_progress(study).await?.follow_up(job.stage);
+    let due = progress.follow_up(at.stage);
     if due.gate {
         promoted += run_gate(tx, rules, fx, &mut cache, study, now).await?;
     }
@@ -172,16 +274,16 @@ async fn apply_result<T: Tx>(
     Ok(promoted)
 }
 
-/// Makes available every pending dependent of `job_id` whose dependencies are now all
-/// complete (this transaction's completion counted).
-async fn promote_dependents<T: Tx>(
+/// Makes available the dependents whose dependencies are now all complete (this
+/// transaction's completion counted).
+async fn promote<T: Tx>(
     tx: &mut T,
     cache: &mut SpecCache,
-    job_id: i64,
+    ready: Vec<ReadyJob>,
     now: i64,
 ) -> StoreResult<u32> {
     let mut n = 0;
-    for r in tx.ready_dependents(job_id).await? {
+    for r in ready {
         let Some(study) = r.study_id.as_deref() else {
             continue;
         };

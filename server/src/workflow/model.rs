@@ -20,6 +20,9 @@ pub struct Rules {
     pub default_max_attempts: u32,
     /// Retry schedule.
     pub backoff: Backoff,
+    /// Record plain score completions in one step when the backend can (tests turn it off to
+    /// compare the two paths).
+    pub one_step_scores: bool,
 }
 
 /// What a transaction did that the counters must show, recorded by the caller after commit.
@@ -211,6 +214,28 @@ pub struct NewResult<'a> {
     pub cpu_seconds: f64,
     /// Wall seconds.
     pub wall_seconds: f64,
+}
+
+/// The score a plain completion records (see `Tx::record_score_completion`).
+#[derive(Debug, Clone)]
+pub struct PlainScore<'a> {
+    /// The job's kind, as its result names it.
+    pub kind: JobKind,
+    /// The estimator.
+    pub estimator: opesel_protocol::studies::Estimator,
+    /// The score.
+    pub score: f64,
+    /// Every artifact the completion names (its list and the result's models).
+    pub artifacts: Vec<&'a str>,
+}
+
+/// Where a job recorded by the one-step path sits.
+#[derive(Debug, Clone)]
+pub struct Recorded {
+    /// Its stage.
+    pub stage: Stage,
+    /// Its study.
+    pub study_id: Option<String>,
 }
 
 /// A study's head row.

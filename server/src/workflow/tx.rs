@@ -15,8 +15,8 @@ use opesel_protocol::ArtifactHash;
 use uuid::Uuid;
 
 use super::model::{
-    AttemptEnd, GrantedLease, JobRow, NewJob, NewResult, ReadyJob, StoredResult, StudyHead,
-    StudyProgress,
+    AttemptEnd, GrantedLease, JobRow, NewJob, NewResult, PlainScore, ReadyJob, Recorded,
+    StoredResult, StudyHead, StudyProgress,
 };
 use crate::planner::AuxKey;
 use crate::store::StoreResult;
@@ -54,12 +54,6 @@ pub trait Tx: Send {
         now: i64,
         limit: i64,
     ) -> impl Future<Output = StoreResult<Vec<JobRow>>> + Send;
-    /// Pending dependents of `job` whose dependencies are all completed.
-    fn ready_dependents(
-        &mut self,
-        job: i64,
-    ) -> impl Future<Output = StoreResult<Vec<ReadyJob>>> + Send;
-
     // ----- jobs: lease writes (fenced) -----------------------------------------------------
 
     /// Leases the first claimable job (available, or retryable with `retry_at <= now`, of one
@@ -82,14 +76,36 @@ pub trait Tx: Send {
         expires_at: i64,
         now: i64,
     ) -> impl Future<Output = StoreResult<bool>> + Send;
-    /// `running → completed` if `(attempt, token)` still holds the lease.
-    fn set_completed(
+    /// Records a completion by the current lease in one step: `running → completed` if
+    /// `(result.attempt, result.lease_token)` still holds the lease, then the attempt's history
+    /// row (outcome `completed`, with its costs) and the result row (its response still
+    /// empty, see [`Tx::set_result_response`]). Writes nothing and returns false when the
+    /// lease no longer holds.
+    fn record_completion(
         &mut self,
-        id: i64,
-        attempt: u32,
-        token: &str,
+        result: NewResult<'_>,
         now: i64,
     ) -> impl Future<Output = StoreResult<bool>> + Send;
+    /// Records a plain score completion in one step, or writes nothing and returns `None`:
+    /// [`Tx::record_completion`] plus the score, guarded by everything the general path would
+    /// check in the database (the job is running under this lease, of `kind`, has a candidate
+    /// and no result yet, and every artifact in `artifacts` is stored), with `response` stored
+    /// as the result's response, followed by the read of [`Tx::after_completion`]. Returns the
+    /// job's stage and study with that read.
+    #[allow(clippy::type_complexity)]
+    fn record_score_completion(
+        &mut self,
+        result: NewResult<'_>,
+        score: PlainScore<'_>,
+        response: &str,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<Option<(Recorded, Vec<ReadyJob>, Option<StudyProgress>)>>> + Send;
+    /// What a completion of `job` leaves to do, read after it was recorded: its pending
+    /// dependents that are now ready, and its study's progress (when it has a study).
+    fn after_completion(
+        &mut self,
+        job: i64,
+    ) -> impl Future<Output = StoreResult<(Vec<ReadyJob>, Option<StudyProgress>)>> + Send;
     /// Ends a running attempt as `retryable` (with its `retry_at`) or `dead` (finished now).
     fn set_failed(
         &mut self,
@@ -160,12 +176,6 @@ pub trait Tx: Send {
         &mut self,
         hash: &ArtifactHash,
     ) -> impl Future<Output = StoreResult<bool>> + Send;
-    /// Inserts a job's result (a second one for the same job is an error).
-    fn insert_result(
-        &mut self,
-        result: NewResult<'_>,
-        now: i64,
-    ) -> impl Future<Output = StoreResult<()>> + Send;
     /// Stores the response replayed to identical re-posts of the completion.
     fn set_result_response(
         &mut self,
@@ -225,12 +235,6 @@ pub trait Tx: Send {
         &mut self,
         study: &str,
     ) -> impl Future<Output = StoreResult<Option<StudyHead>>> + Send;
-    /// What a completion needs to decide the study's follow-up (with this transaction's
-    /// writes counted).
-    fn study_progress(
-        &mut self,
-        study: &str,
-    ) -> impl Future<Output = StoreResult<StudyProgress>> + Send;
     /// Whether some job of the study is not terminal.
     fn study_unfinished(&mut self, study: &str) -> impl Future<Output = StoreResult<bool>> + Send;
     /// A study's number of candidates.

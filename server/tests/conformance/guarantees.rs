@@ -267,6 +267,36 @@ conformance! {
         assert_eq!(s.chosen.unwrap().candidate, 1);
     }
 
+    // A score completion recorded in one step leaves exactly what the general path leaves:
+    // the same study run both ways ends with the same jobs, histories, results and choice.
+    async fn both_completion_paths_record_the_same(h: Harness) {
+        let scores = [0.5, 0.9, 0.5, 0.9, 0.1];
+        let mut config = crate::backends::config();
+        config.one_step_scores = false;
+        let general = Harness::open_with(h.backend, config).await;
+        let mut ends = Vec::new();
+        for run in [&h, &general] {
+            let id = study(&run.c, 5, 3).await;
+            let mut jobs = Vec::new();
+            while let Some(job) = claim(&run.c, "a").await {
+                run.clock.advance(7);
+                run.c.complete(job.job_id, completion(&job, &scores)).await.unwrap();
+                jobs.push(job.job_id);
+            }
+            let mut status = run.c.study_status(id).await.unwrap().unwrap();
+            status.id = opesel_protocol::StudyId(Uuid::nil());
+            let mut infos = Vec::new();
+            for j in jobs {
+                let mut info = run.c.job_info(j).await.unwrap().unwrap();
+                info.study_id = None;
+                infos.push(info);
+            }
+            ends.push((status, infos));
+        }
+        assert_eq!(ends[0].0.state, StudyState::Completed);
+        assert_eq!(ends[0], ends[1]);
+    }
+
     // Storage is bounded: the bulky data of old terminal jobs of finished studies is pruned,
     // while the report and replays still read what they need.
     async fn storage_is_bounded(h: Harness) {

@@ -176,6 +176,7 @@ mod tests {
             wal_size_limit_bytes: 1 << 20,
             max_db_pages: None,
             skip_quick_check: false,
+            one_step_scores: true,
         };
         SqliteStore::open(&dir.join("s.db"), settings, Arc::new(Metrics::default()))
             .await

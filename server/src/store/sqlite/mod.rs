@@ -89,6 +89,8 @@ pub struct StoreSettings {
     pub max_db_pages: Option<u64>,
     /// Skip `PRAGMA quick_check` at open (it reads the whole file: minutes on a huge one).
     pub skip_quick_check: bool,
+    /// Record plain score completions in one step ([`Rules::one_step_scores`]).
+    pub one_step_scores: bool,
 }
 
 impl StoreSettings {
@@ -99,6 +101,7 @@ impl StoreSettings {
             heartbeat_interval_ms: self.heartbeat_interval_ms,
             default_max_attempts: self.default_max_attempts,
             backoff: self.backoff,
+            one_step_scores: self.one_step_scores,
         }
     }
 }

@@ -16,11 +16,13 @@ use super::artifacts::read_dataset;
 use super::claims::{bind_claim, kinds_filter, CLAIM_SQL};
 use super::rows::{job_row, JOB_COLUMNS};
 use crate::planner::AuxKey;
-use crate::store::codec::{parse_hash, parse_state, parse_study_state, stage_str, study_state_str};
+use crate::store::codec::{
+    parse_hash, parse_stage, parse_state, parse_study_state, stage_str, study_state_str,
+};
 use crate::store::StoreResult;
 use crate::workflow::model::{
-    AttemptEnd, GrantedLease, JobRow, NewJob, NewResult, ReadyJob, StoredResult, StudyHead,
-    StudyProgress,
+    AttemptEnd, GrantedLease, JobRow, NewJob, NewResult, PlainScore, ReadyJob, Recorded,
+    StoredResult, StudyHead, StudyProgress,
 };
 use crate::workflow::Tx;
 
@@ -45,6 +47,66 @@ static COMPLETION_LOOK: std::sync::LazyLock<String> = std::sync::LazyLock::new(|
          FROM jobs j LEFT JOIN results r ON r.job_id = j.id WHERE j.id = ?1"
     )
 });
+
+/// What a completion leaves to do, with this transaction's completion counted: the study's
+/// progress (one row, or NULLs without a study) beside each ready dependent (NULLs when none).
+/// Its two `?`s are both the completed job's id (the study is the job's). The IN lists (every
+/// state but completed; every non-terminal state) let jobs_study_state answer with a few index
+/// probes. Ends in a WHERE clause, so callers can add a condition.
+const AFTER_COMPLETION: &str = "SELECT p.state AS study_state, p.gate_decided,
+            p.stage1_unfinished, p.unfinished,
+            r.id, r.study_id, r.job_key, r.kind, r.candidate
+     FROM (SELECT 1) one
+     LEFT JOIN (
+         SELECT s.state, s.gate IS NOT NULL AS gate_decided,
+                EXISTS (SELECT 1 FROM jobs o WHERE o.study_id = s.id AND o.stage = 'stage1'
+                        AND o.state IN ('pending', 'available', 'running', 'retryable',
+                                        'dead', 'cancelled')) AS stage1_unfinished,
+                EXISTS (SELECT 1 FROM jobs o WHERE o.study_id = s.id
+                        AND o.state IN ('pending', 'available', 'running', 'retryable'))
+                    AS unfinished
+         FROM studies s WHERE s.id = (SELECT study_id FROM jobs WHERE id = ?)) p ON 1
+     LEFT JOIN (
+         SELECT j.id, j.study_id, j.job_key, j.kind, j.candidate
+         FROM job_deps d JOIN jobs j ON j.id = d.job_id
+         WHERE d.depends_on = ? AND j.state = 'pending'
+           AND NOT EXISTS (SELECT 1 FROM job_deps d2 JOIN jobs q ON q.id = d2.depends_on
+                           WHERE d2.job_id = j.id AND q.state != 'completed')) r ON 1
+     WHERE 1";
+
+/// The rows of [`AFTER_COMPLETION`].
+fn after_completion_rows(
+    rows: &[&sqlx::sqlite::SqliteRow],
+) -> StoreResult<(Vec<ReadyJob>, Option<StudyProgress>)> {
+    let mut ready = Vec::new();
+    let mut progress = None;
+    for r in rows {
+        if progress.is_none() {
+            if let Some(state) = r.try_get::<Option<String>, _>("study_state")? {
+                progress = Some(StudyProgress {
+                    state: parse_study_state(&state)?,
+                    gate_decided: r.try_get("gate_decided")?,
+                    stage1_unfinished: r.try_get("stage1_unfinished")?,
+                    unfinished: r.try_get("unfinished")?,
+                });
+            }
+        }
+        let Some(id) = r.try_get::<Option<i64>, _>("id")? else {
+            continue;
+        };
+        ready.push(ReadyJob {
+            id,
+            study_id: r.try_get("study_id")?,
+            key: r.try_get("job_key")?,
+            kind: r
+                .try_get::<String, _>("kind")?
+                .parse()
+                .map_err(crate::store::StoreError::Corrupt)?,
+            candidate: r.try_get::<Option<i64>, _>("candidate")?.map(|c| c as u32),
+        });
+    }
+    Ok((ready, progress))
+}
 
 impl Tx for SqliteTx<'_> {
     async fn job(&mut self, id: i64) -> StoreResult<Option<JobRow>> {
@@ -122,33 +184,6 @@ impl Tx for SqliteTx<'_> {
         rows.iter().map(job_row).collect()
     }
 
-    async fn ready_dependents(&mut self, job: i64) -> StoreResult<Vec<ReadyJob>> {
-        let rows = sqlx::query(
-            "SELECT j.id, j.study_id, j.job_key, j.kind, j.candidate
-             FROM job_deps d JOIN jobs j ON j.id = d.job_id
-             WHERE d.depends_on = ?1 AND j.state = 'pending'
-               AND NOT EXISTS (SELECT 1 FROM job_deps d2 JOIN jobs p ON p.id = d2.depends_on
-                               WHERE d2.job_id = j.id AND p.state != 'completed')",
-        )
-        .bind(job)
-        .fetch_all(&mut *self.0)
-        .await?;
-        let mut out = Vec::with_capacity(rows.len());
-        for r in rows {
-            out.push(ReadyJob {
-                id: r.try_get("id")?,
-                study_id: r.try_get("study_id")?,
-                key: r.try_get("job_key")?,
-                kind: r
-                    .try_get::<String, _>("kind")?
-                    .parse()
-                    .map_err(crate::store::StoreError::Corrupt)?,
-                candidate: r.try_get::<Option<i64>, _>("candidate")?.map(|c| c as u32),
-            });
-        }
-        Ok(out)
-    }
-
     async fn grant_lease(
         &mut self,
         worker_id: &str,
@@ -192,25 +227,139 @@ impl Tx for SqliteTx<'_> {
         Ok(r.rows_affected() == 1)
     }
 
-    async fn set_completed(
-        &mut self,
-        id: i64,
-        attempt: u32,
-        token: &str,
-        now: i64,
-    ) -> StoreResult<bool> {
-        let r = sqlx::query(
-            "UPDATE jobs SET state = 'completed', finished_at = ?1, updated_at = ?1,
+    async fn record_completion(&mut self, r: NewResult<'_>, now: i64) -> StoreResult<bool> {
+        // One round trip: the fenced transition, then the history and result rows, each only
+        // when the statement before it changed one row (`changes() = 1`), so the write is all
+        // or nothing; the request's savepoint undoes it should a statement fail. sqlx binds a
+        // multi-statement query's arguments to its `?`s in order, so values used twice are
+        // bound twice.
+        let rows = sqlx::query(
+            "UPDATE jobs SET state = 'completed', finished_at = ?, updated_at = ?,
                              lease_expires_at = NULL
-             WHERE id = ?2 AND state = 'running' AND attempt = ?3 AND lease_token = ?4",
+             WHERE id = ? AND state = 'running' AND attempt = ? AND lease_token = ?
+             RETURNING id;
+             INSERT INTO attempts (job_id, attempt, worker_id, lease_token, claimed_at,
+                                   finished_at, outcome, cpu_seconds, wall_seconds)
+             SELECT id, attempt, worker_id, lease_token, claimed_at, finished_at, 'completed',
+                    ?, ?
+             FROM jobs WHERE id = ? AND changes() = 1;
+             INSERT INTO results (job_id, attempt, lease_token, idempotency_key, result,
+                                  artifacts, response, cpu_seconds, wall_seconds, created_at)
+             SELECT id, attempt, lease_token, ?, ?, ?, '', ?, ?, finished_at
+             FROM jobs WHERE id = ? AND changes() = 1",
         )
         .bind(now)
-        .bind(id)
-        .bind(attempt as i64)
-        .bind(token)
-        .execute(&mut *self.0)
+        .bind(now)
+        .bind(r.job_id)
+        .bind(r.attempt as i64)
+        .bind(r.lease_token)
+        .bind(r.cpu_seconds)
+        .bind(r.wall_seconds)
+        .bind(r.job_id)
+        .bind(r.idempotency_key)
+        .bind(r.result)
+        .bind(r.artifacts)
+        .bind(r.cpu_seconds)
+        .bind(r.wall_seconds)
+        .bind(r.job_id)
+        .fetch_all(&mut *self.0)
         .await?;
-        Ok(r.rows_affected() == 1)
+        Ok(rows.len() == 1)
+    }
+
+    async fn record_score_completion(
+        &mut self,
+        r: NewResult<'_>,
+        score: PlainScore<'_>,
+        response: &str,
+        now: i64,
+    ) -> StoreResult<Option<(Recorded, Vec<ReadyJob>, Option<StudyProgress>)>> {
+        // One round trip: the guarded transition, the history, result and score rows (each
+        // only when the statement before it changed one row, so all or nothing), then the read
+        // of `after_completion`, only when they did.
+        let sql = format!(
+            "UPDATE jobs SET state = 'completed', finished_at = ?, updated_at = ?,
+                             lease_expires_at = NULL
+             WHERE id = ? AND state = 'running' AND attempt = ? AND lease_token = ?
+               AND kind = ? AND candidate IS NOT NULL
+               AND NOT EXISTS (SELECT 1 FROM results r WHERE r.job_id = jobs.id)
+               AND (SELECT COUNT(*) FROM artifacts
+                    WHERE sha256 IN (SELECT value FROM json_each(?))) = ?
+             RETURNING id, stage, study_id;
+             INSERT INTO attempts (job_id, attempt, worker_id, lease_token, claimed_at,
+                                   finished_at, outcome, cpu_seconds, wall_seconds)
+             SELECT id, attempt, worker_id, lease_token, claimed_at, finished_at, 'completed',
+                    ?, ?
+             FROM jobs WHERE id = ? AND changes() = 1;
+             INSERT INTO results (job_id, attempt, lease_token, idempotency_key, result,
+                                  artifacts, response, cpu_seconds, wall_seconds, created_at)
+             SELECT id, attempt, lease_token, ?, ?, ?, ?, ?, ?, finished_at
+             FROM jobs WHERE id = ? AND changes() = 1;
+             INSERT INTO scores (study_id, candidate, estimator, score, job_id)
+             SELECT study_id, candidate, ?, ?, id FROM jobs WHERE id = ? AND changes() = 1
+             ON CONFLICT (study_id, candidate, estimator) DO UPDATE SET score = excluded.score,
+                                                                        job_id = excluded.job_id;
+             {AFTER_COMPLETION} AND changes() = 1"
+        );
+        let rows = sqlx::query(&sql)
+            // UPDATE
+            .bind(now)
+            .bind(now)
+            .bind(r.job_id)
+            .bind(r.attempt as i64)
+            .bind(r.lease_token)
+            .bind(score.kind.as_str())
+            .bind(crate::store::codec::to_json(&score.artifacts)?)
+            .bind(score.artifacts.len() as i64)
+            // attempts
+            .bind(r.cpu_seconds)
+            .bind(r.wall_seconds)
+            .bind(r.job_id)
+            // results
+            .bind(r.idempotency_key)
+            .bind(r.result)
+            .bind(r.artifacts)
+            .bind(response)
+            .bind(r.cpu_seconds)
+            .bind(r.wall_seconds)
+            .bind(r.job_id)
+            // scores
+            .bind(score.estimator.as_str())
+            .bind(score.score)
+            .bind(r.job_id)
+            // the read
+            .bind(r.job_id)
+            .bind(r.job_id)
+            .fetch_all(&mut *self.0)
+            .await?;
+        let Some(head) = rows
+            .iter()
+            .find(|r| r.try_get::<String, _>("stage").is_ok())
+        else {
+            return Ok(None);
+        };
+        let at = Recorded {
+            stage: parse_stage(&head.try_get::<String, _>("stage")?)?,
+            study_id: head.try_get("study_id")?,
+        };
+        let after: Vec<_> = rows
+            .iter()
+            .filter(|r| r.try_get::<Option<String>, _>("study_state").is_ok())
+            .collect();
+        let (ready, progress) = after_completion_rows(&after)?;
+        Ok(Some((at, ready, progress)))
+    }
+
+    async fn after_completion(
+        &mut self,
+        job: i64,
+    ) -> StoreResult<(Vec<ReadyJob>, Option<StudyProgress>)> {
+        let rows = sqlx::query(AFTER_COMPLETION)
+            .bind(job)
+            .bind(job)
+            .fetch_all(&mut *self.0)
+            .await?;
+        after_completion_rows(&rows.iter().collect::<Vec<_>>())
     }
 
     async fn set_failed(
@@ -409,27 +558,6 @@ impl Tx for SqliteTx<'_> {
             .is_some())
     }
 
-    async fn insert_result(&mut self, r: NewResult<'_>, now: i64) -> StoreResult<()> {
-        // The primary key on job_id makes a second result row impossible.
-        sqlx::query(
-            "INSERT INTO results (job_id, attempt, lease_token, idempotency_key, result,
-                                  artifacts, response, cpu_seconds, wall_seconds, created_at)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, '', ?7, ?8, ?9)",
-        )
-        .bind(r.job_id)
-        .bind(r.attempt as i64)
-        .bind(r.lease_token)
-        .bind(r.idempotency_key)
-        .bind(r.result)
-        .bind(r.artifacts)
-        .bind(r.cpu_seconds)
-        .bind(r.wall_seconds)
-        .bind(now)
-        .execute(&mut *self.0)
-        .await?;
-        Ok(())
-    }
-
     async fn set_result_response(&mut self, job: i64, response: &str) -> StoreResult<()> {
         sqlx::query("UPDATE results SET response = ?1 WHERE job_id = ?2")
             .bind(response)
@@ -557,30 +685,6 @@ impl Tx for SqliteTx<'_> {
             state: parse_study_state(&r.try_get::<String, _>("state")?)?,
             gate: r.try_get("gate")?,
         }))
-    }
-
-    async fn study_progress(&mut self, study: &str) -> StoreResult<StudyProgress> {
-        // The IN lists (every state but completed; every non-terminal state) let
-        // jobs_study_state answer with a few index probes instead of a scan.
-        let r = sqlx::query(
-            "SELECT state, gate IS NOT NULL AS gate_decided,
-                    EXISTS (SELECT 1 FROM jobs WHERE study_id = ?1 AND stage = 'stage1'
-                            AND state IN ('pending', 'available', 'running', 'retryable',
-                                          'dead', 'cancelled')) AS stage1_unfinished,
-                    EXISTS (SELECT 1 FROM jobs WHERE study_id = ?1
-                            AND state IN ('pending', 'available', 'running', 'retryable'))
-                        AS unfinished
-             FROM studies WHERE id = ?1",
-        )
-        .bind(study)
-        .fetch_one(&mut *self.0)
-        .await?;
-        Ok(StudyProgress {
-            state: parse_study_state(&r.try_get::<String, _>("state")?)?,
-            gate_decided: r.try_get("gate_decided")?,
-            stage1_unfinished: r.try_get("stage1_unfinished")?,
-            unfinished: r.try_get("unfinished")?,
-        })
     }
 
     async fn study_unfinished(&mut self, study: &str) -> StoreResult<bool> {

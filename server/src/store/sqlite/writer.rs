@@ -469,6 +469,7 @@ mod tests {
             wal_size_limit_bytes: 1 << 20,
             max_db_pages: None,
             skip_quick_check: false,
+            one_step_scores: true,
         };
         let ctx = Arc::new(WriteCtx {
             rules: settings.rules(),
