@@ -19,6 +19,8 @@
 //! - [`networks`]: the neural network settings a study carries into its jobs;
 //! - [`studies`]: the study spec, status, gate decision and report;
 //! - [`datasets`]: dataset upload and simulation requests and the dataset summary;
+//! - [`uncertainty`]: bootstrap settings, score intervals and diagnostics, selection and gate
+//!   rules.
 //! - [`views`]: read-only views for the dashboard (dataset statistics, workers, figures).
 //!
 //! # Endpoints (all JSON, all but health under a bearer token)
@@ -52,6 +54,7 @@ pub mod ids;
 pub mod jobs;
 pub mod networks;
 pub mod studies;
+pub mod uncertainty;
 pub mod views;
 
 pub use error::{ErrorBody, ErrorDetail};

@@ -85,6 +85,8 @@ async fn setup(dir: &std::path::Path, jobs: usize, max_write_batch: usize) -> Ar
             epsilon: 0.01,
             horizon: 20,
             extra_estimators: vec![],
+            rule: Default::default(),
+            gate_rule: Default::default(),
         },
         ground_truth: false,
         convention: Convention::Native,
@@ -92,6 +94,7 @@ async fn setup(dir: &std::path::Path, jobs: usize, max_write_batch: usize) -> Ar
         networks: Default::default(),
         seed: 0,
         max_attempts: None,
+        uncertainty: Default::default(),
         behavior: Default::default(),
         behavior_table: None,
     };
@@ -135,10 +138,12 @@ fn complete_req(
         (JobSpec::FitAmModels(_), Some(m)) => JobResult::FitAmModels { model: m.clone() },
         (JobSpec::Am(a), _) => JobResult::Am {
             score: a.candidate.candidate as f64,
+            uncertainty: None,
         },
         (JobSpec::Fqe(f), Some(q)) => JobResult::Fqe {
             score: f.candidate.candidate as f64,
             q_model: q,
+            uncertainty: None,
         },
         (other, _) => panic!("unexpected job {:?}", other.kind()),
     };

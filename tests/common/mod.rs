@@ -137,6 +137,8 @@ pub fn tabular_spec(
             epsilon: 0.01,
             horizon: 20,
             extra_estimators: vec![],
+            rule: Default::default(),
+            gate_rule: Default::default(),
         },
         ground_truth: true,
         convention: Convention::Native,
@@ -144,6 +146,7 @@ pub fn tabular_spec(
         networks: Default::default(),
         seed: 7,
         max_attempts: None,
+        uncertainty: Default::default(),
         behavior: Default::default(),
         behavior_table: None,
     }

@@ -11,6 +11,7 @@ use std::collections::BTreeSet;
 
 use opesel_protocol::jobs::{CompleteRequest, CompleteResponse, JobResult, JobSpec, JobState};
 use opesel_protocol::studies::Estimator;
+use opesel_protocol::uncertainty::ScoreUncertainty;
 use opesel_protocol::{ArtifactHash, JobId};
 
 use super::gate::{finish_if_done, run_gate};
@@ -56,10 +57,14 @@ async fn complete_score<T: Tx>(
     req: &CompleteRequest,
     now: i64,
 ) -> StoreResult<Option<CompleteResponse>> {
-    let (estimator, score, model) = match &req.result {
-        JobResult::Am { score } => (Estimator::Am, *score, None),
-        JobResult::Fqe { score, q_model } => (Estimator::Fqe, *score, Some(q_model)),
-        JobResult::WdrFqe { score } => (Estimator::WdrFqe, *score, None),
+    let (estimator, score, model, uncertainty) = match &req.result {
+        JobResult::Am { score, uncertainty } => (Estimator::Am, *score, None, uncertainty),
+        JobResult::Fqe {
+            score,
+            q_model,
+            uncertainty,
+        } => (Estimator::Fqe, *score, Some(q_model), uncertainty),
+        JobResult::WdrFqe { score, uncertainty } => (Estimator::WdrFqe, *score, None, uncertainty),
         _ => return Ok(None),
     };
     let key_len = req.idempotency_key.chars().count();
@@ -67,6 +72,7 @@ async fn complete_score<T: Tx>(
         || check_seconds("cpu_seconds", req.cpu_seconds).is_err()
         || check_seconds("wall_seconds", req.wall_seconds).is_err()
         || !score.is_finite()
+        || check_uncertainty("result.uncertainty", uncertainty.as_ref()).is_err()
     {
         return Ok(None);
     }
@@ -78,6 +84,7 @@ async fn complete_score<T: Tx>(
         kind: req.result.kind(),
         estimator,
         score,
+        uncertainty: uncertainty.as_ref().map(to_json).transpose()?,
         artifacts,
     };
     let token = req.lease_token.to_string();
@@ -331,6 +338,33 @@ fn same_candidates(field: &str, got: &[u32], want: &[u32]) -> StoreResult<()> {
     Ok(())
 }
 
+/// Checks a score's uncertainty (finite numbers, an ordered interval), naming the field under
+/// `field` (e.g. `result.scores[3].uncertainty`).
+fn check_uncertainty(field: &str, u: Option<&ScoreUncertainty>) -> StoreResult<()> {
+    match u.map(|u| u.validate(None)) {
+        Some(Err(e)) => Err(StoreError::invalid(
+            format!("{field}.{}", e.field),
+            e.message,
+        )),
+        _ => Ok(()),
+    }
+}
+
+/// Records a score with its uncertainty.
+async fn score<T: Tx>(
+    tx: &mut T,
+    study: &str,
+    candidate: u32,
+    estimator: Estimator,
+    score: f64,
+    uncertainty: Option<&ScoreUncertainty>,
+    job: i64,
+) -> StoreResult<()> {
+    let u = uncertainty.map(to_json).transpose()?;
+    tx.upsert_score(study, candidate, estimator, score, u.as_deref(), job)
+        .await
+}
+
 async fn require_artifact<T: Tx>(tx: &mut T, field: &str, h: &ArtifactHash) -> StoreResult<()> {
     if tx.artifact_exists(h).await? {
         Ok(())
@@ -398,27 +432,44 @@ async fn record_result<T: Tx>(
             same_candidates("result.scores", &got, &want)?;
             for (i, s) in scores.iter().enumerate() {
                 finite(&format!("result.scores[{i}].score"), s.score)?;
+                check_uncertainty(
+                    &format!("result.scores[{i}].uncertainty"),
+                    s.uncertainty.as_ref(),
+                )?;
             }
             for s in scores {
-                tx.upsert_score(&study, s.candidate, Estimator::Wis, s.score, job.id)
-                    .await?;
+                let u = s.uncertainty.as_ref();
+                score(tx, &study, s.candidate, Estimator::Wis, s.score, u, job.id).await?;
             }
         }
-        JobResult::Am { score } => {
-            finite("result.score", *score)?;
-            tx.upsert_score(&study, cand()?, Estimator::Am, *score, job.id)
-                .await?;
+        JobResult::Am {
+            score: x,
+            uncertainty,
+        } => {
+            finite("result.score", *x)?;
+            check_uncertainty("result.uncertainty", uncertainty.as_ref())?;
+            let u = uncertainty.as_ref();
+            score(tx, &study, cand()?, Estimator::Am, *x, u, job.id).await?;
         }
-        JobResult::Fqe { score, q_model } => {
-            finite("result.score", *score)?;
+        JobResult::Fqe {
+            score: x,
+            q_model,
+            uncertainty,
+        } => {
+            finite("result.score", *x)?;
+            check_uncertainty("result.uncertainty", uncertainty.as_ref())?;
             require_artifact(tx, "result.q_model", q_model).await?;
-            tx.upsert_score(&study, cand()?, Estimator::Fqe, *score, job.id)
-                .await?;
+            let u = uncertainty.as_ref();
+            score(tx, &study, cand()?, Estimator::Fqe, *x, u, job.id).await?;
         }
-        JobResult::WdrFqe { score } => {
-            finite("result.score", *score)?;
-            tx.upsert_score(&study, cand()?, Estimator::WdrFqe, *score, job.id)
-                .await?;
+        JobResult::WdrFqe {
+            score: x,
+            uncertainty,
+        } => {
+            finite("result.score", *x)?;
+            check_uncertainty("result.uncertainty", uncertainty.as_ref())?;
+            let u = uncertainty.as_ref();
+            score(tx, &study, cand()?, Estimator::WdrFqe, *x, u, job.id).await?;
         }
         JobResult::GroundTruth { values } => {
             let want = spec_of(job, |s| match s {

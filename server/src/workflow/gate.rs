@@ -2,10 +2,12 @@
 //!
 //! Once every stage-1 job completed, the gate ranks the candidates by their stage-1 score and
 //! keeps the top α (ties by candidate order, see [`planner::gate`]); only the kept candidates
-//! get stage-2 jobs, and the jobs not planned are counted. Once nothing is left to run, the
-//! study chooses the kept candidate with the best stage-2 score.
+//! get stage-2 jobs, and the jobs not planned are counted; with intervals the study's gate rule
+//! may keep more (overlap). Once nothing is left to run, the study chooses among the kept
+//! candidates by its selection rule (best score, best lower bound, P(best)).
 
 use opesel_protocol::studies::{ChosenPolicy, GateDecision, StudyState};
+use opesel_protocol::uncertainty::ScoreUncertainty;
 
 use super::creation::insert_planned;
 use super::model::{Effects, Rules, SpecCache};
@@ -13,6 +15,23 @@ use super::Tx;
 use crate::planner;
 use crate::store::codec::{from_json, to_json};
 use crate::store::{StoreError, StoreResult};
+
+/// Every `(candidate, score, uncertainty)` of one estimator in the study.
+async fn decoded_scores<T: Tx>(
+    tx: &mut T,
+    study: &str,
+    est: opesel_protocol::studies::Estimator,
+) -> StoreResult<Vec<(u32, f64, Option<ScoreUncertainty>)>> {
+    let mut out = Vec::new();
+    for (c, score, u) in tx.scores(study, est).await? {
+        let u = u
+            .as_deref()
+            .map(|u| from_json("score uncertainty", u))
+            .transpose()?;
+        out.push((c, score, u));
+    }
+    Ok(out)
+}
 
 /// Runs the gate (the caller checked, in this transaction, that the study is running,
 /// undecided and its stage 1 complete). Returns how many stage-2 jobs became available.
@@ -29,15 +48,25 @@ pub async fn run_gate<T: Tx>(
     let k = plan.candidates.len();
     let est = planner::stage1_estimator(spec.selection.stage1);
     let mut scores = vec![None; k];
-    for (c, score) in tx.scores(study, est).await? {
+    let mut intervals = vec![None; k];
+    for (c, score, u) in decoded_scores(tx, study, est).await? {
         if let Some(slot) = scores.get_mut(c as usize) {
             *slot = Some(score);
+            intervals[c as usize] = u.map(|u| (u.lower, u.upper));
         }
     }
     let scores: Vec<f64> = scores.into_iter().collect::<Option<_>>().ok_or_else(|| {
         StoreError::Corrupt("stage 1 finished without scoring every candidate".into())
     })?;
-    let (kept, pruned) = planner::gate(&scores, spec.selection.alpha);
+    let sel = &spec.selection;
+    let outcome = planner::gate_by(
+        sel.gate_rule,
+        &scores,
+        &intervals,
+        sel.alpha,
+        spec.uncertainty.level,
+    );
+    let (kept, pruned) = (outcome.kept, outcome.pruned);
     tx.set_kept(study, &kept).await?;
     let max_attempts = match spec.max_attempts {
         Some(m) => m,
@@ -60,6 +89,14 @@ pub async fn run_gate<T: Tx>(
             }
         }
     }
+    let with_intervals = intervals.iter().all(Option::is_some);
+    let bound = |f: fn((f64, f64)) -> f64| -> Vec<f64> {
+        if with_intervals {
+            intervals.iter().flatten().map(|&i| f(i)).collect()
+        } else {
+            Vec::new()
+        }
+    };
     let decision = GateDecision {
         stage1: spec.selection.stage1,
         alpha: spec.selection.alpha,
@@ -67,6 +104,11 @@ pub async fn run_gate<T: Tx>(
         pruned,
         scores,
         decided_at: now,
+        rule: spec.selection.gate_rule,
+        lower: bound(|i| i.0),
+        upper: bound(|i| i.1),
+        threshold: outcome.threshold,
+        reason: Some(outcome.reason),
     };
     tx.record_gate(study, &to_json(&decision)?).await?;
     Ok(promoted)
@@ -92,24 +134,35 @@ pub async fn finish_if_done<T: Tx>(
     let gate: GateDecision = from_json("gate", &gate)?;
     let spec = cache.get(tx, study).await?;
     let est = planner::stage2_estimator(spec.selection.stage2);
-    let pairs: Vec<(u32, f64)> = tx
-        .scores(study, est)
+    let rows: Vec<_> = decoded_scores(tx, study, est)
         .await?
         .into_iter()
-        .filter(|(c, _)| gate.kept.contains(c))
+        .filter(|(c, _, _)| gate.kept.contains(c))
         .collect();
-    let Some((c, score)) = planner::choose(&pairs) else {
+    let entries: Vec<planner::Stage2Entry<'_>> = rows
+        .iter()
+        .map(|(c, score, u)| planner::Stage2Entry {
+            candidate: *c,
+            score: *score,
+            interval: u.as_ref().map(|u| (u.lower, u.upper)),
+            replicates: u.as_ref().map_or(&[][..], |u| &u.replicates[..]),
+        })
+        .collect();
+    let Some(choice) = planner::choose_by(spec.selection.rule, &entries) else {
         let error = "no stage-2 score was recorded for any kept candidate";
         return tx
             .end_study(study, StudyState::Failed, None, Some(error), now)
             .await;
     };
+    let (c, score) = (choice.candidate, choice.score);
     let (name, policy) = tx.candidate(study, c).await?;
     let chosen = ChosenPolicy {
         candidate: c,
         name,
         policy,
         stage2_score: score,
+        rule: choice.rule,
+        reason: Some(choice.reason),
     };
     tx.end_study(
         study,

@@ -225,6 +225,8 @@ pub struct PlainScore<'a> {
     pub estimator: opesel_protocol::studies::Estimator,
     /// The score.
     pub score: f64,
+    /// Its uncertainty (JSON `ScoreUncertainty`), when computed.
+    pub uncertainty: Option<String>,
     /// Every artifact the completion names (its list and the result's models).
     pub artifacts: Vec<&'a str>,
 }

@@ -265,21 +265,25 @@ pub trait Tx: Send {
         idx: u32,
         value: f64,
     ) -> impl Future<Output = StoreResult<()>> + Send;
-    /// Records (or replaces) a candidate's score by one estimator.
+    /// Records (or replaces) a candidate's score by one estimator, with its uncertainty (JSON
+    /// `ScoreUncertainty`) when the job computed one.
     fn upsert_score(
         &mut self,
         study: &str,
         candidate: u32,
         estimator: Estimator,
         score: f64,
+        uncertainty: Option<&str>,
         job: i64,
     ) -> impl Future<Output = StoreResult<()>> + Send;
-    /// Every `(candidate, score)` of one estimator in the study.
+    /// Every `(candidate, score, uncertainty)` of one estimator in the study (the uncertainty
+    /// as JSON `ScoreUncertainty`), by candidate.
+    #[allow(clippy::type_complexity)]
     fn scores(
         &mut self,
         study: &str,
         estimator: Estimator,
-    ) -> impl Future<Output = StoreResult<Vec<(u32, f64)>>> + Send;
+    ) -> impl Future<Output = StoreResult<Vec<(u32, f64, Option<String>)>>> + Send;
     /// Marks the kept candidates (the others unkept).
     fn set_kept(
         &mut self,

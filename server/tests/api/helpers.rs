@@ -414,6 +414,7 @@ pub async fn scripted_result(app: &TestApp, job: &ClaimedJob) -> (JobResult, Vec
                     .map(|c| CandidateScore {
                         candidate: c.candidate,
                         score: fake_score("wis", c.candidate),
+                        uncertainty: None,
                     })
                     .collect(),
             },
@@ -422,6 +423,7 @@ pub async fn scripted_result(app: &TestApp, job: &ClaimedJob) -> (JobResult, Vec
         JobSpec::Am(a) => (
             JobResult::Am {
                 score: fake_score("am", a.candidate.candidate),
+                uncertainty: None,
             },
             vec![],
         ),
@@ -431,6 +433,7 @@ pub async fn scripted_result(app: &TestApp, job: &ClaimedJob) -> (JobResult, Vec
                 JobResult::Fqe {
                     score: fake_score("fqe", f.candidate.candidate),
                     q_model: h.clone(),
+                    uncertainty: None,
                 },
                 vec![h],
             )
@@ -438,6 +441,7 @@ pub async fn scripted_result(app: &TestApp, job: &ClaimedJob) -> (JobResult, Vec
         JobSpec::WdrFqe(w) => (
             JobResult::WdrFqe {
                 score: fake_score("wdr_fqe", w.candidate.candidate),
+                uncertainty: None,
             },
             vec![],
         ),
@@ -449,6 +453,7 @@ pub async fn scripted_result(app: &TestApp, job: &ClaimedJob) -> (JobResult, Vec
                     .map(|c| CandidateScore {
                         candidate: c.candidate,
                         score: fake_truth(c.candidate),
+                        uncertainty: None,
                     })
                     .collect(),
             },

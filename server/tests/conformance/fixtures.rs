@@ -99,10 +99,12 @@ pub fn result_for(job: &ClaimedJob, am_scores: &[f64]) -> JobResult {
         },
         JobSpec::Am(a) => JobResult::Am {
             score: am_scores[a.candidate.candidate as usize],
+            uncertainty: None,
         },
         JobSpec::Fqe(f) => JobResult::Fqe {
             score: f.candidate.candidate as f64,
             q_model: artifact("q-model"),
+            uncertainty: None,
         },
         other => panic!("the fixture study has no {:?} job", other.kind()),
     }

@@ -8,9 +8,10 @@
 
 use ope::dataset::{Convention, Dataset, DistinctRows, Transitions};
 use ope::neural::{
-    am_score, fit_am, fit_behaviour, fqe, fqe_of, fqi, logged_behaviour_probs, wdr, wdr_stochastic,
-    wis, wis_stochastic, BehaviourModel, EpisodeSlots, FqeConfig, FqeShared, FqiConfig,
-    NetSettings, NeuralError, PolicyRows, Speedups,
+    am_score, am_values, candidate_behaviour_probs, fit_am, fit_behaviour, fqe, fqe_of, fqi,
+    initial_state_values, logged_behaviour_probs, wdr, wdr_stochastic, wdr_terms, wis,
+    wis_episode_terms, wis_stochastic, BehaviourModel, EpisodeSlots, FqeConfig, FqeShared,
+    FqiConfig, NetSettings, NeuralError, PolicyRows, Speedups,
 };
 use ope::nn::{FitConfig, FitReport, Mlp};
 use ope::policy::ActionTable;
@@ -22,6 +23,7 @@ use opesel_protocol::networks::NetworkSettings;
 use opesel_protocol::{Approximator, ArtifactHash};
 
 use super::common;
+use super::uncertainty::Bootstrap;
 use crate::artifacts::{decode_neural_am, encode_neural_am, LoggedBehaviorArtifact, Policy};
 use crate::runner::{JobInputs, JobOutput, OutputArtifacts};
 use crate::{CancelFlag, JobError};
@@ -380,33 +382,62 @@ pub(crate) fn wis_all(
     let probs = behaviour_probs(inputs, &spec.behavior_model, &p)?;
     let slots = EpisodeSlots::new(&p.tr, p.convention);
     let rows = DistinctFeatures::new(&p.tr.x, p.tr.feature_dim);
+    let boot = Bootstrap::new(spec.uncertainty.as_ref(), slots.episodes.len())?;
+    let (gamma, n_actions) = (p.dataset.gamma, p.dataset.n_actions);
     let steps = p.dataset.transition_step_rows();
     let mut scores = Vec::with_capacity(spec.candidates.len());
     for c in &spec.candidates {
         cancel.check()?;
-        let estimate = match candidate(inputs, c, &p)? {
-            Candidate::Greedy(net) => wis(
-                &p.tr,
-                &slots,
-                &probs,
-                &rows.greedy(&net),
-                spec.epsilon,
-                p.dataset.gamma,
-                p.dataset.n_actions,
+        let (estimate, greedy) = match candidate(inputs, c, &p)? {
+            Candidate::Greedy(net) => {
+                let actions = rows.greedy(&net);
+                let w = wis(
+                    &p.tr,
+                    &slots,
+                    &probs,
+                    &actions,
+                    spec.epsilon,
+                    gamma,
+                    n_actions,
+                );
+                (w, Some(actions))
+            }
+            Candidate::Table(table) => (
+                wis_stochastic(
+                    &p.tr,
+                    &slots,
+                    &probs,
+                    &table.gather(&steps.x),
+                    gamma,
+                    n_actions,
+                ),
+                None,
             ),
-            Candidate::Table(table) => wis_stochastic(
-                &p.tr,
-                &slots,
-                &probs,
-                &table.gather(&steps.x),
-                p.dataset.gamma,
-                p.dataset.n_actions,
-            ),
-        }
-        .map_err(invalid("WIS"))?;
+        };
+        let estimate = estimate.map_err(invalid("WIS"))?;
+        // The bootstrap covers greedy candidates; stochastic ones are scored without it.
+        let uncertainty = match (&boot, greedy) {
+            (None, _) | (_, None) => None,
+            (Some(b), Some(actions)) => {
+                let (weights, returns) = wis_episode_terms(
+                    &p.tr,
+                    &slots,
+                    &probs,
+                    &actions,
+                    spec.epsilon,
+                    gamma,
+                    n_actions,
+                )
+                .map_err(invalid("WIS"))?;
+                let support = candidate_behaviour_probs(&slots, &probs, &actions, n_actions);
+                // An undefined replicate is 0, as the point estimate would be.
+                Some(b.wis(&weights, &returns, support, 0.0)?)
+            }
+        };
         scores.push(CandidateScore {
             candidate: c.candidate,
             score: estimate.value,
+            uncertainty,
         });
     }
     Ok(JobOutput {
@@ -462,8 +493,21 @@ pub(crate) fn am(spec: &AmSpec, inputs: &JobInputs) -> Result<JobOutput, JobErro
             "AM rollouts diverged to a non-finite value".into(),
         ));
     }
+    let uncertainty = match Bootstrap::new(spec.uncertainty.as_ref(), p.tr.n_episodes())? {
+        None => None,
+        Some(b) => {
+            let values = am_values(
+                &models,
+                &net,
+                &p.tr.x_init,
+                spec.horizon as usize,
+                p.dataset.gamma,
+            );
+            Some(b.initial_states(&values)?)
+        }
+    };
     Ok(JobOutput {
-        result: JobResult::Am { score },
+        result: JobResult::Am { score, uncertainty },
         artifacts: OutputArtifacts::new(),
     })
 }
@@ -492,33 +536,46 @@ pub(crate) fn fqe_one(
     cfg.seed = spec.seed;
     let shared = FqeShared::new(&p.tr, &cfg).map_err(invalid("FQE"))?;
     cancel.check()?;
-    let result = match cand {
+    let (result, init_actions) = match cand {
         Candidate::Greedy(net) => {
             let next_actions = DistinctFeatures::new(&p.tr.x_next, p.tr.feature_dim).greedy(&net);
             let init_actions = DistinctFeatures::new(&p.tr.x_init, p.tr.feature_dim).greedy(&net);
-            fqe(&p.tr, &shared, &next_actions, &init_actions, &cfg)
+            let r = fqe(&p.tr, &shared, &next_actions, &init_actions, &cfg);
+            (r, Some(init_actions))
         }
         Candidate::Table(table) => {
             // π at x' is the table's row of the successor step.
             let steps = p.dataset.transition_step_rows();
             let next = table.gather(&steps.x_next);
             let init = table.gather(&steps.init);
-            fqe_of(
+            let r = fqe_of(
                 &p.tr,
                 &shared,
                 PolicyRows::Probs(&next),
                 PolicyRows::Probs(&init),
                 &cfg,
-            )
+            );
+            (r, None)
         }
-    }
-    .map_err(invalid("FQE"))?;
+    };
+    let result = result.map_err(invalid("FQE"))?;
+    let uncertainty = match (
+        Bootstrap::new(spec.uncertainty.as_ref(), p.tr.n_episodes())?,
+        init_actions,
+    ) {
+        (Some(b), Some(init_actions)) => {
+            let values = initial_state_values(&result.q, &p.tr.x_init, &init_actions, p.convention);
+            Some(b.initial_states(&values)?)
+        }
+        _ => None,
+    };
     let mut artifacts = OutputArtifacts::new();
     let q_model = artifacts.add(result.q.to_bytes());
     Ok(JobOutput {
         result: JobResult::Fqe {
             score: result.score,
             q_model,
+            uncertainty,
         },
         artifacts,
     })
@@ -537,10 +594,41 @@ pub(crate) fn wdr_fqe(spec: &WdrFqeSpec, inputs: &JobInputs) -> Result<JobOutput
         ));
     }
     let slots = EpisodeSlots::new(&p.tr, p.convention);
-    let score = match candidate(inputs, &spec.candidate, &p)? {
+    let (score, greedy) = match candidate(inputs, &spec.candidate, &p)? {
         Candidate::Greedy(net) => {
             let actions = DistinctFeatures::new(&p.tr.x, p.tr.feature_dim).greedy(&net);
-            wdr(
+            let w = wdr(
+                &q,
+                &p.tr,
+                &slots,
+                &probs,
+                &actions,
+                spec.epsilon,
+                p.dataset.gamma,
+                p.convention,
+            );
+            (w, Some(actions))
+        }
+        Candidate::Table(table) => {
+            let target = table.gather(&p.dataset.transition_step_rows().x);
+            let w = wdr_stochastic(&q, &p.tr, &slots, &probs, &target, p.dataset.gamma);
+            (w, None)
+        }
+    };
+    let score = score.map_err(invalid("WDR"))?;
+    if !score.is_finite() {
+        return Err(JobError::InvalidInput(
+            "WDR is not finite (zero importance weights)".into(),
+        ));
+    }
+    // The bootstrap covers greedy candidates; stochastic ones are scored without it.
+    let uncertainty = match (
+        Bootstrap::new(spec.uncertainty.as_ref(), slots.episodes.len())?,
+        greedy,
+    ) {
+        (None, _) | (_, None) => None,
+        (Some(b), Some(actions)) => {
+            let terms = wdr_terms(
                 &q,
                 &p.tr,
                 &slots,
@@ -550,20 +638,13 @@ pub(crate) fn wdr_fqe(spec: &WdrFqeSpec, inputs: &JobInputs) -> Result<JobOutput
                 p.dataset.gamma,
                 p.convention,
             )
+            .map_err(invalid("WDR"))?;
+            let support = candidate_behaviour_probs(&slots, &probs, &actions, p.dataset.n_actions);
+            Some(b.wdr(&terms, support)?)
         }
-        Candidate::Table(table) => {
-            let target = table.gather(&p.dataset.transition_step_rows().x);
-            wdr_stochastic(&q, &p.tr, &slots, &probs, &target, p.dataset.gamma)
-        }
-    }
-    .map_err(invalid("WDR"))?;
-    if !score.is_finite() {
-        return Err(JobError::InvalidInput(
-            "WDR is not finite (zero importance weights)".into(),
-        ));
-    }
+    };
     Ok(JobOutput {
-        result: JobResult::WdrFqe { score },
+        result: JobResult::WdrFqe { score, uncertainty },
         artifacts: OutputArtifacts::new(),
     })
 }

@@ -20,6 +20,11 @@ Stage2 = Literal["fqe", "wdr_fqe"]
 #: Where WIS and WDR take the behaviour policy from: a fitted model, or the dataset's logged
 #: per-step propensities.
 BehaviorSource = Literal["fitted", "logged"]
+#: How the chosen policy is picked, and which candidates the gate keeps (see the README's
+#: "Selection under uncertainty").
+SelectionRule = Literal["argmax", "lower_bound", "p_best"]
+GateRule = Literal["top_alpha", "overlap"]
+UncertaintyMethod = Literal["episode_bootstrap", "initial_state_bootstrap"]
 StudyState = Literal["running", "completed", "failed", "cancelled"]
 Stage = Literal["train", "aux", "stage1", "stage2", "extra", "truth"]
 JobState = Literal["pending", "available", "running", "completed", "retryable", "dead", "cancelled"]
@@ -171,7 +176,19 @@ class SelectionPlan:
     epsilon: float = 0.01
     horizon: int = 20
     extra_estimators: List[Estimator] = field(default_factory=list)
+    rule: SelectionRule = "argmax"
+    gate_rule: GateRule = "top_alpha"
     SCHEMA: ClassVar[str] = "SelectionPlan"
+
+
+@dataclass
+class UncertaintySettings:
+    """The paired bootstrap every estimator job runs for its scores' intervals."""
+
+    replicates: int = 200
+    level: float = 0.9
+    tau: float = 0.01
+    SCHEMA: ClassVar[str] = "UncertaintySettings"
 
 
 @dataclass
@@ -207,6 +224,7 @@ class StudySpec:
     #: ``logged``: the validation dataset's per-step propensities in the importance ratios
     #: (every step with an action needs one); ``fitted``: a behaviour model fitted on it.
     behavior: BehaviorSource = "fitted"
+    uncertainty: UncertaintySettings = field(default_factory=UncertaintySettings)
     #: With ``behavior="logged"``: the artifact hash of the behaviour policy's action table
     #: (one row per validation step), used instead of the per-step propensities.
     behavior_table: Optional[str] = None
@@ -241,6 +259,11 @@ class GateDecision:
     pruned: List[int]
     scores: List[float]
     decided_at: int
+    rule: GateRule = "top_alpha"
+    lower: List[float] = field(default_factory=list)
+    upper: List[float] = field(default_factory=list)
+    threshold: Optional[float] = None
+    reason: Optional[str] = None
     SCHEMA: ClassVar[str] = "GateDecision"
 
 
@@ -252,6 +275,8 @@ class ChosenPolicy:
     name: str
     policy: Optional[str]
     stage2_score: float
+    rule: SelectionRule = "argmax"
+    reason: Optional[str] = None
     SCHEMA: ClassVar[str] = "ChosenPolicy"
 
 
@@ -310,6 +335,44 @@ class FqiCandidate:
 
 
 @dataclass
+class WeightDiagnostics:
+    """How much an importance-weighted estimate rests on."""
+
+    episodes: int
+    ess: float
+    ess_fraction: float
+    nonzero_episodes: int
+    max_weight_share: float
+    support: float
+    tau: float
+    SCHEMA: ClassVar[str] = "WeightDiagnostics"
+
+
+@dataclass
+class ScoreUncertainty:
+    """A score's bootstrap interval, standard error and diagnostics."""
+
+    method: UncertaintyMethod
+    level: float
+    lower: float
+    upper: float
+    se: float
+    replicates: List[float] = field(default_factory=list)
+    diagnostics: Optional[WeightDiagnostics] = None
+    SCHEMA: ClassVar[str] = "ScoreUncertainty"
+
+
+@dataclass
+class CandidateRanking:
+    """P(best) and the rank interval of a candidate under one estimator."""
+
+    p_best: float
+    rank_lower: int
+    rank_upper: int
+    SCHEMA: ClassVar[str] = "CandidateRanking"
+
+
+@dataclass
 class CandidateReport:
     """One candidate in the report."""
 
@@ -322,6 +385,8 @@ class CandidateReport:
     kept: Optional[bool]
     true_value: Optional[float]
     true_rank: Optional[int]
+    uncertainty: Dict[Estimator, ScoreUncertainty] = field(default_factory=dict)
+    ranking: Dict[Estimator, CandidateRanking] = field(default_factory=dict)
     SCHEMA: ClassVar[str] = "CandidateReport"
 
 
@@ -367,6 +432,7 @@ class StudyReport:
     compute: ComputeReport
     #: Which behaviour policy the ratio estimators used (the spec's ``behavior``).
     behavior: BehaviorSource = "fitted"
+    warnings: List[str] = field(default_factory=list)
     behavior_value: Optional[float] = None
     SCHEMA: ClassVar[str] = "StudyReport"
 
@@ -403,6 +469,7 @@ WIRE_CLASSES = (
     UploadedPolicy,
     UploadedPolicies,
     SelectionPlan,
+    UncertaintySettings,
     NetworkSettings,
     StudySpec,
     StageProgress,
@@ -412,6 +479,9 @@ WIRE_CLASSES = (
     StudySummary,
     StudyList,
     FqiCandidate,
+    WeightDiagnostics,
+    ScoreUncertainty,
+    CandidateRanking,
     CandidateReport,
     EstimatorMetrics,
     ComputeReport,

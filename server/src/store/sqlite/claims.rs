@@ -228,6 +228,8 @@ mod tests {
                 epsilon: 0.01,
                 horizon: 20,
                 extra_estimators: vec![],
+                rule: Default::default(),
+                gate_rule: Default::default(),
             },
             ground_truth: false,
             convention: Convention::Native,
@@ -235,6 +237,7 @@ mod tests {
             networks: Default::default(),
             seed: 0,
             max_attempts: None,
+            uncertainty: Default::default(),
             behavior: Default::default(),
             behavior_table: None,
         };
@@ -263,10 +266,12 @@ mod tests {
             // Distinct scores, so the gate's ranking is fixed: candidate 2, then 1.
             JobSpec::Am(a) => JobResult::Am {
                 score: a.candidate.candidate as f64 * 0.25,
+                uncertainty: None,
             },
             JobSpec::Fqe(f) => JobResult::Fqe {
                 score: f.candidate.candidate as f64 * 0.5,
                 q_model: sha256_hex(b"q"),
+                uncertainty: None,
             },
             other => panic!("unexpected job {:?}", other.kind()),
         }

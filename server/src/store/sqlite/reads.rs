@@ -7,6 +7,7 @@ use sqlx::{Row, SqlitePool};
 
 use opesel_protocol::jobs::{AttemptInfo, JobInfo, JobResult, JobState};
 use opesel_protocol::studies::{FqiCandidate, Stage, StageProgress, StudyStatus};
+use opesel_protocol::uncertainty::ScoreUncertainty;
 use opesel_protocol::{JobId, StudyId};
 
 use super::tx::load_job;
@@ -116,16 +117,24 @@ pub(super) async fn report_inputs(
         });
     }
     let mut scores = Vec::new();
-    for r in sqlx::query("SELECT candidate, estimator, score FROM scores WHERE study_id = ?1")
-        .bind(&sid)
-        .fetch_all(&mut *tx)
-        .await?
+    let mut uncertainty = Vec::new();
+    for r in sqlx::query(
+        "SELECT candidate, estimator, score, uncertainty FROM scores WHERE study_id = ?1",
+    )
+    .bind(&sid)
+    .fetch_all(&mut *tx)
+    .await?
     {
-        scores.push((
-            r.try_get::<i64, _>("candidate")? as u32,
-            parse_estimator(&r.try_get::<String, _>("estimator")?)?,
-            r.try_get::<f64, _>("score")?,
-        ));
+        let c = r.try_get::<i64, _>("candidate")? as u32;
+        let e = parse_estimator(&r.try_get::<String, _>("estimator")?)?;
+        scores.push((c, e, r.try_get::<f64, _>("score")?));
+        if let Some(u) = r.try_get::<Option<String>, _>("uncertainty")? {
+            uncertainty.push((
+                c,
+                e,
+                from_json::<ScoreUncertainty>("score uncertainty", &u)?,
+            ));
+        }
     }
     let mut jobs = Vec::new();
     for r in sqlx::query(
@@ -164,6 +173,7 @@ pub(super) async fn report_inputs(
         spec: from_json("study spec", &s.try_get::<String, _>("spec")?)?,
         candidates,
         scores,
+        uncertainty,
         gate: gate.as_deref().map(|g| from_json("gate", g)).transpose()?,
         chosen: chosen
             .as_deref()

@@ -295,10 +295,10 @@ impl Tx for SqliteTx<'_> {
                                   artifacts, response, cpu_seconds, wall_seconds, created_at)
              SELECT id, attempt, lease_token, ?, ?, ?, ?, ?, ?, finished_at
              FROM jobs WHERE id = ? AND changes() = 1;
-             INSERT INTO scores (study_id, candidate, estimator, score, job_id)
-             SELECT study_id, candidate, ?, ?, id FROM jobs WHERE id = ? AND changes() = 1
+             INSERT INTO scores (study_id, candidate, estimator, score, uncertainty, job_id)
+             SELECT study_id, candidate, ?, ?, ?, id FROM jobs WHERE id = ? AND changes() = 1
              ON CONFLICT (study_id, candidate, estimator) DO UPDATE SET score = excluded.score,
-                                                                        job_id = excluded.job_id;
+                 uncertainty = excluded.uncertainty, job_id = excluded.job_id;
              {AFTER_COMPLETION} AND changes() = 1"
         );
         let rows = sqlx::query(&sql)
@@ -326,6 +326,7 @@ impl Tx for SqliteTx<'_> {
             // scores
             .bind(score.estimator.as_str())
             .bind(score.score)
+            .bind(score.uncertainty.as_deref())
             .bind(r.job_id)
             // the read
             .bind(r.job_id)
@@ -780,30 +781,36 @@ impl Tx for SqliteTx<'_> {
         candidate: u32,
         estimator: Estimator,
         score: f64,
+        uncertainty: Option<&str>,
         job: i64,
     ) -> StoreResult<()> {
         // One score per (study, candidate, estimator). An extra and a stage-2 job never share
         // a key, so a conflict would be a planner bug.
         sqlx::query(
-            "INSERT INTO scores (study_id, candidate, estimator, score, job_id)
-             VALUES (?1, ?2, ?3, ?4, ?5)
+            "INSERT INTO scores (study_id, candidate, estimator, score, uncertainty, job_id)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6)
              ON CONFLICT (study_id, candidate, estimator) DO UPDATE SET score = excluded.score,
-                                                                        job_id = excluded.job_id",
+                 uncertainty = excluded.uncertainty, job_id = excluded.job_id",
         )
         .bind(study)
         .bind(candidate as i64)
         .bind(estimator.as_str())
         .bind(score)
+        .bind(uncertainty)
         .bind(job)
         .execute(&mut *self.0)
         .await?;
         Ok(())
     }
 
-    async fn scores(&mut self, study: &str, estimator: Estimator) -> StoreResult<Vec<(u32, f64)>> {
+    async fn scores(
+        &mut self,
+        study: &str,
+        estimator: Estimator,
+    ) -> StoreResult<Vec<(u32, f64, Option<String>)>> {
         let rows = sqlx::query(
-            "SELECT candidate, score FROM scores WHERE study_id = ?1 AND estimator = ?2
-             ORDER BY candidate",
+            "SELECT candidate, score, uncertainty FROM scores
+             WHERE study_id = ?1 AND estimator = ?2 ORDER BY candidate",
         )
         .bind(study)
         .bind(estimator.as_str())
@@ -814,6 +821,7 @@ impl Tx for SqliteTx<'_> {
             out.push((
                 r.try_get::<i64, _>("candidate")? as u32,
                 r.try_get::<f64, _>("score")?,
+                r.try_get("uncertainty")?,
             ));
         }
         Ok(out)
