@@ -18,3 +18,4 @@ mod shutdown;
 mod simulate;
 mod storage;
 mod uncertainty;
+mod views;
