@@ -1,7 +1,10 @@
 //! The opesel coordinator: storage, the job state machine, the study planner and the REST API.
 //!
-//! - [`store`]: durable state behind the [`store::Store`] trait (SQLite backend), with the
-//!   lease/fencing state machine and the transactional DAG promotion;
+//! - [`workflow`]: every rule of a job's and a study's life (leases and fencing, completion,
+//!   promotion, the two-stage gate, the final choice, a dead job's cascade), written once over
+//!   the transactional trait [`workflow::Tx`] that each backend implements;
+//! - [`store`]: durable state behind the [`store::Store`] trait; its SQLite backend holds SQL
+//!   and row mapping only (the conformance suite, `tests/conformance`, runs per backend);
 //! - [`planner`]: pure functions expanding a study into jobs, the two-stage gate, selection;
 //! - [`report`]: the study report, from what the store recorded;
 //! - [`coordinator`]: the service tying store, clock, config and long-polling together;

@@ -1,5 +1,8 @@
-//! Durable state behind one trait, so handlers never see SQL and a PostgreSQL backend can be
-//! added beside [`sqlite::SqliteStore`] without touching them.
+//! Durable state behind one trait, so the coordinator never sees SQL and a PostgreSQL backend
+//! can be added beside [`sqlite::SqliteStore`] without touching it. A backend runs the rules of
+//! [`crate::workflow`] inside its transactions by implementing [`crate::workflow::Tx`]; it
+//! decides nothing itself. `server/tests/conformance` checks the guarantees below once per
+//! backend.
 //!
 //! # Guarantees every backend must keep
 //!
