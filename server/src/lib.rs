@@ -1,7 +1,10 @@
 //! The opesel coordinator: storage, the job state machine, the study planner and the REST API.
 //!
-//! - [`store`]: durable state behind the [`store::Store`] trait (SQLite backend), with the
-//!   lease/fencing state machine and the transactional DAG promotion;
+//! - [`workflow`]: every rule of a job's and a study's life (leases and fencing, completion,
+//!   promotion, the two-stage gate, the final choice, a dead job's cascade), written once over
+//!   the transactional trait [`workflow::Tx`] that each backend implements;
+//! - [`store`]: durable state behind the [`store::Store`] trait; its SQLite backend holds SQL
+//!   and row mapping only (the conformance suite, `tests/conformance`, runs per backend);
 //! - [`planner`]: pure functions expanding a study into jobs, the two-stage gate, selection;
 //! - [`report`]: the study report, from what the store recorded;
 //! - [`coordinator`]: the service tying store, clock, config and long-polling together;
@@ -25,6 +28,7 @@ pub mod report;
 pub mod runtime;
 pub mod store;
 pub mod views;
+pub mod workflow;
 
 use std::future::Future;
 use std::path::Path;
@@ -123,7 +127,7 @@ pub async fn serve_with(
     }
     let _ = stop_tx.send(true);
     let _ = reaper.await;
-    if let Err(e) = coordinator.store.close().await {
+    if let Err(e) = coordinator.close_store().await {
         tracing::warn!(error = %e, "closing the database");
     }
     tracing::info!("coordinator stopped");
@@ -135,7 +139,7 @@ async fn drain_leases(coordinator: &Coordinator) {
     let limit = Duration::from_millis(coordinator.config.drain_timeout_ms);
     let deadline = tokio::time::Instant::now() + limit;
     loop {
-        let running = match coordinator.store.job_counts().await {
+        let running = match coordinator.job_counts().await {
             Ok(counts) => counts
                 .iter()
                 .find(|(s, _)| *s == opesel_protocol::jobs::JobState::Running)

@@ -181,13 +181,9 @@ impl IntoResponse for ApiError {
 
 impl From<StoreError> for ApiError {
     fn from(e: StoreError) -> Self {
-        if e.is_busy() {
-            return ApiError::Unavailable("the database is busy; retry".into());
-        }
-        if e.is_full() {
-            return ApiError::StorageFull;
-        }
         match e {
+            StoreError::Unavailable(m) => ApiError::Unavailable(format!("{m}; retry")),
+            StoreError::Full(_) => ApiError::StorageFull,
             StoreError::NotFound { what, id } => {
                 ApiError::NotFound(format!("{what} {id} not found"))
             }

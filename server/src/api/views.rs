@@ -34,7 +34,6 @@ pub(super) async fn study_figures(
 ) -> Result<Json<StudyFigures>, ApiError> {
     let id = study_id(&id)?;
     let inputs = c
-        .store
         .report_inputs(id)
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("study {id} not found")))?;

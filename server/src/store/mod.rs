@@ -1,5 +1,8 @@
-//! Durable state behind one trait, so handlers never see SQL and a PostgreSQL backend can be
-//! added beside [`sqlite::SqliteStore`] without touching them.
+//! Durable state behind one trait, so the coordinator never sees SQL and a PostgreSQL backend
+//! can be added beside [`sqlite::SqliteStore`] without touching it. A backend runs the rules of
+//! [`crate::workflow`] inside its transactions by implementing [`crate::workflow::Tx`]; it
+//! decides nothing itself. `server/tests/conformance` checks the guarantees below once per
+//! backend.
 //!
 //! # Guarantees every backend must keep
 //!
@@ -26,7 +29,9 @@ use opesel_protocol::views::WorkerView;
 use opesel_protocol::{ArtifactHash, JobId, StudyId};
 
 use crate::report::ReportInputs;
+use crate::workflow::model::Applied;
 
+pub mod codec;
 pub mod sqlite;
 
 /// Errors of the store, classified so the API can pick the status code.
@@ -72,6 +77,12 @@ pub enum StoreError {
     /// The database file failed its integrity check at start.
     #[error("{0}")]
     Damaged(String),
+    /// The database cannot take the request now (locked, connection lost): retry later.
+    #[error("the database is unavailable: {0}")]
+    Unavailable(String),
+    /// The database (or its disk, or its size limit) is full: writes fail until space frees.
+    #[error("the database is full: {0}")]
+    Full(String),
 }
 
 impl StoreError {
@@ -80,44 +91,6 @@ impl StoreError {
         StoreError::Invalid {
             field: field.into(),
             message: message.into(),
-        }
-    }
-
-    /// True for SQLITE_BUSY / SQLITE_LOCKED, which the single-writer design should never see.
-    pub fn is_busy(&self) -> bool {
-        match self {
-            StoreError::Database(sqlx::Error::Database(e)) => {
-                matches!(
-                    e.code().as_deref(),
-                    Some("5") | Some("6") | Some("517") | Some("262")
-                )
-            }
-            _ => false,
-        }
-    }
-}
-
-impl StoreError {
-    /// True when SQLite reports the disk (or the database's size limit) full: SQLITE_FULL,
-    /// whether it came back as the statement's error or as the message of a failed commit.
-    pub fn is_full(&self) -> bool {
-        self.sqlite_code().as_deref() == Some("13")
-            || self.to_string().contains("database or disk is full")
-    }
-
-    /// True when SQLite found a damaged page (SQLITE_CORRUPT, "database disk image is
-    /// malformed"): the file needs attention, so readiness fails from then on.
-    pub fn is_malformed(&self) -> bool {
-        matches!(self.sqlite_code().as_deref(), Some("11") | Some("267"))
-            || self
-                .to_string()
-                .contains("database disk image is malformed")
-    }
-
-    fn sqlite_code(&self) -> Option<String> {
-        match self {
-            StoreError::Database(sqlx::Error::Database(e)) => e.code().map(|c| c.into_owned()),
-            _ => None,
         }
     }
 }
@@ -155,13 +128,14 @@ pub struct ReapStats {
     pub dead: u32,
 }
 
-/// What one WAL checkpoint did.
+/// What one pass over the backend's write-ahead log did (SQLite copies its WAL back into the
+/// database; a backend that manages its own log reports zeros and `complete`).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct CheckpointStats {
-    /// Size of the write-ahead log before the checkpoint, in bytes.
-    pub wal_bytes_before: u64,
+pub struct LogStats {
+    /// Size of the log before the pass, in bytes.
+    pub log_bytes_before: u64,
     /// Its size after.
-    pub wal_bytes_after: u64,
+    pub log_bytes_after: u64,
     /// Whether every frame was copied back (false while a reader still needs old frames).
     pub complete: bool,
     /// Whether the log was truncated (it had outgrown its size limit).
@@ -200,7 +174,7 @@ pub trait Store: Send + Sync + 'static {
     fn cancel_study(&self, id: StudyId, now: i64) -> StoreFuture<'_, bool>;
 
     /// Leases the next claimable job, if any.
-    fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Option<ClaimedJob>>;
+    fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Applied<Option<ClaimedJob>>>;
     /// Extends a lease.
     fn heartbeat(
         &self,
@@ -208,15 +182,21 @@ pub trait Store: Send + Sync + 'static {
         req: HeartbeatRequest,
         now: i64,
     ) -> StoreFuture<'_, HeartbeatResponse>;
-    /// Records a result, promotes dependents, runs the gate, finishes the study.
+    /// Records a result, promotes dependents, runs the gate, finishes the study. The flag says
+    /// whether it was recorded now (false for the replay of an identical completion).
     fn complete(
         &self,
         job: JobId,
         req: CompleteRequest,
         now: i64,
-    ) -> StoreFuture<'_, CompleteResponse>;
+    ) -> StoreFuture<'_, Applied<(CompleteResponse, bool)>>;
     /// Records a failed attempt.
-    fn fail(&self, job: JobId, req: FailRequest, now: i64) -> StoreFuture<'_, FailResponse>;
+    fn fail(
+        &self,
+        job: JobId,
+        req: FailRequest,
+        now: i64,
+    ) -> StoreFuture<'_, Applied<FailResponse>>;
     /// Gives a job back without using up an attempt.
     fn release(
         &self,
@@ -225,15 +205,15 @@ pub trait Store: Send + Sync + 'static {
         now: i64,
     ) -> StoreFuture<'_, ReleaseResponse>;
     /// Returns expired leases to `retryable` or `dead`.
-    fn reap_expired(&self, now: i64) -> StoreFuture<'_, ReapStats>;
+    fn reap_expired(&self, now: i64) -> StoreFuture<'_, Applied<ReapStats>>;
     /// Drops the bulky data of terminal jobs that finished before `finished_before` and
     /// whose study is no longer running: their specs and per-attempt error texts. Studies,
     /// candidates, scores, gate decisions, results and attempt outcomes and costs (all a
     /// report or a replayed completion reads) are kept. Returns how many jobs were pruned.
     fn prune_terminal(&self, finished_before: i64, now: i64) -> StoreFuture<'_, u64>;
-    /// Copies the write-ahead log back into the database so it cannot grow without bound;
-    /// truncates it when it has outgrown its limit.
-    fn checkpoint(&self) -> StoreFuture<'_, CheckpointStats>;
+    /// Keeps the backend's write-ahead log from growing without bound (SQLite: copies it back
+    /// into the database, truncating it when it has outgrown its limit).
+    fn compact_log(&self) -> StoreFuture<'_, LogStats>;
 
     /// A job's state and history.
     fn job_info(&self, job: JobId) -> StoreFuture<'_, Option<JobInfo>>;

@@ -116,13 +116,13 @@ async fn the_wal_shrinks_after_a_pinned_reader_lets_go() {
     let grown = wal_len(&app);
     assert!(grown > 4 * limit, "the WAL grew to {grown}");
     let m = app.coordinator.maintain().await.unwrap();
-    assert!(!m.checkpoint.complete, "{m:?}");
+    assert!(!m.log.complete, "{m:?}");
     assert!(wal_len(&app) > limit, "the pinned reader keeps the log");
 
     snapshot.commit().await.unwrap();
     let m = app.coordinator.maintain().await.unwrap();
-    assert!(m.checkpoint.complete && m.checkpoint.truncated, "{m:?}");
-    assert_eq!(m.checkpoint.wal_bytes_before, grown);
+    assert!(m.log.complete && m.log.truncated, "{m:?}");
+    assert_eq!(m.log.log_bytes_before, grown);
     assert!(wal_len(&app) <= limit, "{}", wal_len(&app));
     // Everything is in the database file now, and reads back.
     let back = app

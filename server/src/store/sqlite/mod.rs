@@ -29,7 +29,6 @@
 //! and "the same transaction" there mean the request's savepoint inside the batch.
 
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -48,19 +47,24 @@ use opesel_protocol::views::WorkerView;
 use opesel_protocol::{ArtifactHash, JobId, StudyId};
 
 use super::{
-    CheckpointStats, ClaimParams, NewDataset, ReapStats, Store, StoreError, StoreFuture,
-    StoreResult,
+    ClaimParams, LogStats, NewDataset, ReapStats, Store, StoreError, StoreFuture, StoreResult,
 };
 use crate::config::Backoff;
 use crate::metrics::Metrics;
 use crate::report::ReportInputs;
+use crate::workflow::{self, model::Applied, Effects, Rules};
 
 mod artifacts;
-mod jobs;
-mod studies;
+mod claims;
+mod errors;
+mod maintenance;
+mod reads;
+mod rows;
+mod tx;
 mod views;
 mod writer;
 
+use tx::SqliteTx;
 pub(crate) use writer::WriteCtx;
 use writer::{Atomicity, WriteFuture, Writer};
 
@@ -85,6 +89,21 @@ pub struct StoreSettings {
     pub max_db_pages: Option<u64>,
     /// Skip `PRAGMA quick_check` at open (it reads the whole file: minutes on a huge one).
     pub skip_quick_check: bool,
+    /// Record plain score completions in one step ([`Rules::one_step_scores`]).
+    pub one_step_scores: bool,
+}
+
+impl StoreSettings {
+    /// The scheduling part, which the workflow applies.
+    pub fn rules(&self) -> Rules {
+        Rules {
+            lease_ttl_ms: self.lease_ttl_ms,
+            heartbeat_interval_ms: self.heartbeat_interval_ms,
+            default_max_attempts: self.default_max_attempts,
+            backoff: self.backoff,
+            one_step_scores: self.one_step_scores,
+        }
+    }
 }
 
 /// The SQLite store.
@@ -153,6 +172,7 @@ impl SqliteStore {
             .connect_with(base.read_only(true))
             .await?;
         let ctx = Arc::new(WriteCtx {
+            rules: settings.rules(),
             settings,
             metrics,
             health: Health::default(),
@@ -201,18 +221,18 @@ impl SqliteStore {
     /// Counts busy errors on the way out, so the metric proves the single-writer claim, and
     /// notes a full disk or a damaged file for readiness.
     fn observe<T>(&self, r: StoreResult<T>) -> StoreResult<T> {
-        if let Err(e) = &r {
-            if e.is_busy() {
+        r.map_err(|e| {
+            if errors::is_busy(&e) {
                 Metrics::add(&self.ctx.metrics.sqlite_busy, 1);
             }
-            if e.is_full() {
+            if errors::is_full(&e) {
                 self.ctx.health.write_failed();
             }
-            if e.is_malformed() {
+            if errors::is_malformed(&e) {
                 self.ctx.health.damaged();
             }
-        }
-        r
+            errors::classify(e)
+        })
     }
 }
 
@@ -300,24 +320,6 @@ impl Health {
     }
 }
 
-/// Parses stored JSON, mapping failure to [`StoreError::Corrupt`].
-fn from_json<T: serde::de::DeserializeOwned>(what: &str, s: &str) -> StoreResult<T> {
-    serde_json::from_str(s).map_err(|e| StoreError::Corrupt(format!("{what}: {e}")))
-}
-
-/// Serializes for storage (cannot fail for our types; mapped to Corrupt just in case).
-fn to_json<T: serde::Serialize>(v: &T) -> StoreResult<String> {
-    serde_json::to_string(v).map_err(|e| StoreError::Corrupt(format!("serialize: {e}")))
-}
-
-fn parse_state(s: &str) -> StoreResult<JobState> {
-    JobState::from_str(s).map_err(StoreError::Corrupt)
-}
-
-fn parse_hash(s: &str) -> StoreResult<ArtifactHash> {
-    ArtifactHash::parse(s).map_err(|e| StoreError::Corrupt(e.to_string()))
-}
-
 impl Store for SqliteStore {
     fn ready(&self) -> StoreFuture<'_, ()> {
         Box::pin(async move {
@@ -360,12 +362,14 @@ impl Store for SqliteStore {
 
     fn create_study(&self, spec: StudySpec, now: i64) -> StoreFuture<'_, StudyId> {
         Box::pin(self.write(Atomicity::Savepoint, move |conn, ctx| {
-            Box::pin(studies::create_study(ctx, conn, spec, now))
+            Box::pin(async move {
+                workflow::creation::create_study(&mut SqliteTx(conn), &ctx.rules, spec, now).await
+            })
         }))
     }
 
     fn study_status(&self, id: StudyId) -> StoreFuture<'_, Option<StudyStatus>> {
-        Box::pin(async move { self.observe(studies::study_status(&self.reader, id).await) })
+        Box::pin(async move { self.observe(reads::study_status(&self.reader, id).await) })
     }
 
     fn list_studies(&self, limit: u32, offset: u32) -> StoreFuture<'_, StudyList> {
@@ -375,23 +379,19 @@ impl Store for SqliteStore {
     }
 
     fn report_inputs(&self, id: StudyId) -> StoreFuture<'_, Option<ReportInputs>> {
-        Box::pin(async move { self.observe(studies::report_inputs(&self.reader, id).await) })
+        Box::pin(async move { self.observe(reads::report_inputs(&self.reader, id).await) })
     }
 
     fn cancel_study(&self, id: StudyId, now: i64) -> StoreFuture<'_, bool> {
         Box::pin(self.write(Atomicity::Savepoint, move |conn, _| {
-            Box::pin(studies::cancel_study(conn, id, now))
+            Box::pin(
+                async move { workflow::cascade::cancel_study(&mut SqliteTx(conn), id, now).await },
+            )
         }))
     }
 
-    fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Option<ClaimedJob>> {
-        Box::pin(async move {
-            let job = self.observe(self.writer.claim(params, now).await)?;
-            if job.is_some() {
-                Metrics::add(&self.ctx.metrics.claims, 1);
-            }
-            Ok(job)
-        })
+    fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Applied<Option<ClaimedJob>>> {
+        Box::pin(async move { self.observe(self.writer.claim(params, now).await) })
     }
 
     fn heartbeat(
@@ -402,7 +402,9 @@ impl Store for SqliteStore {
     ) -> StoreFuture<'_, HeartbeatResponse> {
         // One fenced UPDATE; when it matches nothing, only reads follow.
         Box::pin(self.write(Atomicity::NothingOnError, move |conn, ctx| {
-            Box::pin(jobs::heartbeat(ctx, conn, job, req, now))
+            Box::pin(async move {
+                workflow::leases::heartbeat(&mut SqliteTx(conn), &ctx.rules, job, &req, now).await
+            })
         }))
     }
 
@@ -411,25 +413,31 @@ impl Store for SqliteStore {
         job: JobId,
         req: CompleteRequest,
         now: i64,
-    ) -> StoreFuture<'_, CompleteResponse> {
-        Box::pin(async move {
-            let (resp, fresh) = self
-                // Writes all or nothing by itself (see jobs::complete).
-                .write(Atomicity::NothingOnError, move |conn, ctx| {
-                    Box::pin(jobs::complete(ctx, conn, job, req, now))
-                })
-                .await?;
-            if fresh {
-                Metrics::add(&self.ctx.metrics.completions, 1);
-                Metrics::add(&self.ctx.metrics.promotions, resp.promoted as u64);
-            }
-            Ok(resp)
-        })
+    ) -> StoreFuture<'_, Applied<(CompleteResponse, bool)>> {
+        Box::pin(self.write(Atomicity::Savepoint, move |conn, ctx| {
+            Box::pin(async move {
+                let mut fx = Effects::default();
+                let tx = &mut SqliteTx(conn);
+                let value =
+                    workflow::completion::complete(tx, &ctx.rules, &mut fx, job, &req, now).await?;
+                Ok(Applied { value, effects: fx })
+            })
+        }))
     }
 
-    fn fail(&self, job: JobId, req: FailRequest, now: i64) -> StoreFuture<'_, FailResponse> {
+    fn fail(
+        &self,
+        job: JobId,
+        req: FailRequest,
+        now: i64,
+    ) -> StoreFuture<'_, Applied<FailResponse>> {
         Box::pin(self.write(Atomicity::Savepoint, move |conn, ctx| {
-            Box::pin(jobs::fail(ctx, conn, job, req, now))
+            Box::pin(async move {
+                let mut fx = Effects::default();
+                let tx = &mut SqliteTx(conn);
+                let value = workflow::leases::fail(tx, &ctx.rules, &mut fx, job, &req, now).await?;
+                Ok(Applied { value, effects: fx })
+            })
         }))
     }
 
@@ -439,26 +447,39 @@ impl Store for SqliteStore {
         req: ReleaseRequest,
         now: i64,
     ) -> StoreFuture<'_, ReleaseResponse> {
-        Box::pin(self.write(Atomicity::Savepoint, move |conn, ctx| {
-            Box::pin(jobs::release(ctx, conn, job, req, now))
+        Box::pin(self.write(Atomicity::Savepoint, move |conn, _| {
+            Box::pin(
+                async move { workflow::leases::release(&mut SqliteTx(conn), job, &req, now).await },
+            )
         }))
     }
 
-    fn reap_expired(&self, now: i64) -> StoreFuture<'_, ReapStats> {
+    fn reap_expired(&self, now: i64) -> StoreFuture<'_, Applied<ReapStats>> {
         Box::pin(async move {
             // One bounded batch per write request, so a large backlog of expired leases never
             // holds up other writers for long.
             let mut stats = ReapStats::default();
+            let mut effects = Effects::default();
             loop {
-                let (batch, more) = self
+                let (batch, fx, more) = self
                     .write(Atomicity::Savepoint, move |conn, ctx| {
-                        Box::pin(jobs::reap_expired_batch(ctx, conn, now))
+                        Box::pin(async move {
+                            let mut fx = Effects::default();
+                            let tx = &mut SqliteTx(conn);
+                            let (stats, more) =
+                                workflow::leases::reap_batch(tx, &ctx.rules, &mut fx, now).await?;
+                            Ok((stats, fx, more))
+                        })
                     })
                     .await?;
                 stats.retried += batch.retried;
                 stats.dead += batch.dead;
+                effects.absorb(fx);
                 if !more {
-                    return Ok(stats);
+                    return Ok(Applied {
+                        value: stats,
+                        effects,
+                    });
                 }
             }
         })
@@ -470,7 +491,11 @@ impl Store for SqliteStore {
             loop {
                 let (n, more) = self
                     .write(Atomicity::Savepoint, move |conn, _| {
-                        Box::pin(jobs::prune_terminal_batch(conn, finished_before, now))
+                        Box::pin(maintenance::prune_terminal_batch(
+                            conn,
+                            finished_before,
+                            now,
+                        ))
                     })
                     .await?;
                 pruned += n;
@@ -481,7 +506,7 @@ impl Store for SqliteStore {
         })
     }
 
-    fn checkpoint(&self) -> StoreFuture<'_, CheckpointStats> {
+    fn compact_log(&self) -> StoreFuture<'_, LogStats> {
         Box::pin(async move {
             let mut guard = self.checkpointer.lock().await;
             let conn = guard
@@ -503,9 +528,9 @@ impl Store for SqliteStore {
             let busy: i64 = r.try_get(0)?;
             let log: i64 = r.try_get(1)?;
             let copied: i64 = r.try_get(2)?;
-            Ok(CheckpointStats {
-                wal_bytes_before: before,
-                wal_bytes_after: self.wal_bytes(),
+            Ok(LogStats {
+                log_bytes_before: before,
+                log_bytes_after: self.wal_bytes(),
                 complete: busy == 0 && log == copied,
                 truncated: truncate && busy == 0,
             })
@@ -513,11 +538,11 @@ impl Store for SqliteStore {
     }
 
     fn job_info(&self, job: JobId) -> StoreFuture<'_, Option<JobInfo>> {
-        Box::pin(async move { self.observe(jobs::job_info(&self.reader, job).await) })
+        Box::pin(async move { self.observe(reads::job_info(&self.reader, job).await) })
     }
 
     fn job_counts(&self) -> StoreFuture<'_, Vec<(JobState, u64)>> {
-        Box::pin(async move { self.observe(jobs::job_counts(&self.reader).await) })
+        Box::pin(async move { self.observe(reads::job_counts(&self.reader).await) })
     }
 
     fn workers(&self, since: i64) -> StoreFuture<'_, Vec<WorkerView>> {

@@ -12,8 +12,8 @@ use opesel_protocol::studies::{StudyList, StudySummary};
 use opesel_protocol::views::{RunningJob, WorkerView};
 use opesel_protocol::JobId;
 
-use super::studies::parse_study_state;
-use super::{from_json, StoreError, StoreResult};
+use crate::store::codec::{from_json, parse_study_state};
+use crate::store::{StoreError, StoreResult};
 
 /// Studies `offset..offset + limit`, newest first, with their job progress and the total.
 pub(super) async fn list_studies(
