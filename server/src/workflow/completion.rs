@@ -57,34 +57,27 @@ async fn complete_score<T: Tx>(
     req: &CompleteRequest,
     now: i64,
 ) -> StoreResult<Option<CompleteResponse>> {
-    let (estimator, score, model, uncertainty) = match &req.result {
-        JobResult::Am { score, uncertainty } => (Estimator::Am, *score, None, uncertainty),
-        JobResult::Fqe {
-            score,
-            q_model,
-            uncertainty,
-        } => (Estimator::Fqe, *score, Some(q_model), uncertainty),
-        JobResult::WdrFqe { score, uncertainty } => (Estimator::WdrFqe, *score, None, uncertainty),
-        _ => return Ok(None),
+    let Some(single) = single_score(&req.result) else {
+        return Ok(None);
     };
     let key_len = req.idempotency_key.chars().count();
     if !(1..=128).contains(&key_len)
         || check_seconds("cpu_seconds", req.cpu_seconds).is_err()
         || check_seconds("wall_seconds", req.wall_seconds).is_err()
-        || !score.is_finite()
-        || check_uncertainty("result.uncertainty", uncertainty.as_ref()).is_err()
+        || !single.score.is_finite()
+        || check_uncertainty("result.uncertainty", single.uncertainty).is_err()
     {
         return Ok(None);
     }
     let mut artifacts: Vec<&str> = req.artifacts.iter().map(|h| h.as_str()).collect();
-    artifacts.extend(model.map(|h| h.as_str()));
+    artifacts.extend(single.model.map(|h| h.as_str()));
     artifacts.sort_unstable();
     artifacts.dedup();
     let plain = PlainScore {
         kind: req.result.kind(),
-        estimator,
-        score,
-        uncertainty: uncertainty.as_ref().map(to_json).transpose()?,
+        estimator: single.estimator,
+        score: single.score,
+        uncertainty: single.uncertainty.map(to_json).transpose()?,
         artifacts,
     };
     let token = req.lease_token.to_string();
@@ -338,6 +331,34 @@ fn same_candidates(field: &str, got: &[u32], want: &[u32]) -> StoreResult<()> {
     Ok(())
 }
 
+/// A result that scores one candidate (AM, FQE, WDR-FQE), as both completion paths read it.
+struct SingleScore<'a> {
+    estimator: Estimator,
+    score: f64,
+    /// The model the result names (FQE's Q̂).
+    model: Option<&'a ArtifactHash>,
+    uncertainty: Option<&'a ScoreUncertainty>,
+}
+
+fn single_score(result: &JobResult) -> Option<SingleScore<'_>> {
+    let (estimator, score, model, uncertainty) = match result {
+        JobResult::Am { score, uncertainty } => (Estimator::Am, *score, None, uncertainty),
+        JobResult::Fqe {
+            score,
+            q_model,
+            uncertainty,
+        } => (Estimator::Fqe, *score, Some(q_model), uncertainty),
+        JobResult::WdrFqe { score, uncertainty } => (Estimator::WdrFqe, *score, None, uncertainty),
+        _ => return None,
+    };
+    Some(SingleScore {
+        estimator,
+        score,
+        model,
+        uncertainty: uncertainty.as_ref(),
+    })
+}
+
 /// Checks a score's uncertainty (finite numbers, an ordered interval), naming the field under
 /// `field` (e.g. `result.scores[3].uncertainty`).
 fn check_uncertainty(field: &str, u: Option<&ScoreUncertainty>) -> StoreResult<()> {
@@ -442,34 +463,16 @@ async fn record_result<T: Tx>(
                 score(tx, &study, s.candidate, Estimator::Wis, s.score, u, job.id).await?;
             }
         }
-        JobResult::Am {
-            score: x,
-            uncertainty,
-        } => {
-            finite("result.score", *x)?;
-            check_uncertainty("result.uncertainty", uncertainty.as_ref())?;
-            let u = uncertainty.as_ref();
-            score(tx, &study, cand()?, Estimator::Am, *x, u, job.id).await?;
-        }
-        JobResult::Fqe {
-            score: x,
-            q_model,
-            uncertainty,
-        } => {
-            finite("result.score", *x)?;
-            check_uncertainty("result.uncertainty", uncertainty.as_ref())?;
-            require_artifact(tx, "result.q_model", q_model).await?;
-            let u = uncertainty.as_ref();
-            score(tx, &study, cand()?, Estimator::Fqe, *x, u, job.id).await?;
-        }
-        JobResult::WdrFqe {
-            score: x,
-            uncertainty,
-        } => {
-            finite("result.score", *x)?;
-            check_uncertainty("result.uncertainty", uncertainty.as_ref())?;
-            let u = uncertainty.as_ref();
-            score(tx, &study, cand()?, Estimator::WdrFqe, *x, u, job.id).await?;
+        JobResult::Am { .. } | JobResult::Fqe { .. } | JobResult::WdrFqe { .. } => {
+            if let Some(single) = single_score(result) {
+                finite("result.score", single.score)?;
+                check_uncertainty("result.uncertainty", single.uncertainty)?;
+                if let Some(model) = single.model {
+                    require_artifact(tx, "result.q_model", model).await?;
+                }
+                let (e, x, u) = (single.estimator, single.score, single.uncertainty);
+                score(tx, &study, cand()?, e, x, u, job.id).await?;
+            }
         }
         JobResult::GroundTruth { values } => {
             let want = spec_of(job, |s| match s {
