@@ -1,14 +1,20 @@
 //! The dashboard in a real browser: Debian's headless Chromium, driven over WebDriver
-//! (chromedriver) against a real `opesel server` process and an `opesel worker` process running
+//! (chromedriver) against a real `opesel server` process and `opesel worker` processes running
 //! a small tabular study.
 //!
 //! A wrong token shows the sign-in error and no data; the right one (typed, submitted with
-//! Enter) opens the studies list; the study page's progress advances while the worker runs and
-//! ends completed; its ranking rows equal the REST report; a figure opens as inline SVG; the
-//! dataset and workers pages show what the API says; a second study is cancelled through the
-//! confirmation dialog; an unknown study id shows the not-found page; the page stays within a
-//! narrow screen's width. The browser's console is checked for errors on every page, and a
-//! screenshot of each page is saved under `target/dashboard-screenshots/`.
+//! Enter) opens the studies list; the page's ETA is checked against known figures; the study
+//! page's progress advances while the workers run and ends completed, and while stage 2 is held
+//! part way (the test holds one of its jobs) its ETA cell shows a well-formed estimate bounded
+//! by the time since it got under way, growing while nothing finishes; the workers page shows
+//! what each worker runs (the test's held job, then a worker process stopped while leased a
+//! job) and idle once done; the ranking rows equal the REST report; a figure opens as inline
+//! SVG; the dataset page shows what the API says; a second study is cancelled through the
+//! confirmation dialog; unknown study and dataset ids and unknown pages show the not-found page
+//! (the API's unknown paths stay JSON); the page stays within a narrow screen's width. The
+//! browser's console is checked on every page (nothing but the expected failed load of a
+//! 401/404/400 the page shows as a message), and a screenshot of each page is saved under
+//! `target/dashboard-screenshots/`. Every wait is for a condition, with generous limits.
 //!
 //! Without Chromium and chromedriver the test prints that it was skipped; with `CI=true` it
 //! fails instead (`.ci/run` installs both).
@@ -96,7 +102,7 @@ async fn start_driver(driver: &Path) -> (Proc, String) {
             }
         }
         assert!(
-            start.elapsed() < Duration::from_secs(20),
+            start.elapsed() < Duration::from_secs(60),
             "chromedriver did not start"
         );
         tokio::time::sleep(Duration::from_millis(100)).await;
@@ -158,7 +164,7 @@ impl Browser {
         match self
             .client
             .wait()
-            .at_most(Duration::from_secs(20))
+            .at_most(Duration::from_secs(60))
             .for_element(Locator::Css(css))
             .await
         {
@@ -226,19 +232,28 @@ impl Browser {
         v["value"].as_array().cloned().unwrap_or_default()
     }
 
-    /// Fails on any console error or warning of the page, except failed requests whose
-    /// message names one of `expected` (a status the page shows as a message, e.g. the 401 of a
-    /// wrong token, which Chromium logs as a failed resource load).
-    async fn assert_clean_console(&self, page: &str, expected: &[&str]) {
+    /// Fails on any console error or warning of the page (a script error, a refused resource,
+    /// a failed load), except the failed loads named in `expected`: `(path, status)` of a
+    /// request whose answer the page shows as a message (the 401 of a wrong token, the 404 of
+    /// an unknown study or page), which Chromium logs as a failed resource load.
+    async fn assert_clean_console(&self, page: &str, expected: &[(&str, u16)]) {
         let entries = self.console().await;
+        let expected: Vec<String> = expected
+            .iter()
+            .map(|(path, status)| {
+                format!(
+                    "{}{path} - Failed to load resource: the server responded with a status of {status} ",
+                    self.base
+                )
+            })
+            .collect();
         let bad: Vec<&Value> = entries
             .iter()
             .filter(|e| matches!(e["level"].as_str(), Some("SEVERE") | Some("WARNING")))
             .filter(|e| {
                 let msg = e["message"].as_str().unwrap_or("");
-                let network = e["source"].as_str() == Some("network")
-                    || msg.contains("Failed to load resource");
-                !(network && expected.iter().any(|x| msg.contains(x)))
+                !(e["source"].as_str() == Some("network")
+                    && expected.iter().any(|x| msg.starts_with(x.as_str())))
             })
             .collect();
         assert!(
@@ -250,7 +265,7 @@ impl Browser {
     /// Everything checked on every page: a clean console (but for `expected` failed loads),
     /// no request to another origin, a name for every control a keyboard can reach, and
     /// nothing wider than the window.
-    async fn check_page(&self, page: &str, expected: &[&str]) {
+    async fn check_page(&self, page: &str, expected: &[(&str, u16)]) {
         self.assert_clean_console(page, expected).await;
         let foreign = self
             .js(
@@ -297,6 +312,139 @@ impl Browser {
             ))
             .await;
         serde_json::from_value(v).expect("request times")
+    }
+}
+
+/// How long any one wait of the test may take: generous, since a loaded machine (two cores,
+/// other builds running) is slow, never wrong.
+const LIMIT: Duration = Duration::from_secs(300);
+
+/// Polls `f` every 100 ms until it gives a value, for at most `limit`.
+async fn within<T>(limit: Duration, mut f: impl AsyncFnMut() -> Option<T>) -> Option<T> {
+    let start = Instant::now();
+    loop {
+        if let Some(v) = f().await {
+            return Some(v);
+        }
+        if start.elapsed() > limit {
+            return None;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// Polls `f` until it gives a value; fails naming `what` after [`LIMIT`].
+async fn wait_until<T>(what: &str, f: impl AsyncFnMut() -> Option<T>) -> T {
+    within(LIMIT, f)
+        .await
+        .unwrap_or_else(|| panic!("timed out after {LIMIT:?} waiting until {what}"))
+}
+
+/// Sends `signal` (STOP, CONT) to a child process.
+fn signal(proc: &Proc, signal: &str) {
+    let status = Command::new("kill")
+        .arg(format!("-{signal}"))
+        .arg(proc.0.id().to_string())
+        .status()
+        .expect("kill runs");
+    assert!(status.success(), "kill -{signal}");
+}
+
+/// When the coordinator last saw `worker` claim (Unix ms; 0 if never).
+async fn last_seen(api: &Api, worker: &str) -> i64 {
+    let workers = api.get_json("/v1/workers").await.unwrap();
+    workers["workers"]
+        .as_array()
+        .and_then(|ws| ws.iter().find(|w| w["worker_id"] == worker))
+        .and_then(|w| w["last_seen_at"].as_i64())
+        .unwrap_or(0)
+}
+
+/// A job the test claims and holds as a worker would, its lease kept alive by a heartbeat
+/// every few seconds until it is released.
+struct Held {
+    api: Api,
+    job: Value,
+    heartbeat: tokio::task::JoinHandle<()>,
+}
+
+impl Held {
+    /// Claims a job of `kind` as `worker` (long-polling until one is ready).
+    async fn claim(url: &str, worker: &str, kind: &str) -> Held {
+        let api = Api::new(url, TOKEN);
+        let job = wait_until(&format!("{worker} claims a {kind} job"), async || {
+            let claim = api
+                .post_json(
+                    "/v1/jobs/claim",
+                    &json!({ "worker_id": worker, "kinds": [kind], "wait_ms": 5000 }),
+                )
+                .await
+                .unwrap();
+            Some(claim["job"].clone()).filter(|j| !j.is_null())
+        })
+        .await;
+        assert_eq!(job["kind"], kind, "{job}");
+        let beat = Api::new(url, TOKEN);
+        let path = format!("/v1/jobs/{}/heartbeat", job["job_id"]);
+        let body = json!({ "attempt": job["attempt"], "lease_token": job["lease_token"] });
+        let heartbeat = tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(Duration::from_secs(5)).await;
+                let _ = beat.post_json(&path, &body).await;
+            }
+        });
+        Held {
+            api,
+            job,
+            heartbeat,
+        }
+    }
+
+    /// Gives the job back (available to any worker at once).
+    async fn release(&self) {
+        self.heartbeat.abort();
+        let released = self
+            .api
+            .post_json(
+                &format!("/v1/jobs/{}/release", self.job["job_id"]),
+                &json!({ "attempt": self.job["attempt"], "lease_token": self.job["lease_token"] }),
+            )
+            .await
+            .unwrap();
+        assert_eq!(released["state"], "available", "{released}");
+    }
+}
+
+/// Seconds of an ETA as the page writes it (`42 s`, `3 min 5 s`, `2 h 46 min`), or None when
+/// the text is anything else.
+fn eta_seconds(text: &str) -> Option<u64> {
+    let words: Vec<&str> = text.split(' ').collect();
+    let n = |i: usize| words.get(i).and_then(|w| w.parse::<u64>().ok());
+    match words[..] {
+        [_, "s"] => n(0).filter(|s| *s < 60),
+        [_, "min", _, "s"] => Some(n(0).filter(|m| *m < 60)? * 60 + n(2).filter(|s| *s < 60)?),
+        [_, "h", _, "min"] => Some(n(0)? * 3600 + n(2).filter(|m| *m < 60)? * 60),
+        _ => None,
+    }
+}
+
+#[test]
+fn eta_text_is_read_as_the_page_writes_it() {
+    assert_eq!(eta_seconds("42 s"), Some(42));
+    assert_eq!(eta_seconds("3 min 5 s"), Some(185));
+    assert_eq!(eta_seconds("2 h 46 min"), Some(9960));
+    for bad in [
+        "",
+        "—",
+        "waiting",
+        "done",
+        "61 s",
+        "-1 s",
+        "1 min",
+        "NaN s",
+        "1 h 60 min",
+    ] {
+        assert_eq!(eta_seconds(bad), None, "{bad}");
     }
 }
 
@@ -366,7 +514,8 @@ async fn the_dashboard_in_headless_chromium() {
         true
     );
     b.screenshot("sign-in-rejected").await;
-    b.check_page("rejected sign-in", &["401"]).await;
+    b.check_page("rejected sign-in", &[("/v1/studies?limit=1", 401)])
+        .await;
 
     // The right token, typed and submitted from the keyboard: the studies list.
     let input = b.wait_for("#token").await;
@@ -383,10 +532,48 @@ async fn the_dashboard_in_headless_chromium() {
     b.screenshot("studies").await;
     b.check_page("studies", &[]).await;
 
-    // The study page, with the workers started only now so progress is seen advancing: the
-    // first takes the training and stage-1 jobs only, so the study stops part way (the page
-    // must show that without a reload); the second runs the rest.
-    b.goto(&format!("/studies/{}", study.id)).await;
+    // The ETA against known figures, computed by the page's own code with a given clock
+    // (ms): jobs done, running and in all, and when each was seen.
+    let etas = b
+        .js("const E = new window.OpeselDashboard.Eta(); const d = window.OpeselDashboard.duration; \
+             return [E.of('a', 0, 0, 3, 0), E.of('a', 0, 1, 3, 1000), E.of('a', 2, 1, 3, 11000), \
+                     E.of('a', 2, 1, 3, 131000), E.of('a', 3, 0, 3, 140000), \
+                     E.of('b', 5, 1, 10, 0), E.of('b', 6, 1, 10, 4000), E.of('b', 6, 1, 10, 8000), \
+                     E.of('c', 0, 2, 10000, 0), E.of('c', 1, 2, 10000, 1000), \
+                     E.of('d', 1, 1, 4, 0), E.of('d', 1, 1, 4, 5000), \
+                     d(59.4), d(60), d(3600), d(NaN)];")
+        .await;
+    assert_eq!(
+        etas,
+        json!([
+            "waiting",    // nothing done or running yet
+            "—",          // first seen under way: no rate yet
+            "5 s",        // 2 done in 10 s: 1 left at 0.2 per second
+            "1 min 5 s",  // 2 done in 130 s: 1 left at 2/130 per second
+            "done",       // all done
+            "—",          // first seen part way (5 of 10)
+            "16 s",       // 1 more in 4 s: 4 left
+            "32 s",       // no more in 8 s: the rate halves
+            "—",          // another stage, timed on its own
+            "2 h 46 min", // 1 per second, 9,999 left
+            "—",          // under way,
+            "—",          // but nothing finished since: no rate
+            "59 s",
+            "1 min 0 s",
+            "1 h 0 min",
+            "—"
+        ]),
+        "the page's ETA against known figures"
+    );
+
+    // The study page, with the workers started only now so progress is seen advancing
+    // without a reload. A first worker takes the training and stage-1 jobs only, so the study
+    // stops part way. The test then holds one stage-2 job itself (claimed as a worker would)
+    // while a second worker runs the other two, so stage 2 stays under way, 2 of 3 done, for as
+    // long as the test needs; the ground truth waits for a third worker. Every wait is for a
+    // condition, with generous limits: a loaded machine is slow, never wrong.
+    let study_page = format!("/studies/{}", study.id);
+    b.goto(&study_page).await;
     b.wait_for("#progress").await;
     let done = async || {
         let live = b.text("#live").await;
@@ -395,81 +582,212 @@ async fn the_dashboard_in_headless_chromium() {
             .and_then(|n| n.parse::<u64>().ok())
             .unwrap_or_else(|| panic!("progress line {live:?}"))
     };
+    let row = |stage: &str| format!("#progress tr[data-stage=\"{stage}\"]");
+    let eta_of = |stage: &str| format!("#progress tr[data-stage=\"{stage}\"] td.eta");
+    let running_in =
+        |stage: &str| format!("#progress tr[data-stage=\"{stage}\"] td:nth-of-type(2)");
     assert_eq!(done().await, 0);
+    assert_eq!(
+        b.text(&eta_of("stage1")).await,
+        "waiting",
+        "nothing under way yet"
+    );
     let stage1_kinds = ["--kinds", "train_candidates,fit_behavior,wis"];
-    let _first = start_worker(
+    let stage1_worker = start_worker(
         &url,
         TOKEN,
         &dir.path().join("c1"),
         "stage1-worker",
         &stage1_kinds,
     );
-    let start = Instant::now();
-    let part_way = loop {
+    let part_way = wait_until("stage 1 completes on the page", async || {
         let n = done().await;
-        if n >= 3 {
-            break n;
-        }
-        assert!(
-            start.elapsed() < Duration::from_secs(60),
-            "stage 1 did not complete on the page ({n} jobs done)"
-        );
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    };
+        (n >= 3).then_some(n)
+    })
+    .await;
+    let mut seen = vec![0, part_way];
     assert_eq!(b.text("h1 .badge").await, "running");
-    let stage1_row = b.text("#progress tr[data-stage=\"stage1\"]").await;
+    let stage1_row = b.text(&row("stage1")).await;
     assert!(stage1_row.contains("1 / 1"), "{stage1_row}");
-    assert!(
-        stage1_row.ends_with("done"),
-        "ETA of a finished stage: {stage1_row}"
-    );
+    assert_eq!(b.text(&eta_of("stage1")).await, "done", "{stage1_row}");
     assert!(b.text("#gate").await.contains("3 best went on to stage 2"));
+    // Stage 2's jobs are ready but no worker runs them.
+    assert_eq!(b.text(&eta_of("stage2")).await, "waiting");
     b.screenshot("study-running").await;
-    // Stage 2 by a second worker, and the ground truth only by a third, so the page is seen
-    // at one more point part way (one poll a second could miss a fast stage 2 otherwise).
-    let _second = start_worker(
+
+    // One stage-2 job held by the test; the page sees stage 2 under way (its ETA's first
+    // sighting) before any stage-2 job has finished.
+    let mut held = Held::claim(&url, "held-by-test", "fqe").await;
+    assert_eq!(held.job["study_id"], json!(study.id.to_string()));
+    let claimed_at = Instant::now();
+    wait_until("the page shows the held stage-2 job running", async || {
+        (b.text(&running_in("stage2")).await == "1").then_some(())
+    })
+    .await;
+    assert_eq!(b.text(&eta_of("stage2")).await, "—", "no rate known yet");
+    let fqe_worker = start_worker(
         &url,
         TOKEN,
         &dir.path().join("c2"),
         "browser-worker",
         &["--kinds", "fqe"],
     );
-    let start = Instant::now();
-    let stage2_done = loop {
-        let n = done().await;
-        if n >= part_way + 3 {
-            break n;
-        }
-        assert!(
-            start.elapsed() < Duration::from_secs(60),
-            "stage 2 did not complete on the page ({n} jobs done)"
-        );
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    };
+    wait_until("stage 2 reaches 2 of 3 on the page", async || {
+        b.text(&row("stage2")).await.contains("2 / 3").then_some(())
+    })
+    .await;
+    let stage2_part = done().await;
+    assert_eq!(stage2_part, part_way + 2);
+    seen.push(stage2_part);
     assert_eq!(b.text("h1 .badge").await, "running");
-    let stage2_row = b.text("#progress tr[data-stage=\"stage2\"]").await;
-    assert!(stage2_row.contains("3 / 3"), "{stage2_row}");
-    let _third = start_worker(&url, TOKEN, &dir.path().join("c3"), "truth-worker", &[]);
-    let mut seen = vec![0, part_way, stage2_done];
-    let start = Instant::now();
-    loop {
+    assert_eq!(b.text(&running_in("stage2")).await, "1");
+    // The running stage's ETA: one job left at the rate seen since stage 2 got under way (two
+    // jobs in the time since then), so about half that time, and never more than the time
+    // since the test's claim.
+    let eta_text = b.text(&eta_of("stage2")).await;
+    let eta = eta_seconds(&eta_text)
+        .unwrap_or_else(|| panic!("a well-formed ETA of a running stage: {eta_text:?}"));
+    let bound = claimed_at.elapsed().as_secs_f64() / 2.0 + 0.5;
+    assert!(
+        eta >= 1 && eta as f64 <= bound,
+        "ETA {eta_text:?} of 1 job left at 2 jobs since stage 2 got under way (at most {bound:.1} s)"
+    );
+    // Nothing finishes while the test holds its job: the rate falls and the estimate grows,
+    // redrawn poll after poll.
+    wait_until(
+        "the running stage's ETA grows while nothing finishes",
+        async || {
+            let t = b.text(&eta_of("stage2")).await;
+            let s = eta_seconds(&t).unwrap_or_else(|| panic!("a well-formed ETA: {t:?}"));
+            (s > eta).then_some(())
+        },
+    )
+    .await;
+    b.screenshot("study-stage2-running").await;
+    b.check_page("study, running", &[]).await;
+    // The page polled the study at most once a second, and its report no more often.
+    let status_path = format!("/v1/studies/{}", study.id);
+    let polls = b.request_times(&status_path).await;
+    assert!(polls.len() >= 3, "the page polled the study: {polls:?}");
+    assert_at_most_once_a_second("the study's status", &polls);
+    let reports = b.request_times(&format!("{status_path}/report")).await;
+    assert!(
+        reports.len() >= 2,
+        "the report was read again as jobs finished"
+    );
+    assert_at_most_once_a_second("the study's report", &reports);
+    assert!(
+        seen.windows(2).all(|w| w[0] < w[1]),
+        "progress advances on the page without a reload: {seen:?}"
+    );
+
+    // The workers page, what each runs: the test's claim shows as held-by-test running that
+    // stage-2 job, linked to its study; the worker that ran the other two is idle.
+    b.goto("/workers").await;
+    let running_cell = |w: &str| format!("#workers tr[data-worker=\"{w}\"] td:nth-of-type(1)");
+    let runs = |text: &str, job: &Value| {
+        text.contains("fqe")
+            && text.contains(&format!(
+                "(job {}, attempt {})",
+                job["job_id"], job["attempt"]
+            ))
+    };
+    let cell = b.text(&running_cell("held-by-test")).await;
+    assert!(
+        runs(&cell, &held.job),
+        "held-by-test runs {}: {cell}",
+        held.job
+    );
+    let link = b
+        .wait_for("#workers tr[data-worker=\"held-by-test\"] a")
+        .await;
+    assert_eq!(link.attr("href").await.unwrap(), Some(study_page.clone()));
+    wait_until("browser-worker shows idle after its jobs", async || {
+        (b.text(&running_cell("browser-worker")).await == "idle").then_some(())
+    })
+    .await;
+    b.check_page("workers, a job held", &[]).await;
+
+    // A worker process seen running a job: stopped (SIGSTOP) while its claim long-polls, it is
+    // leased the job the test releases and holds that lease, without running it, until it is
+    // continued. Should its long-poll have ended just as it was stopped, the test takes the
+    // job back and tries again.
+    let mut leased = None;
+    for _ in 0..3 {
+        signal(&fqe_worker, "STOP");
+        let job_id = held.job["job_id"].clone();
+        held.release().await;
+        let got = within(Duration::from_secs(15), async || {
+            let workers = api.get_json("/v1/workers").await.ok()?;
+            workers["workers"]
+                .as_array()?
+                .iter()
+                .find(|w| w["worker_id"] == "browser-worker")?["running"]
+                .as_array()?
+                .iter()
+                .find(|j| j["job_id"] == job_id)
+                .cloned()
+        })
+        .await;
+        if got.is_some() {
+            leased = got;
+            break;
+        }
+        held = Held::claim(&url, "held-by-test", "fqe").await;
+        assert_eq!(held.job["job_id"], job_id, "the only stage-2 job left");
+        let seen_at = last_seen(&api, "browser-worker").await;
+        signal(&fqe_worker, "CONT");
+        wait_until("the worker long-polls again", async || {
+            (last_seen(&api, "browser-worker").await > seen_at).then_some(())
+        })
+        .await;
+    }
+    let leased = leased.expect("the stopped worker was leased the released job");
+    wait_until(
+        "the workers page shows browser-worker running the job",
+        async || runs(&b.text(&running_cell("browser-worker")).await, &leased).then_some(()),
+    )
+    .await;
+    wait_until("held-by-test shows idle after its release", async || {
+        (b.text(&running_cell("held-by-test")).await == "idle").then_some(())
+    })
+    .await;
+    b.screenshot("workers-running").await;
+    b.check_page("workers, a worker running", &[]).await;
+    signal(&fqe_worker, "CONT");
+    wait_until(
+        "browser-worker shows idle once its job finished",
+        async || (b.text(&running_cell("browser-worker")).await == "idle").then_some(()),
+    )
+    .await;
+
+    // Back on the study page: stage 2 done; the ground truth waits for the third worker, then
+    // the study completes, progress advancing on the page without a reload.
+    b.goto(&study_page).await;
+    wait_until("stage 2 done on the page", async || {
+        (b.text(&eta_of("stage2")).await == "done").then_some(())
+    })
+    .await;
+    assert!(b.text(&row("stage2")).await.contains("3 / 3"));
+    assert_eq!(b.text(&eta_of("truth")).await, "waiting");
+    let mut seen = vec![done().await];
+    assert_eq!(seen[0], part_way + 3);
+    let truth_worker = start_worker(&url, TOKEN, &dir.path().join("c3"), "truth-worker", &[]);
+    wait_until("the study completes on the page", async || {
         let n = done().await;
         if seen.last() != Some(&n) {
             seen.push(n);
         }
         let state = b.text("h1 .badge").await;
-        if state == "completed" {
-            break;
-        }
-        assert_eq!(state, "running");
         assert!(
-            start.elapsed() < Duration::from_secs(120),
-            "the study did not complete; progress seen {seen:?}"
+            state == "running" || state == "completed",
+            "{state}; progress seen {seen:?}"
         );
-        tokio::time::sleep(Duration::from_millis(150)).await;
-    }
+        (state == "completed").then_some(())
+    })
+    .await;
     assert!(
-        seen.windows(2).all(|w| w[0] < w[1]) && seen.len() >= 3,
+        seen.windows(2).all(|w| w[0] < w[1]) && seen.len() >= 2,
         "progress advances on the page without a reload: {seen:?}"
     );
     let status = api.status(study.id).await.unwrap();
@@ -547,17 +865,6 @@ async fn the_dashboard_in_headless_chromium() {
     assert!(points.as_u64().unwrap_or(0) >= 10, "points drawn: {points}");
     b.screenshot("study").await;
     b.check_page("study", &[]).await;
-    // The page polled the study at most once a second, and its report no more often.
-    let status_path = format!("/v1/studies/{}", study.id);
-    let polls = b.request_times(&status_path).await;
-    assert!(polls.len() >= 3, "the page polled the study: {polls:?}");
-    assert_at_most_once_a_second("the study's status", &polls);
-    let reports = b.request_times(&format!("{status_path}/report")).await;
-    assert!(
-        reports.len() >= 2,
-        "the report was read again as jobs finished"
-    );
-    assert_at_most_once_a_second("the study's report", &reports);
 
     // The validation dataset: its counts, histogram and reward summary as the API has them.
     b.goto(&format!("/datasets/{}", val.id)).await;
@@ -609,9 +916,9 @@ async fn the_dashboard_in_headless_chromium() {
 
     // A second study (no worker left to run it), one of its jobs held by a lease the test
     // takes, so the workers page has something running to show.
-    drop(_first);
-    drop(_second);
-    drop(_third);
+    drop(stage1_worker);
+    drop(fqe_worker);
+    drop(truth_worker);
     let second = api.submit(&spec).await.unwrap();
     let claim = api
         .post_json("/v1/jobs/claim", &json!({ "worker_id": "held-by-test" }))
@@ -686,21 +993,15 @@ async fn the_dashboard_in_headless_chromium() {
         .send_keys(&ENTER.to_string())
         .await
         .unwrap();
-    let start = Instant::now();
-    loop {
+    let oldest = json!(format!("/studies/{}", study.id));
+    wait_until("page 2 shows the oldest study", async || {
         let href = b
             .js("const a = document.querySelector('#studies tbody a'); \
                  return a ? a.getAttribute('href') : null;")
             .await;
-        if href == json!(format!("/studies/{}", study.id)) {
-            break;
-        }
-        assert!(
-            start.elapsed() < Duration::from_secs(20),
-            "page 2 shows {href}"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+        (href == oldest).then_some(())
+    })
+    .await;
     assert!(b.text("#studies caption").await.contains("page 2 of 2"));
     assert!(b.text("a[rel=\"prev\"]").await.contains("Newer"));
     b.screenshot("studies-page-2").await;
@@ -773,11 +1074,10 @@ async fn the_dashboard_in_headless_chromium() {
     );
     b.wait_for("#cancel").await.click().await.unwrap();
     b.wait_for("#confirm-cancel").await.click().await.unwrap();
-    let start = Instant::now();
-    while b.text("h1 .badge").await != "cancelled" {
-        assert!(start.elapsed() < Duration::from_secs(20), "not cancelled");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    wait_until("the page shows the study cancelled", async || {
+        (b.text("h1 .badge").await == "cancelled").then_some(())
+    })
+    .await;
     assert_eq!(
         api.status(second.id).await.unwrap().state,
         StudyState::Cancelled
@@ -791,22 +1091,58 @@ async fn the_dashboard_in_headless_chromium() {
     b.screenshot("study-cancelled").await;
     b.check_page("cancelled study", &[]).await;
 
-    // Unknown ids show the not-found page (the API's 404 or 400 is the only logged failure).
-    b.goto("/studies/00000000-0000-4000-8000-000000000000")
-        .await;
+    // Unknown ids and unknown pages show the not-found page, with nothing in the console but
+    // the failed load of the API's (or the page's own) 404 or 400.
+    let unknown_study = "/studies/00000000-0000-4000-8000-000000000000";
+    b.goto(unknown_study).await;
     assert!(b.text("#not-found").await.contains("not found"));
     b.screenshot("not-found").await;
-    b.check_page("unknown study", &["404"]).await;
+    b.check_page("unknown study", &[(&format!("/v1{unknown_study}"), 404)])
+        .await;
     b.goto("/studies/not-a-study").await;
     assert!(b.text("#not-found").await.contains("Not found"));
-    b.check_page("malformed study id", &["400"]).await;
-    b.goto(&format!("/datasets/{}", "0".repeat(64))).await;
+    b.check_page("malformed study id", &[("/v1/studies/not-a-study", 400)])
+        .await;
+    let unknown_dataset = format!("/datasets/{}", "0".repeat(64));
+    b.goto(&unknown_dataset).await;
     assert!(b.text("#not-found").await.contains("not found"));
-    b.check_page("unknown dataset", &["404"]).await;
+    b.check_page(
+        "unknown dataset",
+        &[(&format!("/v1{unknown_dataset}"), 404)],
+    )
+    .await;
+    for path in [
+        "/nope",
+        "/studies",
+        "/studies/a/b",
+        "/workers/x",
+        "/datasets/",
+    ] {
+        b.goto(path).await;
+        let text = b.text("#not-found").await;
+        assert!(
+            text.contains("Not found") && text.contains("There is no page at"),
+            "{path}: {text}"
+        );
+        assert_eq!(b.js("return document.title").await, "Not found · opesel");
+        b.check_page(&format!("unknown page {path}"), &[(path, 404)])
+            .await;
+    }
+    b.screenshot("unknown-page").await;
+    // The API's unknown paths keep the JSON error shape, even when a browser asks.
+    let resp = b
+        .http
+        .get(format!("{url}/v1/nope"))
+        .header("accept", "text/html")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), reqwest::StatusCode::NOT_FOUND);
+    let body: Value = resp.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "not_found", "{body}");
 
     // A narrow screen: every page fits its width (tables scroll in their own box).
     b.client.set_window_size(390, 844).await.unwrap();
-    let study_page = format!("/studies/{}", study.id);
     let dataset_page = format!("/datasets/{}", val.id);
     let narrow = [
         ("/", "#studies", "studies-narrow"),

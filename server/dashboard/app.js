@@ -291,24 +291,35 @@
     stage2: 'Stage 2', extra: 'Extra estimators', truth: 'Ground truth',
   };
 
-  /** Estimates time left per stage from the completion rate seen since the page opened. */
+  /**
+   * Time left of each stage, from the rate at which the page has seen its jobs finish since it
+   * first saw the stage under way (a job done or running): the jobs left divided by that rate.
+   * `now` (Unix ms) is the clock, so the browser test can check the text against known figures.
+   * A stage with nothing done or running yet is `waiting`; one under way whose rate is not
+   * known yet (first sighting, or nothing finished since) is `—`; a finished one is `done`.
+   */
   class Eta {
     constructor() {
       this.first = {};
     }
-    of(stage, done, total) {
-      const now = Date.now();
+    of(stage, done, running, total, now) {
+      const t = now === undefined ? Date.now() : now;
       if (done >= total) return 'done';
       const f = this.first[stage];
       if (!f) {
-        this.first[stage] = { t: now, done };
+        if (!(done > 0 || running > 0)) return 'waiting';
+        this.first[stage] = { t, done };
         return '—';
       }
-      const rate = (done - f.done) / ((now - f.t) / 1000);
+      const rate = (done - f.done) / ((t - f.t) / 1000);
       if (!(rate > 0)) return '—';
       return duration((total - done) / rate);
     }
   }
+
+  // The pure parts of the page that the browser test checks against known figures; they read
+  // nothing but their arguments.
+  window.OpeselDashboard = Object.freeze({ Eta, duration });
 
   function progressTable(status, eta) {
     const rows = status.stages.map((p) => {
@@ -320,7 +331,7 @@
         h('td', {}, progressCell(done, p.total)),
         h('td', { class: 'n', text: by.running || 0 }),
         h('td', { class: 'n', text: failed }),
-        h('td', { text: status.state === 'running' ? eta.of(p.stage, done + (by.cancelled || 0), p.total) : '—' }));
+        h('td', { class: 'eta', text: status.state === 'running' ? eta.of(p.stage, done + (by.cancelled || 0), by.running || 0, p.total) : '—' }));
     });
     return table('Progress by stage', ['Stage', 'Jobs done', 'Running', 'Failed', 'ETA'], rows, { id: 'progress' });
   }

@@ -5,8 +5,11 @@
 //!
 //! Every response carries a strict Content-Security-Policy: scripts, styles and fetches from
 //! this origin only, no inline script or style, no frames, no third-party request.
+//!
+//! A browser asking for a page at a path no route serves gets the shell with status 404, and
+//! the script draws the not-found page; API clients and every `/v1/` path get the JSON 404.
 
-use axum::http::{header, HeaderName, HeaderValue};
+use axum::http::{header, HeaderMap, HeaderName, HeaderValue, Method, StatusCode, Uri};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::Router;
@@ -65,6 +68,38 @@ fn asset(content_type: &'static str, body: &'static str) -> Response {
 }
 
 async fn index() -> Response {
+    index_response()
+}
+
+/// Marks a response as the dashboard's own page, so the API's error rewriting (which turns any
+/// non-JSON error into the JSON error shape) leaves the not-found shell alone.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct DashboardPage;
+
+/// The answer to a path no route serves, when a browser asks for a page: the shell with status
+/// 404, whose script draws the not-found page (so a mistyped dashboard URL shows that page,
+/// never a JSON body or a blank screen). `None` for everything else — any path under `/v1/`,
+/// any method but GET and HEAD, and any client that does not ask for HTML — which keeps the
+/// API's JSON error shape.
+pub(super) fn not_found_page(method: &Method, uri: &Uri, headers: &HeaderMap) -> Option<Response> {
+    let path = uri.path();
+    let api = path == "/v1" || path.starts_with("/v1/");
+    let wants_html = headers
+        .get_all(header::ACCEPT)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .any(|m| m.split(';').next().is_some_and(|t| t.trim() == "text/html"));
+    if api || !(method == Method::GET || method == Method::HEAD) || !wants_html {
+        return None;
+    }
+    let mut resp = index_response();
+    *resp.status_mut() = StatusCode::NOT_FOUND;
+    resp.extensions_mut().insert(DashboardPage);
+    Some(resp)
+}
+
+fn index_response() -> Response {
     asset("text/html; charset=utf-8", INDEX_HTML)
 }
 

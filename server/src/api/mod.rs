@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use axum::extract::{DefaultBodyLimit, Request, State};
-use axum::http::{header, HeaderValue, StatusCode};
+use axum::http::{header, HeaderMap, HeaderValue, Method, StatusCode, Uri};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post, put, MethodRouter};
@@ -139,8 +139,11 @@ pub fn app(state: AppState) -> Router {
         .with_state(state)
 }
 
-async fn no_route() -> ApiError {
-    ApiError::NotFound("no such route".into())
+/// A path no route serves: the dashboard's not-found page for a browser asking for a page,
+/// the JSON 404 for everything else (every `/v1/` path included).
+async fn no_route(method: Method, uri: Uri, headers: HeaderMap) -> Response {
+    dashboard::not_found_page(&method, &uri, &headers)
+        .unwrap_or_else(|| ApiError::NotFound("no such route".into()).into_response())
 }
 
 async fn method_not_allowed() -> Response {
@@ -184,7 +187,11 @@ fn json_errors(resp: Response) -> Response {
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
         .is_some_and(|v| v.starts_with("application/json"));
-    if !(status.is_client_error() || status.is_server_error()) || is_json {
+    let page = resp
+        .extensions()
+        .get::<dashboard::DashboardPage>()
+        .is_some();
+    if !(status.is_client_error() || status.is_server_error()) || is_json || page {
         return resp;
     }
     let code = match status {

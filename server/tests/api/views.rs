@@ -84,6 +84,74 @@ async fn the_shell_and_its_assets_need_no_token_hold_no_data_and_load_nothing_fo
     assert_eq!(s, StatusCode::UNAUTHORIZED);
 }
 
+/// A path no route serves: a browser asking for a page gets the shell with status 404 (its
+/// script draws the not-found page); an API path, another method or a client that does not ask
+/// for HTML gets the JSON 404.
+#[tokio::test]
+async fn unknown_paths_give_a_browser_the_not_found_page_and_the_api_its_json_404() {
+    let app = TestApp::spawn().await;
+    let html = "text/html,application/xhtml+xml,application/xml;q=0.9,*/*;q=0.8";
+    let get = |path: &str, accept: Option<&str>| {
+        let mut req = app.client.get(app.url(path));
+        if let Some(a) = accept {
+            req = req.header("accept", a);
+        }
+        req.send()
+    };
+    let (_, _, shell) = get_public(&app, "/").await;
+    for path in [
+        "/nope",
+        "/studies",
+        "/studies/a/b",
+        "/datasets/",
+        "/workers/x",
+        "/assets/nope.js",
+    ] {
+        let resp = get(path, Some(html)).await.unwrap();
+        assert_eq!(resp.status(), StatusCode::NOT_FOUND, "{path}");
+        let h = resp.headers().clone();
+        assert!(
+            h["content-type"].to_str().unwrap().starts_with("text/html"),
+            "{path}: {h:?}"
+        );
+        assert_eq!(
+            h["content-security-policy"], CONTENT_SECURITY_POLICY,
+            "{path}"
+        );
+        assert!(h.contains_key("x-request-id"), "{path}");
+        assert_eq!(
+            resp.text().await.unwrap(),
+            shell,
+            "{path}: the dashboard's shell"
+        );
+        // Without asking for HTML (curl, the clients): the JSON error shape.
+        for accept in [None, Some("application/json"), Some("*/*")] {
+            let resp = get(path, accept).await.unwrap();
+            assert_eq!(resp.status(), StatusCode::NOT_FOUND, "{path} {accept:?}");
+            let body: Value = resp.json().await.unwrap();
+            assert_eq!(body["error"]["code"], "not_found", "{path} {accept:?}");
+        }
+    }
+    // Under /v1/ always JSON, even for a browser; and other methods never get the page.
+    for path in ["/v1/nope", "/v1", "/v1/studies/x/y/z"] {
+        let resp = get(path, Some(html)).await.unwrap();
+        assert_eq!(resp.status(), StatusCode::NOT_FOUND, "{path}");
+        let body: Value = resp.json().await.unwrap();
+        assert_eq!(body["error"]["code"], "not_found", "{path}");
+        assert_eq!(body["error"]["message"], "no such route", "{path}");
+    }
+    let resp = app
+        .client
+        .post(app.url("/nope"))
+        .header("accept", html)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), StatusCode::NOT_FOUND);
+    let body: Value = resp.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "not_found");
+}
+
 #[tokio::test]
 async fn the_studies_list_pages_newest_first_with_each_studys_progress() {
     let app = TestApp::spawn().await;
