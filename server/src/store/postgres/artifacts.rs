@@ -1,0 +1,132 @@
+//! Content-addressed bytes and dataset summaries.
+
+use sqlx::{Row, PgConnection, PgPool};
+
+use opesel_protocol::datasets::{DatasetInfo, DatasetOrigin};
+use opesel_protocol::jobs::ArtifactInfo;
+use opesel_protocol::ArtifactHash;
+
+use crate::store::codec::{from_json, to_json};
+use crate::store::{NewDataset, StoreResult};
+
+pub(super) async fn put_artifact(
+    conn: &mut PgConnection,
+    hash: ArtifactHash,
+    bytes: Vec<u8>,
+    now: i64,
+) -> StoreResult<ArtifactInfo> {
+    let size = bytes.len() as u64;
+    // One statement on the writer. The hash was verified by the caller; equal hashes mean
+    // equal bytes, so a conflicting insert is a no-op and uploads are idempotent.
+    let r = sqlx::query(
+        "INSERT INTO artifacts (sha256, size, bytes, created_at) VALUES ($1, $2, $3, $4)
+         ON CONFLICT (sha256) DO NOTHING",
+    )
+    .bind(hash.as_str())
+    .bind(size as i64)
+    .bind(bytes)
+    .bind(now)
+    .execute(conn)
+    .await?;
+    Ok(ArtifactInfo {
+        sha256: hash,
+        bytes: size,
+        created: r.rows_affected() == 1,
+    })
+}
+
+pub(super) async fn get_artifact(
+    reader: &PgPool,
+    hash: ArtifactHash,
+) -> StoreResult<Option<Vec<u8>>> {
+    // Reader pool; artifacts are immutable once written, any snapshot is good.
+    let row = sqlx::query("SELECT bytes FROM artifacts WHERE sha256 = $1")
+        .bind(hash.as_str())
+        .fetch_optional(reader)
+        .await?;
+    Ok(match row {
+        Some(r) => Some(r.try_get("bytes")?),
+        None => None,
+    })
+}
+
+pub(super) async fn put_dataset(
+    tx: &mut PgConnection,
+    ds: NewDataset,
+    now: i64,
+) -> StoreResult<DatasetInfo> {
+    let info = ds.info;
+    // On the writer, inside BEGIN IMMEDIATE: the artifact and its dataset row appear together or not at all.
+    sqlx::query(
+        "INSERT INTO artifacts (sha256, size, bytes, created_at) VALUES ($1, $2, $3, $4)
+         ON CONFLICT (sha256) DO NOTHING",
+    )
+    .bind(info.id.as_str())
+    .bind(ds.bytes.len() as i64)
+    .bind(ds.bytes)
+    .bind(now)
+    .execute(&mut *tx)
+    .await?;
+    // Same transaction; a dataset already stored keeps its first provenance.
+    let r = sqlx::query(
+        "INSERT INTO datasets (id, episodes, steps, feature_dim, n_actions, n_states, gamma, size,
+                               origin, created_at)
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10)
+         ON CONFLICT (id) DO NOTHING",
+    )
+    .bind(info.id.as_str())
+    .bind(info.episodes as i64)
+    .bind(info.steps as i64)
+    .bind(info.feature_dim as i64)
+    .bind(info.n_actions as i64)
+    .bind(info.n_states.map(|n| n as i64))
+    .bind(info.gamma)
+    .bind(info.bytes as i64)
+    .bind(to_json(&info.origin)?)
+    .bind(now)
+    .execute(&mut *tx)
+    .await?;
+    let created = r.rows_affected() == 1;
+    let stored = read_dataset(tx, &info.id).await?;
+    let mut stored =
+        stored.ok_or_else(|| crate::store::StoreError::Corrupt("dataset vanished".into()))?;
+    stored.created = created;
+    Ok(stored)
+}
+
+pub(super) async fn get_dataset(
+    reader: &PgPool,
+    id: &ArtifactHash,
+) -> StoreResult<Option<DatasetInfo>> {
+    let mut conn = reader.acquire().await?;
+    read_dataset(&mut conn, id).await
+}
+
+pub(super) async fn read_dataset(
+    conn: &mut sqlx::PgConnection,
+    id: &ArtifactHash,
+) -> StoreResult<Option<DatasetInfo>> {
+    // Plain read; dataset rows never change after insertion.
+    let row = sqlx::query(
+        "SELECT episodes, steps, feature_dim, n_actions, n_states, gamma, size, origin, created_at
+         FROM datasets WHERE id = $1",
+    )
+    .bind(id.as_str())
+    .fetch_optional(conn)
+    .await?;
+    let Some(r) = row else { return Ok(None) };
+    let origin: String = r.try_get("origin")?;
+    Ok(Some(DatasetInfo {
+        id: id.clone(),
+        episodes: r.try_get::<i64, _>("episodes")? as u64,
+        steps: r.try_get::<i64, _>("steps")? as u64,
+        feature_dim: r.try_get::<i64, _>("feature_dim")? as u32,
+        n_actions: r.try_get::<i64, _>("n_actions")? as u32,
+        n_states: r.try_get::<Option<i64>, _>("n_states")?.map(|n| n as u32),
+        gamma: r.try_get("gamma")?,
+        bytes: r.try_get::<i64, _>("size")? as u64,
+        origin: from_json::<DatasetOrigin>("dataset origin", &origin)?,
+        created_at: r.try_get("created_at")?,
+        created: false,
+    }))
+}
