@@ -26,10 +26,12 @@ use opesel_protocol::{Approximator, ArtifactHash, Convention, StudyId};
 use crate::clock::Clock;
 use crate::config::Config;
 use crate::metrics::Metrics;
+use crate::store::postgres::PgStore;
 use crate::store::sqlite::{SqliteStore, StoreSettings};
 use crate::store::{ClaimParams, LogStats, NewDataset, ReapStats, Store, StoreError, StoreResult};
 use crate::views::dataset::{dataset_stats, StatsCache};
 use crate::views::sightings::Sightings;
+use crate::workflow::Rules;
 
 /// Why a dataset upload or simulation was refused.
 #[derive(Debug, thiserror::Error)]
@@ -112,6 +114,25 @@ impl Coordinator {
             one_step_scores: config.one_step_scores,
         };
         let store = SqliteStore::open(db, settings, metrics.clone()).await?;
+        Ok(Self::with_store(Arc::new(store), config, clock, metrics))
+    }
+
+    /// Opens the PostgreSQL database at `url` (applying migrations; several coordinators may
+    /// share it) and builds the service.
+    pub async fn open_postgres(
+        url: &str,
+        config: Config,
+        clock: Arc<dyn Clock>,
+    ) -> StoreResult<Arc<Self>> {
+        let metrics = Arc::new(Metrics::default());
+        let rules = Rules {
+            lease_ttl_ms: config.lease_ttl_ms,
+            heartbeat_interval_ms: config.heartbeat_interval_ms,
+            default_max_attempts: config.default_max_attempts,
+            backoff: config.backoff,
+            one_step_scores: config.one_step_scores,
+        };
+        let store = PgStore::open(url, rules).await?;
         Ok(Self::with_store(Arc::new(store), config, clock, metrics))
     }
 

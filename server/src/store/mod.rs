@@ -1,8 +1,8 @@
-//! Durable state behind one trait, so the coordinator never sees SQL and a PostgreSQL backend
-//! can be added beside [`sqlite::SqliteStore`] without touching it. A backend runs the rules of
-//! [`crate::workflow`] inside its transactions by implementing [`crate::workflow::Tx`]; it
-//! decides nothing itself. `server/tests/conformance` checks the guarantees below once per
-//! backend.
+//! Durable state behind one trait, so the coordinator never sees SQL: the embedded
+//! [`sqlite::SqliteStore`] and [`postgres::PgStore`], which several coordinator replicas can
+//! share. A backend runs the rules of [`crate::workflow`] inside its transactions by
+//! implementing [`crate::workflow::Tx`]; it decides nothing itself. `server/tests/conformance`
+//! checks the guarantees below once per backend.
 //!
 //! # Guarantees every backend must keep
 //!
@@ -32,6 +32,7 @@ use crate::report::ReportInputs;
 use crate::workflow::model::Applied;
 
 pub mod codec;
+pub mod postgres;
 pub mod sqlite;
 
 /// Errors of the store, classified so the API can pick the status code.
@@ -83,6 +84,10 @@ pub enum StoreError {
     /// The database (or its disk, or its size limit) is full: writes fail until space frees.
     #[error("the database is full: {0}")]
     Full(String),
+    /// The database cannot be opened at start (unreachable, credentials refused, a schema
+    /// newer than this binary): one line saying which.
+    #[error("{0}")]
+    Open(String),
 }
 
 impl StoreError {

@@ -1,6 +1,6 @@
-//! Content-addressed bytes and dataset summaries.
+//! Content-addressed bytes and dataset summaries (PostgreSQL).
 
-use sqlx::{Row, PgConnection, PgPool};
+use sqlx::{PgConnection, PgPool, Row};
 
 use opesel_protocol::datasets::{DatasetInfo, DatasetOrigin};
 use opesel_protocol::jobs::ArtifactInfo;
@@ -11,12 +11,12 @@ use crate::store::{NewDataset, StoreResult};
 
 pub(super) async fn put_artifact(
     conn: &mut PgConnection,
-    hash: ArtifactHash,
-    bytes: Vec<u8>,
+    hash: &ArtifactHash,
+    bytes: &[u8],
     now: i64,
 ) -> StoreResult<ArtifactInfo> {
     let size = bytes.len() as u64;
-    // One statement on the writer. The hash was verified by the caller; equal hashes mean
+    // One statement. The hash was verified by the caller; equal hashes mean
     // equal bytes, so a conflicting insert is a no-op and uploads are idempotent.
     let r = sqlx::query(
         "INSERT INTO artifacts (sha256, size, bytes, created_at) VALUES ($1, $2, $3, $4)
@@ -29,7 +29,7 @@ pub(super) async fn put_artifact(
     .execute(conn)
     .await?;
     Ok(ArtifactInfo {
-        sha256: hash,
+        sha256: hash.clone(),
         bytes: size,
         created: r.rows_affected() == 1,
     })
@@ -52,18 +52,18 @@ pub(super) async fn get_artifact(
 
 pub(super) async fn put_dataset(
     tx: &mut PgConnection,
-    ds: NewDataset,
+    ds: &NewDataset,
     now: i64,
 ) -> StoreResult<DatasetInfo> {
-    let info = ds.info;
-    // On the writer, inside BEGIN IMMEDIATE: the artifact and its dataset row appear together or not at all.
+    let info = &ds.info;
+    // One transaction: the artifact and its dataset row appear together or not at all.
     sqlx::query(
         "INSERT INTO artifacts (sha256, size, bytes, created_at) VALUES ($1, $2, $3, $4)
          ON CONFLICT (sha256) DO NOTHING",
     )
     .bind(info.id.as_str())
     .bind(ds.bytes.len() as i64)
-    .bind(ds.bytes)
+    .bind(&ds.bytes[..])
     .bind(now)
     .execute(&mut *tx)
     .await?;

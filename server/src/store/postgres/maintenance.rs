@@ -1,8 +1,25 @@
-//! Maintenance writes (PostgreSQL): bounded storage (pruning the bulky data of old terminal jobs).
+//! Maintenance writes (PostgreSQL): bounded storage (pruning the bulky data of old terminal
+//! jobs), and the advisory locks that let one replica at a time run a maintenance pass.
 
-use sqlx::PgConnection;
+use sqlx::{PgConnection, Row};
 
 use crate::store::StoreResult;
+
+/// The advisory lock of the reaper's passes (any constant no other user of the database
+/// takes; "opes" then 1).
+pub(super) const REAPER_LOCK: i64 = 0x6f70_6573_0000_0001;
+/// The advisory lock of pruning passes.
+pub(super) const PRUNE_LOCK: i64 = 0x6f70_6573_0000_0002;
+
+/// Takes the advisory lock `key` until the end of this transaction, unless another session
+/// holds it (then false, at once).
+pub(super) async fn try_lock(conn: &mut PgConnection, key: i64) -> StoreResult<bool> {
+    Ok(sqlx::query("SELECT pg_try_advisory_xact_lock($1) AS locked")
+        .bind(key)
+        .fetch_one(conn)
+        .await?
+        .try_get("locked")?)
+}
 
 /// Most jobs pruned per write request (keeps write transactions short).
 const PRUNE_BATCH: i64 = 1_000;
@@ -14,7 +31,7 @@ pub(super) async fn prune_terminal_batch(
     finished_before: i64,
     now: i64,
 ) -> StoreResult<(u64, bool)> {
-    // On the writer under BEGIN IMMEDIATE. Terminal states never change again (no claim,
+    // SERIALIZABLE, under PRUNE_LOCK. Terminal states never change again (no claim,
     // heartbeat or completion touches a completed, dead or cancelled job), a spec is only
     // read while a job is available or running, and a study that is not running plans no
     // more work, so nothing can need what is dropped here. `spec IS NOT NULL` makes each job

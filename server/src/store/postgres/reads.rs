@@ -1,5 +1,5 @@
-//! Read models (PostgreSQL): what the API shows of studies and jobs, read on the read-only pool in one
-//! snapshot each. No rule lives here; these reads never take the write lock.
+//! Read models (PostgreSQL): what the API shows of studies and jobs, each read in one
+//! REPEATABLE READ snapshot on the pool. No rule lives here; these reads never lock rows.
 
 use std::collections::BTreeMap;
 
@@ -7,6 +7,7 @@ use sqlx::{Row, PgPool};
 
 use opesel_protocol::jobs::{AttemptInfo, JobInfo, JobResult, JobState};
 use opesel_protocol::studies::{FqiCandidate, Stage, StageProgress, StudyStatus};
+use opesel_protocol::uncertainty::ScoreUncertainty;
 use opesel_protocol::{JobId, StudyId};
 
 use super::tx::load_job;
@@ -22,7 +23,7 @@ pub(super) async fn study_status(
     id: StudyId,
 ) -> StoreResult<Option<StudyStatus>> {
     // Read pool, one read transaction: the study row and the job counts are one snapshot.
-    let mut tx = reader.begin().await?;
+    let mut tx = super::snapshot(reader).await?;
     let sid = id.to_string();
     let Some(r) = sqlx::query(
         "SELECT name, spec, state, n_candidates, gate, chosen, error, created_at, finished_at
@@ -82,7 +83,7 @@ pub(super) async fn report_inputs(
     id: StudyId,
 ) -> StoreResult<Option<ReportInputs>> {
     // Read pool, one read transaction for a consistent report.
-    let mut tx = reader.begin().await?;
+    let mut tx = super::snapshot(reader).await?;
     let sid = id.to_string();
     let Some(s) = sqlx::query("SELECT spec, state, gate, chosen FROM studies WHERE id = $1")
         .bind(&sid)
@@ -112,20 +113,28 @@ pub(super) async fn report_inputs(
                 .map(|p| parse_hash(&p))
                 .transpose()?,
             true_value: c.try_get("true_value")?,
-            kept: c.try_get::<Option<i64>, _>("kept")?.map(|k| k != 0),
+            kept: c.try_get::<Option<bool>, _>("kept")?,
         });
     }
     let mut scores = Vec::new();
-    for r in sqlx::query("SELECT candidate, estimator, score FROM scores WHERE study_id = $1")
-        .bind(&sid)
-        .fetch_all(&mut *tx)
-        .await?
+    let mut uncertainty = Vec::new();
+    for r in sqlx::query(
+        "SELECT candidate, estimator, score, uncertainty FROM scores WHERE study_id = $1",
+    )
+    .bind(&sid)
+    .fetch_all(&mut *tx)
+    .await?
     {
-        scores.push((
-            r.try_get::<i64, _>("candidate")? as u32,
-            parse_estimator(&r.try_get::<String, _>("estimator")?)?,
-            r.try_get::<f64, _>("score")?,
-        ));
+        let c = r.try_get::<i64, _>("candidate")? as u32;
+        let e = parse_estimator(&r.try_get::<String, _>("estimator")?)?;
+        scores.push((c, e, r.try_get::<f64, _>("score")?));
+        if let Some(u) = r.try_get::<Option<String>, _>("uncertainty")? {
+            uncertainty.push((
+                c,
+                e,
+                from_json::<ScoreUncertainty>("score uncertainty", &u)?,
+            ));
+        }
     }
     let mut jobs = Vec::new();
     for r in sqlx::query(
@@ -164,6 +173,7 @@ pub(super) async fn report_inputs(
         spec: from_json("study spec", &s.try_get::<String, _>("spec")?)?,
         candidates,
         scores,
+        uncertainty,
         gate: gate.as_deref().map(|g| from_json("gate", g)).transpose()?,
         chosen: chosen
             .as_deref()
@@ -176,7 +186,7 @@ pub(super) async fn report_inputs(
 
 pub(super) async fn job_info(reader: &PgPool, job_id: JobId) -> StoreResult<Option<JobInfo>> {
     // Read pool, one read transaction so the job, its attempts and result agree.
-    let mut tx = reader.begin().await?;
+    let mut tx = super::snapshot(reader).await?;
     let Some(job) = load_job(&mut tx, job_id.0).await? else {
         return Ok(None);
     };

@@ -16,11 +16,13 @@ use opesel_protocol::ArtifactHash;
 use super::artifacts::read_dataset;
 use super::rows::{job_row, JOB_COLUMNS};
 use crate::planner::AuxKey;
-use crate::store::codec::{parse_hash, parse_state, parse_study_state, stage_str, study_state_str};
+use crate::store::codec::{
+    parse_hash, parse_stage, parse_state, parse_study_state, stage_str, study_state_str,
+};
 use crate::store::StoreResult;
 use crate::workflow::model::{
-    AttemptEnd, GrantedLease, JobRow, NewJob, NewResult, ReadyJob, StoredResult, StudyHead,
-    StudyProgress,
+    AttemptEnd, GrantedLease, JobRow, NewJob, NewResult, PlainScore, ReadyJob, Recorded,
+    StoredResult, StudyHead, StudyProgress,
 };
 use crate::workflow::Tx;
 
@@ -45,6 +47,76 @@ static COMPLETION_LOOK: std::sync::LazyLock<String> = std::sync::LazyLock::new(|
          FROM jobs j LEFT JOIN results r ON r.job_id = j.id WHERE j.id = $1"
     )
 });
+
+/// What a completion leaves to do, with this transaction's completion counted: the study's
+/// progress (one row, or NULLs without a study) beside each ready dependent (NULLs when none).
+/// `$1` is the completed job's id (the study is the job's). The IN lists (every state but
+/// completed; every non-terminal state) let jobs_study_state answer with a few index probes.
+const AFTER_COMPLETION: &str = "SELECT p.state AS study_state, p.gate_decided,
+            p.stage1_unfinished, p.unfinished,
+            r.id, r.study_id, r.job_key, r.kind, r.candidate
+     FROM (SELECT 1) one
+     LEFT JOIN (
+         SELECT s.state, s.gate IS NOT NULL AS gate_decided,
+                EXISTS (SELECT 1 FROM jobs o WHERE o.study_id = s.id AND o.stage = 'stage1'
+                        AND o.state IN ('pending', 'available', 'running', 'retryable',
+                                        'dead', 'cancelled')) AS stage1_unfinished,
+                EXISTS (SELECT 1 FROM jobs o WHERE o.study_id = s.id
+                        AND o.state IN ('pending', 'available', 'running', 'retryable'))
+                    AS unfinished
+         FROM studies s WHERE s.id = (SELECT study_id FROM jobs WHERE id = $1)) p ON true
+     LEFT JOIN (
+         SELECT j.id, j.study_id, j.job_key, j.kind, j.candidate
+         FROM job_deps d JOIN jobs j ON j.id = d.job_id
+         WHERE d.depends_on = $1 AND j.state = 'pending'
+           AND NOT EXISTS (SELECT 1 FROM job_deps d2 JOIN jobs q ON q.id = d2.depends_on
+                           WHERE d2.job_id = j.id AND q.state != 'completed')) r ON true";
+
+/// The rows of [`AFTER_COMPLETION`].
+fn after_completion_rows(
+    rows: &[sqlx::postgres::PgRow],
+) -> StoreResult<(Vec<ReadyJob>, Option<StudyProgress>)> {
+    let mut ready = Vec::new();
+    let mut progress = None;
+    for r in rows {
+        if progress.is_none() {
+            if let Some(state) = r.try_get::<Option<String>, _>("study_state")? {
+                progress = Some(StudyProgress {
+                    state: parse_study_state(&state)?,
+                    gate_decided: r.try_get("gate_decided")?,
+                    stage1_unfinished: r.try_get("stage1_unfinished")?,
+                    unfinished: r.try_get("unfinished")?,
+                });
+            }
+        }
+        let Some(id) = r.try_get::<Option<i64>, _>("id")? else {
+            continue;
+        };
+        ready.push(ReadyJob {
+            id,
+            study_id: r.try_get("study_id")?,
+            key: r.try_get("job_key")?,
+            kind: r
+                .try_get::<String, _>("kind")?
+                .parse()
+                .map_err(crate::store::StoreError::Corrupt)?,
+            candidate: r.try_get::<Option<i64>, _>("candidate")?.map(|c| c as u32),
+        });
+    }
+    Ok((ready, progress))
+}
+
+/// The fenced `running → completed` transition of a completion, as the first data-modifying
+/// CTE `done` of a statement; every later CTE inserts only when it returned the job's row.
+const COMPLETE_JOB: &str = "UPDATE jobs SET state = 'completed', finished_at = $1,
+                            updated_at = $1, lease_expires_at = NULL
+     WHERE id = $2 AND state = 'running' AND attempt = $3 AND lease_token = $4";
+
+/// The completed lease's history row, from `done`; `$5`, `$6` are its costs.
+const COMPLETED_ATTEMPT: &str = "INSERT INTO attempts (job_id, attempt, worker_id, lease_token,
+                          claimed_at, finished_at, outcome, cpu_seconds, wall_seconds)
+     SELECT id, attempt, worker_id, lease_token, claimed_at, finished_at, 'completed', $5, $6
+     FROM done";
 
 impl Tx for PgTx<'_> {
     async fn job(&mut self, id: i64) -> StoreResult<Option<JobRow>> {
@@ -122,33 +194,6 @@ impl Tx for PgTx<'_> {
         rows.iter().map(job_row).collect()
     }
 
-    async fn ready_dependents(&mut self, job: i64) -> StoreResult<Vec<ReadyJob>> {
-        let rows = sqlx::query(
-            "SELECT j.id, j.study_id, j.job_key, j.kind, j.candidate
-             FROM job_deps d JOIN jobs j ON j.id = d.job_id
-             WHERE d.depends_on = $1 AND j.state = 'pending'
-               AND NOT EXISTS (SELECT 1 FROM job_deps d2 JOIN jobs p ON p.id = d2.depends_on
-                               WHERE d2.job_id = j.id AND p.state != 'completed')",
-        )
-        .bind(job)
-        .fetch_all(&mut *self.0)
-        .await?;
-        let mut out = Vec::with_capacity(rows.len());
-        for r in rows {
-            out.push(ReadyJob {
-                id: r.try_get("id")?,
-                study_id: r.try_get("study_id")?,
-                key: r.try_get("job_key")?,
-                kind: r
-                    .try_get::<String, _>("kind")?
-                    .parse()
-                    .map_err(crate::store::StoreError::Corrupt)?,
-                candidate: r.try_get::<Option<i64>, _>("candidate")?.map(|c| c as u32),
-            });
-        }
-        Ok(out)
-    }
-
     async fn grant_lease(
         &mut self,
         worker_id: &str,
@@ -162,18 +207,31 @@ impl Tx for PgTx<'_> {
         // other nor take the same job.
         let kinds: Option<Vec<String>> =
             (!kinds.is_empty()).then(|| kinds.iter().map(|k| k.as_str().to_owned()).collect());
+        // Both kinds of claimable row (each off its partial index) are locked, skipping rows
+        // other claims hold; the first of the two in (priority, id) order is leased. The other
+        // stays locked only until this short transaction ends.
         let row = sqlx::query(
-            "UPDATE jobs
+            "WITH avail AS (
+                 SELECT id, priority FROM jobs
+                 WHERE state = 'available' AND ($5::text[] IS NULL OR kind = ANY($5))
+                 ORDER BY priority, id LIMIT 1
+                 FOR UPDATE SKIP LOCKED),
+             retry AS (
+                 SELECT id, priority FROM jobs
+                 WHERE state = 'retryable' AND retry_at <= $4
+                   AND ($5::text[] IS NULL OR kind = ANY($5))
+                 ORDER BY priority, id LIMIT 1
+                 FOR UPDATE SKIP LOCKED),
+             pick AS (
+                 SELECT id FROM (SELECT id, priority FROM avail
+                                 UNION ALL SELECT id, priority FROM retry) c
+                 ORDER BY priority, id LIMIT 1)
+             UPDATE jobs
              SET state = 'running', attempt = attempt + 1, lease_token = $1,
                  lease_expires_at = $2, worker_id = $3, claimed_at = $4, updated_at = $4,
                  retry_at = NULL
-             WHERE id = (
-                 SELECT id FROM jobs
-                 WHERE (state = 'available' OR (state = 'retryable' AND retry_at <= $4))
-                   AND ($5::text[] IS NULL OR kind = ANY($5))
-                 ORDER BY priority, id LIMIT 1
-                 FOR UPDATE SKIP LOCKED)
-             RETURNING id, kind, study_id, attempt, spec",
+             FROM pick WHERE jobs.id = pick.id
+             RETURNING jobs.id, jobs.kind, jobs.study_id, jobs.attempt, jobs.spec",
         )
         .bind(token.to_string())
         .bind(expires_at)
@@ -216,25 +274,106 @@ impl Tx for PgTx<'_> {
         Ok(r.rows_affected() == 1)
     }
 
-    async fn set_completed(
-        &mut self,
-        id: i64,
-        attempt: u32,
-        token: &str,
-        now: i64,
-    ) -> StoreResult<bool> {
-        let r = sqlx::query(
-            "UPDATE jobs SET state = 'completed', finished_at = $1, updated_at = $1,
-                             lease_expires_at = NULL
-             WHERE id = $2 AND state = 'running' AND attempt = $3 AND lease_token = $4",
-        )
+    async fn record_completion(&mut self, r: NewResult<'_>, now: i64) -> StoreResult<bool> {
+        // One statement: the fenced transition, then the history and result rows from the
+        // row it returned, so the write is all or nothing.
+        let rows = sqlx::query(&format!(
+            "WITH done AS ({COMPLETE_JOB}
+                 RETURNING id, attempt, worker_id, lease_token, claimed_at, finished_at),
+             hist AS ({COMPLETED_ATTEMPT}),
+             res AS (
+                 INSERT INTO results (job_id, attempt, lease_token, idempotency_key, result,
+                                      artifacts, response, cpu_seconds, wall_seconds,
+                                      created_at)
+                 SELECT id, attempt, lease_token, $7, $8, $9, '', $5, $6, finished_at FROM done)
+             SELECT id FROM done"
+        ))
         .bind(now)
-        .bind(id)
-        .bind(attempt as i64)
-        .bind(token)
-        .execute(&mut *self.0)
+        .bind(r.job_id)
+        .bind(r.attempt as i64)
+        .bind(r.lease_token)
+        .bind(r.cpu_seconds)
+        .bind(r.wall_seconds)
+        .bind(r.idempotency_key)
+        .bind(r.result)
+        .bind(r.artifacts)
+        .fetch_all(&mut *self.0)
         .await?;
-        Ok(r.rows_affected() == 1)
+        Ok(rows.len() == 1)
+    }
+
+    async fn record_score_completion(
+        &mut self,
+        r: NewResult<'_>,
+        score: PlainScore<'_>,
+        response: &str,
+        now: i64,
+    ) -> StoreResult<Option<(Recorded, Vec<ReadyJob>, Option<StudyProgress>)>> {
+        // One statement for the guarded transition and the history, result and score rows
+        // (all from the row it returned, so all or nothing), then the read of
+        // `after_completion`, only when it matched.
+        let guarded = format!(
+            "{COMPLETE_JOB}
+               AND kind = $10 AND candidate IS NOT NULL
+               AND NOT EXISTS (SELECT 1 FROM results r WHERE r.job_id = jobs.id)
+               AND (SELECT COUNT(*) FROM artifacts WHERE sha256 = ANY($11::text[])) = $12"
+        );
+        let head = sqlx::query(&format!(
+            "WITH done AS ({guarded}
+                 RETURNING id, stage, study_id, candidate, attempt, worker_id, lease_token,
+                           claimed_at, finished_at),
+             hist AS ({COMPLETED_ATTEMPT}),
+             res AS (
+                 INSERT INTO results (job_id, attempt, lease_token, idempotency_key, result,
+                                      artifacts, response, cpu_seconds, wall_seconds,
+                                      created_at)
+                 SELECT id, attempt, lease_token, $7, $8, $9, $13, $5, $6, finished_at FROM done),
+             sc AS (
+                 INSERT INTO scores (study_id, candidate, estimator, score, uncertainty, job_id)
+                 SELECT study_id, candidate, $14, $15, $16, id FROM done
+                 ON CONFLICT (study_id, candidate, estimator) DO UPDATE
+                     SET score = excluded.score, uncertainty = excluded.uncertainty,
+                         job_id = excluded.job_id)
+             SELECT stage, study_id FROM done"
+        ))
+        .bind(now)
+        .bind(r.job_id)
+        .bind(r.attempt as i64)
+        .bind(r.lease_token)
+        .bind(r.cpu_seconds)
+        .bind(r.wall_seconds)
+        .bind(r.idempotency_key)
+        .bind(r.result)
+        .bind(r.artifacts)
+        .bind(score.kind.as_str())
+        .bind(&score.artifacts)
+        .bind(score.artifacts.len() as i64)
+        .bind(response)
+        .bind(score.estimator.as_str())
+        .bind(score.score)
+        .bind(score.uncertainty.as_deref())
+        .fetch_optional(&mut *self.0)
+        .await?;
+        let Some(head) = head else {
+            return Ok(None);
+        };
+        let at = Recorded {
+            stage: parse_stage(&head.try_get::<String, _>("stage")?)?,
+            study_id: head.try_get("study_id")?,
+        };
+        let (ready, progress) = self.after_completion(r.job_id).await?;
+        Ok(Some((at, ready, progress)))
+    }
+
+    async fn after_completion(
+        &mut self,
+        job: i64,
+    ) -> StoreResult<(Vec<ReadyJob>, Option<StudyProgress>)> {
+        let rows = sqlx::query(AFTER_COMPLETION)
+            .bind(job)
+            .fetch_all(&mut *self.0)
+            .await?;
+        after_completion_rows(&rows)
     }
 
     async fn set_failed(
@@ -433,27 +572,6 @@ impl Tx for PgTx<'_> {
             .is_some())
     }
 
-    async fn insert_result(&mut self, r: NewResult<'_>, now: i64) -> StoreResult<()> {
-        // The primary key on job_id makes a second result row impossible.
-        sqlx::query(
-            "INSERT INTO results (job_id, attempt, lease_token, idempotency_key, result,
-                                  artifacts, response, cpu_seconds, wall_seconds, created_at)
-             VALUES ($1, $2, $3, $4, $5, $6, '', $7, $8, $9)",
-        )
-        .bind(r.job_id)
-        .bind(r.attempt as i64)
-        .bind(r.lease_token)
-        .bind(r.idempotency_key)
-        .bind(r.result)
-        .bind(r.artifacts)
-        .bind(r.cpu_seconds)
-        .bind(r.wall_seconds)
-        .bind(now)
-        .execute(&mut *self.0)
-        .await?;
-        Ok(())
-    }
-
     async fn set_result_response(&mut self, job: i64, response: &str) -> StoreResult<()> {
         sqlx::query("UPDATE results SET response = $1 WHERE job_id = $2")
             .bind(response)
@@ -583,30 +701,6 @@ impl Tx for PgTx<'_> {
         }))
     }
 
-    async fn study_progress(&mut self, study: &str) -> StoreResult<StudyProgress> {
-        // The IN lists (every state but completed; every non-terminal state) let
-        // jobs_study_state answer with a few index probes instead of a scan.
-        let r = sqlx::query(
-            "SELECT state, gate IS NOT NULL AS gate_decided,
-                    EXISTS (SELECT 1 FROM jobs WHERE study_id = $1 AND stage = 'stage1'
-                            AND state IN ('pending', 'available', 'running', 'retryable',
-                                          'dead', 'cancelled')) AS stage1_unfinished,
-                    EXISTS (SELECT 1 FROM jobs WHERE study_id = $1
-                            AND state IN ('pending', 'available', 'running', 'retryable'))
-                        AS unfinished
-             FROM studies WHERE id = $1",
-        )
-        .bind(study)
-        .fetch_one(&mut *self.0)
-        .await?;
-        Ok(StudyProgress {
-            state: parse_study_state(&r.try_get::<String, _>("state")?)?,
-            gate_decided: r.try_get("gate_decided")?,
-            stage1_unfinished: r.try_get("stage1_unfinished")?,
-            unfinished: r.try_get("unfinished")?,
-        })
-    }
-
     async fn study_unfinished(&mut self, study: &str) -> StoreResult<bool> {
         Ok(sqlx::query(
             "SELECT 1 FROM jobs WHERE study_id = $1
@@ -700,30 +794,36 @@ impl Tx for PgTx<'_> {
         candidate: u32,
         estimator: Estimator,
         score: f64,
+        uncertainty: Option<&str>,
         job: i64,
     ) -> StoreResult<()> {
         // One score per (study, candidate, estimator). An extra and a stage-2 job never share
         // a key, so a conflict would be a planner bug.
         sqlx::query(
-            "INSERT INTO scores (study_id, candidate, estimator, score, job_id)
-             VALUES ($1, $2, $3, $4, $5)
+            "INSERT INTO scores (study_id, candidate, estimator, score, uncertainty, job_id)
+             VALUES ($1, $2, $3, $4, $5, $6)
              ON CONFLICT (study_id, candidate, estimator) DO UPDATE SET score = excluded.score,
-                                                                        job_id = excluded.job_id",
+                 uncertainty = excluded.uncertainty, job_id = excluded.job_id",
         )
         .bind(study)
         .bind(candidate as i64)
         .bind(estimator.as_str())
         .bind(score)
+        .bind(uncertainty)
         .bind(job)
         .execute(&mut *self.0)
         .await?;
         Ok(())
     }
 
-    async fn scores(&mut self, study: &str, estimator: Estimator) -> StoreResult<Vec<(u32, f64)>> {
+    async fn scores(
+        &mut self,
+        study: &str,
+        estimator: Estimator,
+    ) -> StoreResult<Vec<(u32, f64, Option<String>)>> {
         let rows = sqlx::query(
-            "SELECT candidate, score FROM scores WHERE study_id = $1 AND estimator = $2
-             ORDER BY candidate",
+            "SELECT candidate, score, uncertainty FROM scores
+             WHERE study_id = $1 AND estimator = $2 ORDER BY candidate",
         )
         .bind(study)
         .bind(estimator.as_str())
@@ -734,6 +834,7 @@ impl Tx for PgTx<'_> {
             out.push((
                 r.try_get::<i64, _>("candidate")? as u32,
                 r.try_get::<f64, _>("score")?,
+                r.try_get("uncertainty")?,
             ));
         }
         Ok(out)

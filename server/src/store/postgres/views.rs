@@ -21,7 +21,7 @@ pub(super) async fn list_studies(
     limit: u32,
     offset: u32,
 ) -> StoreResult<StudyList> {
-    let mut tx = reader.begin().await?;
+    let mut tx = super::snapshot(reader).await?;
     // The per-study counts use the jobs_study_state index.
     let rows = sqlx::query(
         "SELECT s.id, s.name, s.state, s.n_candidates, s.created_at, s.chosen,
@@ -69,7 +69,7 @@ pub(super) async fn list_studies(
 /// Every worker that holds a lease now or finished an attempt at or after `since`, most
 /// recently seen first (claims alone are not stored; the coordinator adds those).
 pub(super) async fn workers(reader: &PgPool, since: i64) -> StoreResult<Vec<WorkerView>> {
-    let mut tx = reader.begin().await?;
+    let mut tx = super::snapshot(reader).await?;
     // Running jobs are found through the jobs_running_lease partial index.
     let running = sqlx::query(
         "SELECT id, kind, study_id, candidate, attempt, worker_id, claimed_at, updated_at,

@@ -1,0 +1,469 @@
+//! The PostgreSQL backend: a pool of connections to one database that several coordinator
+//! replicas share.
+//!
+//! # Transactions
+//!
+//! - Every write request runs in a transaction of its own at SERIALIZABLE, so what it read
+//!   stays true until it commits, whatever the other replicas do (the workflow decides on
+//!   reads; e.g. two completions of a study's last jobs on two replicas cannot both miss the
+//!   study's end). When PostgreSQL cannot serialize it (40001) or picks it as a deadlock
+//!   victim (40P01), the whole request runs again from its start, a bounded number of times,
+//!   in [`PgStore::retrying`], the one place that retries ([`errors`] says which errors). Its
+//!   effects are counted by the caller after the commit that took.
+//! - Claims run at READ COMMITTED: the claim statement leases the first claimable row that no
+//!   other claim holds (`FOR UPDATE SKIP LOCKED`), so concurrent claims on any replica neither
+//!   wait for each other nor take the same job, and cannot fail to serialize. A claim that
+//!   must bury a job whose spec cannot be read (the workflow then writes its cascade) is
+//!   rolled back and run again at SERIALIZABLE.
+//! - Heartbeats are one fenced `UPDATE` (then reads only), safe at READ COMMITTED.
+//! - Reads run in a `REPEATABLE READ READ ONLY` transaction: one snapshot each.
+//! - The reaper and pruning take a transaction-scoped advisory lock first
+//!   (`pg_try_advisory_xact_lock`): with N replicas one pass runs at a time and the others skip
+//!   theirs; their statements are safe under concurrency regardless (fenced, SERIALIZABLE).
+//! - A request is answered after its `COMMIT` returned: with the server's default
+//!   `synchronous_commit = on` that is after the commit record was flushed.
+//! - A lost connection fails the request with [`StoreError::Unavailable`] (503 with
+//!   `Retry-After`); the pool opens new connections as the server comes back.
+//!
+//! # Start
+//!
+//! `migrations/postgres` is applied on a connection of its own under sqlx's advisory lock, so
+//! two replicas starting at once apply it once (the second waits, then finds it applied); a
+//! database whose schema is newer than this binary's is refused ([`errors::open_error`]).
+
+use std::future::Future;
+use std::str::FromStr;
+use std::time::Duration;
+
+use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
+use sqlx::{Connection, PgConnection, Postgres, Transaction};
+
+use opesel_protocol::datasets::DatasetInfo;
+use opesel_protocol::jobs::{
+    ArtifactInfo, ClaimedJob, CompleteRequest, CompleteResponse, FailRequest, FailResponse,
+    HeartbeatRequest, HeartbeatResponse, JobInfo, JobState, ReleaseRequest, ReleaseResponse,
+};
+use opesel_protocol::studies::{StudyList, StudySpec, StudyStatus};
+use opesel_protocol::views::WorkerView;
+use opesel_protocol::{ArtifactHash, JobId, StudyId};
+
+use super::{
+    ClaimParams, LogStats, NewDataset, ReapStats, Store, StoreError, StoreFuture, StoreResult,
+};
+use crate::report::ReportInputs;
+use crate::workflow::{self, model::Applied, Effects, Rules};
+
+mod artifacts;
+mod errors;
+mod maintenance;
+mod reads;
+mod rows;
+mod tx;
+mod views;
+
+use tx::PgTx;
+
+static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations/postgres");
+
+/// The newest schema version this binary knows.
+pub(crate) fn latest_schema_version() -> i64 {
+    MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0)
+}
+
+/// Connections per coordinator process.
+const POOL_SIZE: u32 = 16;
+
+/// How long a request waits for a free connection (or for a new one to open) before it is
+/// answered with 503.
+const ACQUIRE_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// How long opening the first connection at start may take.
+const CONNECT_TIMEOUT: Duration = Duration::from_secs(15);
+
+/// Most times a request is run again after a serialization failure or a deadlock.
+const MAX_CONFLICT_RETRIES: u32 = 30;
+
+/// The isolation level of a transaction.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Isolation {
+    Serializable,
+    ReadCommitted,
+}
+
+impl Isolation {
+    fn begin(self) -> &'static str {
+        match self {
+            Isolation::Serializable => "BEGIN ISOLATION LEVEL SERIALIZABLE",
+            Isolation::ReadCommitted => "BEGIN ISOLATION LEVEL READ COMMITTED",
+        }
+    }
+}
+
+/// One snapshot for a read of several statements.
+pub(super) async fn snapshot(pool: &PgPool) -> sqlx::Result<Transaction<'static, Postgres>> {
+    pool.begin_with("BEGIN ISOLATION LEVEL REPEATABLE READ READ ONLY")
+        .await
+}
+
+/// The PostgreSQL store.
+pub struct PgStore {
+    pool: PgPool,
+    rules: Rules,
+}
+
+/// Runs `$body` (an expression that may use `.await?`) with `$tx`, a [`PgTx`] on a fresh
+/// transaction at `$level`, commits, and runs it all again on a serialization failure
+/// ([`PgStore::retrying`]). Everything the body captures must be a reference or `Copy`, as
+/// it may run more than once.
+macro_rules! in_tx {
+    ($store:ident, $level:expr, |$tx:ident| $body:expr) => {
+        $store.retrying(move || async move {
+            let mut conn = $store.pool.begin_with($level.begin()).await?;
+            let out = {
+                let $tx = &mut PgTx(&mut *conn);
+                $body
+            };
+            conn.commit().await?;
+            Ok::<_, StoreError>(out)
+        })
+    };
+}
+
+impl PgStore {
+    /// Connects to the database at `url` (`postgres://USER@HOST:PORT/DB`), applies pending
+    /// migrations and opens the pool. Every failure is one line ([`StoreError::Open`]) naming
+    /// the URL without its password.
+    pub async fn open(url: &str, rules: Rules) -> StoreResult<PgStore> {
+        let shown = crate::dburl::DbUrl::Postgres(url.to_owned()).to_string();
+        let fail = |e: StoreError| errors::open_error(&shown, e);
+        let options = PgConnectOptions::from_str(url)
+            .map_err(|e| fail(e.into()))?
+            .application_name("opesel-coordinator");
+        // Migrations run on a connection of their own, closed right after: the migrator's
+        // advisory lock is held by the session, so closing it releases the lock even when a
+        // migration failed.
+        let mut conn = tokio::time::timeout(CONNECT_TIMEOUT, PgConnection::connect_with(&options))
+            .await
+            .map_err(|_| {
+                fail(StoreError::Unavailable(format!(
+                    "no answer within {}s",
+                    CONNECT_TIMEOUT.as_secs()
+                )))
+            })?
+            .map_err(|e| fail(e.into()))?;
+        let migrated = MIGRATOR.run(&mut conn).await;
+        let _ = conn.close().await;
+        migrated.map_err(|e| fail(e.into()))?;
+        let pool = PgPoolOptions::new()
+            .max_connections(POOL_SIZE)
+            .acquire_timeout(ACQUIRE_TIMEOUT)
+            .connect_with(options)
+            .await
+            .map_err(|e| fail(e.into()))?;
+        Ok(PgStore { pool, rules })
+    }
+
+    /// Runs `attempt` until it does not fail with a serialization failure or a deadlock, at
+    /// most [`MAX_CONFLICT_RETRIES`] more times, pausing a little longer (and at random) each
+    /// time; then maps the error for the API ([`errors::classify`]).
+    async fn retrying<T, F, Fut>(&self, mut attempt: F) -> StoreResult<T>
+    where
+        F: FnMut() -> Fut,
+        Fut: Future<Output = StoreResult<T>>,
+    {
+        let mut conflicts = 0;
+        loop {
+            match attempt().await {
+                Err(e) if errors::is_retryable(&e) && conflicts < MAX_CONFLICT_RETRIES => {
+                    conflicts += 1;
+                    tokio::time::sleep(conflict_pause(conflicts)).await;
+                }
+                r => return r.map_err(errors::classify),
+            }
+        }
+    }
+
+    /// One claim at `level`; `None` when a claim at READ COMMITTED had to bury a job and was
+    /// rolled back (it runs again at SERIALIZABLE).
+    async fn claim_at(
+        &self,
+        level: Isolation,
+        params: &ClaimParams,
+        now: i64,
+    ) -> StoreResult<Option<Applied<Option<ClaimedJob>>>> {
+        let mut conn = self.pool.begin_with(level.begin()).await?;
+        let mut fx = Effects::default();
+        let job =
+            workflow::claims::claim(&mut PgTx(&mut conn), &self.rules, &mut fx, params, now)
+                .await?;
+        if level == Isolation::ReadCommitted && fx != Effects::default() {
+            conn.rollback().await?;
+            return Ok(None);
+        }
+        conn.commit().await?;
+        Ok(Some(Applied {
+            value: job,
+            effects: fx,
+        }))
+    }
+
+    /// Closes every connection.
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+}
+
+/// The pause before the `n`th run of a request that conflicted: random, up to 2^n ms (at most
+/// 256 ms), so conflicting replicas drift apart.
+fn conflict_pause(n: u32) -> Duration {
+    let cap = 1u64 << n.min(8);
+    let r = (uuid::Uuid::new_v4().as_u128() as u64) % cap;
+    Duration::from_millis(r + 1)
+}
+
+/// Maps a read's error for the API.
+fn read<T>(r: StoreResult<T>) -> StoreResult<T> {
+    r.map_err(errors::classify)
+}
+
+impl Store for PgStore {
+    fn ready(&self) -> StoreFuture<'_, ()> {
+        Box::pin(async move {
+            let r = sqlx::query("SELECT 1 FROM _sqlx_migrations LIMIT 1")
+                .fetch_optional(&self.pool)
+                .await;
+            read(r.map_err(StoreError::from)).map(|_| ())
+        })
+    }
+
+    fn put_artifact(
+        &self,
+        hash: ArtifactHash,
+        bytes: Vec<u8>,
+        now: i64,
+    ) -> StoreFuture<'_, ArtifactInfo> {
+        Box::pin(async move {
+            let (hash, bytes) = (&hash, &bytes[..]);
+            in_tx!(self, Isolation::Serializable, |tx| {
+                artifacts::put_artifact(tx.0, hash, bytes, now).await?
+            })
+            .await
+        })
+    }
+
+    fn get_artifact(&self, hash: ArtifactHash) -> StoreFuture<'_, Option<Vec<u8>>> {
+        Box::pin(async move { read(artifacts::get_artifact(&self.pool, hash).await) })
+    }
+
+    fn put_dataset(&self, dataset: NewDataset, now: i64) -> StoreFuture<'_, DatasetInfo> {
+        Box::pin(async move {
+            let dataset = &dataset;
+            in_tx!(self, Isolation::Serializable, |tx| {
+                artifacts::put_dataset(tx.0, dataset, now).await?
+            })
+            .await
+        })
+    }
+
+    fn get_dataset(&self, id: ArtifactHash) -> StoreFuture<'_, Option<DatasetInfo>> {
+        Box::pin(async move { read(artifacts::get_dataset(&self.pool, &id).await) })
+    }
+
+    fn create_study(&self, spec: StudySpec, now: i64) -> StoreFuture<'_, StudyId> {
+        Box::pin(async move {
+            let spec = &spec;
+            in_tx!(self, Isolation::Serializable, |tx| {
+                workflow::creation::create_study(tx, &self.rules, spec.clone(), now).await?
+            })
+            .await
+        })
+    }
+
+    fn study_status(&self, id: StudyId) -> StoreFuture<'_, Option<StudyStatus>> {
+        Box::pin(async move { read(reads::study_status(&self.pool, id).await) })
+    }
+
+    fn list_studies(&self, limit: u32, offset: u32) -> StoreFuture<'_, StudyList> {
+        Box::pin(async move { read(views::list_studies(&self.pool, limit, offset).await) })
+    }
+
+    fn report_inputs(&self, id: StudyId) -> StoreFuture<'_, Option<ReportInputs>> {
+        Box::pin(async move { read(reads::report_inputs(&self.pool, id).await) })
+    }
+
+    fn cancel_study(&self, id: StudyId, now: i64) -> StoreFuture<'_, bool> {
+        Box::pin(async move {
+            in_tx!(self, Isolation::Serializable, |tx| {
+                workflow::cascade::cancel_study(tx, id, now).await?
+            })
+            .await
+        })
+    }
+
+    fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Applied<Option<ClaimedJob>>> {
+        Box::pin(async move {
+            let params = &params;
+            let first = self
+                .retrying(move || self.claim_at(Isolation::ReadCommitted, params, now))
+                .await?;
+            match first {
+                Some(claimed) => Ok(claimed),
+                None => self
+                    .retrying(move || async move {
+                        self.claim_at(Isolation::Serializable, params, now)
+                            .await?
+                            .ok_or_else(|| StoreError::Commit("claim not run".into()))
+                    })
+                    .await,
+            }
+        })
+    }
+
+    fn heartbeat(
+        &self,
+        job: JobId,
+        req: HeartbeatRequest,
+        now: i64,
+    ) -> StoreFuture<'_, HeartbeatResponse> {
+        // One fenced UPDATE; when it matches nothing, only reads follow.
+        Box::pin(async move {
+            let req = &req;
+            in_tx!(self, Isolation::ReadCommitted, |tx| {
+                workflow::leases::heartbeat(tx, &self.rules, job, req, now).await?
+            })
+            .await
+        })
+    }
+
+    fn complete(
+        &self,
+        job: JobId,
+        req: CompleteRequest,
+        now: i64,
+    ) -> StoreFuture<'_, Applied<(CompleteResponse, bool)>> {
+        Box::pin(async move {
+            let req = &req;
+            in_tx!(self, Isolation::Serializable, |tx| {
+                let mut fx = Effects::default();
+                let value =
+                    workflow::completion::complete(tx, &self.rules, &mut fx, job, req, now)
+                        .await?;
+                Applied { value, effects: fx }
+            })
+            .await
+        })
+    }
+
+    fn fail(
+        &self,
+        job: JobId,
+        req: FailRequest,
+        now: i64,
+    ) -> StoreFuture<'_, Applied<FailResponse>> {
+        Box::pin(async move {
+            let req = &req;
+            in_tx!(self, Isolation::Serializable, |tx| {
+                let mut fx = Effects::default();
+                let value =
+                    workflow::leases::fail(tx, &self.rules, &mut fx, job, req, now).await?;
+                Applied { value, effects: fx }
+            })
+            .await
+        })
+    }
+
+    fn release(
+        &self,
+        job: JobId,
+        req: ReleaseRequest,
+        now: i64,
+    ) -> StoreFuture<'_, ReleaseResponse> {
+        Box::pin(async move {
+            let req = &req;
+            in_tx!(self, Isolation::Serializable, |tx| {
+                workflow::leases::release(tx, job, req, now).await?
+            })
+            .await
+        })
+    }
+
+    fn reap_expired(&self, now: i64) -> StoreFuture<'_, Applied<ReapStats>> {
+        Box::pin(async move {
+            // One bounded batch per transaction; a replica that finds another replica's
+            // reaper at work leaves the pass to it.
+            let mut stats = ReapStats::default();
+            let mut effects = Effects::default();
+            loop {
+                let (batch, fx, more) = in_tx!(self, Isolation::Serializable, |tx| {
+                    let mut fx = Effects::default();
+                    if maintenance::try_lock(tx.0, maintenance::REAPER_LOCK).await? {
+                        let (stats, more) =
+                            workflow::leases::reap_batch(tx, &self.rules, &mut fx, now).await?;
+                        (stats, fx, more)
+                    } else {
+                        (ReapStats::default(), fx, false)
+                    }
+                })
+                .await?;
+                stats.retried += batch.retried;
+                stats.dead += batch.dead;
+                effects.absorb(fx);
+                if !more {
+                    return Ok(Applied {
+                        value: stats,
+                        effects,
+                    });
+                }
+            }
+        })
+    }
+
+    fn prune_terminal(&self, finished_before: i64, now: i64) -> StoreFuture<'_, u64> {
+        Box::pin(async move {
+            let mut pruned = 0;
+            loop {
+                let (n, more) = in_tx!(self, Isolation::Serializable, |tx| {
+                    if maintenance::try_lock(tx.0, maintenance::PRUNE_LOCK).await? {
+                        maintenance::prune_terminal_batch(tx.0, finished_before, now).await?
+                    } else {
+                        (0, false)
+                    }
+                })
+                .await?;
+                pruned += n;
+                if !more {
+                    return Ok(pruned);
+                }
+            }
+        })
+    }
+
+    fn compact_log(&self) -> StoreFuture<'_, LogStats> {
+        // PostgreSQL manages its own write-ahead log (checkpoints, recycling).
+        Box::pin(async move {
+            Ok(LogStats {
+                complete: true,
+                ..LogStats::default()
+            })
+        })
+    }
+
+    fn job_info(&self, job: JobId) -> StoreFuture<'_, Option<JobInfo>> {
+        Box::pin(async move { read(reads::job_info(&self.pool, job).await) })
+    }
+
+    fn job_counts(&self) -> StoreFuture<'_, Vec<(JobState, u64)>> {
+        Box::pin(async move { read(reads::job_counts(&self.pool).await) })
+    }
+
+    fn workers(&self, since: i64) -> StoreFuture<'_, Vec<WorkerView>> {
+        Box::pin(async move { read(views::workers(&self.pool, since).await) })
+    }
+
+    fn close(&self) -> StoreFuture<'_, ()> {
+        Box::pin(async move {
+            PgStore::close(self).await;
+            Ok(())
+        })
+    }
+}
