@@ -1,5 +1,7 @@
 //! The store factory: one harness per backend, able to restart its coordinator on the same
-//! data.
+//! data. PostgreSQL runs on the test kit's throwaway cluster, a fresh database per harness;
+//! without PostgreSQL installed its tests print one line saying they were skipped (with
+//! `CI=true` they fail instead).
 
 use std::sync::Arc;
 
@@ -11,6 +13,8 @@ use opesel_server::{Coordinator, FakeClock};
 pub enum Backend {
     /// One SQLite file in a temporary directory.
     Sqlite,
+    /// A fresh database on the test kit's PostgreSQL cluster.
+    Postgres,
 }
 
 /// Expands each guarantee into one test per backend:
@@ -32,6 +36,15 @@ macro_rules! conformance {
                 async fn sqlite() {
                     body($crate::backends::Harness::open($crate::backends::Backend::Sqlite).await)
                         .await;
+                }
+
+                #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+                async fn postgres() {
+                    // Without PostgreSQL installed: one line says it was skipped (CI fails).
+                    let Some(db) = opesel_testkit::postgres::postgres_or_skip() else {
+                        return;
+                    };
+                    body($crate::backends::Harness::on_postgres(db).await).await;
                 }
             }
         )*
@@ -75,6 +88,8 @@ pub struct Harness {
     /// Its settings.
     pub config: Config,
     dir: tempfile::TempDir,
+    /// The PostgreSQL database (dropped with the harness).
+    pg: Option<opesel_testkit::postgres::Database>,
 }
 
 impl Harness {
@@ -85,38 +100,63 @@ impl Harness {
 
     /// A fresh database on `backend` with these settings.
     pub async fn open_with(backend: Backend, config: Config) -> Harness {
+        let pg = match backend {
+            Backend::Sqlite => None,
+            Backend::Postgres => Some(
+                opesel_testkit::postgres::fresh_database().expect("a fresh PostgreSQL database"),
+            ),
+        };
+        Self::build(backend, pg, config).await
+    }
+
+    /// A harness on this fresh PostgreSQL database, with the suite's settings.
+    pub async fn on_postgres(db: opesel_testkit::postgres::Database) -> Harness {
+        Self::build(Backend::Postgres, Some(db), config()).await
+    }
+
+    async fn build(
+        backend: Backend,
+        pg: Option<opesel_testkit::postgres::Database>,
+        config: Config,
+    ) -> Harness {
         let dir = tempfile::tempdir().expect("tempdir");
         let clock = FakeClock::new(T0);
-        let c = Self::coordinator(backend, &dir, &config, &clock).await;
+        let c = Self::coordinator(&dir, pg.as_ref(), &config, &clock).await;
         Harness {
             backend,
             c,
             clock,
             config,
             dir,
+            pg,
         }
     }
 
     async fn coordinator(
-        backend: Backend,
         dir: &tempfile::TempDir,
+        pg: Option<&opesel_testkit::postgres::Database>,
         config: &Config,
         clock: &FakeClock,
     ) -> Arc<Coordinator> {
-        match backend {
-            Backend::Sqlite => Coordinator::open(
+        match pg {
+            None => Coordinator::open(
                 &dir.path().join("coordinator.db"),
                 config.clone(),
                 Arc::new(clock.clone()),
             )
             .await
             .expect("open the SQLite store"),
+            Some(db) => {
+                Coordinator::open_postgres(db.url(), config.clone(), Arc::new(clock.clone()))
+                    .await
+                    .expect("open the PostgreSQL store")
+            }
         }
     }
 
     /// Closes the coordinator and opens a new one on the same data (a restart).
     pub async fn restart(&mut self) {
         self.c.close_store().await.expect("close");
-        self.c = Self::coordinator(self.backend, &self.dir, &self.config, &self.clock).await;
+        self.c = Self::coordinator(&self.dir, self.pg.as_ref(), &self.config, &self.clock).await;
     }
 }
