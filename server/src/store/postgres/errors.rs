@@ -44,7 +44,10 @@ fn is_connection_loss(e: &sqlx::Error) -> bool {
         sqlx::Error::Database(_) => {
             let code = sqlstate(e).unwrap_or_default();
             code.starts_with("08")
-                || matches!(code.as_str(), "57P01" | "57P02" | "57P03" | "53300" | "25006")
+                || matches!(
+                    code.as_str(),
+                    "57P01" | "57P02" | "57P03" | "53300" | "25006"
+                )
         }
         _ => false,
     }

@@ -14,11 +14,13 @@ pub(super) const PRUNE_LOCK: i64 = 0x6f70_6573_0000_0002;
 /// Takes the advisory lock `key` until the end of this transaction, unless another session
 /// holds it (then false, at once).
 pub(super) async fn try_lock(conn: &mut PgConnection, key: i64) -> StoreResult<bool> {
-    Ok(sqlx::query("SELECT pg_try_advisory_xact_lock($1) AS locked")
-        .bind(key)
-        .fetch_one(conn)
-        .await?
-        .try_get("locked")?)
+    Ok(
+        sqlx::query("SELECT pg_try_advisory_xact_lock($1) AS locked")
+            .bind(key)
+            .fetch_one(conn)
+            .await?
+            .try_get("locked")?,
+    )
 }
 
 /// Most jobs pruned per write request (keeps write transactions short).

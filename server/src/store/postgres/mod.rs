@@ -193,9 +193,8 @@ impl PgStore {
     ) -> StoreResult<Option<Applied<Option<ClaimedJob>>>> {
         let mut conn = self.pool.begin_with(level.begin()).await?;
         let mut fx = Effects::default();
-        let job =
-            workflow::claims::claim(&mut PgTx(&mut conn), &self.rules, &mut fx, params, now)
-                .await?;
+        let job = workflow::claims::claim(&mut PgTx(&mut conn), &self.rules, &mut fx, params, now)
+            .await?;
         if level == Isolation::ReadCommitted && fx != Effects::default() {
             conn.rollback().await?;
             return Ok(None);
@@ -308,13 +307,14 @@ impl Store for PgStore {
                 .await?;
             match first {
                 Some(claimed) => Ok(claimed),
-                None => self
-                    .retrying(move || async move {
+                None => {
+                    self.retrying(move || async move {
                         self.claim_at(Isolation::Serializable, params, now)
                             .await?
                             .ok_or_else(|| StoreError::Commit("claim not run".into()))
                     })
-                    .await,
+                    .await
+                }
             }
         })
     }
@@ -346,8 +346,7 @@ impl Store for PgStore {
             in_tx!(self, Isolation::Serializable, |tx| {
                 let mut fx = Effects::default();
                 let value =
-                    workflow::completion::complete(tx, &self.rules, &mut fx, job, req, now)
-                        .await?;
+                    workflow::completion::complete(tx, &self.rules, &mut fx, job, req, now).await?;
                 Applied { value, effects: fx }
             })
             .await
@@ -364,8 +363,7 @@ impl Store for PgStore {
             let req = &req;
             in_tx!(self, Isolation::Serializable, |tx| {
                 let mut fx = Effects::default();
-                let value =
-                    workflow::leases::fail(tx, &self.rules, &mut fx, job, req, now).await?;
+                let value = workflow::leases::fail(tx, &self.rules, &mut fx, job, req, now).await?;
                 Applied { value, effects: fx }
             })
             .await

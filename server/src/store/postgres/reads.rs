@@ -3,7 +3,7 @@
 
 use std::collections::BTreeMap;
 
-use sqlx::{Row, PgPool};
+use sqlx::{PgPool, Row};
 
 use opesel_protocol::jobs::{AttemptInfo, JobInfo, JobResult, JobState};
 use opesel_protocol::studies::{FqiCandidate, Stage, StageProgress, StudyStatus};
@@ -18,10 +18,7 @@ use crate::store::codec::{
 };
 use crate::store::{StoreError, StoreResult};
 
-pub(super) async fn study_status(
-    reader: &PgPool,
-    id: StudyId,
-) -> StoreResult<Option<StudyStatus>> {
+pub(super) async fn study_status(reader: &PgPool, id: StudyId) -> StoreResult<Option<StudyStatus>> {
     // Read pool, one read transaction: the study row and the job counts are one snapshot.
     let mut tx = super::snapshot(reader).await?;
     let sid = id.to_string();

@@ -841,13 +841,11 @@ impl Tx for PgTx<'_> {
     }
 
     async fn set_kept(&mut self, study: &str, kept: &[u32]) -> StoreResult<()> {
-        sqlx::query(
-            "UPDATE candidates SET kept = (idx = ANY($2)) WHERE study_id = $1",
-        )
-        .bind(study)
-        .bind(kept.iter().map(|&k| k as i64).collect::<Vec<i64>>())
-        .execute(&mut *self.0)
-        .await?;
+        sqlx::query("UPDATE candidates SET kept = (idx = ANY($2)) WHERE study_id = $1")
+            .bind(study)
+            .bind(kept.iter().map(|&k| k as i64).collect::<Vec<i64>>())
+            .execute(&mut *self.0)
+            .await?;
         Ok(())
     }
 

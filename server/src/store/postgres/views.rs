@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 use std::str::FromStr;
 
-use sqlx::{Row, PgPool};
+use sqlx::{PgPool, Row};
 
 use opesel_protocol::jobs::JobKind;
 use opesel_protocol::studies::{StudyList, StudySummary};
