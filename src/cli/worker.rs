@@ -35,6 +35,10 @@ pub struct WorkerArgs {
     /// Seconds running jobs may take to finish after SIGTERM/SIGINT before they are released.
     #[arg(long, default_value_t = 30)]
     pub grace_seconds: u64,
+    /// Serve this worker's counters (and whether claiming is paused) at
+    /// `http://ADDR/metrics`, e.g. 127.0.0.1:9101 [default: not served].
+    #[arg(long, value_name = "ADDR")]
+    pub metrics_listen: Option<std::net::SocketAddr>,
 }
 
 fn parse_kind(s: &str) -> Result<JobKind, String> {
@@ -73,6 +77,22 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<ExitCode> {
         .build()
         .context("cannot start the async runtime")?;
     let worker = Worker::new(config, Arc::new(OpeRunner::new()))?;
+    if let Some(addr) = args.metrics_listen {
+        let listener = match runtime.block_on(tokio::net::TcpListener::bind(addr)) {
+            Ok(listener) => listener,
+            Err(err) => {
+                eprintln!("error: --metrics-listen {addr}: cannot listen: {err}");
+                return Ok(ExitCode::from(2));
+            }
+        };
+        tracing::info!("metrics at http://{addr}/metrics");
+        let stats = worker.stats();
+        runtime.spawn(async move {
+            if let Err(err) = opesel_worker::metrics::serve(listener, stats).await {
+                tracing::error!(%err, "the metrics listener stopped");
+            }
+        });
+    }
     let stats = runtime.block_on(worker.run(shutdown_signal()))?;
     tracing::info!(?stats, "worker stopped");
     Ok(ExitCode::SUCCESS)

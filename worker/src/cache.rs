@@ -116,6 +116,25 @@ impl ArtifactCache {
         self.write_atomically(expected, bytes)
     }
 
+    /// Checks that the cache can take a result again: writes a small file the way an artifact
+    /// is written (temporary file, fsync, rename), reads it back and removes it.
+    pub fn probe(&self) -> Result<(), CacheError> {
+        let dest = self
+            .artifacts
+            .join(format!("probe-{}", uuid::Uuid::new_v4()));
+        let bytes = b"opesel cache probe";
+        write_file_atomically(&self.tmp, &dest, bytes)?;
+        let read = fs::read(&dest).map_err(|source| io_error(&dest, source));
+        let removed = fs::remove_file(&dest).map_err(|source| io_error(&dest, source));
+        if read? != bytes {
+            return Err(io_error(
+                &dest,
+                std::io::Error::other("the probe file read back different bytes"),
+            ));
+        }
+        removed
+    }
+
     fn write_atomically(&self, hash: &ArtifactHash, bytes: &[u8]) -> Result<(), CacheError> {
         let dest = self.artifacts.join(hash.as_str());
         if dest.exists() {
@@ -180,6 +199,21 @@ mod tests {
         assert_eq!(cache.get(&hash).unwrap().as_deref(), Some(&b"abc"[..]));
         // No temporary file is left behind.
         assert_eq!(fs::read_dir(dir.path().join("tmp")).unwrap().count(), 0);
+    }
+
+    #[test]
+    fn probe_succeeds_on_a_healthy_cache_and_fails_when_the_directory_is_gone() {
+        let dir = tempfile::tempdir().unwrap();
+        let cache = ArtifactCache::open(dir.path()).unwrap();
+        cache.probe().unwrap();
+        assert_eq!(
+            fs::read_dir(dir.path().join("artifacts")).unwrap().count(),
+            0
+        );
+        // A regular file where the directory was: writes fail even for root.
+        fs::remove_dir_all(dir.path().join("artifacts")).unwrap();
+        fs::write(dir.path().join("artifacts"), b"not a directory").unwrap();
+        assert!(cache.probe().is_err());
     }
 
     #[test]

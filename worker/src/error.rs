@@ -21,6 +21,11 @@ pub enum JobError {
     /// attempt limit bounding the cost.
     #[error("kernel panicked: {0}")]
     Panicked(String),
+    /// This worker's own machine failed the job (its cache directory unwritable or full):
+    /// worth another attempt, preferably elsewhere. Counted by the worker's circuit breaker
+    /// ([`crate::breaker`]), which stops claiming when it keeps happening.
+    #[error("worker infrastructure: {0}")]
+    Infrastructure(String),
     /// Anything else (I/O, a fetch that kept failing): worth another attempt.
     #[error("{0}")]
     Internal(String),
@@ -31,7 +36,10 @@ impl JobError {
     pub fn retryable(&self) -> bool {
         match self {
             JobError::InvalidInput(_) | JobError::Unsupported(_) => false,
-            JobError::Cancelled | JobError::Panicked(_) | JobError::Internal(_) => true,
+            JobError::Cancelled
+            | JobError::Panicked(_)
+            | JobError::Infrastructure(_)
+            | JobError::Internal(_) => true,
         }
     }
 
@@ -42,6 +50,7 @@ impl JobError {
             JobError::Unsupported(_) => "unsupported_job_kind",
             JobError::Cancelled => "cancelled",
             JobError::Panicked(_) => "panic",
+            JobError::Infrastructure(_) => "infrastructure",
             JobError::Internal(_) => "internal",
         }
     }
@@ -69,6 +78,11 @@ mod tests {
         assert!(!JobError::Unsupported("am".into()).retryable());
         assert!(JobError::Internal("io".into()).retryable());
         assert!(JobError::Panicked("boom".into()).retryable());
+        assert!(JobError::Infrastructure("enospc".into()).retryable());
+        assert_eq!(
+            JobError::Infrastructure("enospc".into()).code(),
+            "infrastructure"
+        );
         assert_eq!(
             JobError::Unsupported("fqe".into()).to_string(),
             "unsupported job kind: fqe"

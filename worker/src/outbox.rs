@@ -55,6 +55,13 @@ impl Outbox {
         Ok(())
     }
 
+    /// Checks that a result can be made durable again: saves and removes a probe record.
+    pub fn probe(&self) -> Result<(), OutboxError> {
+        let key = format!("probe-{}", uuid::Uuid::new_v4().simple());
+        self.save(&key, &"probe")?;
+        self.remove(&key)
+    }
+
     /// Forgets the record of `key` (a no-op if there is none).
     pub fn remove(&self, key: &str) -> Result<(), OutboxError> {
         let path = self.path_of(key)?;

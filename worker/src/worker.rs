@@ -16,6 +16,9 @@
 //!    computed once per attempt and survives coordinator restarts (and worker restarts: a new
 //!    worker on the same cache directory re-sends what it finds in the outbox).
 //!    A failure is reported with its retryable classification.
+//! 6. A failure of this worker's own machine (the cache directory unwritable or full) counts
+//!    towards the circuit breaker ([`crate::breaker`]): after a few in a row the loop stops
+//!    claiming, logs why, and probes the machine until it works again.
 //!
 //! # Shutdown
 //!
@@ -42,6 +45,7 @@ use tokio::task::JoinSet;
 use tracing::Instrument;
 
 use crate::backoff::{Backoff, BackoffPolicy};
+use crate::breaker::{BreakerPolicy, CircuitBreaker};
 use crate::cache::{artifact_hash, ArtifactCache, CacheError};
 use crate::client::{ClientError, CoordinatorClient};
 use crate::cputime::{JobCost, Stopwatch};
@@ -73,6 +77,8 @@ pub struct WorkerConfig {
     pub backoff: BackoffPolicy,
     /// Attempts to fetch one input artifact before the job fails (retryably).
     pub fetch_attempts: u32,
+    /// When repeated failures of this machine pause claiming, and how it is probed.
+    pub breaker: BreakerPolicy,
 }
 
 impl WorkerConfig {
@@ -92,6 +98,7 @@ impl WorkerConfig {
             shutdown_grace: Duration::from_secs(30),
             backoff: BackoffPolicy::default(),
             fetch_attempts: 5,
+            breaker: BreakerPolicy::default(),
         }
     }
 }
@@ -142,6 +149,13 @@ pub struct WorkerStats {
     pub stale: AtomicU64,
     /// Kernel runs started (a re-delivered result does not run its kernel again).
     pub kernel_runs: AtomicU64,
+    /// Failures of this worker's machine (cache or outbox unwritable), jobs failed by them
+    /// and results kept only in memory alike.
+    pub infrastructure_failures: AtomicU64,
+    /// Times the circuit breaker opened (claiming paused).
+    pub breaker_opened: AtomicU64,
+    /// Whether claiming is paused right now.
+    pub claiming_paused: AtomicBool,
 }
 
 impl WorkerStats {
@@ -155,6 +169,9 @@ impl WorkerStats {
             released: self.released.load(Ordering::Relaxed),
             stale: self.stale.load(Ordering::Relaxed),
             kernel_runs: self.kernel_runs.load(Ordering::Relaxed),
+            infrastructure_failures: self.infrastructure_failures.load(Ordering::Relaxed),
+            breaker_opened: self.breaker_opened.load(Ordering::Relaxed),
+            claiming_paused: self.claiming_paused.load(Ordering::Relaxed),
         }
     }
 }
@@ -176,6 +193,12 @@ pub struct StatsSnapshot {
     pub stale: u64,
     /// See [`WorkerStats::kernel_runs`].
     pub kernel_runs: u64,
+    /// See [`WorkerStats::infrastructure_failures`].
+    pub infrastructure_failures: u64,
+    /// See [`WorkerStats::breaker_opened`].
+    pub breaker_opened: u64,
+    /// See [`WorkerStats::claiming_paused`].
+    pub claiming_paused: bool,
 }
 
 /// A completion waiting in the outbox.
@@ -193,6 +216,8 @@ struct Shared {
     outbox: Outbox,
     runner: Arc<dyn JobRunner>,
     stats: Arc<WorkerStats>,
+    /// Pauses claiming while this machine keeps failing jobs.
+    breaker: CircuitBreaker,
     /// Becomes true when running jobs must stop (the shutdown grace ran out).
     abandon: watch::Receiver<bool>,
     /// Becomes true when deliveries must give up retrying (the final deadline passed).
@@ -239,7 +264,9 @@ impl Worker {
         let outbox = Outbox::open(&self.config.cache_dir)?;
         let (abandon_tx, abandon) = watch::channel(false);
         let (give_up_tx, give_up) = watch::channel(false);
+        let breaker = CircuitBreaker::new(self.config.breaker);
         let shared = Arc::new(Shared {
+            breaker,
             config: self.config,
             client,
             cache,
@@ -326,6 +353,11 @@ async fn claim_loop(
                 Err(_) => return Ok(()),
             },
         };
+        if shared.breaker.open_reason().is_some()
+            && !probe_until_healthy(shared, &mut shutdown).await
+        {
+            return Ok(());
+        }
         // A claim in flight is not abandoned on shutdown: the coordinator may already have
         // leased a job for it, which is then released at once rather than left to expire.
         let claim = shared.client.claim(&request);
@@ -382,6 +414,65 @@ async fn claim_loop(
             }
             Err(err) => return Err(WorkerError::ClaimRejected(err)),
         }
+    }
+}
+
+/// Called with the breaker open: probes this machine on the breaker's backoff schedule until
+/// a probe succeeds (then closes the breaker and returns true) or shutdown is asked for
+/// (returns false). No job is claimed meanwhile.
+async fn probe_until_healthy(
+    shared: &Arc<Shared>,
+    shutdown: &mut std::pin::Pin<&mut impl Future<Output = ()>>,
+) -> bool {
+    let mut schedule = Backoff::new(
+        shared.config.breaker.probe,
+        seed_from(&shared.config.worker_id),
+    );
+    loop {
+        let delay = schedule.next_delay();
+        tokio::select! {
+            biased;
+            () = shutdown.as_mut() => return false,
+            () = tokio::time::sleep(delay) => {}
+        }
+        let cache = shared.cache.clone();
+        let outbox = shared.outbox.clone();
+        let probed = tokio::task::spawn_blocking(move || {
+            cache.probe().map_err(|e| e.to_string())?;
+            outbox.probe().map_err(|e| e.to_string())
+        })
+        .await
+        .unwrap_or_else(|e| Err(format!("probe task failed: {e}")));
+        match probed {
+            Ok(()) => {
+                shared.breaker.close();
+                shared.stats.claiming_paused.store(false, Ordering::Relaxed);
+                tracing::info!("the cache directory works again: resuming claims");
+                return true;
+            }
+            Err(reason) => {
+                shared.breaker.record_failure(&reason);
+                tracing::warn!(%reason, next_probe = ?schedule.clone().next_delay(), "claiming still paused: this machine cannot store results");
+            }
+        }
+    }
+}
+
+/// Counts a failure of this machine towards the breaker; opens it (pausing claims) after
+/// the breaker's threshold of them in a row.
+fn infrastructure_failure(shared: &Shared, reason: &str) {
+    shared
+        .stats
+        .infrastructure_failures
+        .fetch_add(1, Ordering::Relaxed);
+    if shared.breaker.record_failure(reason) {
+        shared.stats.breaker_opened.fetch_add(1, Ordering::Relaxed);
+        shared.stats.claiming_paused.store(true, Ordering::Relaxed);
+        tracing::error!(
+            %reason,
+            threshold = shared.config.breaker.threshold,
+            "claiming paused: this machine failed jobs repeatedly; probing it until it works again"
+        );
     }
 }
 
@@ -649,8 +740,10 @@ async fn complete(
         Err(err) => Err(err.to_string()),
     };
     if let Err(err) = cached {
-        // Without a local copy the result cannot be kept safely; another attempt recomputes it.
-        let error = JobError::Internal(format!("cannot store the output artifacts: {err}"));
+        // Without a local copy the result cannot be kept safely; another attempt recomputes it
+        // (on another worker, if this machine keeps failing: the breaker stops our claims).
+        let error = JobError::Infrastructure(format!("cannot store the output artifacts: {err}"));
+        infrastructure_failure(shared, &error.to_string());
         fail(shared, job, &error, cpu_seconds, wall_seconds).await;
         return;
     }
@@ -670,9 +763,14 @@ async fn complete(
     let outbox = shared.outbox.clone();
     let (k, p) = (key.clone(), pending.clone());
     match tokio::task::spawn_blocking(move || outbox.save(&k, &p)).await {
-        Ok(Ok(())) => {}
+        // The result is durable on this machine: it works.
+        Ok(Ok(())) => shared.breaker.record_success(),
         Ok(Err(err)) => {
-            tracing::error!(%err, "cannot store the result on disk; delivering from memory")
+            tracing::error!(%err, "cannot store the result on disk; delivering from memory");
+            infrastructure_failure(
+                shared,
+                &format!("cannot store a result in the outbox: {err}"),
+            );
         }
         Err(err) => tracing::error!(%err, "outbox task failed; delivering from memory"),
     }

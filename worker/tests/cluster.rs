@@ -611,3 +611,111 @@ async fn a_cancelled_study_stops_its_running_job_promptly() {
     );
     coordinator.stop().await;
 }
+
+/// The real kernels, but the first job breaks the worker's cache directory (a regular file
+/// where `artifacts/` was: writes then fail with ENOTDIR, also for root), as a disk that turns
+/// read-only or fills up under a running worker would.
+struct BreakingRunner {
+    inner: OpeRunner,
+    cache: PathBuf,
+    broken: AtomicBool,
+}
+
+impl JobRunner for BreakingRunner {
+    fn run(
+        &self,
+        spec: &JobSpec,
+        inputs: &JobInputs,
+        cancel: &CancelFlag,
+    ) -> Result<JobOutput, JobError> {
+        if !self.broken.swap(true, Ordering::SeqCst) {
+            let artifacts = self.cache.join("artifacts");
+            std::fs::remove_dir_all(&artifacts).unwrap();
+            std::fs::write(&artifacts, b"the disk failed").unwrap();
+        }
+        self.inner.run(spec, inputs, cancel)
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_whose_disk_fails_stops_claiming_and_the_study_completes_elsewhere() {
+    let (dir, db) = temp();
+    let coordinator = Coordinator::start(&db, coordinator_config(0), any_port()).await;
+    let api = Api::new(&coordinator.url());
+    let study = api.create_study().await;
+
+    // Worker A breaks its own cache during its first job. Two infrastructure failures in a
+    // row open its breaker; the study allows three attempts per job, so A alone cannot kill
+    // a job.
+    let cache_a = dir.path().join("cache-a");
+    let mut config_a = worker_config(&coordinator.url(), &cache_a, "broken-disk", 1);
+    config_a.breaker.threshold = 2;
+    config_a.breaker.probe = BackoffPolicy {
+        base: Duration::from_millis(50),
+        max: Duration::from_millis(200),
+        jitter: 0.2,
+    };
+    let a = spawn_worker(
+        config_a,
+        Arc::new(BreakingRunner {
+            inner: OpeRunner::new(),
+            cache: cache_a.clone(),
+            broken: AtomicBool::new(false),
+        }),
+    );
+    wait_until("worker A to pause its claims", || {
+        a.stats.snapshot().claiming_paused
+    })
+    .await;
+    let paused = a.stats.snapshot();
+    assert_eq!(paused.breaker_opened, 1);
+    assert_eq!(paused.claimed, 2, "A claimed only until its breaker opened");
+    assert_eq!(paused.failed, 2);
+    assert_eq!(paused.completed, 0);
+    assert!(paused.infrastructure_failures >= 2);
+    assert_eq!(
+        api.study(study.id).await.state,
+        StudyState::Running,
+        "a broken worker must not fail the study"
+    );
+
+    // A healthy worker finishes the study; A claims nothing meanwhile (still broken).
+    let b = spawn_worker(
+        worker_config(
+            &coordinator.url(),
+            &dir.path().join("cache-b"),
+            "healthy",
+            2,
+        ),
+        Arc::new(OpeRunner::new()),
+    );
+    assert_study_complete(&api, study.id).await;
+    let during = a.stats.snapshot();
+    assert_eq!(during.claimed, 2, "A must not claim while its disk fails");
+    assert!(during.claiming_paused);
+    let jobs = api.jobs().await;
+    assert!(jobs.iter().all(|j| j.state == JobState::Completed));
+    let failed_on_a: Vec<_> = jobs
+        .iter()
+        .flat_map(|j| &j.attempts)
+        .filter(|a| a.worker_id.as_deref() == Some("broken-disk"))
+        .collect();
+    assert_eq!(failed_on_a.len(), 2);
+    for attempt in failed_on_a {
+        assert_eq!(attempt.outcome, "failed");
+        let error = attempt.error.as_deref().unwrap_or_default();
+        assert!(error.contains("worker infrastructure"), "{error}");
+    }
+
+    // The disk is repaired: A's probe succeeds and it claims again.
+    std::fs::remove_file(cache_a.join("artifacts")).unwrap();
+    std::fs::create_dir(cache_a.join("artifacts")).unwrap();
+    wait_until("worker A to resume claiming", || {
+        !a.stats.snapshot().claiming_paused
+    })
+    .await;
+    assert_eq!(a.stats.snapshot().breaker_opened, 1);
+    b.shutdown().await;
+    a.shutdown().await;
+    coordinator.stop().await;
+}
