@@ -51,11 +51,12 @@ pub async fn serve(
     opened.serve(listener, shutdown).await
 }
 
-/// A coordinator whose database is open (checked and migrated) and locked for this process.
+/// A coordinator whose database is open (checked and migrated) and, for a SQLite file, locked
+/// for this process (a PostgreSQL database is shared by replicas and takes no lock).
 pub struct Opened {
     /// The service.
     pub coordinator: Arc<Coordinator>,
-    lock: dblock::DbLock,
+    lock: Option<dblock::DbLock>,
 }
 
 impl Opened {
@@ -76,7 +77,20 @@ impl Opened {
 pub async fn open_exclusive(db: &Path, config: Config) -> Result<Opened, ServeError> {
     let lock = dblock::DbLock::acquire(db)?;
     let coordinator = Coordinator::open(db, config, Arc::new(SystemClock)).await?;
-    Ok(Opened { coordinator, lock })
+    Ok(Opened {
+        coordinator,
+        lock: Some(lock),
+    })
+}
+
+/// Opens the PostgreSQL database at `url`, applying migrations (safe while other replicas
+/// start on it too). Nothing listens yet.
+pub async fn open_postgres(url: &str, config: Config) -> Result<Opened, ServeError> {
+    let coordinator = Coordinator::open_postgres(url, config, Arc::new(SystemClock)).await?;
+    Ok(Opened {
+        coordinator,
+        lock: None,
+    })
 }
 
 /// Serves an already built coordinator (tests inject a fake clock this way).

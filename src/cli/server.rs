@@ -1,4 +1,5 @@
-//! `opesel server`: run the coordinator on a SQLite file until SIGTERM/SIGINT.
+//! `opesel server`: run the coordinator on a SQLite file, or as one of several replicas on a
+//! PostgreSQL database, until SIGTERM/SIGINT.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -7,14 +8,17 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::Args;
 
+use opesel_server::dburl::DbUrl;
 use opesel_server::Config;
 
 /// Arguments of `opesel server`.
 #[derive(Debug, Args)]
 pub struct ServerArgs {
-    /// SQLite database file (created with its schema if missing).
+    /// The database: a SQLite file path or sqlite://PATH (created with its schema if missing),
+    /// or postgres://USER@HOST:PORT/DB (its schema applied at start), which several
+    /// coordinator replicas can share.
     #[arg(long)]
-    pub db: PathBuf,
+    pub db: String,
     /// Address to listen on, e.g. 127.0.0.1:8080 (port 0 picks a free port, printed at start).
     #[arg(long, default_value = "127.0.0.1:8080")]
     pub listen: String,
@@ -128,12 +132,18 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
              of at most 10^9 bytes)"
         ));
     }
-    if let Some(dir) = args.db.parent().filter(|d| !d.as_os_str().is_empty()) {
-        if !dir.is_dir() {
-            return usage(&format!(
-                "the directory of --db {} does not exist",
-                args.db.display()
-            ));
+    let db = match DbUrl::parse(&args.db) {
+        Ok(db) => db,
+        Err(e) => return usage(&e.to_string()),
+    };
+    if let DbUrl::Sqlite(path) = &db {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            if !dir.is_dir() {
+                return usage(&format!(
+                    "the directory of --db {} does not exist",
+                    path.display()
+                ));
+            }
         }
     }
     let config = Config {
@@ -162,27 +172,40 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
             .with_context(|| format!("cannot listen on {listen}"))?;
         let addr = listener.local_addr().context("listener address")?;
         // Lock, check and migrate the database before saying so: "listening" means ready.
-        let opened = match opesel_server::open_exclusive(&args.db, config).await {
-            Ok(o) => o,
-            Err(e) => {
-                eprintln!("error: cannot open {}: {e}", args.db.display());
-                return Ok(ExitCode::FAILURE);
-            }
+        let opened = match &db {
+            DbUrl::Sqlite(path) => match opesel_server::open_exclusive(path, config).await {
+                Ok(o) => o,
+                Err(e) => {
+                    eprintln!("error: cannot open {}: {e}", path.display());
+                    return Ok(ExitCode::FAILURE);
+                }
+            },
+            // Unreachable, credentials refused, a schema newer than this binary: one line
+            // naming the database (never its password), exit 2.
+            DbUrl::Postgres(url) => match opesel_server::open_postgres(url, config).await {
+                Ok(o) => o,
+                Err(e) => {
+                    eprintln!("error: {}", one_line(&e.to_string()));
+                    return Ok(ExitCode::from(2));
+                }
+            },
         };
         let shutdown = shutdown_signal();
         // The one line a script waits for (stdout), then logs (stderr).
-        println!(
-            "opesel server listening on http://{addr} (db {})",
-            args.db.display()
-        );
+        println!("opesel server listening on http://{addr} (db {db})");
         tracing::info!("dashboard at http://{addr}/ (sign in with one of the tokens)");
         opened
             .serve(listener, shutdown)
             .await
-            .with_context(|| format!("coordinator on {}", args.db.display()))?;
+            .with_context(|| format!("coordinator on {db}"))?;
         tracing::info!("coordinator stopped");
         Ok(ExitCode::SUCCESS)
     })
+}
+
+/// A message as one line (a driver's error may span several).
+fn one_line(message: &str) -> String {
+    message.split_whitespace().collect::<Vec<_>>().join(" ")
 }
 
 /// `--max-connections`, capped so that connections leave room under the open-file limit

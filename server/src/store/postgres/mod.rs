@@ -138,7 +138,10 @@ impl PgStore {
         let fail = |e: StoreError| errors::open_error(&shown, e);
         let options = PgConnectOptions::from_str(url)
             .map_err(|e| fail(e.into()))?
-            .application_name("opesel-coordinator");
+            .application_name("opesel-coordinator")
+            // The server's notices ("already exists, skipping") are not the coordinator's
+            // news; warnings and errors still reach the log.
+            .options([("client_min_messages", "warning")]);
         // Migrations run on a connection of their own, closed right after: the migrator's
         // advisory lock is held by the session, so closing it releases the lock even when a
         // migration failed.
