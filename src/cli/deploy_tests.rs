@@ -110,7 +110,7 @@ fn every_compose_command_parses_with_the_cli() {
             .unwrap_or_else(|e| panic!("{}: {:?} does not parse: {e}", svc.name, svc.command));
         match (&cli.command, svc.name.as_str()) {
             (Command::Server(args), "coordinator") => {
-                let db = args.db.to_str().unwrap_or("");
+                let db = args.db.as_str();
                 assert!(db.starts_with("/data/"), "the DB lives in the volume: {db}");
                 assert!(svc.volumes.iter().any(|v| v.ends_with(":/data")));
                 assert!(
