@@ -49,6 +49,10 @@ pub struct Config {
     pub heartbeat_interval_ms: i64,
     /// Attempts per job unless the study says otherwise.
     pub default_max_attempts: u32,
+    /// Lease expiries a job may suffer without using up an attempt: a worker that died (killed,
+    /// its machine lost) says nothing about the job, so expiries draw on this separate, larger
+    /// budget; beyond it the job is dead (a job whose every worker dies is itself suspect).
+    pub max_lease_expiries: u32,
     /// Retry schedule.
     pub backoff: Backoff,
     /// How often the background reaper looks for expired leases (real time).
@@ -113,6 +117,7 @@ impl Default for Config {
             lease_ttl_ms: 60_000,
             heartbeat_interval_ms: 15_000,
             default_max_attempts: 3,
+            max_lease_expiries: 10,
             backoff: Backoff::default(),
             reaper_interval_ms: 1_000,
             startup_grace_ms: 60_000,

@@ -106,6 +106,7 @@ impl Coordinator {
             lease_ttl_ms: config.lease_ttl_ms,
             heartbeat_interval_ms: config.heartbeat_interval_ms,
             default_max_attempts: config.default_max_attempts,
+            max_lease_expiries: config.max_lease_expiries,
             backoff: config.backoff,
             max_write_batch: config.max_write_batch,
             wal_size_limit_bytes: config.wal_size_limit_bytes,
@@ -129,6 +130,7 @@ impl Coordinator {
             lease_ttl_ms: config.lease_ttl_ms,
             heartbeat_interval_ms: config.heartbeat_interval_ms,
             default_max_attempts: config.default_max_attempts,
+            max_lease_expiries: config.max_lease_expiries,
             backoff: config.backoff,
             one_step_scores: config.one_step_scores,
         };

@@ -237,6 +237,10 @@ pub async fn release<T: Tx>(
 /// Returns up to [`REAP_BATCH`] expired leases to `retryable` or `dead`; the flag says whether
 /// more may be left. Only leases that expired before `now` are taken: a heartbeat that extended
 /// a lease first moved it out of the range.
+///
+/// An expired lease says the worker died, not that the job is bad: it does not use up one of
+/// the job's attempts (which are for failures) but draws on a separate, larger budget,
+/// [`Rules::max_lease_expiries`]; the expiry that exceeds it kills the job.
 pub async fn reap_batch<T: Tx>(
     tx: &mut T,
     rules: &Rules,
@@ -247,20 +251,35 @@ pub async fn reap_batch<T: Tx>(
     let jobs = tx.expired_leases(now, REAP_BATCH).await?;
     let n = jobs.len() as i64;
     for job in &jobs {
-        let message = format!(
+        // This expiry included (the history row is written below).
+        let expiries = tx.lease_expiries(job.id).await?.saturating_add(1);
+        let within_budget = expiries <= rules.max_lease_expiries;
+        let mut message = format!(
             "lease of attempt {} expired (worker {} stopped heartbeating)",
             job.attempt,
             job.worker_id.as_deref().unwrap_or("?")
         );
+        if !within_budget {
+            message = format!(
+                "{message}; its leases expired {expiries} times, more than the {} allowed",
+                rules.max_lease_expiries
+            );
+        }
         let end = AttemptEnd {
             outcome: "expired",
             error: Some(&message),
-            retryable: Some(true),
+            retryable: Some(within_budget),
             cpu_seconds: None,
             wall_seconds: None,
         };
         tx.record_attempt(job, end, now).await?;
-        let (state, _) = end_attempt_failed(tx, rules, fx, job, &message, true, now).await?;
+        let mut job = job.clone();
+        if within_budget {
+            tx.refund_attempt(job.id).await?;
+            job.max_attempts += 1;
+        }
+        let (state, _) =
+            end_attempt_failed(tx, rules, fx, &job, &message, within_budget, now).await?;
         fx.lease_expiries += 1;
         match state {
             JobState::Dead => stats.dead += 1,

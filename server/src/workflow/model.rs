@@ -18,6 +18,9 @@ pub struct Rules {
     pub heartbeat_interval_ms: i64,
     /// Attempts per job unless the study says otherwise.
     pub default_max_attempts: u32,
+    /// Lease expiries per job that do not use up an attempt (see
+    /// [`crate::config::Config::max_lease_expiries`]).
+    pub max_lease_expiries: u32,
     /// Retry schedule.
     pub backoff: Backoff,
     /// Record plain score completions in one step when the backend can (tests turn it off to

@@ -124,6 +124,12 @@ pub trait Tx: Send {
         token: &str,
         now: i64,
     ) -> impl Future<Output = StoreResult<bool>> + Send;
+    /// Gives the job one more attempt (`max_attempts + 1`): an attempt that ended through no
+    /// fault of the job (its lease expired with its worker) is not counted against it.
+    fn refund_attempt(&mut self, id: i64) -> impl Future<Output = StoreResult<()>> + Send;
+    /// How many of the job's attempts ended with their lease expired (history rows with
+    /// outcome `expired`).
+    fn lease_expiries(&mut self, id: i64) -> impl Future<Output = StoreResult<u32>> + Send;
     /// The history row of the job's current attempt (written once per attempt).
     fn record_attempt(
         &mut self,

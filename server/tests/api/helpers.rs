@@ -101,6 +101,7 @@ pub fn test_config() -> Config {
         close_timeout_ms: 5_000,
         max_db_bytes: None,
         skip_quick_check: false,
+        max_lease_expiries: 10,
         one_step_scores: true,
         header_read_timeout_ms: 20_000,
         max_connections: 4_096,

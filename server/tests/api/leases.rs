@@ -189,10 +189,12 @@ async fn retries_back_off_within_bounds_then_the_job_dies_with_its_history() {
 }
 
 #[tokio::test]
-async fn a_crash_on_the_last_attempt_ends_dead_not_running() {
+async fn a_job_whose_workers_keep_crashing_ends_dead_not_running() {
+    // Expiries do not use up the three attempts (they are for failures) but have their own
+    // budget of ten: the eleventh expiry kills the job.
     let (app, _) = one_job_app().await;
     let mut id = 0;
-    for _ in 0..3 {
+    for _ in 0..11 {
         // Each attempt's worker vanishes: the lease expires and the reaper takes it back.
         let job = app.claim("crashy").await.expect("claimable");
         id = job.job_id.0;
@@ -204,7 +206,7 @@ async fn a_crash_on_the_last_attempt_ends_dead_not_running() {
     }
     let info = app.job(id).await;
     assert_eq!(info["state"], "dead");
-    assert_eq!(info["attempts"].as_array().unwrap().len(), 3);
+    assert_eq!(info["attempts"].as_array().unwrap().len(), 11);
     assert!(info["attempts"]
         .as_array()
         .unwrap()

@@ -172,6 +172,61 @@ conformance! {
         assert_eq!(info.attempts[0].outcome, "expired");
     }
 
+    // An expired lease (its worker died) does not use up one of the job's attempts, which are
+    // for failures: expiries draw on their own budget, and the expiry beyond it kills the job.
+    async fn lease_expiries_have_their_own_budget(h: Harness) {
+        let mut config = crate::backends::config();
+        config.max_lease_expiries = 2;
+        let h = Harness::open_with(h.backend, config).await;
+        let expire = |h: &Harness| {
+            h.clock.advance(TTL + 1);
+        };
+        // Two expiries, then the three failures the job's attempts allow.
+        let first = study(&h.c, 2, 1).await;
+        for attempt in 1..=2u32 {
+            let job = claim(&h.c, "dies").await.expect("the fit job");
+            assert_eq!(job.attempt, attempt);
+            expire(&h);
+            let reaped = h.c.reap().await.unwrap();
+            assert_eq!((reaped.retried, reaped.dead), (1, 0), "expiry {attempt} is within budget");
+            h.clock.advance(120_000);
+        }
+        for attempt in 3..=5u32 {
+            let job = claim(&h.c, "fails").await.expect("the fit job, again");
+            assert_eq!(job.attempt, attempt);
+            let resp = h.c.fail(job.job_id, fail_req(&job, true)).await.unwrap();
+            let expected = if attempt < 5 { JobState::Retryable } else { JobState::Dead };
+            assert_eq!(resp.state, expected, "attempt {attempt}: two expiries used no attempt");
+            h.clock.advance(120_000);
+        }
+        let s = h.c.study_status(first).await.unwrap().unwrap();
+        assert_eq!(s.state, StudyState::Failed);
+
+        // Three expiries in a row exceed the budget of two: the third kills the job.
+        let second = {
+            let (ds, policies) = crate::fixtures::upload(&h.c, 2).await;
+            h.c.create_study(crate::fixtures::spec(&ds, &policies, 1)).await.unwrap()
+        };
+        let mut last = None;
+        for expiry in 1..=3u32 {
+            let job = claim(&h.c, "dies").await.expect("the second study's fit job");
+            expire(&h);
+            let reaped = h.c.reap().await.unwrap();
+            let expected = if expiry < 3 { (1, 0) } else { (0, 1) };
+            assert_eq!((reaped.retried, reaped.dead), expected, "expiry {expiry}");
+            h.clock.advance(120_000);
+            last = Some(job.job_id);
+        }
+        let info = h.c.job_info(last.unwrap()).await.unwrap().unwrap();
+        assert_eq!(info.state, JobState::Dead);
+        let end = info.attempts.last().unwrap();
+        assert_eq!(end.outcome, "expired");
+        assert!(end.error.as_deref().unwrap().contains("more than the 2 allowed"), "{end:?}");
+        let s = h.c.study_status(second).await.unwrap().unwrap();
+        assert_eq!(s.state, StudyState::Failed);
+        assert!(claim(&h.c, "late").await.is_none());
+    }
+
     // A job that cannot succeed dies alone: its study fails, another study runs to the end.
     async fn a_poison_job_is_isolated(h: Harness) {
         let scores = [0.3, 0.1, 0.2];

@@ -424,6 +424,24 @@ impl Tx for PgTx<'_> {
         Ok(r.rows_affected() == 1)
     }
 
+    async fn refund_attempt(&mut self, id: i64) -> StoreResult<()> {
+        sqlx::query("UPDATE jobs SET max_attempts = max_attempts + 1 WHERE id = $1")
+            .bind(id)
+            .execute(&mut *self.0)
+            .await?;
+        Ok(())
+    }
+
+    async fn lease_expiries(&mut self, id: i64) -> StoreResult<u32> {
+        let n: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM attempts WHERE job_id = $1 AND outcome = 'expired'",
+        )
+        .bind(id)
+        .fetch_one(&mut *self.0)
+        .await?;
+        Ok(u32::try_from(n).unwrap_or(u32::MAX))
+    }
+
     async fn record_attempt(
         &mut self,
         job: &JobRow,

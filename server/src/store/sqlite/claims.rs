@@ -171,6 +171,7 @@ mod tests {
             lease_ttl_ms: 60_000,
             heartbeat_interval_ms: 10_000,
             default_max_attempts: 3,
+            max_lease_expiries: 10,
             backoff: Backoff::default(),
             max_write_batch: 64,
             wal_size_limit_bytes: 1 << 20,

@@ -77,6 +77,8 @@ pub struct StoreSettings {
     pub heartbeat_interval_ms: i64,
     /// Attempts per job unless the study says otherwise.
     pub default_max_attempts: u32,
+    /// Lease expiries per job that do not use up an attempt.
+    pub max_lease_expiries: u32,
     /// Retry schedule.
     pub backoff: Backoff,
     /// Most write requests per group-committed transaction (at least 1).
@@ -100,6 +102,7 @@ impl StoreSettings {
             lease_ttl_ms: self.lease_ttl_ms,
             heartbeat_interval_ms: self.heartbeat_interval_ms,
             default_max_attempts: self.default_max_attempts,
+            max_lease_expiries: self.max_lease_expiries,
             backoff: self.backoff,
             one_step_scores: self.one_step_scores,
         }

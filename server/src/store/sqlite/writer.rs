@@ -464,6 +464,7 @@ mod tests {
             lease_ttl_ms: 1_000,
             heartbeat_interval_ms: 250,
             default_max_attempts: 3,
+            max_lease_expiries: 10,
             backoff: Backoff::default(),
             max_write_batch: 64,
             wal_size_limit_bytes: 1 << 20,
