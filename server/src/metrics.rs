@@ -1,10 +1,25 @@
 //! Counters exported at `/metrics` in the Prometheus text format. Counters live in memory
 //! (they restart at zero, as Prometheus expects); gauges such as jobs by state are read from
 //! the database at scrape time.
+//!
+//! The values are plain atomics that every layer (store, workflow, handlers) adds to without
+//! locks; at each scrape a `prometheus-client` collector reads them and the library writes the
+//! registry in the text format (names, help, types, labels, cumulative buckets, `+Inf`), so
+//! none of that format is written by hand here.
 
-use std::fmt::Write;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
+
+use prometheus_client::collector::Collector;
+use prometheus_client::encoding::{DescriptorEncoder, EncodeMetric, MetricEncoder, NoLabelSet};
+use prometheus_client::metrics::counter::ConstCounter;
+use prometheus_client::metrics::gauge::ConstGauge;
+use prometheus_client::metrics::MetricType;
+use prometheus_client::registry::Registry;
+
+/// The `Content-Type` of `/metrics`: the Prometheus text format, version 0.0.4.
+pub const CONTENT_TYPE: &str = prometheus_client::encoding::prometheus_text::CONTENT_TYPE;
 
 /// Upper bounds, in seconds, of the latency histograms' buckets (`+Inf` is implicit): from
 /// well under one fsync to a long-poll.
@@ -45,26 +60,18 @@ impl Histogram {
         self.count.load(Ordering::Relaxed)
     }
 
-    /// Appends the `_bucket` (cumulative), `_sum` and `_count` lines; `labels` is either
-    /// empty or `key="value",` pairs ending in a comma.
-    fn render(&self, out: &mut String, name: &str, labels: &str) {
-        let mut cumulative = 0;
-        for (i, slot) in self.buckets.iter().enumerate() {
-            cumulative += slot.load(Ordering::Relaxed);
-            let le = LATENCY_BUCKETS
-                .get(i)
-                .map_or_else(|| "+Inf".to_owned(), |b| b.to_string());
-            let _ = writeln!(out, "{name}_bucket{{{labels}le=\"{le}\"}} {cumulative}");
-        }
-        let braces = if labels.is_empty() {
-            String::new()
-        } else {
-            format!("{{{}}}", labels.trim_end_matches(','))
-        };
+    /// Writes the histogram (per-bucket counts; the encoder makes them cumulative and adds
+    /// `_sum` and `_count`).
+    fn encode(&self, mut encoder: MetricEncoder) -> Result<(), std::fmt::Error> {
+        let buckets: Vec<(f64, u64)> = LATENCY_BUCKETS
+            .iter()
+            .copied()
+            .chain([f64::INFINITY])
+            .zip(self.buckets.iter().map(|b| b.load(Ordering::Relaxed)))
+            .collect();
         let sum = self.sum_ns.load(Ordering::Relaxed) as f64 / 1e9;
-        let _ = writeln!(out, "{name}_sum{braces} {sum}");
-        let count = self.count.load(Ordering::Relaxed);
-        let _ = writeln!(out, "{name}_count{braces} {count}");
+        let count = buckets.iter().map(|(_, n)| n).sum();
+        encoder.encode_histogram::<NoLabelSet>(sum, count, &buckets, None)
     }
 }
 
@@ -134,124 +141,150 @@ impl Metrics {
     }
 
     /// Renders the counters, and the given per-state job counts, as Prometheus text.
-    pub fn render(&self, jobs_by_state: &[(String, u64)]) -> String {
+    pub fn render(self: &Arc<Self>, jobs_by_state: &[(String, u64)]) -> String {
+        let mut registry = Registry::default();
+        registry.register_collector(Box::new(Scrape {
+            metrics: Arc::clone(self),
+            jobs_by_state: jobs_by_state.to_vec(),
+        }));
         let mut out = String::new();
+        // Writing to a String cannot fail.
+        let _ = prometheus_client::encoding::prometheus_text::encode(&mut out, &registry);
+        out
+    }
+}
+
+/// One scrape: the counters as they are now and the job counts just read.
+#[derive(Debug)]
+struct Scrape {
+    metrics: Arc<Metrics>,
+    jobs_by_state: Vec<(String, u64)>,
+}
+
+impl Collector for Scrape {
+    fn encode(&self, mut encoder: DescriptorEncoder) -> Result<(), std::fmt::Error> {
+        let m = &*self.metrics;
+        // Names without `_total`: the encoder appends it to counters.
         let counters: [(&str, &str, &AtomicU64); 14] = [
-            ("opesel_claims_total", "Jobs leased.", &self.claims),
+            ("opesel_claims", "Jobs leased.", &m.claims),
+            ("opesel_completions", "Results recorded.", &m.completions),
             (
-                "opesel_completions_total",
-                "Results recorded.",
-                &self.completions,
-            ),
-            (
-                "opesel_lease_expiries_total",
+                "opesel_lease_expiries",
                 "Leases that expired and were reaped.",
-                &self.lease_expiries,
+                &m.lease_expiries,
             ),
             (
-                "opesel_fenced_writes_total",
+                "opesel_fenced_writes",
                 "Writes rejected with 409 for a stale lease.",
-                &self.fenced_writes,
+                &m.fenced_writes,
             ),
             (
-                "opesel_retries_total",
+                "opesel_retries",
                 "Attempts that ended retryable.",
-                &self.retries,
+                &m.retries,
             ),
+            ("opesel_dead_jobs", "Jobs that ended dead.", &m.dead_jobs),
             (
-                "opesel_dead_jobs_total",
-                "Jobs that ended dead.",
-                &self.dead_jobs,
-            ),
-            (
-                "opesel_promotions_total",
+                "opesel_promotions",
                 "Jobs made available by their dependencies.",
-                &self.promotions,
+                &m.promotions,
             ),
             (
-                "opesel_stage2_jobs_avoided_total",
+                "opesel_stage2_jobs_avoided",
                 "Stage-2 jobs the two-stage gate did not enqueue.",
-                &self.stage2_jobs_avoided,
+                &m.stage2_jobs_avoided,
             ),
             (
-                "opesel_sqlite_busy_total",
+                "opesel_sqlite_busy",
                 "SQLITE_BUSY errors seen by the store.",
-                &self.sqlite_busy,
+                &m.sqlite_busy,
             ),
             (
-                "opesel_server_errors_total",
+                "opesel_server_errors",
                 "Responses with a 5xx status.",
-                &self.server_errors,
+                &m.server_errors,
             ),
             (
-                "opesel_write_batches_total",
+                "opesel_write_batches",
                 "Write transactions committed together by the group-commit writer.",
-                &self.write_batches,
+                &m.write_batches,
             ),
             (
-                "opesel_write_batch_requests_total",
+                "opesel_write_batch_requests",
                 "Write requests carried by those transactions.",
-                &self.write_batch_requests,
+                &m.write_batch_requests,
             ),
             (
-                "opesel_pruned_jobs_total",
+                "opesel_pruned_jobs",
                 "Terminal jobs whose specs and attempt error texts were pruned.",
-                &self.pruned_jobs,
+                &m.pruned_jobs,
             ),
             (
-                "opesel_simulations_abandoned_total",
+                "opesel_simulations_abandoned",
                 "Simulations stopped because their client left.",
-                &self.simulations_abandoned,
+                &m.simulations_abandoned,
             ),
         ];
         for (name, help, c) in counters {
-            let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter");
-            let _ = writeln!(out, "{name} {}", c.load(Ordering::Relaxed));
+            let counter = ConstCounter::new(c.load(Ordering::Relaxed));
+            counter.encode(encoder.encode_descriptor(
+                name,
+                help,
+                None,
+                counter.metric_type(),
+            )?)?;
         }
-        let _ = writeln!(
-            out,
-            "# HELP opesel_simulations_running Simulations computing now.\n# TYPE opesel_simulations_running gauge\nopesel_simulations_running {}",
-            self.simulations_running.load(Ordering::Relaxed)
-        );
-        let _ = writeln!(
-            out,
-            "# HELP opesel_jobs Jobs by state.\n# TYPE opesel_jobs gauge"
-        );
-        for (state, n) in jobs_by_state {
-            let _ = writeln!(out, "opesel_jobs{{state=\"{state}\"}} {n}");
+        let running = ConstGauge::new(gauge(m.simulations_running.load(Ordering::Relaxed)));
+        running.encode(encoder.encode_descriptor(
+            "opesel_simulations_running",
+            "Simulations computing now.",
+            None,
+            MetricType::Gauge,
+        )?)?;
+        let mut jobs =
+            encoder.encode_descriptor("opesel_jobs", "Jobs by state.", None, MetricType::Gauge)?;
+        for (state, n) in &self.jobs_by_state {
+            ConstGauge::new(gauge(*n)).encode(jobs.encode_family(&[("state", state.as_str())])?)?;
         }
-        let name = "opesel_request_duration_seconds";
-        let _ = writeln!(
-            out,
-            "# HELP {name} Time to answer a worker request.\n# TYPE {name} histogram"
-        );
-        let l = &self.request_latency;
+        let l = &m.request_latency;
+        let mut requests = encoder.encode_descriptor(
+            "opesel_request_duration_seconds",
+            "Time to answer a worker request.",
+            None,
+            MetricType::Histogram,
+        )?;
         for (endpoint, h) in [
             ("claim", &l.claim),
             ("heartbeat", &l.heartbeat),
             ("complete", &l.complete),
             ("fail", &l.fail),
         ] {
-            h.render(&mut out, name, &format!("endpoint=\"{endpoint}\","));
+            h.encode(requests.encode_family(&[("endpoint", endpoint)])?)?;
         }
-        let name = "opesel_write_transaction_seconds";
-        let _ = writeln!(
-            out,
-            "# HELP {name} Write-lock hold time of each group-committed transaction, fsync included.\n# TYPE {name} histogram"
-        );
-        self.write_transaction.render(&mut out, name, "");
-        let name = "opesel_write_commit_seconds";
-        let _ = writeln!(
-            out,
-            "# HELP {name} Time of the COMMIT (fsync) ending each write transaction.\n# TYPE {name} histogram"
-        );
-        self.write_commit.render(&mut out, name, "");
-        let name = "opesel_write_queue_wait_seconds";
-        let _ = writeln!(
-            out,
-            "# HELP {name} Time a write request waited for the write lock (the writer's queue).\n# TYPE {name} histogram"
-        );
-        self.write_queue_wait.render(&mut out, name, "");
-        out
+        for (name, help, h) in [
+            (
+                "opesel_write_transaction_seconds",
+                "Write-lock hold time of each group-committed transaction, fsync included.",
+                &m.write_transaction,
+            ),
+            (
+                "opesel_write_commit_seconds",
+                "Time of the COMMIT (fsync) ending each write transaction.",
+                &m.write_commit,
+            ),
+            (
+                "opesel_write_queue_wait_seconds",
+                "Time a write request waited for the write lock (the writer's queue).",
+                &m.write_queue_wait,
+            ),
+        ] {
+            h.encode(encoder.encode_descriptor(name, help, None, MetricType::Histogram)?)?;
+        }
+        Ok(())
     }
+}
+
+/// A count as a gauge's value (saturating; counts never come near `i64::MAX`).
+fn gauge(n: u64) -> i64 {
+    i64::try_from(n).unwrap_or(i64::MAX)
 }

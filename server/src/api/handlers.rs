@@ -110,7 +110,7 @@ pub(super) async fn metrics(State(c): State<AppState>) -> Result<Response, ApiEr
         .map(|(s, n)| (s.as_str().to_owned(), n))
         .collect();
     Ok((
-        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        [(header::CONTENT_TYPE, crate::metrics::CONTENT_TYPE)],
         c.metrics.render(&counts),
     )
         .into_response())

@@ -1,17 +1,20 @@
 //! The REST API: one composition function [`app`] that wires thin handlers to the
-//! [`Coordinator`], plus authentication, body limits, request ids and the error shape.
+//! [`Coordinator`], plus authentication, body limits, request ids and spans (tower-http) and
+//! the error shape.
 
 use std::sync::Arc;
 
 use axum::extract::{DefaultBodyLimit, Request, State};
-use axum::http::{header, HeaderMap, HeaderValue, Method, StatusCode, Uri};
+use axum::http::{header, HeaderMap, HeaderName, HeaderValue, Method, StatusCode, Uri};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post, put, MethodRouter};
 use axum::Router;
 
 use opesel_protocol::jobs::WORKER_ID_HEADER;
-use tracing::Instrument;
+use tower::ServiceBuilder;
+use tower_http::request_id::{PropagateRequestIdLayer, RequestId, SetRequestIdLayer};
+use tower_http::trace::TraceLayer;
 
 use crate::coordinator::Coordinator;
 use crate::metrics::Metrics;
@@ -131,12 +134,12 @@ pub fn app(state: AppState) -> Router {
         };
         open = open.route(o.path, handler);
     }
-    open.merge(dashboard::routes())
+    let router = open
+        .merge(dashboard::routes())
         .fallback(no_route)
         .method_not_allowed_fallback(method_not_allowed)
-        .layer(DefaultBodyLimit::max(state.config.max_body_bytes))
-        .layer(middleware::from_fn_with_state(state.clone(), request_id))
-        .with_state(state)
+        .layer(DefaultBodyLimit::max(state.config.max_body_bytes));
+    around(router, state.clone()).with_state(state)
 }
 
 /// A path no route serves: the dashboard's not-found page for a browser asking for a page,
@@ -213,26 +216,49 @@ fn json_errors(resp: Response) -> Response {
     fresh
 }
 
-/// Gives every response an `x-request-id` (the client's, or a fresh one), every 503 a
-/// `Retry-After` (whichever layer produced it), and counts 5xx.
-///
-/// The request runs inside an info-level `request` span carrying that id and the worker's
-/// [`WORKER_ID_HEADER`] (when sent), so every log line of a handler, including the job
-/// handlers' own spans with `job_id` and `attempt`, names the request and the worker. The
-/// fields borrow from the request; nothing is formatted unless a subscriber wants the span.
-async fn request_id(State(state): State<AppState>, req: Request, next: Next) -> Response {
-    let id = req
+/// The header naming a request: the client's when it sends one, else a fresh UUID; echoed on
+/// every response and recorded in the request's span.
+pub const REQUEST_ID_HEADER: HeaderName = HeaderName::from_static("x-request-id");
+
+/// The longest request id kept from a client; a longer one is replaced by a fresh id.
+const MAX_REQUEST_ID_LEN: usize = 128;
+
+/// Fresh request ids: a UUID v4, unless the client sent a usable one (see [`keep_request_id`]).
+#[derive(Clone, Copy, Default)]
+struct MakeRequestId;
+
+impl tower_http::request_id::MakeRequestId for MakeRequestId {
+    fn make_request_id<B>(&mut self, _: &axum::http::Request<B>) -> Option<RequestId> {
+        HeaderValue::from_str(&uuid::Uuid::new_v4().to_string())
+            .ok()
+            .map(RequestId::new)
+    }
+}
+
+/// Drops a client's request id that is too long to log, so a fresh one replaces it.
+async fn keep_request_id(mut req: Request, next: Next) -> Response {
+    if req
         .headers()
-        .get("x-request-id")
-        .cloned()
-        .filter(|v| v.len() <= 128)
-        .unwrap_or_else(|| {
-            HeaderValue::from_str(&uuid::Uuid::new_v4().to_string())
-                .unwrap_or(HeaderValue::from_static("-"))
-        });
+        .get(&REQUEST_ID_HEADER)
+        .is_some_and(|v| v.len() > MAX_REQUEST_ID_LEN)
+    {
+        req.headers_mut().remove(&REQUEST_ID_HEADER);
+    }
+    next.run(req).await
+}
+
+/// The info-level `request` span every request runs in, carrying its id and the worker's
+/// [`WORKER_ID_HEADER`] (when sent), so every log line of a handler, including the job
+/// handlers' own spans with `job_id` and `attempt`, names the request and the worker.
+fn request_span<B>(req: &axum::http::Request<B>) -> tracing::Span {
+    let id = req
+        .extensions()
+        .get::<RequestId>()
+        .and_then(|id| id.header_value().to_str().ok())
+        .unwrap_or("-");
     let span = tracing::info_span!(
         "request",
-        request_id = id.to_str().unwrap_or("-"),
+        request_id = id,
         worker_id = tracing::field::Empty,
     );
     if let Some(worker) = req
@@ -243,7 +269,33 @@ async fn request_id(State(state): State<AppState>, req: Request, next: Next) -> 
     {
         span.record("worker_id", worker);
     }
-    let mut resp = json_errors(next.run(req).instrument(span).await);
+    span
+}
+
+/// The request id, span and answer-shaping layers around the router: `x-request-id` set
+/// (tower-http's `SetRequestIdLayer`) and echoed (`PropagateRequestIdLayer`), the request's
+/// span (`TraceLayer`, which also logs each request's end at debug level and each 5xx as an
+/// error), then [`answer_shape`].
+fn around(router: Router<AppState>, state: AppState) -> Router<AppState> {
+    router
+        .layer(middleware::from_fn_with_state(state, answer_shape))
+        .layer(
+            ServiceBuilder::new()
+                .layer(middleware::from_fn(keep_request_id))
+                .layer(SetRequestIdLayer::new(REQUEST_ID_HEADER, MakeRequestId))
+                .layer(PropagateRequestIdLayer::new(REQUEST_ID_HEADER))
+                .layer(
+                    TraceLayer::new_for_http()
+                        .make_span_with(request_span)
+                        .on_request(()),
+                ),
+        )
+}
+
+/// Gives every error answer the JSON error shape, every 503 a `Retry-After` (whichever layer
+/// produced it), and counts 5xx.
+async fn answer_shape(State(state): State<AppState>, req: Request, next: Next) -> Response {
+    let mut resp = json_errors(next.run(req).await);
     if resp.status().is_server_error() {
         Metrics::add(&state.metrics.server_errors, 1);
     }
@@ -253,6 +305,5 @@ async fn request_id(State(state): State<AppState>, req: Request, next: Next) -> 
         resp.headers_mut()
             .insert(header::RETRY_AFTER, HeaderValue::from(RETRY_AFTER_SECONDS));
     }
-    resp.headers_mut().insert("x-request-id", id);
     resp
 }

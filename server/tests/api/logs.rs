@@ -96,3 +96,97 @@ async fn job_handlers_log_the_request_worker_job_and_attempt() {
     }
     assert!(line(&captured, "job completed").contains("promoted=2"));
 }
+
+/// GET `path` with `x-request-id: id` (when given) and the token (when given); the status and
+/// the echoed id.
+async fn get_with_id(
+    app: &TestApp,
+    path: &str,
+    id: Option<&str>,
+    token: Option<&str>,
+) -> (StatusCode, Option<String>, String) {
+    let mut req = app.client.get(app.url(path));
+    if let Some(id) = id {
+        req = req.header("x-request-id", id);
+    }
+    if let Some(t) = token {
+        req = req.bearer_auth(t);
+    }
+    let resp = req.send().await.unwrap();
+    let echoed = resp
+        .headers()
+        .get("x-request-id")
+        .map(|v| v.to_str().unwrap().to_owned());
+    (resp.status(), echoed, resp.text().await.unwrap())
+}
+
+/// A client's request id is echoed on every answer (errors and refusals included) and names
+/// the request's log lines; without one, or with one too long to log, each request gets a
+/// fresh UUID.
+#[tokio::test]
+async fn request_ids_are_echoed_on_every_answer_and_name_the_log_lines() {
+    let captured = capture_logs();
+    let app = TestApp::spawn().await;
+    let unknown = "/v1/studies/00000000-0000-4000-8000-000000000000";
+    for (path, token, want) in [
+        ("/v1/studies", Some(TOKEN), StatusCode::OK),
+        (unknown, Some(TOKEN), StatusCode::NOT_FOUND),
+        (
+            "/v1/studies/not-a-study",
+            Some(TOKEN),
+            StatusCode::BAD_REQUEST,
+        ),
+        ("/v1/studies", None, StatusCode::UNAUTHORIZED),
+        ("/v1/nope", Some(TOKEN), StatusCode::NOT_FOUND),
+        ("/healthz", None, StatusCode::OK),
+        ("/", None, StatusCode::OK),
+    ] {
+        let id = format!("req-{}", path.len());
+        let (s, echoed, body) = get_with_id(&app, path, Some(&id), token).await;
+        assert_eq!(s, want, "{path}: {body}");
+        assert_eq!(echoed.as_deref(), Some(id.as_str()), "{path}");
+        if s.is_client_error() {
+            let v: Value = serde_json::from_str(&body).unwrap();
+            assert!(
+                v["error"]["code"].is_string(),
+                "{path}: the JSON error shape {body}"
+            );
+        }
+    }
+    let fresh = async |id: Option<&str>| {
+        let (_, echoed, _) = get_with_id(&app, "/v1/studies", id, Some(TOKEN)).await;
+        let echoed = echoed.expect("an x-request-id");
+        uuid::Uuid::parse_str(&echoed).unwrap_or_else(|e| panic!("{echoed:?}: {e}"))
+    };
+    let a = fresh(None).await;
+    let b = fresh(None).await;
+    assert_ne!(a, b, "a fresh id per request");
+    assert_eq!(a.get_version_num(), 4);
+    let long = "x".repeat(129);
+    assert_ne!(
+        fresh(Some(&long)).await,
+        a,
+        "an id too long to log is replaced"
+    );
+    let (_, echoed, _) =
+        get_with_id(&app, "/v1/studies", Some(&"y".repeat(128)), Some(TOKEN)).await;
+    assert_eq!(echoed, Some("y".repeat(128)), "128 characters are kept");
+
+    // The id names the log lines of the request (here the claim's).
+    let val = app.simulate(20, 2).await;
+    create_study(&app, &uploaded_am_study(&app, &val, 2, 1).await).await;
+    let (s, v) = post(
+        &app,
+        "/v1/jobs/claim",
+        "req-echoed-claim",
+        json!({"worker_id": "tracer-8"}),
+    )
+    .await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let leased = line(&captured, "job leased");
+    assert!(
+        leased.contains("request_id=\"req-echoed-claim\"")
+            || leased.contains("request_id=req-echoed-claim"),
+        "{leased}"
+    );
+}
