@@ -76,8 +76,9 @@ pub struct Coordinator {
     pub config: Config,
     /// Event counters.
     pub metrics: Arc<Metrics>,
-    /// Woken whenever jobs may have become claimable.
-    jobs_ready: Notify,
+    /// Woken whenever jobs may have become claimable (here, or through another coordinator
+    /// sharing the database).
+    jobs_ready: Arc<Notify>,
     /// Clock time at start; the reaper waits `startup_grace_ms` after it.
     started_at: i64,
     /// Set on shutdown: new claims are refused so in-flight work can drain.
@@ -144,12 +145,14 @@ impl Coordinator {
         metrics: Arc<Metrics>,
     ) -> Arc<Self> {
         let started_at = clock.now_ms();
+        let jobs_ready = Arc::new(Notify::new());
+        store.wake_on_announcements(jobs_ready.clone());
         Arc::new(Coordinator {
             store,
             clock,
             config,
             metrics,
-            jobs_ready: Notify::new(),
+            jobs_ready,
             started_at,
             draining: AtomicBool::new(false),
             sepsis: OnceLock::new(),
@@ -164,15 +167,17 @@ impl Coordinator {
         self.clock.now_ms()
     }
 
-    /// Wakes long-polling claimers.
+    /// Wakes long-polling claimers, here and on the other coordinators sharing the database.
     pub fn notify_jobs(&self) {
         self.jobs_ready.notify_waiters();
+        self.store.announce_jobs();
     }
 
     /// Stops granting new leases (shutdown); heartbeats and results are still accepted.
     pub fn start_draining(&self) {
         self.draining.store(true, Ordering::SeqCst);
-        self.notify_jobs();
+        // Only this coordinator's claimers need to see it.
+        self.jobs_ready.notify_waiters();
     }
 
     /// Whether the coordinator is shutting down.

@@ -228,6 +228,17 @@ pub trait Store: Send + Sync + 'static {
     /// recently seen first.
     fn workers(&self, since: i64) -> StoreFuture<'_, Vec<WorkerView>>;
 
+    /// Tells the other coordinators sharing this database that jobs may have become
+    /// claimable, so that their long-polling claimers look again. Returns at once; a database
+    /// that one coordinator serves alone has nobody to tell.
+    fn announce_jobs(&self) {}
+
+    /// Wakes `claimers` whenever another coordinator sharing this database announced jobs
+    /// ([`Store::announce_jobs`]), until the store is closed.
+    fn wake_on_announcements(&self, claimers: std::sync::Arc<tokio::sync::Notify>) {
+        let _ = claimers;
+    }
+
     /// Lets queued writes commit, then closes every connection (at shutdown, so the next
     /// start finds a checkpointed file). Later calls fail.
     fn close(&self) -> StoreFuture<'_, ()>;

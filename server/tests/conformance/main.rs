@@ -4,8 +4,10 @@
 //! The bodies talk to a [`Coordinator`] built over the backend under test (in process, with a
 //! fake clock), so they exercise the workflow layer and the backend's primitives together,
 //! exactly as the HTTP handlers do. [`conformance!`] expands each body into one `#[tokio::test]`
-//! per backend of [`backends`]; adding a backend means adding it there.
+//! per backend of [`backends`]; adding a backend means adding it there. [`replicas`] holds
+//! what only a database shared by several coordinators (PostgreSQL) can show.
 
 mod backends;
 mod fixtures;
 mod guarantees;
+mod replicas;

@@ -22,6 +22,8 @@
 //!   theirs; their statements are safe under concurrency regardless (fenced, SERIALIZABLE).
 //! - A request is answered after its `COMMIT` returned: with the server's default
 //!   `synchronous_commit = on` that is after the commit record was flushed.
+//! - A job made claimable through one replica wakes the claimers waiting on the others
+//!   (`LISTEN`/`NOTIFY`, [`announce`]).
 //! - A lost connection fails the request with [`StoreError::Unavailable`] (503 with
 //!   `Retry-After`); the pool opens new connections as the server comes back.
 //!
@@ -53,6 +55,7 @@ use super::{
 use crate::report::ReportInputs;
 use crate::workflow::{self, model::Applied, Effects, Rules};
 
+mod announce;
 mod artifacts;
 mod errors;
 mod maintenance;
@@ -109,6 +112,12 @@ pub(super) async fn snapshot(pool: &PgPool) -> sqlx::Result<Transaction<'static,
 pub struct PgStore {
     pool: PgPool,
     rules: Rules,
+    /// This coordinator's name in announcements (it ignores its own).
+    replica: String,
+    /// The queue of the announcer task ([`announce`]).
+    announcements: tokio::sync::mpsc::Sender<()>,
+    /// The announcer and listener tasks, stopped at close.
+    tasks: std::sync::Mutex<Vec<tokio::task::JoinHandle<()>>>,
 }
 
 /// Runs `$body` (an expression that may use `.await?`) with `$tx`, a [`PgTx`] on a fresh
@@ -163,7 +172,15 @@ impl PgStore {
             .connect_with(options)
             .await
             .map_err(|e| fail(e.into()))?;
-        Ok(PgStore { pool, rules })
+        let replica = uuid::Uuid::new_v4().to_string();
+        let (announcements, announcer) = announce::spawn_announcer(pool.clone(), replica.clone());
+        Ok(PgStore {
+            pool,
+            rules,
+            replica,
+            announcements,
+            tasks: std::sync::Mutex::new(vec![announcer]),
+        })
     }
 
     /// Runs `attempt` until it does not fail with a serialization failure or a deadlock, at
@@ -209,8 +226,12 @@ impl PgStore {
         }))
     }
 
-    /// Closes every connection.
+    /// Stops announcing and listening, and closes every connection.
     pub async fn close(&self) {
+        let tasks = std::mem::take(&mut *self.tasks.lock().unwrap_or_else(|e| e.into_inner()));
+        for task in tasks {
+            task.abort();
+        }
         self.pool.close().await;
     }
 }
@@ -459,6 +480,19 @@ impl Store for PgStore {
 
     fn workers(&self, since: i64) -> StoreFuture<'_, Vec<WorkerView>> {
         Box::pin(async move { read(views::workers(&self.pool, since).await) })
+    }
+
+    fn announce_jobs(&self) {
+        // Full: an announcement is queued already, and covers this one.
+        let _ = self.announcements.try_send(());
+    }
+
+    fn wake_on_announcements(&self, claimers: std::sync::Arc<tokio::sync::Notify>) {
+        let listener = announce::spawn_listener(self.pool.clone(), self.replica.clone(), claimers);
+        self.tasks
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(listener);
     }
 
     fn close(&self) -> StoreFuture<'_, ()> {
