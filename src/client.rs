@@ -276,6 +276,12 @@ impl Client {
         .await
     }
 
+    /// `POST /v1/studies/{id}/retry`.
+    pub async fn retry(&self, id: StudyId) -> Result<StudyStatus, ClientError> {
+        self.send(self.http.post(self.url(&format!("/v1/studies/{id}/retry"))))
+            .await
+    }
+
     /// `GET /v1/studies`.
     pub async fn list(&self) -> Result<StudyList, ClientError> {
         self.send(self.http.get(self.url("/v1/studies"))).await

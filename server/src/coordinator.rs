@@ -279,6 +279,17 @@ impl Coordinator {
         self.store.cancel_study(id, self.now()).await
     }
 
+    /// Runs a failed study's dead and cancelled jobs again (see [`crate::workflow::retry`]);
+    /// `None` when there is no such study, else how many jobs run again. Claimers waiting on
+    /// a long poll are woken.
+    pub async fn retry_study(&self, id: StudyId) -> StoreResult<Option<u64>> {
+        let revived = self.store.retry_study(id, self.now()).await?;
+        if revived.is_some() {
+            self.notify_jobs();
+        }
+        Ok(revived)
+    }
+
     /// Checks the database answers (readiness).
     pub async fn ready(&self) -> StoreResult<()> {
         self.store.ready().await

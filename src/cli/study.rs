@@ -35,6 +35,9 @@ pub enum StudyCommand {
     Report(ReportArgs),
     /// Cancel a study: its pending and running jobs are cancelled.
     Cancel(IdArgs),
+    /// Run a failed study's dead and cancelled jobs again (what completed is kept); prints the
+    /// study's new state. The coordinator refuses (409) a study that did not fail.
+    Retry(IdArgs),
     /// List the coordinator's studies, newest first.
     List,
 }
@@ -147,6 +150,15 @@ pub fn run(args: StudyArgs) -> anyhow::Result<ExitCode> {
                     Err(e) => return usage(&e),
                 };
                 let status = client.cancel(id).await?;
+                println!("study {}: {}", status.id, state_name(status.state));
+                Ok(ExitCode::SUCCESS)
+            }
+            StudyCommand::Retry(a) => {
+                let id = match parse_id(&a.id) {
+                    Ok(id) => id,
+                    Err(e) => return usage(&e),
+                };
+                let status = client.retry(id).await?;
                 println!("study {}: {}", status.id, state_name(status.state));
                 Ok(ExitCode::SUCCESS)
             }

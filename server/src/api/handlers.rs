@@ -242,6 +242,20 @@ pub(super) async fn cancel_study(
         .ok_or_else(|| ApiError::NotFound(format!("study {id} not found")))
 }
 
+pub(super) async fn retry_study(
+    State(c): State<AppState>,
+    PathParam { value: id, .. }: PathParam,
+) -> Result<Json<StudyStatus>, ApiError> {
+    let id = study_id(&id)?;
+    if c.retry_study(id).await?.is_none() {
+        return Err(ApiError::NotFound(format!("study {id} not found")));
+    }
+    c.study_status(id)
+        .await?
+        .map(Json)
+        .ok_or_else(|| ApiError::NotFound(format!("study {id} not found")))
+}
+
 pub(super) async fn claim(
     State(c): State<AppState>,
     AppJson(req): AppJson<ClaimRequest>,

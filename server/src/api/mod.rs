@@ -76,6 +76,7 @@ fn operations(upload_limit: DefaultBodyLimit) -> Vec<Operation> {
             Client,
             post(handlers::cancel_study),
         ),
+        op("post", p::STUDY_RETRY, Client, post(handlers::retry_study)),
         op("get", p::WORKERS, Client, get(views::workers)),
         op("post", p::JOBS_CLAIM, Worker, post(handlers::claim)),
         op("get", p::JOB, Any, get(handlers::get_job)),

@@ -28,6 +28,8 @@ pub mod paths {
     pub const STUDY_FIGURES: &str = "/v1/studies/{id}/figures";
     /// Cancel a study.
     pub const STUDY_CANCEL: &str = "/v1/studies/{id}/cancel";
+    /// Runs a failed study's dead and cancelled jobs again.
+    pub const STUDY_RETRY: &str = "/v1/studies/{id}/retry";
     /// The workers seen recently.
     pub const WORKERS: &str = "/v1/workers";
     /// Claim a job.
@@ -168,6 +170,14 @@ pub const ROUTES: &[RouteDoc] = &[
         "post",
         paths::STUDY_CANCEL,
         "Cancel a study's unfinished jobs",
+        None,
+        "StudyStatus",
+        true,
+    ),
+    r(
+        "post",
+        paths::STUDY_RETRY,
+        "Run a failed study's dead and cancelled jobs again, keeping what completed (409 unless the study failed)",
         None,
         "StudyStatus",
         true,

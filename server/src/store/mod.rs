@@ -177,6 +177,9 @@ pub trait Store: Send + Sync + 'static {
     fn report_inputs(&self, id: StudyId) -> StoreFuture<'_, Option<ReportInputs>>;
     /// Cancels a study's unfinished jobs; false when there is no such study.
     fn cancel_study(&self, id: StudyId, now: i64) -> StoreFuture<'_, bool>;
+    /// Runs a failed study's dead and cancelled jobs again; `None` when there is no such
+    /// study, else how many jobs were revived.
+    fn retry_study(&self, id: StudyId, now: i64) -> StoreFuture<'_, Option<u64>>;
 
     /// Leases the next claimable job, if any.
     fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Applied<Option<ClaimedJob>>>;

@@ -19,7 +19,8 @@
 //!   and what the study owes after it (the gate, the end);
 //! - [`gate`]: the two-stage gate and the study's final choice;
 //! - [`cascade`]: a dead job's dependents, cancellation and the end of a study;
-//! - [`creation`]: a study planned and stored with its jobs, and a ready job's spec.
+//! - [`creation`]: a study planned and stored with its jobs, and a ready job's spec;
+//! - [`retry`]: a failed study's dead and cancelled jobs run again.
 
 pub mod cascade;
 pub mod claims;
@@ -28,6 +29,7 @@ pub mod creation;
 pub mod gate;
 pub mod leases;
 pub mod model;
+pub mod retry;
 mod tx;
 
 pub use model::{Effects, Rules};

@@ -314,4 +314,34 @@ pub trait Tx: Send {
     ) -> impl Future<Output = StoreResult<()>> + Send;
     /// Whether the study exists.
     fn study_exists(&mut self, study: &str) -> impl Future<Output = StoreResult<bool>> + Send;
+
+    // ----- retrying a failed study ---------------------------------------------------------
+
+    /// Dead or cancelled jobs of other studies (or of none) that a dead or cancelled job of
+    /// `study` depends on, with their study.
+    fn dead_foreign_dependencies(
+        &mut self,
+        study: &str,
+    ) -> impl Future<Output = StoreResult<Vec<(i64, Option<String>)>>> + Send;
+    /// Dead or cancelled shared auxiliary jobs of `study` whose sharing key another live job
+    /// now carries (a second live job with that key cannot exist).
+    fn aux_refitted_elsewhere(
+        &mut self,
+        study: &str,
+    ) -> impl Future<Output = StoreResult<Vec<i64>>> + Send;
+    /// `dead | cancelled → pending` for every such job of `study`, each with `extra_attempts`
+    /// more attempts than it has used, its lease cleared; the number revived.
+    fn revive_study_jobs(
+        &mut self,
+        study: &str,
+        extra_attempts: u32,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<u64>> + Send;
+    /// Pending jobs of `study` whose dependencies have all completed, in id order.
+    fn ready_pending_jobs(
+        &mut self,
+        study: &str,
+    ) -> impl Future<Output = StoreResult<Vec<ReadyJob>>> + Send;
+    /// `failed → running`, its error and end cleared.
+    fn reopen_study(&mut self, study: &str) -> impl Future<Output = StoreResult<()>> + Send;
 }

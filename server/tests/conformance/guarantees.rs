@@ -227,6 +227,43 @@ conformance! {
         assert!(claim(&h.c, "late").await.is_none());
     }
 
+    // A failed study can be retried: its dead and cancelled jobs run again with a fresh
+    // attempt budget (attempt numbers go on), it completes; only a failed study is retried.
+    async fn a_failed_study_is_retried_and_completes(h: Harness) {
+        let scores = [0.2, 0.7, 0.4];
+        let id = study(&h.c, 3, 2).await;
+        let fit = claim(&h.c, "broken-build").await.unwrap();
+        assert_eq!(fit.kind, JobKind::FitAmModels);
+        let resp = h.c.fail(fit.job_id, fail_req(&fit, false)).await.unwrap();
+        assert_eq!(resp.state, JobState::Dead);
+        let failed = h.c.study_status(id).await.unwrap().unwrap();
+        assert_eq!(failed.state, StudyState::Failed);
+        assert_eq!(failed.jobs_by_state.get(&JobState::Cancelled).copied(), Some(3));
+
+        assert_eq!(h.c.retry_study(id).await.unwrap(), Some(4), "the fit and its 3 AM jobs");
+        let running = h.c.study_status(id).await.unwrap().unwrap();
+        assert_eq!(running.state, StudyState::Running);
+        assert_eq!(running.error, None);
+        let again = claim(&h.c, "fixed-build").await.expect("the fit runs again");
+        assert_eq!((again.job_id, again.attempt), (fit.job_id, 2));
+        // The lease of the dead attempt stays dead.
+        assert!(is_stale(h.c.complete(fit.job_id, completion(&fit, &scores)).await));
+        h.c.complete(again.job_id, completion(&again, &scores)).await.unwrap();
+        assert!(drain(&h.c, &scores).await > 0);
+        let done = h.c.study_status(id).await.unwrap().unwrap();
+        assert_eq!(done.state, StudyState::Completed, "{:?}", done.error);
+        // The gate kept 1 and 2 (AM 0.7, 0.4); the fixture's FQE score is the index.
+        assert_eq!(done.chosen.unwrap().candidate, 2);
+        let info = h.c.job_info(fit.job_id).await.unwrap().unwrap();
+        let outcomes: Vec<_> = info.attempts.iter().map(|a| a.outcome.as_str()).collect();
+        assert_eq!(outcomes, ["failed", "completed"]);
+
+        assert!(matches!(h.c.retry_study(id).await, Err(StoreError::Conflict(_))),
+            "a completed study is not retried");
+        let unknown = opesel_protocol::StudyId(Uuid::new_v4());
+        assert_eq!(h.c.retry_study(unknown).await.unwrap(), None);
+    }
+
     // A job that cannot succeed dies alone: its study fails, another study runs to the end.
     async fn a_poison_job_is_isolated(h: Harness) {
         let scores = [0.3, 0.1, 0.2];

@@ -302,6 +302,15 @@ impl Store for PgStore {
         })
     }
 
+    fn retry_study(&self, id: StudyId, now: i64) -> StoreFuture<'_, Option<u64>> {
+        Box::pin(async move {
+            in_tx!(self, Isolation::Serializable, |tx| {
+                workflow::retry::retry_study(tx, &self.rules, id, now).await?
+            })
+            .await
+        })
+    }
+
     fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Applied<Option<ClaimedJob>>> {
         Box::pin(async move {
             let params = &params;

@@ -393,6 +393,14 @@ impl Store for SqliteStore {
         }))
     }
 
+    fn retry_study(&self, id: StudyId, now: i64) -> StoreFuture<'_, Option<u64>> {
+        Box::pin(self.write(Atomicity::Savepoint, move |conn, ctx| {
+            Box::pin(async move {
+                workflow::retry::retry_study(&mut SqliteTx(conn), &ctx.rules, id, now).await
+            })
+        }))
+    }
+
     fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Applied<Option<ClaimedJob>>> {
         Box::pin(async move { self.observe(self.writer.claim(params, now).await) })
     }

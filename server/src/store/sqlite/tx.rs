@@ -897,4 +897,97 @@ impl Tx for SqliteTx<'_> {
             .await?
             .is_some())
     }
+
+    async fn dead_foreign_dependencies(
+        &mut self,
+        study: &str,
+    ) -> StoreResult<Vec<(i64, Option<String>)>> {
+        let rows = sqlx::query(
+            "SELECT DISTINCT o.id AS id, o.study_id AS study_id
+             FROM jobs j JOIN job_deps d ON d.job_id = j.id JOIN jobs o ON o.id = d.depends_on
+             WHERE j.study_id = ?1 AND j.state IN ('dead', 'cancelled')
+               AND o.state IN ('dead', 'cancelled') AND o.study_id IS NOT ?1
+             ORDER BY o.id",
+        )
+        .bind(study)
+        .fetch_all(&mut *self.0)
+        .await?;
+        let mut out = Vec::with_capacity(rows.len());
+        for r in rows {
+            out.push((r.try_get("id")?, r.try_get("study_id")?));
+        }
+        Ok(out)
+    }
+
+    async fn aux_refitted_elsewhere(&mut self, study: &str) -> StoreResult<Vec<i64>> {
+        Ok(sqlx::query_scalar(
+            "SELECT j.id FROM jobs j
+             WHERE j.study_id = ?1 AND j.state IN ('dead', 'cancelled')
+               AND j.dedup_key IS NOT NULL
+               AND EXISTS (SELECT 1 FROM jobs o WHERE o.dedup_key = j.dedup_key AND o.id <> j.id
+                             AND o.state NOT IN ('dead', 'cancelled'))
+             ORDER BY j.id",
+        )
+        .bind(study)
+        .fetch_all(&mut *self.0)
+        .await?)
+    }
+
+    async fn revive_study_jobs(
+        &mut self,
+        study: &str,
+        extra_attempts: u32,
+        now: i64,
+    ) -> StoreResult<u64> {
+        let r = sqlx::query(
+            "UPDATE jobs SET state = 'pending', max_attempts = attempt + ?2, retry_at = NULL,
+                             lease_token = NULL, lease_expires_at = NULL, finished_at = NULL,
+                             updated_at = ?3
+             WHERE study_id = ?1 AND state IN ('dead', 'cancelled')",
+        )
+        .bind(study)
+        .bind(i64::from(extra_attempts))
+        .bind(now)
+        .execute(&mut *self.0)
+        .await?;
+        Ok(r.rows_affected())
+    }
+
+    async fn ready_pending_jobs(&mut self, study: &str) -> StoreResult<Vec<ReadyJob>> {
+        let rows = sqlx::query(
+            "SELECT id, study_id, job_key, kind, candidate FROM jobs j
+             WHERE study_id = ?1 AND state = 'pending'
+               AND NOT EXISTS (SELECT 1 FROM job_deps d JOIN jobs o ON o.id = d.depends_on
+                               WHERE d.job_id = j.id AND o.state <> 'completed')
+             ORDER BY id",
+        )
+        .bind(study)
+        .fetch_all(&mut *self.0)
+        .await?;
+        let mut ready = Vec::with_capacity(rows.len());
+        for r in rows {
+            ready.push(ReadyJob {
+                id: r.try_get("id")?,
+                study_id: r.try_get("study_id")?,
+                key: r.try_get("job_key")?,
+                kind: r
+                    .try_get::<String, _>("kind")?
+                    .parse()
+                    .map_err(crate::store::StoreError::Corrupt)?,
+                candidate: r.try_get::<Option<i64>, _>("candidate")?.map(|c| c as u32),
+            });
+        }
+        Ok(ready)
+    }
+
+    async fn reopen_study(&mut self, study: &str) -> StoreResult<()> {
+        sqlx::query(
+            "UPDATE studies SET state = 'running', error = NULL, finished_at = NULL
+             WHERE id = ?1 AND state = 'failed'",
+        )
+        .bind(study)
+        .execute(&mut *self.0)
+        .await?;
+        Ok(())
+    }
 }
