@@ -107,6 +107,7 @@ impl Coordinator {
             lease_ttl_ms: config.lease_ttl_ms,
             heartbeat_interval_ms: config.heartbeat_interval_ms,
             default_max_attempts: config.default_max_attempts,
+            max_lease_expiries: config.max_lease_expiries,
             backoff: config.backoff,
             max_write_batch: config.max_write_batch,
             wal_size_limit_bytes: config.wal_size_limit_bytes,
@@ -130,6 +131,7 @@ impl Coordinator {
             lease_ttl_ms: config.lease_ttl_ms,
             heartbeat_interval_ms: config.heartbeat_interval_ms,
             default_max_attempts: config.default_max_attempts,
+            max_lease_expiries: config.max_lease_expiries,
             backoff: config.backoff,
             one_step_scores: config.one_step_scores,
         };
@@ -280,6 +282,17 @@ impl Coordinator {
     /// Cancels a study's unfinished jobs; false when there is no such study.
     pub async fn cancel_study(&self, id: StudyId) -> StoreResult<bool> {
         self.store.cancel_study(id, self.now()).await
+    }
+
+    /// Runs a failed study's dead and cancelled jobs again (see [`crate::workflow::retry`]);
+    /// `None` when there is no such study, else how many jobs run again. Claimers waiting on
+    /// a long poll are woken.
+    pub async fn retry_study(&self, id: StudyId) -> StoreResult<Option<u64>> {
+        let revived = self.store.retry_study(id, self.now()).await?;
+        if revived.is_some() {
+            self.notify_jobs();
+        }
+        Ok(revived)
     }
 
     /// Checks the database answers (readiness).

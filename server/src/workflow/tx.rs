@@ -124,6 +124,12 @@ pub trait Tx: Send {
         token: &str,
         now: i64,
     ) -> impl Future<Output = StoreResult<bool>> + Send;
+    /// Gives the job one more attempt (`max_attempts + 1`): an attempt that ended through no
+    /// fault of the job (its lease expired with its worker) is not counted against it.
+    fn refund_attempt(&mut self, id: i64) -> impl Future<Output = StoreResult<()>> + Send;
+    /// How many of the job's attempts ended with their lease expired (history rows with
+    /// outcome `expired`).
+    fn lease_expiries(&mut self, id: i64) -> impl Future<Output = StoreResult<u32>> + Send;
     /// The history row of the job's current attempt (written once per attempt).
     fn record_attempt(
         &mut self,
@@ -308,4 +314,34 @@ pub trait Tx: Send {
     ) -> impl Future<Output = StoreResult<()>> + Send;
     /// Whether the study exists.
     fn study_exists(&mut self, study: &str) -> impl Future<Output = StoreResult<bool>> + Send;
+
+    // ----- retrying a failed study ---------------------------------------------------------
+
+    /// Dead or cancelled jobs of other studies (or of none) that a dead or cancelled job of
+    /// `study` depends on, with their study.
+    fn dead_foreign_dependencies(
+        &mut self,
+        study: &str,
+    ) -> impl Future<Output = StoreResult<Vec<(i64, Option<String>)>>> + Send;
+    /// Dead or cancelled shared auxiliary jobs of `study` whose sharing key another live job
+    /// now carries (a second live job with that key cannot exist).
+    fn aux_refitted_elsewhere(
+        &mut self,
+        study: &str,
+    ) -> impl Future<Output = StoreResult<Vec<i64>>> + Send;
+    /// `dead | cancelled → pending` for every such job of `study`, each with `extra_attempts`
+    /// more attempts than it has used, its lease cleared; the number revived.
+    fn revive_study_jobs(
+        &mut self,
+        study: &str,
+        extra_attempts: u32,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<u64>> + Send;
+    /// Pending jobs of `study` whose dependencies have all completed, in id order.
+    fn ready_pending_jobs(
+        &mut self,
+        study: &str,
+    ) -> impl Future<Output = StoreResult<Vec<ReadyJob>>> + Send;
+    /// `failed → running`, its error and end cleared.
+    fn reopen_study(&mut self, study: &str) -> impl Future<Output = StoreResult<()>> + Send;
 }
