@@ -1,4 +1,4 @@
-//! Claim + complete throughput of the coordinator on one SQLite file.
+//! Claim + complete throughput of the coordinator on one SQLite file, and on PostgreSQL.
 //!
 //! 16 concurrent clients on loopback each loop {claim, complete} over HTTP until no job is
 //! left; the same loop also runs calling the store directly (no HTTP). In the same process:
@@ -6,7 +6,14 @@
 //!   `DEFAULT_REQUEST_THREAD_NICE` steps below the writer, as `opesel server` runs them;
 //! - `direct_unbatched`, `http_unbatched`: `max_write_batch = 1`, the baseline where every
 //!   request is its own transaction and fsync;
-//! - `http_same_priority`: group commit with the request threads at the writer's priority.
+//! - `http_same_priority`: group commit with the request threads at the writer's priority;
+//! - `pg_direct`, `pg_http`: one coordinator on a PostgreSQL database (a throwaway cluster of
+//!   the test kit, with `fsync` and `full_page_writes` turned back on so that a commit is as
+//!   durable as SQLite's `synchronous = FULL`);
+//! - `pg_http_two_replicas`: two coordinators on that database, each with its own HTTP
+//!   listener and half of the clients.
+//!
+//! Without PostgreSQL installed the `pg_*` runs are left out (the output says why).
 //!
 //! Prints one JSON object: jobs/s, claim latency percentiles, the writer's figures (mean
 //! batch, busy fraction, commit share, queue wait) and CPU per job of each run, and the
@@ -33,16 +40,34 @@ use opesel_server::{Config, Coordinator, SystemClock};
 const CLIENTS: usize = 16;
 const TOKEN: &str = "bench";
 
-/// A coordinator with `jobs` AM jobs available (uploaded policies, AM models fitted).
-async fn setup(dir: &std::path::Path, jobs: usize, max_write_batch: usize) -> Arc<Coordinator> {
+/// Where a run's coordinators keep their data.
+enum Db<'a> {
+    /// A SQLite file in this directory.
+    Sqlite(&'a std::path::Path),
+    /// A PostgreSQL database.
+    Postgres(&'a str),
+}
+
+/// A coordinator on `db` (more than one may share a PostgreSQL database).
+async fn open(db: &Db<'_>, max_write_batch: usize) -> Arc<Coordinator> {
     let config = Config {
         tokens: vec![TOKEN.into()],
         max_write_batch,
         ..Config::default()
     };
-    let c = Coordinator::open(&dir.join("bench.db"), config, Arc::new(SystemClock))
-        .await
-        .expect("open");
+    match db {
+        Db::Sqlite(dir) => Coordinator::open(&dir.join("bench.db"), config, Arc::new(SystemClock))
+            .await
+            .expect("open"),
+        Db::Postgres(url) => Coordinator::open_postgres(url, config, Arc::new(SystemClock))
+            .await
+            .expect("open PostgreSQL"),
+    }
+}
+
+/// A coordinator with `jobs` AM jobs available (uploaded policies, AM models fitted).
+async fn setup(db: &Db<'_>, jobs: usize, max_write_batch: usize) -> Arc<Coordinator> {
+    let c = open(db, max_write_batch).await;
     let ds = ope::sepsis::convert::generate(
         &ope::sepsis::SepsisMdp::new(),
         &ope::sepsis::convert::GenerateOptions {
@@ -232,18 +257,24 @@ impl WriterCounters {
     }
 }
 
-async fn run_http(c: Arc<Coordinator>) -> Run {
+/// The clients over HTTP, spread evenly over the coordinators (replicas of one database).
+async fn run_http(replicas: Vec<Arc<Coordinator>>) -> Run {
+    let c = replicas[0].clone();
     let before = WriterCounters::read(&c);
     let cpu = process_cpu_seconds();
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-        .await
-        .expect("bind");
-    let base = format!("http://{}", listener.local_addr().expect("addr"));
-    let server = tokio::spawn(opesel_server::serve_with(
-        c.clone(),
-        listener,
-        std::future::pending(),
-    ));
+    let mut bases = Vec::new();
+    let mut servers = Vec::new();
+    for r in &replicas {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        bases.push(format!("http://{}", listener.local_addr().expect("addr")));
+        servers.push(tokio::spawn(opesel_server::serve_with(
+            r.clone(),
+            listener,
+            std::future::pending(),
+        )));
+    }
     let client = reqwest::Client::builder()
         .pool_max_idle_per_host(CLIENTS)
         .build()
@@ -251,7 +282,7 @@ async fn run_http(c: Arc<Coordinator>) -> Run {
     let start = Instant::now();
     let mut tasks = Vec::new();
     for w in 0..CLIENTS {
-        let (client, base) = (client.clone(), base.clone());
+        let (client, base) = (client.clone(), bases[w % bases.len()].clone());
         tasks.push(tokio::spawn(async move {
             let mut lat = Vec::new();
             let mut n = 0;
@@ -292,7 +323,9 @@ async fn run_http(c: Arc<Coordinator>) -> Run {
         claim_latencies.extend(lat);
     }
     let seconds = start.elapsed().as_secs_f64();
-    server.abort();
+    for server in servers {
+        server.abort();
+    }
     Run {
         jobs,
         seconds,
@@ -367,6 +400,39 @@ fn summary(mut r: Run) -> serde_json::Value {
     })
 }
 
+/// A PostgreSQL cluster for the `pg_*` runs, with durable commits, or why there is none.
+fn postgres_cluster() -> Result<opesel_testkit::postgres::Cluster, String> {
+    let cluster = opesel_testkit::postgres::Cluster::start().map_err(|e| e.to_string())?;
+    // The test kit's clusters skip fsync; the bench compares durable commits.
+    let url = cluster.url("postgres");
+    let rt = tokio::runtime::Runtime::new().map_err(|e| e.to_string())?;
+    rt.block_on(async {
+        use sqlx::Connection as _;
+        let mut conn = sqlx::PgConnection::connect(&url).await?;
+        for s in [
+            "ALTER SYSTEM SET fsync = on",
+            "ALTER SYSTEM SET full_page_writes = on",
+            "ALTER SYSTEM SET synchronous_commit = on",
+            "SELECT pg_reload_conf()",
+        ] {
+            sqlx::raw_sql(s).execute(&mut conn).await?;
+        }
+        conn.close().await
+    })
+    .map_err(|e| e.to_string())?;
+    Ok(cluster)
+}
+
+/// The 1-minute load average, read at the end (Linux; null elsewhere).
+fn load_average() -> Option<f64> {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
+
 fn main() {
     let jobs: usize = std::env::var("JOBS")
         .ok()
@@ -378,28 +444,56 @@ fn main() {
         .unwrap_or_default();
     let grouped = Config::default().max_write_batch;
     let nice = opesel_server::runtime::DEFAULT_REQUEST_THREAD_NICE;
+    let wants = |name: &str| selected.is_empty() || selected.iter().any(|s| s == name);
+    let pg_runs = ["pg_direct", "pg_http", "pg_http_two_replicas"];
+    let cluster = if pg_runs.iter().any(|r| wants(r)) {
+        Some(postgres_cluster())
+    } else {
+        None
+    };
     let mut runs = serde_json::Map::new();
-    for (name, http, batch, nice) in [
-        ("direct_unbatched", false, 1, nice),
-        ("direct", false, grouped, nice),
-        ("http_unbatched", true, 1, nice),
-        ("http_same_priority", true, grouped, 0),
-        ("http", true, grouped, nice),
+    // (name, over HTTP, max_write_batch, nice, on PostgreSQL, replicas)
+    for (name, http, batch, nice, pg, replicas) in [
+        ("direct_unbatched", false, 1, nice, false, 1),
+        ("direct", false, grouped, nice, false, 1),
+        ("http_unbatched", true, 1, nice, false, 1),
+        ("http_same_priority", true, grouped, 0, false, 1),
+        ("http", true, grouped, nice, false, 1),
+        ("pg_direct", false, grouped, nice, true, 1),
+        ("pg_http", true, grouped, nice, true, 1),
+        ("pg_http_two_replicas", true, grouped, nice, true, 2),
     ] {
-        if !selected.is_empty() && !selected.iter().any(|s| s == name) {
+        if !wants(name) {
             continue;
         }
+        let database = match (&cluster, pg) {
+            (_, false) => None,
+            (Some(Ok(cluster)), true) => Some(cluster.create_database().expect("a database")),
+            (_, true) => continue,
+        };
         // A runtime per run, as `opesel server` builds it: the store opens on this thread
         // (inside block_on), the request threads and the clients run `nice` steps below.
         let rt = opesel_server::runtime::request_runtime(nice).expect("runtime");
         let r = rt.block_on(async {
             let dir = tempfile::tempdir().expect("tempdir");
-            let c = setup(dir.path(), jobs, batch).await;
-            if http {
-                run_http(c).await
-            } else {
-                run_direct(c).await
+            let db = match &database {
+                Some(d) => Db::Postgres(d.url()),
+                None => Db::Sqlite(dir.path()),
+            };
+            let c = setup(&db, jobs, batch).await;
+            let mut all = vec![c];
+            for _ in 1..replicas {
+                all.push(open(&db, batch).await);
             }
+            let r = if http {
+                run_http(all.clone()).await
+            } else {
+                run_direct(all[0].clone()).await
+            };
+            for c in all {
+                let _ = c.close_store().await;
+            }
+            r
         });
         // The AM jobs, then the one FQE job the gate (alpha = 1) enqueues.
         assert_eq!(r.jobs, jobs + 1, "{name}");
@@ -423,6 +517,14 @@ fn main() {
             rate("http") / rate("http_same_priority"),
         "request_thread_nice": nice,
         "target_jobs_per_second": 2000,
+        "pg_http_over_sqlite_http": rate("pg_http") / rate("http"),
+        "pg_two_replicas_over_one": rate("pg_http_two_replicas") / rate("pg_http"),
+        "postgres": match &cluster {
+            None => json!("not run"),
+            Some(Ok(_)) => json!("a throwaway cluster on loopback, fsync on, synchronous_commit on"),
+            Some(Err(e)) => json!(format!("left out: {e}")),
+        },
+        "load_average_1m": load_average(),
     });
     println!("{}", serde_json::to_string_pretty(&out).unwrap_or_default());
 }
