@@ -774,11 +774,13 @@ async fn the_dashboard_in_headless_chromium() {
     assert_eq!(seen[0], part_way + 3);
     let truth_worker = start_worker(&url, TOKEN, &dir.path().join("c3"), "truth-worker", &[]);
     wait_until("the study completes on the page", async || {
+        // The state first: the page draws the badge and the progress line in one go, so a
+        // count read after "completed" is the final one.
+        let state = b.text("h1 .badge").await;
         let n = done().await;
         if seen.last() != Some(&n) {
             seen.push(n);
         }
-        let state = b.text("h1 .badge").await;
         assert!(
             state == "running" || state == "completed",
             "{state}; progress seen {seen:?}"
