@@ -1,15 +1,19 @@
-//! What only a database shared by several coordinators can show, on PostgreSQL: two
-//! coordinators (replicas) on one database, in this process, with one clock.
+//! What only a database server shared by several coordinators can show, on PostgreSQL: two
+//! coordinators (replicas) on one database, in this process, with one clock; and the server
+//! going away under a coordinator.
 //!
 //! - a job made available through one replica (here: given back) wakes a claimer
 //!   long-polling the other within 100 ms (claimers look again every 250 ms on their own, so five wake-ups in a row within
 //!   100 ms do not happen by chance);
-//! - two replicas reaping at once end each expired lease once.
+//! - two replicas reaping at once end each expired lease once;
+//! - while the server is down requests fail as unavailable (503 with `Retry-After` over
+//!   HTTP), and once it is back the coordinator reconnects with every acknowledged write.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use opesel_protocol::jobs::{ClaimRequest, JobState, ReleaseRequest};
+use opesel_server::store::StoreError;
 use opesel_server::{Config, Coordinator, FakeClock};
 
 use crate::backends::{config, T0, TTL};
@@ -128,4 +132,50 @@ async fn two_replicas_reaping_at_once_end_each_expired_lease_once() {
         a.reap().await.unwrap().retried + b.reap().await.unwrap().retried,
         0
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lost_server_is_unavailable_then_reconnected_with_every_acknowledged_write() {
+    if opesel_testkit::postgres::postgres_or_skip().is_none() {
+        return;
+    }
+    // A cluster of its own: this test stops it.
+    let cluster = opesel_testkit::postgres::Cluster::start().expect("a PostgreSQL cluster");
+    let db = cluster.create_database().expect("a database");
+    let c = Coordinator::open_postgres(db.url(), config(), Arc::new(FakeClock::new(T0)))
+        .await
+        .expect("open");
+    let scores = [0.4, 0.8];
+    let id = study(&c, 2, 1).await;
+    let fit = claim(&c, "a").await.expect("the fit");
+    c.complete(fit.job_id, completion(&fit, &scores))
+        .await
+        .expect("acknowledged");
+    cluster.crash().expect("stop the server");
+    let claimed = c
+        .claim(ClaimRequest {
+            worker_id: "a".into(),
+            kinds: vec![],
+            wait_ms: 0,
+        })
+        .await;
+    assert!(
+        matches!(claimed, Err(StoreError::Unavailable(_))),
+        "{claimed:?}"
+    );
+    let status = c.study_status(id).await;
+    assert!(
+        matches!(status, Err(StoreError::Unavailable(_))),
+        "{status:?}"
+    );
+    cluster.start_again().expect("start the server again");
+    let status = c.study_status(id).await.expect("reconnected").unwrap();
+    assert_eq!(status.jobs_by_state.get(&JobState::Completed), Some(&1));
+    // The fit's completion promoted both AM jobs before the server went away.
+    let mut am = 0;
+    while let Some(job) = claim(&c, "a").await {
+        assert_eq!(job.kind, opesel_protocol::jobs::JobKind::Am);
+        am += 1;
+    }
+    assert_eq!(am, 2);
 }
