@@ -194,3 +194,52 @@ pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
         behavior_value: Some(0.2),
     }
 }
+
+/// [`sample_report`] with FQE also run on the pruned candidates, as an extra estimator does
+/// (the paper's comparison): FQE's metrics are over all K, its CPU-seconds are K × the
+/// per-candidate cost and no stage-2 job was avoided, while stage 2's own cost (the kept), the
+/// gate, the chosen policy and its regret are unchanged.
+pub fn sample_report_stage2_on_all(k: u32, alpha: u32) -> StudyReport {
+    let mut report = sample_report(k, alpha);
+    let fqe_cost = report
+        .compute
+        .stage2_mean_cpu_seconds_per_candidate
+        .unwrap_or(2.5);
+    for c in &mut report.candidates {
+        let truth = c.true_value.unwrap_or(0.0);
+        // Off from the truth by a deterministic amount, like the kept ones' scores.
+        let score = truth + 0.05 * (((c.candidate * 5) % 3) as f64 - 1.0);
+        c.scores.entry(Estimator::Fqe).or_insert(score);
+    }
+    let truth: Vec<f64> = report
+        .candidates
+        .iter()
+        .map(|c| c.true_value.unwrap_or(0.0))
+        .collect();
+    let fqe: Vec<f64> = report
+        .candidates
+        .iter()
+        .map(|c| c.scores[&Estimator::Fqe])
+        .collect();
+    let best = truth.iter().copied().fold(f64::MIN, f64::max);
+    let pick = (0..fqe.len())
+        .reduce(|a, b| if fqe[b] > fqe[a] { b } else { a })
+        .unwrap_or(0);
+    if let Some(m) = report
+        .estimators
+        .iter_mut()
+        .find(|m| m.estimator == Estimator::Fqe)
+    {
+        m.scored = k;
+        m.spearman = ope::metrics::spearman(&truth, &fqe).ok();
+        m.regret = Some(best - truth[pick]);
+    }
+    // Stage 2 is still what the kept cost; the extras measure FQE on all K.
+    let all = k as f64 * fqe_cost;
+    let c = &mut report.compute;
+    c.cpu_seconds_total += (k - alpha) as f64 * fqe_cost;
+    c.cpu_seconds_by_kind.insert(JobKind::Fqe, all);
+    c.stage2_jobs_avoided = 0;
+    c.stage2_all_k_estimated_cpu_seconds = Some(all);
+    report
+}

@@ -290,12 +290,23 @@ fn compute(inp: &ReportInputs) -> ComputeReport {
     let mut total = 0.0;
     let mut stage2_spent = 0.0;
     let mut per_candidate: BTreeMap<u32, (f64, usize)> = BTreeMap::new();
+    // Stage 2 is what the kept candidates cost: the same kinds on pruned candidates ran as
+    // extra estimators (for comparisons) and are not the selection's cost, though they do
+    // measure the mean per candidate.
+    let kept: Option<std::collections::BTreeSet<u32>> =
+        inp.gate.as_ref().map(|g| g.kept.iter().copied().collect());
     for j in &inp.jobs {
         let Some(cpu) = j.cpu_seconds else { continue };
         total += cpu;
         *by_kind.entry(j.kind).or_default() += cpu;
         if kinds.contains(&j.kind) {
-            stage2_spent += cpu;
+            let in_stage2 = match (&kept, j.candidate) {
+                (Some(kept), Some(c)) => kept.contains(&c),
+                _ => true,
+            };
+            if in_stage2 {
+                stage2_spent += cpu;
+            }
             if let Some(c) = j.candidate {
                 let e = per_candidate.entry(c).or_default();
                 e.0 += cpu;

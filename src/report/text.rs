@@ -11,7 +11,9 @@ use opesel_protocol::studies::{
 };
 use opesel_protocol::uncertainty::UncertaintyMethod;
 
-use opesel_figures::curves::{stage1_estimator, stage1_order};
+use opesel_figures::curves::{
+    cost_by_alpha, regret_by_alpha, stage1_cpu_seconds, stage1_estimator, stage1_order,
+};
 
 fn hyper(h: &Option<FqiCandidate>) -> String {
     match h {
@@ -199,6 +201,7 @@ pub fn render(report: &StudyReport, stage2: Estimator) -> String {
     );
     let _ = writeln!(out);
 
+    by_alpha_section(&mut out, report, stage1, stage2);
     uncertainty_section(&mut out, report, stage1, stage2);
 
     let c = &report.compute;
@@ -219,16 +222,40 @@ pub fn render(report: &StudyReport, stage2: Estimator) -> String {
         by(&[JobKind::GroundTruth]),
         c.cpu_seconds_failed_attempts,
     );
-    let _ = writeln!(
-        out,
-        "  stage 2 on {} of {k} candidates: {:.1} CPU-s ({} stage-2 jobs avoided)",
-        c.stage2_candidates, c.stage2_cpu_seconds, c.stage2_jobs_avoided
-    );
+    // With stage 2 also run on every candidate (an extra estimator), "on all K" is measured,
+    // not extrapolated; stage 2 itself is still what the kept cost.
+    let stage2_everywhere = k > 0
+        && report
+            .candidates
+            .iter()
+            .all(|cand| cand.scores.contains_key(&stage2));
     match (
         c.stage2_mean_cpu_seconds_per_candidate,
         c.stage2_all_k_estimated_cpu_seconds,
     ) {
+        (Some(mean), Some(all)) if stage2_everywhere => {
+            let saved = c
+                .estimated_cpu_seconds_saved
+                .unwrap_or(all - c.stage2_cpu_seconds);
+            let pct = if all > 0.0 { 100.0 * saved / all } else { 0.0 };
+            let _ = writeln!(
+                out,
+                "  stage 2 on {} of {k} candidates: {:.1} CPU-s",
+                c.stage2_candidates, c.stage2_cpu_seconds
+            );
+            let _ = writeln!(
+                out,
+                "  {s2} on all {k} (run as an extra estimator, for the comparison): {all:.1} \
+                 CPU-s measured ({mean:.2} CPU-s per candidate); the gate saves {saved:.1} \
+                 CPU-s ({pct:.0} %)"
+            );
+        }
         (Some(mean), Some(all)) => {
+            let _ = writeln!(
+                out,
+                "  stage 2 on {} of {k} candidates: {:.1} CPU-s ({} stage-2 jobs avoided)",
+                c.stage2_candidates, c.stage2_cpu_seconds, c.stage2_jobs_avoided
+            );
             let saved = c
                 .estimated_cpu_seconds_saved
                 .unwrap_or(all - c.stage2_cpu_seconds);
@@ -240,10 +267,97 @@ pub fn render(report: &StudyReport, stage2: Estimator) -> String {
             );
         }
         _ => {
+            let _ = writeln!(
+                out,
+                "  stage 2 on {} of {k} candidates: {:.1} CPU-s ({} stage-2 jobs avoided)",
+                c.stage2_candidates, c.stage2_cpu_seconds, c.stage2_jobs_avoided
+            );
             let _ = writeln!(out, "  no stage-2 job has completed yet");
         }
     }
     out
+}
+
+/// Columns of the regret-by-α table (K rows would scroll a terminal away).
+const ALPHA_COLUMNS: usize = 4;
+
+/// The paper's comparison: the regret and the CPU-seconds of selecting by stage 1 alone, by
+/// stage 2 alone on every candidate, and of two-stage selection for every α from 1 to K. The
+/// curve reaches K only when stage 2 also ran on every candidate (an extra estimator); without
+/// that it stops at the study's α and says so.
+fn by_alpha_section(out: &mut String, report: &StudyReport, stage1: Estimator, stage2: Estimator) {
+    let k = report.candidates.len();
+    let regret = regret_by_alpha(report, stage2);
+    if regret.is_empty() || k == 0 {
+        return;
+    }
+    let cost = cost_by_alpha(report);
+    let (s1, s2) = (stage1.as_str(), stage2.as_str());
+    let stage1_cost = stage1_cpu_seconds(report);
+    let c = &report.compute;
+    let _ = writeln!(
+        out,
+        "Selection by α (regret = best true value − true value of the pick; CPU-s of the measured jobs):"
+    );
+    let _ = writeln!(
+        out,
+        "  {s1} alone (α = 1, no {s2}):  regret {:.4}  {stage1_cost:.1} CPU-s",
+        regret[0].1
+    );
+    if regret.len() == k {
+        // Stage 2 ran on every candidate, so K × the measured mean is the measured total.
+        let all = c
+            .stage2_all_k_estimated_cpu_seconds
+            .map_or_else(|| "—".into(), |a| format!("{a:.1}"));
+        let _ = writeln!(
+            out,
+            "  {s2} alone on all {k}:  regret {:.4}  {all} CPU-s ({s2} on every candidate, \
+             no {s1})",
+            regret[k - 1].1
+        );
+    } else {
+        let _ = writeln!(
+            out,
+            "  {s2} alone on all {k}: not run ({s2} scored only the kept; add it to \
+             selection.extra_estimators for the whole curve)"
+        );
+    }
+    if let Some(alpha) = report.gate.as_ref().map(|g| g.alpha as usize) {
+        if let Some(&(_, r)) = regret.get(alpha.wrapping_sub(1)) {
+            let spent = cost
+                .get(alpha - 1)
+                .map_or_else(|| "—".into(), |p| format!("{:.1}", p.1));
+            let _ = writeln!(
+                out,
+                "  {s1} → {s2} at the study's α = {alpha}:  regret {r:.4}  {spent} CPU-s"
+            );
+        }
+    }
+    let _ = writeln!(
+        out,
+        "  {s1} → {s2} for α = 1..{} (CPU-s = {s1} + α × the mean {s2} CPU-s per candidate):",
+        regret.len()
+    );
+    let rows = regret.len().div_ceil(ALPHA_COLUMNS);
+    let header = format!("{:>5}  {:>8}  {:>8}", "α", "regret", "CPU-s");
+    let _ = writeln!(
+        out,
+        "  {}",
+        vec![header; ALPHA_COLUMNS.min(regret.len())].join("   ")
+    );
+    for row in 0..rows {
+        let cells: Vec<String> = (0..ALPHA_COLUMNS)
+            .filter_map(|col| regret.get(col * rows + row))
+            .map(|&(a, r)| {
+                let spent = cost
+                    .get(a as usize - 1)
+                    .map_or_else(|| "—".into(), |p| format!("{:.1}", p.1));
+                format!("{a:>5}  {r:>8.4}  {spent:>8}")
+            })
+            .collect();
+        let _ = writeln!(out, "  {}", cells.join("   "));
+    }
+    let _ = writeln!(out);
 }
 
 /// Most warnings printed (the JSON report has them all).
@@ -322,7 +436,7 @@ fn uncertainty_section(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use opesel_figures::sample::sample_report;
+    use opesel_figures::sample::{sample_report, sample_report_stage2_on_all};
 
     #[test]
     fn report_names_the_chosen_policy_and_lists_the_kept_first() {
@@ -376,5 +490,113 @@ mod tests {
             "{text}"
         );
         assert!(text.contains("min 2.1"), "{text}");
+    }
+
+    /// Two-stage selection's regret at α, computed here from the scores and the truth alone:
+    /// the α best by WIS (ties → lower index), then the best FQE among them.
+    fn two_stage_regret(report: &StudyReport, alpha: usize) -> f64 {
+        let mut order: Vec<&CandidateReport> = report.candidates.iter().collect();
+        let wis = |c: &CandidateReport| c.scores[&Estimator::Wis];
+        let fqe = |c: &CandidateReport| c.scores[&Estimator::Fqe];
+        order.sort_by(|a, b| {
+            wis(b)
+                .total_cmp(&wis(a))
+                .then(a.candidate.cmp(&b.candidate))
+        });
+        let pick = order[..alpha]
+            .iter()
+            .copied()
+            .reduce(|a, b| if fqe(b) > fqe(a) { b } else { a })
+            .unwrap();
+        let best = report
+            .candidates
+            .iter()
+            .filter_map(|c| c.true_value)
+            .fold(f64::MIN, f64::max);
+        best - pick.true_value.unwrap()
+    }
+
+    #[test]
+    fn report_compares_wis_alone_fqe_alone_and_two_stage_at_every_alpha() {
+        let (k, alpha) = (24, 6);
+        let report = sample_report_stage2_on_all(k, alpha);
+        let text = render(&report, Estimator::Fqe);
+        // Stage 1 costs π̂_b (1.0) + WIS (0.5); FQE 2.5 CPU-s per candidate.
+        let metric = |e: Estimator| {
+            report
+                .estimators
+                .iter()
+                .find(|m| m.estimator == e)
+                .and_then(|m| m.regret)
+                .unwrap()
+        };
+        assert!(
+            text.contains(&format!(
+                "wis alone (α = 1, no fqe):  regret {:.4}  1.5 CPU-s",
+                metric(Estimator::Wis)
+            )),
+            "{text}"
+        );
+        assert!(
+            text.contains(&format!(
+                "fqe alone on all {k}:  regret {:.4}  60.0 CPU-s",
+                metric(Estimator::Fqe)
+            )),
+            "{text}"
+        );
+        assert!(
+            text.contains(&format!(
+                "wis → fqe at the study's α = {alpha}:  regret {:.4}  16.5 CPU-s",
+                report.chosen_regret.unwrap()
+            )),
+            "{text}"
+        );
+        for a in 1..=k as usize {
+            let cell = format!(
+                "{a:>5}  {:>8.4}  {:>8.1}",
+                two_stage_regret(&report, a),
+                1.5 + 2.5 * a as f64
+            );
+            assert!(
+                text.contains(&cell),
+                "no row for α = {a} ({cell:?}):\n{text}"
+            );
+        }
+        assert!(text.contains(&format!("for α = 1..{k} ")), "{text}");
+        // The extra FQE jobs are the comparison's cost, not stage 2's: the gate's saving is
+        // still stated against FQE on all K.
+        assert!(
+            text.contains(
+                "60.0 CPU-s measured (2.50 CPU-s per candidate); the gate saves 45.0 CPU-s (75 %)"
+            ),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn without_stage2_on_every_candidate_the_curve_stops_at_alpha_and_says_why() {
+        let report = sample_report(24, 6);
+        let text = render(&report, Estimator::Fqe);
+        assert!(text.contains("fqe alone on all 24: not run"), "{text}");
+        assert!(text.contains("for α = 1..6 "), "{text}");
+        let cell = format!("{:>5}  {:>8.4}", 6, two_stage_regret_kept(&report, 6));
+        assert!(text.contains(&cell), "{text}");
+    }
+
+    /// [`two_stage_regret`] where only the kept candidates have FQE scores.
+    fn two_stage_regret_kept(report: &StudyReport, alpha: usize) -> f64 {
+        let kept = &report.gate.as_ref().unwrap().kept[..alpha];
+        let fqe = |c: u32| report.candidates[c as usize].scores[&Estimator::Fqe];
+        let pick = kept
+            .iter()
+            .copied()
+            .reduce(|a, b| if fqe(b) > fqe(a) { b } else { a })
+            .unwrap();
+        let best = report
+            .candidates
+            .iter()
+            .filter_map(|c| c.true_value)
+            .fold(f64::MIN, f64::max);
+        best - report.candidates[pick as usize].true_value.unwrap()
     }
 }

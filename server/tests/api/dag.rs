@@ -181,3 +181,31 @@ async fn extra_estimators_run_on_every_candidate_and_the_gate_reuses_them() {
     // FQE score (7k mod 5) among kept {10, 11, 9}: 0, 2, 3 ⇒ 9.
     assert_eq!(st["chosen"]["candidate"], 9);
 }
+
+/// FQE as an extra estimator (the paper's comparison needs it on every candidate) is not
+/// stage 2's cost: stage 2 is what the kept candidates cost, and the saving is stated against
+/// FQE on all K, which the extras measured.
+#[tokio::test]
+async fn stage2_cost_counts_the_kept_only_when_fqe_also_runs_as_an_extra() {
+    let app = TestApp::spawn().await;
+    let train = app.simulate(30, 1).await;
+    let val = app.simulate(30, 2).await;
+    let alpha = 4;
+    let mut spec = grid_study(&train, &val, alpha, "fqe", true);
+    spec["selection"]["extra_estimators"] = serde_json::json!(["fqe"]);
+    let id = create_study(&app, &spec).await;
+    let done = drain(&app, "w").await;
+    assert_eq!(done.iter().filter(|k| *k == "fqe").count(), 12, "{done:?}");
+    let st = study(&app, &id).await;
+    assert_eq!(st["state"], "completed", "{st}");
+    let (s, rep) = app.get(&format!("/v1/studies/{id}/report")).await;
+    assert_eq!(s, StatusCode::OK);
+    let c = &rep["compute"];
+    // Every scripted job reports 1.5 CPU-seconds.
+    assert_eq!(c["cpu_seconds_by_kind"]["fqe"], 18.0, "{c}");
+    assert_eq!(c["stage2_candidates"], alpha);
+    assert_eq!(c["stage2_cpu_seconds"], 1.5 * alpha as f64, "{c}");
+    assert_eq!(c["stage2_mean_cpu_seconds_per_candidate"], 1.5);
+    assert_eq!(c["stage2_all_k_estimated_cpu_seconds"], 18.0);
+    assert_eq!(c["estimated_cpu_seconds_saved"], 18.0 - 1.5 * alpha as f64);
+}

@@ -17,6 +17,8 @@ mod neural;
 mod tabular;
 mod uncertainty;
 
+pub use neural::fqi_run;
+
 /// Runs every job kind on the `ope` kernels.
 #[derive(Debug, Default, Clone)]
 pub struct OpeRunner {

@@ -11,7 +11,7 @@ use ope::neural::{
     am_score, am_values, candidate_behaviour_probs, fit_am, fit_behaviour, fqe, fqe_of, fqi,
     initial_state_values, logged_behaviour_probs, wdr, wdr_stochastic, wdr_terms, wis,
     wis_episode_terms, wis_stochastic, BehaviourModel, EpisodeSlots, FqeConfig, FqeShared,
-    FqiConfig, NetSettings, NeuralError, PolicyRows, Speedups,
+    FqiConfig, FqiRun, NetSettings, NeuralError, PolicyRows, Speedups,
 };
 use ope::nn::{FitConfig, FitReport, Mlp};
 use ope::policy::ActionTable;
@@ -153,7 +153,13 @@ fn prepare(
     hash: &ArtifactHash,
     conv: opesel_protocol::Convention,
 ) -> Result<Prepared, JobError> {
-    let dataset = common::dataset(inputs, hash)?;
+    prepare_dataset(common::dataset(inputs, hash)?, conv)
+}
+
+fn prepare_dataset(
+    dataset: Dataset,
+    conv: opesel_protocol::Convention,
+) -> Result<Prepared, JobError> {
     let convention = convention(conv);
     let tr = ope::sepsis::nn_transitions(&dataset, convention);
     ope::neural::check_transitions(&tr, dataset.n_actions).map_err(invalid("dataset"))?;
@@ -290,6 +296,46 @@ pub(crate) fn train_candidates(
     inputs: &JobInputs,
     cancel: &CancelFlag,
 ) -> Result<JobOutput, JobError> {
+    let dataset = common::dataset(inputs, &spec.dataset)?;
+    let run = fqi_run(spec, dataset, cancel)?;
+    let max = spec.networks.fqi_max_epochs as usize;
+    let stopped = run.epochs.iter().filter(|&&e| e < max).count();
+    tracing::info!(
+        layers = spec.layers,
+        units = spec.units,
+        learning_rate = spec.learning_rate,
+        fits = run.epochs.len(),
+        stopped_early = stopped,
+        epochs = run.epochs.iter().sum::<usize>(),
+        "FQI trained"
+    );
+    let mut artifacts = OutputArtifacts::new();
+    let mut policies = Vec::with_capacity(spec.snapshots.len());
+    for (&k, &candidate) in spec.snapshots.iter().zip(&spec.candidates) {
+        let net = run
+            .snapshots
+            .iter()
+            .find(|(it, _)| *it == k as usize)
+            .map(|(_, net)| net)
+            .ok_or_else(|| JobError::Internal(format!("FQI kept no snapshot {k}")))?;
+        let policy = artifacts.add(net.to_bytes());
+        policies.push(TrainedPolicy { candidate, policy });
+    }
+    Ok(JobOutput {
+        result: JobResult::TrainCandidates { policies },
+        artifacts,
+    })
+}
+
+/// The FQI run of a neural `train_candidates` job on its (decoded) training dataset, with the
+/// epochs every fit ran: what the job trains, for tools and tests that need more than the
+/// kept networks (a fit that ran fewer than `networks.fqi_max_epochs` epochs was ended by
+/// early stopping).
+pub fn fqi_run(
+    spec: &TrainCandidatesSpec,
+    dataset: Dataset,
+    cancel: &CancelFlag,
+) -> Result<FqiRun, JobError> {
     common::check_snapshots(&spec.snapshots, &spec.candidates, spec.iterations)?;
     if spec.layers == 0 || spec.units == 0 {
         return Err(JobError::InvalidInput(
@@ -303,7 +349,7 @@ pub(crate) fn train_candidates(
         )));
     }
     check_networks(&spec.networks)?;
-    let p = prepare(inputs, &spec.dataset, spec.convention)?;
+    let p = prepare_dataset(dataset, spec.convention)?;
     check_size(
         &p,
         &vec![spec.units as usize; spec.layers as usize],
@@ -329,23 +375,7 @@ pub(crate) fn train_candidates(
     cfg.gamma = p.dataset.gamma;
     cfg.n_actions = p.dataset.n_actions;
     cfg.seed = spec.seed;
-    let run = fqi(&p.tr, &cfg).map_err(invalid("FQI"))?;
-    let mut artifacts = OutputArtifacts::new();
-    let mut policies = Vec::with_capacity(spec.snapshots.len());
-    for (&k, &candidate) in spec.snapshots.iter().zip(&spec.candidates) {
-        let net = run
-            .snapshots
-            .iter()
-            .find(|(it, _)| *it == k as usize)
-            .map(|(_, net)| net)
-            .ok_or_else(|| JobError::Internal(format!("FQI kept no snapshot {k}")))?;
-        let policy = artifacts.add(net.to_bytes());
-        policies.push(TrainedPolicy { candidate, policy });
-    }
-    Ok(JobOutput {
-        result: JobResult::TrainCandidates { policies },
-        artifacts,
-    })
+    fqi(&p.tr, &cfg).map_err(invalid("FQI"))
 }
 
 /// `fit_behavior`: the softmax classifier π̂_b.

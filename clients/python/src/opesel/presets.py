@@ -28,10 +28,22 @@ def _episodes(scale: str) -> int:
     return 5_000 if scale == "demo" else 10_000
 
 
+#: Hidden widths of the FQI grid: the demo's are narrower than the paper's.
+DEMO_UNITS = [50, 100, 200, 400]
+PAPER_UNITS = [100, 200, 500, 1000]
+
+
 def _networks(scale: str) -> NetworkSettings:
     if scale == "demo":
-        return NetworkSettings(fqi_max_epochs=2, auxiliary_max_epochs=5, merge_rows=True)
+        return NetworkSettings(
+            fqi_max_epochs=20, auxiliary_max_epochs=5, patience=3, merge_rows=True, warm_start=True
+        )
     return NetworkSettings()
+
+
+def _extra_estimators(scale: str):
+    # The demo runs FQE on every candidate too, so its report shows the paper's comparison.
+    return ["fqe"] if scale == "demo" else []
 
 
 def datasets(scale: str, run: int):
@@ -54,7 +66,7 @@ def spec_on(preset: str, training: str, validation: str, run: int = 0) -> StudyS
     else:
         grid = FqiGrid(
             layers=[1, 2],
-            units=[100, 200, 500, 1000],
+            units=DEMO_UNITS if scale == "demo" else PAPER_UNITS,
             learning_rates=[1e-3, 1e-4],
             iterations=32,
             snapshots=[1, 2, 4, 8, 16, 32],
@@ -66,7 +78,14 @@ def spec_on(preset: str, training: str, validation: str, run: int = 0) -> StudyS
         training_dataset=training,
         validation_dataset=validation,
         candidates=grid,
-        selection=SelectionPlan(stage1="wis", stage2="fqe", alpha=ALPHA, epsilon=0.01, horizon=horizon),
+        selection=SelectionPlan(
+            stage1="wis",
+            stage2="fqe",
+            alpha=ALPHA,
+            epsilon=0.01,
+            horizon=horizon,
+            extra_estimators=_extra_estimators(scale),
+        ),
         ground_truth=True,
         convention="tang-wiens-2021",
         approximator=approximator,
