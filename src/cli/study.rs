@@ -46,8 +46,8 @@ pub enum StudyCommand {
 pub enum Preset {
     /// The paper's sepsis study at its own sizes (neural grid, 10,000 + 10,000 episodes).
     SepsisPaper,
-    /// The same study at the demo's reduced sizes (5,000 + 5,000 episodes, few epochs per
-    /// fit, merged rows).
+    /// The same study shape at the demo's reduced sizes (narrower layers, 5,000 + 5,000
+    /// episodes, warm-started fits on merged rows, FQE on every candidate too).
     SepsisDemo,
     /// The demo's sizes with tabular candidates and estimators.
     SepsisDemoTabular,
