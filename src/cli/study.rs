@@ -35,6 +35,9 @@ pub enum StudyCommand {
     Report(ReportArgs),
     /// Cancel a study: its pending and running jobs are cancelled.
     Cancel(IdArgs),
+    /// Run a failed study's dead and cancelled jobs again (what completed is kept); prints the
+    /// study's new state. The coordinator refuses (409) a study that did not fail.
+    Retry(IdArgs),
     /// List the coordinator's studies, newest first.
     List,
 }
@@ -46,8 +49,8 @@ pub enum StudyCommand {
 pub enum Preset {
     /// The paper's sepsis study at its own sizes (neural grid, 10,000 + 10,000 episodes).
     SepsisPaper,
-    /// The same study at the demo's reduced sizes (5,000 + 5,000 episodes, few epochs per
-    /// fit, merged rows).
+    /// The same study shape at the demo's reduced sizes (narrower layers, 5,000 + 5,000
+    /// episodes, warm-started fits on merged rows, FQE on every candidate too).
     SepsisDemo,
     /// The demo's sizes with tabular candidates and estimators.
     SepsisDemoTabular,
@@ -147,6 +150,15 @@ pub fn run(args: StudyArgs) -> anyhow::Result<ExitCode> {
                     Err(e) => return usage(&e),
                 };
                 let status = client.cancel(id).await?;
+                println!("study {}: {}", status.id, state_name(status.state));
+                Ok(ExitCode::SUCCESS)
+            }
+            StudyCommand::Retry(a) => {
+                let id = match parse_id(&a.id) {
+                    Ok(id) => id,
+                    Err(e) => return usage(&e),
+                };
+                let status = client.retry(id).await?;
                 println!("study {}: {}", status.id, state_name(status.state));
                 Ok(ExitCode::SUCCESS)
             }

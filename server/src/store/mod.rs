@@ -177,6 +177,9 @@ pub trait Store: Send + Sync + 'static {
     fn report_inputs(&self, id: StudyId) -> StoreFuture<'_, Option<ReportInputs>>;
     /// Cancels a study's unfinished jobs; false when there is no such study.
     fn cancel_study(&self, id: StudyId, now: i64) -> StoreFuture<'_, bool>;
+    /// Runs a failed study's dead and cancelled jobs again; `None` when there is no such
+    /// study, else how many jobs were revived.
+    fn retry_study(&self, id: StudyId, now: i64) -> StoreFuture<'_, Option<u64>>;
 
     /// Leases the next claimable job, if any.
     fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Applied<Option<ClaimedJob>>>;
@@ -227,6 +230,17 @@ pub trait Store: Send + Sync + 'static {
     /// Workers holding a lease now or with an attempt finished at or after `since`, most
     /// recently seen first.
     fn workers(&self, since: i64) -> StoreFuture<'_, Vec<WorkerView>>;
+
+    /// Tells the other coordinators sharing this database that jobs may have become
+    /// claimable, so that their long-polling claimers look again. Returns at once; a database
+    /// that one coordinator serves alone has nobody to tell.
+    fn announce_jobs(&self) {}
+
+    /// Wakes `claimers` whenever another coordinator sharing this database announced jobs
+    /// ([`Store::announce_jobs`]), until the store is closed.
+    fn wake_on_announcements(&self, claimers: std::sync::Arc<tokio::sync::Notify>) {
+        let _ = claimers;
+    }
 
     /// Lets queued writes commit, then closes every connection (at shutdown, so the next
     /// start finds a checkpointed file). Later calls fail.
