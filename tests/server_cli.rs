@@ -161,7 +161,7 @@ fn a_second_coordinator_on_the_same_file_refuses_to_start() {
     let db = db.to_str().unwrap();
     let (first, url) = start(db);
     let (code, stdout, stderr) = refused(db, &[]);
-    assert_eq!(code, Some(1), "{stdout} {stderr}");
+    assert_eq!(code, Some(2), "{stdout} {stderr}");
     assert!(!stdout.contains("listening"), "{stdout}");
     assert!(
         stderr.contains("another coordinator is already serving"),
@@ -210,8 +210,44 @@ fn a_damaged_database_is_refused_at_start_with_a_clear_message() {
     }
     std::fs::write(db, &bytes).unwrap();
     let (code, stdout, stderr) = refused(db, &[]);
-    assert_eq!(code, Some(1), "{stdout} {stderr}");
+    assert_eq!(code, Some(2), "{stdout} {stderr}");
     assert!(!stdout.contains("listening"), "{stdout}");
     assert!(stderr.contains("is damaged"), "{stderr}");
     assert!(stderr.contains("--skip-quick-check"), "{stderr}");
+}
+
+#[test]
+fn a_database_with_a_newer_schema_is_refused_with_one_line_and_exit_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("c.db");
+    let db = db.to_str().unwrap();
+    let (child, _) = start(db);
+    stop(child);
+    // What a newer opesel would leave behind: one more applied migration.
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        use sqlx::ConnectOptions;
+        let mut conn = sqlx::sqlite::SqliteConnectOptions::new()
+            .filename(db)
+            .connect()
+            .await
+            .unwrap();
+        sqlx::query(
+            "INSERT INTO _sqlx_migrations
+                 (version, description, installed_on, success, checksum, execution_time)
+             VALUES (99990101000000, 'from a newer opesel', CURRENT_TIMESTAMP, 1, x'00', 0)",
+        )
+        .execute(&mut conn)
+        .await
+        .unwrap();
+    });
+    let (code, stdout, stderr) = refused(db, &[]);
+    assert_eq!(code, Some(2), "{stdout} {stderr}");
+    assert!(!stdout.contains("listening"), "{stdout}");
+    let errors: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error:")).collect();
+    assert_eq!(errors.len(), 1, "{stderr}");
+    assert!(
+        errors[0].contains("has schema version 99990101000000, newer than this opesel"),
+        "{stderr}"
+    );
 }

@@ -172,16 +172,21 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
             .with_context(|| format!("cannot listen on {listen}"))?;
         let addr = listener.local_addr().context("listener address")?;
         // Lock, check and migrate the database before saying so: "listening" means ready.
+        // A database that cannot be opened (SQLite: locked by another coordinator, damaged, a
+        // schema newer than this binary; PostgreSQL: unreachable, credentials refused, newer
+        // schema): one line naming the database (never its password), exit 2.
         let opened = match &db {
             DbUrl::Sqlite(path) => match opesel_server::open_exclusive(path, config).await {
                 Ok(o) => o,
                 Err(e) => {
-                    eprintln!("error: cannot open {}: {e}", path.display());
-                    return Ok(ExitCode::FAILURE);
+                    eprintln!(
+                        "error: cannot open {}: {}",
+                        path.display(),
+                        one_line(&e.to_string())
+                    );
+                    return Ok(ExitCode::from(2));
                 }
             },
-            // Unreachable, credentials refused, a schema newer than this binary: one line
-            // naming the database (never its password), exit 2.
             DbUrl::Postgres(url) => match opesel_server::open_postgres(url, config).await {
                 Ok(o) => o,
                 Err(e) => {

@@ -33,6 +33,7 @@ use crate::workflow::model::Applied;
 
 pub mod codec;
 pub mod postgres;
+pub(crate) mod schema;
 pub mod sqlite;
 
 /// Errors of the store, classified so the API can pick the status code.

@@ -6,6 +6,7 @@
 
 use sqlx::migrate::MigrateError;
 
+use crate::store::schema::version_error_line;
 use crate::store::StoreError;
 
 /// The SQLSTATE of a database error.
@@ -76,23 +77,15 @@ pub(super) fn classify(e: StoreError) -> StoreError {
 pub(super) fn open_error(url: &str, e: StoreError) -> StoreError {
     let line = match &e {
         StoreError::Database(d) => db_line(url, d),
-        StoreError::Migrate(m) => match m {
-            MigrateError::VersionMissing(v) => format!(
-                "the database at {url} has schema version {v}, newer than this opesel knows \
-                 (up to {}): run a newer opesel on it",
-                super::latest_schema_version()
-            ),
-            MigrateError::VersionMismatch(v) => format!(
-                "the database at {url} has another schema version {v} than this opesel's (the \
-                 migration was changed after it was applied)"
-            ),
-            MigrateError::Dirty(v) => format!(
-                "the database at {url} has a partly applied schema version {v}: restore it \
-                 from a backup"
-            ),
-            MigrateError::Execute(d) => db_line(url, d),
-            other => format!("applying the schema to {url}: {other}"),
-        },
+        StoreError::Migrate(m) => {
+            match version_error_line(url, super::latest_schema_version(), m) {
+                Some(line) => line,
+                None => match m {
+                    MigrateError::Execute(d) => db_line(url, d),
+                    other => format!("applying the schema to {url}: {other}"),
+                },
+            }
+        }
         other => format!("{url}: {other}"),
     };
     StoreError::Open(line)

@@ -46,6 +46,7 @@ use opesel_protocol::studies::{StudyList, StudySpec, StudyStatus};
 use opesel_protocol::views::WorkerView;
 use opesel_protocol::{ArtifactHash, JobId, StudyId};
 
+use super::schema::version_error_line;
 use super::{
     ClaimParams, LogStats, NewDataset, ReapStats, Store, StoreError, StoreFuture, StoreResult,
 };
@@ -153,7 +154,15 @@ impl SqliteStore {
         if !settings.skip_quick_check {
             quick_check(&setup, path).await?;
         }
-        MIGRATOR.run(&setup).await?;
+        if let Err(e) = MIGRATOR.run(&setup).await {
+            let latest = MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0);
+            return Err(
+                match version_error_line(&path.display().to_string(), latest, &e) {
+                    Some(line) => StoreError::Open(line),
+                    None => e.into(),
+                },
+            );
+        }
         setup.close().await;
         let writable = match settings.max_db_pages {
             Some(pages) => writable.pragma("max_page_count", pages.to_string()),
