@@ -73,6 +73,20 @@ const AFTER_COMPLETION: &str = "SELECT p.state AS study_state, p.gate_decided,
                            WHERE d2.job_id = j.id AND q.state != 'completed')) r ON true";
 
 /// The rows of [`AFTER_COMPLETION`].
+/// A job made ready, from a row with its `study_id`, `job_key`, `kind` and `candidate`.
+fn ready_job(r: &sqlx::postgres::PgRow, id: i64) -> StoreResult<ReadyJob> {
+    Ok(ReadyJob {
+        id,
+        study_id: r.try_get("study_id")?,
+        key: r.try_get("job_key")?,
+        kind: r
+            .try_get::<String, _>("kind")?
+            .parse()
+            .map_err(crate::store::StoreError::Corrupt)?,
+        candidate: r.try_get::<Option<i64>, _>("candidate")?.map(|c| c as u32),
+    })
+}
+
 fn after_completion_rows(
     rows: &[sqlx::postgres::PgRow],
 ) -> StoreResult<(Vec<ReadyJob>, Option<StudyProgress>)> {
@@ -92,16 +106,7 @@ fn after_completion_rows(
         let Some(id) = r.try_get::<Option<i64>, _>("id")? else {
             continue;
         };
-        ready.push(ReadyJob {
-            id,
-            study_id: r.try_get("study_id")?,
-            key: r.try_get("job_key")?,
-            kind: r
-                .try_get::<String, _>("kind")?
-                .parse()
-                .map_err(crate::store::StoreError::Corrupt)?,
-            candidate: r.try_get::<Option<i64>, _>("candidate")?.map(|c| c as u32),
-        });
+        ready.push(ready_job(r, id)?);
     }
     Ok((ready, progress))
 }
@@ -975,17 +980,8 @@ impl Tx for PgTx<'_> {
         .fetch_all(&mut *self.0)
         .await?;
         let mut ready = Vec::with_capacity(rows.len());
-        for r in rows {
-            ready.push(ReadyJob {
-                id: r.try_get("id")?,
-                study_id: r.try_get("study_id")?,
-                key: r.try_get("job_key")?,
-                kind: r
-                    .try_get::<String, _>("kind")?
-                    .parse()
-                    .map_err(crate::store::StoreError::Corrupt)?,
-                candidate: r.try_get::<Option<i64>, _>("candidate")?.map(|c| c as u32),
-            });
+        for r in &rows {
+            ready.push(ready_job(r, r.try_get("id")?)?);
         }
         Ok(ready)
     }
