@@ -11,7 +11,8 @@
 //! - [`metrics`]: Spearman ρ, regret, regret@n and the selection rules (two-stage, …);
 //! - [`tabular`]: the discrete-state OPE pipeline (tabular FQI, WIS, AM, FQE, WDR);
 //! - [`neural`]: the function-approximation pipeline (neural FQI, WIS, AM, FQE, WDR-FQE);
-//! - [`policy`]: stochastic tabular policy tables;
+//! - [`policy`]: stochastic tabular policy tables, candidate artifacts;
+//! - [`onnx`]: ONNX candidate policies (the evaluator with the `onnx` feature);
 //! - [`uncertainty`]: the paired episode bootstrap, weight diagnostics, P(best) and rank intervals.
 
 pub mod dataset;
@@ -19,6 +20,7 @@ mod linalg;
 pub mod metrics;
 pub mod neural;
 pub mod nn;
+pub mod onnx;
 pub mod policy;
 pub mod sepsis;
 pub mod tabular;

@@ -369,6 +369,10 @@ pub enum CandidateArtifact {
     Neural(crate::nn::Mlp),
     /// Action probabilities on every step of the evaluation dataset (used as given).
     Table(ActionTable),
+    /// An ONNX model over state features: greedy (Q-values, an action) or stochastic
+    /// (logits, probabilities), evaluated on any state.
+    #[cfg(feature = "onnx")]
+    Onnx(std::sync::Arc<crate::onnx::OnnxPolicy>),
 }
 
 /// The problem a candidate must fit: the evaluation dataset's facts.
@@ -386,7 +390,8 @@ pub struct ProblemShape {
 }
 
 impl CandidateArtifact {
-    /// Reads a candidate — an [`ActionTable`] in any study, else the tabular
+    /// Reads a candidate — an [`ActionTable`] or an ONNX model (feature `onnx`) in any study,
+    /// else the tabular
     /// (`tabular = true`, [`TabularGreedyPolicy`] JSON) or neural (`ope::nn` bytes) format —
     /// and checks it fits `problem`; the error says what is
     /// wrong in words a user can act on. The one rule the coordinator applies at study
@@ -398,6 +403,9 @@ impl CandidateArtifact {
             n_states,
             n_steps,
         } = problem;
+        if crate::onnx::is_onnx(bytes) {
+            return Self::decode_onnx(bytes, feature_dim, n_actions);
+        }
         if let Some(table) = ActionTable::decode(bytes) {
             let table = table?;
             if table.n_actions != n_actions {
@@ -464,6 +472,23 @@ impl CandidateArtifact {
             }
             Ok(CandidateArtifact::Neural(net))
         }
+    }
+}
+
+impl CandidateArtifact {
+    #[cfg(feature = "onnx")]
+    fn decode_onnx(bytes: &[u8], feature_dim: usize, n_actions: usize) -> Result<Self, String> {
+        let policy = crate::onnx::OnnxPolicy::from_artifact(bytes)
+            .map_err(|e| format!("not a usable ONNX policy: {e}"))?;
+        policy
+            .check_shape(feature_dim, n_actions)
+            .map_err(|e| e.to_string())?;
+        Ok(CandidateArtifact::Onnx(std::sync::Arc::new(policy)))
+    }
+
+    #[cfg(not(feature = "onnx"))]
+    fn decode_onnx(_: &[u8], _: usize, _: usize) -> Result<Self, String> {
+        Err("this build of opesel reads no ONNX models (the `ope` crate's `onnx` feature)".into())
     }
 }
 

@@ -677,8 +677,10 @@ impl Coordinator {
 
     /// Decodes every uploaded candidate and checks it fits the validation dataset, so that a
     /// policy no worker could run is refused now (422 naming `candidates.policies[i].policy`,
-    /// the policy and the problem) instead of failing a job later. Missing datasets and
-    /// artifacts are left to the store, which names them.
+    /// the policy and the problem) instead of failing a job later. An ONNX model is loaded and
+    /// run on every state of the dataset (its input width, output width or action range, and
+    /// finite outputs checked, on a blocking thread). Missing datasets and artifacts are left
+    /// to the store, which names them.
     async fn check_uploaded_policies(&self, spec: &StudySpec) -> StoreResult<()> {
         let CandidateSource::Uploaded { policies } = &spec.candidates else {
             return Ok(());
@@ -699,6 +701,8 @@ impl Coordinator {
         let sel = &spec.selection;
         let uses_am = sel.stage1 == Stage1::Am || sel.extra_estimators.contains(&Estimator::Am);
         let tabular = spec.approximator == Approximator::Tabular;
+        // ONNX candidates are run on every state of the validation dataset, read once.
+        let mut states: Option<Arc<ope::dataset::Dataset>> = None;
         for (i, p) in policies.iter().enumerate() {
             let Some(bytes) = self.store.get_artifact(p.policy.clone()).await? else {
                 continue;
@@ -712,6 +716,50 @@ impl Coordinator {
                     ),
                 )
             };
+            if ope::onnx::is_onnx(&bytes) {
+                if tabular {
+                    return Err(refuse(
+                        "ONNX models are scored by the neural estimators (approximator: neural)"
+                            .into(),
+                    ));
+                }
+                let data = match &states {
+                    Some(d) => d.clone(),
+                    None => {
+                        let Some(raw) = self
+                            .store
+                            .get_artifact(spec.validation_dataset.clone())
+                            .await?
+                        else {
+                            return Ok(());
+                        };
+                        let data = tokio::task::spawn_blocking(move || {
+                            ope::dataset::Dataset::from_json_slice(&raw).map(Arc::new)
+                        })
+                        .await
+                        .map_err(|e| StoreError::Corrupt(format!("dataset read failed: {e}")))?
+                        .map_err(|e| StoreError::Corrupt(format!("stored dataset: {e}")))?;
+                        states = Some(data.clone());
+                        data
+                    }
+                };
+                let native = spec.convention == Convention::Native;
+                let checked = tokio::task::spawn_blocking(move || {
+                    let model = ope::onnx::OnnxPolicy::from_artifact(&bytes)
+                        .map_err(|e| format!("not a usable ONNX policy: {e}"))?;
+                    if model.is_stochastic() && !native {
+                        return Err(format!(
+                            "a stochastic ONNX policy (`{}` output) needs the native convention",
+                            model.output().name()
+                        ));
+                    }
+                    model.check_on(&data).map_err(|e| e.to_string())
+                })
+                .await
+                .map_err(|e| StoreError::Corrupt(format!("ONNX policy check failed: {e}")))?;
+                checked.map_err(refuse)?;
+                continue;
+            }
             match CandidateArtifact::decode(tabular, &bytes, problem) {
                 Err(problem) => return Err(refuse(problem)),
                 Ok(CandidateArtifact::Table(_)) => {

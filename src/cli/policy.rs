@@ -1,8 +1,9 @@
 //! `opesel policy upload`: a candidate policy trained elsewhere, checked before it is sent.
 //!
 //! The file is decoded in the declared format and, with `--dataset`, checked against that
-//! dataset's features and actions, so a policy that no worker could run is refused here with
-//! the file and the problem named, not discovered by a job. The bytes are then stored with
+//! dataset's features and actions (an ONNX model is run on every state of it), so a policy
+//! that no worker could run is refused here with the file and the problem named, not
+//! discovered by a job. The bytes are then stored with
 //! `PUT /v1/artifacts/{sha256}` and the hash printed: that is the `policy` of an `uploaded`
 //! candidate in a study spec.
 
@@ -12,6 +13,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use ope::dataset::Dataset;
+use ope::onnx::{OnnxOutput, OnnxPolicy};
 use ope::policy::ActionTable;
 use opesel_protocol::ArtifactHash;
 
@@ -41,6 +43,33 @@ pub enum PolicyFormat {
     /// states` lists: CSV with columns p0..p{A-1} (and optional episode, step columns, which
     /// are checked) or `.npy` (n_rows × n_actions, f32 or f64). Needs `--dataset`.
     ActionTable,
+    /// An ONNX model from float32 features (batch, d) to what `--output` says (a d3rlpy
+    /// `save_policy("policy.onnx")` export is `--output action`). Stored with that declaration.
+    Onnx,
+}
+
+/// What an ONNX model's output is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum OnnxOutputArg {
+    /// Q-values (batch, n_actions): the greedy action is the policy.
+    Q,
+    /// Logits (batch, n_actions): the policy is their softmax (stochastic).
+    Logits,
+    /// Probabilities (batch, n_actions), rows summing to 1 (stochastic).
+    Probs,
+    /// The action taken, (batch,) or (batch, 1), an integer in 0..n_actions.
+    Action,
+}
+
+impl From<OnnxOutputArg> for OnnxOutput {
+    fn from(a: OnnxOutputArg) -> Self {
+        match a {
+            OnnxOutputArg::Q => OnnxOutput::Q,
+            OnnxOutputArg::Logits => OnnxOutput::Logits,
+            OnnxOutputArg::Probs => OnnxOutput::Probs,
+            OnnxOutputArg::Action => OnnxOutput::Action,
+        }
+    }
 }
 
 /// Arguments of `opesel policy upload`.
@@ -51,7 +80,11 @@ pub struct UploadArgs {
     /// Its format.
     #[arg(long, value_enum)]
     pub format: PolicyFormat,
-    /// A stored dataset the policy must fit (feature count and action count).
+    /// With `--format onnx`: what the model's output is (required).
+    #[arg(long, value_enum)]
+    pub output: Option<OnnxOutputArg>,
+    /// A stored dataset the policy must fit (feature count and action count; an ONNX model is
+    /// also run on every state of it).
     #[arg(long)]
     pub dataset: Option<String>,
     /// The candidate's label; prints the spec entry `{"name": …, "policy": …}` on stderr.
@@ -73,10 +106,12 @@ fn usage(message: &str) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::from(2))
 }
 
-/// Inputs and outputs of a decoded policy (features 0 for an action table).
+/// Inputs and outputs of a decoded policy (features 0 for an action table; for an ONNX model
+/// `actions` is its output width, 1 for an action).
 struct PolicyShape {
     features: usize,
     actions: usize,
+    onnx: Option<OnnxOutput>,
 }
 
 fn decode(format: PolicyFormat, bytes: &[u8]) -> Result<PolicyShape, String> {
@@ -87,9 +122,11 @@ fn decode(format: PolicyFormat, bytes: &[u8]) -> Result<PolicyShape, String> {
             Ok(PolicyShape {
                 features: net.shape().inputs,
                 actions: net.shape().outputs,
+                onnx: None,
             })
         }
         PolicyFormat::ActionTable => Err("an action table is read with its dataset".into()),
+        PolicyFormat::Onnx => Err("an ONNX model is read with its output".into()),
     }
 }
 
@@ -255,31 +292,67 @@ fn upload(args: UploadArgs) -> anyhow::Result<ExitCode> {
     if args.format == PolicyFormat::ActionTable && dataset.is_none() {
         return usage("an action table needs --dataset: its rows are that dataset's steps");
     }
+    let onnx_output =
+        match (args.format, args.output) {
+            (PolicyFormat::Onnx, Some(o)) => Some(OnnxOutput::from(o)),
+            (PolicyFormat::Onnx, None) => return usage(
+                "an ONNX model needs --output q|logits|probs|action (a d3rlpy save_policy export \
+                 is `action`)",
+            ),
+            (_, Some(_)) => return usage("--output is for --format onnx"),
+            (_, None) => None,
+        };
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .context("cannot start the async runtime")?;
-    let (bytes, shape) = match (&dataset, args.format) {
-        (Some(id), PolicyFormat::ActionTable) => {
-            let data = runtime.block_on(async {
-                let raw = client.artifact(id).await?;
-                Dataset::from_json_slice(&raw).map_err(|e| anyhow::anyhow!("dataset {id}: {e}"))
-            })?;
-            let table = action_table(&args.file, &bytes, &data)
-                .map_err(|m| anyhow::anyhow!("{file}: {m}"))?;
+    let (bytes, shape) = match (&dataset, onnx_output) {
+        (_, Some(output)) => {
+            let model = OnnxPolicy::from_model(&bytes, output)
+                .map_err(|e| anyhow::anyhow!("{file}: not a usable ONNX policy: {e}"))?;
+            if let Some(id) = &dataset {
+                let data = runtime.block_on(async {
+                    let raw = client.artifact(id).await?;
+                    Dataset::from_json_slice(&raw).map_err(|e| anyhow::anyhow!("dataset {id}: {e}"))
+                })?;
+                model
+                    .check_on(&data)
+                    .map_err(|e| anyhow::anyhow!("{file}: does not fit dataset {id}: {e}"))?;
+            }
             let shape = PolicyShape {
-                features: 0,
-                actions: table.n_actions,
+                features: model.inputs(),
+                actions: model.width(),
+                onnx: Some(output),
             };
-            (table.to_bytes(), shape)
+            (ope::onnx::artifact(output, &bytes), shape)
         }
-        _ => {
-            let shape = decode(args.format, &bytes).map_err(|m| anyhow::anyhow!("{file}: {m}"))?;
-            (bytes, shape)
-        }
+        _ => match (&dataset, args.format) {
+            (Some(id), PolicyFormat::ActionTable) => {
+                let data = runtime.block_on(async {
+                    let raw = client.artifact(id).await?;
+                    Dataset::from_json_slice(&raw).map_err(|e| anyhow::anyhow!("dataset {id}: {e}"))
+                })?;
+                let table = action_table(&args.file, &bytes, &data)
+                    .map_err(|m| anyhow::anyhow!("{file}: {m}"))?;
+                let shape = PolicyShape {
+                    features: 0,
+                    actions: table.n_actions,
+                    onnx: None,
+                };
+                (table.to_bytes(), shape)
+            }
+            _ => {
+                let shape =
+                    decode(args.format, &bytes).map_err(|m| anyhow::anyhow!("{file}: {m}"))?;
+                (bytes, shape)
+            }
+        },
     };
     let info = runtime.block_on(async {
-        if let Some(id) = dataset.as_ref().filter(|_| shape.features > 0) {
+        if let Some(id) = dataset
+            .as_ref()
+            .filter(|_| shape.features > 0 && shape.onnx.is_none())
+        {
             let d = client.dataset(id).await?;
             if shape.features != d.feature_dim as usize || shape.actions != d.n_actions as usize {
                 anyhow::bail!(
@@ -299,6 +372,27 @@ fn upload(args: UploadArgs) -> anyhow::Result<ExitCode> {
         Some(name) => eprintln!(
             "{}",
             serde_json::json!({"name": name, "policy": info.sha256})
+        ),
+        None if shape.onnx.is_some() => eprintln!(
+            "ONNX policy {}: {} features → {} ({}), {} bytes{}",
+            info.sha256,
+            shape.features,
+            match shape.onnx {
+                Some(OnnxOutput::Action) => "an action".to_owned(),
+                Some(o) => format!("{} {}", shape.actions, o.name()),
+                None => String::new(),
+            },
+            if shape.onnx.is_some_and(OnnxOutput::is_stochastic) {
+                "stochastic"
+            } else {
+                "greedy"
+            },
+            info.bytes,
+            if info.created {
+                ""
+            } else {
+                " (already stored)"
+            }
         ),
         None if shape.features == 0 => eprintln!(
             "action table {}: {} actions, {} bytes{}",

@@ -10,6 +10,9 @@
 //!   and one output per action; the policy is the greedy action `argmax_a Q(x, a)` (first
 //!   maximum on ties, as everywhere in `ope`).
 //!
+//! In any study, a candidate may also be an action table (`ope::policy::ActionTable`) or an
+//! ONNX model (`ope::onnx`), which the neural estimators score.
+//!
 //! Auxiliary models (fitted once per dataset and shared by every candidate):
 //!
 //! - tabular: JSON [`TabularBehaviorArtifact`] (π̂_b), [`TabularAmArtifact`] (P̂, R̂, μ̂0) and
@@ -20,7 +23,10 @@
 //! Decoding failures are invalid input: the bytes have the right hash, so they are exactly
 //! what the spec named, and no retry can change them.
 
+use std::sync::Arc;
+
 use ope::nn::Mlp;
+use ope::onnx::OnnxPolicy;
 use ope::policy::{ActionTable, CandidateArtifact, ProblemShape, TabularPolicy};
 use ope::tabular::am::ApproximateModel;
 use ope::tabular::TabularModel;
@@ -40,6 +46,8 @@ pub enum Policy {
     Neural(Mlp),
     /// Action probabilities on every step of the evaluation dataset.
     Table(ActionTable),
+    /// An ONNX model over state features (greedy or stochastic).
+    Onnx(Arc<OnnxPolicy>),
 }
 
 impl Policy {
@@ -87,6 +95,7 @@ impl Policy {
             Ok(CandidateArtifact::Tabular(table)) => Ok(Policy::Tabular(table)),
             Ok(CandidateArtifact::Neural(net)) => Ok(Policy::Neural(net)),
             Ok(CandidateArtifact::Table(table)) => Ok(Policy::Table(table)),
+            Ok(CandidateArtifact::Onnx(model)) => Ok(Policy::Onnx(model)),
             Err(message) => Err(JobError::InvalidInput(message)),
         }
     }
@@ -131,6 +140,9 @@ impl Policy {
                 }
                 Ok(ope::neural::greedy_actions(&net.predict(features), outputs))
             }
+            Policy::Onnx(model) => model
+                .greedy_actions(features, u32::MAX as usize)
+                .map_err(|e| JobError::InvalidInput(format!("ONNX policy: {e}"))),
             Policy::Table(_) => Err(JobError::InvalidInput(
                 "an action table gives probabilities on its dataset's steps only, not on \
                  other states"

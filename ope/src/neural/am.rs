@@ -128,20 +128,50 @@ pub fn am_values(
     horizon: usize,
     gamma: f64,
 ) -> Vec<f64> {
-    let d = models.dynamics.shape().inputs;
     let a = policy.shape().outputs;
+    let m = x_init.len() / models.dynamics.shape().inputs.max(1);
+    am_values_with(models, x_init, horizon, gamma, |x| {
+        Ok(greedy_actions(&policy.predict(x), a))
+    })
+    // Only a network with more actions than the models can fail here: its values are
+    // undefined (NaN), which callers refuse as a non-finite estimate.
+    .unwrap_or_else(|_| vec![f64::NAN; m])
+}
+
+/// [`am_values`] for any policy, given by the actions `act(x)` it takes in each row of the
+/// batch of states `x` (`m × d`): an ONNX model's greedy action, or one drawn from a
+/// stochastic policy ([`am_values_sampled`]). The error is `act`'s, or says which row got an
+/// action outside the models' actions.
+pub fn am_values_with(
+    models: &AmModels,
+    x_init: &[f32],
+    horizon: usize,
+    gamma: f64,
+    mut act: impl FnMut(&[f32]) -> Result<Vec<u32>, String>,
+) -> Result<Vec<f64>, String> {
+    let d = models.dynamics.shape().inputs;
     let m = x_init.len() / d.max(1);
     if m == 0 {
-        return Vec::new();
+        return Ok(Vec::new());
     }
     let mut x = x_init.to_vec();
     let mut total = vec![0.0f64; m];
     let mut alive = vec![1.0f64; m];
     let mut disc = 1.0;
     let dyn_width = models.dynamics.shape().outputs;
+    let n_actions = dyn_width / d.max(1);
     let rew_width = models.reward.shape().outputs;
     for _ in 0..horizon {
-        let acts = greedy_actions(&policy.predict(&x), a);
+        let acts = act(&x)?;
+        if acts.len() != m {
+            return Err(format!("{} actions for {m} states", acts.len()));
+        }
+        if let Some(j) = acts.iter().position(|&a| a as usize >= n_actions) {
+            return Err(format!(
+                "action {} in rollout {j} is not one of the {n_actions} actions",
+                acts[j]
+            ));
+        }
         let delta = models.dynamics.predict(&x);
         if models.convention == Convention::Native {
             let out = models.reward.predict(&x);
@@ -167,5 +197,126 @@ pub fn am_values(
         }
         disc *= gamma;
     }
-    total
+    Ok(total)
+}
+
+/// Rollouts per initial state of AM on a stochastic policy ([`am_values_sampled`]).
+pub const AM_SAMPLED_ROLLOUTS: usize = 16;
+
+/// AM's value of each initial state for a stochastic policy: `rollouts` rollouts from each,
+/// every step's action drawn from `π(· | x_t)` (`probs(x)`: `m × n_actions`, row-major) by a
+/// generator seeded with `seed`, averaged. The fitted model is deterministic, so this is a
+/// Monte Carlo estimate of the model's value of the policy (its error shrinks as
+/// `1/√rollouts` per initial state); the same seed gives the same numbers.
+pub fn am_values_sampled(
+    models: &AmModels,
+    x_init: &[f32],
+    horizon: usize,
+    gamma: f64,
+    rollouts: usize,
+    seed: u64,
+    mut probs: impl FnMut(&[f32]) -> Result<Vec<f64>, String>,
+) -> Result<Vec<f64>, String> {
+    let d = models.dynamics.shape().inputs.max(1);
+    let k = rollouts.max(1);
+    let m = x_init.len() / d;
+    let mut starts = Vec::with_capacity(x_init.len() * k);
+    for row in x_init.chunks_exact(d) {
+        for _ in 0..k {
+            starts.extend_from_slice(row);
+        }
+    }
+    let mut rng = crate::nn::rng::Rng::new(seed);
+    let values = am_values_with(models, &starts, horizon, gamma, |x| {
+        let p = probs(x)?;
+        let rows = x.len() / d;
+        if rows == 0 || !p.len().is_multiple_of(rows) {
+            return Err(format!("{} probabilities for {rows} states", p.len()));
+        }
+        let n_actions = p.len() / rows;
+        Ok(p.chunks_exact(n_actions)
+            .map(|row| sample(row, rng.next_f64()))
+            .collect())
+    })?;
+    Ok((0..m)
+        .map(|i| values[i * k..(i + 1) * k].iter().sum::<f64>() / k as f64)
+        .collect())
+}
+
+/// The action whose cumulative probability first exceeds `u ∈ [0, 1)` (the last action with
+/// a positive probability when rounding leaves `u` above the total).
+fn sample(row: &[f64], u: f64) -> u32 {
+    let mut acc = 0.0;
+    let mut last = 0;
+    for (a, &p) in row.iter().enumerate() {
+        if p > 0.0 {
+            acc += p;
+            last = a;
+            if u < acc {
+                return a as u32;
+            }
+        }
+    }
+    last as u32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn models(d: usize, a: usize) -> AmModels {
+        AmModels {
+            dynamics: Mlp::glorot(MlpShape::new(d, &[6], a * d), 1),
+            reward: Mlp::glorot(MlpShape::new(d, &[6], 2 * a), 2),
+            convention: Convention::Native,
+        }
+    }
+
+    #[test]
+    fn sampling_a_deterministic_policy_gives_its_greedy_rollouts() {
+        let (d, a) = (3, 4);
+        let m = models(d, a);
+        let q = Mlp::glorot(MlpShape::new(d, &[5], a), 3);
+        let x_init: Vec<f32> = (0..5 * d).map(|i| (i % 7) as f32 / 7.0).collect();
+        let greedy = am_values(&m, &q, &x_init, 4, 0.9);
+        let one_hot = |x: &[f32]| {
+            let acts = greedy_actions(&q.predict(x), a);
+            let mut p = vec![0.0; acts.len() * a];
+            for (j, &k) in acts.iter().enumerate() {
+                p[j * a + k as usize] = 1.0;
+            }
+            Ok(p)
+        };
+        let sampled = am_values_sampled(&m, &x_init, 4, 0.9, 8, 5, one_hot).unwrap();
+        assert_eq!(greedy, sampled);
+        // An action outside the models' is an error naming it, not a panic.
+        let e = am_values_with(&m, &x_init, 2, 0.9, |x| Ok(vec![a as u32; x.len() / d]));
+        assert!(e.unwrap_err().contains("action 4 in rollout 0"));
+    }
+
+    #[test]
+    fn sampled_rollouts_average_the_policy_and_repeat_with_the_seed() {
+        let (d, a) = (2, 2);
+        let m = models(d, a);
+        let x_init = vec![0.5f32; 3 * d];
+        let fixed =
+            |k: u32| am_values_with(&m, &x_init, 1, 0.9, |x| Ok(vec![k; x.len() / d])).unwrap()[0];
+        let (v0, v1) = (fixed(0), fixed(1));
+        assert_ne!(v0, v1);
+        let half = |x: &[f32]| Ok(vec![0.5; x.len() / d * a]);
+        let s = am_values_sampled(&m, &x_init, 1, 0.9, 4000, 9, half).unwrap();
+        // One step: the mean over 4000 fair draws of the two actions' values.
+        let mid = 0.5 * (v0 + v1);
+        assert!(
+            (s[0] - mid).abs() < 0.05 * (v0 - v1).abs(),
+            "{s:?} vs {mid}"
+        );
+        assert_eq!(
+            s,
+            am_values_sampled(&m, &x_init, 1, 0.9, 4000, 9, half).unwrap()
+        );
+        assert_eq!(sample(&[0.0, 0.3, 0.7], 0.0), 1);
+        assert_eq!(sample(&[0.0, 0.3, 0.7], 0.31), 2);
+        assert_eq!(sample(&[0.5, 0.5, 0.0], 0.999_999_999), 1);
+    }
 }

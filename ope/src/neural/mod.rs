@@ -30,7 +30,9 @@ mod rows;
 mod truth;
 mod wis;
 
-pub use am::{am_score, am_values, fit_am, AmModels};
+pub use am::{
+    am_score, am_values, am_values_sampled, am_values_with, fit_am, AmModels, AM_SAMPLED_ROLLOUTS,
+};
 pub use fqe::{
     fqe, fqe_of, initial_state_values, rms_tde, state_value_score, wdr, wdr_stochastic, wdr_terms,
     FqeConfig, FqeResult, FqeShared, PolicyRows,

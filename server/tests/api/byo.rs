@@ -291,3 +291,137 @@ async fn a_behaviour_table_is_checked_like_logged_propensities() {
         other => panic!("expected fit_behavior first, got {other:?}"),
     }
 }
+
+/// A committed ONNX fixture (`tools/make_onnx_fixtures.py`: sepsis's 21 features, 8 actions).
+fn onnx_fixture(name: &str) -> Vec<u8> {
+    let path = format!(
+        "{}/../ope/tests/fixtures/onnx/{name}",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    std::fs::read(&path).unwrap_or_else(|e| panic!("{path}: {e}"))
+}
+
+#[tokio::test]
+async fn onnx_candidates_are_loaded_and_run_on_the_dataset_at_study_creation() {
+    use ope::onnx::{artifact, OnnxOutput};
+    let app = TestApp::spawn().await;
+    let val = app.simulate(5, 2).await;
+    let spec = |policy: &str, stage1: &str| {
+        json!({
+            "training_dataset": val,
+            "validation_dataset": val,
+            "candidates": {"type": "uploaded", "policies": [
+                {"name": "fits", "policy": policy},
+            ]},
+            "selection": {"stage1": stage1, "stage2": "fqe", "alpha": 1},
+        })
+    };
+    let q = onnx_fixture("q.onnx");
+    let fits = app.put_artifact(&artifact(OnnxOutput::Q, &q)).await;
+    let mut refused = Vec::new();
+    for (name, bytes, problem) in [
+        (
+            "undeclared",
+            q.clone(),
+            "with a float output could give Q-values, logits or probabilities",
+        ),
+        (
+            "garbage",
+            b"\x08\x07garbage that is not a model".to_vec(),
+            "not a usable ONNX policy: not an ONNX model",
+        ),
+        (
+            "truncated",
+            artifact(OnnxOutput::Q, &q[..q.len() / 2]),
+            "not a usable ONNX policy",
+        ),
+        (
+            "action-as-q",
+            artifact(OnnxOutput::Q, &onnx_fixture("action.onnx")),
+            "an integer output is `--output action`",
+        ),
+        (
+            "nonfinite",
+            artifact(OnnxOutput::Q, &onnx_fixture("nonfinite.onnx")),
+            "on the state of episodes[0].steps[0]: Q-value 0 is",
+        ),
+        (
+            "logits-as-probs",
+            artifact(OnnxOutput::Probs, &onnx_fixture("logits.onnx")),
+            "on the state of episodes[0].steps[0]:",
+        ),
+    ] {
+        let h = app.put_artifact(&bytes).await;
+        let mut bad = spec(fits.as_str(), "wis");
+        bad["candidates"]["policies"] = json!([
+            {"name": "fits", "policy": fits},
+            {"name": name, "policy": h},
+        ]);
+        let (s, v) = app.post("/v1/studies", &bad).await;
+        assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{name}: {v}");
+        assert_eq!(v["error"]["field"], "candidates.policies[1].policy", "{v}");
+        let message = v["error"]["message"].as_str().unwrap();
+        assert!(
+            message.contains(name) && message.contains(problem),
+            "{name}: {message}"
+        );
+        refused.push(h);
+    }
+    // A model of the wrong width for a 2-feature dataset; a tabular study; a stochastic
+    // model under the reference convention.
+    let (s, v) = app
+        .send(Method::POST, "/v1/datasets", Some(logged_dataset(0.5)))
+        .await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    let narrow = v["id"].as_str().unwrap().to_owned();
+    let mut wrong = spec(fits.as_str(), "wis");
+    wrong["validation_dataset"] = json!(narrow);
+    wrong["training_dataset"] = json!(narrow);
+    let (s, v) = app.post("/v1/studies", &wrong).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("takes 21 features, the data has 2"),
+        "{v}"
+    );
+    let mut tabular = spec(fits.as_str(), "wis");
+    tabular["approximator"] = json!("tabular");
+    let (s, v) = app.post("/v1/studies", &tabular).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("approximator: neural"),
+        "{v}"
+    );
+    let logits = app
+        .put_artifact(&artifact(OnnxOutput::Logits, &onnx_fixture("logits.onnx")))
+        .await;
+    let mut reference = spec(logits.as_str(), "wis");
+    reference["convention"] = json!("tang-wiens-2021");
+    let (s, v) = app.post("/v1/studies", &reference).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("native convention"),
+        "{v}"
+    );
+    // Nothing was stored by the refusals.
+    let (_, list) = app.get("/v1/studies").await;
+    assert_eq!(list["studies"].as_array().unwrap().len(), 0, "{list}");
+    // Every usable form makes a study, AM included: the declared Q network, the bare d3rlpy
+    // export, a stochastic model.
+    create_study(&app, &spec(fits.as_str(), "wis")).await;
+    let d3rlpy = app.put_artifact(&onnx_fixture("action.onnx")).await;
+    create_study(&app, &spec(d3rlpy.as_str(), "am")).await;
+    create_study(&app, &spec(logits.as_str(), "am")).await;
+    let probs = app
+        .put_artifact(&artifact(OnnxOutput::Probs, &onnx_fixture("probs.onnx")))
+        .await;
+    create_study(&app, &spec(probs.as_str(), "wis")).await;
+}

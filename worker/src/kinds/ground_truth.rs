@@ -1,14 +1,16 @@
 //! `ground_truth`: the exact value of each candidate in the sepsis MDP.
 //!
-//! A candidate is a greedy policy; its action in each of the MDP's 1442 states is read off the
-//! policy (by state index for tabular policies, from the state's features for neural ones),
-//! and `J(π) = μ0 · V^π` is solved exactly with the validation dataset's γ.
+//! A candidate's action in each of the MDP's 1442 states is read off the policy (by state
+//! index for tabular policies, from the state's features for neural ones; an ONNX policy's
+//! distribution, greedy or stochastic, from the features too), and `J(π) = μ0 · V^π` is solved
+//! exactly with the validation dataset's γ.
 
 use ope::policy::TabularPolicy;
 use ope::sepsis::{self, SepsisMdp, FEATURE_DIM, N_ACTIONS, N_STATES};
 use opesel_protocol::jobs::{CandidateScore, GroundTruthSpec, JobResult};
 
 use super::common;
+use crate::artifacts::Policy;
 use crate::runner::{JobInputs, JobOutput, OutputArtifacts};
 use crate::{CancelFlag, JobError};
 
@@ -39,10 +41,28 @@ pub(crate) fn run(
     for candidate in &spec.candidates {
         cancel.check()?;
         let policy = common::policy(inputs, candidate, spec.approximator, &data)?;
-        let actions = policy.greedy_actions(&states, &features, N_STATES)?;
-        let table = TabularPolicy::from_greedy_actions(&actions, N_ACTIONS).map_err(|e| {
-            JobError::InvalidInput(format!("candidate {}: {e}", candidate.candidate))
-        })?;
+        let bad =
+            |e: String| JobError::InvalidInput(format!("candidate {}: {e}", candidate.candidate));
+        let table = match &policy {
+            // An ONNX policy, greedy or stochastic, as its distribution on every state.
+            Policy::Onnx(model) => {
+                let mut probs = model
+                    .probs(&features, N_ACTIONS)
+                    .map_err(|e| bad(format!("ONNX policy: {e}")))?;
+                // Probabilities summing to 1 within 1e-6, renormalised for the exact solve.
+                for row in probs.chunks_exact_mut(N_ACTIONS) {
+                    let sum: f64 = row.iter().sum();
+                    row.iter_mut().for_each(|p| *p /= sum);
+                }
+                TabularPolicy::from_table(N_STATES, N_ACTIONS, probs)
+                    .map_err(|e| bad(e.to_string()))?
+            }
+            _ => {
+                let actions = policy.greedy_actions(&states, &features, N_STATES)?;
+                TabularPolicy::from_greedy_actions(&actions, N_ACTIONS)
+                    .map_err(|e| bad(e.to_string()))?
+            }
+        };
         let value = mdp.evaluate(&table, data.gamma).map_err(|e| {
             JobError::InvalidInput(format!("candidate {}: {e}", candidate.candidate))
         })?;

@@ -7,13 +7,17 @@
 //! as the reference reset its seed before building each network.
 
 use ope::dataset::{Convention, Dataset, DistinctRows, Transitions};
+use std::sync::Arc;
+
 use ope::neural::{
-    am_score, am_values, candidate_behaviour_probs, fit_am, fit_behaviour, fqe, fqe_of, fqi,
-    initial_state_values, logged_behaviour_probs, wdr, wdr_stochastic, wdr_terms, wis,
-    wis_episode_terms, wis_stochastic, BehaviourModel, EpisodeSlots, FqeConfig, FqeShared,
-    FqiConfig, FqiRun, NetSettings, NeuralError, PolicyRows, Speedups,
+    am_values, am_values_sampled, am_values_with, candidate_behaviour_probs, fit_am, fit_behaviour,
+    fqe, fqe_of, fqi, initial_state_values, logged_behaviour_probs, wdr, wdr_stochastic, wdr_terms,
+    wis, wis_episode_terms, wis_stochastic, AmModels, BehaviourModel, EpisodeSlots, FqeConfig,
+    FqeShared, FqiConfig, FqiRun, NetSettings, NeuralError, PolicyRows, Speedups,
+    AM_SAMPLED_ROLLOUTS,
 };
 use ope::nn::{FitConfig, FitReport, Mlp};
+use ope::onnx::OnnxPolicy;
 use ope::policy::ActionTable;
 use opesel_protocol::jobs::{
     AmSpec, CandidatePolicy, CandidateScore, FitModelSpec, FqeSpec, JobResult, TrainCandidatesSpec,
@@ -170,11 +174,70 @@ fn prepare_dataset(
     })
 }
 
-/// A neural study's candidate: a Q network (its greedy policy, ε-softened in the ratios) or
-/// an action table (used as given).
+/// A neural study's candidate: greedy (a Q network, or an ONNX model giving Q-values or an
+/// action), ε-softened in the ratios and bootstrapped; or stochastic (an action table, or an
+/// ONNX model giving logits or probabilities), its `π(a|x)` used as given.
 enum Candidate {
-    Greedy(Mlp),
+    Greedy(Greedy),
+    Stochastic(Stochastic),
+}
+
+/// A deterministic candidate over state features.
+enum Greedy {
+    Net(Mlp),
+    Onnx(Arc<OnnxPolicy>),
+}
+
+/// A stochastic candidate.
+enum Stochastic {
+    /// Probabilities on the dataset's steps only.
     Table(ActionTable),
+    /// Probabilities on any state.
+    Onnx(Arc<OnnxPolicy>),
+}
+
+/// Which rows of the transitions a stochastic candidate is asked about.
+#[derive(Clone, Copy)]
+enum At {
+    /// Each transition's state `x`.
+    X,
+    /// Each transition's successor `x'`.
+    XNext,
+    /// Each episode's initial state.
+    Init,
+}
+
+impl Stochastic {
+    /// `π(· | row)` on the rows `at` of `p` (`rows × n_actions`).
+    fn probs(&self, p: &Prepared, at: At, candidate: u32) -> Result<Vec<f64>, JobError> {
+        match self {
+            Stochastic::Table(table) => {
+                let steps = p.dataset.transition_step_rows();
+                Ok(table.gather(match at {
+                    At::X => &steps.x,
+                    At::XNext => &steps.x_next,
+                    At::Init => &steps.init,
+                }))
+            }
+            Stochastic::Onnx(model) => {
+                let x = match at {
+                    At::X => &p.tr.x,
+                    At::XNext => &p.tr.x_next,
+                    At::Init => &p.tr.x_init,
+                };
+                DistinctFeatures::new(x, p.tr.feature_dim).probs(
+                    model,
+                    p.dataset.n_actions,
+                    candidate,
+                )
+            }
+        }
+    }
+}
+
+/// An ONNX evaluation error as the job's invalid input, naming the candidate.
+fn onnx_error(candidate: u32) -> impl Fn(ope::onnx::OnnxError) -> JobError {
+    move |e| JobError::InvalidInput(format!("candidate {candidate}: ONNX policy: {e}"))
 }
 
 fn candidate(
@@ -182,31 +245,29 @@ fn candidate(
     candidate: &CandidatePolicy,
     p: &Prepared,
 ) -> Result<Candidate, JobError> {
+    let native = |what: &str| {
+        if p.convention != Convention::Native {
+            return Err(JobError::InvalidInput(format!(
+                "candidate {}: {what} need the native convention",
+                candidate.candidate
+            )));
+        }
+        Ok(())
+    };
     match common::policy(inputs, candidate, Approximator::Neural, &p.dataset)? {
-        Policy::Neural(net) => Ok(Candidate::Greedy(net)),
+        Policy::Neural(net) => Ok(Candidate::Greedy(Greedy::Net(net))),
+        Policy::Onnx(model) if !model.is_stochastic() => Ok(Candidate::Greedy(Greedy::Onnx(model))),
+        Policy::Onnx(model) => {
+            native("stochastic ONNX policies (logits, probs)")?;
+            Ok(Candidate::Stochastic(Stochastic::Onnx(model)))
+        }
         Policy::Table(table) => {
-            if p.convention != Convention::Native {
-                return Err(JobError::InvalidInput(format!(
-                    "candidate {}: action tables need the native convention",
-                    candidate.candidate
-                )));
-            }
-            Ok(Candidate::Table(table))
+            native("action tables")?;
+            Ok(Candidate::Stochastic(Stochastic::Table(table)))
         }
         Policy::Tabular(_) => Err(JobError::Internal(
             "neural policy decoded as tabular".into(),
         )),
-    }
-}
-
-fn q_network(inputs: &JobInputs, c: &CandidatePolicy, p: &Prepared) -> Result<Mlp, JobError> {
-    match candidate(inputs, c, p)? {
-        Candidate::Greedy(net) => Ok(net),
-        Candidate::Table(_) => Err(JobError::InvalidInput(format!(
-            "candidate {}: AM rolls a policy out in its fitted model, reaching states an \
-             action table does not cover",
-            c.candidate
-        ))),
     }
 }
 
@@ -220,10 +281,40 @@ impl DistinctFeatures {
         DistinctFeatures(DistinctRows::from_rows(x, feature_dim))
     }
 
-    /// The first-maximum greedy action of `net` on every source row.
-    fn greedy(&self, net: &Mlp) -> Vec<u32> {
-        let actions = ope::neural::greedy_actions(&net.predict(&self.0.x), net.shape().outputs);
-        self.0.gather(&actions)
+    /// The greedy action of `policy` on every source row (first maximum for Q-values).
+    fn greedy(
+        &self,
+        policy: &Greedy,
+        n_actions: usize,
+        candidate: u32,
+    ) -> Result<Vec<u32>, JobError> {
+        let actions = match policy {
+            Greedy::Net(net) => {
+                ope::neural::greedy_actions(&net.predict(&self.0.x), net.shape().outputs)
+            }
+            Greedy::Onnx(model) => model
+                .greedy_actions(&self.0.x, n_actions)
+                .map_err(onnx_error(candidate))?,
+        };
+        Ok(self.0.gather(&actions))
+    }
+
+    /// `π(· | row)` of an ONNX model on every source row (`rows × n_actions`).
+    fn probs(
+        &self,
+        model: &OnnxPolicy,
+        n_actions: usize,
+        candidate: u32,
+    ) -> Result<Vec<f64>, JobError> {
+        let distinct = model
+            .probs(&self.0.x, n_actions)
+            .map_err(onnx_error(candidate))?;
+        let mut out = Vec::with_capacity(self.0.row_index.len() * n_actions);
+        for &i in &self.0.row_index {
+            let i = i as usize;
+            out.extend_from_slice(&distinct[i * n_actions..(i + 1) * n_actions]);
+        }
+        Ok(out)
     }
 }
 
@@ -414,13 +505,12 @@ pub(crate) fn wis_all(
     let rows = DistinctFeatures::new(&p.tr.x, p.tr.feature_dim);
     let boot = Bootstrap::new(spec.uncertainty.as_ref(), slots.episodes.len())?;
     let (gamma, n_actions) = (p.dataset.gamma, p.dataset.n_actions);
-    let steps = p.dataset.transition_step_rows();
     let mut scores = Vec::with_capacity(spec.candidates.len());
     for c in &spec.candidates {
         cancel.check()?;
         let (estimate, greedy) = match candidate(inputs, c, &p)? {
-            Candidate::Greedy(net) => {
-                let actions = rows.greedy(&net);
+            Candidate::Greedy(policy) => {
+                let actions = rows.greedy(&policy, n_actions, c.candidate)?;
                 let w = wis(
                     &p.tr,
                     &slots,
@@ -432,12 +522,12 @@ pub(crate) fn wis_all(
                 );
                 (w, Some(actions))
             }
-            Candidate::Table(table) => (
+            Candidate::Stochastic(policy) => (
                 wis_stochastic(
                     &p.tr,
                     &slots,
                     &probs,
-                    &table.gather(&steps.x),
+                    &policy.probs(&p, At::X, c.candidate)?,
                     gamma,
                     n_actions,
                 ),
@@ -510,14 +600,69 @@ pub(crate) fn am(spec: &AmSpec, inputs: &JobInputs) -> Result<JobOutput, JobErro
             "AM models do not fit the data's features".into(),
         ));
     }
-    let net = q_network(inputs, &spec.candidate, &p)?;
-    let score = am_score(
-        &models,
-        &net,
-        &p.tr.x_init,
-        spec.horizon as usize,
-        p.dataset.gamma,
-    );
+    let c = spec.candidate.candidate;
+    let (horizon, gamma) = (spec.horizon as usize, p.dataset.gamma);
+    check_am_actions(&models, p.dataset.n_actions)?;
+    let n_actions = p.dataset.n_actions;
+    let values = match candidate(inputs, &spec.candidate, &p)? {
+        Candidate::Greedy(Greedy::Net(net)) => {
+            Ok(am_values(&models, &net, &p.tr.x_init, horizon, gamma))
+        }
+        Candidate::Greedy(Greedy::Onnx(model)) => {
+            am_values_with(&models, &p.tr.x_init, horizon, gamma, |x| {
+                model
+                    .greedy_actions(x, n_actions)
+                    .map_err(|e| e.to_string())
+            })
+        }
+        Candidate::Stochastic(Stochastic::Onnx(model)) => am_values_sampled(
+            &models,
+            &p.tr.x_init,
+            horizon,
+            gamma,
+            AM_SAMPLED_ROLLOUTS,
+            AM_SAMPLING_SEED,
+            |x| model.probs(x, n_actions).map_err(|e| e.to_string()),
+        ),
+        Candidate::Stochastic(Stochastic::Table(_)) => {
+            return Err(JobError::InvalidInput(format!(
+                "candidate {c}: AM rolls a policy out in its fitted model, reaching states an \
+                 action table does not cover"
+            )))
+        }
+    }
+    .map_err(|e| JobError::InvalidInput(format!("candidate {c}: AM rollout: {e}")))?;
+    let score = if values.is_empty() {
+        0.0
+    } else {
+        values.iter().sum::<f64>() / values.len() as f64
+    };
+    am_output(spec, &p, score, values)
+}
+
+/// The seed of AM's action draws for a stochastic candidate (fixed: the same job gives the
+/// same score).
+const AM_SAMPLING_SEED: u64 = 0;
+
+/// AM's models must predict the data's actions (a rollout indexes them by action).
+fn check_am_actions(models: &AmModels, n_actions: usize) -> Result<(), JobError> {
+    let d = models.dynamics.shape().inputs.max(1);
+    if models.dynamics.shape().outputs != n_actions * d {
+        return Err(JobError::InvalidInput(
+            "AM models do not fit the data's actions".into(),
+        ));
+    }
+    Ok(())
+}
+
+/// The `am` result from the mean rollout value and, when asked, its bootstrap over the
+/// initial states' `values`.
+fn am_output(
+    spec: &AmSpec,
+    p: &Prepared,
+    score: f64,
+    values: Vec<f64>,
+) -> Result<JobOutput, JobError> {
     if !score.is_finite() {
         return Err(JobError::InvalidInput(
             "AM rollouts diverged to a non-finite value".into(),
@@ -525,16 +670,7 @@ pub(crate) fn am(spec: &AmSpec, inputs: &JobInputs) -> Result<JobOutput, JobErro
     }
     let uncertainty = match Bootstrap::new(spec.uncertainty.as_ref(), p.tr.n_episodes())? {
         None => None,
-        Some(b) => {
-            let values = am_values(
-                &models,
-                &net,
-                &p.tr.x_init,
-                spec.horizon as usize,
-                p.dataset.gamma,
-            );
-            Some(b.initial_states(&values)?)
-        }
+        Some(b) => Some(b.initial_states(&values)?),
     };
     Ok(JobOutput {
         result: JobResult::Am { score, uncertainty },
@@ -566,18 +702,20 @@ pub(crate) fn fqe_one(
     cfg.seed = spec.seed;
     let shared = FqeShared::new(&p.tr, &cfg).map_err(invalid("FQE"))?;
     cancel.check()?;
+    let (c, n_actions) = (spec.candidate.candidate, p.dataset.n_actions);
     let (result, init_actions) = match cand {
-        Candidate::Greedy(net) => {
-            let next_actions = DistinctFeatures::new(&p.tr.x_next, p.tr.feature_dim).greedy(&net);
-            let init_actions = DistinctFeatures::new(&p.tr.x_init, p.tr.feature_dim).greedy(&net);
+        Candidate::Greedy(policy) => {
+            let next_actions = DistinctFeatures::new(&p.tr.x_next, p.tr.feature_dim)
+                .greedy(&policy, n_actions, c)?;
+            let init_actions = DistinctFeatures::new(&p.tr.x_init, p.tr.feature_dim)
+                .greedy(&policy, n_actions, c)?;
             let r = fqe(&p.tr, &shared, &next_actions, &init_actions, &cfg);
             (r, Some(init_actions))
         }
-        Candidate::Table(table) => {
-            // π at x' is the table's row of the successor step.
-            let steps = p.dataset.transition_step_rows();
-            let next = table.gather(&steps.x_next);
-            let init = table.gather(&steps.init);
+        Candidate::Stochastic(policy) => {
+            // π at x': a table's row of the successor step, or the model on x'.
+            let next = policy.probs(&p, At::XNext, c)?;
+            let init = policy.probs(&p, At::Init, c)?;
             let r = fqe_of(
                 &p.tr,
                 &shared,
@@ -624,9 +762,14 @@ pub(crate) fn wdr_fqe(spec: &WdrFqeSpec, inputs: &JobInputs) -> Result<JobOutput
         ));
     }
     let slots = EpisodeSlots::new(&p.tr, p.convention);
+    let c = spec.candidate.candidate;
     let (score, greedy) = match candidate(inputs, &spec.candidate, &p)? {
-        Candidate::Greedy(net) => {
-            let actions = DistinctFeatures::new(&p.tr.x, p.tr.feature_dim).greedy(&net);
+        Candidate::Greedy(policy) => {
+            let actions = DistinctFeatures::new(&p.tr.x, p.tr.feature_dim).greedy(
+                &policy,
+                p.dataset.n_actions,
+                c,
+            )?;
             let w = wdr(
                 &q,
                 &p.tr,
@@ -639,8 +782,8 @@ pub(crate) fn wdr_fqe(spec: &WdrFqeSpec, inputs: &JobInputs) -> Result<JobOutput
             );
             (w, Some(actions))
         }
-        Candidate::Table(table) => {
-            let target = table.gather(&p.dataset.transition_step_rows().x);
+        Candidate::Stochastic(policy) => {
+            let target = policy.probs(&p, At::X, c)?;
             let w = wdr_stochastic(&q, &p.tr, &slots, &probs, &target, p.dataset.gamma);
             (w, None)
         }

@@ -81,6 +81,9 @@ fn candidate_actions(
         Policy::Table(_) => Err(JobError::InvalidInput(
             "the tabular estimators do not take action tables (use the neural approximator)".into(),
         )),
+        Policy::Onnx(_) => Err(JobError::InvalidInput(
+            "the tabular estimators do not take ONNX models (use the neural approximator)".into(),
+        )),
         Policy::Neural(_) => Err(JobError::Internal(
             "tabular policy decoded as neural".into(),
         )),

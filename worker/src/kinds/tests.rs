@@ -1013,3 +1013,301 @@ fn a_behaviour_table_gives_the_ratios_its_logged_probabilities_give() {
     let from_propensities = wis_with(&mut store, &logged, None);
     assert_eq!(from_table, from_propensities);
 }
+
+/// A committed ONNX fixture (`tools/make_onnx_fixtures.py`: sepsis's 21 features, 8 actions).
+fn onnx_fixture(name: &str) -> Vec<u8> {
+    let path = format!(
+        "{}/../ope/tests/fixtures/onnx/{name}",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    std::fs::read(&path).unwrap_or_else(|e| panic!("{path}: {e}"))
+}
+
+/// The neural estimator jobs of one candidate set, in study order: π̂_b and AM's models fitted
+/// once, then WIS of all, and FQE, WDR, AM and ground truth of each.
+struct Scores {
+    wis: Vec<f64>,
+    wis_se: Vec<Option<f64>>,
+    fqe: Vec<f64>,
+    wdr: Vec<f64>,
+    am: Vec<f64>,
+    truth: Vec<f64>,
+}
+
+fn neural_scores(store: &mut JobInputs, val: &ArtifactHash, cands: &[CandidatePolicy]) -> Scores {
+    use opesel_protocol::networks::NetworkSettings;
+    use opesel_protocol::studies::BehaviorSource;
+    let networks = NetworkSettings {
+        auxiliary_hidden: vec![8],
+        auxiliary_max_epochs: 2,
+        ..Default::default()
+    };
+    let fit = FitModelSpec {
+        dataset: val.clone(),
+        convention: Convention::Native,
+        approximator: Approximator::Neural,
+        seed: 0,
+        networks: networks.clone(),
+        behavior: BehaviorSource::Fitted,
+        behavior_table: None,
+    };
+    let JobResult::FitBehavior { model } = run(store, JobSpec::FitBehavior(fit.clone())).unwrap()
+    else {
+        panic!("wrong result")
+    };
+    let JobResult::FitAmModels { model: am_model } = run(store, JobSpec::FitAmModels(fit)).unwrap()
+    else {
+        panic!("wrong result")
+    };
+    let JobResult::Wis { scores } = run(
+        store,
+        JobSpec::Wis(WisSpec {
+            dataset: val.clone(),
+            convention: Convention::Native,
+            approximator: Some(Approximator::Neural),
+            behavior_model: model.clone(),
+            epsilon: 0.05,
+            candidates: cands.to_vec(),
+            uncertainty: boot(),
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+    let mut out = Scores {
+        wis: scores.iter().map(|s| s.score).collect(),
+        wis_se: scores
+            .iter()
+            .map(|s| s.uncertainty.as_ref().map(|u| u.se))
+            .collect(),
+        fqe: Vec::new(),
+        wdr: Vec::new(),
+        am: Vec::new(),
+        truth: Vec::new(),
+    };
+    for c in cands {
+        let JobResult::Fqe { score, q_model, .. } = run(
+            store,
+            JobSpec::Fqe(FqeSpec {
+                dataset: val.clone(),
+                convention: Convention::Native,
+                approximator: Approximator::Neural,
+                horizon: 2,
+                seed: 1,
+                candidate: c.clone(),
+                networks: networks.clone(),
+                uncertainty: None,
+            }),
+        )
+        .unwrap() else {
+            panic!("wrong result")
+        };
+        out.fqe.push(score);
+        let JobResult::WdrFqe { score, .. } = run(
+            store,
+            JobSpec::WdrFqe(WdrFqeSpec {
+                dataset: val.clone(),
+                convention: Convention::Native,
+                approximator: Approximator::Neural,
+                behavior_model: model.clone(),
+                q_model,
+                epsilon: 0.05,
+                candidate: c.clone(),
+                uncertainty: None,
+            }),
+        )
+        .unwrap() else {
+            panic!("wrong result")
+        };
+        out.wdr.push(score);
+        let JobResult::Am { score, .. } = run(
+            store,
+            JobSpec::Am(AmSpec {
+                dataset: val.clone(),
+                convention: Convention::Native,
+                approximator: Approximator::Neural,
+                am_model: am_model.clone(),
+                horizon: 3,
+                candidate: c.clone(),
+                uncertainty: None,
+            }),
+        )
+        .unwrap() else {
+            panic!("wrong result")
+        };
+        out.am.push(score);
+    }
+    let JobResult::GroundTruth { values } = run(
+        store,
+        JobSpec::GroundTruth(GroundTruthSpec {
+            dataset: val.clone(),
+            approximator: Approximator::Neural,
+            candidates: cands.to_vec(),
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+    out.truth = values.iter().map(|v| v.score).collect();
+    out
+}
+
+#[test]
+fn an_onnx_q_network_scores_as_the_same_network_in_opesel_format() {
+    use ope::dataset::Dataset;
+    use ope::nn::Mlp;
+    use ope::onnx::{artifact, OnnxOutput, OnnxPolicy};
+
+    let mut store = JobInputs::new();
+    let val = simulate(&mut store, 3, 80);
+    let data = Dataset::from_json_slice(store.bytes(&val).unwrap()).unwrap();
+    let q_onnx = onnx_fixture("q.onnx");
+    let net = Mlp::from_bytes(&onnx_fixture("q.opesel")).unwrap();
+    // The two forms take the same greedy action on every state of the data.
+    let x: Vec<f32> = data
+        .episodes
+        .iter()
+        .flat_map(|e| &e.steps)
+        .flat_map(|s| s.features.clone())
+        .collect();
+    let model = OnnxPolicy::from_model(&q_onnx, OnnxOutput::Q).unwrap();
+    assert_eq!(
+        model.greedy_actions(&x, 8).unwrap(),
+        ope::neural::greedy_actions(&net.predict(&x), 8)
+    );
+    let cands = [
+        put(&mut store, net.to_bytes()),
+        put(&mut store, artifact(OnnxOutput::Q, &q_onnx)),
+    ]
+    .into_iter()
+    .enumerate()
+    .map(|(i, policy)| CandidatePolicy {
+        candidate: i as u32,
+        policy,
+    })
+    .collect::<Vec<_>>();
+    let s = neural_scores(&mut store, &val, &cands);
+    // Both greedy, both ε-softened the same way: every score is the same number, and the
+    // bootstrap covers both.
+    assert_eq!(s.wis[0], s.wis[1]);
+    assert!(s.wis_se[0].is_some());
+    assert_eq!(s.wis_se[0], s.wis_se[1]);
+    assert_eq!(s.fqe[0], s.fqe[1]);
+    assert_eq!(s.wdr[0], s.wdr[1]);
+    assert_eq!(s.am[0], s.am[1]);
+    assert_eq!(s.truth[0], s.truth[1]);
+    assert!(s.am[0].is_finite() && s.truth[0].is_finite());
+}
+
+#[test]
+fn a_stochastic_onnx_policy_scores_as_its_action_table_and_am_samples_it() {
+    use ope::dataset::Dataset;
+    use ope::onnx::{artifact, OnnxOutput, OnnxPolicy};
+    use ope::policy::ActionTable;
+
+    let mut store = JobInputs::new();
+    let val = simulate(&mut store, 4, 80);
+    let data = Dataset::from_json_slice(store.bytes(&val).unwrap()).unwrap();
+    let logits = onnx_fixture("logits.onnx");
+    let model = OnnxPolicy::from_model(&logits, OnnxOutput::Logits).unwrap();
+    let x: Vec<f32> = data
+        .episodes
+        .iter()
+        .flat_map(|e| &e.steps)
+        .flat_map(|s| s.features.clone())
+        .collect();
+    // The model's softmax on every step: the same policy as an action table.
+    let table = ActionTable::new(8, model.probs(&x, 8).unwrap()).unwrap();
+    assert!(
+        table.probs.iter().any(|p| *p > 0.05 && *p < 0.95),
+        "stochastic"
+    );
+    let cands = [
+        put(&mut store, artifact(OnnxOutput::Logits, &logits)),
+        put(
+            &mut store,
+            artifact(OnnxOutput::Probs, &onnx_fixture("probs.onnx")),
+        ),
+        put(&mut store, table.to_bytes()),
+    ]
+    .into_iter()
+    .enumerate()
+    .map(|(i, policy)| CandidatePolicy {
+        candidate: i as u32,
+        policy,
+    })
+    .collect::<Vec<_>>();
+    // Every estimator on the two models; WIS and FQE of the table (AM and ground truth refuse it).
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * (1.0 + a.abs());
+    let s = neural_scores(&mut store, &val, &cands[..2]);
+    let t = wis_fqe_of(&mut store, &val, &cands[2]);
+    for (what, onnx, table) in [("WIS", s.wis[0], t.0), ("FQE", s.fqe[0], t.1)] {
+        assert!(close(onnx, table), "{what}: ONNX {onnx}, table {table}");
+    }
+    // logits → softmax and the probs network are one policy.
+    assert!(close(s.wis[0], s.wis[1]) && close(s.fqe[0], s.fqe[1]));
+    assert!(close(s.wdr[0], s.wdr[1]));
+    // Stochastic: no ε, no bootstrap; AM sampled (the same seed: the same number).
+    assert_eq!(s.wis_se, vec![None, None]);
+    assert!(s.am[0].is_finite() && close(s.am[0], s.am[1]), "{:?}", s.am);
+    // Ground truth solves the stochastic policy exactly.
+    assert!(s.truth[0].is_finite() && close(s.truth[0], s.truth[1]));
+}
+
+/// WIS (fitted π̂_b, as [`neural_scores`]) and FQE of one candidate.
+fn wis_fqe_of(store: &mut JobInputs, val: &ArtifactHash, c: &CandidatePolicy) -> (f64, f64) {
+    use opesel_protocol::networks::NetworkSettings;
+    use opesel_protocol::studies::BehaviorSource;
+    let networks = NetworkSettings {
+        auxiliary_hidden: vec![8],
+        auxiliary_max_epochs: 2,
+        ..Default::default()
+    };
+    let JobResult::FitBehavior { model } = run(
+        store,
+        JobSpec::FitBehavior(FitModelSpec {
+            dataset: val.clone(),
+            convention: Convention::Native,
+            approximator: Approximator::Neural,
+            seed: 0,
+            networks: networks.clone(),
+            behavior: BehaviorSource::Fitted,
+            behavior_table: None,
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+    let JobResult::Wis { scores } = run(
+        store,
+        JobSpec::Wis(WisSpec {
+            dataset: val.clone(),
+            convention: Convention::Native,
+            approximator: Some(Approximator::Neural),
+            behavior_model: model,
+            epsilon: 0.05,
+            candidates: vec![c.clone()],
+            uncertainty: None,
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+    let JobResult::Fqe { score, .. } = run(
+        store,
+        JobSpec::Fqe(FqeSpec {
+            dataset: val.clone(),
+            convention: Convention::Native,
+            approximator: Approximator::Neural,
+            horizon: 2,
+            seed: 1,
+            candidate: c.clone(),
+            networks,
+            uncertainty: None,
+        }),
+    )
+    .unwrap() else {
+        panic!("wrong result")
+    };
+    (scores[0].score, score)
+}

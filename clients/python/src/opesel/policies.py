@@ -13,7 +13,14 @@ named in a study spec by that hash. The format must match the study's ``approxim
 - **neural**: opesel's own network bytes (``ope::nn``: magic ``OPNN``, version 1, the layer
   widths, float32 parameters, an FNV-1a 64 checksum), a ReLU MLP from features to one Q-value
   (or logit) per action whose greedy action is the policy (:meth:`Policy.from_layers`, or
-  :meth:`Policy.from_torch` for a PyTorch ``nn.Sequential`` of ``Linear`` and ``ReLU``).
+  :meth:`Policy.from_torch` for a PyTorch ``nn.Sequential`` of ``Linear`` and ``ReLU``);
+- **neural**: an ONNX model (``opesel.onnx_policy.v1``: one JSON header line naming what its
+  output is, then the ``.onnx`` bytes unchanged, as ``opesel policy upload --format onnx``
+  stores it): float32 features ``(batch, d)`` to Q-values, logits, probabilities or the action
+  (:meth:`Policy.from_onnx`; :meth:`Policy.from_torch` exports any module to ONNX,
+  :meth:`Policy.from_d3rlpy` uses d3rlpy's own ``save_policy`` export). ``logits`` and
+  ``probs`` models are scored as stochastic policies; the worker runs the model on every state
+  an estimator needs, so WIS, FQE, WDR and AM all take it.
 """
 
 from __future__ import annotations
@@ -22,13 +29,17 @@ import hashlib
 import json
 import struct
 from dataclasses import dataclass
-from typing import Literal, Sequence, Tuple
+import os
+import tempfile
+from typing import Literal, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from .errors import DataError
 
 TABULAR_GREEDY_POLICY_FORMAT = "opesel.tabular_greedy_policy.v1"
+ONNX_POLICY_FORMAT = "opesel.onnx_policy.v1"
+ONNX_OUTPUTS = ("q", "logits", "probs", "action")
 ACTION_TABLE_FORMAT = "opesel.action_table.v1"
 MODEL_MAGIC = b"OPNN"
 MODEL_FORMAT_VERSION = 1
@@ -172,14 +183,103 @@ class Policy:
         return cls(bytes(out), "neural")
 
     @classmethod
-    def from_torch(cls, module) -> "Policy":
-        """A neural policy from a PyTorch ``nn.Sequential`` of ``nn.Linear`` layers with
-        ``nn.ReLU`` between them (the torch extra). Anything else is refused, naming the
-        layer, since the worker could not run it."""
+    def from_onnx(cls, model: Union[str, os.PathLike, bytes], output: str) -> "Policy":
+        """An ONNX model (a path or the file's bytes) from float32 features ``(batch, d)`` to
+        ``output``: ``"q"`` (Q-values, the greedy action is the policy), ``"logits"`` (the
+        softmax is the policy), ``"probs"`` (probabilities, used as given) or ``"action"``
+        (the action taken: a d3rlpy ``save_policy("policy.onnx")`` export). The same bytes as
+        ``opesel policy upload FILE --format onnx --output OUTPUT``; the coordinator loads
+        the model and runs it on every state of the validation dataset when the study is
+        created (a 422 names the candidate and the problem)."""
+        if output not in ONNX_OUTPUTS:
+            raise DataError(f"output must be one of {', '.join(ONNX_OUTPUTS)}, got {output!r}", "output")
+        if isinstance(model, (bytes, bytearray, memoryview)):
+            data = bytes(model)
+            where = "model"
+        else:
+            where = os.fspath(model)
+            with open(where, "rb") as f:
+                data = f.read()
+        # A ModelProto's first field is the varint ir_version (tag 0x08); anything else is
+        # not an ONNX file (the coordinator would refuse it too).
+        if not data or data[0] != 0x08:
+            raise DataError(f"{where} is not an ONNX model (it does not start with a ModelProto)", "model")
+        header = json.dumps({"format": ONNX_POLICY_FORMAT, "output": output}, separators=(",", ":")).encode()
+        return cls(header + b"\n" + data, "neural")
+
+    @classmethod
+    def from_d3rlpy(cls, algo, output: str = "action") -> "Policy":
+        """A d3rlpy algorithm's greedy policy, through d3rlpy's own ONNX export
+        (``algo.save_policy("policy.onnx")``: float32 observations in, the greedy action out,
+        the observation scaler included). Discrete-action algorithms (DQN, DoubleDQN,
+        DiscreteCQL, DiscreteBCQ, …) only: opesel's actions are discrete."""
+        if not hasattr(algo, "save_policy"):
+            raise DataError(f"{type(algo).__name__} has no save_policy: not a d3rlpy algorithm", "algo")
+        with tempfile.TemporaryDirectory(prefix="opesel-d3rlpy-") as d:
+            path = os.path.join(d, "policy.onnx")
+            algo.save_policy(path)
+            return cls.from_onnx(path, output=output)
+
+    @classmethod
+    def from_torch(
+        cls,
+        module,
+        *,
+        output: str = "q",
+        n_features: Optional[int] = None,
+        format: Literal["auto", "opesel", "onnx"] = "auto",
+    ) -> "Policy":
+        """A PyTorch module from features to ``output`` (see :meth:`from_onnx`; the torch
+        extra). ``format="opesel"`` converts an ``nn.Sequential`` of ``nn.Linear`` layers with
+        ``nn.ReLU`` between them to opesel's own network bytes (Q-values, greedy; exactly what
+        ``tools/torch_to_opesel.py`` writes); ``format="onnx"`` exports any module with
+        ``torch.onnx.export`` (a dynamic batch; ``n_features`` is the input width, read from
+        the first ``nn.Linear`` when not given). ``"auto"`` (the default) takes opesel's format
+        for a Q network of Linear/ReLU layers and ONNX for anything else."""
         try:
+            import torch
             import torch.nn as nn
         except ImportError:  # pragma: no cover - depends on the environment
             raise ImportError("Policy.from_torch needs PyTorch: pip install 'opesel[torch]'") from None
+        if format not in ("auto", "opesel", "onnx"):
+            raise DataError(f"format must be auto, opesel or onnx, got {format!r}", "format")
+        if output not in ONNX_OUTPUTS:
+            raise DataError(f"output must be one of {', '.join(ONNX_OUTPUTS)}, got {output!r}", "output")
+        if format == "opesel" or format == "auto":
+            try:
+                if output != "q":
+                    raise DataError("opesel's network format holds Q networks (output='q')", "output")
+                return cls._from_torch_sequential(module)
+            except DataError:
+                if format == "opesel":
+                    raise
+        if n_features is None:
+            first = next((m for m in module.modules() if isinstance(m, nn.Linear)), None)
+            if first is None:
+                raise DataError("give n_features: the module has no nn.Linear to read the input width from",
+                                "n_features")
+            n_features = first.in_features
+        was_training = module.training
+        module.eval()
+        try:
+            with tempfile.TemporaryDirectory(prefix="opesel-torch-") as d:
+                path = os.path.join(d, "policy.onnx")
+                example = torch.zeros((2, int(n_features)), dtype=torch.float32)
+                kwargs = dict(input_names=["x"], output_names=[output],
+                              dynamic_axes={"x": {0: "batch"}, output: {0: "batch"}})
+                try:
+                    torch.onnx.export(module, (example,), path, dynamo=False, **kwargs)
+                except TypeError:  # torch before 2.5 has no `dynamo` argument
+                    torch.onnx.export(module, (example,), path, **kwargs)
+                return cls.from_onnx(path, output=output)
+        finally:
+            module.train(was_training)
+
+    @classmethod
+    def _from_torch_sequential(cls, module) -> "Policy":
+        """opesel's network bytes of an ``nn.Sequential`` of ``nn.Linear`` layers with
+        ``nn.ReLU`` between them; anything else is refused, naming the layer."""
+        import torch.nn as nn
         mods = list(module.children()) if isinstance(module, nn.Sequential) else [module]
         layers = []
         expect_linear = True
