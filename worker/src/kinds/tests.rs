@@ -1244,14 +1244,20 @@ fn a_stochastic_onnx_policy_scores_as_its_action_table_and_am_samples_it() {
     for (what, onnx, table) in [("WIS", s.wis[0], t.0), ("FQE", s.fqe[0], t.1)] {
         assert!(close(onnx, table), "{what}: ONNX {onnx}, table {table}");
     }
-    // logits → softmax and the probs network are one policy.
-    assert!(close(s.wis[0], s.wis[1]) && close(s.fqe[0], s.fqe[1]));
-    assert!(close(s.wdr[0], s.wdr[1]));
-    // Stochastic: no ε, no bootstrap; AM sampled (the same seed: the same number).
+    // logits → softmax (in f64 here) and the probs network (its Softmax in float32) are one
+    // policy, to float32 precision.
+    let near = |a: f64, b: f64| (a - b).abs() <= 1e-5 * (1.0 + a.abs());
+    for (what, a, b) in [
+        ("WIS", s.wis[0], s.wis[1]),
+        ("FQE", s.fqe[0], s.fqe[1]),
+        ("WDR", s.wdr[0], s.wdr[1]),
+        ("AM", s.am[0], s.am[1]),
+        ("truth", s.truth[0], s.truth[1]),
+    ] {
+        assert!(a.is_finite() && near(a, b), "{what}: logits {a}, probs {b}");
+    }
+    // Stochastic: no ε, no bootstrap.
     assert_eq!(s.wis_se, vec![None, None]);
-    assert!(s.am[0].is_finite() && close(s.am[0], s.am[1]), "{:?}", s.am);
-    // Ground truth solves the stochastic policy exactly.
-    assert!(s.truth[0].is_finite() && close(s.truth[0], s.truth[1]));
 }
 
 /// WIS (fitted π̂_b, as [`neural_scores`]) and FQE of one candidate.
