@@ -55,6 +55,11 @@ pub struct Config {
     pub max_lease_expiries: u32,
     /// Retry schedule.
     pub backoff: Backoff,
+    /// A retry prefers another worker: a job whose last attempt was worker W's is offered to
+    /// the other workers from its retry time, and to W only this much later, so a worker that
+    /// fails everything (a broken disk) does not take every retry, while a one-worker fleet
+    /// still gets its job back (coordinator clock; 0 offers it to everyone at once).
+    pub retry_elsewhere_ms: i64,
     /// How often the background reaper looks for expired leases (real time).
     pub reaper_interval_ms: u64,
     /// After a start, the reaper waits this long (coordinator clock) before reclaiming, so
@@ -119,6 +124,7 @@ impl Default for Config {
             default_max_attempts: 3,
             max_lease_expiries: 10,
             backoff: Backoff::default(),
+            retry_elsewhere_ms: 2_000,
             reaper_interval_ms: 1_000,
             startup_grace_ms: 60_000,
             max_claim_wait_ms: 30_000,

@@ -109,6 +109,7 @@ impl Coordinator {
             default_max_attempts: config.default_max_attempts,
             max_lease_expiries: config.max_lease_expiries,
             backoff: config.backoff,
+            retry_elsewhere_ms: config.retry_elsewhere_ms,
             max_write_batch: config.max_write_batch,
             wal_size_limit_bytes: config.wal_size_limit_bytes,
             max_db_pages: config.max_db_bytes.map(|b| (b / 4096).max(16)),
@@ -133,6 +134,7 @@ impl Coordinator {
             default_max_attempts: config.default_max_attempts,
             max_lease_expiries: config.max_lease_expiries,
             backoff: config.backoff,
+            retry_elsewhere_ms: config.retry_elsewhere_ms,
             one_step_scores: config.one_step_scores,
         };
         let store = PgStore::open(url, rules).await?;

@@ -18,6 +18,18 @@ use crate::store::{ClaimParams, StoreError, StoreResult};
 /// a damaged file cannot keep one request looping).
 pub const MAX_UNREADABLE_PER_CLAIM: usize = 8;
 
+/// A retry prefers another worker. A job's failed or expired attempt leaves the job
+/// `retryable` with the failing worker recorded on it; from its `retry_at` every other worker
+/// may claim it, but that worker only from `retry_at + rules.retry_elsewhere_ms`. So a worker
+/// that fails every job (its disk broke) does not take the retries while healthy workers are
+/// claiming, and a one-worker fleet still gets its job back a moment later (never starved).
+///
+/// Returns the cut-off the claim statement compares the job's `retry_at` with when the
+/// claimer is the job's last worker: such a job qualifies once `retry_at <= own_retry_due`.
+pub fn own_retry_due(rules: &Rules, now: i64) -> i64 {
+    now.saturating_sub(rules.retry_elsewhere_ms.max(0))
+}
+
 /// Leases the next claimable job to the caller, if any.
 pub async fn claim<T: Tx>(
     tx: &mut T,
@@ -29,8 +41,16 @@ pub async fn claim<T: Tx>(
     for _ in 0..MAX_UNREADABLE_PER_CLAIM {
         let token = Uuid::new_v4();
         let expires = now + rules.lease_ttl_ms;
+        let own_due = own_retry_due(rules, now);
         let Some(lease) = tx
-            .grant_lease(&params.worker_id, &params.kinds, token, expires, now)
+            .grant_lease(
+                &params.worker_id,
+                &params.kinds,
+                token,
+                expires,
+                now,
+                own_due,
+            )
             .await?
         else {
             return Ok(None);

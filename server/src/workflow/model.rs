@@ -23,6 +23,9 @@ pub struct Rules {
     pub max_lease_expiries: u32,
     /// Retry schedule.
     pub backoff: Backoff,
+    /// How long after its retry time a job is offered to the worker whose attempt failed last
+    /// (see [`crate::workflow::claims::own_retry_due`]).
+    pub retry_elsewhere_ms: i64,
     /// Record plain score completions in one step when the backend can (tests turn it off to
     /// compare the two paths).
     pub one_step_scores: bool,

@@ -58,7 +58,9 @@ pub trait Tx: Send {
 
     /// Leases the first claimable job (available, or retryable with `retry_at <= now`, of one
     /// of `kinds` or any when empty, in (priority, id) order): `running`, attempt + 1, this
-    /// token, worker and expiry. Concurrent claims never get the same job.
+    /// token, worker and expiry. A retryable job whose last attempt was `worker_id`'s
+    /// qualifies only once `retry_at <= own_retry_due` (the rule is
+    /// [`crate::workflow::claims::own_retry_due`]'s). Concurrent claims never get the same job.
     fn grant_lease(
         &mut self,
         worker_id: &str,
@@ -66,6 +68,7 @@ pub trait Tx: Send {
         token: Uuid,
         expires_at: i64,
         now: i64,
+        own_retry_due: i64,
     ) -> impl Future<Output = StoreResult<Option<GrantedLease>>> + Send;
     /// Extends the lease if `(attempt, token)` still holds it (running).
     fn extend_lease(

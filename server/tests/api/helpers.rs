@@ -83,6 +83,9 @@ pub fn test_config() -> Config {
             jitter: 0.25,
             seed: 42,
         },
+        // A retry is due to its own worker at once here: the preference for another worker
+        // is a guarantee of the store conformance suite.
+        retry_elsewhere_ms: 0,
         // The background reaper stays out of the way; tests call `reap()` themselves.
         reaper_interval_ms: 3_600_000,
         startup_grace_ms: 0,

@@ -117,12 +117,57 @@ conformance! {
         assert_eq!(h.c.metrics.promotions.load(std::sync::atomic::Ordering::Relaxed), 2);
     }
 
+    // A retry prefers another worker: from its retry time the job goes to any worker but the
+    // one whose attempt failed, which gets it only `retry_elsewhere_ms` later (so a worker
+    // that fails everything does not take every retry, and a one-worker fleet is not
+    // starved). An expired lease's retry is offered the same way.
+    async fn a_retry_prefers_another_worker(h: Harness) {
+        let window = h.config.retry_elsewhere_ms;
+        assert!(window > 0, "the suite runs with the default preference");
+        study(&h.c, 2, 1).await;
+        let first = claim(&h.c, "broken").await.expect("the fit job");
+        let resp = h.c.fail(first.job_id, fail_req(&first, true)).await.unwrap();
+        h.clock.set(resp.retry_at.unwrap());
+        assert!(claim(&h.c, "broken").await.is_none(), "its own retry, at once");
+        let second = claim(&h.c, "healthy").await.expect("another worker takes the retry");
+        assert_eq!((second.job_id, second.attempt), (first.job_id, 2));
+        // The healthy worker fails too, and is now the one to avoid; the first may take it.
+        let resp = h.c.fail(second.job_id, fail_req(&second, true)).await.unwrap();
+        h.clock.set(resp.retry_at.unwrap());
+        assert!(claim(&h.c, "healthy").await.is_none());
+        let third = claim(&h.c, "broken").await.expect("the other worker, at once");
+        assert_eq!(third.attempt, 3);
+        // Alone, a worker gets its own retry back once the window has passed.
+        h.c.complete(third.job_id, completion(&third, &[0.1, 0.2])).await.unwrap();
+        let mine = claim(&h.c, "alone").await.expect("an AM job");
+        let other = claim(&h.c, "alone").await.expect("the other AM job");
+        let resp = h.c.fail(mine.job_id, fail_req(&mine, true)).await.unwrap();
+        let due = resp.retry_at.unwrap();
+        h.clock.set(due + window - 1);
+        assert!(claim(&h.c, "alone").await.is_none(), "inside the window");
+        h.clock.set(due + window);
+        let back = claim(&h.c, "alone").await.expect("never starved");
+        assert_eq!((back.job_id, back.attempt), (mine.job_id, 2));
+        // Leases their worker lost are retried elsewhere first as well.
+        h.clock.advance(TTL + 1);
+        assert_eq!(h.c.reap().await.unwrap().retried, 2);
+        let mut due = 0;
+        for j in [&back, &other] {
+            due = due.max(h.c.job_info(j.job_id).await.unwrap().unwrap().retry_at.unwrap());
+        }
+        h.clock.set(due);
+        assert!(claim(&h.c, "alone").await.is_none(), "both retries are another's first");
+        let taken = claim(&h.c, "rescuer").await.expect("another worker");
+        assert!([back.job_id, other.job_id].contains(&taken.job_id));
+    }
+
     // A retryable failure comes back after its backoff (not before); the last attempt's
     // failure kills the job, its dependents are cancelled and its study fails.
     async fn failures_back_off_then_exhaust(h: Harness) {
         let id = study(&h.c, 2, 1).await;
         for attempt in 1..=3u32 {
-            let job = claim(&h.c, "a").await.expect("the fit job, again");
+            // Each retry by another worker, which may take it as soon as it is due.
+            let job = claim(&h.c, &format!("w{attempt}")).await.expect("the fit job, again");
             assert_eq!((job.kind, job.attempt), (JobKind::FitAmModels, attempt));
             let resp = h.c.fail(job.job_id, fail_req(&job, true)).await.unwrap();
             if attempt < 3 {

@@ -206,6 +206,7 @@ impl Tx for PgTx<'_> {
         token: Uuid,
         expires_at: i64,
         now: i64,
+        own_retry_due: i64,
     ) -> StoreResult<Option<GrantedLease>> {
         // The first claimable row nobody else is claiming: SKIP LOCKED passes over rows
         // another claim has locked, so concurrent claims (on any replica) never wait for each
@@ -225,6 +226,7 @@ impl Tx for PgTx<'_> {
                  SELECT id, priority FROM jobs
                  WHERE state = 'retryable' AND retry_at <= $4
                    AND ($5::text[] IS NULL OR kind = ANY($5))
+                   AND (worker_id IS DISTINCT FROM $3 OR retry_at <= $6)
                  ORDER BY priority, id LIMIT 1
                  FOR UPDATE SKIP LOCKED),
              pick AS (
@@ -243,6 +245,7 @@ impl Tx for PgTx<'_> {
         .bind(worker_id)
         .bind(now)
         .bind(kinds)
+        .bind(own_retry_due)
         .fetch_optional(&mut *self.0)
         .await?;
         row.map(|r| -> StoreResult<GrantedLease> {

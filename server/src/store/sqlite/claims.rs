@@ -4,7 +4,8 @@
 //! writer serializes claims (the claims of one batch run one after the other and each sees the
 //! previous one's lease), so two claims never pick the same row and no `SKIP LOCKED` is
 //! needed. Available jobs come off the partial index jobs_available in (priority, id) order;
-//! retryable jobs qualify once retry_at has passed (partial index jobs_retryable).
+//! retryable jobs qualify once retry_at has passed (partial index jobs_retryable), for their
+//! last worker only once the cut-off the workflow computes has (`claims::own_retry_due`).
 
 use std::collections::HashMap;
 
@@ -36,6 +37,7 @@ pub(super) const CLAIM_SQL: &str = "UPDATE jobs
                      SELECT id, priority FROM jobs
                      WHERE state = 'retryable' AND retry_at <= ?
                        AND (? IS NULL OR kind IN (SELECT value FROM json_each(?)))
+                       AND (worker_id IS NOT ? OR retry_at <= ?)
                      ORDER BY priority, id LIMIT 1)
              ) ORDER BY priority, id LIMIT 1)
          RETURNING id, kind, study_id, attempt, spec, lease_token";
@@ -50,6 +52,7 @@ pub(super) fn bind_claim<'q>(
     token: Uuid,
     expires_at: i64,
     now: i64,
+    own_retry_due: i64,
 ) -> SqliteQuery<'q> {
     q.bind(token.to_string())
         .bind(expires_at)
@@ -61,6 +64,8 @@ pub(super) fn bind_claim<'q>(
         .bind(now)
         .bind(kinds.clone())
         .bind(kinds.clone())
+        .bind(worker_id.to_owned())
+        .bind(own_retry_due)
 }
 
 /// The kinds filter as the statement takes it (a JSON array, or NULL for all).
@@ -113,7 +118,8 @@ pub(super) async fn claim_batch(
         // error below.
         let kinds = kinds.as_ref().ok().cloned().flatten();
         let expires = *now + rules.lease_ttl_ms;
-        q = bind_claim(q, &params.worker_id, &kinds, *token, expires, *now);
+        let own_due = claims::own_retry_due(rules, *now);
+        q = bind_claim(q, &params.worker_id, &kinds, *token, expires, *now, own_due);
     }
     let rows = q.fetch_all(&mut *conn).await?;
     let mut leases: HashMap<String, GrantedLease> = HashMap::new();
@@ -173,6 +179,7 @@ mod tests {
             default_max_attempts: 3,
             max_lease_expiries: 10,
             backoff: Backoff::default(),
+            retry_elsewhere_ms: 2_000,
             max_write_batch: 64,
             wal_size_limit_bytes: 1 << 20,
             max_db_pages: None,

@@ -82,6 +82,9 @@ pub struct StoreSettings {
     pub max_lease_expiries: u32,
     /// Retry schedule.
     pub backoff: Backoff,
+    /// How long after its retry time a job is offered to its last worker
+    /// ([`Rules::retry_elsewhere_ms`]).
+    pub retry_elsewhere_ms: i64,
     /// Most write requests per group-committed transaction (at least 1).
     pub max_write_batch: usize,
     /// Size the write-ahead log is truncated to when it is reset (`journal_size_limit`), and
@@ -105,6 +108,7 @@ impl StoreSettings {
             default_max_attempts: self.default_max_attempts,
             max_lease_expiries: self.max_lease_expiries,
             backoff: self.backoff,
+            retry_elsewhere_ms: self.retry_elsewhere_ms,
             one_step_scores: self.one_step_scores,
         }
     }

@@ -196,6 +196,7 @@ impl Tx for SqliteTx<'_> {
         token: Uuid,
         expires_at: i64,
         now: i64,
+        own_retry_due: i64,
     ) -> StoreResult<Option<GrantedLease>> {
         let kinds = kinds_filter(kinds)?;
         let q = bind_claim(
@@ -205,6 +206,7 @@ impl Tx for SqliteTx<'_> {
             token,
             expires_at,
             now,
+            own_retry_due,
         );
         let row = q.fetch_optional(&mut *self.0).await?;
         row.as_ref().map(super::claims::granted).transpose()

@@ -466,6 +466,7 @@ mod tests {
             default_max_attempts: 3,
             max_lease_expiries: 10,
             backoff: Backoff::default(),
+            retry_elsewhere_ms: 2_000,
             max_write_batch: 64,
             wal_size_limit_bytes: 1 << 20,
             max_db_pages: None,
