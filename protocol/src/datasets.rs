@@ -10,10 +10,14 @@ use crate::ids::ArtifactHash;
 use crate::Convention;
 
 /// The behaviour policy that generates simulated episodes.
+///
+/// Read through [`SimBehaviorWire`]: serde does not apply `deny_unknown_fields` to a unit
+/// variant of an internally tagged enum, so `{"type": "uniform", "epsilon": 0.1}` would be
+/// taken as uniform with the stray field ignored.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(tag = "type", rename_all = "snake_case")]
-#[serde(deny_unknown_fields)]
+#[serde(from = "SimBehaviorWire")]
 pub enum SimBehavior {
     /// Each of the 8 actions with probability 1/8 (the reference study's training data).
     Uniform,
@@ -27,6 +31,27 @@ pub enum SimBehavior {
         /// Action in `0..8`.
         action: u32,
     },
+}
+
+/// [`SimBehavior`] as it is read: every variant a struct, so unknown fields are refused in
+/// each (`behavior.epsilon` on a uniform behaviour is 422, not ignored).
+#[derive(Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+#[serde(deny_unknown_fields)]
+enum SimBehaviorWire {
+    Uniform {},
+    EpsilonGreedy { epsilon: f64 },
+    Constant { action: u32 },
+}
+
+impl From<SimBehaviorWire> for SimBehavior {
+    fn from(w: SimBehaviorWire) -> Self {
+        match w {
+            SimBehaviorWire::Uniform {} => SimBehavior::Uniform,
+            SimBehaviorWire::EpsilonGreedy { epsilon } => SimBehavior::EpsilonGreedy { epsilon },
+            SimBehaviorWire::Constant { action } => SimBehavior::Constant { action },
+        }
+    }
 }
 
 /// `POST /v1/datasets/simulate`: generate a dataset with the built-in sepsis simulator.
@@ -90,4 +115,28 @@ pub struct DatasetInfo {
     pub created_at: i64,
     /// False when the same dataset had already been stored (uploads are idempotent).
     pub created: bool,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_behaviour_refuses_fields_its_variant_does_not_have() {
+        for ok in [
+            r#"{"type":"uniform"}"#,
+            r#"{"type":"epsilon_greedy","epsilon":0.1}"#,
+            r#"{"type":"constant","action":3}"#,
+        ] {
+            let b: SimBehavior = serde_json::from_str(ok).unwrap();
+            assert_eq!(serde_json::to_string(&b).unwrap(), ok);
+        }
+        for bad in [
+            r#"{"type":"uniform","epsilon":0.0}"#,
+            r#"{"type":"constant","action":3,"x":1}"#,
+        ] {
+            let e = serde_json::from_str::<SimBehavior>(bad).unwrap_err();
+            assert!(e.to_string().contains("unknown field"), "{bad}: {e}");
+        }
+    }
 }

@@ -321,6 +321,12 @@ fn schemas() -> Map<String, Value> {
         _ => Map::new(),
     };
     inline_tagged_variants(&mut schemas);
+    for schema in schemas.values_mut() {
+        unsigned_ranges(schema);
+    }
+    for (schema, path, keywords) in bounds() {
+        constrain(&mut schemas, schema, path, keywords);
+    }
     schemas.insert(
         "Dataset".into(),
         json!({
@@ -338,6 +344,120 @@ fn schemas() -> Map<String, Value> {
         json!({ "type": "object", "description": "An OpenAPI 3.1 document" }),
     );
     schemas
+}
+
+/// Bounds the server enforces that the derived schemas do not carry, so that a request the
+/// document allows is one the server accepts (and a fuzzer's requests get past validation to
+/// the state behind it): `(schema, path inside it, keywords to add)`.
+fn bounds() -> Vec<(&'static str, &'static [&'static str], Value)> {
+    let seconds = json!({ "minimum": 0, "exclusiveMaximum": 1e12 });
+    let closed = json!({ "additionalProperties": false });
+    vec![
+        (
+            "ArtifactHash",
+            &[],
+            json!({ "pattern": "^[0-9a-f]{64}$", "minLength": 64, "maxLength": 64 }),
+        ),
+        (
+            "SimulateRequest",
+            &["properties", "episodes"],
+            json!({ "minimum": 1, "maximum": 1_000_000 }),
+        ),
+        // Each behaviour refuses fields its variant does not have.
+        ("SimBehavior", &["oneOf", "0"], closed.clone()),
+        ("SimBehavior", &["oneOf", "1"], closed.clone()),
+        ("SimBehavior", &["oneOf", "2"], closed),
+        (
+            "SimBehavior",
+            &["oneOf", "1", "properties", "epsilon"],
+            json!({ "minimum": 0, "maximum": 1 }),
+        ),
+        (
+            "SimBehavior",
+            &["oneOf", "2", "properties", "action"],
+            json!({ "maximum": 7 }),
+        ),
+        (
+            "ClaimRequest",
+            &["properties", "worker_id"],
+            json!({ "minLength": 1, "maxLength": 200 }),
+        ),
+        (
+            "CompleteRequest",
+            &["properties", "idempotency_key"],
+            json!({ "minLength": 1, "maxLength": 128 }),
+        ),
+        (
+            "CompleteRequest",
+            &["properties", "cpu_seconds"],
+            seconds.clone(),
+        ),
+        (
+            "CompleteRequest",
+            &["properties", "wall_seconds"],
+            seconds.clone(),
+        ),
+        (
+            "FailRequest",
+            &["properties", "cpu_seconds"],
+            seconds.clone(),
+        ),
+        ("FailRequest", &["properties", "wall_seconds"], seconds),
+        (
+            "StudySpec",
+            &["properties", "max_attempts"],
+            json!({ "minimum": 1, "maximum": 100 }),
+        ),
+    ]
+}
+
+/// An unsigned integer is derived as `format: int32` (or `int64`) with `minimum: 0`, but a
+/// `u32` takes values up to 2^32 − 1 and a `u64` up to 2^64 − 1, past what those formats allow:
+/// a fuzzer then counts `seed: 2147483648` as invalid input accepted. Each such node gets its
+/// type's true maximum instead of the signed format (unless a bound was set already).
+fn unsigned_ranges(node: &mut Value) {
+    match node {
+        Value::Object(m) => {
+            let unsigned = m.get("minimum") == Some(&json!(0))
+                && matches!(
+                    m.get("format").and_then(Value::as_str),
+                    Some("int32" | "int64")
+                );
+            if unsigned {
+                let max = match m.get("format").and_then(Value::as_str) {
+                    Some("int32") => json!(u32::MAX),
+                    _ => json!(u64::MAX),
+                };
+                m.remove("format");
+                m.entry("maximum").or_insert(max);
+            }
+            for v in m.values_mut() {
+                unsigned_ranges(v);
+            }
+        }
+        Value::Array(a) => a.iter_mut().for_each(unsigned_ranges),
+        _ => {}
+    }
+}
+
+/// Adds `keywords` to the schema node at `path` inside `schemas[schema]` (array steps are
+/// indices); a path that is not there changes nothing, and a test checks each one lands.
+fn constrain(schemas: &mut Map<String, Value>, schema: &str, path: &[&str], keywords: Value) {
+    let Some(mut node) = schemas.get_mut(schema) else {
+        return;
+    };
+    for step in path {
+        let next = match node {
+            Value::Object(m) => m.get_mut(*step),
+            Value::Array(a) => step.parse::<usize>().ok().and_then(|i| a.get_mut(i)),
+            _ => None,
+        };
+        let Some(n) = next else { return };
+        node = n;
+    }
+    if let (Value::Object(target), Value::Object(extra)) = (node, keywords) {
+        target.extend(extra);
+    }
 }
 
 /// An internally tagged enum's newtype variant is derived as `allOf: [{$ref: S}, {the tag}]`.
@@ -426,6 +546,205 @@ fn param_pattern(path: &str) -> &'static str {
     }
 }
 
+/// The `operationId` of every operation (links name their targets by it).
+pub fn operation_id(method: &str, path: &str) -> &'static str {
+    match (method, path) {
+        ("post", paths::DATASETS) => "uploadDataset",
+        ("post", paths::DATASETS_SIMULATE) => "simulateDataset",
+        ("get", paths::DATASET) => "getDataset",
+        ("get", paths::DATASET_STATS) => "getDatasetStats",
+        ("post", paths::STUDIES) => "createStudy",
+        ("get", paths::STUDIES) => "listStudies",
+        ("get", paths::STUDY) => "getStudy",
+        ("get", paths::STUDY_REPORT) => "getStudyReport",
+        ("get", paths::STUDY_FIGURES) => "getStudyFigures",
+        ("post", paths::STUDY_CANCEL) => "cancelStudy",
+        ("post", paths::STUDY_RETRY) => "retryStudy",
+        ("get", paths::WORKERS) => "listWorkers",
+        ("post", paths::JOBS_CLAIM) => "claimJob",
+        ("get", paths::JOB) => "getJob",
+        ("post", paths::JOB_HEARTBEAT) => "heartbeatJob",
+        ("post", paths::JOB_COMPLETE) => "completeJob",
+        ("post", paths::JOB_FAIL) => "failJob",
+        ("post", paths::JOB_RELEASE) => "releaseJob",
+        ("put", paths::ARTIFACT) => "putArtifact",
+        ("get", paths::ARTIFACT) => "getArtifact",
+        ("get", paths::METRICS) => "getMetrics",
+        ("get", paths::HEALTHZ) => "getHealth",
+        ("get", paths::READYZ) => "getReadiness",
+        ("get", paths::OPENAPI) => "getOpenApi",
+        _ => "unknown",
+    }
+}
+
+/// How one operation's answer feeds the next: an OpenAPI link from a source operation's
+/// success response to a target operation, with runtime expressions for the target's path
+/// parameters and for fields of its request body. Stateful fuzzing follows these, so a
+/// created dataset's id reaches study creation and the dataset reads, a study's id its reads,
+/// cancel and retry, and a claimed job's fencing pair its heartbeat and reports.
+struct LinkDoc {
+    source: &'static str,
+    target: &'static str,
+    parameters: &'static [(&'static str, &'static str)],
+    body: &'static [(&'static str, &'static str)],
+}
+
+/// The body a created dataset's link gives study creation: a small tabular study on that
+/// dataset, whole (it replaces the generated body, `x-schemathesis.merge_body: false`), so
+/// that stateful fuzzing creates real studies and reaches their reads, jobs, cancel and retry;
+/// the fuzzing phase covers every other spec.
+fn linked_study() -> Value {
+    json!({
+        "name": "linked",
+        "training_dataset": "$response.body#/id",
+        "validation_dataset": "$response.body#/id",
+        "approximator": "tabular",
+        "candidates": { "type": "fqi_grid", "iterations": 2, "snapshots": [1, 2] },
+        "selection": { "stage1": "wis", "stage2": "fqe", "alpha": 1 },
+        "max_attempts": 2,
+    })
+}
+
+const DATASET_ID: &[(&str, &str)] = &[("id", "$response.body#/id")];
+const STUDY_ID: &[(&str, &str)] = &[("id", "$response.body#/id")];
+const CLAIMED_JOB: &[(&str, &str)] = &[("id", "$response.body#/job/job_id")];
+const FENCING: &[(&str, &str)] = &[
+    ("attempt", "$response.body#/job/attempt"),
+    ("lease_token", "$response.body#/job/lease_token"),
+];
+const DATASETS_OF_STUDY: &[(&str, &str)] = &[
+    ("training_dataset", "$response.body#/id"),
+    ("validation_dataset", "$response.body#/id"),
+];
+
+const fn link(
+    source: &'static str,
+    target: &'static str,
+    parameters: &'static [(&'static str, &'static str)],
+    body: &'static [(&'static str, &'static str)],
+) -> LinkDoc {
+    LinkDoc {
+        source,
+        target,
+        parameters,
+        body,
+    }
+}
+
+/// Every link of the document.
+const LINKS: &[LinkDoc] = &[
+    link("uploadDataset", "getDataset", DATASET_ID, &[]),
+    link("uploadDataset", "getDatasetStats", DATASET_ID, &[]),
+    link(
+        "uploadDataset",
+        "getArtifact",
+        &[("sha256", "$response.body#/id")],
+        &[],
+    ),
+    link("uploadDataset", "createStudy", &[], DATASETS_OF_STUDY),
+    link("simulateDataset", "getDataset", DATASET_ID, &[]),
+    link("simulateDataset", "getDatasetStats", DATASET_ID, &[]),
+    link(
+        "simulateDataset",
+        "getArtifact",
+        &[("sha256", "$response.body#/id")],
+        &[],
+    ),
+    link("simulateDataset", "createStudy", &[], DATASETS_OF_STUDY),
+    link("createStudy", "getStudy", STUDY_ID, &[]),
+    link("createStudy", "getStudyReport", STUDY_ID, &[]),
+    link("createStudy", "getStudyFigures", STUDY_ID, &[]),
+    link("createStudy", "cancelStudy", STUDY_ID, &[]),
+    link("createStudy", "retryStudy", STUDY_ID, &[]),
+    link("createStudy", "claimJob", &[], &[]),
+    link("getStudy", "getStudyReport", STUDY_ID, &[]),
+    link("getStudy", "cancelStudy", STUDY_ID, &[]),
+    link("getStudy", "retryStudy", STUDY_ID, &[]),
+    link("cancelStudy", "getStudy", STUDY_ID, &[]),
+    link("cancelStudy", "retryStudy", STUDY_ID, &[]),
+    link("retryStudy", "getStudy", STUDY_ID, &[]),
+    link(
+        "listStudies",
+        "getStudy",
+        &[("id", "$response.body#/studies/0/id")],
+        &[],
+    ),
+    link("claimJob", "getJob", CLAIMED_JOB, &[]),
+    link("claimJob", "heartbeatJob", CLAIMED_JOB, FENCING),
+    link("claimJob", "completeJob", CLAIMED_JOB, FENCING),
+    link("claimJob", "failJob", CLAIMED_JOB, FENCING),
+    link("claimJob", "releaseJob", CLAIMED_JOB, FENCING),
+    link(
+        "claimJob",
+        "getArtifact",
+        &[("sha256", "$response.body#/job/spec/dataset")],
+        &[],
+    ),
+    link(
+        "failJob",
+        "getJob",
+        &[("id", "$response.body#/job_id")],
+        &[],
+    ),
+    link("failJob", "claimJob", &[], &[]),
+    link("releaseJob", "claimJob", &[], &[]),
+    link(
+        "releaseJob",
+        "getJob",
+        &[("id", "$response.body#/job_id")],
+        &[],
+    ),
+    link(
+        "completeJob",
+        "getJob",
+        &[("id", "$response.body#/job_id")],
+        &[],
+    ),
+    link(
+        "putArtifact",
+        "getArtifact",
+        &[("sha256", "$response.body#/sha256")],
+        &[],
+    ),
+];
+
+/// The links that start at one operation, as an OpenAPI `links` object.
+fn links_from(operation: &str) -> Option<Value> {
+    let mut links = Map::new();
+    for l in LINKS.iter().filter(|l| l.source == operation) {
+        let mut entry = json!({ "operationId": l.target });
+        if !l.parameters.is_empty() {
+            let params: Map<String, Value> = l
+                .parameters
+                .iter()
+                .map(|(k, v)| ((*k).to_owned(), json!(v)))
+                .collect();
+            entry["parameters"] = Value::Object(params);
+        }
+        if l.target == "createStudy" {
+            entry["requestBody"] = linked_study();
+            entry["x-schemathesis"] = json!({ "merge_body": false });
+        } else if !l.body.is_empty() {
+            let body: Map<String, Value> = l
+                .body
+                .iter()
+                .map(|(k, v)| ((*k).to_owned(), json!(v)))
+                .collect();
+            entry["requestBody"] = Value::Object(body);
+        }
+        let name = format!("{}To{}", operation, capitalised(l.target));
+        links.insert(name, entry);
+    }
+    (!links.is_empty()).then_some(Value::Object(links))
+}
+
+fn capitalised(s: &str) -> String {
+    let mut c = s.chars();
+    c.next()
+        .map(|f| f.to_ascii_uppercase().to_string() + c.as_str())
+        .unwrap_or_default()
+}
+
 /// The OpenAPI 3.1 document.
 pub fn document() -> Value {
     let mut paths = Map::new();
@@ -447,6 +766,15 @@ pub fn document() -> Value {
         if creates(route) {
             op["responses"]["201"] =
                 json!({ "description": "created", "content": content(route.response) });
+        }
+        let id = operation_id(route.method, route.path);
+        op["operationId"] = json!(id);
+        if let Some(links) = links_from(id) {
+            for status in ["200", "201"] {
+                if op["responses"].get(status).is_some() {
+                    op["responses"][status]["links"] = links.clone();
+                }
+            }
         }
         let params: Vec<Value> = ["id", "sha256"]
             .iter()
@@ -479,4 +807,76 @@ pub fn document() -> Value {
             "securitySchemes": { "bearer": { "type": "http", "scheme": "bearer" } },
         },
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_bound_lands_on_a_schema_node() {
+        let components = ProtocolSchemas::openapi().components;
+        let Ok(Value::Object(mut c)) = serde_json::to_value(components) else {
+            panic!("no components");
+        };
+        let Some(Value::Object(mut raw)) = c.remove("schemas") else {
+            panic!("no schemas");
+        };
+        inline_tagged_variants(&mut raw);
+        let doc = schemas();
+        for (schema, path, keywords) in bounds() {
+            let mut node = &doc[schema];
+            let mut before = &raw[schema];
+            for step in path {
+                node = match step.parse::<usize>() {
+                    Ok(i) if node.is_array() => &node[i],
+                    _ => &node[*step],
+                };
+                before = match step.parse::<usize>() {
+                    Ok(i) if before.is_array() => &before[i],
+                    _ => &before[*step],
+                };
+            }
+            assert!(before.is_object(), "{schema} {path:?} is not in the schema");
+            for (k, v) in keywords.as_object().unwrap() {
+                assert_eq!(&node[k], v, "{schema} {path:?} {k}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_linked_study_is_one_the_planner_accepts() {
+        let id = "ab".repeat(32);
+        let mut body = linked_study();
+        body["training_dataset"] = json!(id);
+        body["validation_dataset"] = json!(id);
+        let spec: opesel_protocol::studies::StudySpec =
+            serde_json::from_value(body).expect("a study spec");
+        crate::planner::plan(&spec).expect("a plan");
+    }
+
+    #[test]
+    fn unsigned_integers_get_their_whole_range() {
+        let doc = schemas();
+        let seed = &doc["SimulateRequest"]["properties"]["seed"];
+        assert_eq!(seed["maximum"], json!(u32::MAX), "{seed}");
+        assert!(seed.get("format").is_none(), "{seed}");
+        let skip = &doc["SimulateRequest"]["properties"]["skip"];
+        assert_eq!(skip["maximum"], json!(u64::MAX), "{skip}");
+        let episodes = &doc["SimulateRequest"]["properties"]["episodes"];
+        assert_eq!(
+            episodes["maximum"], 1_000_000,
+            "a bound set on purpose stays"
+        );
+    }
+
+    #[test]
+    fn every_operation_has_its_own_id() {
+        let mut seen = std::collections::BTreeSet::new();
+        for r in ROUTES {
+            let id = operation_id(r.method, r.path);
+            assert_ne!(id, "unknown", "{} {}", r.method, r.path);
+            assert!(seen.insert(id), "{id} twice");
+        }
+    }
 }

@@ -70,12 +70,16 @@ pub fn truncate(s: &str) -> String {
     }
 }
 
-/// A CPU or wall time reported by a worker.
+/// A CPU or wall time reported by a worker: finite, in `[0, 10^12)` (the bound
+/// `/openapi.json` documents).
 pub fn check_seconds(field: &str, v: f64) -> StoreResult<()> {
     if v.is_finite() && (0.0..1e12).contains(&v) {
         Ok(())
     } else {
-        Err(StoreError::invalid(field, "must be a finite number ≥ 0"))
+        Err(StoreError::invalid(
+            field,
+            "must be a finite number in [0, 1e12)",
+        ))
     }
 }
 

@@ -287,6 +287,125 @@ async fn the_openapi_document_lists_201_503_and_id_patterns() {
     assert_eq!(job, "^[1-9][0-9]{0,18}$");
 }
 
+/// A simulation's behaviour refuses fields its variant does not have, the uniform one
+/// included (found by the schema fuzzer: `{"type": "uniform", "epsilon": 0.0, …}` was 201).
+#[tokio::test]
+async fn a_simulated_behaviour_with_a_stray_field_is_422_naming_it() {
+    let app = TestApp::spawn().await;
+    for (behavior, field) in [
+        (
+            json!({"type": "uniform", "epsilon": 0.0}),
+            "behavior.epsilon",
+        ),
+        (
+            json!({"type": "constant", "action": 1, "seed": 2}),
+            "behavior.seed",
+        ),
+    ] {
+        let body = json!({"behavior": behavior, "episodes": 1, "seed": 1});
+        let (s, v) = app.post("/v1/datasets/simulate", &body).await;
+        assert_refused(
+            &behavior.to_string(),
+            s,
+            &v,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            field,
+        );
+    }
+    let ok = json!({"behavior": {"type": "uniform"}, "episodes": 1, "seed": 1});
+    let (s, v) = app.post("/v1/datasets/simulate", &ok).await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+}
+
+/// Stateful fuzzing follows the document's links: each names an operation that exists, and
+/// each parameter it fills is one of the target's; a created dataset feeds study creation,
+/// a study its reads, cancel and retry, a claim its heartbeat and reports.
+#[tokio::test]
+async fn the_openapi_document_links_operations_that_feed_each_other() {
+    let app = TestApp::spawn().await;
+    let doc: Value = app
+        .client
+        .get(app.url("/openapi.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let mut ops = std::collections::BTreeMap::new();
+    for (path, methods) in doc["paths"].as_object().unwrap() {
+        for (method, op) in methods.as_object().unwrap() {
+            let id = op["operationId"].as_str().expect("an operationId");
+            assert!(
+                ops.insert(id.to_owned(), (path.clone(), method.clone(), op.clone()))
+                    .is_none(),
+                "{id} twice"
+            );
+        }
+    }
+    let mut edges = std::collections::BTreeSet::new();
+    for (source, (_, _, op)) in &ops {
+        for (status, response) in op["responses"].as_object().unwrap() {
+            for (name, link) in response["links"].as_object().into_iter().flatten() {
+                let target = link["operationId"].as_str().unwrap();
+                let (_, _, t) = ops
+                    .get(target)
+                    .unwrap_or_else(|| panic!("{name}: {target}"));
+                let params: Vec<&str> = t["parameters"]
+                    .as_array()
+                    .into_iter()
+                    .flatten()
+                    .map(|p| p["name"].as_str().unwrap())
+                    .collect();
+                for (p, expr) in link["parameters"].as_object().into_iter().flatten() {
+                    assert!(params.contains(&p.as_str()), "{name}: {p} not in {target}");
+                    assert!(expr.as_str().unwrap().starts_with("$response.body#/"));
+                }
+                if let Some(body) = link["requestBody"].as_object() {
+                    let schema = t["requestBody"]["content"]["application/json"]["schema"]["$ref"]
+                        .as_str()
+                        .unwrap()
+                        .rsplit('/')
+                        .next()
+                        .unwrap();
+                    let props = &doc["components"]["schemas"][schema]["properties"];
+                    for field in body.keys() {
+                        assert!(props[field].is_object(), "{name}: {field} not in {schema}");
+                    }
+                }
+                edges.insert((source.clone(), status.clone(), target.to_owned()));
+            }
+        }
+    }
+    for (source, status, target) in [
+        ("simulateDataset", "201", "createStudy"),
+        ("uploadDataset", "201", "getDatasetStats"),
+        ("createStudy", "201", "getStudyReport"),
+        ("createStudy", "201", "cancelStudy"),
+        ("createStudy", "201", "retryStudy"),
+        ("claimJob", "200", "heartbeatJob"),
+        ("claimJob", "200", "completeJob"),
+        ("putArtifact", "201", "getArtifact"),
+    ] {
+        assert!(
+            edges.contains(&(source.into(), status.into(), target.into())),
+            "no link {source} {status} -> {target}"
+        );
+    }
+    let claim = &ops["claimJob"].2["responses"]["200"]["links"]["claimJobToHeartbeatJob"];
+    assert_eq!(
+        claim["requestBody"]["lease_token"],
+        "$response.body#/job/lease_token"
+    );
+    // The bounds the server enforces are in the schemas, so fuzzed requests get past them.
+    let schemas = &doc["components"]["schemas"];
+    assert_eq!(schemas["ArtifactHash"]["pattern"], "^[0-9a-f]{64}$");
+    assert_eq!(
+        schemas["SimulateRequest"]["properties"]["episodes"]["minimum"],
+        1
+    );
+}
+
 #[tokio::test]
 async fn bad_uncertainty_settings_and_rules_get_422_naming_the_field() {
     let app = TestApp::spawn().await;
