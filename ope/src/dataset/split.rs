@@ -70,7 +70,7 @@ impl Dataset {
     }
 
     /// Every dataset-level fact, without episodes.
-    fn clone_header(&self) -> Dataset {
+    pub(crate) fn clone_header(&self) -> Dataset {
         Dataset {
             schema_version: self.schema_version,
             feature_dim: self.feature_dim,

@@ -20,10 +20,11 @@ use super::am::ApproximateModel;
 use super::behavior::{behaviour_policy, softened_policy};
 use super::fitted::{fqe, fqe_value, fqi, policy_values};
 use super::importance::{wdr, wdr_terms, wis, wis_terms};
-use super::{greedy_policy, Convention, TabularData, TabularError, TabularOptions, TabularRow};
+use super::{greedy_policy, Convention, TabularData, TabularError, TabularOptions};
+use crate::dataset::Dataset;
 use crate::sepsis::{self, Behavior, GenerateOptions, SepsisMdp};
 use crate::uncertainty::{
-    best_index, mean_replicates, p_best, summarize, wis_replicates, Resamples,
+    best_index, mean_replicates, p_best, resample_dataset, summarize, wis_replicates, Resamples,
 };
 
 /// What to run.
@@ -129,41 +130,40 @@ pub struct CalibrationReport {
 
 /// One candidate's estimate under one estimator: point, interval, replicates.
 #[derive(Debug, Clone)]
-struct Scored {
-    score: f64,
-    lower: f64,
-    upper: f64,
-    replicates: Vec<f64>,
+pub(crate) struct Scored {
+    pub(crate) score: f64,
+    pub(crate) lower: f64,
+    pub(crate) upper: f64,
+    pub(crate) replicates: Vec<f64>,
 }
 
 /// Per dataset: the true values and, per estimator, every candidate's estimate.
-struct SeedResult {
-    truth: Vec<f64>,
-    per_estimator: Vec<Vec<Scored>>,
+pub(crate) struct SeedResult {
+    pub(crate) truth: Vec<f64>,
+    pub(crate) per_estimator: Vec<Vec<Scored>>,
 }
 
-fn rows(
+fn dataset(
     mdp: &SepsisMdp,
     behavior: &Behavior,
     seed: u32,
     episodes: u64,
-    opts: &TabularOptions,
-) -> Result<Vec<TabularRow>, TabularError> {
-    let dataset = sepsis::generate(
+    convention: Convention,
+) -> Result<Dataset, TabularError> {
+    sepsis::generate(
         mdp,
         &GenerateOptions {
             behavior: behavior.clone(),
             episodes,
             seed,
             skip: 0,
-            convention: opts.convention,
+            convention,
         },
     )
-    .map_err(|e| TabularError::InvalidOption(e.to_string()))?;
-    Ok(sepsis::tabular_rows(&dataset, opts.convention))
+    .map_err(|e| TabularError::InvalidOption(e.to_string()))
 }
 
-fn scored(score: f64, replicates: Vec<f64>, level: f64) -> Result<Scored, TabularError> {
+pub(crate) fn scored(score: f64, replicates: Vec<f64>, level: f64) -> Result<Scored, TabularError> {
     let i = summarize(&replicates, level)
         .ok_or_else(|| TabularError::InvalidOption("a non-finite bootstrap replicate".into()))?;
     Ok(Scored {
@@ -174,23 +174,6 @@ fn scored(score: f64, replicates: Vec<f64>, level: f64) -> Result<Scored, Tabula
     })
 }
 
-/// The validation rows of one bootstrap resample: episode `j` repeated `counts[j]` times,
-/// each copy a new episode.
-fn resampled(val: &TabularData, counts: &[f64]) -> Vec<TabularRow> {
-    let mut out = Vec::with_capacity(val.rows().len());
-    let mut next_id = 0u32;
-    for (ep, &c) in val.episode_rows().zip(counts) {
-        for _ in 0..c as usize {
-            out.extend(ep.iter().map(|r| TabularRow {
-                episode: next_id,
-                ..*r
-            }));
-            next_id += 1;
-        }
-    }
-    out
-}
-
 fn run_seed(
     mdp: &SepsisMdp,
     behavior: &Behavior,
@@ -198,14 +181,11 @@ fn run_seed(
     o: &CalibrationOptions,
     opts: &TabularOptions,
 ) -> Result<SeedResult, TabularError> {
-    let train = TabularData::new(
-        &rows(mdp, behavior, 2 * s + 1, o.train_episodes, opts)?,
-        opts,
-    )?;
-    let val = TabularData::new(
-        &rows(mdp, behavior, 2 * s + 2, o.validation_episodes, opts)?,
-        opts,
-    )?;
+    let conv = opts.convention;
+    let train_ds = dataset(mdp, behavior, 2 * s + 1, o.train_episodes, conv)?;
+    let train = TabularData::new(&sepsis::tabular_rows(&train_ds, conv), opts)?;
+    let val_ds = dataset(mdp, behavior, 2 * s + 2, o.validation_episodes, conv)?;
+    let val = TabularData::new(&sepsis::tabular_rows(&val_ds, conv), opts)?;
     let policies: Vec<Vec<u32>> = fqi(&train, opts, o.iterations)
         .iter()
         .map(|q| greedy_policy(q, opts))
@@ -274,7 +254,8 @@ fn run_seed(
         // paired resamples), every candidate on the same resample.
         let refit_res = Resamples::new(val.n_episodes(), o.fqe_refits, u64::from(s));
         for counts in refit_res.rows() {
-            let data = TabularData::new(&resampled(&val, counts), opts)?;
+            let resample = resample_dataset(&val_ds, counts);
+            let data = TabularData::new(&sepsis::tabular_rows(&resample, conv), opts)?;
             let mu = data.initial_distribution(opts.n_states);
             for (actions, est) in policies.iter().zip(per_estimator[4].iter_mut()) {
                 let q = fqe(&data, opts, actions)?;
@@ -367,7 +348,7 @@ pub fn run(o: &CalibrationOptions) -> Result<CalibrationReport, TabularError> {
     let estimators = ESTIMATORS[..n_estimators]
         .iter()
         .enumerate()
-        .map(|(e, &name)| summarize_estimator(e, name, &results, o))
+        .map(|(e, &name)| summarize_estimator(e, name, &results, o.tolerance))
         .collect();
     Ok(CalibrationReport {
         options: o.clone(),
@@ -376,11 +357,12 @@ pub fn run(o: &CalibrationOptions) -> Result<CalibrationReport, TabularError> {
     })
 }
 
-fn summarize_estimator(
+/// One estimator's coverage and each rule's picks over every dataset's results.
+pub(crate) fn summarize_estimator(
     e: usize,
     name: &'static str,
     results: &[SeedResult],
-    o: &CalibrationOptions,
+    tolerance: f64,
 ) -> EstimatorResult {
     let (mut n, mut covered, mut width, mut err, mut bias) = (0usize, 0usize, 0.0, 0.0, 0.0);
     for r in results {
@@ -408,7 +390,7 @@ fn summarize_estimator(
                 if let Some(i) = pick(rule, &est) {
                     let lost = best - r.truth[i];
                     regret += lost;
-                    if lost <= o.tolerance {
+                    if lost <= tolerance {
                         good += 1;
                     }
                 }
@@ -497,10 +479,12 @@ mod tests {
     fn a_resample_repeats_episodes_as_new_ones() {
         let opts = TabularOptions::sepsis(Convention::Native);
         let mdp = SepsisMdp::new();
-        let rows = rows(&mdp, &Behavior::Uniform, 5, 4, &opts).unwrap();
+        let ds = dataset(&mdp, &Behavior::Uniform, 5, 4, Convention::Native).unwrap();
+        let rows = sepsis::tabular_rows(&ds, Convention::Native);
         let val = TabularData::new(&rows, &opts).unwrap();
         let lens: Vec<usize> = val.episode_rows().map(|e| e.len()).collect();
-        let again = resampled(&val, &[2.0, 0.0, 1.0, 1.0]);
+        let again = resample_dataset(&ds, &[2.0, 0.0, 1.0, 1.0]);
+        let again = sepsis::tabular_rows(&again, Convention::Native);
         let data = TabularData::new(&again, &opts).unwrap();
         assert_eq!(data.n_episodes(), 4);
         assert_eq!(again.len(), 2 * lens[0] + lens[2] + lens[3]);

@@ -18,7 +18,7 @@ mod resample;
 pub use diagnostics::{support, weight_diagnostics, WeightDiagnostics};
 pub use ranking::{p_best, rank_intervals};
 pub use replicates::{mean_replicates, wis_replicates, WdrTerms};
-pub use resample::Resamples;
+pub use resample::{resample_dataset, resample_indices, Resamples};
 
 /// Default number of bootstrap replicates.
 pub const DEFAULT_REPLICATES: usize = 200;

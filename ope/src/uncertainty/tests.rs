@@ -230,3 +230,16 @@ fn best_index_breaks_ties_by_score_then_lower_index() {
     assert_eq!(best_index(&[0.3, 0.3], &[0.1, 0.2]), Some(1));
     assert_eq!(best_index(&[0.3, 0.3, 0.3], &[0.2, 0.2, 0.2]), Some(0));
 }
+
+#[test]
+fn one_replicate_alone_is_the_row_of_the_full_draw_and_expands_to_episode_indices() {
+    let all = Resamples::new(7, 12, 42);
+    for b in [0usize, 5, 11] {
+        assert_eq!(Resamples::replicate(7, 42, b as u64), all.counts(b));
+    }
+    assert!(Resamples::replicate(0, 42, 3).is_empty());
+    assert_eq!(
+        super::resample_indices(&[2.0, 0.0, 1.0, 3.0]),
+        vec![0, 0, 2, 3, 3, 3]
+    );
+}
