@@ -14,54 +14,95 @@ use opesel_protocol::studies::{Estimator, Stage, Stage1, StudyState};
 use opesel_protocol::uncertainty::{GateRule, SelectionRule, UncertaintyMethod};
 use opesel_server::Config;
 use opesel_worker::kinds::OpeRunner;
-use opesel_worker::{Worker, WorkerConfig};
+use opesel_worker::{Worker, WorkerConfig, WorkerError};
 
 use common::{sim, tabular_spec, Api};
+use opesel_protocol::datasets::DatasetInfo;
+
+/// A coordinator on a fresh SQLite file and two workers with the real kernels, on loopback.
+struct Service {
+    _dir: tempfile::TempDir,
+    api: Api,
+    stop_tx: tokio::sync::watch::Sender<bool>,
+    server: tokio::task::JoinHandle<Result<(), opesel_server::ServeError>>,
+    workers: Vec<tokio::task::JoinHandle<Result<opesel_worker::StatsSnapshot, WorkerError>>>,
+    stats: Vec<Arc<opesel_worker::WorkerStats>>,
+}
+
+impl Service {
+    async fn start() -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let token = "e2e-token";
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let url = format!("http://{}", listener.local_addr().unwrap());
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let stop = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+            let _ = rx.wait_for(|s| *s).await;
+        };
+        let config = Config {
+            tokens: vec![token.into()],
+            ..Config::default()
+        };
+        let db = dir.path().join("opesel.db");
+        let server = {
+            let s = stop(stop_rx.clone());
+            tokio::spawn(async move { opesel_server::serve(&db, config, listener, s).await })
+        };
+        let mut workers = Vec::new();
+        let mut stats = Vec::new();
+        for i in 0..2 {
+            let mut wc = WorkerConfig::new(&url, token, dir.path().join(format!("cache-{i}")));
+            wc.concurrency = 1;
+            wc.worker_id = format!("w{i}");
+            let w = Worker::new(wc, Arc::new(OpeRunner::new())).unwrap();
+            stats.push(w.stats());
+            let s = stop(stop_rx.clone());
+            workers.push(tokio::spawn(async move { w.run(s).await }));
+        }
+        Service {
+            _dir: dir,
+            api: Api::new(&url, token),
+            stop_tx,
+            server,
+            workers,
+            stats,
+        }
+    }
+
+    /// Simulated datasets of 400 episodes (seeds 1 and 2), once the coordinator answers.
+    async fn datasets(&self) -> (DatasetInfo, DatasetInfo) {
+        // The coordinator opens its DB in the spawned task: retry the first request briefly.
+        let mut train = None;
+        for _ in 0..50 {
+            if let Ok(d) = self.api.simulate(&sim(400, 1)).await {
+                train = Some(d);
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        let train = train.expect("coordinator up");
+        (train, self.api.simulate(&sim(400, 2)).await.unwrap())
+    }
+
+    /// Stops everything; returns each worker's kernel runs.
+    async fn stop(self) -> Vec<u64> {
+        let _ = self.stop_tx.send(true);
+        for w in self.workers {
+            w.await.unwrap().unwrap();
+        }
+        self.server.await.unwrap().unwrap();
+        self.stats
+            .iter()
+            .map(|s| s.snapshot().kernel_runs)
+            .collect()
+    }
+}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn two_workers_run_a_two_stage_study_to_a_consistent_report() {
-    let dir = tempfile::tempdir().unwrap();
-    let token = "e2e-token";
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let url = format!("http://{}", listener.local_addr().unwrap());
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let stop = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
-        let _ = rx.wait_for(|s| *s).await;
-    };
-    let config = Config {
-        tokens: vec![token.into()],
-        ..Config::default()
-    };
-    let db = dir.path().join("opesel.db");
-    let server = {
-        let db = db.clone();
-        let s = stop(stop_rx.clone());
-        tokio::spawn(async move { opesel_server::serve(&db, config, listener, s).await })
-    };
-    let mut workers = Vec::new();
-    let mut stats = Vec::new();
-    for i in 0..2 {
-        let mut wc = WorkerConfig::new(&url, token, dir.path().join(format!("cache-{i}")));
-        wc.concurrency = 1;
-        wc.worker_id = format!("w{i}");
-        let w = Worker::new(wc, Arc::new(OpeRunner::new())).unwrap();
-        stats.push(w.stats());
-        let s = stop(stop_rx.clone());
-        workers.push(tokio::spawn(async move { w.run(s).await }));
-    }
-
-    let api = Api::new(&url, token);
-    // The coordinator opens its DB in the spawned task: retry the first request briefly.
-    let mut train = None;
-    for _ in 0..50 {
-        if let Ok(d) = api.simulate(&sim(400, 1)).await {
-            train = Some(d);
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-    let train = train.expect("coordinator up");
-    let val = api.simulate(&sim(400, 2)).await.unwrap();
+    let service = Service::start().await;
+    let api = &service.api;
+    let (train, val) = service.datasets().await;
     let (k, alpha) = (12u32, 4u32);
     let spec = tabular_spec(&train, &val, k, Stage1::Wis, alpha);
     let created = api.submit(&spec).await.unwrap();
@@ -197,12 +238,74 @@ async fn two_workers_run_a_two_stage_study_to_a_consistent_report() {
     assert_eq!(chosen.rule, SelectionRule::Argmax);
 
     // No kernel ran twice for one job.
-    let _ = stop_tx.send(true);
-    for w in workers {
-        w.await.unwrap().unwrap();
+    let runs = service.stop().await;
+    let total_jobs: u32 = status.jobs_by_state.values().sum();
+    assert_eq!(runs.iter().sum::<u64>(), total_jobs as u64, "{runs:?}");
+}
+
+/// FQE refits on real workers: the gate plans B refit jobs per kept candidate, the workers fit
+/// FQE on each resample, and the report's refit intervals (wider than the initial-state
+/// bootstrap, which holds the fit fixed) are what `lower_bound` chose by.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn refits_run_on_real_workers_and_give_the_fqe_interval() {
+    let service = Service::start().await;
+    let api = &service.api;
+    let (train, val) = service.datasets().await;
+    let (k, alpha, refits) = (6u32, 2u32, 10u32);
+    let mut spec = tabular_spec(&train, &val, k, Stage1::Wis, alpha);
+    spec.uncertainty.fqe_refits = refits;
+    spec.selection.rule = SelectionRule::LowerBound;
+    let created = api.submit(&spec).await.unwrap();
+    let status = api.wait(created.id, Duration::from_secs(120)).await;
+    assert_eq!(status.state, StudyState::Completed, "{:?}", status.error);
+    let stage2 = status
+        .stages
+        .iter()
+        .find(|s| s.stage == Stage::Stage2)
+        .expect("a stage-2 entry");
+    assert_eq!(
+        stage2.total,
+        alpha + alpha * refits,
+        "α FQE jobs and B refits of each"
+    );
+
+    let report = api.report(created.id).await.unwrap();
+    let gate = report.gate.as_ref().expect("gate decision");
+    for c in &report.candidates {
+        let kept = gate.kept.contains(&c.candidate);
+        assert_eq!(c.fqe_refit.is_some(), kept, "candidate {}", c.candidate);
+        let Some(r) = &c.fqe_refit else { continue };
+        assert_eq!(r.method, UncertaintyMethod::RefitBootstrap);
+        assert!(r.lower <= r.upper && r.se > 0.0, "{r:?}");
+        let fixed = &c.uncertainty[&Estimator::Fqe];
+        assert_eq!(fixed.method, UncertaintyMethod::InitialStateBootstrap);
     }
-    server.await.unwrap().unwrap();
-    let runs: Vec<u64> = stats.iter().map(|s| s.snapshot().kernel_runs).collect();
+    let chosen = report.chosen.as_ref().expect("a chosen policy");
+    assert_eq!(chosen.rule, SelectionRule::LowerBound);
+    let lower = |c: u32| {
+        report.candidates[c as usize]
+            .fqe_refit
+            .as_ref()
+            .unwrap()
+            .lower
+    };
+    let best = gate
+        .kept
+        .iter()
+        .copied()
+        .map(lower)
+        .fold(f64::MIN, f64::max);
+    assert_eq!(
+        lower(chosen.candidate),
+        best,
+        "chosen by the refit lower bound"
+    );
+    assert!(chosen.reason.as_deref().unwrap().contains("from 10 refits"));
+    assert!(report
+        .compute
+        .cpu_seconds_by_kind
+        .contains_key(&JobKind::FqeRefit));
+    let runs = service.stop().await;
     let total_jobs: u32 = status.jobs_by_state.values().sum();
     assert_eq!(runs.iter().sum::<u64>(), total_jobs as u64, "{runs:?}");
 }

@@ -109,6 +109,7 @@ pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
             true_rank: Some(true_rank),
             uncertainty,
             ranking,
+            fqe_refit: None,
         });
     }
     let chosen = kept

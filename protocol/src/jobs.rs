@@ -72,11 +72,14 @@ pub enum JobKind {
     WdrFqe,
     /// Exact value of every candidate in the simulator's MDP (simulated data only).
     GroundTruth,
+    /// FQE of one kept candidate refitted on one bootstrap resample of the validation
+    /// episodes (`uncertainty.fqe_refits`).
+    FqeRefit,
 }
 
 impl JobKind {
     /// Every kind, in declaration order.
-    pub const ALL: [JobKind; 9] = [
+    pub const ALL: [JobKind; 10] = [
         JobKind::GenerateDataset,
         JobKind::TrainCandidates,
         JobKind::FitBehavior,
@@ -86,6 +89,7 @@ impl JobKind {
         JobKind::Fqe,
         JobKind::WdrFqe,
         JobKind::GroundTruth,
+        JobKind::FqeRefit,
     ];
 
     /// The wire name (`"train_candidates"`), also used in the database and metrics labels.
@@ -100,6 +104,7 @@ impl JobKind {
             JobKind::Fqe => "fqe",
             JobKind::WdrFqe => "wdr_fqe",
             JobKind::GroundTruth => "ground_truth",
+            JobKind::FqeRefit => "fqe_refit",
         }
     }
 }
@@ -467,6 +472,8 @@ pub enum JobSpec {
     WdrFqe(WdrFqeSpec),
     /// See [`GroundTruthSpec`].
     GroundTruth(GroundTruthSpec),
+    /// See [`FqeRefitSpec`].
+    FqeRefit(FqeRefitSpec),
 }
 
 impl JobSpec {
@@ -482,6 +489,7 @@ impl JobSpec {
             JobSpec::Fqe(_) => JobKind::Fqe,
             JobSpec::WdrFqe(_) => JobKind::WdrFqe,
             JobSpec::GroundTruth(_) => JobKind::GroundTruth,
+            JobSpec::FqeRefit(_) => JobKind::FqeRefit,
         }
     }
 }
@@ -623,6 +631,33 @@ pub struct FqeSpec {
     pub uncertainty: Option<BootstrapSpec>,
 }
 
+/// FQE of one candidate fitted on one bootstrap resample of the validation episodes: the
+/// episodes of replicate `replicate` of the study's paired bootstrap (drawn from `(seed,
+/// replicate)` and the dataset's number of episodes, the resample every estimator's replicate
+/// `replicate` uses), each copy a new episode. Its score is one replicate of FQE's refit
+/// interval.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct FqeRefitSpec {
+    /// Validation dataset id (the resample is drawn from its episodes).
+    pub dataset: ArtifactHash,
+    /// Data convention.
+    pub convention: Convention,
+    /// Tabular or neural Q.
+    pub approximator: Approximator,
+    /// FQE iterations H.
+    pub horizon: u32,
+    /// The study's seed: of the resample and of every random choice in fitting.
+    pub seed: u64,
+    /// The bootstrap replicate whose resample this refit fits on (`0..fqe_refits`).
+    pub replicate: u32,
+    /// The candidate.
+    pub candidate: CandidatePolicy,
+    /// Size and fit settings of the Q-network (neural only).
+    #[serde(default)]
+    pub networks: NetworkSettings,
+}
+
 /// Weighted doubly robust estimate of one candidate with FQE's Q̂ as the control variate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -762,6 +797,13 @@ pub enum JobResult {
         /// One per spec candidate (`score` = the true value).
         values: Vec<CandidateScore>,
     },
+    /// The FQE estimate on the spec's resample.
+    FqeRefit {
+        /// The spec's replicate.
+        replicate: u32,
+        /// Estimated value on the resample; must be finite.
+        score: f64,
+    },
 }
 
 impl JobResult {
@@ -777,6 +819,7 @@ impl JobResult {
             JobResult::Fqe { .. } => JobKind::Fqe,
             JobResult::WdrFqe { .. } => JobKind::WdrFqe,
             JobResult::GroundTruth { .. } => JobKind::GroundTruth,
+            JobResult::FqeRefit { .. } => JobKind::FqeRefit,
         }
     }
 }

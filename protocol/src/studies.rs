@@ -15,6 +15,9 @@
 //!   `stage2 = wdr_fqe`); the decision is recorded in [`GateDecision`];
 //! - `extra_estimators` run on every candidate, unaffected by the gate (for comparisons);
 //! - `ground_truth`: one job computing every candidate's exact value (simulated data only);
+//! - with `uncertainty.fqe_refits = B`: the gate also plans, per kept candidate, B
+//!   `fqe_refit` jobs (FQE on each of the first B paired resamples of the validation
+//!   episodes), whose spread is the candidate's refit interval of FQE;
 //! - the chosen policy: the best stage-2 score among the kept candidates.
 //!
 //! Under uncertainty (see [`crate::uncertainty`]) every estimator job also runs a paired
@@ -444,6 +447,11 @@ pub struct CandidateReport {
     /// candidates it scored.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub ranking: BTreeMap<Estimator, CandidateRanking>,
+    /// FQE's interval from its refits on bootstrap resamples (`uncertainty.fqe_refits`; method
+    /// `refit_bootstrap`, replicates omitted), once every refit of the candidate completed.
+    /// `uncertainty.fqe` stays the initial-state bootstrap.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fqe_refit: Option<ScoreUncertainty>,
 }
 
 /// How well one estimator ranked the candidates (needs ground truth).

@@ -15,6 +15,10 @@ use crate::networks::InvalidSetting;
 pub const MIN_REPLICATES: u32 = 10;
 /// Most bootstrap replicates accepted (each is carried on the wire for every candidate).
 pub const MAX_REPLICATES: u32 = 5_000;
+/// Fewest FQE refits accepted (when any are asked for).
+pub const MIN_FQE_REFITS: u32 = 10;
+/// Most FQE refits accepted: each is a full FQE fit, one job per kept candidate.
+pub const MAX_FQE_REFITS: u32 = 1_000;
 
 /// The study spec's `uncertainty` block (every field optional).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -31,6 +35,12 @@ pub struct UncertaintySettings {
     /// [0, 1] (default 0.01).
     #[serde(default = "default_tau")]
     pub tau: f64,
+    /// FQE refits B: FQE fitted again on each of the first B paired bootstrap resamples of the
+    /// validation episodes, one `fqe_refit` job per kept candidate and resample, planned by
+    /// the gate; their spread gives the FQE interval (`refit_bootstrap`). 0 (the default):
+    /// none; else in `10..=1000`, and within the study's job cap.
+    #[serde(default)]
+    pub fqe_refits: u32,
 }
 
 fn default_replicates() -> u32 {
@@ -51,6 +61,7 @@ impl Default for UncertaintySettings {
             replicates: default_replicates(),
             level: default_level(),
             tau: default_tau(),
+            fqe_refits: 0,
         }
     }
 }
@@ -75,6 +86,12 @@ impl UncertaintySettings {
         }
         if !(self.tau.is_finite() && (0.0..=1.0).contains(&self.tau)) {
             return bad("tau", "must be a number in [0, 1]".into());
+        }
+        if self.fqe_refits != 0 && !(MIN_FQE_REFITS..=MAX_FQE_REFITS).contains(&self.fqe_refits) {
+            return bad(
+                "fqe_refits",
+                format!("must be 0 (none) or in {MIN_FQE_REFITS}..={MAX_FQE_REFITS}"),
+            );
         }
         Ok(())
     }
@@ -112,6 +129,7 @@ impl BootstrapSpec {
             replicates: self.replicates,
             level: self.level,
             tau: self.tau,
+            fqe_refits: 0,
         }
         .validate()
     }
@@ -128,6 +146,9 @@ pub enum UncertaintyMethod {
     /// Initial states resampled with the fitted model held fixed (FQE, AM): only the spread of
     /// the start distribution, not of the fit, so it is expected to under-cover.
     InitialStateBootstrap,
+    /// The model fitted again on each resample of the validation episodes (FQE with
+    /// `fqe_refits`): the spread of the fit as well, at the cost of one fit per replicate.
+    RefitBootstrap,
 }
 
 /// How much an importance-weighted estimate rests on.
@@ -263,6 +284,14 @@ mod tests {
         let s: UncertaintySettings = serde_json::from_str("{}").unwrap();
         assert_eq!(s, UncertaintySettings::default());
         assert_eq!((s.replicates, s.level, s.tau), (200, 0.9, 0.01));
+        assert_eq!(s.fqe_refits, 0);
+        for ok in [0, 10, 1000] {
+            let s = UncertaintySettings {
+                fqe_refits: ok,
+                ..UncertaintySettings::default()
+            };
+            assert!(s.validate().is_ok(), "{ok}");
+        }
         assert!(s.validate().is_ok());
         // A misspelt setting is refused rather than silently defaulted.
         assert!(serde_json::from_str::<UncertaintySettings>(r#"{"levl":0.5}"#).is_err());
@@ -273,6 +302,8 @@ mod tests {
             (r#"{"replicates":1000000}"#, "replicates"),
             (r#"{"tau":-0.1}"#, "tau"),
             (r#"{"tau":1.5}"#, "tau"),
+            (r#"{"fqe_refits":9}"#, "fqe_refits"),
+            (r#"{"fqe_refits":1001}"#, "fqe_refits"),
         ] {
             let s: UncertaintySettings = serde_json::from_str(json).unwrap();
             assert_eq!(s.validate().unwrap_err().field, field, "{json}");

@@ -349,7 +349,12 @@
     const iv = c.uncertainty && c.uncertainty[est];
     if (!iv || !Number.isFinite(iv.lower) || !Number.isFinite(iv.upper)) return null;
     const level = Number.isFinite(iv.level) ? Math.round(100 * iv.level) + ' % ' : '';
-    return h('div', { class: 'sub interval', text: level + '[' + num(iv.lower) + ', ' + num(iv.upper) + ']' });
+    const cell = h('div', { class: 'sub interval', text: level + '[' + num(iv.lower) + ', ' + num(iv.upper) + ']' });
+    // FQE refitted on bootstrap resamples (`fqe_refit`): the interval with the fit's spread.
+    const r = est === 'fqe' ? c.fqe_refit : null;
+    if (!r || !Number.isFinite(r.lower) || !Number.isFinite(r.upper)) return cell;
+    return h('div', {}, cell,
+      h('div', { class: 'sub interval refit', text: 'refits [' + num(r.lower) + ', ' + num(r.upper) + ']' }));
   }
 
   function rankingTable(report, spec, sortState, rerender) {

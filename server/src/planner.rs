@@ -5,17 +5,17 @@
 //! a second backend reuses exactly the same decisions.
 //!
 //! Job keys name a job within its study: `train:{config}`, `wis`, `am:{k}`, `fqe:{k}`,
-//! `wdr_fqe:{k}`, `ground_truth`. Auxiliary models are not keyed by study but by [`AuxKey`]
-//! (kind, dataset, settings), which is what lets later studies reuse them.
+//! `wdr_fqe:{k}`, `fqe_refit:{k}:{b}`, `ground_truth`. Auxiliary models are not keyed by study
+//! but by [`AuxKey`] (kind, dataset, settings), which is what lets later studies reuse them.
 
 use opesel_protocol::jobs::{
-    AmSpec, CandidatePolicy, FitModelSpec, FqeSpec, GroundTruthSpec, JobKind, JobSpec,
-    TrainCandidatesSpec, WdrFqeSpec, WisSpec,
+    AmSpec, CandidatePolicy, FitModelSpec, FqeRefitSpec, FqeSpec, GroundTruthSpec, JobKind,
+    JobSpec, TrainCandidatesSpec, WdrFqeSpec, WisSpec,
 };
 use opesel_protocol::studies::{
     BehaviorSource, CandidateSource, Estimator, FqiCandidate, Stage, Stage1, Stage2, StudySpec,
 };
-use opesel_protocol::uncertainty::{GateRule, SelectionRule};
+use opesel_protocol::uncertainty::{GateRule, ScoreUncertainty, SelectionRule, UncertaintyMethod};
 use opesel_protocol::{Approximator, ArtifactHash, Convention};
 
 /// Most candidates one study may have (keeps a single spec from planning millions of jobs).
@@ -482,6 +482,31 @@ pub fn plan(spec: &StudySpec) -> Result<Plan, PlanError> {
             Stage2::WdrFqe => 2,
         };
     let planned = jobs.len() + aux.len() + stage2_most;
+    // The refits the gate may plan: B per kept candidate, at most α of them under top_alpha
+    // and up to every candidate under overlap.
+    let refits = spec.uncertainty.fqe_refits as usize;
+    if refits > 0 {
+        let most_kept = match sel.gate_rule {
+            GateRule::TopAlpha => sel.alpha as usize,
+            GateRule::Overlap => k as usize,
+        };
+        let with_refits = planned + most_kept * refits;
+        if with_refits > MAX_PLANNED_JOBS {
+            return Err(bad(
+                "uncertainty.fqe_refits",
+                format!(
+                    "{refits} refits for up to {most_kept} kept candidates would make the study \
+                     plan {with_refits} jobs; at most {MAX_PLANNED_JOBS} per study: fewer \
+                     refits, a smaller alpha{}",
+                    if sel.gate_rule == GateRule::Overlap {
+                        " or gate_rule top_alpha (overlap may keep every candidate)"
+                    } else {
+                        ""
+                    }
+                ),
+            ));
+        }
+    }
     if planned > MAX_PLANNED_JOBS {
         let field = if sel.extra_estimators.is_empty() {
             "candidates"
@@ -539,10 +564,83 @@ fn stage2_jobs_for(
 }
 
 /// The stage-2 jobs of the kept candidates (the store skips keys that already exist because
-/// an extra estimator planned them for every candidate).
+/// an extra estimator planned them for every candidate), then, with `uncertainty.fqe_refits
+/// = B`, the B refit jobs of each kept candidate ([`refit_key`]), which need only its policy.
 pub fn stage2_jobs(spec: &StudySpec, candidates: &[CandidateDef], kept: &[u32]) -> Vec<PlannedJob> {
     let with_wdr = spec.selection.stage2 == Stage2::WdrFqe;
-    stage2_jobs_for(spec, candidates, kept, Stage::Stage2, with_wdr)
+    let mut jobs = stage2_jobs_for(spec, candidates, kept, Stage::Stage2, with_wdr);
+    for &k in kept {
+        let train = candidates
+            .get(k as usize)
+            .and_then(|c| c.train_key.clone())
+            .map(Dep::Job);
+        for b in 0..spec.uncertainty.fqe_refits {
+            jobs.push(PlannedJob {
+                key: refit_key(k, b),
+                kind: JobKind::FqeRefit,
+                stage: Stage::Stage2,
+                candidate: Some(k),
+                deps: train.iter().cloned().collect(),
+            });
+        }
+    }
+    jobs
+}
+
+/// The key of candidate `k`'s refit on resample `b`: `fqe_refit:{k}:{b}`.
+pub fn refit_key(k: u32, b: u32) -> String {
+    format!("fqe_refit:{k}:{b}")
+}
+
+/// The resample index of a refit job's key.
+fn refit_replicate(key: &str) -> Option<u32> {
+    key.strip_prefix("fqe_refit:")?
+        .split_once(':')?
+        .1
+        .parse()
+        .ok()
+}
+
+/// FQE's refit interval of every candidate whose refits are all recorded: from the
+/// `(candidate, replicate, score)` of the study's completed refit jobs, the candidates with a
+/// score for each replicate `0..B` get the percentile interval at the study's level, with the
+/// replicates in replicate order (paired across candidates: refit `b` of every candidate fits
+/// the same resample). Candidates with missing refits get none.
+pub fn refit_intervals(
+    spec: &StudySpec,
+    refits: &[(u32, u32, f64)],
+) -> std::collections::BTreeMap<u32, ScoreUncertainty> {
+    let b = spec.uncertainty.fqe_refits as usize;
+    let mut by_candidate: std::collections::BTreeMap<u32, Vec<Option<f64>>> = Default::default();
+    for &(c, r, score) in refits {
+        if let Some(slot) = by_candidate
+            .entry(c)
+            .or_insert_with(|| vec![None; b])
+            .get_mut(r as usize)
+        {
+            *slot = Some(score);
+        }
+    }
+    let level = spec.uncertainty.level;
+    by_candidate
+        .into_iter()
+        .filter_map(|(c, reps)| {
+            let reps: Vec<f64> = reps.into_iter().collect::<Option<_>>()?;
+            let i = ope::uncertainty::summarize(&reps, level)?;
+            Some((
+                c,
+                ScoreUncertainty {
+                    method: UncertaintyMethod::RefitBootstrap,
+                    level,
+                    lower: i.lower,
+                    upper: i.upper,
+                    se: i.se,
+                    replicates: reps,
+                    diagnostics: None,
+                },
+            ))
+        })
+        .collect()
 }
 
 /// The estimator whose scores the gate ranks.
@@ -962,6 +1060,16 @@ pub fn build_spec(
             candidate: policy_of(candidate()?)?,
             uncertainty: Some(bootstrap()),
         }),
+        JobKind::FqeRefit => JobSpec::FqeRefit(FqeRefitSpec {
+            dataset,
+            convention: spec.convention,
+            approximator: spec.approximator,
+            horizon: sel.horizon,
+            seed: spec.seed,
+            replicate: refit_replicate(job.key).ok_or_else(|| miss("the resample index"))?,
+            candidate: policy_of(candidate()?)?,
+            networks: spec.networks.clone(),
+        }),
         JobKind::GroundTruth => JobSpec::GroundTruth(GroundTruthSpec {
             dataset,
             approximator: spec.approximator,
@@ -1293,5 +1401,47 @@ mod tests {
             .unwrap();
             assert_eq!((b.replicates, b.seed), (50, 7), "{key}");
         }
+    }
+
+    #[test]
+    fn refits_are_keyed_by_resample_and_read_back_only_when_complete() {
+        let mut s = paper_spec();
+        s.uncertainty.fqe_refits = 10;
+        let plan = plan(&s).unwrap();
+        let jobs = stage2_jobs(&s, &plan.candidates, &[4, 9]);
+        let refits: Vec<&PlannedJob> = jobs
+            .iter()
+            .filter(|j| j.kind == JobKind::FqeRefit)
+            .collect();
+        assert_eq!(refits.len(), 20, "B per kept candidate");
+        assert_eq!(refits[0].key, "fqe_refit:4:0");
+        assert_eq!(refit_replicate("fqe_refit:9:7"), Some(7));
+        let r = PlannedJobRef {
+            key: "fqe_refit:9:7",
+            kind: JobKind::FqeRefit,
+            candidate: Some(9),
+        };
+        let inputs = SpecInputs {
+            policies: vec![Some(h('c')); 96],
+            ..SpecInputs::default()
+        };
+        match build_spec(&s, &r, &inputs).unwrap() {
+            JobSpec::FqeRefit(f) => {
+                assert_eq!((f.replicate, f.seed, f.candidate.candidate), (7, s.seed, 9))
+            }
+            other => panic!("{other:?}"),
+        }
+        // Candidate 4 has every refit (given out of order), 9 misses replicate 3.
+        let mut rows: Vec<(u32, u32, f64)> = (0..10).rev().map(|b| (4, b, f64::from(b))).collect();
+        rows.extend((0..10).filter(|&b| b != 3).map(|b| (9, b, 1.0)));
+        let got = refit_intervals(&s, &rows);
+        assert_eq!(got.keys().copied().collect::<Vec<_>>(), [4]);
+        let u = &got[&4];
+        assert_eq!(u.method, UncertaintyMethod::RefitBootstrap);
+        assert_eq!(u.replicates, (0..10).map(f64::from).collect::<Vec<_>>());
+        assert!(
+            (u.lower - 0.45).abs() < 1e-12 && (u.upper - 8.55).abs() < 1e-12,
+            "{u:?}"
+        );
     }
 }

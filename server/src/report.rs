@@ -66,6 +66,8 @@ pub struct ReportInputs {
     pub chosen: Option<ChosenPolicy>,
     /// Every job of the study.
     pub jobs: Vec<JobCost>,
+    /// `(candidate, replicate, score)` of every completed FQE refit.
+    pub refits: Vec<(u32, u32, f64)>,
     /// CPU-seconds reported by failed attempts.
     pub failed_attempt_cpu_seconds: f64,
 }
@@ -114,6 +116,11 @@ pub fn build(inp: &ReportInputs) -> StudyReport {
         }
     }
     let warnings = warnings(inp, &uncertainty);
+    // FQE's refit intervals, by the rule the study's choice uses (replicates omitted).
+    let mut refit = planner::refit_intervals(&inp.spec, &inp.refits);
+    for u in refit.values_mut() {
+        u.replicates = Vec::new();
+    }
     let candidates = inp
         .candidates
         .iter()
@@ -140,6 +147,7 @@ pub fn build(inp: &ReportInputs) -> StudyReport {
                     .iter()
                     .filter_map(|(&e, r)| r.get(i).cloned().flatten().map(|x| (e, x)))
                     .collect(),
+                fqe_refit: refit.remove(&c.idx),
             }
         })
         .collect();

@@ -218,7 +218,13 @@ pub fn render(report: &StudyReport, stage2: Estimator) -> String {
         c.cpu_seconds_total,
         by(&[JobKind::TrainCandidates]),
         by(&[JobKind::FitBehavior, JobKind::FitAmModels]),
-        by(&[JobKind::Wis, JobKind::Am, JobKind::Fqe, JobKind::WdrFqe]),
+        by(&[
+            JobKind::Wis,
+            JobKind::Am,
+            JobKind::Fqe,
+            JobKind::WdrFqe,
+            JobKind::FqeRefit
+        ]),
         by(&[JobKind::GroundTruth]),
         c.cpu_seconds_failed_attempts,
     );
@@ -389,8 +395,38 @@ fn uncertainty_section(
             UncertaintyMethod::EpisodeBootstrap => {
                 format!("; so does {}", stage2.as_str())
             }
+            UncertaintyMethod::RefitBootstrap => {
+                format!("; {} is refitted on each resample", stage2.as_str())
+            }
         })
     );
+    // FQE refitted on bootstrap resamples: the interval that includes the fit's own spread.
+    let refitted: Vec<_> = report
+        .candidates
+        .iter()
+        .filter_map(|c| Some((c, c.fqe_refit.as_ref()?)))
+        .collect();
+    if !refitted.is_empty() {
+        let _ = writeln!(
+            out,
+            "  FQE refit intervals ({} kept candidates, FQE refitted on each of the first \
+             resamples; the initial-state bootstrap in brackets):",
+            refitted.len()
+        );
+        for (c, r) in refitted {
+            let fixed = c
+                .uncertainty
+                .get(&Estimator::Fqe)
+                .map_or_else(String::new, |u| {
+                    format!(" ([{:.4}, {:.4}])", u.lower, u.upper)
+                });
+            let _ = writeln!(
+                out,
+                "    candidate {}: [{:.4}, {:.4}], se {:.4}{fixed}",
+                c.candidate, r.lower, r.upper, r.se
+            );
+        }
+    }
     let ess: Vec<f64> = report
         .candidates
         .iter()
@@ -490,6 +526,21 @@ mod tests {
             "{text}"
         );
         assert!(text.contains("min 2.1"), "{text}");
+        assert!(!text.contains("FQE refit intervals"), "no refits: {text}");
+        // With refits, the kept candidates' refit intervals are listed beside the fixed ones.
+        let mut refitted = report.clone();
+        let mut r = u.clone();
+        r.method = UncertaintyMethod::RefitBootstrap;
+        (r.lower, r.upper) = (u.lower - 0.125, u.upper + 0.125);
+        refitted.candidates[chosen as usize].fqe_refit = Some(r.clone());
+        let text = render(&refitted, Estimator::Fqe);
+        assert!(
+            text.contains(&format!(
+                "candidate {chosen}: [{:.4}, {:.4}], se {:.4} ([{:.4}, {:.4}])",
+                r.lower, r.upper, r.se, u.lower, u.upper
+            )),
+            "{text}"
+        );
     }
 
     /// Two-stage selection's regret at α, computed here from the scores and the truth alone:

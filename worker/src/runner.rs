@@ -143,6 +143,7 @@ pub fn spec_inputs(spec: &JobSpec) -> Vec<ArtifactHash> {
         }
         JobSpec::Am(s) => hashes.extend([&s.dataset, &s.am_model, &s.candidate.policy]),
         JobSpec::Fqe(s) => hashes.extend([&s.dataset, &s.candidate.policy]),
+        JobSpec::FqeRefit(s) => hashes.extend([&s.dataset, &s.candidate.policy]),
         JobSpec::WdrFqe(s) => hashes.extend([
             &s.dataset,
             &s.behavior_model,

@@ -85,7 +85,7 @@ pub fn resample_indices(counts: &[f64]) -> Vec<usize> {
     counts
         .iter()
         .enumerate()
-        .flat_map(|(j, &c)| std::iter::repeat(j).take(c.max(0.0) as usize))
+        .flat_map(|(j, &c)| std::iter::repeat_n(j, c.max(0.0) as usize))
         .collect()
 }
 

@@ -100,3 +100,18 @@ pub fn parse_study_state(s: &str) -> StoreResult<StudyState> {
         }
     })
 }
+
+/// A stored refit result as `(candidate, replicate, score)`: the row of a completed
+/// `fqe_refit` job (its candidate and its result JSON), as the gate's choice and the report
+/// both read it.
+pub fn refit_score(candidate: Option<u32>, result: &str) -> StoreResult<(u32, u32, f64)> {
+    use opesel_protocol::jobs::JobResult;
+    let c = candidate.ok_or_else(|| StoreError::Corrupt("a refit job without candidate".into()))?;
+    match from_json("refit result", result)? {
+        JobResult::FqeRefit { replicate, score } => Ok((c, replicate, score)),
+        other => Err(StoreError::Corrupt(format!(
+            "a refit job holds a {} result",
+            other.kind()
+        ))),
+    }
+}

@@ -474,6 +474,21 @@ async fn record_result<T: Tx>(
                 score(tx, &study, cand()?, e, x, u, job.id).await?;
             }
         }
+        JobResult::FqeRefit { replicate, score } => {
+            // The result row is the record: the study's choice and report read the refits
+            // of a candidate together once they are all in.
+            let want = spec_of(job, |s| match s {
+                JobSpec::FqeRefit(r) => Some(r.replicate),
+                _ => None,
+            })?;
+            if *replicate != want {
+                return Err(StoreError::invalid(
+                    "result.replicate",
+                    format!("must be the job's replicate {want}"),
+                ));
+            }
+            finite("result.score", *score)?;
+        }
         JobResult::GroundTruth { values } => {
             let want = spec_of(job, |s| match s {
                 JobSpec::GroundTruth(g) => {

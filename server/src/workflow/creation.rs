@@ -219,7 +219,10 @@ async fn load_inputs<T: Tx>(
     job: PlannedJobRef<'_>,
 ) -> StoreResult<SpecInputs> {
     let mut inputs = SpecInputs::default();
-    let per_candidate = matches!(job.kind, JobKind::Am | JobKind::Fqe | JobKind::WdrFqe);
+    let per_candidate = matches!(
+        job.kind,
+        JobKind::Am | JobKind::Fqe | JobKind::WdrFqe | JobKind::FqeRefit
+    );
     let all = matches!(job.kind, JobKind::Wis | JobKind::GroundTruth);
     if per_candidate || all {
         let only = if per_candidate { job.candidate } else { None };

@@ -4,16 +4,20 @@
 //! keeps the top α (ties by candidate order, see [`planner::gate`]); only the kept candidates
 //! get stage-2 jobs, and the jobs not planned are counted; with intervals the study's gate rule
 //! may keep more (overlap). Once nothing is left to run, the study chooses among the kept
-//! candidates by its selection rule (best score, best lower bound, P(best)).
+//! candidates by its selection rule (best score, best lower bound, P(best)); with FQE refits,
+//! FQE's intervals and paired replicates are the refits'.
 
-use opesel_protocol::studies::{ChosenPolicy, GateDecision, StudyState};
-use opesel_protocol::uncertainty::ScoreUncertainty;
+use std::collections::BTreeMap;
+
+use opesel_protocol::jobs::JobKind;
+use opesel_protocol::studies::{ChosenPolicy, Estimator, GateDecision, StudySpec, StudyState};
+use opesel_protocol::uncertainty::{ScoreUncertainty, SelectionRule};
 
 use super::creation::insert_planned;
 use super::model::{Effects, Rules, SpecCache};
 use super::Tx;
 use crate::planner;
-use crate::store::codec::{from_json, to_json};
+use crate::store::codec::{from_json, refit_score, to_json};
 use crate::store::{StoreError, StoreResult};
 
 /// Every `(candidate, score, uncertainty)` of one estimator in the study.
@@ -31,6 +35,19 @@ async fn decoded_scores<T: Tx>(
         out.push((c, score, u));
     }
     Ok(out)
+}
+
+/// FQE's refit interval of every candidate whose refits are all recorded.
+pub async fn refit_intervals<T: Tx>(
+    tx: &mut T,
+    spec: &StudySpec,
+    study: &str,
+) -> StoreResult<BTreeMap<u32, ScoreUncertainty>> {
+    let mut refits = Vec::new();
+    for (c, result) in tx.results_of_kind(study, JobKind::FqeRefit).await? {
+        refits.push(refit_score(c, &result)?);
+    }
+    Ok(planner::refit_intervals(spec, &refits))
 }
 
 /// Runs the gate (the caller checked, in this transaction, that the study is running,
@@ -134,11 +151,24 @@ pub async fn finish_if_done<T: Tx>(
     let gate: GateDecision = from_json("gate", &gate)?;
     let spec = cache.get(tx, study).await?;
     let est = planner::stage2_estimator(spec.selection.stage2);
-    let rows: Vec<_> = decoded_scores(tx, study, est)
+    let mut rows: Vec<_> = decoded_scores(tx, study, est)
         .await?
         .into_iter()
         .filter(|(c, _, _)| gate.kept.contains(c))
         .collect();
+    // With refits, FQE's interval and paired replicates are the refits' (a kept candidate
+    // whose refits are not all in keeps its initial-state bootstrap).
+    let refits = spec.uncertainty.fqe_refits;
+    let mut refitted = 0;
+    if refits > 0 && est == Estimator::Fqe {
+        let intervals = refit_intervals(tx, &spec, study).await?;
+        for (c, _, u) in &mut rows {
+            if let Some(r) = intervals.get(c) {
+                *u = Some(r.clone());
+                refitted += 1;
+            }
+        }
+    }
     let entries: Vec<planner::Stage2Entry<'_>> = rows
         .iter()
         .map(|(c, score, u)| planner::Stage2Entry {
@@ -148,12 +178,17 @@ pub async fn finish_if_done<T: Tx>(
             replicates: u.as_ref().map_or(&[][..], |u| &u.replicates[..]),
         })
         .collect();
-    let Some(choice) = planner::choose_by(spec.selection.rule, &entries) else {
+    let Some(mut choice) = planner::choose_by(spec.selection.rule, &entries) else {
         let error = "no stage-2 score was recorded for any kept candidate";
         return tx
             .end_study(study, StudyState::Failed, None, Some(error), now)
             .await;
     };
+    if refitted > 0 && choice.rule != SelectionRule::Argmax {
+        choice.reason.push_str(&format!(
+            "; FQE intervals of {refitted} of them from {refits} refits on bootstrap resamples"
+        ));
+    }
     let (c, score) = (choice.candidate, choice.score);
     let (name, policy) = tx.candidate(study, c).await?;
     let chosen = ChosenPolicy {

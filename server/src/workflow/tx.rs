@@ -194,6 +194,14 @@ pub trait Tx: Send {
         study: &str,
         key: &str,
     ) -> impl Future<Output = StoreResult<Option<String>>> + Send;
+    /// The results (JSON) of a study's completed jobs of one kind, each with its job's
+    /// candidate, in job id order (e.g. every refit of FQE).
+    #[allow(clippy::type_complexity)]
+    fn results_of_kind(
+        &mut self,
+        study: &str,
+        kind: JobKind,
+    ) -> impl Future<Output = StoreResult<Vec<(Option<u32>, String)>>> + Send;
     /// Records the first fit of an auxiliary model (later ones are ignored).
     fn put_aux_model(
         &mut self,

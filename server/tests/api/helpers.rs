@@ -460,6 +460,14 @@ pub async fn scripted_result(app: &TestApp, job: &ClaimedJob) -> (JobResult, Vec
             },
             vec![],
         ),
+        // Refit b of candidate k: FQE's stand-in score, spread by the replicate.
+        JobSpec::FqeRefit(r) => (
+            JobResult::FqeRefit {
+                replicate: r.replicate,
+                score: fake_score("fqe", r.candidate.candidate) + 0.01 * f64::from(r.replicate),
+            },
+            vec![],
+        ),
         JobSpec::GenerateDataset(_) => panic!("studies never plan generate_dataset"),
     }
 }

@@ -184,3 +184,142 @@ async fn overlap_gate_and_lower_bound_rule_decide_from_the_intervals() {
     assert!((p(0) - 0.3).abs() < 1e-12 && (p(1) - 0.7).abs() < 1e-12);
     assert!(!report.candidates[2].ranking.contains_key(&Estimator::Fqe));
 }
+
+#[tokio::test]
+async fn fqe_refits_are_planned_for_the_kept_candidates_and_give_their_interval() {
+    const REFITS: u32 = 10;
+    let app = TestApp::spawn().await;
+    let val = app.simulate(20, 2).await;
+    // AM ranks candidate 0 first, then 1 (fake AM score −k); α = 2 keeps 0 and 1.
+    let mut spec = uploaded_am_study(&app, &val, 4, 2).await;
+    spec["selection"]["rule"] = json!("lower_bound");
+    spec["uncertainty"] = json!({"replicates": B, "fqe_refits": REFITS});
+    let study = create_study(&app, &spec).await;
+
+    // FQE's point scores favour 1 (fake FQE: 0 → 0, 1 → 2), but 1's refits spread widely and
+    // 0's hardly: its refit lower bound is the better one, so lower_bound must choose 0, which
+    // only the refit intervals can make it do (FQE here reports no interval of its own).
+    let refit_score = |c: u32, b: u32| match c {
+        0 => 0.01 * f64::from(b),
+        _ => 2.0 + (f64::from(b) - 4.5),
+    };
+    let mut refits = Vec::new();
+    let mut gated = false;
+    let mut refused_once = false;
+    while let Some(job) = app.claim("w").await {
+        match &job.spec {
+            JobSpec::FqeRefit(r) => {
+                let c = r.candidate.candidate;
+                assert!(gated, "refits are planned by the gate, after stage 1");
+                assert_eq!(
+                    (r.seed, r.horizon, r.dataset.to_string()),
+                    (0, 20, val.clone()),
+                    "the study's seed (the bootstrap's) and FQE's settings"
+                );
+                refits.push((c, r.replicate));
+                if !refused_once {
+                    refused_once = true;
+                    // A result for another resample than the job's is refused, naming the field.
+                    let wrong = JobResult::FqeRefit {
+                        replicate: r.replicate + 1,
+                        score: 0.0,
+                    };
+                    let (s, v) = complete_with_key(&app, &job, "wrong", wrong).await;
+                    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+                    assert_eq!(v["error"]["field"], "result.replicate", "{v}");
+                }
+                let result = JobResult::FqeRefit {
+                    replicate: r.replicate,
+                    score: refit_score(c, r.replicate),
+                };
+                let (s, v) = app.complete(&job, result, vec![]).await;
+                assert_eq!(s, StatusCode::OK, "{v}");
+            }
+            _ => {
+                let (result, arts) = scripted_result(&app, &job).await;
+                let (s, v) = app.complete(&job, result, arts).await;
+                assert_eq!(s, StatusCode::OK, "{v}");
+                let (_, st) = app.get(&format!("/v1/studies/{study}")).await;
+                gated = !st["gate"].is_null();
+            }
+        }
+    }
+    refits.sort();
+    let want: Vec<(u32, u32)> = [0, 1]
+        .into_iter()
+        .flat_map(|c| (0..REFITS).map(move |b| (c, b)))
+        .collect();
+    assert_eq!(
+        refits, want,
+        "B refits of each kept candidate, none for 2 and 3"
+    );
+
+    let (s, st) = app.get(&format!("/v1/studies/{study}")).await;
+    assert_eq!(s, StatusCode::OK, "{st}");
+    assert_eq!(st["state"], "completed", "{st}");
+    let stage2 = st["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["stage"] == "stage2")
+        .unwrap();
+    assert_eq!(stage2["total"], 2 + 2 * REFITS, "{st}");
+
+    let (s, v) = app.get(&format!("/v1/studies/{study}/report")).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let report: StudyReport = serde_json::from_value(v).unwrap();
+    for c in [0u32, 1] {
+        let r = report.candidates[c as usize]
+            .fqe_refit
+            .as_ref()
+            .expect("a refit interval for a kept candidate");
+        let reps: Vec<f64> = (0..REFITS).map(|b| refit_score(c, b)).collect();
+        let want = ope::uncertainty::summarize(&reps, 0.9).unwrap();
+        assert_eq!(r.method, UncertaintyMethod::RefitBootstrap);
+        assert_eq!((r.lower, r.upper, r.se), (want.lower, want.upper, want.se));
+        assert!(r.replicates.is_empty(), "reports omit the replicates");
+    }
+    assert!(report.candidates[2].fqe_refit.is_none());
+    assert!(report.candidates[3].fqe_refit.is_none());
+    let chosen = report.chosen.as_ref().expect("a chosen policy");
+    assert_eq!(
+        (chosen.candidate, chosen.rule),
+        (0, SelectionRule::LowerBound),
+        "{chosen:?}"
+    );
+    assert!(
+        chosen.reason.as_deref().unwrap().contains("from 10 refits"),
+        "{chosen:?}"
+    );
+    let by_kind = &report.compute.cpu_seconds_by_kind;
+    assert!(by_kind.contains_key(&opesel_protocol::jobs::JobKind::FqeRefit));
+}
+
+#[tokio::test]
+async fn fqe_refits_out_of_bounds_are_refused_naming_the_field() {
+    let app = TestApp::spawn().await;
+    let val = app.simulate(20, 2).await;
+    let base = uploaded_am_study(&app, &val, 6, 6).await;
+    for (refits, why) in [
+        (json!(9), "below the minimum"),
+        (json!(1001), "above the maximum"),
+        (json!(-1), "negative"),
+        // 6 kept × 1000 refits exceed the study's job cap.
+        (json!(1000), "beyond the job cap"),
+    ] {
+        let mut spec = base.clone();
+        spec["uncertainty"] = json!({ "fqe_refits": refits });
+        let (s, v) = app.post("/v1/studies", &spec).await;
+        assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{why}: {v}");
+        assert_eq!(v["error"]["field"], "uncertainty.fqe_refits", "{why}: {v}");
+    }
+    let mut spec = base.clone();
+    spec["selection"]["alpha"] = json!(2);
+    spec["uncertainty"] = json!({ "fqe_refits": 1000 });
+    let (s, v) = app.post("/v1/studies", &spec).await;
+    assert_eq!(
+        s,
+        StatusCode::CREATED,
+        "2 kept × 1000 refits fit the cap: {v}"
+    );
+}

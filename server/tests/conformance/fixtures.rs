@@ -91,7 +91,7 @@ pub async fn claim(c: &Coordinator, worker: &str) -> Option<ClaimedJob> {
 }
 
 /// The scripted result of a job: AM scores from `am_scores` by candidate, FQE scores equal
-/// to the candidate's index.
+/// to the candidate's index (its refits spread above it).
 pub fn result_for(job: &ClaimedJob, am_scores: &[f64]) -> JobResult {
     match &job.spec {
         JobSpec::FitAmModels(_) => JobResult::FitAmModels {
@@ -105,6 +105,11 @@ pub fn result_for(job: &ClaimedJob, am_scores: &[f64]) -> JobResult {
             score: f.candidate.candidate as f64,
             q_model: artifact("q-model"),
             uncertainty: None,
+        },
+        // Refit b of candidate k scores k + b/100.
+        JobSpec::FqeRefit(r) => JobResult::FqeRefit {
+            replicate: r.replicate,
+            score: r.candidate.candidate as f64 + 0.01 * f64::from(r.replicate),
         },
         other => panic!("the fixture study has no {:?} job", other.kind()),
     }

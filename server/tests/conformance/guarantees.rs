@@ -6,13 +6,14 @@ use opesel_protocol::jobs::{
     FailRequest, HeartbeatRequest, JobKind, JobResult, JobState, ReleaseRequest,
 };
 use opesel_protocol::studies::StudyState;
+use opesel_protocol::uncertainty::SelectionRule;
 use opesel_server::store::StoreError;
 use opesel_server::Clock;
 use uuid::Uuid;
 
 use crate::backends::{Harness, TTL};
 use crate::conformance;
-use crate::fixtures::{claim, completion, drain, study};
+use crate::fixtures::{claim, completion, drain, spec, study, upload};
 
 fn fail_req(job: &opesel_protocol::jobs::ClaimedJob, retryable: bool) -> FailRequest {
     FailRequest {
@@ -387,6 +388,32 @@ conformance! {
         }
         assert_eq!(ends[0].0.state, StudyState::Completed);
         assert_eq!(ends[0], ends[1]);
+    }
+
+    // FQE refits: the gate plans B per kept candidate and none for the others, and the study's
+    // choice and its report read back every completed refit.
+    async fn refits_are_planned_for_the_kept_and_read_back(h: Harness) {
+        let scores = [0.1, 0.9, 0.5];
+        let (ds, policies) = upload(&h.c, 3).await;
+        let mut s = spec(&ds, &policies, 2);
+        s.uncertainty.fqe_refits = 10;
+        s.selection.rule = SelectionRule::LowerBound;
+        let id = h.c.create_study(s).await.expect("study");
+        assert_eq!(drain(&h.c, &scores).await, 1 + 3 + 2 + 2 * 10);
+        let status = h.c.study_status(id).await.unwrap().unwrap();
+        assert_eq!(status.state, StudyState::Completed);
+        let chosen = status.chosen.expect("a chosen policy");
+        assert_eq!((chosen.candidate, chosen.rule), (2, SelectionRule::LowerBound));
+        assert!(chosen.reason.unwrap().contains("of 2 of them from 10 refits"));
+        let inputs = h.c.report_inputs(id).await.unwrap().expect("the report's inputs");
+        let mut got: Vec<(u32, u32)> = inputs.refits.iter().map(|r| (r.0, r.1)).collect();
+        got.sort_unstable();
+        let want: Vec<(u32, u32)> =
+            [1, 2].into_iter().flat_map(|c| (0..10).map(move |b| (c, b))).collect();
+        assert_eq!(got, want);
+        for &(c, b, score) in &inputs.refits {
+            assert_eq!(score, c as f64 + 0.01 * f64::from(b));
+        }
     }
 
     // Storage is bounded: the bulky data of old terminal jobs of finished studies is pruned,

@@ -14,6 +14,22 @@ pub(crate) fn dataset(inputs: &JobInputs, hash: &ArtifactHash) -> Result<Dataset
         .map_err(|e| JobError::InvalidInput(format!("dataset {hash}: {e}")))
 }
 
+/// The validation dataset of a refit job resampled as its spec says: the episodes of the study
+/// bootstrap's replicate `replicate` (drawn from the study's seed and the dataset's number of
+/// episodes, as every estimator's replicate is), each copy a new episode.
+pub(crate) fn refit_dataset(
+    inputs: &JobInputs,
+    spec: &opesel_protocol::jobs::FqeRefitSpec,
+) -> Result<Dataset, JobError> {
+    let dataset = dataset(inputs, &spec.dataset)?;
+    let counts = ope::uncertainty::Resamples::replicate(
+        dataset.episodes.len(),
+        spec.seed,
+        u64::from(spec.replicate),
+    );
+    Ok(ope::uncertainty::resample_dataset(&dataset, &counts))
+}
+
 /// Decodes a candidate's policy so that it fits `data`.
 pub(crate) fn policy(
     inputs: &JobInputs,

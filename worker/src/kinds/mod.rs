@@ -69,6 +69,10 @@ impl JobRunner for OpeRunner {
                 Tabular => tabular::fqe_one(s, inputs),
                 Neural => neural::fqe_one(s, inputs, cancel),
             },
+            JobSpec::FqeRefit(s) => match s.approximator {
+                Tabular => tabular::fqe_refit(s, inputs),
+                Neural => neural::fqe_refit(s, inputs, cancel),
+            },
             JobSpec::WdrFqe(s) => match s.approximator {
                 Tabular => tabular::wdr_fqe(s, inputs),
                 Neural => neural::wdr_fqe(s, inputs),

@@ -16,8 +16,8 @@ use ope::neural::{
 use ope::nn::{FitConfig, FitReport, Mlp};
 use ope::policy::ActionTable;
 use opesel_protocol::jobs::{
-    AmSpec, CandidatePolicy, CandidateScore, FitModelSpec, FqeSpec, JobResult, TrainCandidatesSpec,
-    TrainedPolicy, WdrFqeSpec, WisSpec,
+    AmSpec, CandidatePolicy, CandidateScore, FitModelSpec, FqeRefitSpec, FqeSpec, JobResult,
+    TrainCandidatesSpec, TrainedPolicy, WdrFqeSpec, WisSpec,
 };
 use opesel_protocol::networks::NetworkSettings;
 use opesel_protocol::{Approximator, ArtifactHash};
@@ -557,13 +557,7 @@ pub(crate) fn fqe_one(
     let p = prepare(inputs, &spec.dataset, spec.convention)?;
     check_aux_size(&p, &spec.networks)?;
     let cand = candidate(inputs, &spec.candidate, &p)?;
-    let mut cfg = FqeConfig::paper(p.convention);
-    cfg.net = aux_net(&spec.networks, 0, cancel);
-    cfg.speedups = speedups(&spec.networks);
-    cfg.iterations = spec.horizon as usize;
-    cfg.gamma = p.dataset.gamma;
-    cfg.n_actions = p.dataset.n_actions;
-    cfg.seed = spec.seed;
+    let cfg = fqe_config(&p, &spec.networks, spec.horizon, spec.seed, cancel);
     let shared = FqeShared::new(&p.tr, &cfg).map_err(invalid("FQE"))?;
     cancel.check()?;
     let (result, init_actions) = match cand {
@@ -608,6 +602,61 @@ pub(crate) fn fqe_one(
             uncertainty,
         },
         artifacts,
+    })
+}
+
+/// FQE's settings for a job on prepared data.
+fn fqe_config(
+    p: &Prepared,
+    networks: &NetworkSettings,
+    horizon: u32,
+    seed: u64,
+    cancel: &CancelFlag,
+) -> FqeConfig {
+    let mut cfg = FqeConfig::paper(p.convention);
+    cfg.net = aux_net(networks, 0, cancel);
+    cfg.speedups = speedups(networks);
+    cfg.iterations = horizon as usize;
+    cfg.gamma = p.dataset.gamma;
+    cfg.n_actions = p.dataset.n_actions;
+    cfg.seed = seed;
+    cfg
+}
+
+/// `fqe_refit`: FQE of the candidate on the spec's resample of the validation episodes, with
+/// the settings of its `fqe` job.
+pub(crate) fn fqe_refit(
+    spec: &FqeRefitSpec,
+    inputs: &JobInputs,
+    cancel: &CancelFlag,
+) -> Result<JobOutput, JobError> {
+    if spec.horizon == 0 {
+        return Err(JobError::InvalidInput(
+            "FQE needs a horizon of at least 1".into(),
+        ));
+    }
+    check_networks(&spec.networks)?;
+    let p = prepare_dataset(common::refit_dataset(inputs, spec)?, spec.convention)?;
+    check_aux_size(&p, &spec.networks)?;
+    let Candidate::Greedy(net) = candidate(inputs, &spec.candidate, &p)? else {
+        return Err(JobError::InvalidInput(format!(
+            "candidate {}: FQE refits need a Q-network candidate (an action table is aligned \
+             with the validation steps, not with a resample's)",
+            spec.candidate.candidate
+        )));
+    };
+    let cfg = fqe_config(&p, &spec.networks, spec.horizon, spec.seed, cancel);
+    let shared = FqeShared::new(&p.tr, &cfg).map_err(invalid("FQE"))?;
+    cancel.check()?;
+    let next_actions = DistinctFeatures::new(&p.tr.x_next, p.tr.feature_dim).greedy(&net);
+    let init_actions = DistinctFeatures::new(&p.tr.x_init, p.tr.feature_dim).greedy(&net);
+    let r = fqe(&p.tr, &shared, &next_actions, &init_actions, &cfg).map_err(invalid("FQE"))?;
+    Ok(JobOutput {
+        result: JobResult::FqeRefit {
+            replicate: spec.replicate,
+            score: r.score,
+        },
+        artifacts: OutputArtifacts::new(),
     })
 }
 

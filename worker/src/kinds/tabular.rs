@@ -15,8 +15,8 @@ use ope::tabular::fitted::{fqe, fqe_value, fqi, policy_values};
 use ope::tabular::importance::{candidate_behaviour_probs, wdr, wdr_terms, wis, wis_terms};
 use ope::tabular::{greedy_policy, TabularData, TabularError, TabularOptions};
 use opesel_protocol::jobs::{
-    AmSpec, CandidatePolicy, CandidateScore, FitModelSpec, FqeSpec, JobResult, TrainCandidatesSpec,
-    TrainedPolicy, WdrFqeSpec, WisSpec,
+    AmSpec, CandidatePolicy, CandidateScore, FitModelSpec, FqeRefitSpec, FqeSpec, JobResult,
+    TrainCandidatesSpec, TrainedPolicy, WdrFqeSpec, WisSpec,
 };
 use opesel_protocol::{Approximator, ArtifactHash};
 
@@ -51,7 +51,13 @@ fn prepare(
     hash: &ArtifactHash,
     conv: opesel_protocol::Convention,
 ) -> Result<Prepared, JobError> {
-    let dataset = common::dataset(inputs, hash)?;
+    prepare_dataset(common::dataset(inputs, hash)?, conv)
+}
+
+fn prepare_dataset(
+    dataset: Dataset,
+    conv: opesel_protocol::Convention,
+) -> Result<Prepared, JobError> {
     let convention = convention(conv);
     let mut opts = TabularOptions::sepsis(convention);
     if dataset.n_states != Some(opts.n_states) || dataset.n_actions != opts.n_actions {
@@ -228,17 +234,8 @@ pub(crate) fn am(spec: &AmSpec, inputs: &JobInputs) -> Result<JobOutput, JobErro
 
 /// `fqe`: tabular FQE with `horizon` iterations; Q̂ is kept for WDR.
 pub(crate) fn fqe_one(spec: &FqeSpec, inputs: &JobInputs) -> Result<JobOutput, JobError> {
-    let mut p = prepare(inputs, &spec.dataset, spec.convention)?;
-    if spec.horizon == 0 {
-        return Err(JobError::InvalidInput(
-            "FQE needs a horizon of at least 1".into(),
-        ));
-    }
-    p.opts.fqe_iterations = spec.horizon as usize;
-    let actions = candidate_actions(inputs, &spec.candidate, &p)?;
-    let q = fqe(&p.data, &p.opts, &actions).map_err(invalid("FQE"))?;
-    let mu_hat = p.data.initial_distribution(p.opts.n_states);
-    let score = fqe_value(&q, &actions, &mu_hat, p.opts.n_actions);
+    let p = prepare(inputs, &spec.dataset, spec.convention)?;
+    let (p, actions, q, score) = fqe_fit(p, spec.horizon, inputs, &spec.candidate)?;
     let uncertainty = match Bootstrap::new(spec.uncertainty.as_ref(), p.data.n_episodes())? {
         None => None,
         Some(b) => {
@@ -256,6 +253,40 @@ pub(crate) fn fqe_one(spec: &FqeSpec, inputs: &JobInputs) -> Result<JobOutput, J
             uncertainty,
         },
         artifacts,
+    )
+}
+
+/// FQE of a candidate on prepared data: the data with its FQE iterations set, the candidate's
+/// actions, Q̂ and the estimate.
+fn fqe_fit(
+    mut p: Prepared,
+    horizon: u32,
+    inputs: &JobInputs,
+    candidate: &CandidatePolicy,
+) -> Result<(Prepared, Vec<u32>, Vec<f64>, f64), JobError> {
+    if horizon == 0 {
+        return Err(JobError::InvalidInput(
+            "FQE needs a horizon of at least 1".into(),
+        ));
+    }
+    p.opts.fqe_iterations = horizon as usize;
+    let actions = candidate_actions(inputs, candidate, &p)?;
+    let q = fqe(&p.data, &p.opts, &actions).map_err(invalid("FQE"))?;
+    let mu_hat = p.data.initial_distribution(p.opts.n_states);
+    let score = fqe_value(&q, &actions, &mu_hat, p.opts.n_actions);
+    Ok((p, actions, q, score))
+}
+
+/// `fqe_refit`: FQE of the candidate on the spec's resample of the validation episodes.
+pub(crate) fn fqe_refit(spec: &FqeRefitSpec, inputs: &JobInputs) -> Result<JobOutput, JobError> {
+    let p = prepare_dataset(common::refit_dataset(inputs, spec)?, spec.convention)?;
+    let (_, _, _, score) = fqe_fit(p, spec.horizon, inputs, &spec.candidate)?;
+    output(
+        JobResult::FqeRefit {
+            replicate: spec.replicate,
+            score,
+        },
+        OutputArtifacts::new(),
     )
 }
 

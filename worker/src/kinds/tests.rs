@@ -1013,3 +1013,95 @@ fn a_behaviour_table_gives_the_ratios_its_logged_probabilities_give() {
     let from_propensities = wis_with(&mut store, &logged, None);
     assert_eq!(from_table, from_propensities);
 }
+
+/// An FQE refit is FQE on the dataset of its resample: the study's replicate `b`, drawn from
+/// the seed and the number of episodes as every estimator's replicate `b` is.
+#[test]
+fn a_refit_is_fqe_on_the_resample_of_its_replicate() {
+    use ope::uncertainty::{resample_dataset, Resamples};
+    use opesel_protocol::jobs::FqeRefitSpec;
+    use opesel_protocol::networks::NetworkSettings;
+    let small = NetworkSettings {
+        auxiliary_hidden: vec![6],
+        fqi_max_epochs: 2,
+        auxiliary_max_epochs: 2,
+        patience: 1,
+        ..NetworkSettings::default()
+    };
+    for (approximator, layers, units, networks) in [
+        (Approximator::Tabular, 0, 0, NetworkSettings::default()),
+        (Approximator::Neural, 1, 5, small),
+    ] {
+        let mut store = JobInputs::new();
+        let train = simulate(&mut store, 1, 60);
+        let val = simulate(&mut store, 2, 60);
+        let JobResult::TrainCandidates { policies } = run(
+            &mut store,
+            JobSpec::TrainCandidates(TrainCandidatesSpec {
+                dataset: train,
+                convention: Convention::Native,
+                approximator,
+                layers,
+                units,
+                learning_rate: if layers > 0 { 1e-3 } else { 0.0 },
+                iterations: 2,
+                snapshots: vec![2],
+                candidates: vec![0],
+                seed: 0,
+                networks: networks.clone(),
+            }),
+        )
+        .unwrap() else {
+            panic!("wrong result")
+        };
+        let candidate = CandidatePolicy {
+            candidate: 0,
+            policy: policies[0].policy.clone(),
+        };
+        let refit = |store: &mut JobInputs, replicate: u32| {
+            let spec = JobSpec::FqeRefit(FqeRefitSpec {
+                dataset: val.clone(),
+                convention: Convention::Native,
+                approximator,
+                horizon: 3,
+                seed: 7,
+                replicate,
+                candidate: candidate.clone(),
+                networks: networks.clone(),
+            });
+            match run(store, spec).unwrap() {
+                JobResult::FqeRefit {
+                    replicate: r,
+                    score,
+                } => {
+                    assert_eq!(r, replicate);
+                    score
+                }
+                other => panic!("unexpected {other:?}"),
+            }
+        };
+        let (r3, r4) = (refit(&mut store, 3), refit(&mut store, 4));
+        assert_ne!(r3, r4, "{approximator:?}: another resample, another fit");
+        // The same FQE, as an `fqe` job, on the resampled dataset uploaded as a dataset.
+        let ds = ope::dataset::Dataset::from_json_slice(store.bytes(&val).unwrap()).unwrap();
+        let counts = Resamples::replicate(ds.episodes.len(), 7, 3);
+        let resampled = put(&mut store, resample_dataset(&ds, &counts).to_json_vec());
+        let JobResult::Fqe { score, .. } = run(
+            &mut store,
+            JobSpec::Fqe(FqeSpec {
+                dataset: resampled,
+                convention: Convention::Native,
+                approximator,
+                horizon: 3,
+                seed: 7,
+                candidate: candidate.clone(),
+                networks: networks.clone(),
+                uncertainty: None,
+            }),
+        )
+        .unwrap() else {
+            panic!("wrong result")
+        };
+        assert_eq!(r3, score, "{approximator:?}");
+    }
+}

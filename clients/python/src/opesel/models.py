@@ -24,13 +24,14 @@ BehaviorSource = Literal["fitted", "logged"]
 #: "Selection under uncertainty").
 SelectionRule = Literal["argmax", "lower_bound", "p_best"]
 GateRule = Literal["top_alpha", "overlap"]
-UncertaintyMethod = Literal["episode_bootstrap", "initial_state_bootstrap"]
+UncertaintyMethod = Literal["episode_bootstrap", "initial_state_bootstrap", "refit_bootstrap"]
 StudyState = Literal["running", "completed", "failed", "cancelled"]
 Stage = Literal["train", "aux", "stage1", "stage2", "extra", "truth"]
 JobState = Literal["pending", "available", "running", "completed", "retryable", "dead", "cancelled"]
 JobKind = Literal[
     "generate_dataset",
-    "train_candidates", "fit_behavior", "fit_am_models", "wis", "am", "fqe", "wdr_fqe", "ground_truth"
+    "train_candidates", "fit_behavior", "fit_am_models", "wis", "am", "fqe", "wdr_fqe", "ground_truth",
+    "fqe_refit",
 ]
 
 #: Job states that will not change again (a stage's progress counts these).
@@ -188,6 +189,9 @@ class UncertaintySettings:
     replicates: int = 200
     level: float = 0.9
     tau: float = 0.01
+    #: FQE refits on bootstrap resamples of the validation episodes (0: none; else 10..1000),
+    #: one job per kept candidate and resample; their spread is ``CandidateReport.fqe_refit``.
+    fqe_refits: int = 0
     SCHEMA: ClassVar[str] = "UncertaintySettings"
 
 
@@ -387,6 +391,8 @@ class CandidateReport:
     true_rank: Optional[int]
     uncertainty: Dict[Estimator, ScoreUncertainty] = field(default_factory=dict)
     ranking: Dict[Estimator, CandidateRanking] = field(default_factory=dict)
+    #: FQE's interval from its refits (``uncertainty.fqe_refits``), once they all completed.
+    fqe_refit: Optional[ScoreUncertainty] = None
     SCHEMA: ClassVar[str] = "CandidateReport"
 
 

@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 
 use sqlx::{PgPool, Row};
 
-use opesel_protocol::jobs::{AttemptInfo, JobInfo, JobResult, JobState};
+use opesel_protocol::jobs::{AttemptInfo, JobInfo, JobKind, JobResult, JobState};
 use opesel_protocol::studies::{FqiCandidate, Stage, StageProgress, StudyStatus};
 use opesel_protocol::uncertainty::ScoreUncertainty;
 use opesel_protocol::{JobId, StudyId};
@@ -14,7 +14,7 @@ use super::tx::load_job;
 use crate::report::{CandidateRow, JobCost, ReportInputs};
 use crate::store::codec::{
     from_json, parse_estimator, parse_hash, parse_stage, parse_state, parse_study_id,
-    parse_study_state,
+    parse_study_state, refit_score,
 };
 use crate::store::{StoreError, StoreResult};
 
@@ -153,6 +153,19 @@ pub(super) async fn report_inputs(
             cpu_seconds: r.try_get("cpu_seconds")?,
         });
     }
+    let mut refits = Vec::new();
+    for r in sqlx::query(
+        "SELECT j.candidate, r.result FROM results r JOIN jobs j ON j.id = r.job_id
+         WHERE j.study_id = $1 AND j.kind = $2",
+    )
+    .bind(&sid)
+    .bind(JobKind::FqeRefit.as_str())
+    .fetch_all(&mut *tx)
+    .await?
+    {
+        let c = r.try_get::<Option<i64>, _>("candidate")?.map(|c| c as u32);
+        refits.push(refit_score(c, &r.try_get::<String, _>("result")?)?);
+    }
     let failed: f64 = sqlx::query(
         "SELECT COALESCE(SUM(a.cpu_seconds), 0.0) AS c FROM attempts a JOIN jobs j ON j.id = a.job_id
          WHERE j.study_id = $1 AND a.outcome != 'completed'",
@@ -177,6 +190,7 @@ pub(super) async fn report_inputs(
             .map(|c| from_json("chosen", c))
             .transpose()?,
         jobs,
+        refits,
         failed_attempt_cpu_seconds: failed,
     }))
 }

@@ -616,6 +616,29 @@ impl Tx for PgTx<'_> {
         Ok(row.map(|r| r.try_get("result")).transpose()?)
     }
 
+    async fn results_of_kind(
+        &mut self,
+        study: &str,
+        kind: JobKind,
+    ) -> StoreResult<Vec<(Option<u32>, String)>> {
+        let rows = sqlx::query(
+            "SELECT j.candidate, r.result FROM results r JOIN jobs j ON j.id = r.job_id
+             WHERE j.study_id = $1 AND j.kind = $2 ORDER BY j.id",
+        )
+        .bind(study)
+        .bind(kind.as_str())
+        .fetch_all(&mut *self.0)
+        .await?;
+        let mut out = Vec::with_capacity(rows.len());
+        for r in rows {
+            out.push((
+                r.try_get::<Option<i64>, _>("candidate")?.map(|c| c as u32),
+                r.try_get("result")?,
+            ));
+        }
+        Ok(out)
+    }
+
     async fn put_aux_model(
         &mut self,
         aux: (&str, &str, &str),
