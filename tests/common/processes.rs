@@ -25,17 +25,27 @@ impl Drop for Proc {
 /// Starts `opesel server` on a free loopback port, its log (at debug level) written to `log`;
 /// returns it with its base URL.
 pub fn start_server(db: &Path, token: &str, log: &Path) -> (Proc, String) {
+    start_server_at(db.to_str().unwrap(), "127.0.0.1:0", token, &[], log)
+}
+
+/// Starts `opesel server --db DB` (a path, `sqlite://…` or `postgres://…`) on `listen`
+/// (`127.0.0.1:0` for any free port, or the address of a coordinator being restarted) with
+/// `extra` flags, its log (at debug level) written to `log`; returns it with its base URL,
+/// read from the line it prints once listening.
+pub fn start_server_at(
+    db: &str,
+    listen: &str,
+    token: &str,
+    extra: &[&str],
+    log: &Path,
+) -> (Proc, String) {
     let log = std::fs::File::create(log).expect("a server log file");
     let mut child = Command::new(bin())
         .env("RUST_LOG", "debug")
-        .args([
-            "server",
-            "--db",
-            db.to_str().unwrap(),
-            "--listen",
-            "127.0.0.1:0",
-        ])
+        .env_remove("OPESEL_TOKENS")
+        .args(["server", "--db", db, "--listen", listen])
         .args(["--token", token])
+        .args(extra)
         .stdout(Stdio::piped())
         .stderr(log)
         .spawn()
