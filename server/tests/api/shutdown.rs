@@ -253,3 +253,34 @@ async fn the_drain_ends_at_its_timeout_and_an_outstanding_lease_stays_valid() {
     assert_eq!(info["attempt"], 1, "{info}");
     assert_eq!(info["attempts"][0]["outcome"], "completed", "{info}");
 }
+
+/// A connection still open when the coordinator closes (a straggling reader, or another
+/// process reading the file) must not leave the log behind: SQLite only checkpoints on the
+/// close of the last connection, so the close checkpoints explicitly.
+#[tokio::test]
+async fn a_clean_close_empties_the_log_even_with_another_connection_open() {
+    use sqlx::ConnectOptions;
+    let mut app = TestApp::spawn().await;
+    let val = app.simulate(20, 2).await;
+    create_study(&app, &uploaded_am_study(&app, &val, 2, 1).await).await;
+    let mut wal = app.db.clone().into_os_string();
+    wal.push("-wal");
+    let wal_bytes = || std::fs::metadata(&wal).map_or(0, |m| m.len());
+    assert!(wal_bytes() > 0, "the writes went to the log");
+    let mut straggler = sqlx::sqlite::SqliteConnectOptions::new()
+        .filename(&app.db)
+        .read_only(true)
+        .connect()
+        .await
+        .expect("a second reader");
+    let (n,): (i64,) = sqlx::query_as("SELECT count(*) FROM jobs")
+        .fetch_one(&mut straggler)
+        .await
+        .expect("the straggler reads");
+    assert!(n > 0);
+
+    app.begin_shutdown().await;
+    app.stopped(Duration::from_secs(20)).await.unwrap();
+    assert_eq!(wal_bytes(), 0, "write-ahead log left behind");
+    drop(straggler);
+}

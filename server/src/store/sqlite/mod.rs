@@ -198,12 +198,27 @@ impl SqliteStore {
         })
     }
 
-    /// Lets queued writes commit, then closes the readers and the writer (checkpointing the
-    /// WAL).
+    /// Lets queued writes commit, then closes the readers and the writer, and empties the
+    /// WAL.
+    ///
+    /// SQLite checkpoints on close only when the closing connection is the file's last one,
+    /// and a read-only connection never does. A reader whose close sqlx finishes in the
+    /// background, or another process reading the file, would leave the log behind; so the
+    /// last step is an explicit truncating checkpoint (retried briefly while such a reader
+    /// is inside a read).
     pub async fn close(&self) {
         self.writer.close().await;
         self.reader.close().await;
-        if let Some(conn) = self.checkpointer.lock().await.take() {
+        if let Some(mut conn) = self.checkpointer.lock().await.take() {
+            for _ in 0..20 {
+                let r = sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)")
+                    .fetch_one(&mut conn)
+                    .await;
+                match r.and_then(|row| row.try_get::<i64, _>(0)) {
+                    Ok(0) | Err(_) => break,
+                    Ok(_busy) => tokio::time::sleep(Duration::from_millis(50)).await,
+                }
+            }
             let _ = conn.close().await;
         }
     }
