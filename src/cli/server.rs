@@ -16,8 +16,9 @@ use opesel_server::Config;
 pub struct ServerArgs {
     /// The database: a SQLite file path or sqlite://PATH (created with its schema if missing),
     /// or postgres://USER@HOST:PORT/DB (its schema applied at start), which several
-    /// coordinator replicas can share.
-    #[arg(long)]
+    /// coordinator replicas can share. Falls back to the OPESEL_DB environment variable, so a
+    /// database password need not appear on the command line.
+    #[arg(long, env = "OPESEL_DB", hide_env_values = true)]
     pub db: String,
     /// Address to listen on, e.g. 127.0.0.1:8080 (port 0 picks a free port, printed at start).
     #[arg(long, default_value = "127.0.0.1:8080")]
