@@ -111,3 +111,78 @@ fn the_table_has_a_row_per_estimator_and_bad_settings_exit_2() {
         }
     }
 }
+
+#[test]
+fn the_neural_calibration_runs_at_a_tiny_scale_and_is_seeded() {
+    let args = [
+        "experiment",
+        "calibration",
+        "--approximator",
+        "neural",
+        "--seeds",
+        "2",
+        "--train-episodes",
+        "60",
+        "--validation-episodes",
+        "60",
+        "--units",
+        "8",
+        "--aux-units",
+        "8",
+        "--learning-rates",
+        "0.001",
+        "--snapshots",
+        "1,2",
+        "--max-epochs",
+        "2",
+        "--horizon",
+        "2",
+        "--am-horizon",
+        "2",
+        "--replicates",
+        "20",
+        "--fqe-refits",
+        "10",
+    ];
+    let run = |threads: &str, json: bool| {
+        let mut a = args.to_vec();
+        a.extend(["--threads", threads]);
+        if json {
+            a.push("--json");
+        }
+        let out = opesel(&a);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        out.stdout
+    };
+    let doc: serde_json::Value = serde_json::from_slice(&run("2", true)).expect("JSON");
+    assert_eq!(doc["candidates"], 2);
+    let est = doc["estimators"].as_array().unwrap();
+    let names: Vec<&str> = est
+        .iter()
+        .map(|e| e["estimator"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["wis", "am", "fqe", "wdr_fqe", "fqe_refit"]);
+    for e in est {
+        assert_eq!(e["intervals"], 4, "2 datasets × 2 candidates");
+        assert_eq!(e["rules"].as_array().unwrap().len(), 3);
+    }
+    let again: serde_json::Value = serde_json::from_slice(&run("1", true)).unwrap();
+    assert_eq!(doc["estimators"], again["estimators"], "seeded");
+    let text = String::from_utf8(run("1", false)).unwrap();
+    assert!(
+        text.starts_with("calibration (neural): 2 datasets"),
+        "{text}"
+    );
+    assert_eq!(
+        text.lines().filter(|l| l.starts_with("fqe_refit ")).count(),
+        1,
+        "{text}"
+    );
+    let mut bad = args.to_vec();
+    bad.extend(["--snapshots", "2,1"]);
+    assert_eq!(opesel(&bad).status.code(), Some(2));
+}

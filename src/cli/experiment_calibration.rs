@@ -1,14 +1,16 @@
 //! `opesel experiment calibration`: how often the bootstrap intervals cover the exact true
 //! value, and how often each selection rule picks a near-best candidate, over many independent
-//! simulated datasets (tabular approximator).
+//! simulated datasets (tabular approximator by default; `--approximator neural` at a reduced
+//! scale).
 
 use std::process::ExitCode;
 
 use anyhow::Context;
-use clap::Args;
+use clap::{Args, ValueEnum};
 
 use ope::dataset::Convention;
-use ope::tabular::calibration::{self, CalibrationOptions, CalibrationReport};
+use ope::neural::calibration::{self as neural, NeuralCalibrationOptions};
+use ope::tabular::calibration::{self, CalibrationOptions, EstimatorResult};
 
 use super::experiment::ConventionArg;
 
@@ -54,6 +56,36 @@ pub struct CalibrationArgs {
     /// Print the full result as JSON instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Tabular FQI and estimators (default), or the neural ones at a reduced scale.
+    #[arg(long, value_enum, default_value = "tabular")]
+    pub approximator: CalibrationApproximator,
+    /// Neural: units of the candidates' single hidden layer.
+    #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u64).range(1..=4_096))]
+    pub units: u64,
+    /// Neural: FQI learning rates, comma-separated (one FQI run each).
+    #[arg(long, value_delimiter = ',', default_values_t = [1e-3, 1e-4])]
+    pub learning_rates: Vec<f64>,
+    /// Neural: FQI iterations kept as candidates, comma-separated, ascending.
+    #[arg(long, value_delimiter = ',', default_values_t = [1u64, 2, 4])]
+    pub snapshots: Vec<u64>,
+    /// Neural: units of the behaviour, AM and FQE networks' single hidden layer.
+    #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u64).range(1..=4_096))]
+    pub aux_units: u64,
+    /// Neural: most epochs of every fit.
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..=1_000))]
+    pub max_epochs: u64,
+    /// Neural: AM rollout length.
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..=1_000))]
+    pub am_horizon: u64,
+}
+
+/// Which estimators the calibration measures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum CalibrationApproximator {
+    /// Tabular FQI iterates, tabular estimators.
+    Tabular,
+    /// Neural FQI snapshots, neural estimators (small networks).
+    Neural,
 }
 
 /// Runs `opesel experiment calibration`.
@@ -66,6 +98,16 @@ pub fn run(a: CalibrationArgs) -> anyhow::Result<ExitCode> {
         eprintln!("error: --tolerance must be ≥ 0 and --fqe-refits 0 or at least 2");
         return Ok(ExitCode::from(2));
     }
+    let convention = match a.convention {
+        ConventionArg::TangWiens2021 => Convention::TangWiens2021,
+        ConventionArg::Native => Convention::Native,
+    };
+    let threads = a
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    if a.approximator == CalibrationApproximator::Neural {
+        return run_neural(&a, convention, threads);
+    }
     let options = CalibrationOptions {
         seeds: a.seeds,
         train_episodes: a.train_episodes,
@@ -77,52 +119,113 @@ pub fn run(a: CalibrationArgs) -> anyhow::Result<ExitCode> {
         fqe_refits: a.fqe_refits as usize,
         level: a.level,
         tolerance: a.tolerance,
-        convention: match a.convention {
-            ConventionArg::TangWiens2021 => Convention::TangWiens2021,
-            ConventionArg::Native => Convention::Native,
-        },
-        threads: a
-            .threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+        convention,
+        threads,
     };
     let report = calibration::run(&options).context("calibration experiment failed")?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        print!("{}", table(&report));
+        let o = &report.options;
+        let head = header(
+            "tabular",
+            (o.seeds, o.validation_episodes, &o.behavior),
+            report.candidates,
+            (o.replicates, o.fqe_refits, o.level),
+        );
+        print!("{}", table(&head, o.tolerance, &report.estimators));
     }
     Ok(ExitCode::SUCCESS)
 }
 
-/// The report as a table: one row per estimator, coverage then the rules' good-pick rates.
-pub fn table(r: &CalibrationReport) -> String {
-    use std::fmt::Write;
-    let o = &r.options;
-    let mut out = String::new();
-    let _ = writeln!(
-        out,
-        "calibration: {} datasets × {} validation episodes ({} behaviour), {} candidates, \
-         {} replicates{}, nominal {:.0} % intervals",
-        o.seeds,
-        o.validation_episodes,
-        o.behavior,
-        r.candidates,
-        o.replicates,
-        if o.fqe_refits > 0 {
-            format!(", {} FQE refits", o.fqe_refits)
+/// The neural calibration at the scale the flags give.
+fn run_neural(
+    a: &CalibrationArgs,
+    convention: Convention,
+    threads: usize,
+) -> anyhow::Result<ExitCode> {
+    if a.learning_rates
+        .iter()
+        .any(|lr| !(lr.is_finite() && *lr > 0.0 && *lr <= 10.0))
+        || a.snapshots.is_empty()
+        || a.snapshots.windows(2).any(|w| w[1] <= w[0])
+        || a.snapshots.iter().any(|&k| k == 0 || k > 1_000)
+    {
+        eprintln!(
+            "error: --learning-rates must be in (0, 10] and --snapshots strictly ascending in \
+             1..=1000"
+        );
+        return Ok(ExitCode::from(2));
+    }
+    let options = NeuralCalibrationOptions {
+        seeds: a.seeds,
+        train_episodes: a.train_episodes,
+        validation_episodes: a.validation_episodes,
+        behavior: a.behavior.clone(),
+        units: a.units as usize,
+        learning_rates: a.learning_rates.clone(),
+        snapshots: a.snapshots.iter().map(|&k| k as usize).collect(),
+        aux_units: a.aux_units as usize,
+        max_epochs: a.max_epochs as usize,
+        horizon: a.horizon as usize,
+        am_horizon: a.am_horizon as usize,
+        replicates: a.replicates as usize,
+        fqe_refits: a.fqe_refits as usize,
+        epsilon: 0.01,
+        level: a.level,
+        tolerance: a.tolerance,
+        convention,
+        threads,
+    };
+    let report = neural::run(&options).context("neural calibration experiment failed")?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        let o = &report.options;
+        let head = header(
+            "neural",
+            (o.seeds, o.validation_episodes, &o.behavior),
+            report.candidates,
+            (o.replicates, o.fqe_refits, o.level),
+        );
+        print!("{}", table(&head, o.tolerance, &report.estimators));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The table's first line: what was run.
+fn header(
+    approximator: &str,
+    (seeds, episodes, behavior): (u32, u64, &str),
+    candidates: usize,
+    (replicates, refits, level): (usize, usize, f64),
+) -> String {
+    format!(
+        "calibration ({approximator}): {seeds} datasets × {episodes} validation episodes \
+         ({behavior} behaviour), {candidates} candidates, {replicates} replicates{}, nominal \
+         {:.0} % intervals",
+        if refits > 0 {
+            format!(", {refits} FQE refits")
         } else {
             String::new()
         },
-        o.level * 100.0
-    );
+        level * 100.0
+    )
+}
+
+/// The report as a table: one row per estimator, coverage then the rules' good-pick rates.
+pub fn table(header: &str, tolerance: f64, estimators: &[EstimatorResult]) -> String {
+    use std::fmt::Write;
+    let mut out = String::new();
+    let _ = writeln!(out, "{header}");
     let _ =
         writeln!(
         out,
         "{:<10} {:<24} {:>9} {:>10} {:>9} {:>9}   picks within {} of the best: {:>7} {:>11} {:>7}",
-        "estimator", "bootstrap", "coverage", "mean width", "mean |e|", "bias", o.tolerance,
+        "estimator", "bootstrap", "coverage", "mean width", "mean |e|", "bias", tolerance,
         "argmax", "lower_bound", "p_best"
     );
-    for e in &r.estimators {
+    for e in estimators {
         let rate = |name: &str| {
             e.rules
                 .iter()

@@ -23,6 +23,7 @@
 //! - `warm_start`: each iteration starts from the previous iteration's network.
 
 mod am;
+pub mod calibration;
 pub mod experiment;
 mod fqe;
 mod fqi;
