@@ -726,6 +726,12 @@ impl Coordinator {
                         Some("action tables need the native convention")
                     } else if spec.ground_truth {
                         Some("ground truth evaluates policies on every simulator state, which an action table does not cover")
+                    } else if spec.uncertainty.fqe_refits > 0 {
+                        Some(
+                            "FQE refits fit on resamples of the validation episodes, whose steps \
+                             an action table (one row per validation step) does not follow: \
+                             set uncertainty.fqe_refits to 0",
+                        )
                     } else {
                         None
                     };

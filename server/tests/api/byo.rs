@@ -219,6 +219,12 @@ async fn action_tables_are_checked_against_the_dataset_and_the_plan() {
     let (s, v) = app.post("/v1/studies", &spec(fits.as_str(), "am")).await;
     assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
     refused(&v, "does not cover");
+    // A refit fits on resampled episodes, whose steps a table's rows do not follow.
+    let mut refits = spec(fits.as_str(), "wis");
+    refits["uncertainty"] = json!({"fqe_refits": 10});
+    let (s, v) = app.post("/v1/studies", &refits).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+    refused(&v, "FQE refits");
     create_study(&app, &spec(fits.as_str(), "wis")).await;
 }
 
