@@ -109,6 +109,7 @@ impl Coordinator {
             default_max_attempts: config.default_max_attempts,
             max_lease_expiries: config.max_lease_expiries,
             backoff: config.backoff,
+            retry_elsewhere_ms: config.retry_elsewhere_ms,
             max_write_batch: config.max_write_batch,
             wal_size_limit_bytes: config.wal_size_limit_bytes,
             max_db_pages: config.max_db_bytes.map(|b| (b / 4096).max(16)),
@@ -133,6 +134,7 @@ impl Coordinator {
             default_max_attempts: config.default_max_attempts,
             max_lease_expiries: config.max_lease_expiries,
             backoff: config.backoff,
+            retry_elsewhere_ms: config.retry_elsewhere_ms,
             one_step_scores: config.one_step_scores,
         };
         let store = PgStore::open(url, rules).await?;
@@ -744,12 +746,20 @@ impl Coordinator {
                     }
                 };
                 let native = spec.convention == Convention::Native;
+                let refits = spec.uncertainty.fqe_refits > 0;
                 let checked = tokio::task::spawn_blocking(move || {
                     let model = ope::onnx::OnnxPolicy::from_artifact(&bytes)
                         .map_err(|e| format!("not a usable ONNX policy: {e}"))?;
                     if model.is_stochastic() && !native {
                         return Err(format!(
                             "a stochastic ONNX policy (`{}` output) needs the native convention",
+                            model.output().name()
+                        ));
+                    }
+                    if model.is_stochastic() && refits {
+                        return Err(format!(
+                            "FQE refits take greedy candidates; a stochastic ONNX policy (`{}` \
+                             output) is scored without them: set uncertainty.fqe_refits to 0",
                             model.output().name()
                         ));
                     }
@@ -774,6 +784,12 @@ impl Coordinator {
                         Some("action tables need the native convention")
                     } else if spec.ground_truth {
                         Some("ground truth evaluates policies on every simulator state, which an action table does not cover")
+                    } else if spec.uncertainty.fqe_refits > 0 {
+                        Some(
+                            "FQE refits fit on resamples of the validation episodes, whose steps \
+                             an action table (one row per validation step) does not follow: \
+                             set uncertainty.fqe_refits to 0",
+                        )
                     } else {
                         None
                     };

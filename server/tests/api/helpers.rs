@@ -83,6 +83,9 @@ pub fn test_config() -> Config {
             jitter: 0.25,
             seed: 42,
         },
+        // A retry is due to its own worker at once here: the preference for another worker
+        // is a guarantee of the store conformance suite.
+        retry_elsewhere_ms: 0,
         // The background reaper stays out of the way; tests call `reap()` themselves.
         reaper_interval_ms: 3_600_000,
         startup_grace_ms: 0,
@@ -457,6 +460,14 @@ pub async fn scripted_result(app: &TestApp, job: &ClaimedJob) -> (JobResult, Vec
                         uncertainty: None,
                     })
                     .collect(),
+            },
+            vec![],
+        ),
+        // Refit b of candidate k: FQE's stand-in score, spread by the replicate.
+        JobSpec::FqeRefit(r) => (
+            JobResult::FqeRefit {
+                replicate: r.replicate,
+                score: fake_score("fqe", r.candidate.candidate) + 0.01 * f64::from(r.replicate),
             },
             vec![],
         ),

@@ -206,6 +206,7 @@ impl Tx for PgTx<'_> {
         token: Uuid,
         expires_at: i64,
         now: i64,
+        own_retry_due: i64,
     ) -> StoreResult<Option<GrantedLease>> {
         // The first claimable row nobody else is claiming: SKIP LOCKED passes over rows
         // another claim has locked, so concurrent claims (on any replica) never wait for each
@@ -225,6 +226,7 @@ impl Tx for PgTx<'_> {
                  SELECT id, priority FROM jobs
                  WHERE state = 'retryable' AND retry_at <= $4
                    AND ($5::text[] IS NULL OR kind = ANY($5))
+                   AND (worker_id IS DISTINCT FROM $3 OR retry_at <= $6)
                  ORDER BY priority, id LIMIT 1
                  FOR UPDATE SKIP LOCKED),
              pick AS (
@@ -243,6 +245,7 @@ impl Tx for PgTx<'_> {
         .bind(worker_id)
         .bind(now)
         .bind(kinds)
+        .bind(own_retry_due)
         .fetch_optional(&mut *self.0)
         .await?;
         row.map(|r| -> StoreResult<GrantedLease> {
@@ -614,6 +617,29 @@ impl Tx for PgTx<'_> {
         .fetch_optional(&mut *self.0)
         .await?;
         Ok(row.map(|r| r.try_get("result")).transpose()?)
+    }
+
+    async fn results_of_kind(
+        &mut self,
+        study: &str,
+        kind: JobKind,
+    ) -> StoreResult<Vec<(Option<u32>, String)>> {
+        let rows = sqlx::query(
+            "SELECT j.candidate, r.result FROM results r JOIN jobs j ON j.id = r.job_id
+             WHERE j.study_id = $1 AND j.kind = $2 ORDER BY j.id",
+        )
+        .bind(study)
+        .bind(kind.as_str())
+        .fetch_all(&mut *self.0)
+        .await?;
+        let mut out = Vec::with_capacity(rows.len());
+        for r in rows {
+            out.push((
+                r.try_get::<Option<i64>, _>("candidate")?.map(|c| c as u32),
+                r.try_get("result")?,
+            ));
+        }
+        Ok(out)
     }
 
     async fn put_aux_model(

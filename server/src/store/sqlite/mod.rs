@@ -82,6 +82,9 @@ pub struct StoreSettings {
     pub max_lease_expiries: u32,
     /// Retry schedule.
     pub backoff: Backoff,
+    /// How long after its retry time a job is offered to its last worker
+    /// ([`Rules::retry_elsewhere_ms`]).
+    pub retry_elsewhere_ms: i64,
     /// Most write requests per group-committed transaction (at least 1).
     pub max_write_batch: usize,
     /// Size the write-ahead log is truncated to when it is reset (`journal_size_limit`), and
@@ -105,6 +108,7 @@ impl StoreSettings {
             default_max_attempts: self.default_max_attempts,
             max_lease_expiries: self.max_lease_expiries,
             backoff: self.backoff,
+            retry_elsewhere_ms: self.retry_elsewhere_ms,
             one_step_scores: self.one_step_scores,
         }
     }
@@ -198,12 +202,27 @@ impl SqliteStore {
         })
     }
 
-    /// Lets queued writes commit, then closes the readers and the writer (checkpointing the
-    /// WAL).
+    /// Lets queued writes commit, then closes the readers and the writer, and empties the
+    /// WAL.
+    ///
+    /// SQLite checkpoints on close only when the closing connection is the file's last one,
+    /// and a read-only connection never does. A reader whose close sqlx finishes in the
+    /// background, or another process reading the file, would leave the log behind; so the
+    /// last step is an explicit truncating checkpoint (retried briefly while such a reader
+    /// is inside a read).
     pub async fn close(&self) {
         self.writer.close().await;
         self.reader.close().await;
-        if let Some(conn) = self.checkpointer.lock().await.take() {
+        if let Some(mut conn) = self.checkpointer.lock().await.take() {
+            for _ in 0..20 {
+                let r = sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)")
+                    .fetch_one(&mut conn)
+                    .await;
+                match r.and_then(|row| row.try_get::<i64, _>(0)) {
+                    Ok(0) | Err(_) => break,
+                    Ok(_busy) => tokio::time::sleep(Duration::from_millis(50)).await,
+                }
+            }
             let _ = conn.close().await;
         }
     }
