@@ -110,6 +110,7 @@ pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
             uncertainty,
             ranking,
             fqe_refit: None,
+            softening: None,
         });
     }
     let chosen = kept

@@ -492,6 +492,18 @@ impl CandidateArtifact {
     }
 }
 
+/// Whether a candidate artifact is scored as a stochastic policy, read from its format alone
+/// (no model is loaded): an action table (its probabilities are used as given, one-hot rows
+/// included) or an ONNX model declared `logits` or `probs`. Every other candidate is a
+/// deterministic policy, which the ratio estimators ε-soften: the rule the worker's
+/// estimators follow, and the one the report states.
+pub fn is_stochastic_artifact(bytes: &[u8]) -> bool {
+    if crate::onnx::is_onnx(bytes) {
+        return crate::onnx::declared_output(bytes).is_some_and(|o| o.is_stochastic());
+    }
+    ActionTable::decode(bytes).is_some()
+}
+
 /// Index of the first maximum (the reference's `argmax` tie rule); 0 for an empty slice.
 pub fn first_argmax(values: &[f64]) -> usize {
     let mut best = 0;
@@ -506,6 +518,28 @@ pub fn first_argmax(values: &[f64]) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn stochastic_candidates_are_told_from_their_format() {
+        use crate::onnx::{artifact, OnnxOutput};
+        let model = b"\x08\x07 the model";
+        let one_hot = ActionTable::new(2, vec![1.0, 0.0]).unwrap().to_bytes();
+        assert!(is_stochastic_artifact(&one_hot));
+        assert!(is_stochastic_artifact(&artifact(OnnxOutput::Logits, model)));
+        assert!(is_stochastic_artifact(&artifact(OnnxOutput::Probs, model)));
+        assert!(!is_stochastic_artifact(&artifact(OnnxOutput::Q, model)));
+        assert!(!is_stochastic_artifact(&artifact(OnnxOutput::Action, model)));
+        // Bare .onnx bytes are read as an `action` model.
+        assert!(!is_stochastic_artifact(model));
+        let greedy = TabularGreedyPolicy {
+            format: TABULAR_GREEDY_POLICY_FORMAT.to_owned(),
+            n_states: 2,
+            n_actions: 2,
+            actions: vec![0, 1],
+        };
+        assert!(!is_stochastic_artifact(&serde_json::to_vec(&greedy).unwrap()));
+        assert!(!is_stochastic_artifact(b"OPNN\x01\x00\x00\x00"));
+    }
 
     #[test]
     fn action_tables_are_checked_row_by_row() {

@@ -452,6 +452,27 @@ pub struct CandidateReport {
     /// `uncertainty.fqe` stays the initial-state bootstrap.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fqe_refit: Option<ScoreUncertainty>,
+    /// Where ε-softening (`selection.epsilon`) was applied to this candidate; absent while
+    /// its policy artifact is not there to read.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub softening: Option<Softening>,
+}
+
+/// Where a candidate's policy was ε-softened. A deterministic candidate (a trained policy, a
+/// Q network, an ONNX `q` or `action` model) is scored by the ratio estimators as π̃(a|x):
+/// 1 − ε on its action, ε/(A − 1) on each other; FQE, AM and the ground truth evaluate the
+/// policy itself. A stochastic candidate (an action table, an ONNX `logits` or `probs`
+/// model) is used as given everywhere.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Softening {
+    /// Whether the candidate is deterministic (and so softened in the ratio estimators).
+    pub deterministic: bool,
+    /// The ε applied: the study's `selection.epsilon`, 0 for a stochastic candidate.
+    pub epsilon: f64,
+    /// The candidate's estimates that scored π̃ rather than the policy itself (those of WIS
+    /// and WDR-FQE that scored it); empty for a stochastic candidate and when ε = 0.
+    pub estimators: Vec<Estimator>,
 }
 
 /// How well one estimator ranked the candidates (needs ground truth).

@@ -18,7 +18,7 @@ use opesel_protocol::jobs::{
     ReleaseResponse,
 };
 use opesel_protocol::studies::{BehaviorSource, CandidateSource, Estimator, Stage1, StudySpec};
-use opesel_protocol::studies::{StudyList, StudyStatus};
+use opesel_protocol::studies::{StudyList, StudyReport, StudyStatus};
 use opesel_protocol::views::{DatasetStats, WorkerList, WorkerView};
 use opesel_protocol::JobId;
 use opesel_protocol::{Approximator, ArtifactHash, Convention, StudyId};
@@ -91,6 +91,16 @@ pub struct Coordinator {
     dataset_stats: StatsCache,
     /// Mean discounted return of each dataset a report has asked about.
     behavior_values: Mutex<HashMap<ArtifactHash, f64>>,
+    /// Whether each uploaded policy a report has asked about is deterministic.
+    deterministic: Mutex<HashMap<ArtifactHash, bool>>,
+}
+
+/// Locks one of the coordinator's caches. A poisoned cache only holds finished values: keep
+/// using it.
+fn lock<T>(cache: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    cache
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
 /// The content hash of bytes.
@@ -163,6 +173,7 @@ impl Coordinator {
             sightings: Sightings::default(),
             dataset_stats: StatsCache::default(),
             behavior_values: Mutex::new(HashMap::new()),
+            deterministic: Mutex::new(HashMap::new()),
         })
     }
 
@@ -352,6 +363,48 @@ impl Coordinator {
         id: StudyId,
     ) -> StoreResult<Option<crate::report::ReportInputs>> {
         self.store.report_inputs(id).await
+    }
+
+    /// The study's report: [`crate::report::build`] on what the store recorded, with what the
+    /// coordinator reads beside it: the behaviour policy's own value, and whether each
+    /// candidate is deterministic (where ε-softening was applied).
+    pub async fn study_report(&self, id: StudyId) -> StoreResult<Option<StudyReport>> {
+        let Some(inputs) = self.store.report_inputs(id).await? else {
+            return Ok(None);
+        };
+        let mut report = crate::report::build(&inputs);
+        report.behavior_value = self.behavior_value(&inputs.spec.validation_dataset).await?;
+        let mut deterministic = Vec::with_capacity(inputs.candidates.len());
+        for c in &inputs.candidates {
+            deterministic.push(match (&inputs.spec.candidates, &c.policy) {
+                // Trained candidates are greedy policies, before and after training.
+                (CandidateSource::FqiGrid(_), _) => Some(true),
+                (CandidateSource::Uploaded { .. }, Some(policy)) => {
+                    self.is_deterministic(policy).await?
+                }
+                (CandidateSource::Uploaded { .. }, None) => None,
+            });
+        }
+        crate::report::set_softening(&mut report, inputs.spec.selection.epsilon, &deterministic);
+        Ok(Some(report))
+    }
+
+    /// Whether an uploaded policy is deterministic (`ope::policy::is_stochastic_artifact`),
+    /// read once per artifact and remembered: artifacts never change. `None` when it is not
+    /// stored.
+    async fn is_deterministic(&self, policy: &ArtifactHash) -> StoreResult<Option<bool>> {
+        if let Some(d) = lock(&self.deterministic).get(policy) {
+            return Ok(Some(*d));
+        }
+        let Some(bytes) = self.store.get_artifact(policy.clone()).await? else {
+            return Ok(None);
+        };
+        let deterministic =
+            tokio::task::spawn_blocking(move || !ope::policy::is_stochastic_artifact(&bytes))
+                .await
+                .map_err(|e| StoreError::Corrupt(format!("policy kind task failed: {e}")))?;
+        lock(&self.deterministic).insert(policy.clone(), deterministic);
+        Ok(Some(deterministic))
     }
 
     /// Lets queued writes commit, then closes the store (at shutdown).
@@ -671,10 +724,7 @@ impl Coordinator {
     }
 
     fn lock_values(&self) -> std::sync::MutexGuard<'_, HashMap<ArtifactHash, f64>> {
-        // A poisoned cache only holds finished values: keep using it.
-        self.behavior_values
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
+        lock(&self.behavior_values)
     }
 
     /// Decodes every uploaded candidate and checks it fits the validation dataset, so that a

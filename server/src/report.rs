@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use opesel_protocol::jobs::{JobKind, JobState};
 use opesel_protocol::studies::{
     CandidateReport, ChosenPolicy, ComputeReport, Estimator, EstimatorMetrics, FqiCandidate,
-    GateDecision, Stage, StudyReport, StudySpec, StudyState,
+    GateDecision, Softening, Stage, StudyReport, StudySpec, StudyState,
 };
 use opesel_protocol::uncertainty::{CandidateRanking, ScoreUncertainty};
 use opesel_protocol::{ArtifactHash, StudyId};
@@ -148,6 +148,7 @@ pub fn build(inp: &ReportInputs) -> StudyReport {
                     .filter_map(|(&e, r)| r.get(i).cloned().flatten().map(|x| (e, x)))
                     .collect(),
                 fqe_refit: refit.remove(&c.idx),
+                softening: None,
             }
         })
         .collect();
@@ -201,6 +202,28 @@ pub fn build(inp: &ReportInputs) -> StudyReport {
         warnings,
         behavior: inp.spec.behavior,
         behavior_value: None,
+    }
+}
+
+/// The estimators that score a deterministic candidate's ε-softened policy: the importance
+/// ratios need π(a|x) > 0 wherever the behaviour policy acted.
+const SOFTENED_BY: [Estimator; 2] = [Estimator::Wis, Estimator::WdrFqe];
+
+/// Records where ε-softening was applied to each candidate, given whether each is deterministic
+/// (`None` where that is not known: its artifact is not stored).
+pub fn set_softening(report: &mut StudyReport, epsilon: f64, deterministic: &[Option<bool>]) {
+    for (c, d) in report.candidates.iter_mut().zip(deterministic) {
+        c.softening = d.map(|deterministic| {
+            let epsilon = if deterministic { epsilon } else { 0.0 };
+            Softening {
+                deterministic,
+                epsilon,
+                estimators: SOFTENED_BY
+                    .into_iter()
+                    .filter(|e| epsilon > 0.0 && c.scores.contains_key(e))
+                    .collect(),
+            }
+        });
     }
 }
 

@@ -3,6 +3,7 @@
 //! estimator's ranking quality, what the intervals are and where an estimate rests on little,
 //! the selection's regret and what the gate saved.
 
+use std::collections::BTreeMap;
 use std::fmt::Write;
 
 use opesel_protocol::jobs::JobKind;
@@ -28,6 +29,68 @@ fn hyper(h: &Option<FqiCandidate>) -> String {
 
 fn num(v: Option<f64>) -> String {
     v.map_or_else(|| "—".into(), |v| format!("{v:.4}"))
+}
+
+/// Candidate indices as ranges: `0–3, 6`.
+fn ranges(idx: &[u32]) -> String {
+    let mut parts: Vec<String> = Vec::new();
+    let mut i = 0;
+    while i < idx.len() {
+        let mut j = i;
+        while j + 1 < idx.len() && idx[j + 1] == idx[j] + 1 {
+            j += 1;
+        }
+        parts.push(if j > i {
+            format!("{}–{}", idx[i], idx[j])
+        } else {
+            idx[i].to_string()
+        });
+        i = j + 1;
+    }
+    parts.join(", ")
+}
+
+/// Where ε-softening was applied, the candidates grouped by what was done to them.
+fn softening_section(out: &mut String, report: &StudyReport) {
+    let mut softened: BTreeMap<Vec<Estimator>, Vec<u32>> = BTreeMap::new();
+    let mut as_given = Vec::new();
+    let mut epsilon = None;
+    for c in &report.candidates {
+        let Some(s) = &c.softening else { continue };
+        if !s.deterministic {
+            as_given.push(c.candidate);
+        } else if !s.estimators.is_empty() {
+            epsilon = Some(s.epsilon);
+            softened
+                .entry(s.estimators.clone())
+                .or_default()
+                .push(c.candidate);
+        }
+    }
+    if let Some(eps) = epsilon {
+        let _ = writeln!(
+            out,
+            "ε-softening of deterministic candidates (1 − ε on their action, ε = {eps}):"
+        );
+        for (estimators, cands) in &softened {
+            let names: Vec<&str> = estimators.iter().map(|e| e.as_str()).collect();
+            let _ = writeln!(
+                out,
+                "  in {}: candidate{} {}",
+                names.join(", "),
+                if cands.len() == 1 { "" } else { "s" },
+                ranges(cands)
+            );
+        }
+    }
+    if !as_given.is_empty() {
+        let _ = writeln!(
+            out,
+            "No ε-softening (stochastic, scored as given): candidate{} {}",
+            if as_given.len() == 1 { "" } else { "s" },
+            ranges(&as_given)
+        );
+    }
 }
 
 /// The candidates of the top table: those with a stage-2 score by that score (best first,
@@ -80,6 +143,7 @@ pub fn render(report: &StudyReport, stage2: Estimator) -> String {
              {v:.4}"
         );
     }
+    softening_section(&mut out, report);
     let _ = writeln!(out);
     match &report.chosen {
         Some(ch) => {
@@ -472,6 +536,7 @@ fn uncertainty_section(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use opesel_protocol::studies::Softening;
     use opesel_figures::sample::{sample_report, sample_report_stage2_on_all};
 
     #[test]
@@ -497,6 +562,37 @@ mod tests {
         let rho = report.estimators[0].spearman.unwrap();
         assert!(text.contains(&format!("{rho:.3}")), "{text}");
         assert!(text.contains("saved 45.0 CPU-s (75 %)"), "{text}");
+    }
+
+    #[test]
+    fn report_says_where_epsilon_softening_was_applied() {
+        let mut report = sample_report(6, 2);
+        assert!(!render(&report, Estimator::Fqe).contains("softening"));
+        let soft = |estimators: Vec<Estimator>| {
+            Some(Softening {
+                deterministic: true,
+                epsilon: 0.01,
+                estimators,
+            })
+        };
+        for c in &mut report.candidates {
+            c.softening = soft(vec![Estimator::Wis]);
+        }
+        report.candidates[1].softening = soft(vec![Estimator::Wis, Estimator::WdrFqe]);
+        report.candidates[4].softening = Some(Softening {
+            deterministic: false,
+            epsilon: 0.0,
+            estimators: Vec::new(),
+        });
+        let text = render(&report, Estimator::Fqe);
+        for line in [
+            "ε-softening of deterministic candidates (1 − ε on their action, ε = 0.01):",
+            "  in wis: candidates 0, 2–3, 5\n",
+            "  in wis, wdr_fqe: candidate 1\n",
+            "No ε-softening (stochastic, scored as given): candidate 4\n",
+        ] {
+            assert!(text.contains(line), "{line:?} in:\n{text}");
+        }
     }
 
     #[test]

@@ -70,6 +70,12 @@ def test_onnx_and_opesel_forms_of_one_policy_score_the_same(client, sim_pair):
     for est in ("wis", "fqe", "am"):
         assert df.loc[0, f"score_{est}"] == df.loc[1, f"score_{est}"], est
         assert np.isfinite(df[f"score_{est}"]).all(), est
+    # The greedy forms are ε-softened in WIS only (FQE and AM evaluate them as they are); the
+    # softmax model is used as given.
+    assert list(df["softened"]) == ["wis", "wis", "wis", ""]
+    soft = [c.softening for c in df.attrs["report"].candidates]
+    assert soft[0] == opesel.Softening(deterministic=True, epsilon=0.01, estimators=["wis"])
+    assert soft[3] == opesel.Softening(deterministic=False, epsilon=0.0, estimators=[])
 
 
 def test_an_onnx_model_that_does_not_fit_is_a_422_naming_the_candidate(client, sim_pair):

@@ -114,6 +114,16 @@ pub fn is_onnx(bytes: &[u8]) -> bool {
     bytes.first() == Some(&0x08) || split_header(bytes).is_some()
 }
 
+/// The output an ONNX policy artifact's header declares, read without loading the model;
+/// `None` for bare `.onnx` bytes (read as an `action` model, the only bare form accepted) and
+/// for anything else.
+pub fn declared_output(bytes: &[u8]) -> Option<OnnxOutput> {
+    let (line, _) = split_header(bytes)?;
+    serde_json::from_slice::<Header>(line)
+        .ok()
+        .map(|h| h.output)
+}
+
 /// The header line and the model bytes, when `bytes` start with an ONNX policy header.
 pub(crate) fn split_header(bytes: &[u8]) -> Option<(&[u8], &[u8])> {
     if !bytes.starts_with(b"{") {

@@ -21,7 +21,6 @@ use super::extract::{AppBytes, AppJson, PathParam};
 use super::{openapi, AppState};
 use crate::coordinator::sha256_hex;
 use crate::metrics::Histogram;
-use crate::report;
 
 pub(super) fn study_id(s: &str) -> Result<StudyId, ApiError> {
     // The one spelling the coordinator writes: hyphenated lowercase (the uuid crate also
@@ -219,13 +218,10 @@ pub(super) async fn study_report(
     PathParam { value: id, .. }: PathParam,
 ) -> Result<Json<StudyReport>, ApiError> {
     let id = study_id(&id)?;
-    let inputs = c
-        .report_inputs(id)
+    c.study_report(id)
         .await?
-        .ok_or_else(|| ApiError::NotFound(format!("study {id} not found")))?;
-    let mut report = report::build(&inputs);
-    report.behavior_value = c.behavior_value(&inputs.spec.validation_dataset).await?;
-    Ok(Json(report))
+        .map(Json)
+        .ok_or_else(|| ApiError::NotFound(format!("study {id} not found")))
 }
 
 pub(super) async fn cancel_study(

@@ -431,3 +431,85 @@ async fn onnx_candidates_are_loaded_and_run_on_the_dataset_at_study_creation() {
         .await;
     create_study(&app, &spec(probs.as_str(), "wis")).await;
 }
+
+#[tokio::test]
+async fn the_report_says_where_epsilon_softening_was_applied() {
+    let app = TestApp::spawn().await;
+    let (s, v) = app
+        .send(Method::POST, "/v1/datasets", Some(logged_dataset(0.5)))
+        .await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    let val = v["id"].as_str().unwrap().to_owned();
+    let net = ope::nn::Mlp::glorot(ope::nn::MlpShape::new(2, &[3], 2), 1);
+    let table = |row: [f64; 2]| {
+        ope::policy::ActionTable::new(2, row.repeat(6))
+            .unwrap()
+            .to_bytes()
+    };
+    let policies = json!([
+        {"name": "net", "policy": app.put_artifact(&net.to_bytes()).await},
+        {"name": "softmax", "policy": app.put_artifact(&table([0.25, 0.75])).await},
+        // One-hot rows are deterministic steps, but a table is used as given.
+        {"name": "one-hot", "policy": app.put_artifact(&table([0.0, 1.0])).await},
+    ]);
+    let spec = |epsilon: f64| {
+        json!({
+            "training_dataset": val,
+            "validation_dataset": val,
+            "candidates": {"type": "uploaded", "policies": policies},
+            "selection": {"stage1": "wis", "stage2": "wdr_fqe", "alpha": 3, "epsilon": epsilon},
+        })
+    };
+    let id = create_study(&app, &spec(0.05)).await;
+    let softening = |report: &Value| -> Vec<Value> {
+        report["candidates"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c["softening"].clone())
+            .collect()
+    };
+    let as_given = json!({"deterministic": false, "epsilon": 0.0, "estimators": []});
+    // Before any estimate: what each candidate is, and no estimate softened yet.
+    let (s, report) = app.get(&format!("/v1/studies/{id}/report")).await;
+    assert_eq!(s, StatusCode::OK, "{report}");
+    assert_eq!(
+        softening(&report),
+        [
+            json!({"deterministic": true, "epsilon": 0.05, "estimators": []}),
+            as_given.clone(),
+            as_given.clone(),
+        ]
+    );
+    drain(&app, "w").await;
+    let (_, report) = app.get(&format!("/v1/studies/{id}/report")).await;
+    assert_eq!(report["state"], "completed", "{report}");
+    assert_eq!(
+        softening(&report),
+        [
+            json!({"deterministic": true, "epsilon": 0.05, "estimators": ["wis", "wdr_fqe"]}),
+            as_given.clone(),
+            as_given.clone(),
+        ],
+        "{report}"
+    );
+    // ε = 0 softens nothing.
+    let id = create_study(&app, &spec(0.0)).await;
+    drain(&app, "w").await;
+    let (_, report) = app.get(&format!("/v1/studies/{id}/report")).await;
+    assert_eq!(
+        softening(&report)[0],
+        json!({"deterministic": true, "epsilon": 0.0, "estimators": []}),
+        "{report}"
+    );
+    // Trained candidates are greedy policies, before they are trained.
+    let sim = app.simulate(5, 1).await;
+    let id = create_study(&app, &grid_study(&sim, &sim, 2, "fqe", false)).await;
+    let (_, report) = app.get(&format!("/v1/studies/{id}/report")).await;
+    let all = softening(&report);
+    assert_eq!(all.len(), 12);
+    assert!(
+        all.iter().all(|s| s["deterministic"] == true),
+        "{report}"
+    );
+}

@@ -377,6 +377,20 @@ class CandidateRanking:
 
 
 @dataclass
+class Softening:
+    """Where ε-softening was applied to a candidate: a deterministic one is scored by the
+    ratio estimators (WIS, WDR-FQE) as 1 − ε on its action, ε/(A − 1) on each other; a
+    stochastic one (an action table, an ONNX ``logits``/``probs`` model) is used as given."""
+
+    deterministic: bool
+    #: The ε applied (the study's ``selection.epsilon``; 0 for a stochastic candidate).
+    epsilon: float
+    #: The candidate's estimates that scored the softened policy; empty when none did.
+    estimators: List[Estimator]
+    SCHEMA: ClassVar[str] = "Softening"
+
+
+@dataclass
 class CandidateReport:
     """One candidate in the report."""
 
@@ -393,6 +407,8 @@ class CandidateReport:
     ranking: Dict[Estimator, CandidateRanking] = field(default_factory=dict)
     #: FQE's interval from its refits (``uncertainty.fqe_refits``), once they all completed.
     fqe_refit: Optional[ScoreUncertainty] = None
+    #: Where ε-softening was applied (absent while the policy artifact is not there).
+    softening: Optional[Softening] = None
     SCHEMA: ClassVar[str] = "CandidateReport"
 
 

@@ -18,7 +18,9 @@ def to_frame(report: StudyReport, status: Optional[StudyStatus] = None):
     """One row per candidate, indexed by candidate index: ``name``, ``kept``, ``true_value``,
     ``true_rank``, ``chosen``, a ``score_<estimator>`` and ``rank_<estimator>`` column per
     estimator that ran, the FQI hyperparameters (``layers``, ``units``, ``learning_rate``,
-    ``iteration``) when candidates were trained, and ``policy`` (the artifact hash).
+    ``iteration``) when candidates were trained, ``policy`` (the artifact hash) and
+    ``softened`` (the estimators that scored its ε-softened policy, comma-separated; empty for
+    a stochastic candidate).
     ``attrs["report"]`` holds the whole :class:`StudyReport` (gate, chosen policy, estimator
     metrics, compute) and ``attrs["study"]`` the :class:`StudyStatus` when given."""
     try:
@@ -42,6 +44,7 @@ def to_frame(report: StudyReport, status: Optional[StudyStatus] = None):
             h = c.hyperparameters
             row.update(layers=h.layers, units=h.units, learning_rate=h.learning_rate, iteration=h.iteration)
         row["policy"] = c.policy
+        row["softened"] = ",".join(c.softening.estimators) if c.softening else None
         rows.append(row)
     df = pd.DataFrame(rows)
     if len(df):
