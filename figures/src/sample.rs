@@ -79,6 +79,9 @@ pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
                 },
                 rank_lower: wis_rank.saturating_sub(3).max(1),
                 rank_upper: (wis_rank + 3).min(k),
+                method: UncertaintyMethod::EpisodeBootstrap,
+                replicates: 200,
+                among: k,
             },
         )]);
         if is_kept {
@@ -89,6 +92,9 @@ pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
                     p_best: 1.0 / alpha as f64,
                     rank_lower: 1,
                     rank_upper: alpha,
+                    method: UncertaintyMethod::InitialStateBootstrap,
+                    replicates: 200,
+                    among: alpha,
                 },
             );
         }

@@ -7,10 +7,14 @@
 //! - `p_best.svg`: P(best) of the leading candidates under the selecting estimator;
 //! - `ess_overview.svg`: the stage-1 effective sample size of every candidate.
 //!
+//! FQE's bar is its refit interval where the report has one (`fqe_refit`), else its
+//! initial-state bootstrap; titles and point labels say which.
+//!
 //! Drawn points are `<circle class="point">`, interval bars `<line class="interval">` and true
 //! values `<rect class="truth">`, so tests can count them.
 
 use opesel_protocol::studies::{CandidateReport, Estimator, StudyReport};
+use opesel_protocol::uncertainty::{ScoreUncertainty, UncertaintyMethod};
 
 use crate::curves::stage1_estimator;
 use crate::svg::{document, padded, Figure, Panel, COLORS};
@@ -41,16 +45,48 @@ pub fn figures(report: &StudyReport, stage2: Estimator) -> Vec<Figure> {
     out
 }
 
-/// `(candidate, score, lower, upper, true value)` of every candidate `est` scored with an
-/// interval, best score first.
-fn with_intervals(report: &StudyReport, est: Estimator) -> Vec<(u32, f64, f64, f64, Option<f64>)> {
+/// The interval drawn for `est`'s score of `c`: FQE's refit interval where there is one,
+/// else the estimator's own.
+fn drawn_interval(c: &CandidateReport, est: Estimator) -> Option<&ScoreUncertainty> {
+    match (est, &c.fqe_refit) {
+        (Estimator::Fqe, Some(r)) => Some(r),
+        _ => c.uncertainty.get(&est),
+    }
+}
+
+/// How a point's label names its interval's method.
+fn method_label(m: UncertaintyMethod) -> &'static str {
+    match m {
+        UncertaintyMethod::EpisodeBootstrap => "episode bootstrap",
+        UncertaintyMethod::InitialStateBootstrap => "initial-state bootstrap",
+        UncertaintyMethod::RefitBootstrap => "refit bootstrap",
+    }
+}
+
+/// ", N from refits" for a title, when any of the drawn intervals is a refit interval.
+fn refit_note(methods: impl Iterator<Item = UncertaintyMethod>) -> String {
+    let n = methods
+        .filter(|m| *m == UncertaintyMethod::RefitBootstrap)
+        .count();
+    if n == 0 {
+        String::new()
+    } else {
+        format!(", {n} from refits")
+    }
+}
+
+/// One drawn score: `(candidate, score, lower, upper, true value, interval method)`.
+type Drawn = (u32, f64, f64, f64, Option<f64>, UncertaintyMethod);
+
+/// Every candidate `est` scored with an interval ([`drawn_interval`]), best score first.
+fn with_intervals(report: &StudyReport, est: Estimator) -> Vec<Drawn> {
     let mut v: Vec<_> = report
         .candidates
         .iter()
         .filter_map(|c| {
             let s = *c.scores.get(&est)?;
-            let u = c.uncertainty.get(&est)?;
-            Some((c.candidate, s, u.lower, u.upper, c.true_value))
+            let u = drawn_interval(c, est)?;
+            Some((c.candidate, s, u.lower, u.upper, c.true_value, u.method))
         })
         .filter(|p| p.1.is_finite() && p.2.is_finite() && p.3.is_finite())
         .collect();
@@ -90,23 +126,27 @@ pub fn scores_with_intervals(report: &StudyReport, estimators: &[Estimator]) -> 
         let mut panel = Panel::new(i, 0, xr, yr);
         panel.frame(
             &format!(
-                "{} with {} intervals (n = {})",
+                "{} with {} intervals (n = {}{})",
                 e.as_str(),
                 level_of(report),
-                pts.len()
+                pts.len(),
+                refit_note(pts.iter().map(|p| p.5))
             ),
             "candidates, best score first",
             &format!("{} score", e.as_str()),
         );
         let color = COLORS[i % COLORS.len()];
-        for (pos, &(c, s, lo, hi, t)) in pts.iter().enumerate() {
+        for (pos, &(c, s, lo, hi, t, m)) in pts.iter().enumerate() {
             let x = pos as f64 + 1.0;
             panel.errbar(x, lo, hi, color);
             panel.point(
                 x,
                 s,
                 color,
-                &format!("candidate {c}: {s:.4} [{lo:.4}, {hi:.4}]"),
+                &format!(
+                    "candidate {c}: {s:.4} [{lo:.4}, {hi:.4}], {}",
+                    method_label(m)
+                ),
             );
             if let Some(t) = t {
                 panel.truth(x, t, &format!("candidate {c}: true value {t:.4}"));
@@ -129,8 +169,9 @@ pub fn scores_with_intervals(report: &StudyReport, estimators: &[Estimator]) -> 
     ))
 }
 
-/// A score with the ends of its interval: `(score, lower, upper)`.
-type Bounds = (f64, f64, f64);
+/// A score with the ends of its interval and what the interval resampled (`None`: a score
+/// without one, drawn as a point): `(score, lower, upper, method)`.
+type Bounds = (f64, f64, f64, Option<UncertaintyMethod>);
 
 /// Stage-2 against stage-1 score of every candidate both scored, with both interval bars.
 pub fn stage1_vs_stage2(
@@ -141,9 +182,7 @@ pub fn stage1_vs_stage2(
     let bounds = |c: &CandidateReport, e: Estimator| {
         let s = *c.scores.get(&e)?;
         Some(
-            c.uncertainty
-                .get(&e)
-                .map_or((s, s, s), |u| (s, u.lower, u.upper)),
+            drawn_interval(c, e).map_or((s, s, s, None), |u| (s, u.lower, u.upper, Some(u.method))),
         )
     };
     let pts: Vec<(u32, Bounds, Bounds)> = report
@@ -157,21 +196,45 @@ pub fn stage1_vs_stage2(
     let xr = padded(pts.iter().flat_map(|p| [p.1 .1, p.1 .2]));
     let yr = padded(pts.iter().flat_map(|p| [p.2 .1, p.2 .2]));
     let mut panel = Panel::new(0, 0, xr, yr);
+    let note = refit_note(pts.iter().filter_map(|p| p.2 .3));
     panel.frame(
         &format!(
-            "{} against {} (n = {})",
+            "{} against {} (n = {}{})",
             stage2.as_str(),
             stage1.as_str(),
-            pts.len()
+            pts.len(),
+            if note.is_empty() {
+                String::new()
+            } else {
+                format!("; {} intervals{note}", stage2.as_str())
+            }
         ),
         &format!("{} score", stage1.as_str()),
         &format!("{} score", stage2.as_str()),
     );
     let chosen = report.chosen.as_ref().map(|c| c.candidate);
-    for &(c, (x, xlo, xhi), (y, ylo, yhi)) in &pts {
+    let shown = |e: Estimator, (s, lo, hi, m): Bounds| match m {
+        Some(m) => format!(
+            "{} {s:.4} [{lo:.4}, {hi:.4}], {}",
+            e.as_str(),
+            method_label(m)
+        ),
+        None => format!("{} {s:.4}", e.as_str()),
+    };
+    for &(c, b1, b2) in &pts {
+        let ((x, xlo, xhi, _), (y, ylo, yhi, _)) = (b1, b2);
         panel.hbar(y, xlo, xhi, COLORS[0]);
         panel.errbar(x, ylo, yhi, COLORS[0]);
-        panel.point(x, y, COLORS[0], &format!("candidate {c}: {x:.4}, {y:.4}"));
+        panel.point(
+            x,
+            y,
+            COLORS[0],
+            &format!(
+                "candidate {c}: {}; {}",
+                shown(stage1, b1),
+                shown(stage2, b2)
+            ),
+        );
         if Some(c) == chosen {
             panel.ring(x, y, &format!("chosen: candidate {c}"));
         }
@@ -202,10 +265,29 @@ pub fn p_best(
     let (e, pts) = [pick(stage2), pick(stage1)]
         .into_iter()
         .find(|(_, v)| !v.is_empty())?;
+    // Which replicates ranked them (FQE's refits, or the estimator's own bootstrap).
+    let how = pts
+        .first()
+        .and_then(|&(c, _)| {
+            let c = report.candidates.iter().find(|x| x.candidate == c)?;
+            c.ranking.get(&e)
+        })
+        .map_or_else(String::new, |r| {
+            format!(
+                " ({} replicates of the {}, among {})",
+                r.replicates,
+                method_label(r.method),
+                r.among
+            )
+        });
     let xr = padded([1.0, pts.len() as f64].into_iter());
     let mut panel = Panel::new(0, 0, xr, (0.0, 1.05));
     panel.frame(
-        &format!("P(best) under {}, the {} leading", e.as_str(), pts.len()),
+        &format!(
+            "P(best) under {}{how}, the {} leading",
+            e.as_str(),
+            pts.len()
+        ),
         "candidates, most likely best first",
         "P(best)",
     );
@@ -300,6 +382,84 @@ mod tests {
         assert_eq!(counts(&svg), [("p_best".into(), 4, 4, 0)]);
         let svg = ess_overview(&report, Estimator::Wis).unwrap();
         assert_eq!(counts(&svg), [("ess".into(), 12, 0, 0)]);
+    }
+
+    /// Every point label and panel title of a figure.
+    fn texts(svg: &str) -> Vec<String> {
+        let doc = roxmltree::Document::parse(svg).expect("well-formed XML");
+        doc.descendants()
+            .filter(|n| n.is_text())
+            .filter_map(|n| n.text())
+            .map(str::to_owned)
+            .collect()
+    }
+
+    #[test]
+    fn fqe_bars_are_the_refit_intervals_where_there_are_refits_and_say_so() {
+        let mut report = sample_report(12, 4);
+        let kept = report.gate.as_ref().unwrap().kept.clone();
+        let (with, without) = (kept[0], kept[1]);
+        let fixed = report.candidates[with as usize].uncertainty[&Estimator::Fqe].clone();
+        let fqe = report.candidates[with as usize].scores[&Estimator::Fqe];
+        // Without refits: the initial-state interval, labelled so.
+        let before = format!(
+            "candidate {with}: {fqe:.4} [{:.4}, {:.4}], initial-state bootstrap",
+            fixed.lower, fixed.upper
+        );
+        let svg = scores_with_intervals(&report, &[Estimator::Wis, Estimator::Fqe]).unwrap();
+        assert!(texts(&svg).contains(&before), "{svg}");
+        assert!(!svg.contains("refit"), "{svg}");
+
+        let mut refit = fixed.clone();
+        refit.method = UncertaintyMethod::RefitBootstrap;
+        (refit.lower, refit.upper) = (fixed.lower - 0.25, fixed.upper + 0.5);
+        report.candidates[with as usize].fqe_refit = Some(refit.clone());
+        let svg = scores_with_intervals(&report, &[Estimator::Wis, Estimator::Fqe]).unwrap();
+        let t = texts(&svg);
+        let after = format!(
+            "candidate {with}: {fqe:.4} [{:.4}, {:.4}], refit bootstrap",
+            refit.lower, refit.upper
+        );
+        assert!(t.contains(&after), "{svg}");
+        assert!(!t.contains(&before), "{svg}");
+        // A kept candidate without refits keeps its own interval.
+        let other = &report.candidates[without as usize];
+        let u = &other.uncertainty[&Estimator::Fqe];
+        assert!(
+            t.iter()
+                .any(|l| l.starts_with(&format!("candidate {without}: "))
+                    && l.ends_with(&format!(
+                        "[{:.4}, {:.4}], initial-state bootstrap",
+                        u.lower, u.upper
+                    ))),
+            "{svg}"
+        );
+        assert!(
+            t.iter()
+                .any(|l| l.contains("fqe with 90% intervals (n = 4, 1 from refits)")),
+            "{svg}"
+        );
+        // Still one bar per scored candidate.
+        assert_eq!(
+            counts(&svg),
+            [("wis".into(), 12, 12, 12), ("fqe".into(), 4, 4, 4)]
+        );
+
+        let svg = stage1_vs_stage2(&report, Estimator::Wis, Estimator::Fqe).unwrap();
+        let t = texts(&svg);
+        assert!(
+            t.iter()
+                .any(|l| l.starts_with(&format!("candidate {with}: wis "))
+                    && l.ends_with(&format!(
+                        "; fqe {fqe:.4} [{:.4}, {:.4}], refit bootstrap",
+                        refit.lower, refit.upper
+                    ))),
+            "{svg}"
+        );
+        assert!(
+            t.iter().any(|l| l.contains("fqe intervals, 1 from refits")),
+            "{svg}"
+        );
     }
 
     #[test]

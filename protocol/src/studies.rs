@@ -444,7 +444,9 @@ pub struct CandidateReport {
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub uncertainty: BTreeMap<Estimator, ScoreUncertainty>,
     /// P(best) and the rank interval under each estimator with paired replicates, among the
-    /// candidates it scored.
+    /// candidates it scored. With `uncertainty.fqe_refits`, once every kept candidate's
+    /// refits completed, FQE's are from the refits instead, among the kept candidates (the
+    /// replicates the `p_best` rule chooses by; `method` says which).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub ranking: BTreeMap<Estimator, CandidateRanking>,
     /// FQE's interval from its refits on bootstrap resamples (`uncertainty.fqe_refits`; method
@@ -482,12 +484,19 @@ pub struct ComputeReport {
     pub cpu_seconds_failed_attempts: f64,
     /// Candidates that went through stage 2.
     pub stage2_candidates: u32,
-    /// Stage-2 jobs the gate did not enqueue (pruned candidates × stage-2 kinds).
+    /// Stage-2 jobs the gate did not enqueue: for each pruned candidate, each stage-2 kind
+    /// (`fqe`, and `wdr_fqe` with `stage2 = wdr_fqe`) that no extra estimator ran anyway, and
+    /// its `uncertainty.fqe_refits` refit jobs.
     pub stage2_jobs_avoided: u32,
-    /// Measured mean CPU-seconds of stage 2 per candidate (all stage-2 kinds of one
-    /// candidate summed).
+    /// Measured mean CPU-seconds of stage 2 per candidate: the CPU-seconds of one candidate's
+    /// stage-2 kinds and refit jobs summed, averaged over the candidates whose every one of
+    /// them completed.
     pub stage2_mean_cpu_seconds_per_candidate: Option<f64>,
-    /// CPU-seconds actually spent on stage 2.
+    /// CPU-seconds reported by the completed stage-2 jobs of the kept candidates: their
+    /// stage-2 kinds (`fqe`, and `wdr_fqe` with `stage2 = wdr_fqe`) and their `fqe_refit`
+    /// jobs. Failed attempts (in `cpu_seconds_failed_attempts`) and the same kinds run on
+    /// pruned candidates as extra estimators are not counted; before the gate, every
+    /// completed job of the stage-2 kinds is.
     pub stage2_cpu_seconds: f64,
     /// Estimated CPU-seconds of running stage 2 on all K candidates (K × the mean).
     pub stage2_all_k_estimated_cpu_seconds: Option<f64>,

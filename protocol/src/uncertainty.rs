@@ -266,13 +266,20 @@ pub enum GateRule {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct CandidateRanking {
-    /// Share of replicates in which it scores best (among the candidates the estimator
-    /// scored).
+    /// Share of replicates in which it scores best (among the candidates ranked together).
     pub p_best: f64,
     /// Best rank of its rank interval (1 = best).
     pub rank_lower: u32,
     /// Worst rank of its rank interval.
     pub rank_upper: u32,
+    /// Which replicates ranked it: the estimator's own bootstrap (`episode_bootstrap`,
+    /// `initial_state_bootstrap`) or, for FQE with `uncertainty.fqe_refits`, its refits
+    /// (`refit_bootstrap`).
+    pub method: UncertaintyMethod,
+    /// How many paired replicates ranked it (the study's `replicates`, or `fqe_refits`).
+    pub replicates: u32,
+    /// How many candidates were ranked together (P(best) sums to 1 over them).
+    pub among: u32,
 }
 
 #[cfg(test)]

@@ -105,7 +105,7 @@ pub struct Metrics {
     pub dead_jobs: AtomicU64,
     /// Jobs made available by the completion of their dependencies.
     pub promotions: AtomicU64,
-    /// Stage-2 jobs the two-stage gate did not enqueue.
+    /// Stage-2 jobs the two-stage gate did not enqueue (FQE refits included).
     pub stage2_jobs_avoided: AtomicU64,
     /// SQLITE_BUSY errors seen by the store (should stay 0 with one writer).
     pub sqlite_busy: AtomicU64,
@@ -191,7 +191,7 @@ impl Collector for Scrape {
             ),
             (
                 "opesel_stage2_jobs_avoided",
-                "Stage-2 jobs the two-stage gate did not enqueue.",
+                "Stage-2 jobs the two-stage gate did not enqueue (FQE refits included).",
                 &m.stage2_jobs_avoided,
             ),
             (

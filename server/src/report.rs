@@ -105,7 +105,9 @@ pub fn build(inp: &ReportInputs) -> StudyReport {
         r
     });
 
-    let rankings = rankings(inp, k);
+    // FQE's refit intervals, by the rule the study's choice uses.
+    let mut refit = planner::refit_intervals(&inp.spec, &inp.refits);
+    let rankings = rankings(inp, k, &refit);
     let mut uncertainty: Vec<BTreeMap<Estimator, ScoreUncertainty>> = vec![BTreeMap::new(); k];
     for (c, e, u) in &inp.uncertainty {
         if let Some(m) = uncertainty.get_mut(*c as usize) {
@@ -116,8 +118,7 @@ pub fn build(inp: &ReportInputs) -> StudyReport {
         }
     }
     let warnings = warnings(inp, &uncertainty);
-    // FQE's refit intervals, by the rule the study's choice uses (replicates omitted).
-    let mut refit = planner::refit_intervals(&inp.spec, &inp.refits);
+    // Reports omit the replicates.
     for u in refit.values_mut() {
         u.replicates = Vec::new();
     }
@@ -205,32 +206,74 @@ pub fn build(inp: &ReportInputs) -> StudyReport {
 }
 
 /// P(best) and rank intervals per estimator, among the candidates it scored with paired
-/// replicates (all of the study's replicate count; others are left out).
-fn rankings(inp: &ReportInputs, k: usize) -> BTreeMap<Estimator, Vec<Option<CandidateRanking>>> {
+/// replicates (all of the study's replicate count; others are left out). With FQE refits,
+/// once every kept candidate's refits are in, FQE's come from the refits among the kept
+/// candidates: the replicates the `p_best` rule chose by ([`refit_rankings`]).
+fn rankings(
+    inp: &ReportInputs,
+    k: usize,
+    refit: &BTreeMap<u32, ScoreUncertainty>,
+) -> BTreeMap<Estimator, Vec<Option<CandidateRanking>>> {
     let b = inp.spec.uncertainty.replicates as usize;
-    let mut by_est: BTreeMap<Estimator, Vec<(u32, &[f64])>> = BTreeMap::new();
+    let mut by_est: BTreeMap<Estimator, Vec<(u32, &ScoreUncertainty)>> = BTreeMap::new();
     for (c, e, u) in &inp.uncertainty {
         if u.replicates.len() == b && (*c as usize) < k {
-            by_est.entry(*e).or_default().push((*c, &u.replicates));
+            by_est.entry(*e).or_default().push((*c, u));
         }
     }
     let mut out = BTreeMap::new();
-    for (e, mut list) in by_est {
-        list.sort_by_key(|(c, _)| *c);
-        let reps: Vec<&[f64]> = list.iter().map(|(_, r)| *r).collect();
-        let p = ope::uncertainty::p_best(&reps);
-        let ranks = ope::uncertainty::rank_intervals(&reps, inp.spec.uncertainty.level);
-        let mut v = vec![None; k];
-        for (i, (c, _)) in list.iter().enumerate() {
-            v[*c as usize] = Some(CandidateRanking {
+    for (e, list) in by_est {
+        out.insert(e, ranked(inp, k, list));
+    }
+    if let Some(v) = refit_rankings(inp, k, refit) {
+        out.insert(Estimator::Fqe, v);
+    }
+    out
+}
+
+/// FQE's rankings from its refits: among the kept candidates once each has all its refits
+/// (`None` before, or without refits), so P(best) sums to 1 over the candidates the study's
+/// choice is made among.
+fn refit_rankings(
+    inp: &ReportInputs,
+    k: usize,
+    refit: &BTreeMap<u32, ScoreUncertainty>,
+) -> Option<Vec<Option<CandidateRanking>>> {
+    let kept = &inp.gate.as_ref()?.kept;
+    if inp.spec.uncertainty.fqe_refits == 0 || kept.is_empty() {
+        return None;
+    }
+    let list: Vec<(u32, &ScoreUncertainty)> = kept
+        .iter()
+        .map(|c| refit.get(c).map(|u| (*c, u)))
+        .collect::<Option<_>>()?;
+    Some(ranked(inp, k, list))
+}
+
+/// P(best) and rank intervals of `list`'s candidates across their paired replicates.
+fn ranked(
+    inp: &ReportInputs,
+    k: usize,
+    mut list: Vec<(u32, &ScoreUncertainty)>,
+) -> Vec<Option<CandidateRanking>> {
+    list.sort_by_key(|(c, _)| *c);
+    let reps: Vec<&[f64]> = list.iter().map(|(_, u)| &u.replicates[..]).collect();
+    let p = ope::uncertainty::p_best(&reps);
+    let ranks = ope::uncertainty::rank_intervals(&reps, inp.spec.uncertainty.level);
+    let mut v = vec![None; k];
+    for (i, (c, u)) in list.iter().enumerate() {
+        if let Some(slot) = v.get_mut(*c as usize) {
+            *slot = Some(CandidateRanking {
                 p_best: p[i],
                 rank_lower: ranks[i].0,
                 rank_upper: ranks[i].1,
+                method: u.method,
+                replicates: u.replicates.len() as u32,
+                among: list.len() as u32,
             });
         }
-        out.insert(e, v);
     }
-    out
+    v
 }
 
 /// Below these an importance-weighted estimate is called out in the report.
@@ -291,9 +334,13 @@ fn warnings(
     out
 }
 
+/// What the study spent, and what the gate saved. Stage 2 of a candidate is its stage-2
+/// kinds and, with `uncertainty.fqe_refits = B`, its B `fqe_refit` jobs.
 fn compute(inp: &ReportInputs) -> ComputeReport {
     let k = inp.candidates.len();
     let kinds = planner::stage2_kinds(inp.spec.selection.stage2);
+    let refits = inp.spec.uncertainty.fqe_refits as usize;
+    let is_stage2 = |kind: JobKind| kinds.contains(&kind) || kind == JobKind::FqeRefit;
     let mut by_kind: BTreeMap<JobKind, f64> = BTreeMap::new();
     let mut total = 0.0;
     let mut stage2_spent = 0.0;
@@ -307,7 +354,7 @@ fn compute(inp: &ReportInputs) -> ComputeReport {
         let Some(cpu) = j.cpu_seconds else { continue };
         total += cpu;
         *by_kind.entry(j.kind).or_default() += cpu;
-        if kinds.contains(&j.kind) {
+        if is_stage2(j.kind) {
             let in_stage2 = match (&kept, j.candidate) {
                 (Some(kept), Some(c)) => kept.contains(&c),
                 _ => true,
@@ -322,10 +369,10 @@ fn compute(inp: &ReportInputs) -> ComputeReport {
             }
         }
     }
-    // Mean over candidates whose every stage-2 job finished.
+    // Mean over candidates whose every stage-2 job (refits included) finished.
     let full: Vec<f64> = per_candidate
         .values()
-        .filter(|(_, n)| *n == kinds.len())
+        .filter(|(_, n)| *n == kinds.len() + refits)
         .map(|(c, _)| *c)
         .collect();
     let mean = (!full.is_empty()).then(|| full.iter().sum::<f64>() / full.len() as f64);
@@ -334,15 +381,18 @@ fn compute(inp: &ReportInputs) -> ComputeReport {
     let mut avoided = 0;
     if let Some(g) = &inp.gate {
         for &p in &g.pruned {
-            for kind in kinds {
-                let exists = inp
-                    .jobs
+            let planned = |kind: JobKind| {
+                inp.jobs
                     .iter()
-                    .any(|j| j.kind == *kind && j.candidate == Some(p));
-                if !exists {
+                    .filter(|j| j.kind == kind && j.candidate == Some(p))
+                    .count()
+            };
+            for kind in kinds {
+                if planned(*kind) == 0 {
                     avoided += 1;
                 }
             }
+            avoided += refits.saturating_sub(planned(JobKind::FqeRefit)) as u32;
         }
     }
     ComputeReport {
@@ -355,5 +405,139 @@ fn compute(inp: &ReportInputs) -> ComputeReport {
         stage2_cpu_seconds: stage2_spent,
         stage2_all_k_estimated_cpu_seconds: all_k,
         estimated_cpu_seconds_saved: all_k.map(|a| a - stage2_spent),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use opesel_protocol::uncertainty::{GateRule, UncertaintyMethod};
+
+    const B: u32 = 10;
+
+    /// Three uploaded candidates, AM then FQE, α = 2, B bootstrap replicates and B refits.
+    fn inputs() -> ReportInputs {
+        let h = "1".repeat(64);
+        let spec: StudySpec = serde_json::from_value(serde_json::json!({
+            "training_dataset": h, "validation_dataset": h,
+            "candidates": {"type": "uploaded", "policies": [
+                {"name": "a", "policy": h}, {"name": "b", "policy": h}, {"name": "c", "policy": h}]},
+            "selection": {"stage1": "am", "stage2": "fqe", "alpha": 2, "rule": "p_best"},
+            "uncertainty": {"replicates": B, "fqe_refits": B},
+        }))
+        .unwrap();
+        let fixed = |reps: Vec<f64>| ScoreUncertainty {
+            method: UncertaintyMethod::InitialStateBootstrap,
+            level: 0.9,
+            lower: 0.0,
+            upper: 1.0,
+            se: 0.1,
+            replicates: reps,
+            diagnostics: None,
+        };
+        let job = |kind, stage, candidate| JobCost {
+            kind,
+            stage,
+            candidate: Some(candidate),
+            state: JobState::Completed,
+            cpu_seconds: Some(2.0),
+        };
+        let mut jobs: Vec<JobCost> = (0..3).map(|c| job(JobKind::Am, Stage::Stage1, c)).collect();
+        // Candidate 2 also ran FQE as if an extra estimator had planned it.
+        for c in 0..3 {
+            jobs.push(job(JobKind::Fqe, Stage::Stage2, c));
+        }
+        for c in [0, 1] {
+            for _ in 0..B {
+                jobs.push(job(JobKind::FqeRefit, Stage::Stage2, c));
+            }
+        }
+        ReportInputs {
+            study_id: "00000000-0000-4000-8000-000000000000".parse().unwrap(),
+            state: StudyState::Completed,
+            spec,
+            candidates: (0..3)
+                .map(|i| CandidateRow {
+                    idx: i,
+                    name: format!("c{i}"),
+                    hyper: None,
+                    policy: None,
+                    true_value: None,
+                    kept: Some(i < 2),
+                })
+                .collect(),
+            scores: (0..3).map(|c| (c, Estimator::Fqe, f64::from(c))).collect(),
+            // Initial-state bootstrap: 1 beats 0 in every replicate, 2 beats both.
+            uncertainty: (0..3)
+                .map(|c| (c, Estimator::Fqe, fixed(vec![f64::from(c); B as usize])))
+                .collect(),
+            gate: Some(GateDecision {
+                stage1: opesel_protocol::studies::Stage1::Am,
+                alpha: 2,
+                kept: vec![0, 1],
+                pruned: vec![2],
+                scores: vec![3.0, 2.0, 1.0],
+                decided_at: 0,
+                rule: GateRule::TopAlpha,
+                lower: vec![],
+                upper: vec![],
+                threshold: None,
+                reason: None,
+            }),
+            chosen: None,
+            jobs,
+            // Refits: 0 beats 1 in the first 4 resamples, 1 beats 0 in the other 6.
+            refits: (0..B)
+                .flat_map(|b| [(0, b, 1.0), (1, b, if b < 4 { 0.0 } else { 2.0 })])
+                .collect(),
+            failed_attempt_cpu_seconds: 0.0,
+        }
+    }
+
+    #[test]
+    fn fqe_rankings_come_from_the_refits_once_every_kept_candidate_has_them() {
+        let report = build(&inputs());
+        let r = |c: usize| report.candidates[c].ranking[&Estimator::Fqe].clone();
+        assert_eq!((r(0).p_best, r(1).p_best), (0.4, 0.6));
+        assert_eq!((r(0).rank_lower, r(0).rank_upper), (1, 2));
+        assert_eq!(
+            (r(1).method, r(1).replicates, r(1).among),
+            (UncertaintyMethod::RefitBootstrap, B, 2)
+        );
+        assert!(
+            !report.candidates[2].ranking.contains_key(&Estimator::Fqe),
+            "among the kept candidates only"
+        );
+
+        // A kept candidate's refit missing: the initial-state bootstrap over all three.
+        let mut inp = inputs();
+        inp.refits.retain(|&(c, b, _)| (c, b) != (1, 7));
+        let report = build(&inp);
+        let r = |c: usize| report.candidates[c].ranking[&Estimator::Fqe].clone();
+        assert_eq!((r(0).p_best, r(1).p_best, r(2).p_best), (0.0, 0.0, 1.0));
+        assert_eq!((r(1).rank_lower, r(1).rank_upper), (2, 2));
+        assert_eq!(
+            (r(1).method, r(1).among),
+            (UncertaintyMethod::InitialStateBootstrap, 3)
+        );
+    }
+
+    #[test]
+    fn stage2_compute_counts_the_refits() {
+        let c = build(&inputs()).compute;
+        // Pruned candidate 2: its FQE ran (as an extra would), its B refits did not.
+        assert_eq!(c.stage2_jobs_avoided, B);
+        // Kept 0 and 1: FQE and B refits of 2 CPU-seconds each.
+        let per = 2.0 * f64::from(1 + B);
+        assert_eq!(c.stage2_cpu_seconds, 2.0 * per);
+        assert_eq!(c.stage2_mean_cpu_seconds_per_candidate, Some(per));
+        assert_eq!(c.stage2_all_k_estimated_cpu_seconds, Some(3.0 * per));
+        assert_eq!(c.cpu_seconds_total, 2.0 * f64::from(3 + 3 + 2 * B));
+        // Without refits asked for, the same jobs count as before.
+        let mut inp = inputs();
+        inp.spec.uncertainty.fqe_refits = 0;
+        inp.jobs.retain(|j| j.kind != JobKind::FqeRefit);
+        let c = build(&inp).compute;
+        assert_eq!((c.stage2_jobs_avoided, c.stage2_cpu_seconds), (0, 4.0));
     }
 }

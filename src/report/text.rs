@@ -166,6 +166,29 @@ pub fn render(report: &StudyReport, stage2: Estimator) -> String {
                 .map_or_else(|| "—".into(), |r| format!("{:.3}", r.p_best)),
         );
     }
+    // Which replicates P(best) is over (FQE's refits, when the report has them).
+    if let Some(r) = report
+        .candidates
+        .iter()
+        .find_map(|c| c.ranking.get(&stage2))
+    {
+        let over = match r.method {
+            UncertaintyMethod::RefitBootstrap => {
+                format!("its {} refits on bootstrap resamples", r.replicates)
+            }
+            UncertaintyMethod::EpisodeBootstrap => {
+                format!("{} replicates of its episode bootstrap", r.replicates)
+            }
+            UncertaintyMethod::InitialStateBootstrap => {
+                format!("{} replicates of its initial-state bootstrap", r.replicates)
+            }
+        };
+        let _ = writeln!(
+            out,
+            "  P(best) under {s2}: over {over}, among {} candidates",
+            r.among
+        );
+    }
     let _ = writeln!(out);
 
     if report.estimators.is_empty() {
@@ -528,12 +551,27 @@ mod tests {
         assert!(text.contains("min 2.1"), "{text}");
         assert!(!text.contains("FQE refit intervals"), "no refits: {text}");
         // With refits, the kept candidates' refit intervals are listed beside the fixed ones.
+        assert!(
+            text.contains("P(best) under fqe: over 200 replicates of its initial-state bootstrap, among 6 candidates"),
+            "{text}"
+        );
         let mut refitted = report.clone();
         let mut r = u.clone();
         r.method = UncertaintyMethod::RefitBootstrap;
         (r.lower, r.upper) = (u.lower - 0.125, u.upper + 0.125);
         refitted.candidates[chosen as usize].fqe_refit = Some(r.clone());
+        for c in &mut refitted.candidates {
+            if let Some(x) = c.ranking.get_mut(&Estimator::Fqe) {
+                (x.method, x.replicates) = (UncertaintyMethod::RefitBootstrap, 20);
+            }
+        }
         let text = render(&refitted, Estimator::Fqe);
+        assert!(
+            text.contains(
+                "P(best) under fqe: over its 20 refits on bootstrap resamples, among 6 candidates"
+            ),
+            "{text}"
+        );
         assert!(
             text.contains(&format!(
                 "candidate {chosen}: [{:.4}, {:.4}], se {:.4} ([{:.4}, {:.4}])",

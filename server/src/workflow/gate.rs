@@ -98,6 +98,8 @@ pub async fn run_gate<T: Tx>(
             promoted += 1;
         }
     }
+    // Jobs not planned: each pruned candidate's stage-2 kinds an extra estimator did not
+    // plan anyway, and its refits (only the gate plans refits, for kept candidates).
     for &p in &pruned {
         for kind in planner::stage2_kinds(spec.selection.stage2) {
             let key = format!("{}:{p}", kind.as_str());
@@ -105,6 +107,7 @@ pub async fn run_gate<T: Tx>(
                 fx.stage2_jobs_avoided += 1;
             }
         }
+        fx.stage2_jobs_avoided += u64::from(spec.uncertainty.fqe_refits);
     }
     let with_intervals = intervals.iter().all(Option::is_some);
     let bound = |f: fn((f64, f64)) -> f64| -> Vec<f64> {

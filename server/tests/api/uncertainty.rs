@@ -196,18 +196,38 @@ async fn fqe_refits_are_planned_for_the_kept_candidates_and_give_their_interval(
     spec["uncertainty"] = json!({"replicates": B, "fqe_refits": REFITS});
     let study = create_study(&app, &spec).await;
 
-    // FQE's point scores favour 1 (fake FQE: 0 → 0, 1 → 2), but 1's refits spread widely and
+    // FQE's point scores favour 1 (0 → 0, 1 → 2), and so does its initial-state bootstrap
+    // (1's interval above 0's, 1 best in every replicate); but 1's refits spread widely and
     // 0's hardly: its refit lower bound is the better one, so lower_bound must choose 0, which
-    // only the refit intervals can make it do (FQE here reports no interval of its own).
+    // only the refit intervals can make it do; and P(best) and the rank intervals differ
+    // between the two bootstraps, so the report's show which replicates they came from.
     let refit_score = |c: u32, b: u32| match c {
         0 => 0.01 * f64::from(b),
         _ => 2.0 + (f64::from(b) - 4.5),
     };
+    let fqe_score = |c: u32| 2.0 * f64::from(c);
     let mut refits = Vec::new();
     let mut gated = false;
     let mut refused_once = false;
     while let Some(job) = app.claim("w").await {
         match &job.spec {
+            JobSpec::Fqe(f) => {
+                let c = f.candidate.candidate;
+                let s = fqe_score(c);
+                let h = app.put_artifact(format!("q{c}").as_bytes()).await;
+                let result = JobResult::Fqe {
+                    score: s,
+                    q_model: h.clone(),
+                    uncertainty: Some(interval(
+                        UncertaintyMethod::InitialStateBootstrap,
+                        s - 0.1,
+                        s + 0.1,
+                        vec![s; B],
+                    )),
+                };
+                let (st, v) = app.complete(&job, result, vec![h]).await;
+                assert_eq!(st, StatusCode::OK, "{v}");
+            }
             JobSpec::FqeRefit(r) => {
                 let c = r.candidate.candidate;
                 assert!(gated, "refits are planned by the gate, after stage 1");
@@ -293,6 +313,85 @@ async fn fqe_refits_are_planned_for_the_kept_candidates_and_give_their_interval(
     );
     let by_kind = &report.compute.cpu_seconds_by_kind;
     assert!(by_kind.contains_key(&opesel_protocol::jobs::JobKind::FqeRefit));
+
+    // P(best) and the rank intervals of FQE are the refits', computed here from the refit
+    // scores the workers stored: in replicate b, the candidate with the higher refit score
+    // (ties to the lower index) is best; the rank interval is the nearest-rank 5 % and 95 %
+    // quantiles of a candidate's rank over the replicates.
+    let best_in = |b: u32| u32::from(refit_score(1, b) > refit_score(0, b));
+    for c in [0u32, 1] {
+        let r = &report.candidates[c as usize].ranking[&Estimator::Fqe];
+        let wins = (0..REFITS).filter(|&b| best_in(b) == c).count();
+        assert_eq!(r.p_best, wins as f64 / f64::from(REFITS), "candidate {c}");
+        let mut ranks: Vec<u32> = (0..REFITS)
+            .map(|b| if best_in(b) == c { 1 } else { 2 })
+            .collect();
+        ranks.sort_unstable();
+        let at = |q: f64| ranks[((f64::from(REFITS) - 1.0) * q).round() as usize];
+        assert_eq!((r.rank_lower, r.rank_upper), (at(0.05), at(0.95)));
+        assert_eq!(
+            (r.method, r.replicates, r.among),
+            (UncertaintyMethod::RefitBootstrap, REFITS, 2),
+            "labelled as the refits' ranking among the kept candidates"
+        );
+    }
+    // (From the initial-state bootstrap, where 1 is best in every replicate, it would be 0.)
+    assert_eq!(report.candidates[0].ranking[&Estimator::Fqe].p_best, 0.3);
+    assert!(!report.candidates[2].ranking.contains_key(&Estimator::Fqe));
+
+    // The figures draw FQE's refit interval and say so.
+    let (s, v) = app.get(&format!("/v1/studies/{study}/figures")).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let svg = |name: &str| -> String {
+        v["figures"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|f| f["name"] == name)
+            .unwrap_or_else(|| panic!("{name} in {v}"))["svg"]
+            .as_str()
+            .unwrap()
+            .to_owned()
+    };
+    let (bars, stages) = (
+        svg("scores_with_intervals.svg"),
+        svg("stage1_vs_stage2.svg"),
+    );
+    for c in [0u32, 1] {
+        let r = report.candidates[c as usize].fqe_refit.as_ref().unwrap();
+        let drawn = format!(
+            "{:.4} [{:.4}, {:.4}], refit bootstrap",
+            fqe_score(c),
+            r.lower,
+            r.upper
+        );
+        assert!(
+            bars.contains(&format!("candidate {c}: {drawn}")),
+            "{c}: {bars}"
+        );
+        assert!(stages.contains(&format!("; fqe {drawn}")), "{c}: {stages}");
+    }
+    assert!(bars.contains("(n = 2, 2 from refits)"), "{bars}");
+    assert!(!bars.contains("initial-state"), "{bars}");
+    assert!(
+        svg("p_best.svg").contains("under fqe (10 replicates of the refit bootstrap, among 2)"),
+        "{v}"
+    );
+
+    // Compute: the pruned candidates' refits are avoided jobs, the kept ones' refits stage-2
+    // CPU (every job here reports 1.5 CPU-seconds; stage 2 of a candidate is 1 FQE + 10
+    // refits).
+    let c = &report.compute;
+    assert_eq!(c.stage2_jobs_avoided, 2 * (1 + REFITS));
+    let per = 1.5 * f64::from(1 + REFITS);
+    assert_eq!(c.stage2_cpu_seconds, 2.0 * per);
+    assert_eq!(c.stage2_mean_cpu_seconds_per_candidate, Some(per));
+    assert_eq!(c.stage2_all_k_estimated_cpu_seconds, Some(4.0 * per));
+    assert_eq!(c.estimated_cpu_seconds_saved, Some(2.0 * per));
+    assert_eq!(
+        app.metric("opesel_stage2_jobs_avoided_total").await,
+        f64::from(2 * (1 + REFITS))
+    );
 }
 
 #[tokio::test]

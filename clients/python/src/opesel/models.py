@@ -373,6 +373,13 @@ class CandidateRanking:
     p_best: float
     rank_lower: int
     rank_upper: int
+    #: Which replicates ranked it: the estimator's own bootstrap, or FQE's refits
+    #: (``refit_bootstrap``, with ``uncertainty.fqe_refits``, among the kept candidates).
+    method: UncertaintyMethod
+    #: How many paired replicates ranked it.
+    replicates: int
+    #: How many candidates were ranked together (P(best) sums to 1 over them).
+    among: int
     SCHEMA: ClassVar[str] = "CandidateRanking"
 
 
