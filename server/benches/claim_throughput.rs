@@ -11,7 +11,11 @@
 //!   the test kit, with `fsync` and `full_page_writes` turned back on so that a commit is as
 //!   durable as SQLite's `synchronous = FULL`);
 //! - `pg_http_two_replicas`: two coordinators on that database, each with its own HTTP
-//!   listener and half of the clients.
+//!   listener and half of the clients;
+//! - `pg_http_commit_delay`: `pg_http` with PostgreSQL's own group commit turned up
+//!   (`commit_delay` 1 ms once 4 other transactions are open), and `pg_http_async_commit`:
+//!   `pg_http` with `synchronous_commit = off`, a commit that waits for no flush at all. Their
+//!   ratios to `pg_http` bound what batching commits could gain on PostgreSQL.
 //!
 //! Without PostgreSQL installed the `pg_*` runs are left out (the output says why).
 //!
@@ -423,6 +427,26 @@ fn postgres_cluster() -> Result<opesel_testkit::postgres::Cluster, String> {
     Ok(cluster)
 }
 
+/// `ALTER DATABASE name SET …` for each setting (the sessions opened afterwards take them).
+fn set_database(cluster: &opesel_testkit::postgres::Cluster, name: &str, settings: &[&str]) {
+    if settings.is_empty() {
+        return;
+    }
+    let url = cluster.url("postgres");
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    rt.block_on(async {
+        use sqlx::Connection as _;
+        let mut conn = sqlx::PgConnection::connect(&url).await?;
+        for s in settings {
+            sqlx::raw_sql(&format!("ALTER DATABASE {name} SET {s}"))
+                .execute(&mut conn)
+                .await?;
+        }
+        conn.close().await
+    })
+    .expect("database settings");
+}
+
 /// The 1-minute load average, read at the end (Linux; null elsewhere).
 fn load_average() -> Option<f64> {
     std::fs::read_to_string("/proc/loadavg")
@@ -445,30 +469,60 @@ fn main() {
     let grouped = Config::default().max_write_batch;
     let nice = opesel_server::runtime::DEFAULT_REQUEST_THREAD_NICE;
     let wants = |name: &str| selected.is_empty() || selected.iter().any(|s| s == name);
-    let pg_runs = ["pg_direct", "pg_http", "pg_http_two_replicas"];
+    let pg_runs = [
+        "pg_direct",
+        "pg_http",
+        "pg_http_two_replicas",
+        "pg_http_commit_delay",
+        "pg_http_async_commit",
+    ];
     let cluster = if pg_runs.iter().any(|r| wants(r)) {
         Some(postgres_cluster())
     } else {
         None
     };
     let mut runs = serde_json::Map::new();
-    // (name, over HTTP, max_write_batch, nice, on PostgreSQL, replicas)
-    for (name, http, batch, nice, pg, replicas) in [
-        ("direct_unbatched", false, 1, nice, false, 1),
-        ("direct", false, grouped, nice, false, 1),
-        ("http_unbatched", true, 1, nice, false, 1),
-        ("http_same_priority", true, grouped, 0, false, 1),
-        ("http", true, grouped, nice, false, 1),
-        ("pg_direct", false, grouped, nice, true, 1),
-        ("pg_http", true, grouped, nice, true, 1),
-        ("pg_http_two_replicas", true, grouped, nice, true, 2),
+    let commit_delay: &[&str] = &["commit_delay = 1000", "commit_siblings = 4"];
+    let async_commit: &[&str] = &["synchronous_commit = off"];
+    // (name, over HTTP, max_write_batch, nice, on PostgreSQL, replicas, database settings)
+    for (name, http, batch, nice, pg, replicas, settings) in [
+        ("direct_unbatched", false, 1, nice, false, 1, &[][..]),
+        ("direct", false, grouped, nice, false, 1, &[]),
+        ("http_unbatched", true, 1, nice, false, 1, &[]),
+        ("http_same_priority", true, grouped, 0, false, 1, &[]),
+        ("http", true, grouped, nice, false, 1, &[]),
+        ("pg_direct", false, grouped, nice, true, 1, &[]),
+        ("pg_http", true, grouped, nice, true, 1, &[]),
+        ("pg_http_two_replicas", true, grouped, nice, true, 2, &[]),
+        (
+            "pg_http_commit_delay",
+            true,
+            grouped,
+            nice,
+            true,
+            1,
+            commit_delay,
+        ),
+        (
+            "pg_http_async_commit",
+            true,
+            grouped,
+            nice,
+            true,
+            1,
+            async_commit,
+        ),
     ] {
         if !wants(name) {
             continue;
         }
         let database = match (&cluster, pg) {
             (_, false) => None,
-            (Some(Ok(cluster)), true) => Some(cluster.create_database().expect("a database")),
+            (Some(Ok(cluster)), true) => {
+                let db = cluster.create_database().expect("a database");
+                set_database(cluster, db.name(), settings);
+                Some(db)
+            }
             (_, true) => continue,
         };
         // A runtime per run, as `opesel server` builds it: the store opens on this thread
@@ -519,6 +573,8 @@ fn main() {
         "target_jobs_per_second": 2000,
         "pg_http_over_sqlite_http": rate("pg_http") / rate("http"),
         "pg_two_replicas_over_one": rate("pg_http_two_replicas") / rate("pg_http"),
+        "pg_commit_delay_over_pg_http": rate("pg_http_commit_delay") / rate("pg_http"),
+        "pg_async_commit_over_pg_http": rate("pg_http_async_commit") / rate("pg_http"),
         "postgres": match &cluster {
             None => json!("not run"),
             Some(Ok(_)) => json!("a throwaway cluster on loopback, fsync on, synchronous_commit on"),

@@ -66,6 +66,19 @@ pub struct MaintenanceStats {
     pub log: LogStats,
 }
 
+/// How often the long-polling claimers of one coordinator look for retries that came due (the
+/// one way a job becomes claimable that no event announces).
+pub const RETRY_LOOK_PERIOD: Duration = Duration::from_millis(250);
+
+/// The last look for retries that came due.
+#[derive(Debug, Default)]
+struct RetryLook {
+    /// When it was taken (real time: the period is a transport concern).
+    at: Option<std::time::Instant>,
+    /// The coordinator's clock it looked up to; the next look starts after it.
+    upto: Option<i64>,
+}
+
 /// Shared state of a running coordinator.
 pub struct Coordinator {
     /// Durable state; only the coordinator talks to it.
@@ -83,6 +96,9 @@ pub struct Coordinator {
     started_at: i64,
     /// Set on shutdown: new claims are refused so in-flight work can drain.
     draining: AtomicBool,
+    /// The last look for retries that came due, shared by the long-polling claimers so that
+    /// one look per period serves them all.
+    retry_look: Mutex<RetryLook>,
     /// The sepsis MDP, built on first use (simulation needs π* for ε-greedy behaviour).
     sepsis: OnceLock<Arc<ope::sepsis::SepsisMdp>>,
     /// When each worker last claimed (idle workers hold no lease).
@@ -157,6 +173,7 @@ impl Coordinator {
             jobs_ready,
             started_at,
             draining: AtomicBool::new(false),
+            retry_look: Mutex::new(RetryLook::default()),
             sepsis: OnceLock::new(),
             sightings: Sightings::default(),
             dataset_stats: StatsCache::default(),
@@ -190,8 +207,11 @@ impl Coordinator {
     /// Claims a job, waiting up to `wait_ms` (capped) for one to become available.
     ///
     /// The wait is in real time (it is a transport concern); which jobs are claimable and the
-    /// lease expiry use the coordinator's clock. Waiters wake on every event that can make a
-    /// job claimable, and re-check at least every 250 ms for retries whose time has come.
+    /// lease expiry use the coordinator's clock. A waiter claims again only when woken: by
+    /// every event that can make a job claimable (here, or announced by another coordinator),
+    /// and by a retry whose time has come, which one waiter per [`RETRY_LOOK_PERIOD`] looks
+    /// for on behalf of all (so a thousand idle claimers cost one cheap read per period, not
+    /// a thousand claims).
     pub async fn claim(&self, req: ClaimRequest) -> StoreResult<Option<ClaimedJob>> {
         let wait = Duration::from_millis(req.wait_ms.min(self.config.max_claim_wait_ms));
         let deadline = tokio::time::Instant::now() + wait;
@@ -215,12 +235,53 @@ impl Coordinator {
                 Metrics::add(&self.metrics.claims, 1);
                 return Ok(Some(job));
             }
-            let now = tokio::time::Instant::now();
-            if now >= deadline {
-                return Ok(None);
+            loop {
+                let now = tokio::time::Instant::now();
+                if now >= deadline {
+                    return Ok(None);
+                }
+                let nap = (deadline - now).min(RETRY_LOOK_PERIOD);
+                if tokio::time::timeout(nap, notified.as_mut()).await.is_ok() {
+                    break;
+                }
+                if self.retry_came_due().await {
+                    break;
+                }
             }
-            let nap = (deadline - now).min(Duration::from_millis(250));
-            let _ = tokio::time::timeout(nap, notified).await;
+        }
+    }
+
+    /// Looks for retries that came due since the last look, unless another waiter looked less
+    /// than [`RETRY_LOOK_PERIOD`] ago; when one did, wakes every waiter (this one claims again
+    /// by the answer).
+    async fn retry_came_due(&self) -> bool {
+        let now = self.now();
+        let after = {
+            let mut look = self.retry_look.lock().unwrap_or_else(|e| e.into_inner());
+            let real = std::time::Instant::now();
+            if look
+                .at
+                .is_some_and(|at| real.duration_since(at) < RETRY_LOOK_PERIOD)
+            {
+                return false;
+            }
+            look.at = Some(real);
+            // The first look covers every retry due so far.
+            let after = look.upto.unwrap_or(i64::MIN).min(now);
+            look.upto = Some(now);
+            after
+        };
+        match self.store.retry_came_due(after, now).await {
+            Ok(true) => {
+                self.jobs_ready.notify_waiters();
+                true
+            }
+            Ok(false) => false,
+            Err(e) => {
+                // A claim says what is wrong with the store; this look is only a hint.
+                tracing::debug!(error = %e, "looking for retries that came due");
+                false
+            }
         }
     }
 

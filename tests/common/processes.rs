@@ -39,9 +39,22 @@ pub fn start_server_at(
     extra: &[&str],
     log: &Path,
 ) -> (Proc, String) {
+    start_server_logging(db, listen, token, extra, log, "debug")
+}
+
+/// [`start_server_at`] logging at `level` (`RUST_LOG`), for runs whose debug log would weigh
+/// on what they measure.
+pub fn start_server_logging(
+    db: &str,
+    listen: &str,
+    token: &str,
+    extra: &[&str],
+    log: &Path,
+    level: &str,
+) -> (Proc, String) {
     let log = std::fs::File::create(log).expect("a server log file");
     let mut child = Command::new(bin())
-        .env("RUST_LOG", "debug")
+        .env("RUST_LOG", level)
         .env_remove("OPESEL_TOKENS")
         .args(["server", "--db", db, "--listen", listen])
         .args(["--token", token])

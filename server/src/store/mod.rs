@@ -228,6 +228,9 @@ pub trait Store: Send + Sync + 'static {
     fn job_info(&self, job: JobId) -> StoreFuture<'_, Option<JobInfo>>;
     /// Number of jobs in each state.
     fn job_counts(&self) -> StoreFuture<'_, Vec<(JobState, u64)>>;
+    /// Whether a retryable job's `retry_at` lies in `(after, upto]`: a retry that came due in
+    /// that span, which no event announces (long-polling claimers look again when it did).
+    fn retry_came_due(&self, after: i64, upto: i64) -> StoreFuture<'_, bool>;
     /// Workers holding a lease now or with an attempt finished at or after `since`, most
     /// recently seen first.
     fn workers(&self, since: i64) -> StoreFuture<'_, Vec<WorkerView>>;

@@ -11,3 +11,4 @@ mod backends;
 mod fixtures;
 mod guarantees;
 mod replicas;
+mod waits;

@@ -487,6 +487,10 @@ impl Store for PgStore {
         Box::pin(async move { read(reads::job_counts(&self.pool).await) })
     }
 
+    fn retry_came_due(&self, after: i64, upto: i64) -> StoreFuture<'_, bool> {
+        Box::pin(async move { read(reads::retry_came_due(&self.pool, after, upto).await) })
+    }
+
     fn workers(&self, since: i64) -> StoreFuture<'_, Vec<WorkerView>> {
         Box::pin(async move { read(views::workers(&self.pool, since).await) })
     }

@@ -238,6 +238,19 @@ pub(super) async fn job_info(reader: &PgPool, job_id: JobId) -> StoreResult<Opti
     }))
 }
 
+pub(super) async fn retry_came_due(reader: &PgPool, after: i64, upto: i64) -> StoreResult<bool> {
+    // Read pool; off the partial index jobs_retryable.
+    let due: Option<i64> = sqlx::query_scalar(
+        "SELECT id FROM jobs WHERE state = 'retryable' AND retry_at > $1 AND retry_at <= $2 LIMIT 1",
+    )
+    .bind(after)
+    .bind(upto)
+    .fetch_optional(reader)
+    .await?
+    .flatten();
+    Ok(due.is_some())
+}
+
 pub(super) async fn job_counts(reader: &PgPool) -> StoreResult<Vec<(JobState, u64)>> {
     // Read pool; a snapshot count for the metrics gauge.
     let rows = sqlx::query("SELECT state, COUNT(*) AS n FROM jobs GROUP BY state")

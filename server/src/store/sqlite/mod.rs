@@ -580,6 +580,12 @@ impl Store for SqliteStore {
         Box::pin(async move { self.observe(reads::job_counts(&self.reader).await) })
     }
 
+    fn retry_came_due(&self, after: i64, upto: i64) -> StoreFuture<'_, bool> {
+        Box::pin(
+            async move { self.observe(reads::retry_came_due(&self.reader, after, upto).await) },
+        )
+    }
+
     fn workers(&self, since: i64) -> StoreFuture<'_, Vec<WorkerView>> {
         Box::pin(async move { self.observe(views::workers(&self.reader, since).await) })
     }
