@@ -663,9 +663,14 @@ async fn a_worker_whose_disk_fails_stops_claiming_and_the_study_completes_elsewh
             broken: AtomicBool::new(false),
         }),
     );
-    wait_until("worker A to pause its claims", || {
-        a.stats.snapshot().claiming_paused
-    })
+    // The breaker opens before the second failure's report returns: wait for both.
+    wait_until(
+        "worker A to pause its claims and report its failures",
+        || {
+            let s = a.stats.snapshot();
+            s.claiming_paused && s.failed >= 2
+        },
+    )
     .await;
     let paused = a.stats.snapshot();
     assert_eq!(paused.breaker_opened, 1);
