@@ -31,6 +31,7 @@ use crate::store::sqlite::{SqliteStore, StoreSettings};
 use crate::store::{ClaimParams, LogStats, NewDataset, ReapStats, Store, StoreError, StoreResult};
 use crate::views::dataset::{dataset_stats, StatsCache};
 use crate::views::sightings::Sightings;
+use crate::workflow::claims::retry_due_spans;
 use crate::workflow::Rules;
 
 /// Why a dataset upload or simulation was refused.
@@ -273,18 +274,22 @@ impl Coordinator {
             look.upto = Some(now);
             after
         };
-        match self.store.retry_came_due(after, now).await {
-            Ok(true) => {
-                self.jobs_ready.notify_waiters();
-                true
-            }
-            Ok(false) => false,
-            Err(e) => {
-                // A claim says what is wrong with the store; this look is only a hint.
-                tracing::debug!(error = %e, "looking for retries that came due");
-                false
+        // A retry comes due for the other workers first and for its last worker later: both.
+        for (from, to) in retry_due_spans(self.config.retry_elsewhere_ms, after, now) {
+            match self.store.retry_came_due(from, to).await {
+                Ok(true) => {
+                    self.jobs_ready.notify_waiters();
+                    return true;
+                }
+                Ok(false) => {}
+                Err(e) => {
+                    // A claim says what is wrong with the store; this look is only a hint.
+                    tracing::debug!(error = %e, "looking for retries that came due");
+                    return false;
+                }
             }
         }
+        false
     }
 
     /// Extends a lease (the holder of a cancelled job learns it here).

@@ -27,7 +27,32 @@ pub const MAX_UNREADABLE_PER_CLAIM: usize = 8;
 /// Returns the cut-off the claim statement compares the job's `retry_at` with when the
 /// claimer is the job's last worker: such a job qualifies once `retry_at <= own_retry_due`.
 pub fn own_retry_due(rules: &Rules, now: i64) -> i64 {
-    now.saturating_sub(rules.retry_elsewhere_ms.max(0))
+    own_cutoff(rules.retry_elsewhere_ms, now)
+}
+
+/// [`own_retry_due`] for a window of `retry_elsewhere_ms`.
+fn own_cutoff(retry_elsewhere_ms: i64, now: i64) -> i64 {
+    now.saturating_sub(retry_elsewhere_ms.max(0))
+}
+
+/// The retries that came due between a look at `after` and one at `upto` (coordinator clock),
+/// as spans `(from, to]` of `retry_at`. A retry comes due twice ([`own_retry_due`]): for the
+/// other workers at its `retry_at`, and for its last worker `retry_elsewhere_ms` later. So a
+/// long-polling claimer woken for a retry it may not take yet (its own) finds nothing, waits
+/// again without claiming (that span has been looked at), and is woken once more when the
+/// window has passed, rather than at the end of its long poll. With no window the two
+/// coincide and one span is returned.
+pub fn retry_due_spans(retry_elsewhere_ms: i64, after: i64, upto: i64) -> Vec<(i64, i64)> {
+    let others = (after, upto);
+    let own = (
+        own_cutoff(retry_elsewhere_ms, after),
+        own_cutoff(retry_elsewhere_ms, upto),
+    );
+    if own == others {
+        vec![others]
+    } else {
+        vec![others, own]
+    }
 }
 
 /// Leases the next claimable job to the caller, if any.

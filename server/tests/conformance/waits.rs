@@ -1,5 +1,6 @@
 //! Long-polling claimers: a waiting claimer is woken by a retry whose time has come (which no
-//! event announces), and waiting claimers do not claim again while nothing happens (one look
+//! event announces), its own failed job's retry included once the retry-elsewhere window has
+//! passed, and waiting claimers do not claim again while nothing happens (one look
 //! for due retries per period serves them all).
 
 use std::sync::atomic::Ordering;
@@ -41,26 +42,24 @@ fn wait_for_job(
     })
 }
 
+/// A retryable failure of `job`'s attempt.
+fn failure(job: &opesel_protocol::jobs::ClaimedJob) -> FailRequest {
+    FailRequest {
+        attempt: job.attempt,
+        lease_token: job.lease_token,
+        message: "boom".into(),
+        retryable: true,
+        cpu_seconds: None,
+        wall_seconds: None,
+    }
+}
+
 conformance! {
     async fn a_retry_that_comes_due_wakes_a_waiting_claimer(h: Harness) {
         let h = Harness::open_with(h.backend, waiting()).await;
         study(&h.c, 1, 1).await;
         let fit = claim(&h.c, "w").await.expect("the fit");
-        let failed = h
-            .c
-            .fail(
-                fit.job_id,
-                FailRequest {
-                    attempt: fit.attempt,
-                    lease_token: fit.lease_token,
-                    message: "boom".into(),
-                    retryable: true,
-                    cpu_seconds: None,
-                    wall_seconds: None,
-                },
-            )
-            .await
-            .expect("fail");
+        let failed = h.c.fail(fit.job_id, failure(&fit)).await.expect("fail");
         let retry_at = failed.retry_at.expect("a retry time");
         let waiter = wait_for_job(&h.c, "waiter", 10_000);
         // Backing off: nothing to claim, however long it waits in real time.
@@ -73,6 +72,38 @@ conformance! {
         assert_eq!(job.attempt, 2);
         let woke = due.elapsed();
         assert!(woke < RETRY_LOOK_PERIOD * 4, "woke {woke:?} after the retry came due");
+    }
+
+    // A retry comes due for its last worker only `retry_elsewhere_ms` after its retry time: a
+    // lone worker long-polling for it is woken at the retry time, finds nothing it may take,
+    // waits without claiming again, and is woken once more when the window has passed (not
+    // at the end of its long poll).
+    async fn a_waiting_claimer_gets_its_own_retry_when_the_window_passes(h: Harness) {
+        let h = Harness::open_with(h.backend, waiting()).await;
+        let window = h.config.retry_elsewhere_ms;
+        assert!(window > 0, "the suite runs with the default preference");
+        study(&h.c, 1, 1).await;
+        let fit = claim(&h.c, "alone").await.expect("the fit");
+        let failed = h.c.fail(fit.job_id, failure(&fit)).await.expect("fail");
+        let retry_at = failed.retry_at.expect("a retry time");
+        let writes = || h.c.metrics.write_batch_requests.load(Ordering::Relaxed);
+        let waiter = wait_for_job(&h.c, "alone", 10_000);
+        tokio::time::sleep(RETRY_LOOK_PERIOD * 2).await;
+        // Due for the others, not yet for it: woken, it claims once and waits again.
+        h.clock.set(retry_at);
+        tokio::time::sleep(RETRY_LOOK_PERIOD * 3).await;
+        let before = writes();
+        tokio::time::sleep(RETRY_LOOK_PERIOD * 6).await;
+        assert!(!waiter.is_finished(), "claimed its own retry inside the window");
+        if h.backend == Backend::Sqlite {
+            assert_eq!(writes() - before, 0, "claims while its own retry was not yet due");
+        }
+        h.clock.set(retry_at + window);
+        let due = Instant::now();
+        let job = waiter.await.expect("the waiter").expect("its own retry, never starved");
+        assert_eq!((job.job_id, job.attempt), (fit.job_id, 2));
+        let woke = due.elapsed();
+        assert!(woke < RETRY_LOOK_PERIOD * 4, "woke {woke:?} after the window passed");
     }
 
     async fn waiting_claimers_do_not_claim_again_while_nothing_happens(h: Harness) {
