@@ -478,35 +478,37 @@ impl Coordinator {
 
     /// Validates an uploaded dataset (canonical JSON) and stores it under its content hash.
     pub async fn upload_dataset(&self, bytes: Vec<u8>) -> Result<DatasetInfo, DatasetRejection> {
+        // Parsing, writing the canonical form, hashing it and freeing the parsed episodes all
+        // take time in proportion to the size: none of it runs on the async runtime.
         let parsed = tokio::task::spawn_blocking(move || {
-            ope::dataset::Dataset::from_json_slice(&bytes).map(|d| {
-                let canonical = d.to_json_vec();
-                (d, canonical)
-            })
+            ope::dataset::Dataset::from_json_slice(&bytes)
+                .map(|d| NewDataset::of(&d, d.to_json_vec(), DatasetOrigin::Uploaded))
         })
         .await
         .map_err(|e| StoreError::Corrupt(format!("validation task failed: {e}")))?;
-        let (dataset, canonical) = parsed.map_err(|e| DatasetRejection::Invalid {
+        let new = parsed.map_err(|e| DatasetRejection::Invalid {
             code: e.code(),
             message: e.to_string(),
             field: e.field(),
         })?;
         // The canonical form can be longer than what was sent (`1` becomes `1.0`); it is
         // what is stored, so it is what the limit holds.
-        if canonical.len() > self.config.max_upload_bytes {
+        if new.bytes.len() > self.config.max_upload_bytes {
             return Err(DatasetRejection::TooLarge {
                 limit: self.config.max_upload_bytes,
             });
         }
-        self.store_dataset(&dataset, canonical, DatasetOrigin::Uploaded)
-            .await
+        self.store_dataset(new).await
     }
 
     /// Generates a dataset with the sepsis simulator (on a blocking thread) and stores it.
     ///
     /// Simulation runs here rather than as a `generate_dataset` job because a client needs the
     /// dataset id (its content hash) synchronously to reference it in a study, and generating
-    /// even 100,000 episodes takes well under a second.
+    /// even 100,000 episodes takes well under a second. What it may cost is bounded before
+    /// anything runs: the dataset's worst-case size
+    /// ([`ope::sepsis::convert::json_size_bound`]) against the upload limit, and the stream
+    /// it walks against `max_simulation_cost`.
     pub async fn simulate_dataset(
         &self,
         req: SimulateRequest,
@@ -520,6 +522,26 @@ impl Coordinator {
             return Err(invalid(
                 "episodes",
                 format!("must be in 1..={}", self.config.max_simulated_episodes),
+            ));
+        }
+        let convention = match req.convention {
+            Convention::Native => ope::dataset::Convention::Native,
+            Convention::TangWiens2021 => ope::dataset::Convention::TangWiens2021,
+        };
+        // Refused before anything is simulated: the bound holds whatever the stream gives.
+        let limit = self.config.max_upload_bytes as u64;
+        let bound = ope::sepsis::convert::json_size_bound(u64::from(req.episodes), convention);
+        if bound > limit {
+            return Err(invalid(
+                "episodes",
+                format!(
+                    "{} episodes may make a dataset of up to {bound} bytes (each of at most {} \
+                     steps), over the limit of {limit} bytes; at most {} episodes are sure to \
+                     fit",
+                    req.episodes,
+                    ope::sepsis::convert::max_episode_steps(convention),
+                    ope::sepsis::convert::episodes_within(limit, convention),
+                ),
             ));
         }
         let cost = simulation_cost(&req);
@@ -551,10 +573,6 @@ impl Coordinator {
                 ope::sepsis::Behavior::Constant(action)
             }
         };
-        let convention = match req.convention {
-            Convention::Native => ope::dataset::Convention::Native,
-            Convention::TangWiens2021 => ope::dataset::Convention::TangWiens2021,
-        };
         let options = ope::sepsis::convert::GenerateOptions {
             behavior,
             episodes: req.episodes as u64,
@@ -571,13 +589,15 @@ impl Coordinator {
         let cancel = CancelOnDrop(ope::nn::CancelToken::new());
         let token = cancel.0.clone();
         let running = Running::start(self.metrics.clone());
+        let origin = DatasetOrigin::Simulated {
+            request: req.clone(),
+        };
+        // Simulating, serializing, hashing and freeing the episodes all run on a blocking
+        // thread, never on the async runtime.
         let generated = tokio::task::spawn_blocking(move || {
             let _running = running;
             let generated = ope::sepsis::convert::generate_cancellable(&mdp, &options, &token);
-            generated.map(|d| {
-                let bytes = d.to_json_vec();
-                (d, bytes)
-            })
+            generated.map(|d| NewDataset::of(&d, d.to_json_vec(), origin))
         });
         let generated = {
             let abandoned = AbandonedCount(&self.metrics, &cancel.0);
@@ -587,20 +607,20 @@ impl Coordinator {
         }
         .map_err(|e| StoreError::Corrupt(format!("simulation task failed: {e}")))?;
         drop(cancel);
-        let (dataset, bytes) = generated.map_err(|e| invalid("behavior", e.to_string()))?;
-        if bytes.len() > self.config.max_upload_bytes {
+        let new = generated.map_err(|e| invalid("behavior", e.to_string()))?;
+        // The bound checked above makes this unreachable; kept as the store's own guard.
+        if new.bytes.len() > self.config.max_upload_bytes {
             return Err(invalid(
                 "episodes",
                 format!(
-                    "the dataset would be {} bytes, over the limit of {} bytes; simulate fewer \
+                    "the dataset is {} bytes, over the limit of {} bytes; simulate fewer \
                      episodes",
-                    bytes.len(),
+                    new.bytes.len(),
                     self.config.max_upload_bytes
                 ),
             ));
         }
-        self.store_dataset(&dataset, bytes, DatasetOrigin::Simulated { request: req })
-            .await
+        self.store_dataset(new).await
     }
 
     /// Checks what a study needs of its datasets' contents (the store checks references),
@@ -747,16 +767,8 @@ impl Coordinator {
         Ok(())
     }
 
-    async fn store_dataset(
-        &self,
-        d: &ope::dataset::Dataset,
-        bytes: Vec<u8>,
-        origin: DatasetOrigin,
-    ) -> Result<DatasetInfo, DatasetRejection> {
-        Ok(self
-            .store
-            .put_dataset(NewDataset::of(d, bytes, origin), self.now())
-            .await?)
+    async fn store_dataset(&self, new: NewDataset) -> Result<DatasetInfo, DatasetRejection> {
+        Ok(self.store.put_dataset(new, self.now()).await?)
     }
 }
 

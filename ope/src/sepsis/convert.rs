@@ -85,6 +85,70 @@ pub fn generate_cancellable(
     Ok(to_dataset(&raw, options.convention))
 }
 
+/// The most steps one simulated episode is recorded with: native keeps the 20 simulator
+/// steps and the state reached after them (21); tang-wiens-2021 at most 20 (an exit step is
+/// written only after at most 19 actions).
+pub fn max_episode_steps(convention: Convention) -> usize {
+    match convention {
+        Convention::Native => MAX_STEPS + 1,
+        Convention::TangWiens2021 => MAX_STEPS,
+    }
+}
+
+/// The longest canonical JSON a step of a simulated dataset can take, with its separating
+/// comma: the widest state's features and index, an action and the longest reward (`-1.0`).
+fn max_step_json_bytes() -> u64 {
+    static BYTES: std::sync::OnceLock<u64> = std::sync::OnceLock::new();
+    *BYTES.get_or_init(|| {
+        (0..N_STATES as u32)
+            .map(|s| json_len(&step(s, Some(N_ACTIONS as u32 - 1), -1.0)))
+            .max()
+            .unwrap_or(0)
+            + 1
+    })
+}
+
+/// The longest canonical JSON of an episode's frame (`{"id":…,"end":…,"steps":[]}`, the
+/// widest id and end), with its separating comma.
+fn max_episode_frame_json_bytes() -> u64 {
+    let frame = Episode {
+        id: u64::MAX,
+        end: EpisodeEnd::Terminated,
+        steps: Vec::new(),
+    };
+    json_len(&frame) + 1
+}
+
+fn json_len<T: serde::Serialize>(value: &T) -> u64 {
+    // Plain structs of numbers and strings serialize without failing.
+    serde_json::to_vec(value).map_or(0, |v| v.len() as u64)
+}
+
+/// An upper bound, in bytes, of the canonical JSON ([`Dataset::to_json_vec`]) of any dataset
+/// of `episodes` simulated episodes in `convention`, whatever the behaviour, seed and skip:
+/// every episode at [`max_episode_steps`] steps, each step as wide as the widest state makes
+/// it. The coordinator checks it against its upload limit before simulating anything, so a
+/// request too big to store is refused at once instead of after the simulation.
+///
+/// It is the worst case, not the typical size: sepsis episodes average 5 to 14 steps
+/// (constant, uniform and ε-greedy behaviours), so real datasets are 1.5 to 4 times smaller
+/// than this (2,935 bytes an episode, native).
+pub fn json_size_bound(episodes: u64, convention: Convention) -> u64 {
+    json_len(&empty_dataset())
+        .saturating_add(episodes.saturating_mul(episode_json_bound(convention)))
+}
+
+/// The bound of [`json_size_bound`] for one episode, separator included.
+fn episode_json_bound(convention: Convention) -> u64 {
+    max_episode_frame_json_bytes() + max_episode_steps(convention) as u64 * max_step_json_bytes()
+}
+
+/// The most episodes whose [`json_size_bound`] is within `limit` bytes: that many are sure to
+/// fit, whatever the stream gives.
+pub fn episodes_within(limit: u64, convention: Convention) -> u64 {
+    limit.saturating_sub(json_len(&empty_dataset())) / episode_json_bound(convention)
+}
+
 /// An empty dataset with the sepsis header (feature_dim 21, 8 actions, γ 0.99, 1442 states).
 pub fn empty_dataset() -> Dataset {
     Dataset {
@@ -411,6 +475,85 @@ mod tests {
             generate_cancellable(&mdp, &options, &cancel),
             Err(SepsisError::Cancelled)
         ));
+    }
+
+    #[test]
+    fn the_size_bound_holds_for_real_simulated_datasets() {
+        let mdp = SepsisMdp::new();
+        let behaviors = [
+            Behavior::Uniform,
+            Behavior::EpsilonGreedy(0.1),
+            Behavior::Constant(0),
+            Behavior::Constant(7),
+        ];
+        for convention in [Convention::Native, Convention::TangWiens2021] {
+            for behavior in &behaviors {
+                for (episodes, seed, skip) in
+                    [(1, 1, 0), (37, 2, 5), (1_000, 3, 0), (20_000, 4, 123_456)]
+                {
+                    let options = GenerateOptions {
+                        behavior: behavior.clone(),
+                        episodes,
+                        seed,
+                        skip,
+                        convention,
+                    };
+                    let size = generate(&mdp, &options).unwrap().to_json_vec().len() as u64;
+                    let bound = json_size_bound(episodes, convention);
+                    assert!(
+                        size <= bound,
+                        "{options:?}: {size} bytes over the bound {bound}"
+                    );
+                    // Worst-case, yet within a small factor of real data of some size.
+                    if episodes >= 1_000 {
+                        assert!(
+                            bound < 8 * size,
+                            "{options:?}: bound {bound} for {size} bytes"
+                        );
+                    }
+                }
+            }
+        }
+        // 0 episodes is the header alone.
+        assert_eq!(
+            json_size_bound(0, Convention::Native),
+            empty_dataset().to_json_vec().len() as u64
+        );
+    }
+
+    #[test]
+    fn the_size_bound_is_reached_by_the_longest_widest_episodes() {
+        // Every episode at its most steps, every step in the widest state: the bound is at
+        // most a few bytes a step above it (ids, rewards and the exit step's missing action
+        // are written shorter than the bound assumes).
+        let widest = (0..N_STATES as u32)
+            .max_by_key(|&s| json_len(&step(s, Some(7), -1.0)))
+            .unwrap();
+        let n = 500u64;
+        for convention in [Convention::Native, Convention::TangWiens2021] {
+            let outcome = if convention == Convention::Native {
+                -1
+            } else {
+                0
+            };
+            let eps: Vec<RawEpisode> = (0..n)
+                .map(|_| raw(&[widest; 21], &[7; 20], outcome))
+                .collect();
+            let d = to_dataset(&eps, convention);
+            assert!(d
+                .episodes
+                .iter()
+                .all(|e| e.steps.len() == max_episode_steps(convention)));
+            let size = d.to_json_vec().len() as u64;
+            let bound = json_size_bound(n, convention);
+            assert!(size <= bound);
+            assert!(bound - size <= n * 64, "{convention:?}: {size} of {bound}");
+        }
+        // What is sure to fit does, and one episode more may not.
+        let limit = 8 << 20;
+        let k = episodes_within(limit, Convention::Native);
+        assert!(json_size_bound(k, Convention::Native) <= limit);
+        assert!(json_size_bound(k + 1, Convention::Native) > limit);
     }
 
     fn raw(states: &[u32], actions: &[u32], outcome: i8) -> RawEpisode {
