@@ -305,6 +305,29 @@ async fn refits_run_on_real_workers_and_give_the_fqe_interval() {
         .compute
         .cpu_seconds_by_kind
         .contains_key(&JobKind::FqeRefit));
+    // FQE's P(best) and rank intervals are the refits', among the kept candidates, labelled.
+    let mut p_best = 0.0;
+    for c in &report.candidates {
+        let r = c.ranking.get(&Estimator::Fqe);
+        let Some(r) = r.filter(|_| gate.kept.contains(&c.candidate)) else {
+            assert!(r.is_none(), "no FQE ranking for pruned {}", c.candidate);
+            continue;
+        };
+        assert_eq!(
+            (r.method, r.replicates, r.among),
+            (UncertaintyMethod::RefitBootstrap, refits, alpha)
+        );
+        assert!(1 <= r.rank_lower && r.rank_lower <= r.rank_upper && r.rank_upper <= alpha);
+        p_best += r.p_best;
+    }
+    assert!((p_best - 1.0).abs() < 1e-9, "{p_best}");
+    // Compute counts the refits: each pruned candidate's FQE and B refits were avoided, and
+    // the kept candidates' refits are stage-2 CPU.
+    let c = &report.compute;
+    assert_eq!(c.stage2_jobs_avoided, (k - alpha) * (1 + refits));
+    let by = |kind| c.cpu_seconds_by_kind.get(&kind).copied().unwrap_or(0.0);
+    let stage2 = by(JobKind::Fqe) + by(JobKind::FqeRefit);
+    assert!((c.stage2_cpu_seconds - stage2).abs() < 1e-9, "{c:?}");
     let runs = service.stop().await;
     let total_jobs: u32 = status.jobs_by_state.values().sum();
     assert_eq!(runs.iter().sum::<u64>(), total_jobs as u64, "{runs:?}");
