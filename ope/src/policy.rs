@@ -528,7 +528,10 @@ mod tests {
         assert!(is_stochastic_artifact(&artifact(OnnxOutput::Logits, model)));
         assert!(is_stochastic_artifact(&artifact(OnnxOutput::Probs, model)));
         assert!(!is_stochastic_artifact(&artifact(OnnxOutput::Q, model)));
-        assert!(!is_stochastic_artifact(&artifact(OnnxOutput::Action, model)));
+        assert!(!is_stochastic_artifact(&artifact(
+            OnnxOutput::Action,
+            model
+        )));
         // Bare .onnx bytes are read as an `action` model.
         assert!(!is_stochastic_artifact(model));
         let greedy = TabularGreedyPolicy {
@@ -537,7 +540,9 @@ mod tests {
             n_actions: 2,
             actions: vec![0, 1],
         };
-        assert!(!is_stochastic_artifact(&serde_json::to_vec(&greedy).unwrap()));
+        assert!(!is_stochastic_artifact(
+            &serde_json::to_vec(&greedy).unwrap()
+        ));
         assert!(!is_stochastic_artifact(b"OPNN\x01\x00\x00\x00"));
     }
 

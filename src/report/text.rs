@@ -559,8 +559,8 @@ fn uncertainty_section(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use opesel_protocol::studies::Softening;
     use opesel_figures::sample::{sample_report, sample_report_stage2_on_all};
+    use opesel_protocol::studies::Softening;
 
     #[test]
     fn report_names_the_chosen_policy_and_lists_the_kept_first() {

@@ -508,8 +508,5 @@ async fn the_report_says_where_epsilon_softening_was_applied() {
     let (_, report) = app.get(&format!("/v1/studies/{id}/report")).await;
     let all = softening(&report);
     assert_eq!(all.len(), 12);
-    assert!(
-        all.iter().all(|s| s["deterministic"] == true),
-        "{report}"
-    );
+    assert!(all.iter().all(|s| s["deterministic"] == true), "{report}");
 }
