@@ -25,7 +25,10 @@ named in a study spec by that hash. The format must match the study's ``approxim
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import hashlib
+import inspect
 import json
 import struct
 from dataclasses import dataclass
@@ -51,6 +54,30 @@ def _fnv1a64(data: bytes) -> int:
         h ^= b
         h = (h * 0x100000001B3) & 0xFFFFFFFFFFFFFFFF
     return h
+
+
+@contextlib.contextmanager
+def _legacy_onnx_export():
+    """While open, ``torch.onnx.export`` uses the TorchScript exporter (``dynamo=False``).
+
+    d3rlpy (2.8) passes ``save_policy``'s traced TorchScript function to
+    ``torch.onnx.export``, whose default from torch 2.9 on is the ``torch.export`` exporter,
+    which refuses it (and needs ``onnxscript``); the TorchScript exporter writes the same
+    model as older torch did. Older torch, without the ``dynamo`` argument, is left as it is."""
+    try:
+        import torch.onnx
+    except ImportError:  # pragma: no cover - d3rlpy needs torch
+        yield
+        return
+    export = torch.onnx.export
+    if "dynamo" not in inspect.signature(export).parameters:
+        yield
+        return
+    torch.onnx.export = functools.partial(export, dynamo=False)
+    try:
+        yield
+    finally:
+        torch.onnx.export = export
 
 
 @dataclass(frozen=True)
@@ -217,7 +244,8 @@ class Policy:
             raise DataError(f"{type(algo).__name__} has no save_policy: not a d3rlpy algorithm", "algo")
         with tempfile.TemporaryDirectory(prefix="opesel-d3rlpy-") as d:
             path = os.path.join(d, "policy.onnx")
-            algo.save_policy(path)
+            with _legacy_onnx_export():
+                algo.save_policy(path)
             return cls.from_onnx(path, output=output)
 
     @classmethod
