@@ -512,6 +512,7 @@ WIRE_CLASSES = (
     ScoreUncertainty,
     CandidateRanking,
     CandidateReport,
+    Softening,
     EstimatorMetrics,
     ComputeReport,
     StudyReport,
