@@ -9,7 +9,9 @@
 //! - `http_same_priority`: group commit with the request threads at the writer's priority;
 //! - `pg_direct`, `pg_http`: one coordinator on a PostgreSQL database (a throwaway cluster of
 //!   the test kit, with `fsync` and `full_page_writes` turned back on so that a commit is as
-//!   durable as SQLite's `synchronous = FULL`);
+//!   durable as SQLite's `synchronous = FULL`), claims and completions group-committed;
+//! - `pg_http_unbatched`: `pg_http` with `max_write_batch = 1`, every request its own
+//!   transaction and flushed commit;
 //! - `pg_http_two_replicas`: two coordinators on that database, each with its own HTTP
 //!   listener and half of the clients;
 //! - `pg_http_commit_delay`: `pg_http` with PostgreSQL's own group commit turned up
@@ -472,6 +474,7 @@ fn main() {
     let pg_runs = [
         "pg_direct",
         "pg_http",
+        "pg_http_unbatched",
         "pg_http_two_replicas",
         "pg_http_commit_delay",
         "pg_http_async_commit",
@@ -493,6 +496,7 @@ fn main() {
         ("http", true, grouped, nice, false, 1, &[]),
         ("pg_direct", false, grouped, nice, true, 1, &[]),
         ("pg_http", true, grouped, nice, true, 1, &[]),
+        ("pg_http_unbatched", true, 1, nice, true, 1, &[]),
         ("pg_http_two_replicas", true, grouped, nice, true, 2, &[]),
         (
             "pg_http_commit_delay",
@@ -573,6 +577,7 @@ fn main() {
         "target_jobs_per_second": 2000,
         "pg_http_over_sqlite_http": rate("pg_http") / rate("http"),
         "pg_two_replicas_over_one": rate("pg_http_two_replicas") / rate("pg_http"),
+        "pg_group_commit_over_unbatched": rate("pg_http") / rate("pg_http_unbatched"),
         "pg_commit_delay_over_pg_http": rate("pg_http_commit_delay") / rate("pg_http"),
         "pg_async_commit_over_pg_http": rate("pg_http_async_commit") / rate("pg_http"),
         "postgres": match &cluster {

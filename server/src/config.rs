@@ -78,7 +78,8 @@ pub struct Config {
     /// [`crate::coordinator::simulation_cost`]): about 1.5 µs of coordinator CPU per unit.
     pub max_simulation_cost: u64,
     /// Most write requests committed together in one transaction (group commit); 1 gives
-    /// every request its own transaction and fsync.
+    /// every request its own transaction and fsync. On PostgreSQL it bounds the claims, and
+    /// the completions, that share one transaction.
     pub max_write_batch: usize,
     /// How long a finished study's terminal jobs keep their bulky data (specs, per-attempt
     /// error texts) before maintenance prunes it (coordinator clock).

@@ -8,6 +8,7 @@
 //! what only a database shared by several coordinators (PostgreSQL) can show.
 
 mod backends;
+mod batches;
 mod fixtures;
 mod guarantees;
 mod replicas;

@@ -20,6 +20,10 @@
 //! - The reaper and pruning take a transaction-scoped advisory lock first
 //!   (`pg_try_advisory_xact_lock`): with N replicas one pass runs at a time and the others skip
 //!   theirs; their statements are safe under concurrency regardless (fenced, SERIALIZABLE).
+//! - Group commit: concurrent claims share one READ COMMITTED transaction and concurrent
+//!   completions one SERIALIZABLE transaction ([`batch`]), one flushed commit for many
+//!   requests; a batch any of whose requests fails is rolled back and each of its requests
+//!   runs again alone, as above. `max_write_batch = 1` turns it off.
 //! - A request is answered after its `COMMIT` returned: with the server's default
 //!   `synchronous_commit = on` that is after the commit record was flushed.
 //! - A job made claimable through one replica wakes the claimers waiting on the others
@@ -35,6 +39,7 @@
 
 use std::future::Future;
 use std::str::FromStr;
+use std::sync::Arc;
 use std::time::Duration;
 
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
@@ -52,11 +57,13 @@ use opesel_protocol::{ArtifactHash, JobId, StudyId};
 use super::{
     ClaimParams, LogStats, NewDataset, ReapStats, Store, StoreError, StoreFuture, StoreResult,
 };
+use crate::metrics::Metrics;
 use crate::report::ReportInputs;
 use crate::workflow::{self, model::Applied, Effects, Rules};
 
 mod announce;
 mod artifacts;
+mod batch;
 mod errors;
 mod maintenance;
 mod reads;
@@ -64,6 +71,7 @@ mod rows;
 mod tx;
 mod views;
 
+use batch::{Batched, Batcher};
 use tx::PgTx;
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations/postgres");
@@ -75,6 +83,18 @@ pub(crate) fn latest_schema_version() -> i64 {
 
 /// Connections per coordinator process.
 const POOL_SIZE: u32 = 16;
+
+/// Claim transactions of one coordinator at once ([`batch`]). One: measured with 4 (and 2
+/// completion runners) on 2 busy cores, the runners split the queue into batches of 1.09 on
+/// average and the coordinator was slower than without batching (0.87×); one runner lets
+/// the queue grow while its batch runs (5 requests a batch, 1.08×, half the coordinator's
+/// CPU per job).
+const CLAIM_RUNNERS: usize = 1;
+
+/// Completion transactions of one coordinator at once ([`batch`]); see [`CLAIM_RUNNERS`].
+/// Completions of one study may also fail to serialize against each other's batch (then
+/// both batches' requests run again alone).
+const COMPLETION_RUNNERS: usize = 1;
 
 /// How long a request waits for a free connection (or for a new one to open) before it is
 /// answered with 503.
@@ -116,6 +136,8 @@ pub struct PgStore {
     replica: String,
     /// The queue of the announcer task ([`announce`]).
     announcements: tokio::sync::mpsc::Sender<()>,
+    /// Group commit of claims, and of completions ([`batch`]); none with batches of one.
+    batchers: Option<(Batcher, Batcher)>,
     /// The announcer and listener tasks, stopped at close.
     tasks: std::sync::Mutex<Vec<tokio::task::JoinHandle<()>>>,
 }
@@ -141,8 +163,15 @@ macro_rules! in_tx {
 impl PgStore {
     /// Connects to the database at `url` (`postgres://USER@HOST:PORT/DB`), applies pending
     /// migrations and opens the pool. Every failure is one line ([`StoreError::Open`]) naming
-    /// the URL without its password.
-    pub async fn open(url: &str, rules: Rules) -> StoreResult<PgStore> {
+    /// the URL without its password. Claims and completions are group-committed up to
+    /// `max_batch` requests per transaction (1: each its own transaction), counted in
+    /// `metrics`' write-batch figures.
+    pub async fn open(
+        url: &str,
+        rules: Rules,
+        max_batch: usize,
+        metrics: Arc<Metrics>,
+    ) -> StoreResult<PgStore> {
         let shown = crate::dburl::DbUrl::Postgres(url.to_owned()).to_string();
         let fail = |e: StoreError| errors::open_error(&shown, e);
         let options = PgConnectOptions::from_str(url)
@@ -174,12 +203,30 @@ impl PgStore {
             .map_err(|e| fail(e.into()))?;
         let replica = uuid::Uuid::new_v4().to_string();
         let (announcements, announcer) = announce::spawn_announcer(pool.clone(), replica.clone());
+        let mut tasks = vec![announcer];
+        let batchers = (max_batch > 1).then(|| {
+            let mut spawn = |level, runners| {
+                let (b, runs) = Batcher::spawn(
+                    pool.clone(),
+                    rules.clone(),
+                    level,
+                    max_batch,
+                    runners,
+                    metrics.clone(),
+                );
+                tasks.extend(runs);
+                b
+            };
+            let claims = spawn(Isolation::ReadCommitted, CLAIM_RUNNERS);
+            (claims, spawn(Isolation::Serializable, COMPLETION_RUNNERS))
+        });
         Ok(PgStore {
             pool,
             rules,
             replica,
             announcements,
-            tasks: std::sync::Mutex::new(vec![announcer]),
+            batchers,
+            tasks: std::sync::Mutex::new(tasks),
         })
     }
 
@@ -334,6 +381,30 @@ impl Store for PgStore {
 
     fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Applied<Option<ClaimedJob>>> {
         Box::pin(async move {
+            if let Some((claims, _)) = &self.batchers {
+                let p = params.clone();
+                let batched = claims
+                    .run(move |conn, rules| {
+                        Box::pin(async move {
+                            let mut fx = Effects::default();
+                            let mut tx = PgTx(conn);
+                            let job =
+                                workflow::claims::claim(&mut tx, rules, &mut fx, &p, now).await?;
+                            if fx != Effects::default() {
+                                // It buried a job: that cascade runs alone, at SERIALIZABLE.
+                                return Err(StoreError::Commit("a claim that buries".into()));
+                            }
+                            Ok(Applied {
+                                value: job,
+                                effects: fx,
+                            })
+                        })
+                    })
+                    .await;
+                if let Batched::Done(claimed) = batched {
+                    return Ok(claimed);
+                }
+            }
             let params = &params;
             let first = self
                 .retrying(move || self.claim_at(Isolation::ReadCommitted, params, now))
@@ -375,6 +446,25 @@ impl Store for PgStore {
         now: i64,
     ) -> StoreFuture<'_, Applied<(CompleteResponse, bool)>> {
         Box::pin(async move {
+            if let Some((_, completions)) = &self.batchers {
+                let r = req.clone();
+                let batched = completions
+                    .run(move |conn, rules| {
+                        Box::pin(async move {
+                            let mut fx = Effects::default();
+                            let mut tx = PgTx(conn);
+                            let value = workflow::completion::complete(
+                                &mut tx, rules, &mut fx, job, &r, now,
+                            )
+                            .await?;
+                            Ok(Applied { value, effects: fx })
+                        })
+                    })
+                    .await;
+                if let Batched::Done(done) = batched {
+                    return Ok(done);
+                }
+            }
             let req = &req;
             in_tx!(self, Isolation::Serializable, |tx| {
                 let mut fx = Effects::default();
