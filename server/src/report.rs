@@ -292,7 +292,9 @@ pub fn estimator_label(e: Estimator) -> &'static str {
     }
 }
 
-/// Warnings in words where an importance-weighted estimate rests on little.
+/// Warnings in words where an importance-weighted estimate rests on little: one sentence per
+/// estimate, "<estimator> of candidate <i>" followed by each reason as its predicate (e.g.
+/// "WIS of candidate 12 rests on 3 episodes; ESS 2.1").
 fn warnings(
     inp: &ReportInputs,
     per_candidate: &[BTreeMap<Estimator, ScoreUncertainty>],
@@ -310,13 +312,14 @@ fn warnings(
             }
             if d.max_weight_share > WARN_MAX_WEIGHT_SHARE {
                 why.push(format!(
-                    "one episode carries {:.0} % of the weight",
+                    "has one episode carrying {:.0} % of the weight",
                     d.max_weight_share * 100.0
                 ));
             }
             if d.support < WARN_MIN_SUPPORT {
                 why.push(format!(
-                    "its actions have behaviour probability ≥ {} at only {:.0} % of validation steps",
+                    "has support (behaviour probability ≥ {} for its actions) at only {:.0} % of \
+                     validation steps",
                     d.tau,
                     d.support * 100.0
                 ));
@@ -539,5 +542,97 @@ mod tests {
         inp.jobs.retain(|j| j.kind != JobKind::FqeRefit);
         let c = build(&inp).compute;
         assert_eq!((c.stage2_jobs_avoided, c.stage2_cpu_seconds), (0, 4.0));
+    }
+
+    /// Weight diagnostics of a well-supported WIS estimate (every figure at its threshold,
+    /// none past it), for the warning tests to spoil one figure at a time.
+    fn supported() -> opesel_protocol::uncertainty::WeightDiagnostics {
+        opesel_protocol::uncertainty::WeightDiagnostics {
+            episodes: 40,
+            ess: WARN_MIN_ESS,
+            ess_fraction: WARN_MIN_ESS / 40.0,
+            nonzero_episodes: WARN_MIN_EPISODES,
+            max_weight_share: WARN_MAX_WEIGHT_SHARE,
+            support: WARN_MIN_SUPPORT,
+            tau: 0.05,
+        }
+    }
+
+    /// The report's warnings when candidate `c` has WIS diagnostics `d[c]` (and FQE, without
+    /// diagnostics, as in [`inputs`]).
+    fn warnings_for(d: [opesel_protocol::uncertainty::WeightDiagnostics; 3]) -> Vec<String> {
+        let mut inp = inputs();
+        for (c, d) in (0..3).zip(d) {
+            let mut u = inp.uncertainty[c as usize].2.clone();
+            u.diagnostics = Some(d);
+            inp.uncertainty.push((c, Estimator::Wis, u));
+        }
+        build(&inp).warnings
+    }
+
+    #[test]
+    fn well_supported_candidates_get_no_warning() {
+        assert_eq!(
+            warnings_for([supported(), supported(), supported()]),
+            Vec::<String>::new()
+        );
+        // Without diagnostics (FQE here) there is nothing to warn of.
+        assert!(build(&inputs()).warnings.is_empty());
+    }
+
+    #[test]
+    fn warnings_name_the_candidate_and_what_its_estimate_rests_on() {
+        let few = opesel_protocol::uncertainty::WeightDiagnostics {
+            nonzero_episodes: 3,
+            ess: 2.1,
+            ..supported()
+        };
+        let low_ess = opesel_protocol::uncertainty::WeightDiagnostics {
+            ess: 4.24,
+            ..supported()
+        };
+        let dominant = opesel_protocol::uncertainty::WeightDiagnostics {
+            max_weight_share: 0.62,
+            ..supported()
+        };
+        let low_support = opesel_protocol::uncertainty::WeightDiagnostics {
+            support: 0.35,
+            ..supported()
+        };
+        assert_eq!(
+            warnings_for([few.clone(), supported(), supported()]),
+            ["WIS of candidate 0 rests on 3 episodes; ESS 2.1"]
+        );
+        assert_eq!(
+            warnings_for([supported(), low_ess, supported()]),
+            ["WIS of candidate 1 rests on 10 episodes; ESS 4.2"]
+        );
+        assert_eq!(
+            warnings_for([supported(), supported(), dominant]),
+            ["WIS of candidate 2 has one episode carrying 62 % of the weight"]
+        );
+        assert_eq!(
+            warnings_for([low_support, supported(), supported()]),
+            [
+                "WIS of candidate 0 has support (behaviour probability ≥ 0.05 for its actions) at \
+                 only 35 % of validation steps"
+            ]
+        );
+        // Everything at once, on one candidate; the others stay silent.
+        let all = opesel_protocol::uncertainty::WeightDiagnostics {
+            nonzero_episodes: 3,
+            ess: 1.6,
+            max_weight_share: 0.75,
+            support: 0.5,
+            ..supported()
+        };
+        assert_eq!(
+            warnings_for([supported(), all, supported()]),
+            [
+                "WIS of candidate 1 rests on 3 episodes; ESS 1.6; has one episode carrying 75 % \
+                 of the weight; has support (behaviour probability ≥ 0.05 for its actions) at \
+                 only 50 % of validation steps"
+            ]
+        );
     }
 }
