@@ -1,7 +1,8 @@
 //! Selection under uncertainty through the coordinator: scores arrive with intervals and
 //! paired replicates, the `overlap` gate keeps what stage 1 cannot tell apart from its α best,
-//! `lower_bound` chooses by the stage-2 lower bound, and a malformed interval is refused with
-//! a 422 naming the field.
+//! `lower_bound` chooses by the stage-2 lower bound, `p_best` by P(best) over FQE's refits
+//! (or, without refits, its initial-state replicates) even against the point estimate, and a
+//! malformed interval is refused with a 422 naming the field.
 
 use reqwest::StatusCode;
 use serde_json::json;
@@ -421,4 +422,160 @@ async fn fqe_refits_out_of_bounds_are_refused_naming_the_field() {
         StatusCode::CREATED,
         "2 kept × 1000 refits fit the cap: {v}"
     );
+}
+
+/// Runs a study over 4 uploaded candidates (AM keeps 0 and 1) with `selection.rule: p_best`
+/// and `refits` FQE refits, completing FQE with `fqe_score` and the initial-state replicates
+/// `fqe_reps`, and each refit with `refit_score(candidate, replicate)`; returns its report.
+async fn p_best_study(
+    refits: u32,
+    fqe_score: impl Fn(u32) -> f64,
+    fqe_reps: impl Fn(u32) -> Vec<f64>,
+    refit_score: impl Fn(u32, u32) -> f64,
+) -> StudyReport {
+    let app = TestApp::spawn().await;
+    let val = app.simulate(20, 2).await;
+    let mut spec = uploaded_am_study(&app, &val, 4, 2).await;
+    spec["selection"]["rule"] = json!("p_best");
+    spec["uncertainty"] = json!({"replicates": B, "fqe_refits": refits});
+    let study = create_study(&app, &spec).await;
+    while let Some(job) = app.claim("w").await {
+        let (result, arts) = match &job.spec {
+            JobSpec::Fqe(f) => {
+                let c = f.candidate.candidate;
+                let s = fqe_score(c);
+                let h = app.put_artifact(format!("q{c}").as_bytes()).await;
+                let result = JobResult::Fqe {
+                    score: s,
+                    q_model: h.clone(),
+                    uncertainty: Some(interval(
+                        UncertaintyMethod::InitialStateBootstrap,
+                        s - 0.1,
+                        s + 0.1,
+                        fqe_reps(c),
+                    )),
+                };
+                (result, vec![h])
+            }
+            JobSpec::FqeRefit(r) => {
+                let result = JobResult::FqeRefit {
+                    replicate: r.replicate,
+                    score: refit_score(r.candidate.candidate, r.replicate),
+                };
+                (result, vec![])
+            }
+            _ => scripted_result(&app, &job).await,
+        };
+        let (s, v) = app.complete(&job, result, arts).await;
+        assert_eq!(s, StatusCode::OK, "{v}");
+    }
+    let (s, v) = app.get(&format!("/v1/studies/{study}/report")).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let report: StudyReport = serde_json::from_value(v).unwrap();
+    assert_eq!(report.gate.as_ref().expect("a gate").kept, [0, 1]);
+    report
+}
+
+/// P(best) of candidate `c` among 0 and 1 over `n` paired replicates `score(c, b)`, computed
+/// here: in replicate b the higher score is best (the scores given never tie).
+fn p_best_of(c: u32, n: u32, score: impl Fn(u32, u32) -> f64) -> f64 {
+    let wins = (0..n)
+        .filter(|&b| u32::from(score(1, b) > score(0, b)) == c)
+        .count();
+    wins as f64 / f64::from(n)
+}
+
+#[tokio::test]
+async fn p_best_chooses_by_the_refits_against_the_fqe_point_estimate() {
+    const REFITS: u32 = 10;
+    // FQE's point estimate and its initial-state bootstrap favour 0 (1.0 against 0.0, 0 best
+    // in every replicate); the refits put 1 above 0 in 7 of 10 resamples, so argmax would
+    // choose 0 and P(best) by the refits must choose 1.
+    let fqe_score = |c: u32| if c == 0 { 1.0 } else { 0.0 };
+    let refit_score = |c: u32, b: u32| match c {
+        0 => 0.5 + 0.01 * f64::from(b),
+        _ => {
+            if b % 10 < 7 {
+                1.0 - 0.02 * f64::from(b)
+            } else {
+                0.1
+            }
+        }
+    };
+    let report = p_best_study(REFITS, fqe_score, |c| vec![fqe_score(c); B], refit_score).await;
+
+    let want = p_best_of(1, REFITS, refit_score);
+    assert_eq!(want, 0.7);
+    let chosen = report.chosen.as_ref().expect("a chosen policy");
+    assert_eq!(
+        (chosen.candidate, chosen.rule),
+        (1, SelectionRule::PBest),
+        "{chosen:?}"
+    );
+    assert_eq!(chosen.stage2_score, fqe_score(1), "the FQE point estimate");
+    let reason = chosen.reason.as_deref().unwrap();
+    assert!(
+        reason.starts_with(&format!(
+            "p_best: the highest P(best) ({want:.3}) over {REFITS} paired replicates of 2 kept \
+             candidates"
+        )),
+        "{reason}"
+    );
+    assert!(
+        reason.contains(&format!("FQE intervals of 2 of them from {REFITS} refits")),
+        "{reason}"
+    );
+    for c in [0u32, 1] {
+        let r = &report.candidates[c as usize].ranking[&Estimator::Fqe];
+        assert_eq!(r.p_best, p_best_of(c, REFITS, refit_score), "candidate {c}");
+        assert_eq!(
+            (r.method, r.replicates, r.among),
+            (UncertaintyMethod::RefitBootstrap, REFITS, 2)
+        );
+    }
+    // Argmax of the point estimate would have chosen 0.
+    assert!(
+        report.candidates[0].scores[&Estimator::Fqe] > report.candidates[1].scores[&Estimator::Fqe]
+    );
+}
+
+#[tokio::test]
+async fn p_best_without_refits_chooses_by_the_initial_state_replicates() {
+    // FQE's point estimate favours 0; its initial-state replicates put 1 above 0 in 6 of 10.
+    let fqe_score = |c: u32| if c == 0 { 1.0 } else { 0.0 };
+    let rep = |c: u32, b: u32| match c {
+        0 => 0.5,
+        _ => {
+            if b < 6 {
+                0.9
+            } else {
+                0.1
+            }
+        }
+    };
+    let reps = |c: u32| (0..B as u32).map(|b| rep(c, b)).collect::<Vec<f64>>();
+    let report = p_best_study(0, fqe_score, reps, |_, _| unreachable!("no refits planned")).await;
+
+    let want = p_best_of(1, B as u32, rep);
+    assert_eq!(want, 0.6);
+    let chosen = report.chosen.as_ref().expect("a chosen policy");
+    assert_eq!(
+        (chosen.candidate, chosen.rule),
+        (1, SelectionRule::PBest),
+        "{chosen:?}"
+    );
+    assert_eq!(chosen.stage2_score, fqe_score(1));
+    assert_eq!(
+        chosen.reason.as_deref().unwrap(),
+        format!("p_best: the highest P(best) ({want:.3}) over {B} paired replicates of 2 kept candidates"),
+    );
+    for c in [0u32, 1] {
+        let r = &report.candidates[c as usize].ranking[&Estimator::Fqe];
+        assert_eq!(r.p_best, p_best_of(c, B as u32, rep), "candidate {c}");
+        assert_eq!(
+            (r.method, r.replicates),
+            (UncertaintyMethod::InitialStateBootstrap, B as u32)
+        );
+        assert!(report.candidates[c as usize].fqe_refit.is_none());
+    }
 }
