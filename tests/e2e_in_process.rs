@@ -309,3 +309,77 @@ async fn refits_run_on_real_workers_and_give_the_fqe_interval() {
     let total_jobs: u32 = status.jobs_by_state.values().sum();
     assert_eq!(runs.iter().sum::<u64>(), total_jobs as u64, "{runs:?}");
 }
+
+/// The tabular path on a discrete MDP that is not the sepsis simulator: a random 6-state,
+/// 3-action MDP with a terminal goal (`ope::tabular::random_mdp`), uploaded as a dataset,
+/// FQI candidates trained and every one scored by FQE (α = K). Each candidate's tabular FQE
+/// score equals its exact value (dynamic programming on the true MDP) within 0.1 at 10,000
+/// uniform-behaviour validation episodes (values span about −2 to 0; the unit test on the same
+/// data size measures errors of 0.003–0.06).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_tabular_study_of_another_discrete_mdp_scores_its_exact_values() {
+    use ope::policy::{TabularGreedyPolicy, TabularPolicy};
+    use ope::tabular::random_mdp::RandomMdp;
+
+    let service = Service::start().await;
+    let api = &service.api;
+    let mdp = RandomMdp::new(6, 3, 0.9, 11);
+    let uniform = TabularPolicy::uniform(6, 3).unwrap();
+    let upload = |episodes: usize, seed: u64| {
+        let body: serde_json::Value =
+            serde_json::from_slice(&mdp.sample(&uniform, episodes, 30, seed).to_json_vec())
+                .unwrap();
+        async move {
+            for _ in 0..50 {
+                if let Ok(v) = api.post_json("/v1/datasets", &body).await {
+                    return serde_json::from_value::<DatasetInfo>(v).unwrap();
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            panic!("coordinator never took the dataset");
+        }
+    };
+    let train = upload(2_000, 4).await;
+    let val = upload(10_000, 5).await;
+    assert_eq!((val.n_states, val.n_actions), (Some(6), 3));
+
+    let k = 6u32;
+    let mut spec = tabular_spec(&train, &val, k, Stage1::Wis, k);
+    spec.ground_truth = false;
+    spec.selection.horizon = 200;
+    let created = api.submit(&spec).await.unwrap();
+    let status = api.wait(created.id, Duration::from_secs(120)).await;
+    assert_eq!(status.state, StudyState::Completed, "{:?}", status.error);
+
+    let report = api.report(created.id).await.unwrap();
+    let mut values = Vec::new();
+    for c in &report.candidates {
+        let hash = c.policy.as_ref().expect("a trained policy");
+        let bytes = api
+            .http
+            .get(format!("{}/v1/artifacts/{hash}", api.base))
+            .bearer_auth(&api.token)
+            .send()
+            .await
+            .unwrap()
+            .bytes()
+            .await
+            .unwrap();
+        let policy: TabularGreedyPolicy = serde_json::from_slice(&bytes).unwrap();
+        assert_eq!(policy.actions.len(), 6, "one action per dataset state");
+        let exact = mdp.value(&policy.actions).unwrap();
+        let fqe = c.scores[&Estimator::Fqe];
+        assert!(
+            (fqe - exact).abs() < 0.1,
+            "candidate {}: FQE {fqe}, exact {exact}",
+            c.candidate
+        );
+        assert!(c.scores[&Estimator::Wis].is_finite());
+        values.push(exact);
+    }
+    // The candidates differ, so matching each exact value is not one coincidence.
+    let spread = values.iter().copied().fold(f64::MIN, f64::max)
+        - values.iter().copied().fold(f64::MAX, f64::min);
+    assert!(spread > 0.5, "{values:?}");
+    service.stop().await;
+}

@@ -8,7 +8,11 @@
 //! - [`model`]: a sparse finite MDP and exact evaluation of deterministic policies;
 //! - [`baselines`]: the FQI value and RMS-TDE;
 //! - [`experiment`]: FQI iterates scored by every estimator, with metrics against true values.
-//! - [`sepsis_study`]: that experiment on the sepsis simulator, for a replication run.
+//! - [`sepsis_study`]: that experiment on the sepsis simulator, for a replication run;
+//! - [`random_mdp`]: a small random MDP with exact values, the tabular path's test bed off
+//!   the sepsis simulator;
+//! - [`space`]: the options and rows of any dataset with discrete states (the sepsis layout or
+//!   the dataset's states plus a sink).
 //!
 //! # Conventions
 //!
@@ -37,7 +41,9 @@ pub mod fitted;
 pub mod importance;
 pub mod model;
 pub mod numeric;
+pub mod random_mdp;
 pub mod sepsis_study;
+pub mod space;
 
 pub use data::TabularData;
 pub use model::TabularModel;
@@ -72,6 +78,16 @@ pub enum TabularError {
         action: u32,
         /// Number of actions.
         n_actions: usize,
+    },
+    /// A step without a discrete state index in a dataset read by the tabular estimators.
+    #[error(
+        "episodes[{episode}].steps[{step}].state: the tabular estimators need every step's state"
+    )]
+    MissingState {
+        /// Episode index.
+        episode: usize,
+        /// Step index.
+        step: usize,
     },
     /// A NaN or infinite reward.
     #[error("row {row}: reward is not finite")]

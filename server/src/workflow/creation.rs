@@ -46,6 +46,7 @@ pub async fn create_study<T: Tx>(
         .max(1);
 
     let mut origins = Vec::new();
+    let mut shapes = Vec::new();
     for (field, id) in [
         ("training_dataset", &spec.training_dataset),
         ("validation_dataset", &spec.validation_dataset),
@@ -62,7 +63,11 @@ pub async fn create_study<T: Tx>(
                 "tabular studies need a dataset with discrete states (n_states)",
             ));
         }
+        shapes.push((ds.n_states, ds.n_actions, ds.feature_dim));
         origins.push(ds.origin);
+    }
+    if spec.approximator == Approximator::Tabular {
+        check_tabular_spaces(&spec, &shapes)?;
     }
     if spec.ground_truth
         && origins
@@ -127,6 +132,41 @@ pub async fn create_study<T: Tx>(
         insert_planned(tx, &mut cache, &sid, job, None, max_attempts, now).await?;
     }
     Ok(id)
+}
+
+/// A tabular study's state space is its datasets' (`ope::tabular::space`): both datasets must
+/// share their state and action counts (a candidate trained on one lists an action per state
+/// of the other), and the reference convention reads the sepsis simulator's layout only.
+fn check_tabular_spaces(spec: &StudySpec, shapes: &[(Option<u32>, u32, u32)]) -> StoreResult<()> {
+    let [(train_states, train_actions, _), (val_states, val_actions, val_dim)] = shapes else {
+        return Ok(());
+    };
+    if (train_states, train_actions) != (val_states, val_actions) {
+        return Err(StoreError::invalid(
+            "validation_dataset",
+            format!(
+                "a tabular study needs one state space: the training dataset has {} states and \
+                 {train_actions} actions, the validation dataset {} states and {val_actions} \
+                 actions",
+                train_states.unwrap_or(0),
+                val_states.unwrap_or(0)
+            ),
+        ));
+    }
+    let sepsis = ope::tabular::space::is_sepsis_layout(
+        val_states.map(|n| n as usize),
+        *val_actions as usize,
+        *val_dim as usize,
+    );
+    if !sepsis && spec.convention != opesel_protocol::Convention::Native {
+        return Err(StoreError::invalid(
+            "convention",
+            "the tang-wiens-2021 convention reads the sepsis simulator's layout (1442 states, \
+             8 actions, 21 features) only; a tabular study of another state space needs the \
+             native convention",
+        ));
+    }
+    Ok(())
 }
 
 /// Inserts a planned job (skipping keys its study already has), wires its dependencies, and

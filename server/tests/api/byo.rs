@@ -297,3 +297,105 @@ async fn a_behaviour_table_is_checked_like_logged_propensities() {
         other => panic!("expected fit_behavior first, got {other:?}"),
     }
 }
+
+/// A tabular study of a discrete MDP other than the sepsis simulator's: states and actions
+/// come from its datasets. Out-of-range states and actions are refused at upload (422 naming
+/// the step's field), and at study creation a tabular policy that does not fit the dataset's
+/// state space (wrong length, an action out of range), datasets of two state spaces and the
+/// sepsis-only reference convention are refused naming the field; nothing is stored.
+#[tokio::test]
+async fn a_tabular_study_of_another_state_space_is_checked_against_it() {
+    use ope::policy::{TabularGreedyPolicy, TabularPolicy};
+    use ope::tabular::random_mdp::RandomMdp;
+
+    let app = TestApp::spawn().await;
+    let unprocessable = StatusCode::UNPROCESSABLE_ENTITY;
+    let uniform = TabularPolicy::uniform(5, 3).unwrap();
+    let data = RandomMdp::new(5, 3, 0.9, 1).sample(&uniform, 30, 10, 2);
+
+    for (field, bad) in [
+        ("episodes[0].steps[1].state", {
+            let mut d = data.clone();
+            d.episodes[0].steps[1].state = Some(5);
+            d
+        }),
+        ("episodes[0].steps[0].action", {
+            let mut d = data.clone();
+            d.episodes[0].steps[0].action = Some(3);
+            d
+        }),
+    ] {
+        let (s, v) = app
+            .send(Method::POST, "/v1/datasets", Some(bad.to_json_vec()))
+            .await;
+        assert_eq!(s, unprocessable, "{field}: {v}");
+        assert_eq!(v["error"]["field"], field, "{v}");
+    }
+    let (s, v) = app
+        .send(Method::POST, "/v1/datasets", Some(data.to_json_vec()))
+        .await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    let val = v["id"].as_str().unwrap().to_owned();
+    let other =
+        RandomMdp::new(4, 3, 0.9, 1).sample(&TabularPolicy::uniform(4, 3).unwrap(), 30, 10, 2);
+    let (s, v) = app
+        .send(Method::POST, "/v1/datasets", Some(other.to_json_vec()))
+        .await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    let other = v["id"].as_str().unwrap().to_owned();
+
+    let policy = |actions: Vec<u32>| TabularGreedyPolicy {
+        format: ope::policy::TABULAR_GREEDY_POLICY_FORMAT.into(),
+        n_states: actions.len(),
+        n_actions: 3,
+        actions,
+    };
+    let fits = app
+        .put_artifact(&serde_json::to_vec(&policy(vec![0, 1, 2, 0, 1])).unwrap())
+        .await;
+    let spec = |train: &str, policy: &str| {
+        json!({
+            "training_dataset": train,
+            "validation_dataset": val,
+            "approximator": "tabular",
+            "candidates": {"type": "uploaded", "policies": [{"name": "p", "policy": policy}]},
+            "selection": {"stage1": "wis", "stage2": "fqe", "alpha": 1},
+        })
+    };
+    for (name, actions, problem) in [
+        (
+            "with-the-sink",
+            vec![0, 1, 2, 0, 1, 0],
+            "covers 6 states, the data 5",
+        ),
+        ("action-3", vec![0, 1, 3, 0, 1], "action 3"),
+    ] {
+        let h = app
+            .put_artifact(&serde_json::to_vec(&policy(actions)).unwrap())
+            .await;
+        let (s, v) = app.post("/v1/studies", &spec(&val, h.as_str())).await;
+        assert_eq!(s, unprocessable, "{name}: {v}");
+        assert_eq!(v["error"]["field"], "candidates.policies[0].policy", "{v}");
+        let message = v["error"]["message"].as_str().unwrap();
+        assert!(message.contains(problem), "{name}: {message}");
+    }
+    let (s, v) = app.post("/v1/studies", &spec(&other, fits.as_str())).await;
+    assert_eq!(s, unprocessable, "{v}");
+    assert_eq!(v["error"]["field"], "validation_dataset", "{v}");
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("4 states and 3 actions, the validation dataset 5 states"),
+        "{v}"
+    );
+    let mut reference = spec(&val, fits.as_str());
+    reference["convention"] = json!("tang-wiens-2021");
+    let (s, v) = app.post("/v1/studies", &reference).await;
+    assert_eq!(s, unprocessable, "{v}");
+    assert_eq!(v["error"]["field"], "convention", "{v}");
+
+    let (_, list) = app.get("/v1/studies").await;
+    assert_eq!(list["studies"].as_array().unwrap().len(), 0, "{list}");
+    create_study(&app, &spec(&val, fits.as_str())).await;
+}

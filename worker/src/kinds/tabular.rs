@@ -1,8 +1,9 @@
 //! The tabular approximator's kinds, on `ope::tabular` (the reference study's appendix
 //! pipeline): FQI candidates, π̂_b by counts, WIS, the maximum-likelihood AM, FQE and WDR-FQE.
 //!
-//! The tabular estimators need the sepsis state space (1442 states with two absorbing ones,
-//! 8 actions), so a dataset of another shape is invalid input for them; γ is the dataset's.
+//! The state space is the dataset's ([`TabularSpace`]): the sepsis layout for the simulator's
+//! header, else the dataset's `n_states` plus an absorbing sink; γ is the dataset's. Candidate
+//! policies list one action per dataset state.
 //!
 //! An estimate that is undefined (every importance weight zero) is scored `G_min`, the
 //! lowest possible return, so the candidate ranks last instead of failing the whole study.
@@ -13,7 +14,8 @@ use ope::tabular::am::ApproximateModel;
 use ope::tabular::behavior::{behaviour_policy, softened_policy};
 use ope::tabular::fitted::{fqe, fqe_value, fqi, policy_values};
 use ope::tabular::importance::{candidate_behaviour_probs, wdr, wdr_terms, wis, wis_terms};
-use ope::tabular::{greedy_policy, TabularData, TabularError, TabularOptions};
+use ope::tabular::space::TabularSpace;
+use ope::tabular::{TabularData, TabularError, TabularOptions};
 use opesel_protocol::jobs::{
     AmSpec, CandidatePolicy, CandidateScore, FitModelSpec, FqeRefitSpec, FqeSpec, JobResult,
     TrainCandidatesSpec, TrainedPolicy, WdrFqeSpec, WisSpec,
@@ -39,8 +41,9 @@ fn invalid(what: &str) -> impl Fn(TabularError) -> JobError + '_ {
     move |e| JobError::InvalidInput(format!("{what}: {e}"))
 }
 
-/// The dataset, its options and its grouped rows.
+/// The dataset, its state space and options and its grouped rows.
 struct Prepared {
+    space: TabularSpace,
     opts: TabularOptions,
     data: TabularData,
     dataset: Dataset,
@@ -58,19 +61,12 @@ fn prepare_dataset(
     dataset: Dataset,
     conv: opesel_protocol::Convention,
 ) -> Result<Prepared, JobError> {
-    let convention = convention(conv);
-    let mut opts = TabularOptions::sepsis(convention);
-    if dataset.n_states != Some(opts.n_states) || dataset.n_actions != opts.n_actions {
-        return Err(JobError::InvalidInput(format!(
-            "the tabular estimators need the sepsis state space ({} states, {} actions); \
-             the dataset has {:?} states and {} actions",
-            opts.n_states, opts.n_actions, dataset.n_states, dataset.n_actions
-        )));
-    }
-    opts.gamma = dataset.gamma;
-    let rows = ope::sepsis::tabular_rows(&dataset, convention);
+    let space = TabularSpace::of(&dataset, convention(conv)).map_err(invalid("dataset"))?;
+    let rows = space.rows(&dataset).map_err(invalid("dataset rows"))?;
+    let opts = space.options.clone();
     let data = TabularData::new(&rows, &opts).map_err(invalid("dataset rows"))?;
     Ok(Prepared {
+        space,
         opts,
         data,
         dataset,
@@ -83,7 +79,10 @@ fn candidate_actions(
     prepared: &Prepared,
 ) -> Result<Vec<u32>, JobError> {
     match common::policy(inputs, candidate, Approximator::Tabular, &prepared.dataset)? {
-        Policy::Tabular(table) => Ok(table.greedy_actions()),
+        Policy::Tabular(table) => prepared
+            .space
+            .pad(&table.greedy_actions())
+            .map_err(invalid("candidate policy")),
         Policy::Table(_) => Err(JobError::InvalidInput(
             "the tabular estimators do not take action tables (use the neural approximator)".into(),
         )),
@@ -124,7 +123,7 @@ pub(crate) fn train_candidates(
         let table = tables
             .get(k as usize)
             .ok_or_else(|| JobError::Internal(format!("FQI returned no table {k}")))?;
-        let actions = greedy_policy(table, &p.opts);
+        let actions = p.space.greedy(table);
         let policy = artifacts.add(TabularGreedyPolicy::new(actions, p.opts.n_actions).to_bytes());
         policies.push(TrainedPolicy { candidate, policy });
     }
