@@ -31,6 +31,7 @@ use crate::store::sqlite::{SqliteStore, StoreSettings};
 use crate::store::{ClaimParams, LogStats, NewDataset, ReapStats, Store, StoreError, StoreResult};
 use crate::views::dataset::{dataset_stats, StatsCache};
 use crate::views::sightings::Sightings;
+use crate::workflow::claims::retry_due_spans;
 use crate::workflow::Rules;
 
 /// Why a dataset upload or simulation was refused.
@@ -66,6 +67,19 @@ pub struct MaintenanceStats {
     pub log: LogStats,
 }
 
+/// How often the long-polling claimers of one coordinator look for retries that came due (the
+/// one way a job becomes claimable that no event announces).
+pub const RETRY_LOOK_PERIOD: Duration = Duration::from_millis(250);
+
+/// The last look for retries that came due.
+#[derive(Debug, Default)]
+struct RetryLook {
+    /// When it was taken (real time: the period is a transport concern).
+    at: Option<std::time::Instant>,
+    /// The coordinator's clock it looked up to; the next look starts after it.
+    upto: Option<i64>,
+}
+
 /// Shared state of a running coordinator.
 pub struct Coordinator {
     /// Durable state; only the coordinator talks to it.
@@ -83,6 +97,9 @@ pub struct Coordinator {
     started_at: i64,
     /// Set on shutdown: new claims are refused so in-flight work can drain.
     draining: AtomicBool,
+    /// The last look for retries that came due, shared by the long-polling claimers so that
+    /// one look per period serves them all.
+    retry_look: Mutex<RetryLook>,
     /// The sepsis MDP, built on first use (simulation needs π* for ε-greedy behaviour).
     sepsis: OnceLock<Arc<ope::sepsis::SepsisMdp>>,
     /// When each worker last claimed (idle workers hold no lease).
@@ -159,6 +176,7 @@ impl Coordinator {
             jobs_ready,
             started_at,
             draining: AtomicBool::new(false),
+            retry_look: Mutex::new(RetryLook::default()),
             sepsis: OnceLock::new(),
             sightings: Sightings::default(),
             dataset_stats: StatsCache::default(),
@@ -192,8 +210,11 @@ impl Coordinator {
     /// Claims a job, waiting up to `wait_ms` (capped) for one to become available.
     ///
     /// The wait is in real time (it is a transport concern); which jobs are claimable and the
-    /// lease expiry use the coordinator's clock. Waiters wake on every event that can make a
-    /// job claimable, and re-check at least every 250 ms for retries whose time has come.
+    /// lease expiry use the coordinator's clock. A waiter claims again only when woken: by
+    /// every event that can make a job claimable (here, or announced by another coordinator),
+    /// and by a retry whose time has come, which one waiter per [`RETRY_LOOK_PERIOD`] looks
+    /// for on behalf of all (so a thousand idle claimers cost one cheap read per period, not
+    /// a thousand claims).
     pub async fn claim(&self, req: ClaimRequest) -> StoreResult<Option<ClaimedJob>> {
         let wait = Duration::from_millis(req.wait_ms.min(self.config.max_claim_wait_ms));
         let deadline = tokio::time::Instant::now() + wait;
@@ -217,13 +238,58 @@ impl Coordinator {
                 Metrics::add(&self.metrics.claims, 1);
                 return Ok(Some(job));
             }
-            let now = tokio::time::Instant::now();
-            if now >= deadline {
-                return Ok(None);
+            loop {
+                let now = tokio::time::Instant::now();
+                if now >= deadline {
+                    return Ok(None);
+                }
+                let nap = (deadline - now).min(RETRY_LOOK_PERIOD);
+                if tokio::time::timeout(nap, notified.as_mut()).await.is_ok() {
+                    break;
+                }
+                if self.retry_came_due().await {
+                    break;
+                }
             }
-            let nap = (deadline - now).min(Duration::from_millis(250));
-            let _ = tokio::time::timeout(nap, notified).await;
         }
+    }
+
+    /// Looks for retries that came due since the last look, unless another waiter looked less
+    /// than [`RETRY_LOOK_PERIOD`] ago; when one did, wakes every waiter (this one claims again
+    /// by the answer).
+    async fn retry_came_due(&self) -> bool {
+        let now = self.now();
+        let after = {
+            let mut look = self.retry_look.lock().unwrap_or_else(|e| e.into_inner());
+            let real = std::time::Instant::now();
+            if look
+                .at
+                .is_some_and(|at| real.duration_since(at) < RETRY_LOOK_PERIOD)
+            {
+                return false;
+            }
+            look.at = Some(real);
+            // The first look covers every retry due so far.
+            let after = look.upto.unwrap_or(i64::MIN).min(now);
+            look.upto = Some(now);
+            after
+        };
+        // A retry comes due for the other workers first and for its last worker later: both.
+        for (from, to) in retry_due_spans(self.config.retry_elsewhere_ms, after, now) {
+            match self.store.retry_came_due(from, to).await {
+                Ok(true) => {
+                    self.jobs_ready.notify_waiters();
+                    return true;
+                }
+                Ok(false) => {}
+                Err(e) => {
+                    // A claim says what is wrong with the store; this look is only a hint.
+                    tracing::debug!(error = %e, "looking for retries that came due");
+                    return false;
+                }
+            }
+        }
+        false
     }
 
     /// Extends a lease (the holder of a cancelled job learns it here).
@@ -478,35 +544,37 @@ impl Coordinator {
 
     /// Validates an uploaded dataset (canonical JSON) and stores it under its content hash.
     pub async fn upload_dataset(&self, bytes: Vec<u8>) -> Result<DatasetInfo, DatasetRejection> {
+        // Parsing, writing the canonical form, hashing it and freeing the parsed episodes all
+        // take time in proportion to the size: none of it runs on the async runtime.
         let parsed = tokio::task::spawn_blocking(move || {
-            ope::dataset::Dataset::from_json_slice(&bytes).map(|d| {
-                let canonical = d.to_json_vec();
-                (d, canonical)
-            })
+            ope::dataset::Dataset::from_json_slice(&bytes)
+                .map(|d| NewDataset::of(&d, d.to_json_vec(), DatasetOrigin::Uploaded))
         })
         .await
         .map_err(|e| StoreError::Corrupt(format!("validation task failed: {e}")))?;
-        let (dataset, canonical) = parsed.map_err(|e| DatasetRejection::Invalid {
+        let new = parsed.map_err(|e| DatasetRejection::Invalid {
             code: e.code(),
             message: e.to_string(),
             field: e.field(),
         })?;
         // The canonical form can be longer than what was sent (`1` becomes `1.0`); it is
         // what is stored, so it is what the limit holds.
-        if canonical.len() > self.config.max_upload_bytes {
+        if new.bytes.len() > self.config.max_upload_bytes {
             return Err(DatasetRejection::TooLarge {
                 limit: self.config.max_upload_bytes,
             });
         }
-        self.store_dataset(&dataset, canonical, DatasetOrigin::Uploaded)
-            .await
+        self.store_dataset(new).await
     }
 
     /// Generates a dataset with the sepsis simulator (on a blocking thread) and stores it.
     ///
     /// Simulation runs here rather than as a `generate_dataset` job because a client needs the
     /// dataset id (its content hash) synchronously to reference it in a study, and generating
-    /// even 100,000 episodes takes well under a second.
+    /// even 100,000 episodes takes well under a second. What it may cost is bounded before
+    /// anything runs: the dataset's worst-case size
+    /// ([`ope::sepsis::convert::json_size_bound`]) against the upload limit, and the stream
+    /// it walks against `max_simulation_cost`.
     pub async fn simulate_dataset(
         &self,
         req: SimulateRequest,
@@ -520,6 +588,26 @@ impl Coordinator {
             return Err(invalid(
                 "episodes",
                 format!("must be in 1..={}", self.config.max_simulated_episodes),
+            ));
+        }
+        let convention = match req.convention {
+            Convention::Native => ope::dataset::Convention::Native,
+            Convention::TangWiens2021 => ope::dataset::Convention::TangWiens2021,
+        };
+        // Refused before anything is simulated: the bound holds whatever the stream gives.
+        let limit = self.config.max_upload_bytes as u64;
+        let bound = ope::sepsis::convert::json_size_bound(u64::from(req.episodes), convention);
+        if bound > limit {
+            return Err(invalid(
+                "episodes",
+                format!(
+                    "{} episodes may make a dataset of up to {bound} bytes (each of at most {} \
+                     steps), over the limit of {limit} bytes; at most {} episodes are sure to \
+                     fit",
+                    req.episodes,
+                    ope::sepsis::convert::max_episode_steps(convention),
+                    ope::sepsis::convert::episodes_within(limit, convention),
+                ),
             ));
         }
         let cost = simulation_cost(&req);
@@ -551,10 +639,6 @@ impl Coordinator {
                 ope::sepsis::Behavior::Constant(action)
             }
         };
-        let convention = match req.convention {
-            Convention::Native => ope::dataset::Convention::Native,
-            Convention::TangWiens2021 => ope::dataset::Convention::TangWiens2021,
-        };
         let options = ope::sepsis::convert::GenerateOptions {
             behavior,
             episodes: req.episodes as u64,
@@ -571,13 +655,15 @@ impl Coordinator {
         let cancel = CancelOnDrop(ope::nn::CancelToken::new());
         let token = cancel.0.clone();
         let running = Running::start(self.metrics.clone());
+        let origin = DatasetOrigin::Simulated {
+            request: req.clone(),
+        };
+        // Simulating, serializing, hashing and freeing the episodes all run on a blocking
+        // thread, never on the async runtime.
         let generated = tokio::task::spawn_blocking(move || {
             let _running = running;
             let generated = ope::sepsis::convert::generate_cancellable(&mdp, &options, &token);
-            generated.map(|d| {
-                let bytes = d.to_json_vec();
-                (d, bytes)
-            })
+            generated.map(|d| NewDataset::of(&d, d.to_json_vec(), origin))
         });
         let generated = {
             let abandoned = AbandonedCount(&self.metrics, &cancel.0);
@@ -587,20 +673,20 @@ impl Coordinator {
         }
         .map_err(|e| StoreError::Corrupt(format!("simulation task failed: {e}")))?;
         drop(cancel);
-        let (dataset, bytes) = generated.map_err(|e| invalid("behavior", e.to_string()))?;
-        if bytes.len() > self.config.max_upload_bytes {
+        let new = generated.map_err(|e| invalid("behavior", e.to_string()))?;
+        // The bound checked above makes this unreachable; kept as the store's own guard.
+        if new.bytes.len() > self.config.max_upload_bytes {
             return Err(invalid(
                 "episodes",
                 format!(
-                    "the dataset would be {} bytes, over the limit of {} bytes; simulate fewer \
+                    "the dataset is {} bytes, over the limit of {} bytes; simulate fewer \
                      episodes",
-                    bytes.len(),
+                    new.bytes.len(),
                     self.config.max_upload_bytes
                 ),
             ));
         }
-        self.store_dataset(&dataset, bytes, DatasetOrigin::Simulated { request: req })
-            .await
+        self.store_dataset(new).await
     }
 
     /// Checks what a study needs of its datasets' contents (the store checks references),
@@ -747,16 +833,8 @@ impl Coordinator {
         Ok(())
     }
 
-    async fn store_dataset(
-        &self,
-        d: &ope::dataset::Dataset,
-        bytes: Vec<u8>,
-        origin: DatasetOrigin,
-    ) -> Result<DatasetInfo, DatasetRejection> {
-        Ok(self
-            .store
-            .put_dataset(NewDataset::of(d, bytes, origin), self.now())
-            .await?)
+    async fn store_dataset(&self, new: NewDataset) -> Result<DatasetInfo, DatasetRejection> {
+        Ok(self.store.put_dataset(new, self.now()).await?)
     }
 }
 
