@@ -15,6 +15,7 @@
 //! - [`uncertainty`]: the paired episode bootstrap, weight diagnostics, P(best) and rank intervals.
 
 pub mod dataset;
+pub mod drift;
 mod linalg;
 pub mod metrics;
 pub mod neural;
