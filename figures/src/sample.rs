@@ -159,7 +159,7 @@ pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
             alpha,
             kept,
             pruned,
-            scores: wis.clone(),
+            scores: wis.iter().copied().map(Some).collect(),
             decided_at: 0,
             rule: GateRule::TopAlpha,
             lower: wis.iter().map(|w| w - 0.1).collect(),
@@ -168,6 +168,7 @@ pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
             reason: Some(format!(
                 "top_alpha: kept the {alpha} best of {k} stage-1 scores"
             )),
+            undefined: Vec::new(),
         }),
         chosen: Some(ChosenPolicy {
             candidate: chosen,
@@ -200,6 +201,7 @@ pub fn sample_report(k: u32, alpha: u32) -> StudyReport {
         warnings: vec!["WIS of candidate 3 rests on 3 episodes; ESS 2.1".into()],
         behavior: Default::default(),
         behavior_value: Some(0.2),
+        undefined: Vec::new(),
     }
 }
 

@@ -13,7 +13,8 @@
 //! - [`neural`]: the function-approximation pipeline (neural FQI, WIS, AM, FQE, WDR-FQE);
 //! - [`policy`]: stochastic tabular policy tables, candidate artifacts;
 //! - [`onnx`]: ONNX candidate policies (the evaluator with the `onnx` feature);
-//! - [`uncertainty`]: the paired episode bootstrap, weight diagnostics, P(best) and rank intervals.
+//! - [`uncertainty`]: the paired episode bootstrap, weight diagnostics, P(best) and rank intervals;
+//! - [`undefined`]: estimates that cannot be computed, and why.
 
 pub mod dataset;
 pub mod drift;
@@ -26,3 +27,4 @@ pub mod policy;
 pub mod sepsis;
 pub mod tabular;
 pub mod uncertainty;
+pub mod undefined;

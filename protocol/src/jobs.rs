@@ -732,6 +732,38 @@ impl CandidateScore {
     }
 }
 
+/// Why a candidate's estimate could not be computed (no validation episode supports it, the
+/// estimator diverged to a non-finite value, …). Such a candidate is completed, not failed:
+/// it is left out of the gate and of the selection, and the report lists it with the reason.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct UndefinedEstimate {
+    /// The reason in one sentence (1–1000 characters).
+    pub reason: String,
+}
+
+impl UndefinedEstimate {
+    /// The longest reason a coordinator stores.
+    pub const MAX_REASON_CHARS: usize = 1000;
+
+    /// An undefined estimate for `reason`.
+    pub fn new(reason: impl Into<String>) -> Self {
+        UndefinedEstimate {
+            reason: reason.into(),
+        }
+    }
+}
+
+/// A candidate of a `wis` job whose estimate is undefined.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct UndefinedScore {
+    /// Candidate index.
+    pub candidate: u32,
+    /// Why it has no estimate.
+    pub undefined: UndefinedEstimate,
+}
+
 /// What a job produced, one variant per [`JobKind`] (tagged by `"kind"`, which must match
 /// the job's kind).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -755,8 +787,12 @@ pub enum JobResult {
     },
     /// Scores of every candidate of the spec.
     Wis {
-        /// One per spec candidate.
+        /// One per spec candidate whose estimate is defined.
         scores: Vec<CandidateScore>,
+        /// The spec candidates whose estimate is undefined (each spec candidate is in exactly
+        /// one of `scores` and `undefined`).
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        undefined: Vec<UndefinedScore>,
     },
     /// The fitted (p̂, r̂).
     FitAmModels {
@@ -765,32 +801,44 @@ pub enum JobResult {
     },
     /// The AM estimate of the spec's candidate.
     Am {
-        /// Estimated value.
-        score: f64,
+        /// Estimated value; absent when `undefined` says why there is none.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        score: Option<f64>,
         /// Its interval, standard error, paired replicates and diagnostics, when the job's spec
         /// asked for a bootstrap.
         #[serde(default, skip_serializing_if = "Option::is_none")]
         uncertainty: Option<ScoreUncertainty>,
+        /// Why the estimate could not be computed (then `score` is absent).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        undefined: Option<UndefinedEstimate>,
     },
     /// The FQE estimate and its Q̂ (reused by `wdr_fqe`).
     Fqe {
-        /// Estimated value.
-        score: f64,
+        /// Estimated value; absent when `undefined` says why there is none.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        score: Option<f64>,
         /// The fitted Q̂ artifact.
         q_model: ArtifactHash,
         /// Its interval, standard error, paired replicates and diagnostics, when the job's spec
         /// asked for a bootstrap.
         #[serde(default, skip_serializing_if = "Option::is_none")]
         uncertainty: Option<ScoreUncertainty>,
+        /// Why the estimate could not be computed (then `score` is absent).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        undefined: Option<UndefinedEstimate>,
     },
     /// The WDR-FQE estimate of the spec's candidate.
     WdrFqe {
-        /// Estimated value.
-        score: f64,
+        /// Estimated value; absent when `undefined` says why there is none.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        score: Option<f64>,
         /// Its interval, standard error, paired replicates and diagnostics, when the job's spec
         /// asked for a bootstrap.
         #[serde(default, skip_serializing_if = "Option::is_none")]
         uncertainty: Option<ScoreUncertainty>,
+        /// Why the estimate could not be computed (then `score` is absent).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        undefined: Option<UndefinedEstimate>,
     },
     /// The exact value of every candidate of the spec.
     GroundTruth {

@@ -363,17 +363,18 @@ pub struct GateDecision {
     pub kept: Vec<u32>,
     /// Pruned candidate indices, best first.
     pub pruned: Vec<u32>,
-    /// Stage-1 score of every candidate, in candidate order.
-    pub scores: Vec<f64>,
+    /// Stage-1 score of every candidate, in candidate order (`null` where it is undefined).
+    pub scores: Vec<Option<f64>>,
     /// When the gate ran (Unix ms).
     pub decided_at: i64,
     /// The rule that decided (absent in decisions recorded before rules existed: `top_alpha`).
     #[serde(default)]
     pub rule: GateRule,
-    /// Stage-1 interval lower ends, in candidate order (empty without intervals).
+    /// Stage-1 interval lower ends, in candidate order (empty without intervals, or when some
+    /// candidate's stage-1 estimate is undefined).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub lower: Vec<f64>,
-    /// Stage-1 interval upper ends, in candidate order (empty without intervals).
+    /// Stage-1 interval upper ends, in candidate order (empty as `lower` is).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub upper: Vec<f64>,
     /// `overlap`: the α-th best lower bound that a kept candidate's upper bound reaches.
@@ -382,6 +383,10 @@ pub struct GateDecision {
     /// Why these candidates were kept, in words.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
+    /// Candidates whose stage-1 estimate is undefined, by index: neither kept nor ranked
+    /// (the gate keeps up to α of the others; the report says why each is undefined).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub undefined: Vec<u32>,
 }
 
 /// The study's answer.
@@ -558,6 +563,24 @@ pub struct StudyReport {
     /// the validation episodes, to read beside the candidates' scores.
     #[serde(default)]
     pub behavior_value: Option<f64>,
+    /// Every estimate that could not be computed, with the reason: its candidate is left out
+    /// of the gate (stage 1) or of the choice (stage 2), and the study goes on without it.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub undefined: Vec<UndefinedCandidate>,
+}
+
+/// A candidate whose estimate by one estimator is undefined, in the report.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct UndefinedCandidate {
+    /// Candidate index.
+    pub candidate: u32,
+    /// Its label.
+    pub name: String,
+    /// The estimator that could not score it.
+    pub estimator: Estimator,
+    /// Why, in one sentence.
+    pub reason: String,
 }
 
 #[cfg(test)]

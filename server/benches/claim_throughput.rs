@@ -168,13 +168,15 @@ fn complete_req(
     let result = match (spec, model) {
         (JobSpec::FitAmModels(_), Some(m)) => JobResult::FitAmModels { model: m.clone() },
         (JobSpec::Am(a), _) => JobResult::Am {
-            score: a.candidate.candidate as f64,
+            score: Some(a.candidate.candidate as f64),
             uncertainty: None,
+            undefined: None,
         },
         (JobSpec::Fqe(f), Some(q)) => JobResult::Fqe {
-            score: f.candidate.candidate as f64,
+            score: Some(f.candidate.candidate as f64),
             q_model: q,
             uncertainty: None,
+            undefined: None,
         },
         (other, _) => panic!("unexpected job {:?}", other.kind()),
     };

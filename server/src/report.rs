@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use opesel_protocol::jobs::{JobKind, JobState};
 use opesel_protocol::studies::{
     CandidateReport, ChosenPolicy, ComputeReport, Estimator, EstimatorMetrics, FqiCandidate,
-    GateDecision, Softening, Stage, StudyReport, StudySpec, StudyState,
+    GateDecision, Softening, Stage, StudyReport, StudySpec, StudyState, UndefinedCandidate,
 };
 use opesel_protocol::uncertainty::{CandidateRanking, ScoreUncertainty};
 use opesel_protocol::{ArtifactHash, StudyId};
@@ -58,6 +58,8 @@ pub struct ReportInputs {
     pub candidates: Vec<CandidateRow>,
     /// (candidate, estimator, score) for every recorded estimate.
     pub scores: Vec<(u32, Estimator, f64)>,
+    /// (candidate, estimator, reason) for every estimate recorded as undefined.
+    pub undefined: Vec<(u32, Estimator, String)>,
     /// (candidate, estimator, uncertainty) for every estimate recorded with one.
     pub uncertainty: Vec<(u32, Estimator, ScoreUncertainty)>,
     /// The gate decision.
@@ -203,7 +205,29 @@ pub fn build(inp: &ReportInputs) -> StudyReport {
         warnings,
         behavior: inp.spec.behavior,
         behavior_value: None,
+        undefined: undefined(inp),
     }
+}
+
+/// The estimates that could not be computed, by candidate then estimator, with their reason.
+fn undefined(inp: &ReportInputs) -> Vec<UndefinedCandidate> {
+    let mut out: Vec<UndefinedCandidate> = inp
+        .undefined
+        .iter()
+        .map(|(c, e, reason)| UndefinedCandidate {
+            candidate: *c,
+            name: inp
+                .candidates
+                .iter()
+                .find(|r| r.idx == *c)
+                .map(|r| r.name.clone())
+                .unwrap_or_default(),
+            estimator: *e,
+            reason: reason.clone(),
+        })
+        .collect();
+    out.sort_by_key(|u| (u.candidate, u.estimator));
+    out
 }
 
 /// The estimators that score a deterministic candidate's ε-softened policy: the importance
@@ -493,6 +517,7 @@ mod tests {
                 })
                 .collect(),
             scores: (0..3).map(|c| (c, Estimator::Fqe, f64::from(c))).collect(),
+            undefined: vec![],
             // Initial-state bootstrap: 1 beats 0 in every replicate, 2 beats both.
             uncertainty: (0..3)
                 .map(|c| (c, Estimator::Fqe, fixed(vec![f64::from(c); B as usize])))
@@ -502,13 +527,14 @@ mod tests {
                 alpha: 2,
                 kept: vec![0, 1],
                 pruned: vec![2],
-                scores: vec![3.0, 2.0, 1.0],
+                scores: vec![Some(3.0), Some(2.0), Some(1.0)],
                 decided_at: 0,
                 rule: GateRule::TopAlpha,
                 lower: vec![],
                 upper: vec![],
                 threshold: None,
                 reason: None,
+                undefined: vec![],
             }),
             chosen: None,
             jobs,

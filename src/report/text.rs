@@ -93,6 +93,26 @@ fn softening_section(out: &mut String, report: &StudyReport) {
     }
 }
 
+/// The estimates that could not be computed, each with its reason: those candidates are left
+/// out of the gate or of the choice.
+fn undefined_section(out: &mut String, report: &StudyReport) {
+    if report.undefined.is_empty() {
+        return;
+    }
+    let _ = writeln!(out, "Undefined estimates (left out of selection):");
+    for u in &report.undefined {
+        let _ = writeln!(
+            out,
+            "  candidate {} ({}), {}: {}",
+            u.candidate,
+            u.name,
+            u.estimator.as_str(),
+            u.reason
+        );
+    }
+    let _ = writeln!(out);
+}
+
 /// The candidates of the top table: those with a stage-2 score by that score (best first,
 /// ties → lower index), then the rest in stage-1 order, at most `n`.
 pub fn top_candidates(report: &StudyReport, stage2: Estimator, n: usize) -> Vec<&CandidateReport> {
@@ -181,6 +201,7 @@ pub fn render(report: &StudyReport, stage2: Estimator) -> String {
         let _ = writeln!(out, "Gate: {reason}");
         let _ = writeln!(out);
     }
+    undefined_section(&mut out, report);
     let kept = report.gate.as_ref().map(|g| g.kept.len());
     let _ = writeln!(
         out,

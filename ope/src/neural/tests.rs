@@ -525,3 +525,29 @@ fn stochastic_estimators_of_one_hot_rows_equal_the_deterministic_ones() {
     )
     .is_err());
 }
+
+#[test]
+fn wis_with_no_supported_episode_keeps_the_reference_zero_and_says_it_is_undefined() {
+    let ds = chain_dataset(50, 3);
+    let tr = ds.transitions();
+    let slots = EpisodeSlots::new(&tr, Convention::Native);
+    // Three actions; the behaviour policy never takes action 2, which the candidate always
+    // takes: no episode has a non-zero weight.
+    let probs: Vec<f64> = (0..tr.len()).flat_map(|_| [0.5, 0.5, 0.0]).collect();
+    let target = one_hot(&vec![2; tr.len()], 3);
+    let est = wis_stochastic(&tr, &slots, &probs, &target, G, 3).unwrap();
+    // The reference study's convention stays: 0, with no positive weight.
+    assert_eq!((est.value, est.n_positive), (0.0, 0));
+    let n = slots.episodes.len();
+    assert_eq!(
+        est.outcome(n),
+        Err(crate::undefined::Undefined::NoSupport {
+            estimator: "WIS",
+            episodes: n
+        })
+    );
+    // The behaviour policy itself is supported everywhere: its outcome is its value.
+    let est = wis_stochastic(&tr, &slots, &probs, &probs, G, 3).unwrap();
+    assert_eq!(est.n_positive, n);
+    assert_eq!(est.outcome(n), Ok(est.value));
+}

@@ -4,6 +4,7 @@ use super::rows::EpisodeSlots;
 use super::{check_transitions, NetSettings, NeuralError};
 use crate::dataset::Transitions;
 use crate::nn::{fit, FitReport, Mlp, MlpShape, Targets, TrainSet};
+use crate::undefined::{finite, Estimate, Undefined};
 
 /// π̂_b: a softmax classifier of the logged action given the state features.
 #[derive(Debug, Clone)]
@@ -91,6 +92,21 @@ pub struct WisEstimate {
     pub n_positive: usize,
     /// `Σ ρ_j` (the reference's "ESS").
     pub sum_rho: f64,
+}
+
+impl WisEstimate {
+    /// The estimate, or why there is none: [`Undefined::NoSupport`] when no episode of the
+    /// `episodes` has a non-zero weight (where [`WisEstimate::value`] holds the reference's 0),
+    /// [`Undefined::NonFinite`] when the ratios overflowed.
+    pub fn outcome(&self, episodes: usize) -> Estimate {
+        if self.n_positive == 0 || self.sum_rho <= 0.0 {
+            return Err(Undefined::NoSupport {
+                estimator: "WIS",
+                episodes,
+            });
+        }
+        finite("WIS", self.value, Some("the importance weights overflowed"))
+    }
 }
 
 /// Per-step ratios π̃/π̂_b of every decision slot, `1` on non-decision slots.

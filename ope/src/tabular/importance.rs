@@ -11,6 +11,7 @@ use super::numeric::{np_mean, np_sum};
 use super::{Convention, TabularData, TabularError, TabularOptions};
 use crate::policy::TabularPolicy;
 use crate::uncertainty::WdrTerms;
+use crate::undefined::{finite, Estimate, Undefined};
 
 /// Number of slots of the reference's episode tensor (`NSTEPS`).
 const REFERENCE_SLOTS: usize = 20;
@@ -90,6 +91,25 @@ fn cumulative_ratios(
         rho[j * t_slots + range.len()..(j + 1) * t_slots].fill(acc);
     }
     Ok(rho)
+}
+
+/// The typed outcome of a ratio estimate (`estimator` is `WIS` or `WDR-FQE`) on `data`:
+/// [`TabularError::ZeroWeights`] becomes [`Undefined::NoSupport`] and a non-finite value
+/// [`Undefined::NonFinite`]; every other error stays an error (bad inputs, not an estimate
+/// that cannot be computed).
+pub fn outcome(
+    r: Result<f64, TabularError>,
+    estimator: &'static str,
+    data: &TabularData,
+) -> Result<Estimate, TabularError> {
+    match r {
+        Ok(v) => Ok(finite(estimator, v, None)),
+        Err(TabularError::ZeroWeights) => Ok(Err(Undefined::NoSupport {
+            estimator,
+            episodes: data.n_episodes(),
+        })),
+        Err(e) => Err(e),
+    }
 }
 
 /// WIS: `Σ_j ρ_j G_j / Σ_j ρ_j` with `G_j = Σ_t γ^t r_t` and `ρ_j` the product of the per-step

@@ -253,6 +253,24 @@ fn wis_with_known_ratios() {
     // Every episode off-policy: undefined.
     let e_off = softened_policy(&[1, 0, 0, 0, 0, 0], &o0).unwrap();
     assert_eq!(wis(&data, &b, &e_off, &o0), Err(TabularError::ZeroWeights));
+    // … which the typed outcome names, with the episodes it looked at.
+    let r = wis(&data, &b, &e_off, &o0).map(|w| w.value);
+    let undefined = crate::tabular::importance::outcome(r, "WIS", &data)
+        .unwrap()
+        .unwrap_err();
+    assert_eq!(
+        undefined,
+        crate::undefined::Undefined::NoSupport {
+            estimator: "WIS",
+            episodes: 3
+        }
+    );
+    assert!(undefined.to_string().contains("3 validation episodes"));
+    let r = wis(&data, &b, &e0, &o0).map(|w| w.value);
+    assert_eq!(
+        crate::tabular::importance::outcome(r, "WIS", &data),
+        Ok(Ok(est0.value))
+    );
 }
 
 #[test]

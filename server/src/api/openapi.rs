@@ -404,6 +404,11 @@ fn bounds() -> Vec<(&'static str, &'static [&'static str], Value)> {
         ),
         ("FailRequest", &["properties", "wall_seconds"], seconds),
         (
+            "UndefinedEstimate",
+            &["properties", "reason"],
+            json!({ "minLength": 1, "maxLength": 1000 }),
+        ),
+        (
             "StudySpec",
             &["properties", "max_attempts"],
             json!({ "minimum": 1, "maximum": 100 }),

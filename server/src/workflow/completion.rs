@@ -9,7 +9,9 @@
 
 use std::collections::BTreeSet;
 
-use opesel_protocol::jobs::{CompleteRequest, CompleteResponse, JobResult, JobSpec, JobState};
+use opesel_protocol::jobs::{
+    CompleteRequest, CompleteResponse, JobResult, JobSpec, JobState, UndefinedEstimate,
+};
 use opesel_protocol::studies::Estimator;
 use opesel_protocol::uncertainty::ScoreUncertainty;
 use opesel_protocol::{ArtifactHash, JobId};
@@ -60,11 +62,15 @@ async fn complete_score<T: Tx>(
     let Some(single) = single_score(&req.result) else {
         return Ok(None);
     };
+    // An undefined estimate (or a result with neither or both) takes the general path.
+    let (Some(score), None) = (single.score, single.undefined) else {
+        return Ok(None);
+    };
     let key_len = req.idempotency_key.chars().count();
     if !(1..=128).contains(&key_len)
         || check_seconds("cpu_seconds", req.cpu_seconds).is_err()
         || check_seconds("wall_seconds", req.wall_seconds).is_err()
-        || !single.score.is_finite()
+        || !score.is_finite()
         || check_uncertainty("result.uncertainty", single.uncertainty).is_err()
     {
         return Ok(None);
@@ -76,7 +82,7 @@ async fn complete_score<T: Tx>(
     let plain = PlainScore {
         kind: req.result.kind(),
         estimator: single.estimator,
-        score: single.score,
+        score,
         uncertainty: single.uncertainty.map(to_json).transpose()?,
         artifacts,
     };
@@ -334,29 +340,62 @@ fn same_candidates(field: &str, got: &[u32], want: &[u32]) -> StoreResult<()> {
 /// A result that scores one candidate (AM, FQE, WDR-FQE), as both completion paths read it.
 struct SingleScore<'a> {
     estimator: Estimator,
-    score: f64,
+    score: Option<f64>,
+    /// Why there is no score, for an undefined estimate.
+    undefined: Option<&'a UndefinedEstimate>,
     /// The model the result names (FQE's Q̂).
     model: Option<&'a ArtifactHash>,
     uncertainty: Option<&'a ScoreUncertainty>,
 }
 
 fn single_score(result: &JobResult) -> Option<SingleScore<'_>> {
-    let (estimator, score, model, uncertainty) = match result {
-        JobResult::Am { score, uncertainty } => (Estimator::Am, *score, None, uncertainty),
+    let (estimator, score, model, uncertainty, undefined) = match result {
+        JobResult::Am {
+            score,
+            uncertainty,
+            undefined,
+        } => (Estimator::Am, *score, None, uncertainty, undefined),
         JobResult::Fqe {
             score,
             q_model,
             uncertainty,
-        } => (Estimator::Fqe, *score, Some(q_model), uncertainty),
-        JobResult::WdrFqe { score, uncertainty } => (Estimator::WdrFqe, *score, None, uncertainty),
+            undefined,
+        } => (
+            Estimator::Fqe,
+            *score,
+            Some(q_model),
+            uncertainty,
+            undefined,
+        ),
+        JobResult::WdrFqe {
+            score,
+            uncertainty,
+            undefined,
+        } => (Estimator::WdrFqe, *score, None, uncertainty, undefined),
         _ => return None,
     };
     Some(SingleScore {
         estimator,
         score,
+        undefined: undefined.as_ref(),
         model,
         uncertainty: uncertainty.as_ref(),
     })
+}
+
+/// Checks an undefined estimate's reason (`field` names it).
+fn check_reason(field: &str, u: &UndefinedEstimate) -> StoreResult<()> {
+    let n = u.reason.chars().count();
+    if n == 0 || n > UndefinedEstimate::MAX_REASON_CHARS {
+        return Err(StoreError::invalid(
+            field,
+            format!(
+                "must say in 1 to {} characters why the estimate is undefined",
+                UndefinedEstimate::MAX_REASON_CHARS
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// Checks a score's uncertainty (finite numbers, an ordered interval), naming the field under
@@ -442,15 +481,31 @@ async fn record_result<T: Tx>(
             // The first fit of a (kind, dataset, settings) is kept for good.
             tx.put_aux_model(aux, model, job.id, now).await?;
         }
-        JobResult::Wis { scores } => {
+        JobResult::Wis { scores, undefined } => {
             let want = spec_of(job, |s| match s {
                 JobSpec::Wis(w) => {
                     Some(w.candidates.iter().map(|c| c.candidate).collect::<Vec<_>>())
                 }
                 _ => None,
             })?;
-            let got: Vec<u32> = scores.iter().map(|s| s.candidate).collect();
-            same_candidates("result.scores", &got, &want)?;
+            // Each candidate is scored or undefined, exactly once between the two lists.
+            let got: Vec<u32> = scores
+                .iter()
+                .map(|s| s.candidate)
+                .chain(undefined.iter().map(|u| u.candidate))
+                .collect();
+            let field = if undefined.is_empty() {
+                "result.scores"
+            } else {
+                "result.scores and result.undefined"
+            };
+            same_candidates(field, &got, &want)?;
+            for (i, u) in undefined.iter().enumerate() {
+                check_reason(
+                    &format!("result.undefined[{i}].undefined.reason"),
+                    &u.undefined,
+                )?;
+            }
             for (i, s) in scores.iter().enumerate() {
                 finite(&format!("result.scores[{i}].score"), s.score)?;
                 check_uncertainty(
@@ -462,16 +517,52 @@ async fn record_result<T: Tx>(
                 let u = s.uncertainty.as_ref();
                 score(tx, &study, s.candidate, Estimator::Wis, s.score, u, job.id).await?;
             }
+            for u in undefined {
+                let reason = &u.undefined.reason;
+                tx.upsert_undefined(&study, u.candidate, Estimator::Wis, reason, job.id)
+                    .await?;
+            }
         }
         JobResult::Am { .. } | JobResult::Fqe { .. } | JobResult::WdrFqe { .. } => {
             if let Some(single) = single_score(result) {
-                finite("result.score", single.score)?;
+                match (single.score, single.undefined) {
+                    (Some(x), None) => finite("result.score", x)?,
+                    (None, Some(u)) => {
+                        check_reason("result.undefined.reason", u)?;
+                        if single.uncertainty.is_some() {
+                            return Err(StoreError::invalid(
+                                "result.uncertainty",
+                                "must be absent when the estimate is undefined",
+                            ));
+                        }
+                    }
+                    (Some(_), Some(_)) => {
+                        return Err(StoreError::invalid(
+                            "result.undefined",
+                            "must be absent when result.score is given",
+                        ))
+                    }
+                    (None, None) => {
+                        return Err(StoreError::invalid(
+                            "result.score",
+                            "is required unless result.undefined says why there is none",
+                        ))
+                    }
+                }
                 check_uncertainty("result.uncertainty", single.uncertainty)?;
                 if let Some(model) = single.model {
                     require_artifact(tx, "result.q_model", model).await?;
                 }
-                let (e, x, u) = (single.estimator, single.score, single.uncertainty);
-                score(tx, &study, cand()?, e, x, u, job.id).await?;
+                let (e, u) = (single.estimator, single.uncertainty);
+                match (single.score, single.undefined) {
+                    (Some(x), _) => score(tx, &study, cand()?, e, x, u, job.id).await?,
+                    (None, Some(undefined)) => {
+                        let reason = &undefined.reason;
+                        tx.upsert_undefined(&study, cand()?, e, reason, job.id)
+                            .await?
+                    }
+                    (None, None) => {}
+                }
             }
         }
         JobResult::FqeRefit { replicate, score } => {

@@ -72,18 +72,42 @@ pub async fn run_gate<T: Tx>(
             intervals[c as usize] = u.map(|u| (u.lower, u.upper));
         }
     }
-    let scores: Vec<f64> = scores.into_iter().collect::<Option<_>>().ok_or_else(|| {
-        StoreError::Corrupt("stage 1 finished without scoring every candidate".into())
-    })?;
+    let mut undefined = Vec::new();
+    for (c, _) in tx.undefined_scores(study, est).await? {
+        if (c as usize) < k && scores[c as usize].is_none() {
+            undefined.push(c);
+        }
+    }
+    if scores.iter().filter(|s| s.is_some()).count() + undefined.len() != k {
+        return Err(StoreError::Corrupt(
+            "stage 1 finished without scoring every candidate".into(),
+        ));
+    }
+    // The gate ranks the candidates whose stage-1 estimate is defined (fewer than α: all of
+    // them); an undefined one is neither kept nor pruned.
+    let defined: Vec<u32> = (0..k as u32)
+        .filter(|&c| scores[c as usize].is_some())
+        .collect();
+    let defined_scores: Vec<f64> = defined.iter().filter_map(|&c| scores[c as usize]).collect();
+    let defined_intervals: Vec<Option<(f64, f64)>> =
+        defined.iter().map(|&c| intervals[c as usize]).collect();
     let sel = &spec.selection;
-    let outcome = planner::gate_by(
+    let mut outcome = planner::gate_by(
         sel.gate_rule,
-        &scores,
-        &intervals,
+        &defined_scores,
+        &defined_intervals,
         sel.alpha,
         spec.uncertainty.level,
     );
-    let (kept, pruned) = (outcome.kept, outcome.pruned);
+    if !undefined.is_empty() {
+        outcome.reason.push_str(&format!(
+            "; {} candidates left out: their stage-1 estimate is undefined",
+            undefined.len()
+        ));
+    }
+    let to_candidates =
+        |v: Vec<u32>| -> Vec<u32> { v.into_iter().map(|i| defined[i as usize]).collect() };
+    let (kept, pruned) = (to_candidates(outcome.kept), to_candidates(outcome.pruned));
     tx.set_kept(study, &kept).await?;
     let max_attempts = match spec.max_attempts {
         Some(m) => m,
@@ -109,7 +133,7 @@ pub async fn run_gate<T: Tx>(
         }
         fx.stage2_jobs_avoided += u64::from(spec.uncertainty.fqe_refits);
     }
-    let with_intervals = intervals.iter().all(Option::is_some);
+    let with_intervals = undefined.is_empty() && intervals.iter().all(Option::is_some);
     let bound = |f: fn((f64, f64)) -> f64| -> Vec<f64> {
         if with_intervals {
             intervals.iter().flatten().map(|&i| f(i)).collect()
@@ -129,6 +153,7 @@ pub async fn run_gate<T: Tx>(
         upper: bound(|i| i.1),
         threshold: outcome.threshold,
         reason: Some(outcome.reason),
+        undefined,
     };
     tx.record_gate(study, &to_json(&decision)?).await?;
     Ok(promoted)
@@ -181,12 +206,33 @@ pub async fn finish_if_done<T: Tx>(
             replicates: u.as_ref().map_or(&[][..], |u| &u.replicates[..]),
         })
         .collect();
+    // Kept candidates whose stage-2 estimate is undefined are not chosen among.
+    let undefined = tx
+        .undefined_scores(study, est)
+        .await?
+        .into_iter()
+        .filter(|(c, _)| gate.kept.contains(c))
+        .count();
     let Some(mut choice) = planner::choose_by(spec.selection.rule, &entries) else {
-        let error = "no stage-2 score was recorded for any kept candidate";
+        let error = if gate.kept.is_empty() && !gate.undefined.is_empty() {
+            "every candidate's stage-1 estimate is undefined (see the report)".to_string()
+        } else if undefined > 0 {
+            format!(
+                "no stage-2 score was recorded for any kept candidate ({undefined} undefined, \
+                 see the report)"
+            )
+        } else {
+            "no stage-2 score was recorded for any kept candidate".to_string()
+        };
         return tx
-            .end_study(study, StudyState::Failed, None, Some(error), now)
+            .end_study(study, StudyState::Failed, None, Some(&error), now)
             .await;
     };
+    if undefined > 0 {
+        choice.reason.push_str(&format!(
+            "; {undefined} kept candidates left out: their stage-2 estimate is undefined"
+        ));
+    }
     if refitted > 0 && choice.rule != SelectionRule::Argmax {
         choice.reason.push_str(&format!(
             "; FQE intervals of {refitted} of them from {refits} refits on bootstrap resamples"

@@ -293,8 +293,26 @@ pub trait Tx: Send {
         uncertainty: Option<&str>,
         job: i64,
     ) -> impl Future<Output = StoreResult<()>> + Send;
-    /// Every `(candidate, score, uncertainty)` of one estimator in the study (the uncertainty
-    /// as JSON `ScoreUncertainty`), by candidate.
+    /// Records (or replaces) a candidate's estimate by one estimator as undefined, with the
+    /// reason (no score, no uncertainty).
+    fn upsert_undefined(
+        &mut self,
+        study: &str,
+        candidate: u32,
+        estimator: Estimator,
+        reason: &str,
+        job: i64,
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+    /// Every `(candidate, reason)` of one estimator in the study whose estimate is undefined,
+    /// by candidate.
+    fn undefined_scores(
+        &mut self,
+        study: &str,
+        estimator: Estimator,
+    ) -> impl Future<Output = StoreResult<Vec<(u32, String)>>> + Send;
+    /// Every defined `(candidate, score, uncertainty)` of one estimator in the study (the
+    /// uncertainty as JSON `ScoreUncertainty`), by candidate; undefined estimates are left
+    /// out ([`Tx::undefined_scores`]).
     #[allow(clippy::type_complexity)]
     fn scores(
         &mut self,

@@ -421,13 +421,15 @@ pub async fn scripted_result(app: &TestApp, job: &ClaimedJob) -> (JobResult, Vec
                         uncertainty: None,
                     })
                     .collect(),
+                undefined: vec![],
             },
             vec![],
         ),
         JobSpec::Am(a) => (
             JobResult::Am {
-                score: fake_score("am", a.candidate.candidate),
+                score: Some(fake_score("am", a.candidate.candidate)),
                 uncertainty: None,
+                undefined: None,
             },
             vec![],
         ),
@@ -435,17 +437,19 @@ pub async fn scripted_result(app: &TestApp, job: &ClaimedJob) -> (JobResult, Vec
             let h = app.put_artifact(&blob("q")).await;
             (
                 JobResult::Fqe {
-                    score: fake_score("fqe", f.candidate.candidate),
+                    score: Some(fake_score("fqe", f.candidate.candidate)),
                     q_model: h.clone(),
                     uncertainty: None,
+                    undefined: None,
                 },
                 vec![h],
             )
         }
         JobSpec::WdrFqe(w) => (
             JobResult::WdrFqe {
-                score: fake_score("wdr_fqe", w.candidate.candidate),
+                score: Some(fake_score("wdr_fqe", w.candidate.candidate)),
                 uncertainty: None,
+                undefined: None,
             },
             vec![],
         ),

@@ -323,8 +323,9 @@ async fn identical_score_completions_store_one_result() {
         &app,
         &job,
         JobResult::Am {
-            score: 0.25,
+            score: Some(0.25),
             uncertainty: None,
+            undefined: None,
         },
         vec![],
         10,

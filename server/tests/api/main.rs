@@ -18,4 +18,5 @@ mod shutdown;
 mod simulate;
 mod storage;
 mod uncertainty;
+mod undefined;
 mod views;

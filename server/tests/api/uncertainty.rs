@@ -88,26 +88,28 @@ async fn overlap_gate_and_lower_bound_rule_decide_from_the_intervals() {
                     refused_once = true;
                     // An interval whose ends are swapped is refused, naming the field.
                     let bad = JobResult::Am {
-                        score: am[c].0,
+                        score: Some(am[c].0),
                         uncertainty: Some(interval(
                             UncertaintyMethod::InitialStateBootstrap,
                             am[c].2,
                             am[c].1,
                             vec![],
                         )),
+                        undefined: None,
                     };
                     let (s, v) = complete_with_key(&app, &job, "bad", bad).await;
                     assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
                     assert_eq!(v["error"]["field"], "result.uncertainty.lower", "{v}");
                 }
                 JobResult::Am {
-                    score: am[c].0,
+                    score: Some(am[c].0),
                     uncertainty: Some(interval(
                         UncertaintyMethod::InitialStateBootstrap,
                         am[c].1,
                         am[c].2,
                         vec![am[c].0; B],
                     )),
+                    undefined: None,
                 }
             }
             JobSpec::Fqe(f) => {
@@ -118,7 +120,7 @@ async fn overlap_gate_and_lower_bound_rule_decide_from_the_intervals() {
                     .complete(
                         &job,
                         JobResult::Fqe {
-                            score: fqe[c as usize].0,
+                            score: Some(fqe[c as usize].0),
                             q_model: h.clone(),
                             uncertainty: Some(interval(
                                 UncertaintyMethod::InitialStateBootstrap,
@@ -126,6 +128,7 @@ async fn overlap_gate_and_lower_bound_rule_decide_from_the_intervals() {
                                 fqe[c as usize].2,
                                 fqe_reps(c),
                             )),
+                            undefined: None,
                         },
                         vec![h],
                     )
@@ -217,7 +220,7 @@ async fn fqe_refits_are_planned_for_the_kept_candidates_and_give_their_interval(
                 let s = fqe_score(c);
                 let h = app.put_artifact(format!("q{c}").as_bytes()).await;
                 let result = JobResult::Fqe {
-                    score: s,
+                    score: Some(s),
                     q_model: h.clone(),
                     uncertainty: Some(interval(
                         UncertaintyMethod::InitialStateBootstrap,
@@ -225,6 +228,7 @@ async fn fqe_refits_are_planned_for_the_kept_candidates_and_give_their_interval(
                         s + 0.1,
                         vec![s; B],
                     )),
+                    undefined: None,
                 };
                 let (st, v) = app.complete(&job, result, vec![h]).await;
                 assert_eq!(st, StatusCode::OK, "{v}");
@@ -446,7 +450,7 @@ async fn p_best_study(
                 let s = fqe_score(c);
                 let h = app.put_artifact(format!("q{c}").as_bytes()).await;
                 let result = JobResult::Fqe {
-                    score: s,
+                    score: Some(s),
                     q_model: h.clone(),
                     uncertainty: Some(interval(
                         UncertaintyMethod::InitialStateBootstrap,
@@ -454,6 +458,7 @@ async fn p_best_study(
                         s + 0.1,
                         fqe_reps(c),
                     )),
+                    undefined: None,
                 };
                 (result, vec![h])
             }

@@ -98,13 +98,15 @@ pub fn result_for(job: &ClaimedJob, am_scores: &[f64]) -> JobResult {
             model: artifact("am-model"),
         },
         JobSpec::Am(a) => JobResult::Am {
-            score: am_scores[a.candidate.candidate as usize],
+            score: Some(am_scores[a.candidate.candidate as usize]),
             uncertainty: None,
+            undefined: None,
         },
         JobSpec::Fqe(f) => JobResult::Fqe {
-            score: f.candidate.candidate as f64,
+            score: Some(f.candidate.candidate as f64),
             q_model: artifact("q-model"),
             uncertainty: None,
+            undefined: None,
         },
         // Refit b of candidate k scores k + b/100.
         JobSpec::FqeRefit(r) => JobResult::FqeRefit {

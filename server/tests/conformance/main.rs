@@ -12,4 +12,5 @@ mod batches;
 mod fixtures;
 mod guarantees;
 mod replicas;
+mod undefined;
 mod waits;

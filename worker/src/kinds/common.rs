@@ -1,7 +1,7 @@
 //! Helpers shared by the job kinds: decoding datasets and policies from the fetched inputs.
 
 use ope::dataset::Dataset;
-use opesel_protocol::jobs::{CandidatePolicy, FitModelSpec, JobResult};
+use opesel_protocol::jobs::{CandidatePolicy, FitModelSpec, JobResult, UndefinedEstimate};
 use opesel_protocol::{Approximator, ArtifactHash};
 
 use crate::artifacts::{LoggedBehaviorArtifact, Policy};
@@ -139,4 +139,15 @@ pub(crate) fn logged_behavior(
         result: JobResult::FitBehavior { model },
         artifacts,
     })
+}
+
+/// An estimate that cannot be computed, as the worker reports it (the reason in one sentence,
+/// cut to what the coordinator stores).
+pub(crate) fn undefined(u: &ope::undefined::Undefined) -> UndefinedEstimate {
+    let reason: String = u
+        .to_string()
+        .chars()
+        .take(UndefinedEstimate::MAX_REASON_CHARS)
+        .collect();
+    UndefinedEstimate::new(reason)
 }

@@ -19,9 +19,10 @@ use ope::neural::{
 use ope::nn::{FitConfig, FitReport, Mlp};
 use ope::onnx::OnnxPolicy;
 use ope::policy::ActionTable;
+use ope::undefined::{finite, Undefined};
 use opesel_protocol::jobs::{
     AmSpec, CandidatePolicy, CandidateScore, FitModelSpec, FqeRefitSpec, FqeSpec, JobResult,
-    TrainCandidatesSpec, TrainedPolicy, WdrFqeSpec, WisSpec,
+    TrainCandidatesSpec, TrainedPolicy, UndefinedScore, WdrFqeSpec, WisSpec,
 };
 use opesel_protocol::networks::NetworkSettings;
 use opesel_protocol::{Approximator, ArtifactHash};
@@ -506,6 +507,7 @@ pub(crate) fn wis_all(
     let boot = Bootstrap::new(spec.uncertainty.as_ref(), slots.episodes.len())?;
     let (gamma, n_actions) = (p.dataset.gamma, p.dataset.n_actions);
     let mut scores = Vec::with_capacity(spec.candidates.len());
+    let mut undefined = Vec::new();
     for c in &spec.candidates {
         cancel.check()?;
         let (estimate, greedy) = match candidate(inputs, c, &p)? {
@@ -535,6 +537,17 @@ pub(crate) fn wis_all(
             ),
         };
         let estimate = estimate.map_err(invalid("WIS"))?;
+        // No supported episode (the reference's 0) or a non-finite value: undefined.
+        let score = match estimate.outcome(slots.episodes.len()) {
+            Ok(score) => score,
+            Err(u) => {
+                undefined.push(UndefinedScore {
+                    candidate: c.candidate,
+                    undefined: common::undefined(&u),
+                });
+                continue;
+            }
+        };
         // The bootstrap covers greedy candidates; stochastic ones are scored without it.
         let uncertainty = match (&boot, greedy) {
             (None, _) | (_, None) => None,
@@ -556,12 +569,12 @@ pub(crate) fn wis_all(
         };
         scores.push(CandidateScore {
             candidate: c.candidate,
-            score: estimate.value,
+            score,
             uncertainty,
         });
     }
     Ok(JobOutput {
-        result: JobResult::Wis { scores },
+        result: JobResult::Wis { scores, undefined },
         artifacts: OutputArtifacts::new(),
     })
 }
@@ -663,17 +676,26 @@ fn am_output(
     score: f64,
     values: Vec<f64>,
 ) -> Result<JobOutput, JobError> {
-    if !score.is_finite() {
-        return Err(JobError::InvalidInput(
-            "AM rollouts diverged to a non-finite value".into(),
-        ));
+    if let Err(u) = finite("AM", score, Some("the model rollouts diverged")) {
+        return Ok(JobOutput {
+            result: JobResult::Am {
+                score: None,
+                uncertainty: None,
+                undefined: Some(common::undefined(&u)),
+            },
+            artifacts: OutputArtifacts::new(),
+        });
     }
     let uncertainty = match Bootstrap::new(spec.uncertainty.as_ref(), p.tr.n_episodes())? {
         None => None,
         Some(b) => Some(b.initial_states(&values)?),
     };
     Ok(JobOutput {
-        result: JobResult::Am { score, uncertainty },
+        result: JobResult::Am {
+            score: Some(score),
+            uncertainty,
+            undefined: None,
+        },
         artifacts: OutputArtifacts::new(),
     })
 }
@@ -721,6 +743,20 @@ pub(crate) fn fqe_one(
         }
     };
     let result = result.map_err(invalid("FQE"))?;
+    let mut artifacts = OutputArtifacts::new();
+    // The Q̂ is kept either way: the candidate's WDR job reads it (and finds it undefined too).
+    let q_model = artifacts.add(result.q.to_bytes());
+    if let Err(u) = finite("FQE", result.score, Some("the Q-network diverged")) {
+        return Ok(JobOutput {
+            result: JobResult::Fqe {
+                score: None,
+                q_model,
+                uncertainty: None,
+                undefined: Some(common::undefined(&u)),
+            },
+            artifacts,
+        });
+    }
     let uncertainty = match (
         Bootstrap::new(spec.uncertainty.as_ref(), p.tr.n_episodes())?,
         init_actions,
@@ -731,13 +767,12 @@ pub(crate) fn fqe_one(
         }
         _ => None,
     };
-    let mut artifacts = OutputArtifacts::new();
-    let q_model = artifacts.add(result.q.to_bytes());
     Ok(JobOutput {
         result: JobResult::Fqe {
-            score: result.score,
+            score: Some(result.score),
             q_model,
             uncertainty,
+            undefined: None,
         },
         artifacts,
     })
@@ -807,8 +842,19 @@ pub(crate) fn wdr_fqe(spec: &WdrFqeSpec, inputs: &JobInputs) -> Result<JobOutput
     common::check_epsilon(spec.epsilon)?;
     let p = prepare(inputs, &spec.dataset, spec.convention)?;
     let probs = behaviour_probs(inputs, &spec.behavior_model, &p)?;
-    let q = Mlp::from_bytes(inputs.bytes(&spec.q_model)?)
-        .map_err(|e| JobError::InvalidInput(format!("Q model: {e}")))?;
+    let q = match Mlp::from_bytes(inputs.bytes(&spec.q_model)?) {
+        Ok(q) => q,
+        // The candidate's FQE diverged: its Q̂, and so WDR, is undefined.
+        Err(ope::nn::ModelBytesError::NonFinite(_)) => {
+            let u = Undefined::non_finite(
+                "WDR-FQE",
+                f64::NAN,
+                Some("the candidate's FQE Q-network diverged".into()),
+            );
+            return Ok(wdr_undefined(&u));
+        }
+        Err(e) => return Err(JobError::InvalidInput(format!("Q model: {e}"))),
+    };
     if q.shape().inputs != p.dataset.feature_dim || q.shape().outputs != p.dataset.n_actions {
         return Err(JobError::InvalidInput(
             "Q model does not fit the data".into(),
@@ -842,10 +888,9 @@ pub(crate) fn wdr_fqe(spec: &WdrFqeSpec, inputs: &JobInputs) -> Result<JobOutput
         }
     };
     let score = score.map_err(invalid("WDR"))?;
-    if !score.is_finite() {
-        return Err(JobError::InvalidInput(
-            "WDR is not finite (zero importance weights)".into(),
-        ));
+    let detail = "the mean importance weight is zero at some step, or the weights overflowed";
+    if let Err(u) = finite("WDR-FQE", score, Some(detail)) {
+        return Ok(wdr_undefined(&u));
     }
     // The bootstrap covers greedy candidates; stochastic ones are scored without it.
     let uncertainty = match (
@@ -870,7 +915,23 @@ pub(crate) fn wdr_fqe(spec: &WdrFqeSpec, inputs: &JobInputs) -> Result<JobOutput
         }
     };
     Ok(JobOutput {
-        result: JobResult::WdrFqe { score, uncertainty },
+        result: JobResult::WdrFqe {
+            score: Some(score),
+            uncertainty,
+            undefined: None,
+        },
         artifacts: OutputArtifacts::new(),
     })
+}
+
+/// The `wdr_fqe` result of an undefined estimate.
+fn wdr_undefined(u: &Undefined) -> JobOutput {
+    JobOutput {
+        result: JobResult::WdrFqe {
+            score: None,
+            uncertainty: None,
+            undefined: Some(common::undefined(u)),
+        },
+        artifacts: OutputArtifacts::new(),
+    }
 }

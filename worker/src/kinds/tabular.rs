@@ -5,20 +5,25 @@
 //! header, else the dataset's `n_states` plus an absorbing sink; γ is the dataset's. Candidate
 //! policies list one action per dataset state.
 //!
-//! An estimate that is undefined (every importance weight zero) is scored `G_min`, the
-//! lowest possible return, so the candidate ranks last instead of failing the whole study.
+//! An estimate that is undefined (every importance weight zero) is reported as undefined with
+//! its reason ([`ope::undefined`]): the coordinator leaves the candidate out of selection
+//! instead of failing the whole study. (Within a defined estimate's bootstrap, a replicate
+//! whose weights are all zero is scored `G_min`, the lowest possible return.)
 
 use ope::dataset::{Convention, Dataset};
 use ope::policy::TabularPolicy;
 use ope::tabular::am::ApproximateModel;
 use ope::tabular::behavior::{behaviour_policy, softened_policy};
 use ope::tabular::fitted::{fqe, fqe_value, fqi, policy_values};
-use ope::tabular::importance::{candidate_behaviour_probs, wdr, wdr_terms, wis, wis_terms};
+use ope::tabular::importance::{
+    candidate_behaviour_probs, outcome, wdr, wdr_terms, wis, wis_terms,
+};
 use ope::tabular::space::TabularSpace;
 use ope::tabular::{TabularData, TabularError, TabularOptions};
+use ope::undefined::Estimate;
 use opesel_protocol::jobs::{
     AmSpec, CandidatePolicy, CandidateScore, FitModelSpec, FqeRefitSpec, FqeSpec, JobResult,
-    TrainCandidatesSpec, TrainedPolicy, WdrFqeSpec, WisSpec,
+    TrainCandidatesSpec, TrainedPolicy, UndefinedScore, WdrFqeSpec, WisSpec,
 };
 use opesel_protocol::{Approximator, ArtifactHash};
 
@@ -95,15 +100,14 @@ fn candidate_actions(
     }
 }
 
-fn undefined_as_lowest(
+/// A ratio estimate's typed outcome: undefined (no support, not finite) or its value; any
+/// other error is invalid input.
+fn estimate(
     r: Result<f64, TabularError>,
-    opts: &TabularOptions,
-) -> Result<f64, JobError> {
-    match r {
-        Ok(v) => Ok(v),
-        Err(TabularError::ZeroWeights) => Ok(opts.g_min),
-        Err(e) => Err(JobError::InvalidInput(e.to_string())),
-    }
+    estimator: &'static str,
+    data: &TabularData,
+) -> Result<Estimate, JobError> {
+    outcome(r, estimator, data).map_err(|e| JobError::InvalidInput(e.to_string()))
 }
 
 fn output(result: JobResult, artifacts: OutputArtifacts) -> Result<JobOutput, JobError> {
@@ -172,12 +176,22 @@ pub(crate) fn wis_all(
     let pi_b = behaviour(inputs, &spec.behavior_model, &p.opts)?;
     let boot = Bootstrap::new(spec.uncertainty.as_ref(), p.data.n_episodes())?;
     let mut scores = Vec::with_capacity(spec.candidates.len());
+    let mut undefined = Vec::new();
     for c in &spec.candidates {
         cancel.check()?;
         let actions = candidate_actions(inputs, c, &p)?;
         let pi_e = softened_policy(&actions, &p.opts).map_err(invalid("evaluation policy"))?;
         let value = wis(&p.data, &pi_b, &pi_e, &p.opts).map(|w| w.value);
-        let score = undefined_as_lowest(value, &p.opts)?;
+        let score = match estimate(value, "WIS", &p.data)? {
+            Ok(score) => score,
+            Err(u) => {
+                undefined.push(UndefinedScore {
+                    candidate: c.candidate,
+                    undefined: common::undefined(&u),
+                });
+                continue;
+            }
+        };
         let uncertainty = match &boot {
             None => None,
             Some(b) => {
@@ -193,7 +207,7 @@ pub(crate) fn wis_all(
             uncertainty,
         });
     }
-    output(JobResult::Wis { scores }, OutputArtifacts::new())
+    output(JobResult::Wis { scores, undefined }, OutputArtifacts::new())
 }
 
 /// `fit_am_models`: the maximum-likelihood MDP of the data.
@@ -231,7 +245,14 @@ pub(crate) fn am(spec: &AmSpec, inputs: &JobInputs) -> Result<JobOutput, JobErro
             Some(b.initial_states(&at_initial_states(&p.data, &v))?)
         }
     };
-    output(JobResult::Am { score, uncertainty }, OutputArtifacts::new())
+    output(
+        JobResult::Am {
+            score: Some(score),
+            uncertainty,
+            undefined: None,
+        },
+        OutputArtifacts::new(),
+    )
 }
 
 /// `fqe`: tabular FQE with `horizon` iterations; Q̂ is kept for WDR.
@@ -250,9 +271,10 @@ pub(crate) fn fqe_one(spec: &FqeSpec, inputs: &JobInputs) -> Result<JobOutput, J
         artifacts.add_json(&TabularQArtifact::new(q, p.opts.n_states, p.opts.n_actions))?;
     output(
         JobResult::Fqe {
-            score,
+            score: Some(score),
             q_model,
             uncertainty,
+            undefined: None,
         },
         artifacts,
     )
@@ -307,12 +329,19 @@ pub(crate) fn wdr_fqe(spec: &WdrFqeSpec, inputs: &JobInputs) -> Result<JobOutput
     let pi_e = softened_policy(&actions, &p.opts).map_err(invalid("evaluation policy"))?;
     let v = policy_values(&q, &actions, p.opts.n_actions);
     let point = wdr(&p.data, &pi_b, &pi_e, &q, &v, &p.opts);
-    let defined = point.is_ok();
-    let score = undefined_as_lowest(point, &p.opts)?;
+    let score = match estimate(point, "WDR-FQE", &p.data)? {
+        Ok(score) => score,
+        Err(u) => {
+            let result = JobResult::WdrFqe {
+                score: None,
+                uncertainty: None,
+                undefined: Some(common::undefined(&u)),
+            };
+            return output(result, OutputArtifacts::new());
+        }
+    };
     let uncertainty = match Bootstrap::new(spec.uncertainty.as_ref(), p.data.n_episodes())? {
         None => None,
-        // An undefined estimate is scored `G_min` in every replicate too.
-        Some(b) if !defined => Some(b.constant(score)?),
         Some(b) => {
             let terms =
                 wdr_terms(&p.data, &pi_b, &pi_e, &q, &v, &p.opts).map_err(invalid("WDR"))?;
@@ -321,7 +350,11 @@ pub(crate) fn wdr_fqe(spec: &WdrFqeSpec, inputs: &JobInputs) -> Result<JobOutput
         }
     };
     output(
-        JobResult::WdrFqe { score, uncertainty },
+        JobResult::WdrFqe {
+            score: Some(score),
+            uncertainty,
+            undefined: None,
+        },
         OutputArtifacts::new(),
     )
 }

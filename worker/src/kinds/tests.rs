@@ -138,7 +138,7 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
     else {
         panic!("wrong result")
     };
-    let JobResult::Wis { scores: wis } = run(
+    let JobResult::Wis { scores: wis, .. } = run(
         &mut store,
         JobSpec::Wis(WisSpec {
             dataset: val.clone(),
@@ -154,7 +154,7 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
         panic!("wrong result")
     };
     // Paired: a job scoring one candidate resamples the same episodes as one scoring all.
-    let JobResult::Wis { scores: alone } = run(
+    let JobResult::Wis { scores: alone, .. } = run(
         &mut store,
         JobSpec::Wis(WisSpec {
             dataset: val.clone(),
@@ -231,8 +231,9 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
         );
 
         let JobResult::Am {
-            score: am,
+            score: Some(am),
             uncertainty,
+            ..
         } = run(
             &mut store,
             JobSpec::Am(AmSpec {
@@ -254,9 +255,10 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
         check_uncertainty("AM", am, uncertainty.as_ref(), initial);
 
         let JobResult::Fqe {
-            score: fqe,
+            score: Some(fqe),
             q_model,
             uncertainty,
+            ..
         } = run(
             &mut store,
             JobSpec::Fqe(FqeSpec {
@@ -280,6 +282,7 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
         let JobResult::WdrFqe {
             score: wdr,
             uncertainty,
+            undefined,
         } = run(
             &mut store,
             JobSpec::WdrFqe(WdrFqeSpec {
@@ -297,17 +300,16 @@ fn tabular_kinds_reproduce_the_in_process_experiment() {
         else {
             panic!("wrong result")
         };
-        assert_eq!(
-            wdr,
-            expected.scores.wdr_fqe.unwrap_or(opts.g_min),
-            "WDR-FQE of candidate {i}"
-        );
+        assert_eq!(wdr, expected.scores.wdr_fqe, "WDR-FQE of candidate {i}");
         let method = UncertaintyMethod::EpisodeBootstrap;
-        if expected.scores.wdr_fqe.is_some() {
-            check_uncertainty("WDR-FQE", wdr, uncertainty.as_ref(), method);
-        } else {
-            let u = uncertainty.expect("an undefined WDR still carries its replicates");
-            assert!(u.replicates.iter().all(|r| *r == opts.g_min));
+        match wdr {
+            Some(wdr) => check_uncertainty("WDR-FQE", wdr, uncertainty.as_ref(), method),
+            // Undefined where the experiment leaves it out: no score, no interval, a reason.
+            None => {
+                assert!(uncertainty.is_none());
+                let u = undefined.expect("an undefined WDR says why");
+                assert!(u.reason.contains("no support"), "{}", u.reason);
+            }
         }
     }
 }
@@ -419,7 +421,7 @@ fn neural_candidates_flow_through_behaviour_wis_and_ground_truth() {
     .unwrap() else {
         panic!("wrong result")
     };
-    let JobResult::Wis { scores } = run(
+    let JobResult::Wis { scores, .. } = run(
         &mut store,
         JobSpec::Wis(WisSpec {
             dataset: val.clone(),
@@ -563,8 +565,9 @@ fn neural_networks_take_the_sizes_the_spec_asks_for() {
     };
     let JobResult::Fqe {
         q_model,
-        score,
+        score: Some(score),
         uncertainty,
+        ..
     } = run(&mut store, fqe_spec(small.clone())).unwrap()
     else {
         panic!("wrong result")
@@ -739,7 +742,7 @@ fn logged_propensities_replace_the_fitted_behaviour_model() {
     let JobResult::FitBehavior { model } = run(&mut store, fit(&logged)).unwrap() else {
         panic!("wrong result")
     };
-    let JobResult::Wis { scores } = run(
+    let JobResult::Wis { scores, .. } = run(
         &mut store,
         JobSpec::Wis(WisSpec {
             dataset: logged.clone(),
@@ -823,7 +826,7 @@ fn an_action_table_scores_as_the_network_it_was_read_off() {
         panic!("wrong result")
     };
     // WIS with ε = 0: the network's ratios are its greedy indicator, as the table's are.
-    let JobResult::Wis { scores } = run(
+    let JobResult::Wis { scores, .. } = run(
         &mut store,
         JobSpec::Wis(WisSpec {
             dataset: val.clone(),
@@ -840,7 +843,11 @@ fn an_action_table_scores_as_the_network_it_was_read_off() {
     };
     assert_eq!(scores[0].score, scores[1].score);
     let fqe = |store: &mut JobInputs, c: &CandidatePolicy| {
-        let JobResult::Fqe { score, q_model, .. } = run(
+        let JobResult::Fqe {
+            score: Some(score),
+            q_model,
+            ..
+        } = run(
             store,
             JobSpec::Fqe(FqeSpec {
                 dataset: val.clone(),
@@ -857,7 +864,8 @@ fn an_action_table_scores_as_the_network_it_was_read_off() {
                 uncertainty: None,
             }),
         )
-        .unwrap() else {
+        .unwrap()
+        else {
             panic!("wrong result")
         };
         (score, q_model)
@@ -867,7 +875,9 @@ fn an_action_table_scores_as_the_network_it_was_read_off() {
     assert_eq!(net_fqe, table_fqe);
     assert_eq!(net_q, table_q, "the same fitted Q network, byte for byte");
     let wdr = |store: &mut JobInputs, c: &CandidatePolicy, q: &ArtifactHash| {
-        let JobResult::WdrFqe { score, .. } = run(
+        let JobResult::WdrFqe {
+            score: Some(score), ..
+        } = run(
             store,
             JobSpec::WdrFqe(WdrFqeSpec {
                 dataset: val.clone(),
@@ -880,7 +890,8 @@ fn an_action_table_scores_as_the_network_it_was_read_off() {
                 uncertainty: None,
             }),
         )
-        .unwrap() else {
+        .unwrap()
+        else {
             panic!("wrong result")
         };
         score
@@ -992,7 +1003,7 @@ fn a_behaviour_table_gives_the_ratios_its_logged_probabilities_give() {
         .unwrap() else {
             panic!("wrong result")
         };
-        let JobResult::Wis { scores } = run(
+        let JobResult::Wis { scores, .. } = run(
             store,
             JobSpec::Wis(WisSpec {
                 dataset: dataset.clone(),
@@ -1059,7 +1070,7 @@ fn neural_scores(store: &mut JobInputs, val: &ArtifactHash, cands: &[CandidatePo
     else {
         panic!("wrong result")
     };
-    let JobResult::Wis { scores } = run(
+    let JobResult::Wis { scores, .. } = run(
         store,
         JobSpec::Wis(WisSpec {
             dataset: val.clone(),
@@ -1086,7 +1097,11 @@ fn neural_scores(store: &mut JobInputs, val: &ArtifactHash, cands: &[CandidatePo
         truth: Vec::new(),
     };
     for c in cands {
-        let JobResult::Fqe { score, q_model, .. } = run(
+        let JobResult::Fqe {
+            score: Some(score),
+            q_model,
+            ..
+        } = run(
             store,
             JobSpec::Fqe(FqeSpec {
                 dataset: val.clone(),
@@ -1099,11 +1114,14 @@ fn neural_scores(store: &mut JobInputs, val: &ArtifactHash, cands: &[CandidatePo
                 uncertainty: None,
             }),
         )
-        .unwrap() else {
+        .unwrap()
+        else {
             panic!("wrong result")
         };
         out.fqe.push(score);
-        let JobResult::WdrFqe { score, .. } = run(
+        let JobResult::WdrFqe {
+            score: Some(score), ..
+        } = run(
             store,
             JobSpec::WdrFqe(WdrFqeSpec {
                 dataset: val.clone(),
@@ -1116,11 +1134,14 @@ fn neural_scores(store: &mut JobInputs, val: &ArtifactHash, cands: &[CandidatePo
                 uncertainty: None,
             }),
         )
-        .unwrap() else {
+        .unwrap()
+        else {
             panic!("wrong result")
         };
         out.wdr.push(score);
-        let JobResult::Am { score, .. } = run(
+        let JobResult::Am {
+            score: Some(score), ..
+        } = run(
             store,
             JobSpec::Am(AmSpec {
                 dataset: val.clone(),
@@ -1132,7 +1153,8 @@ fn neural_scores(store: &mut JobInputs, val: &ArtifactHash, cands: &[CandidatePo
                 uncertainty: None,
             }),
         )
-        .unwrap() else {
+        .unwrap()
+        else {
             panic!("wrong result")
         };
         out.am.push(score);
@@ -1284,7 +1306,7 @@ fn wis_fqe_of(store: &mut JobInputs, val: &ArtifactHash, c: &CandidatePolicy) ->
     .unwrap() else {
         panic!("wrong result")
     };
-    let JobResult::Wis { scores } = run(
+    let JobResult::Wis { scores, .. } = run(
         store,
         JobSpec::Wis(WisSpec {
             dataset: val.clone(),
@@ -1299,7 +1321,9 @@ fn wis_fqe_of(store: &mut JobInputs, val: &ArtifactHash, c: &CandidatePolicy) ->
     .unwrap() else {
         panic!("wrong result")
     };
-    let JobResult::Fqe { score, .. } = run(
+    let JobResult::Fqe {
+        score: Some(score), ..
+    } = run(
         store,
         JobSpec::Fqe(FqeSpec {
             dataset: val.clone(),
@@ -1312,7 +1336,8 @@ fn wis_fqe_of(store: &mut JobInputs, val: &ArtifactHash, c: &CandidatePolicy) ->
             uncertainty: None,
         }),
     )
-    .unwrap() else {
+    .unwrap()
+    else {
         panic!("wrong result")
     };
     (scores[0].score, score)
@@ -1390,7 +1415,9 @@ fn a_refit_is_fqe_on_the_resample_of_its_replicate() {
         let ds = ope::dataset::Dataset::from_json_slice(store.bytes(&val).unwrap()).unwrap();
         let counts = Resamples::replicate(ds.episodes.len(), 7, 3);
         let resampled = put(&mut store, resample_dataset(&ds, &counts).to_json_vec());
-        let JobResult::Fqe { score, .. } = run(
+        let JobResult::Fqe {
+            score: Some(score), ..
+        } = run(
             &mut store,
             JobSpec::Fqe(FqeSpec {
                 dataset: resampled,
@@ -1403,7 +1430,8 @@ fn a_refit_is_fqe_on_the_resample_of_its_replicate() {
                 uncertainty: None,
             }),
         )
-        .unwrap() else {
+        .unwrap()
+        else {
             panic!("wrong result")
         };
         assert_eq!(r3, score, "{approximator:?}");

@@ -82,13 +82,6 @@ impl Bootstrap {
         }
     }
 
-    /// The uncertainty of an estimate that is the same on every replicate (an undefined
-    /// estimate scored by a fixed value).
-    pub(crate) fn constant(&self, value: f64) -> Result<ScoreUncertainty, JobError> {
-        let reps = vec![value; self.resamples.replicates()];
-        self.summarize(UncertaintyMethod::EpisodeBootstrap, reps, None)
-    }
-
     /// The initial-state bootstrap of a mean over per-episode initial-state values (FQE, AM).
     pub(crate) fn initial_states(&self, values: &[f64]) -> Result<ScoreUncertainty, JobError> {
         if values.len() != self.resamples.n() {

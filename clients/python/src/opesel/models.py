@@ -261,13 +261,16 @@ class GateDecision:
     alpha: int
     kept: List[int]
     pruned: List[int]
-    scores: List[float]
+    #: Stage-1 score of every candidate, in candidate order (``None`` where undefined).
+    scores: List[Optional[float]]
     decided_at: int
     rule: GateRule = "top_alpha"
     lower: List[float] = field(default_factory=list)
     upper: List[float] = field(default_factory=list)
     threshold: Optional[float] = None
     reason: Optional[str] = None
+    #: Candidates whose stage-1 estimate is undefined: neither kept nor ranked.
+    undefined: List[int] = field(default_factory=list)
     SCHEMA: ClassVar[str] = "GateDecision"
 
 
@@ -448,6 +451,17 @@ class ComputeReport:
 
 
 @dataclass
+class UndefinedCandidate:
+    """A candidate whose estimate by one estimator could not be computed, and why."""
+
+    candidate: int
+    name: str
+    estimator: Estimator
+    reason: str
+    SCHEMA: ClassVar[str] = "UndefinedCandidate"
+
+
+@dataclass
 class StudyReport:
     """``GET /v1/studies/{id}/report``: fills in as jobs complete."""
 
@@ -463,6 +477,8 @@ class StudyReport:
     behavior: BehaviorSource = "fitted"
     warnings: List[str] = field(default_factory=list)
     behavior_value: Optional[float] = None
+    #: Estimates that could not be computed (left out of selection), with their reason.
+    undefined: List[UndefinedCandidate] = field(default_factory=list)
     SCHEMA: ClassVar[str] = "StudyReport"
 
 
@@ -515,6 +531,7 @@ WIRE_CLASSES = (
     Softening,
     EstimatorMetrics,
     ComputeReport,
+    UndefinedCandidate,
     StudyReport,
     ErrorDetail,
     ErrorBody,

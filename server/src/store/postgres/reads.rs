@@ -114,9 +114,11 @@ pub(super) async fn report_inputs(
         });
     }
     let mut scores = Vec::new();
+    let mut undefined = Vec::new();
     let mut uncertainty = Vec::new();
     for r in sqlx::query(
-        "SELECT candidate, estimator, score, uncertainty FROM scores WHERE study_id = $1",
+        "SELECT candidate, estimator, score, uncertainty, undefined_reason FROM scores
+         WHERE study_id = $1",
     )
     .bind(&sid)
     .fetch_all(&mut *tx)
@@ -124,7 +126,13 @@ pub(super) async fn report_inputs(
     {
         let c = r.try_get::<i64, _>("candidate")? as u32;
         let e = parse_estimator(&r.try_get::<String, _>("estimator")?)?;
-        scores.push((c, e, r.try_get::<f64, _>("score")?));
+        match r.try_get::<Option<f64>, _>("score")? {
+            Some(score) => scores.push((c, e, score)),
+            None => {
+                let reason: Option<String> = r.try_get("undefined_reason")?;
+                undefined.push((c, e, reason.unwrap_or_default()));
+            }
+        }
         if let Some(u) = r.try_get::<Option<String>, _>("uncertainty")? {
             uncertainty.push((
                 c,
@@ -183,6 +191,7 @@ pub(super) async fn report_inputs(
         spec: from_json("study spec", &s.try_get::<String, _>("spec")?)?,
         candidates,
         scores,
+        undefined,
         uncertainty,
         gate: gate.as_deref().map(|g| from_json("gate", g)).transpose()?,
         chosen: chosen

@@ -341,7 +341,7 @@ impl Tx for PgTx<'_> {
                  SELECT study_id, candidate, $14, $15, $16, id FROM done
                  ON CONFLICT (study_id, candidate, estimator) DO UPDATE
                      SET score = excluded.score, uncertainty = excluded.uncertainty,
-                         job_id = excluded.job_id)
+                         job_id = excluded.job_id, undefined_reason = NULL)
              SELECT stage, study_id FROM done"
         ))
         .bind(now)
@@ -852,7 +852,8 @@ impl Tx for PgTx<'_> {
             "INSERT INTO scores (study_id, candidate, estimator, score, uncertainty, job_id)
              VALUES ($1, $2, $3, $4, $5, $6)
              ON CONFLICT (study_id, candidate, estimator) DO UPDATE SET score = excluded.score,
-                 uncertainty = excluded.uncertainty, job_id = excluded.job_id",
+                 uncertainty = excluded.uncertainty, job_id = excluded.job_id,
+                 undefined_reason = NULL",
         )
         .bind(study)
         .bind(candidate as i64)
@@ -865,6 +866,56 @@ impl Tx for PgTx<'_> {
         Ok(())
     }
 
+    async fn upsert_undefined(
+        &mut self,
+        study: &str,
+        candidate: u32,
+        estimator: Estimator,
+        reason: &str,
+        job: i64,
+    ) -> StoreResult<()> {
+        sqlx::query(
+            "INSERT INTO scores (study_id, candidate, estimator, score, uncertainty, job_id,
+                                 undefined_reason)
+             VALUES ($1, $2, $3, NULL, NULL, $4, $5)
+             ON CONFLICT (study_id, candidate, estimator) DO UPDATE SET score = NULL,
+                 uncertainty = NULL, job_id = excluded.job_id,
+                 undefined_reason = excluded.undefined_reason",
+        )
+        .bind(study)
+        .bind(candidate as i64)
+        .bind(estimator.as_str())
+        .bind(job)
+        .bind(reason)
+        .execute(&mut *self.0)
+        .await?;
+        Ok(())
+    }
+
+    async fn undefined_scores(
+        &mut self,
+        study: &str,
+        estimator: Estimator,
+    ) -> StoreResult<Vec<(u32, String)>> {
+        let rows = sqlx::query(
+            "SELECT candidate, undefined_reason FROM scores
+             WHERE study_id = $1 AND estimator = $2 AND undefined_reason IS NOT NULL
+             ORDER BY candidate",
+        )
+        .bind(study)
+        .bind(estimator.as_str())
+        .fetch_all(&mut *self.0)
+        .await?;
+        let mut out = Vec::with_capacity(rows.len());
+        for r in rows {
+            out.push((
+                r.try_get::<i64, _>("candidate")? as u32,
+                r.try_get("undefined_reason")?,
+            ));
+        }
+        Ok(out)
+    }
+
     async fn scores(
         &mut self,
         study: &str,
@@ -872,7 +923,8 @@ impl Tx for PgTx<'_> {
     ) -> StoreResult<Vec<(u32, f64, Option<String>)>> {
         let rows = sqlx::query(
             "SELECT candidate, score, uncertainty FROM scores
-             WHERE study_id = $1 AND estimator = $2 ORDER BY candidate",
+             WHERE study_id = $1 AND estimator = $2 AND score IS NOT NULL
+             ORDER BY candidate",
         )
         .bind(study)
         .bind(estimator.as_str())

@@ -273,13 +273,15 @@ mod tests {
             },
             // Distinct scores, so the gate's ranking is fixed: candidate 2, then 1.
             JobSpec::Am(a) => JobResult::Am {
-                score: a.candidate.candidate as f64 * 0.25,
+                score: Some(a.candidate.candidate as f64 * 0.25),
                 uncertainty: None,
+                undefined: None,
             },
             JobSpec::Fqe(f) => JobResult::Fqe {
-                score: f.candidate.candidate as f64 * 0.5,
+                score: Some(f.candidate.candidate as f64 * 0.5),
                 q_model: sha256_hex(b"q"),
                 uncertainty: None,
+                undefined: None,
             },
             other => panic!("unexpected job {:?}", other.kind()),
         }
