@@ -1,5 +1,6 @@
-//! The estimators on the drift environment: ranking, WIS's unbiasedness with logged
-//! propensities, and one policy in two forms scored alike.
+//! The estimators on the drift environment: ranking (near and far candidates), WIS's
+//! unbiasedness with logged propensities, and one policy in two forms scored alike (the ONNX
+//! and opesel-format forms are scored beside the table in the worker's tests).
 
 use super::*;
 use crate::dataset::Convention;
@@ -98,15 +99,75 @@ fn candidates(env: &DriftEnv) -> Vec<DriftPolicy> {
     out
 }
 
-/// At 10,000 validation episodes of a softmax behaviour (about 40,000 transitions), neural FQE
-/// ranks eight candidates (six stochastic softmax policies, two deterministic Q-network
-/// policies, all as action tables) with Spearman > 0.8 against Monte Carlo values of 20,000
-/// rollouts each (measured: 1.000). WIS with the logged propensities does not reach 0.8 here
-/// (0.548 at 2,000 episodes, 0.714 at 10,000): the candidates far from the behaviour get
-/// weights that explode over episodes of up to 20 steps. Its floor of 0.5 is asserted, not
-/// the goal; shorter episodes or candidates nearer the behaviour are the next step.
+/// Nine stochastic softmax candidates near the behaviour: they share its state-dependent logits
+/// (seed 100) and differ from it only in how strongly they lean along the merit direction
+/// (β from −1.5 to 2.5 in steps of 0.5; the behaviour's is 0.5), so their true values are
+/// apart (by more than 4 Monte Carlo standard errors, 100,000 rollouts each) while the
+/// importance ratios stay bounded. Given as action tables of the data.
+fn near_candidates(env: &DriftEnv) -> Vec<DriftPolicy> {
+    (0..9)
+        .map(|k| DriftPolicy::softmax_along_merit(env, -1.5 + 0.5 * k as f64, 100))
+        .collect()
+}
+
+/// WIS with the logged propensities ranks the nine [`near_candidates`] with Spearman > 0.8 at
+/// 10,000 episodes (about 40,000 transitions) on each of five seeded datasets; neural FQE does
+/// at 2,000 episodes. Measured over 20 datasets of 10,000 episodes: WIS Spearman min 0.883,
+/// median 0.983 (0.717 min at 5,000 episodes, 19 of 20 above 0.8); FQE 0.983–1.000 at 2,000.
 #[test]
-fn estimates_rank_the_candidates() {
+fn wis_ranks_softmax_candidates_at_10k_episodes_and_fqe_at_2k() {
+    let env = env();
+    let b = behaviour(&env);
+    let candidates = near_candidates(&env);
+    let truth: Vec<MonteCarlo> = candidates
+        .iter()
+        .enumerate()
+        .map(|(k, p)| env.value(p, 100_000, 1_000 + k as u64))
+        .collect();
+    // The ranking tested is a real one: every pair of neighbours in true value is apart by
+    // more than 4 of their combined Monte Carlo standard errors.
+    let mut sorted = truth.clone();
+    sorted.sort_by(|a, b| a.mean.total_cmp(&b.mean));
+    for w in sorted.windows(2) {
+        let se = (w[0].standard_error.powi(2) + w[1].standard_error.powi(2)).sqrt();
+        assert!(w[1].mean - w[0].mean > 4.0 * se, "too close: {w:?}");
+    }
+    let truth: Vec<f64> = truth.iter().map(|m| m.mean).collect();
+    for seed in 7..12 {
+        let data = env.sample(&b, 10_000, seed);
+        let scores: Vec<f64> = candidates
+            .iter()
+            .map(|p| wis_of(&data, &p.action_table(&data).unwrap()))
+            .collect();
+        let rho = spearman(&truth, &scores).unwrap();
+        eprintln!("dataset {seed}: WIS Spearman {rho:.3}");
+        assert!(
+            rho > 0.8,
+            "dataset {seed}: WIS Spearman {rho}, scores {scores:?}"
+        );
+    }
+    let data = env.sample(&b, 2_000, 7);
+    let shared = FqeShared::new(&data.transitions(), &fqe_config(&data)).unwrap();
+    let scores: Vec<f64> = candidates
+        .iter()
+        .map(|p| fqe_of_table(&data, &shared, &p.action_table(&data).unwrap()))
+        .collect();
+    let rho = spearman(&truth, &scores).unwrap();
+    eprintln!("FQE Spearman {rho:.3} at 2,000 episodes");
+    assert!(rho > 0.8, "FQE Spearman {rho}, scores {scores:?}");
+}
+
+/// Candidates far from the behaviour: at 10,000 validation episodes of a softmax behaviour
+/// (about 40,000 transitions), neural FQE ranks eight candidates (six stochastic softmax
+/// policies with logits of their own, two deterministic Q-network policies, all as action
+/// tables) with Spearman > 0.8 against Monte Carlo values of 20,000 rollouts each (measured:
+/// 1.000). WIS with the logged propensities does not reach 0.8 on these (0.548 at 2,000
+/// episodes, 0.714 at 10,000): the candidates far from the behaviour get weights that explode
+/// over episodes of up to 20 steps. Its floor of 0.5 is asserted here; WIS's ranking at 0.8 is
+/// [`wis_ranks_softmax_candidates_at_10k_episodes_and_fqe_at_2k`], on candidates nearer the
+/// behaviour.
+#[test]
+fn fqe_ranks_far_and_greedy_candidates_at_10k_episodes() {
     let env = env();
     let data = env.sample(&behaviour(&env), 10_000, 7);
     data.validate().unwrap();
