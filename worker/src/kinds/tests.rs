@@ -1409,3 +1409,5 @@ fn a_refit_is_fqe_on_the_resample_of_its_replicate() {
         assert_eq!(r3, score, "{approximator:?}");
     }
 }
+
+mod drift;
