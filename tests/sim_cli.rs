@@ -183,3 +183,107 @@ fn generate_writes_a_valid_dataset_and_skip_is_the_tail_of_the_stream() {
     let rows = ope::sepsis::tabular_rows(&tail, ope::dataset::Convention::TangWiens2021);
     assert_eq!(rows.len() as u64, t["tabular_rows"].as_u64().unwrap());
 }
+
+/// `opesel sim drift` writes the library's drift sample (logged propensities on every acted
+/// step) and, with `--candidates`, the nine softmax candidates as action-table CSVs (rows in
+/// `opesel dataset states` order, probabilities that round-trip exactly) and their Monte
+/// Carlo true values.
+#[test]
+fn drift_writes_data_with_propensities_candidate_tables_and_their_truth() {
+    use ope::drift::{DriftEnv, DriftPolicy};
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("drift.json");
+    let cands = dir.path().join("cands");
+    std::fs::create_dir(&cands).unwrap();
+    let args = [
+        "sim",
+        "drift",
+        "--episodes",
+        "40",
+        "--seed",
+        "3",
+        "--out",
+        out.to_str().unwrap(),
+        "--candidates",
+        cands.to_str().unwrap(),
+        "--rollouts",
+        "500",
+        "--json",
+    ];
+    let s = json(&args);
+    let env = DriftEnv::new(21, 8, 1);
+    let want = env.sample(&DriftPolicy::behaviour(&env), 40, 3);
+    let got = ope::dataset::Dataset::from_json_slice(&std::fs::read(&out).unwrap()).unwrap();
+    assert_eq!(got, want);
+    assert!(got
+        .episodes
+        .iter()
+        .flat_map(|e| &e.steps)
+        .all(|st| st.action.is_some() == st.propensity.is_some_and(|p| p > 0.0 && p <= 1.0)));
+    assert_eq!(s["steps"], got.n_steps() as u64);
+    assert_eq!(
+        (s["features"].clone(), s["actions"].clone()),
+        (21.into(), 8.into())
+    );
+    let behaviour = env.value(&DriftPolicy::behaviour(&env), 500, 0);
+    assert_eq!(s["behavior_value"], behaviour.mean);
+
+    let truth: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(cands.join("truth.json")).unwrap()).unwrap();
+    assert_eq!(truth["candidates"], s["candidates"]);
+    let near = DriftPolicy::near_candidates(&env);
+    assert_eq!(near.len(), 9);
+    for (k, (beta, policy)) in near.iter().enumerate() {
+        let c = &truth["candidates"][k];
+        assert_eq!(c["file"], format!("softmax-{k}.csv"));
+        assert_eq!(c["beta"], *beta);
+        assert_eq!(c["value"], env.value(policy, 500, 1 + k as u64).mean);
+        let csv = std::fs::read_to_string(cands.join(format!("softmax-{k}.csv"))).unwrap();
+        let mut lines = csv.lines();
+        assert_eq!(lines.next(), Some("episode,step,p0,p1,p2,p3,p4,p5,p6,p7"));
+        let rows: Vec<Vec<f64>> = lines
+            .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+            .collect();
+        let order = got
+            .episodes
+            .iter()
+            .flat_map(|e| e.steps.iter().enumerate().map(move |(t, st)| (e.id, t, st)));
+        assert_eq!(rows.len(), got.n_steps());
+        for (row, (id, t, st)) in rows.iter().zip(order) {
+            assert_eq!((row[0], row[1]), (id as f64, t as f64));
+            assert_eq!(row[2..], policy.probs(&st.features)[..]);
+        }
+    }
+    // The same arguments write the same bytes.
+    let first = std::fs::read(&out).unwrap();
+    json(&args);
+    assert_eq!(std::fs::read(&out).unwrap(), first);
+
+    for (bad, want) in [
+        (["--episodes", "0"], "--episodes must be in 1..=1000000"),
+        (["--actions", "1"], "--actions must be in 2..=256"),
+        (
+            ["--features", "x"],
+            "--features must be a non-negative integer",
+        ),
+        (
+            ["--candidates", "/nonexistent/dir"],
+            "--candidates: directory",
+        ),
+    ] {
+        let mut a = vec![
+            "sim",
+            "drift",
+            "--seed",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        if bad[0] != "--episodes" {
+            a.extend(["--episodes", "5"]);
+        }
+        a.extend(bad);
+        let err = usage_error(&a);
+        assert!(err.contains(want), "{bad:?}: {err}");
+    }
+}

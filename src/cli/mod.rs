@@ -19,7 +19,8 @@ pub enum Command {
     Dataset(dataset::DatasetArgs),
     /// Run a worker: claim jobs from a coordinator and run them until SIGTERM/SIGINT.
     Worker(worker::WorkerArgs),
-    /// The sepsis simulator: exact MDP, ground-truth values, reference-exact data generation.
+    /// The simulators: the sepsis MDP (exact values, reference-exact data generation) and the
+    /// drift environment (continuous features, logged propensities).
     Sim(sim::SimArgs),
     /// Reproduce the reference study's experiments.
     Experiment(experiment::ExperimentArgs),
@@ -45,6 +46,7 @@ mod experiment_summary;
 mod policy;
 mod server;
 mod sim;
+mod sim_drift;
 mod study;
 mod worker;
 

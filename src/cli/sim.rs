@@ -1,5 +1,5 @@
 //! `opesel sim ...`: the sepsis simulator from the command line: its exact MDP, ground-truth
-//! policy values and reference-exact data generation.
+//! policy values and reference-exact data generation (and `opesel sim drift`, in `sim_drift`).
 //!
 //! Argument values are taken as text and checked here so that every bad value (unknown
 //! policy, state or action out of range, ε outside [0, 1], missing output directory) is
@@ -92,17 +92,32 @@ pub enum SimCommand {
         #[arg(long)]
         json: bool,
     },
+    /// A second simulated environment with continuous features and logged propensities
+    /// (`ope::drift`): a dataset to try the bring-your-own path on, and optionally nine
+    /// softmax candidates as action tables with their true values.
+    Drift(super::sim_drift::DriftArgs),
 }
 
 /// A bad argument value: reported on one line, exit code 2.
-struct Usage(String);
+pub(super) struct Usage(pub(super) String);
 
-fn parse_u64(name: &str, text: &str) -> Result<u64, Usage> {
+pub(super) fn parse_u64(name: &str, text: &str) -> Result<u64, Usage> {
     text.parse().map_err(|_| {
         Usage(format!(
             "--{name} must be a non-negative integer, got {text:?}"
         ))
     })
+}
+
+/// The directory `out` is to be written in exists.
+pub(super) fn check_out_dir(name: &str, out: &std::path::Path) -> Result<(), Usage> {
+    match out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        Some(dir) if !dir.is_dir() => Err(Usage(format!(
+            "--{name}: directory {} does not exist",
+            dir.display()
+        ))),
+        _ => Ok(()),
+    }
 }
 
 fn parse_gamma(text: &str) -> Result<f64, Usage> {
@@ -140,7 +155,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<ExitCode> {
     }
 }
 
-enum Outcome {
+pub(super) enum Outcome {
     Usage(Usage),
     Failed(anyhow::Error),
 }
@@ -286,16 +301,7 @@ fn execute(command: SimCommand) -> Result<(), Outcome> {
                 .map_err(|_| Usage(format!("--seed must be below 2^32, got {seed}")))?;
             let skip = parse_u64("skip", &skip)?;
             let convention = parse_convention(&convention)?;
-            let parent = out.parent().filter(|p| !p.as_os_str().is_empty());
-            if let Some(dir) = parent {
-                if !dir.is_dir() {
-                    return Err(Usage(format!(
-                        "--out: directory {} does not exist",
-                        dir.display()
-                    ))
-                    .into());
-                }
-            }
+            check_out_dir("out", &out)?;
             let mdp = SepsisMdp::new();
             let raw = sepsis::simulate(&mdp, &behavior, seed, skip, episodes)?;
             let summary = sepsis::summarize(&raw);
@@ -327,6 +333,7 @@ fn execute(command: SimCommand) -> Result<(), Outcome> {
                 let _ = writeln!(o, "truncated     {}", summary.truncated);
             }
         }
+        SimCommand::Drift(args) => o = super::sim_drift::execute(args)?,
     }
     emit(&o)?;
     Ok(())

@@ -257,6 +257,25 @@ impl DriftPolicy {
         DriftPolicy::Softmax { weights, bias }
     }
 
+    /// The behaviour the tests and `opesel sim drift` log data with:
+    /// [`DriftPolicy::softmax_along_merit`] with β = 0.5 and seed 100.
+    pub fn behaviour(env: &DriftEnv) -> Self {
+        Self::softmax_along_merit(env, 0.5, 100)
+    }
+
+    /// Nine stochastic softmax candidates near [`DriftPolicy::behaviour`], with their β: they
+    /// share its state-dependent logits (seed 100) and differ from it only in how strongly
+    /// they lean along the merit direction (β from −1.5 to 2.5 in steps of 0.5), so their true
+    /// values are apart while the importance ratios stay bounded.
+    pub fn near_candidates(env: &DriftEnv) -> Vec<(f64, Self)> {
+        (0..9)
+            .map(|k| {
+                let beta = -1.5 + 0.5 * k as f64;
+                (beta, Self::softmax_along_merit(env, beta, 100))
+            })
+            .collect()
+    }
+
     /// `π(·|x)`.
     pub fn probs(&self, x: &[f32]) -> Vec<f64> {
         match self {

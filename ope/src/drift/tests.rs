@@ -16,7 +16,7 @@ fn env() -> DriftEnv {
 }
 
 fn behaviour(env: &DriftEnv) -> DriftPolicy {
-    DriftPolicy::softmax_along_merit(env, 0.5, 100)
+    DriftPolicy::behaviour(env)
 }
 
 /// Logged behaviour probabilities of every transition row.
@@ -99,26 +99,20 @@ fn candidates(env: &DriftEnv) -> Vec<DriftPolicy> {
     out
 }
 
-/// Nine stochastic softmax candidates near the behaviour: they share its state-dependent logits
-/// (seed 100) and differ from it only in how strongly they lean along the merit direction
-/// (β from −1.5 to 2.5 in steps of 0.5; the behaviour's is 0.5), so their true values are
-/// apart (by more than 4 Monte Carlo standard errors, 100,000 rollouts each) while the
-/// importance ratios stay bounded. Given as action tables of the data.
-fn near_candidates(env: &DriftEnv) -> Vec<DriftPolicy> {
-    (0..9)
-        .map(|k| DriftPolicy::softmax_along_merit(env, -1.5 + 0.5 * k as f64, 100))
-        .collect()
-}
-
-/// WIS with the logged propensities ranks the nine [`near_candidates`] with Spearman > 0.8 at
-/// 10,000 episodes (about 40,000 transitions) on each of five seeded datasets; neural FQE does
-/// at 2,000 episodes. Measured over 20 datasets of 10,000 episodes: WIS Spearman min 0.883,
-/// median 0.983 (0.717 min at 5,000 episodes, 19 of 20 above 0.8); FQE 0.983–1.000 at 2,000.
+/// WIS with the logged propensities ranks the nine [`DriftPolicy::near_candidates`] (action
+/// tables of the data; true values apart by more than 4 Monte Carlo standard errors, 100,000
+/// rollouts each) with Spearman > 0.8 at 10,000 episodes (about 40,000 transitions) on each
+/// of five seeded datasets; neural FQE does at 2,000 episodes. Measured over 20 datasets of
+/// 10,000 episodes: WIS Spearman min 0.883, median 0.983 (0.717 min at 5,000 episodes, 19 of
+/// 20 above 0.8); FQE 0.983–1.000 at 2,000.
 #[test]
 fn wis_ranks_softmax_candidates_at_10k_episodes_and_fqe_at_2k() {
     let env = env();
     let b = behaviour(&env);
-    let candidates = near_candidates(&env);
+    let candidates: Vec<DriftPolicy> = DriftPolicy::near_candidates(&env)
+        .into_iter()
+        .map(|(_, p)| p)
+        .collect();
     let truth: Vec<MonteCarlo> = candidates
         .iter()
         .enumerate()
