@@ -1437,3 +1437,5 @@ fn a_refit_is_fqe_on_the_resample_of_its_replicate() {
         assert_eq!(r3, score, "{approximator:?}");
     }
 }
+
+mod drift;
