@@ -826,7 +826,7 @@ fn an_action_table_scores_as_the_network_it_was_read_off() {
         panic!("wrong result")
     };
     // WIS with ε = 0: the network's ratios are its greedy indicator, as the table's are.
-    let JobResult::Wis { scores, .. } = run(
+    let JobResult::Wis { scores, undefined } = run(
         &mut store,
         JobSpec::Wis(WisSpec {
             dataset: val.clone(),
@@ -841,7 +841,13 @@ fn an_action_table_scores_as_the_network_it_was_read_off() {
     .unwrap() else {
         panic!("wrong result")
     };
-    assert_eq!(scores[0].score, scores[1].score);
+    // Alike: the same score, or (no episode follows the greedy policy on this small dataset)
+    // undefined for the same reason.
+    match (scores.as_slice(), undefined.as_slice()) {
+        ([a, b], []) => assert_eq!(a.score, b.score),
+        ([], [a, b]) => assert_eq!(a.undefined, b.undefined),
+        other => panic!("the two forms disagree: {other:?}"),
+    }
     let fqe = |store: &mut JobInputs, c: &CandidatePolicy| {
         let JobResult::Fqe {
             score: Some(score),
