@@ -12,6 +12,8 @@
 //!   durable as SQLite's `synchronous = FULL`), claims and completions group-committed;
 //! - `pg_http_unbatched`: `pg_http` with `max_write_batch = 1`, every request its own
 //!   transaction and flushed commit;
+//! - `pg_http_flush_claims`: `pg_http` with `flush_claims`, every claim's commit flushed too
+//!   (by default only the completions' are: the PostgreSQL store's doc says why that is safe);
 //! - `pg_http_two_replicas`: two coordinators on that database, each with its own HTTP
 //!   listener and half of the clients;
 //! - `pg_http_commit_delay`: `pg_http` with PostgreSQL's own group commit turned up
@@ -22,8 +24,10 @@
 //! Without PostgreSQL installed the `pg_*` runs are left out (the output says why).
 //!
 //! Prints one JSON object: jobs/s, claim latency percentiles, the writer's figures (mean
-//! batch, busy fraction, commit share, queue wait) and CPU per job of each run, and the
-//! ratios between runs.
+//! batch, busy fraction, commit share, queue wait) and CPU per job of each run (this process,
+//! and on PostgreSQL the server's processes, from /proc), and the ratios between runs. With
+//! `STATEMENTS=1` the cluster loads `pg_stat_statements` and each `pg_*` run lists the
+//! statements that took the server the most time.
 //!
 //! `cargo bench -p opesel-server --bench claim_throughput` (JOBS=n to change the job count,
 //! RUNS=http,direct to run only some of them).
@@ -55,10 +59,11 @@ enum Db<'a> {
 }
 
 /// A coordinator on `db` (more than one may share a PostgreSQL database).
-async fn open(db: &Db<'_>, max_write_batch: usize) -> Arc<Coordinator> {
+async fn open(db: &Db<'_>, max_write_batch: usize, flush_claims: bool) -> Arc<Coordinator> {
     let config = Config {
         tokens: vec![TOKEN.into()],
         max_write_batch,
+        flush_claims,
         ..Config::default()
     };
     match db {
@@ -72,8 +77,13 @@ async fn open(db: &Db<'_>, max_write_batch: usize) -> Arc<Coordinator> {
 }
 
 /// A coordinator with `jobs` AM jobs available (uploaded policies, AM models fitted).
-async fn setup(db: &Db<'_>, jobs: usize, max_write_batch: usize) -> Arc<Coordinator> {
-    let c = open(db, max_write_batch).await;
+async fn setup(
+    db: &Db<'_>,
+    jobs: usize,
+    max_write_batch: usize,
+    flush_claims: bool,
+) -> Arc<Coordinator> {
+    let c = open(db, max_write_batch, flush_claims).await;
     let ds = ope::sepsis::convert::generate(
         &ope::sepsis::SepsisMdp::new(),
         &ope::sepsis::convert::GenerateOptions {
@@ -205,19 +215,49 @@ struct Run {
     writer: serde_json::Value,
     /// CPU seconds the whole process (server, clients, SQLite) used during the run.
     cpu_seconds: f64,
+    /// CPU seconds the PostgreSQL server's processes used during the run.
+    postgres_cpu_seconds: Option<f64>,
 }
 
 /// CPU time (user + system) of this process so far, from /proc (Linux; 0 elsewhere).
 fn process_cpu_seconds() -> f64 {
-    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
-        return 0.0;
-    };
-    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
-    let rest = stat.rsplit(')').next().unwrap_or("");
+    stat_fields("self").map_or(0.0, |(cpu, _)| cpu)
+}
+
+/// CPU seconds (user + system) and parent pid of process `pid`, from /proc/PID/stat.
+fn stat_fields(pid: &str) -> Option<(f64, u32)> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // Fields after the parenthesised command name: ppid is field 4, utime and stime 14 and 15.
+    let rest = stat.rsplit(')').next()?;
     let f: Vec<&str> = rest.split_whitespace().collect();
     let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    let ppid = f.get(1)?.parse().ok()?;
     // Clock ticks are 100 per second on every Linux configuration that matters here.
-    (ticks(11) + ticks(12)) / 100.0
+    Some(((ticks(11) + ticks(12)) / 100.0, ppid))
+}
+
+/// CPU seconds used so far by a PostgreSQL server: its postmaster and every process it
+/// started (backends, WAL writer, checkpointer); a backend that exited is no longer counted,
+/// so the runs keep their connections open while measured.
+fn postgres_cpu_seconds(cluster: &opesel_testkit::postgres::Cluster) -> Option<f64> {
+    let pid_file = std::fs::read_to_string(cluster.dir().join("data/postmaster.pid")).ok()?;
+    let postmaster: u32 = pid_file.lines().next()?.trim().parse().ok()?;
+    let mut total = stat_fields(&postmaster.to_string())?.0;
+    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
+        let name = entry.file_name();
+        let Some(pid) = name
+            .to_str()
+            .filter(|n| n.bytes().all(|b| b.is_ascii_digit()))
+        else {
+            continue;
+        };
+        if let Some((cpu, ppid)) = stat_fields(pid) {
+            if ppid == postmaster {
+                total += cpu;
+            }
+        }
+    }
+    Some(total)
 }
 
 /// The writer's counters at one moment; two of them give a run's figures.
@@ -338,6 +378,7 @@ async fn run_http(replicas: Vec<Arc<Coordinator>>) -> Run {
         claim_latencies,
         writer: WriterCounters::since(before, &c, seconds),
         cpu_seconds: process_cpu_seconds() - cpu,
+        postgres_cpu_seconds: None,
     }
 }
 
@@ -386,6 +427,7 @@ async fn run_direct(c: Arc<Coordinator>) -> Run {
         claim_latencies,
         writer: WriterCounters::since(before, &c, seconds),
         cpu_seconds: process_cpu_seconds() - cpu,
+        postgres_cpu_seconds: None,
     }
 }
 
@@ -403,30 +445,84 @@ fn summary(mut r: Run) -> serde_json::Value {
         "writer": r.writer,
         "cpu_ms_per_job": r.cpu_seconds * 1e3 / r.jobs.max(1) as f64,
         "cpu_utilisation": r.cpu_seconds / r.seconds,
+        "postgres_cpu_ms_per_job": r.postgres_cpu_seconds.map(|s| s * 1e3 / r.jobs.max(1) as f64),
+        "postgres_cpu_utilisation": r.postgres_cpu_seconds.map(|s| s / r.seconds),
     })
 }
 
-/// A PostgreSQL cluster for the `pg_*` runs, with durable commits, or why there is none.
-fn postgres_cluster() -> Result<opesel_testkit::postgres::Cluster, String> {
+/// A PostgreSQL cluster for the `pg_*` runs, with durable commits, or why there is none; with
+/// `statements`, restarted with `pg_stat_statements` loaded.
+fn postgres_cluster(statements: bool) -> Result<opesel_testkit::postgres::Cluster, String> {
     let cluster = opesel_testkit::postgres::Cluster::start().map_err(|e| e.to_string())?;
     // The test kit's clusters skip fsync; the bench compares durable commits.
-    let url = cluster.url("postgres");
-    let rt = tokio::runtime::Runtime::new().map_err(|e| e.to_string())?;
-    rt.block_on(async {
-        use sqlx::Connection as _;
-        let mut conn = sqlx::PgConnection::connect(&url).await?;
-        for s in [
-            "ALTER SYSTEM SET fsync = on",
-            "ALTER SYSTEM SET full_page_writes = on",
-            "ALTER SYSTEM SET synchronous_commit = on",
-            "SELECT pg_reload_conf()",
-        ] {
-            sqlx::raw_sql(s).execute(&mut conn).await?;
-        }
-        conn.close().await
-    })
-    .map_err(|e| e.to_string())?;
+    let mut settings = vec![
+        "ALTER SYSTEM SET fsync = on",
+        "ALTER SYSTEM SET full_page_writes = on",
+        "ALTER SYSTEM SET synchronous_commit = on",
+        "SELECT pg_reload_conf()",
+    ];
+    if statements {
+        settings.push("ALTER SYSTEM SET shared_preload_libraries = 'pg_stat_statements'");
+    }
+    admin_sql(&cluster, &settings).map_err(|e| e.to_string())?;
+    if statements {
+        cluster.crash().map_err(|e| e.to_string())?;
+        cluster.start_again().map_err(|e| e.to_string())?;
+        admin_sql(&cluster, &["CREATE EXTENSION pg_stat_statements"]).map_err(|e| e.to_string())?;
+    }
     Ok(cluster)
+}
+
+/// Runs each statement on the cluster's `postgres` database.
+fn admin_sql(cluster: &opesel_testkit::postgres::Cluster, sql: &[&str]) -> sqlx::Result<()> {
+    tokio::runtime::Runtime::new()?.block_on(admin_sql_in(cluster, sql))
+}
+
+/// [`admin_sql`] inside a runtime.
+async fn admin_sql_in(
+    cluster: &opesel_testkit::postgres::Cluster,
+    sql: &[&str],
+) -> sqlx::Result<()> {
+    use sqlx::Connection as _;
+    let mut conn = sqlx::PgConnection::connect(&cluster.url("postgres")).await?;
+    for s in sql {
+        sqlx::raw_sql(s).execute(&mut conn).await?;
+    }
+    conn.close().await
+}
+
+/// The statements that took the server the most time since the last reset (from
+/// `pg_stat_statements`): calls, mean and total milliseconds, and the text's start.
+fn top_statements(cluster: &opesel_testkit::postgres::Cluster) -> serde_json::Value {
+    let url = cluster.url("postgres");
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    let rows = rt.block_on(async {
+        use sqlx::{Connection as _, Row as _};
+        let mut conn = sqlx::PgConnection::connect(&url).await?;
+        let rows = sqlx::query(
+            "SELECT query, calls, mean_exec_time, total_exec_time FROM pg_stat_statements
+             ORDER BY total_exec_time DESC LIMIT 10",
+        )
+        .fetch_all(&mut conn)
+        .await?;
+        conn.close().await?;
+        rows.iter()
+            .map(|r| -> sqlx::Result<serde_json::Value> {
+                let text: String = r.try_get("query")?;
+                let text: String = text.split_whitespace().collect::<Vec<_>>().join(" ");
+                Ok(json!({
+                    "calls": r.try_get::<i64, _>("calls")?,
+                    "mean_ms": r.try_get::<f64, _>("mean_exec_time")?,
+                    "total_ms": r.try_get::<f64, _>("total_exec_time")?,
+                    "query": text.chars().take(120).collect::<String>(),
+                }))
+            })
+            .collect::<sqlx::Result<Vec<_>>>()
+    });
+    match rows {
+        Ok(rows) => json!(rows),
+        Err(e) => json!(format!("not read: {e}")),
+    }
 }
 
 /// `ALTER DATABASE name SET …` for each setting (the sessions opened afterwards take them).
@@ -471,16 +567,18 @@ fn main() {
     let grouped = Config::default().max_write_batch;
     let nice = opesel_server::runtime::DEFAULT_REQUEST_THREAD_NICE;
     let wants = |name: &str| selected.is_empty() || selected.iter().any(|s| s == name);
+    let statements = std::env::var("STATEMENTS").is_ok_and(|v| v == "1");
     let pg_runs = [
         "pg_direct",
         "pg_http",
         "pg_http_unbatched",
+        "pg_http_flush_claims",
         "pg_http_two_replicas",
         "pg_http_commit_delay",
         "pg_http_async_commit",
     ];
     let cluster = if pg_runs.iter().any(|r| wants(r)) {
-        Some(postgres_cluster())
+        Some(postgres_cluster(statements))
     } else {
         None
     };
@@ -488,6 +586,15 @@ fn main() {
     let commit_delay: &[&str] = &["commit_delay = 1000", "commit_siblings = 4"];
     let async_commit: &[&str] = &["synchronous_commit = off"];
     // (name, over HTTP, max_write_batch, nice, on PostgreSQL, replicas, database settings)
+    let flushed = (
+        "pg_http_flush_claims",
+        true,
+        grouped,
+        nice,
+        true,
+        1,
+        &[][..],
+    );
     for (name, http, batch, nice, pg, replicas, settings) in [
         ("direct_unbatched", false, 1, nice, false, 1, &[][..]),
         ("direct", false, grouped, nice, false, 1, &[]),
@@ -497,6 +604,7 @@ fn main() {
         ("pg_direct", false, grouped, nice, true, 1, &[]),
         ("pg_http", true, grouped, nice, true, 1, &[]),
         ("pg_http_unbatched", true, 1, nice, true, 1, &[]),
+        flushed,
         ("pg_http_two_replicas", true, grouped, nice, true, 2, &[]),
         (
             "pg_http_commit_delay",
@@ -517,6 +625,7 @@ fn main() {
             async_commit,
         ),
     ] {
+        let flush_claims = name == flushed.0;
         if !wants(name) {
             continue;
         }
@@ -538,16 +647,30 @@ fn main() {
                 Some(d) => Db::Postgres(d.url()),
                 None => Db::Sqlite(dir.path()),
             };
-            let c = setup(&db, jobs, batch).await;
+            let c = setup(&db, jobs, batch, flush_claims).await;
             let mut all = vec![c];
             for _ in 1..replicas {
-                all.push(open(&db, batch).await);
+                all.push(open(&db, batch, flush_claims).await);
             }
-            let r = if http {
+            let server = match (&cluster, pg) {
+                (Some(Ok(cluster)), true) => Some(cluster),
+                _ => None,
+            };
+            if let (Some(cluster), true) = (server, statements) {
+                admin_sql_in(cluster, &["SELECT pg_stat_statements_reset()"])
+                    .await
+                    .expect("reset");
+            }
+            let pg_cpu = server.and_then(postgres_cpu_seconds);
+            let mut r = if http {
                 run_http(all.clone()).await
             } else {
                 run_direct(all[0].clone()).await
             };
+            r.postgres_cpu_seconds = server
+                .and_then(postgres_cpu_seconds)
+                .zip(pg_cpu)
+                .map(|(after, before)| after - before);
             for c in all {
                 let _ = c.close_store().await;
             }
@@ -555,7 +678,11 @@ fn main() {
         });
         // The AM jobs, then the one FQE job the gate (alpha = 1) enqueues.
         assert_eq!(r.jobs, jobs + 1, "{name}");
-        runs.insert(name.into(), summary(r));
+        let mut row = summary(r);
+        if let (Some(Ok(cluster)), true, true) = (&cluster, pg, statements) {
+            row["statements"] = top_statements(cluster);
+        }
+        runs.insert(name.into(), row);
     }
     let rate = |k: &str| {
         runs.get(k)
@@ -578,6 +705,7 @@ fn main() {
         "pg_http_over_sqlite_http": rate("pg_http") / rate("http"),
         "pg_two_replicas_over_one": rate("pg_http_two_replicas") / rate("pg_http"),
         "pg_group_commit_over_unbatched": rate("pg_http") / rate("pg_http_unbatched"),
+        "pg_flush_claims_over_pg_http": rate("pg_http_flush_claims") / rate("pg_http"),
         "pg_commit_delay_over_pg_http": rate("pg_http_commit_delay") / rate("pg_http"),
         "pg_async_commit_over_pg_http": rate("pg_http_async_commit") / rate("pg_http"),
         "postgres": match &cluster {

@@ -81,6 +81,11 @@ pub struct Config {
     /// every request its own transaction and fsync. On PostgreSQL it bounds the claims, and
     /// the completions, that share one transaction.
     pub max_write_batch: usize,
+    /// PostgreSQL: answer a claim only once its commit is flushed to disk. Off (the default),
+    /// a claim's commit waits for no WAL flush; the flush of any later commit, its job's
+    /// completion first, makes it durable, so no acknowledged completion depends on a claim
+    /// a crash could lose (see the PostgreSQL store's doc). SQLite flushes every commit.
+    pub flush_claims: bool,
     /// How long a finished study's terminal jobs keep their bulky data (specs, per-attempt
     /// error texts) before maintenance prunes it (coordinator clock).
     pub retention_ms: i64,
@@ -134,6 +139,7 @@ impl Default for Config {
             max_simulated_episodes: 1_000_000,
             max_simulation_cost: 4_000_000,
             max_write_batch: 64,
+            flush_claims: false,
             retention_ms: 7 * 24 * 3_600_000,
             maintenance_interval_ms: 60_000,
             wal_size_limit_bytes: 64 << 20,

@@ -164,7 +164,14 @@ impl Coordinator {
             retry_elsewhere_ms: config.retry_elsewhere_ms,
             one_step_scores: config.one_step_scores,
         };
-        let store = PgStore::open(url, rules, config.max_write_batch, metrics.clone()).await?;
+        let store = PgStore::open(
+            url,
+            rules,
+            config.max_write_batch,
+            config.flush_claims,
+            metrics.clone(),
+        )
+        .await?;
         Ok(Self::with_store(Arc::new(store), config, clock, metrics))
     }
 

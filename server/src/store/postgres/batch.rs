@@ -12,7 +12,9 @@
 //!
 //! The guarantees are those of the request run alone:
 //! - A reply is sent only after the commit of the transaction that holds the request's work,
-//!   so an acknowledged claim or completion is durable (`synchronous_commit = on`).
+//!   so an acknowledged completion is durable (`synchronous_commit = on`); a claim's commit is
+//!   not flushed unless configured so (the store's doc says why no acknowledged completion
+//!   depends on it).
 //! - The requests of one batch run in one serial order on one connection, each seeing the
 //!   previous ones' writes; none depends on another of its batch (its caller only sends it
 //!   after the reply to anything it depends on, which follows the commit), so that order is
@@ -34,12 +36,12 @@ use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
 
+use sqlx::pool::PoolConnection;
 use sqlx::postgres::PgPool;
-use sqlx::PgConnection;
+use sqlx::{Connection as _, PgConnection, Postgres};
 use tokio::sync::{mpsc, oneshot, Mutex};
 use tokio::task::JoinHandle;
 
-use super::Isolation;
 use crate::metrics::Metrics;
 use crate::store::StoreResult;
 use crate::workflow::Rules;
@@ -125,14 +127,15 @@ pub(super) struct Batcher {
 }
 
 impl Batcher {
-    /// Starts a batcher whose transactions run at `level` on connections of `pool`, at most
+    /// Starts a batcher whose transactions open with `begin` (a `BEGIN` with its isolation
+    /// level, and the transaction's settings) on connections of `pool`, at most
     /// `max_batch` requests each, `runners` transactions at once (each takes the next batch
     /// off the shared queue while the others run theirs), counted in `metrics` (the
     /// write-batch figures).
     pub(super) fn spawn(
         pool: PgPool,
         rules: Rules,
-        level: Isolation,
+        begin: &'static str,
         max_batch: usize,
         runners: usize,
         metrics: Arc<Metrics>,
@@ -141,7 +144,7 @@ impl Batcher {
         let rx = Arc::new(Mutex::new(rx));
         let ctx = Arc::new((pool, rules, metrics));
         let tasks = (0..runners.max(1))
-            .map(|_| tokio::spawn(run(ctx.clone(), level, max_batch.max(1), rx.clone())))
+            .map(|_| tokio::spawn(run(ctx.clone(), begin, max_batch.max(1), rx.clone())))
             .collect();
         (Batcher { tx }, tasks)
     }
@@ -172,11 +175,14 @@ type SharedQueue = Arc<Mutex<mpsc::Receiver<Box<dyn Queued>>>>;
 /// One runner: the next batch off the queue, run, replied to; until the queue closes.
 async fn run(
     ctx: Arc<(PgPool, Rules, Arc<Metrics>)>,
-    level: Isolation,
+    begin: &'static str,
     max_batch: usize,
     rx: SharedQueue,
 ) {
     let (pool, rules, metrics) = (&ctx.0, &ctx.1, &*ctx.2);
+    // The runner keeps its connection from one batch to the next: taking one from the pool
+    // costs a round trip (the pool's liveness check) that every batch would pay.
+    let mut held: Option<PoolConnection<Postgres>> = None;
     loop {
         let mut batch = {
             let mut rx = rx.lock().await;
@@ -198,7 +204,7 @@ async fn run(
                 .write_queue_wait
                 .observe(started.saturating_duration_since(q.queued_at()));
         }
-        let committed = run_batch(pool, rules, level, &mut batch, metrics).await;
+        let committed = run_batch(pool, &mut held, rules, begin, &mut batch, metrics).await;
         metrics.write_transaction.observe(started.elapsed());
         if committed {
             Metrics::add(&metrics.write_batches, 1);
@@ -210,15 +216,41 @@ async fn run(
     }
 }
 
-/// Runs the batch in one transaction; true when it committed.
+/// Runs the batch in one transaction on the runner's connection (`held`, taken from `pool`
+/// when there is none); true when it committed. After a batch that did not commit the
+/// connection goes back to the pool (it may be broken: the pool checks it before handing it
+/// out again).
 async fn run_batch(
     pool: &PgPool,
+    held: &mut Option<PoolConnection<Postgres>>,
     rules: &Rules,
-    level: Isolation,
+    begin: &'static str,
     batch: &mut [Box<dyn Queued>],
     metrics: &Metrics,
 ) -> bool {
-    let Ok(mut tx) = pool.begin_with(level.begin()).await else {
+    let conn = match held {
+        Some(conn) => conn,
+        None => match pool.acquire().await {
+            Ok(conn) => held.insert(conn),
+            Err(_) => return false,
+        },
+    };
+    let committed = run_on(conn, rules, begin, batch, metrics).await;
+    if !committed {
+        *held = None;
+    }
+    committed
+}
+
+/// [`run_batch`] on one connection.
+async fn run_on(
+    conn: &mut PgConnection,
+    rules: &Rules,
+    begin: &'static str,
+    batch: &mut [Box<dyn Queued>],
+    metrics: &Metrics,
+) -> bool {
+    let Ok(mut tx) = conn.begin_with(begin).await else {
         return false;
     };
     for q in batch.iter_mut() {

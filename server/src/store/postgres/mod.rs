@@ -15,6 +15,19 @@
 //!   wait for each other nor take the same job, and cannot fail to serialize. A claim that
 //!   must bury a job whose spec cannot be read (the workflow then writes its cascade) is
 //!   rolled back and run again at SERIALIZABLE.
+//! - A claim's commit waits for no WAL flush (`SET LOCAL synchronous_commit = off`, for that
+//!   transaction only: the server's setting stays on, and every other write waits for its
+//!   flush, completions first of all, and so does a claim that buries a job). A claim changes
+//!   only a lease, and nothing recorded after it can outlive it: the WAL is flushed in order,
+//!   so the flush of any later commit (the job's own completion, to begin with) makes the
+//!   claim durable too, and an acknowledged completion, failure or release is never lost. What
+//!   a crash of the PostgreSQL server can lose is the last claims (at most
+//!   3 × `wal_writer_delay`, 600 ms by default) that no flushed commit followed: their jobs
+//!   are claimable again as before, and the worker holding such a lease is fenced at its next
+//!   heartbeat or completion (its token is unknown), as after its lease expired. This halves
+//!   the WAL flushes of a job (its claim's, its completion's), which bound the throughput on
+//!   a disk whose flush takes milliseconds; [`crate::Config::flush_claims`] flushes claims
+//!   as well.
 //! - Heartbeats are one fenced `UPDATE` (then reads only), safe at READ COMMITTED.
 //! - Reads run in a `REPEATABLE READ READ ONLY` transaction: one snapshot each.
 //! - The reaper and pruning take a transaction-scoped advisory lock first
@@ -122,6 +135,16 @@ impl Isolation {
     }
 }
 
+/// How a claim transaction opens: READ COMMITTED, its commit flushed or not (see the module's
+/// doc). One simple query, so the setting costs no round trip.
+fn claim_begin(flush_claims: bool) -> &'static str {
+    if flush_claims {
+        Isolation::ReadCommitted.begin()
+    } else {
+        "BEGIN ISOLATION LEVEL READ COMMITTED; SET LOCAL synchronous_commit = off"
+    }
+}
+
 /// One snapshot for a read of several statements.
 pub(super) async fn snapshot(pool: &PgPool) -> sqlx::Result<Transaction<'static, Postgres>> {
     pool.begin_with("BEGIN ISOLATION LEVEL REPEATABLE READ READ ONLY")
@@ -136,6 +159,8 @@ pub struct PgStore {
     replica: String,
     /// The queue of the announcer task ([`announce`]).
     announcements: tokio::sync::mpsc::Sender<()>,
+    /// How claim transactions open ([`claim_begin`]).
+    claim_begin: &'static str,
     /// Group commit of claims, and of completions ([`batch`]); none with batches of one.
     batchers: Option<(Batcher, Batcher)>,
     /// The announcer and listener tasks, stopped at close.
@@ -165,11 +190,12 @@ impl PgStore {
     /// migrations and opens the pool. Every failure is one line ([`StoreError::Open`]) naming
     /// the URL without its password. Claims and completions are group-committed up to
     /// `max_batch` requests per transaction (1: each its own transaction), counted in
-    /// `metrics`' write-batch figures.
+    /// `metrics`' write-batch figures; claims' commits are flushed only with `flush_claims`.
     pub async fn open(
         url: &str,
         rules: Rules,
         max_batch: usize,
+        flush_claims: bool,
         metrics: Arc<Metrics>,
     ) -> StoreResult<PgStore> {
         let shown = crate::dburl::DbUrl::Postgres(url.to_owned()).to_string();
@@ -205,11 +231,11 @@ impl PgStore {
         let (announcements, announcer) = announce::spawn_announcer(pool.clone(), replica.clone());
         let mut tasks = vec![announcer];
         let batchers = (max_batch > 1).then(|| {
-            let mut spawn = |level, runners| {
+            let mut spawn = |begin, runners| {
                 let (b, runs) = Batcher::spawn(
                     pool.clone(),
                     rules.clone(),
-                    level,
+                    begin,
                     max_batch,
                     runners,
                     metrics.clone(),
@@ -217,14 +243,18 @@ impl PgStore {
                 tasks.extend(runs);
                 b
             };
-            let claims = spawn(Isolation::ReadCommitted, CLAIM_RUNNERS);
-            (claims, spawn(Isolation::Serializable, COMPLETION_RUNNERS))
+            let claims = spawn(claim_begin(flush_claims), CLAIM_RUNNERS);
+            (
+                claims,
+                spawn(Isolation::Serializable.begin(), COMPLETION_RUNNERS),
+            )
         });
         Ok(PgStore {
             pool,
             rules,
             replica,
             announcements,
+            claim_begin: claim_begin(flush_claims),
             batchers,
             tasks: std::sync::Mutex::new(tasks),
         })
@@ -258,7 +288,11 @@ impl PgStore {
         params: &ClaimParams,
         now: i64,
     ) -> StoreResult<Option<Applied<Option<ClaimedJob>>>> {
-        let mut conn = self.pool.begin_with(level.begin()).await?;
+        let begin = match level {
+            Isolation::ReadCommitted => self.claim_begin,
+            Isolation::Serializable => level.begin(),
+        };
+        let mut conn = self.pool.begin_with(begin).await?;
         let mut fx = Effects::default();
         let job = workflow::claims::claim(&mut PgTx(&mut conn), &self.rules, &mut fx, params, now)
             .await?;
@@ -603,5 +637,52 @@ impl Store for PgStore {
             PgStore::close(self).await;
             Ok(())
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use sqlx::Row as _;
+
+    use super::*;
+
+    /// `synchronous_commit` as a transaction opened with `begin` sees it, then as the next
+    /// transaction on the same connection does.
+    async fn settings(pool: &PgPool, begin: &'static str) -> (String, String) {
+        let mut tx = pool.begin_with(begin).await.expect("begin");
+        let inside: String = sqlx::query("SHOW synchronous_commit")
+            .fetch_one(&mut *tx)
+            .await
+            .expect("show")
+            .get(0);
+        tx.commit().await.expect("commit");
+        let mut tx = snapshot(pool).await.expect("begin");
+        let after: String = sqlx::query("SHOW synchronous_commit")
+            .fetch_one(&mut *tx)
+            .await
+            .expect("show")
+            .get(0);
+        (inside, after)
+    }
+
+    /// A claim's commit skips the flush in its own transaction only: the pooled connection
+    /// goes back to flushing commits, so the completion that runs on it next is durable.
+    #[tokio::test]
+    async fn a_claim_skips_the_flush_and_leaves_the_connection_flushing() {
+        let Some(db) = opesel_testkit::postgres::postgres_or_skip() else {
+            return;
+        };
+        // One connection: every transaction below runs on the same session.
+        let pool = PgPoolOptions::new()
+            .max_connections(1)
+            .connect(db.url())
+            .await
+            .expect("connect");
+        let off = ("off".to_owned(), "on".to_owned());
+        assert_eq!(settings(&pool, claim_begin(false)).await, off);
+        let on = ("on".to_owned(), "on".to_owned());
+        assert_eq!(settings(&pool, claim_begin(true)).await, on);
+        assert_eq!(settings(&pool, Isolation::Serializable.begin()).await, on);
+        pool.close().await;
     }
 }

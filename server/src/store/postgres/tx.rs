@@ -72,6 +72,33 @@ const AFTER_COMPLETION: &str = "SELECT p.state AS study_state, p.gate_decided,
            AND NOT EXISTS (SELECT 1 FROM job_deps d2 JOIN jobs q ON q.id = d2.depends_on
                            WHERE d2.job_id = j.id AND q.state != 'completed')) r ON true";
 
+/// [`AFTER_COMPLETION`] as the tail of the statement that records a score completion: one row
+/// per ready dependent (or one with NULLs) for each row of `done` (the completed job `$2`,
+/// none when the completion did not match). The statement's snapshot predates its own update,
+/// so job `$2` is counted as completed by excluding it from the unfinished jobs and from the
+/// dependencies still outstanding; everything earlier in the transaction is seen as usual.
+const AFTER_SCORE: &str = "SELECT d.stage AS done_stage, d.study_id AS done_study,
+            p.state AS study_state, p.gate_decided, p.stage1_unfinished, p.unfinished,
+            r.id, r.study_id, r.job_key, r.kind, r.candidate
+     FROM done d
+     LEFT JOIN LATERAL (
+         SELECT s.state, s.gate IS NOT NULL AS gate_decided,
+                EXISTS (SELECT 1 FROM jobs o WHERE o.study_id = s.id AND o.stage = 'stage1'
+                        AND o.state IN ('pending', 'available', 'running', 'retryable',
+                                        'dead', 'cancelled')
+                        AND o.id <> $2) AS stage1_unfinished,
+                EXISTS (SELECT 1 FROM jobs o WHERE o.study_id = s.id
+                        AND o.state IN ('pending', 'available', 'running', 'retryable')
+                        AND o.id <> $2) AS unfinished
+         FROM studies s WHERE s.id = d.study_id) p ON true
+     LEFT JOIN LATERAL (
+         SELECT j.id, j.study_id, j.job_key, j.kind, j.candidate
+         FROM job_deps dep JOIN jobs j ON j.id = dep.job_id
+         WHERE dep.depends_on = $2 AND j.state = 'pending'
+           AND NOT EXISTS (SELECT 1 FROM job_deps d2 JOIN jobs q ON q.id = d2.depends_on
+                           WHERE d2.job_id = j.id AND q.state != 'completed'
+                             AND q.id <> $2)) r ON true";
+
 /// The rows of [`AFTER_COMPLETION`].
 /// A job made ready, from a row with its `study_id`, `job_key`, `kind` and `candidate`.
 fn ready_job(r: &sqlx::postgres::PgRow, id: i64) -> StoreResult<ReadyJob> {
@@ -317,16 +344,17 @@ impl Tx for PgTx<'_> {
         response: &str,
         now: i64,
     ) -> StoreResult<Option<(Recorded, Vec<ReadyJob>, Option<StudyProgress>)>> {
-        // One statement for the guarded transition and the history, result and score rows
-        // (all from the row it returned, so all or nothing), then the read of
-        // `after_completion`, only when it matched.
+        // One statement, one round trip: the guarded transition and the history, result and
+        // score rows (all from the row it returned, so all or nothing), then the read of
+        // `after_completion` ([`AFTER_SCORE`], which counts this job as completed since the
+        // statement's snapshot does not see its own update), only when it matched.
         let guarded = format!(
             "{COMPLETE_JOB}
                AND kind = $10 AND candidate IS NOT NULL
                AND NOT EXISTS (SELECT 1 FROM results r WHERE r.job_id = jobs.id)
                AND (SELECT COUNT(*) FROM artifacts WHERE sha256 = ANY($11::text[])) = $12"
         );
-        let head = sqlx::query(&format!(
+        let rows = sqlx::query(&format!(
             "WITH done AS ({guarded}
                  RETURNING id, stage, study_id, candidate, attempt, worker_id, lease_token,
                            claimed_at, finished_at),
@@ -342,7 +370,7 @@ impl Tx for PgTx<'_> {
                  ON CONFLICT (study_id, candidate, estimator) DO UPDATE
                      SET score = excluded.score, uncertainty = excluded.uncertainty,
                          job_id = excluded.job_id)
-             SELECT stage, study_id FROM done"
+             {AFTER_SCORE}"
         ))
         .bind(now)
         .bind(r.job_id)
@@ -360,16 +388,16 @@ impl Tx for PgTx<'_> {
         .bind(score.estimator.as_str())
         .bind(score.score)
         .bind(score.uncertainty.as_deref())
-        .fetch_optional(&mut *self.0)
+        .fetch_all(&mut *self.0)
         .await?;
-        let Some(head) = head else {
+        let Some(head) = rows.first() else {
             return Ok(None);
         };
         let at = Recorded {
-            stage: parse_stage(&head.try_get::<String, _>("stage")?)?,
-            study_id: head.try_get("study_id")?,
+            stage: parse_stage(&head.try_get::<String, _>("done_stage")?)?,
+            study_id: head.try_get("done_study")?,
         };
-        let (ready, progress) = self.after_completion(r.job_id).await?;
+        let (ready, progress) = after_completion_rows(&rows)?;
         Ok(Some((at, ready, progress)))
     }
 
