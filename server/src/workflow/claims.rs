@@ -87,6 +87,51 @@ pub async fn claim<T: Tx>(
     Ok(None)
 }
 
+/// Claims for several claimers at once, as [`claim`] called for each in order would: one
+/// step ([`Tx::grant_leases`]) when they accept the same kinds and the backend can answer in
+/// one, else one by one. A claimer whose granted job had to be buried claims again.
+pub async fn claim_many<T: Tx>(
+    tx: &mut T,
+    rules: &Rules,
+    fx: &mut Effects,
+    claimers: &[ClaimParams],
+    now: i64,
+) -> StoreResult<Vec<Option<ClaimedJob>>> {
+    let same_kinds = claimers.windows(2).all(|w| w[0].kinds == w[1].kinds);
+    if let (true, Some(first)) = (claimers.len() > 1 && same_kinds, claimers.first()) {
+        let tokens: Vec<(&str, Uuid)> = claimers
+            .iter()
+            .map(|c| (c.worker_id.as_str(), Uuid::new_v4()))
+            .collect();
+        let expires = now + rules.lease_ttl_ms;
+        let own_due = own_retry_due(rules, now);
+        if let Some(leases) = tx
+            .grant_leases(&tokens, &first.kinds, expires, now, own_due)
+            .await?
+        {
+            let mut out = Vec::with_capacity(claimers.len());
+            for (i, params) in claimers.iter().enumerate() {
+                let job = match leases.get(i) {
+                    Some(Some(lease)) => {
+                        match hand_out(tx, rules, fx, lease, tokens[i].1, now).await? {
+                            Some(job) => Some(job),
+                            None => claim(tx, rules, fx, params, now).await?,
+                        }
+                    }
+                    _ => None,
+                };
+                out.push(job);
+            }
+            return Ok(out);
+        }
+    }
+    let mut out = Vec::with_capacity(claimers.len());
+    for params in claimers {
+        out.push(claim(tx, rules, fx, params, now).await?);
+    }
+    Ok(out)
+}
+
 /// The claimed job of a granted lease, or `None` when its spec could not be read and the job
 /// was buried (the caller claims again).
 pub async fn hand_out<T: Tx>(

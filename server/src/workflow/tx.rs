@@ -70,6 +70,32 @@ pub trait Tx: Send {
         now: i64,
         own_retry_due: i64,
     ) -> impl Future<Output = StoreResult<Option<GrantedLease>>> + Send;
+    /// [`Tx::grant_lease`] for several claimers of the same `kinds` in one step: the result
+    /// has one entry per claimer, the lease that `grant_lease(worker, kinds, token, …)` called
+    /// for each `(worker, token)` in order would have granted. A backend may decline, writing
+    /// nothing and returning `None`, whenever it cannot tell that answer in one step (e.g. a
+    /// retry is due for some of the claimers and not for others); the caller then claims one
+    /// by one. The default claims one by one.
+    #[allow(clippy::type_complexity)]
+    fn grant_leases(
+        &mut self,
+        claimers: &[(&str, Uuid)],
+        kinds: &[JobKind],
+        expires_at: i64,
+        now: i64,
+        own_retry_due: i64,
+    ) -> impl Future<Output = StoreResult<Option<Vec<Option<GrantedLease>>>>> + Send {
+        async move {
+            let mut leases = Vec::with_capacity(claimers.len());
+            for (worker, token) in claimers {
+                let lease = self
+                    .grant_lease(worker, kinds, *token, expires_at, now, own_retry_due)
+                    .await?;
+                leases.push(lease);
+            }
+            Ok(Some(leases))
+        }
+    }
     /// Extends the lease if `(attempt, token)` still holds it (running).
     fn extend_lease(
         &mut self,

@@ -34,9 +34,11 @@
 //!   (`pg_try_advisory_xact_lock`): with N replicas one pass runs at a time and the others skip
 //!   theirs; their statements are safe under concurrency regardless (fenced, SERIALIZABLE).
 //! - Group commit: concurrent claims share one READ COMMITTED transaction and concurrent
-//!   completions one SERIALIZABLE transaction ([`batch`]), one flushed commit for many
-//!   requests; a batch any of whose requests fails is rolled back and each of its requests
-//!   runs again alone, as above. `max_write_batch = 1` turns it off.
+//!   completions one SERIALIZABLE transaction ([`batch`]), one commit for many requests; a
+//!   batch any of whose requests fails is rolled back and each of its requests runs again
+//!   alone, as above. The claims waiting at once are even one request of their batch, and
+//!   one statement when they can be ([`workflow::claims::claim_many`]). `max_write_batch = 1`
+//!   turns it off.
 //! - A request is answered after its `COMMIT` returned: with the server's default
 //!   `synchronous_commit = on` that is after the commit record was flushed.
 //! - A job made claimable through one replica wakes the claimers waiting on the others
@@ -161,6 +163,10 @@ pub struct PgStore {
     announcements: tokio::sync::mpsc::Sender<()>,
     /// How claim transactions open ([`claim_begin`]).
     claim_begin: &'static str,
+    /// Claims waiting to be run together ([`PgStore::claim`]).
+    pending_claims: Arc<std::sync::Mutex<Vec<PendingClaim>>>,
+    /// The coordinator's figures (how many claims a batch held).
+    metrics: Arc<Metrics>,
     /// Group commit of claims, and of completions ([`batch`]); none with batches of one.
     batchers: Option<(Batcher, Batcher)>,
     /// The announcer and listener tasks, stopped at close.
@@ -230,6 +236,7 @@ impl PgStore {
         let replica = uuid::Uuid::new_v4().to_string();
         let (announcements, announcer) = announce::spawn_announcer(pool.clone(), replica.clone());
         let mut tasks = vec![announcer];
+        let store_metrics = metrics.clone();
         let batchers = (max_batch > 1).then(|| {
             let mut spawn = |begin, runners| {
                 let (b, runs) = Batcher::spawn(
@@ -255,6 +262,8 @@ impl PgStore {
             replica,
             announcements,
             claim_begin: claim_begin(flush_claims),
+            pending_claims: Arc::default(),
+            metrics: store_metrics,
             batchers,
             tasks: std::sync::Mutex::new(tasks),
         })
@@ -315,6 +324,83 @@ impl PgStore {
         }
         self.pool.close().await;
     }
+}
+
+/// A claim waiting for the next claim batch: what it asks, when, and where its job goes
+/// (`None` when the batch did not commit: it claims alone).
+struct PendingClaim {
+    params: ClaimParams,
+    now: i64,
+    reply: tokio::sync::oneshot::Sender<Option<ClaimedJob>>,
+}
+
+/// The claims waiting at once, run as ONE request of the claim batcher: its caller is the
+/// first of them, and whoever comes while that request waits for its batch joins it. They
+/// run when the batch does, at the latest of their times, as one call of
+/// [`workflow::claims::claim_many`], and each gets its job after the commit; when the batch
+/// did not commit, each claims alone. `None` when the batch did not commit (nor did anything
+/// else of the claim).
+async fn claim_together(
+    claims: &Batcher,
+    pending: &Arc<std::sync::Mutex<Vec<PendingClaim>>>,
+    metrics: &Metrics,
+    params: &ClaimParams,
+    now: i64,
+) -> Option<Option<ClaimedJob>> {
+    let lock = |p: &std::sync::Mutex<Vec<PendingClaim>>| {
+        std::mem::take(&mut *p.lock().unwrap_or_else(|e| e.into_inner()))
+    };
+    let (reply, mine) = tokio::sync::oneshot::channel();
+    let leads = {
+        let mut waiting = pending.lock().unwrap_or_else(|e| e.into_inner());
+        waiting.push(PendingClaim {
+            params: params.clone(),
+            now,
+            reply,
+        });
+        waiting.len() == 1
+    };
+    if leads {
+        let queue = pending.clone();
+        let batched = claims
+            .run(move |conn, rules| {
+                Box::pin(async move {
+                    let taken = lock(&queue);
+                    let now = taken.iter().map(|c| c.now).max().unwrap_or_default();
+                    let asks: Vec<ClaimParams> = taken.iter().map(|c| c.params.clone()).collect();
+                    let mut fx = Effects::default();
+                    let jobs =
+                        workflow::claims::claim_many(&mut PgTx(conn), rules, &mut fx, &asks, now)
+                            .await?;
+                    if fx != Effects::default() {
+                        // It buried a job: that cascade runs alone, at SERIALIZABLE.
+                        return Err(StoreError::Commit("a claim that buries".into()));
+                    }
+                    Ok(taken
+                        .into_iter()
+                        .map(|c| c.reply)
+                        .zip(jobs)
+                        .collect::<Vec<_>>())
+                })
+            })
+            .await;
+        match batched {
+            Batched::Done(replies) => {
+                Metrics::add(
+                    &metrics.write_batch_requests,
+                    replies.len().saturating_sub(1) as u64,
+                );
+                for (reply, job) in replies {
+                    // The claimer may have gone away; its lease expires.
+                    let _ = reply.send(job);
+                }
+            }
+            // The claims it took were answered by dropping their replies; any that came
+            // since (and whose own request may not run) claim alone as well.
+            Batched::Alone => drop(lock(pending)),
+        }
+    }
+    mine.await.ok()
 }
 
 /// The pause before the `n`th run of a request that conflicted: random, up to 2^n ms (at most
@@ -416,27 +502,13 @@ impl Store for PgStore {
     fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Applied<Option<ClaimedJob>>> {
         Box::pin(async move {
             if let Some((claims, _)) = &self.batchers {
-                let p = params.clone();
-                let batched = claims
-                    .run(move |conn, rules| {
-                        Box::pin(async move {
-                            let mut fx = Effects::default();
-                            let mut tx = PgTx(conn);
-                            let job =
-                                workflow::claims::claim(&mut tx, rules, &mut fx, &p, now).await?;
-                            if fx != Effects::default() {
-                                // It buried a job: that cascade runs alone, at SERIALIZABLE.
-                                return Err(StoreError::Commit("a claim that buries".into()));
-                            }
-                            Ok(Applied {
-                                value: job,
-                                effects: fx,
-                            })
-                        })
-                    })
-                    .await;
-                if let Batched::Done(claimed) = batched {
-                    return Ok(claimed);
+                let together =
+                    claim_together(claims, &self.pending_claims, &self.metrics, &params, now);
+                if let Some(job) = together.await {
+                    return Ok(Applied {
+                        value: job,
+                        effects: Effects::default(),
+                    });
                 }
             }
             let params = &params;

@@ -287,6 +287,100 @@ impl Tx for PgTx<'_> {
         .transpose()
     }
 
+    async fn grant_leases(
+        &mut self,
+        claimers: &[(&str, Uuid)],
+        kinds: &[JobKind],
+        expires_at: i64,
+        now: i64,
+        own_retry_due: i64,
+    ) -> StoreResult<Option<Vec<Option<GrantedLease>>>> {
+        let kinds: Option<Vec<String>> =
+            (!kinds.is_empty()).then(|| kinds.iter().map(|k| k.as_str().to_owned()).collect());
+        let workers: Vec<&str> = claimers.iter().map(|(w, _)| *w).collect();
+        let tokens: Vec<String> = claimers.iter().map(|(_, t)| t.to_string()).collect();
+        // One statement for every claimer. It answers only when each claimable row qualifies
+        // for every claimer (available, or a retry due for all of them), so that the k-th
+        // claimer gets the k-th row in (priority, id) order, as one claim after the other
+        // would give it. A retry that is due for other workers but still held back from its
+        // last worker, one of these claimers, makes it decline (`partial`): nothing is
+        // written and the claims run one by one.
+        let rows = sqlx::query(
+            "WITH claimers AS (
+                 SELECT w, t, n FROM unnest($1::text[], $2::text[]) WITH ORDINALITY AS c(w, t, n)),
+             partial AS (
+                 SELECT 1 FROM jobs
+                 WHERE state = 'retryable' AND retry_at <= $4 AND retry_at > $6
+                   AND worker_id = ANY($1) AND ($5::text[] IS NULL OR kind = ANY($5))
+                 LIMIT 1),
+             avail AS (
+                 SELECT id, priority FROM jobs
+                 WHERE state = 'available' AND ($5::text[] IS NULL OR kind = ANY($5))
+                   AND NOT EXISTS (SELECT 1 FROM partial)
+                 ORDER BY priority, id LIMIT $7
+                 FOR UPDATE SKIP LOCKED),
+             retry AS (
+                 SELECT id, priority FROM jobs
+                 WHERE state = 'retryable' AND retry_at <= $4
+                   AND ($5::text[] IS NULL OR kind = ANY($5))
+                   AND (worker_id IS NULL OR NOT (worker_id = ANY($1)) OR retry_at <= $6)
+                   AND NOT EXISTS (SELECT 1 FROM partial)
+                 ORDER BY priority, id LIMIT $7
+                 FOR UPDATE SKIP LOCKED),
+             pick AS (
+                 SELECT id, row_number() OVER (ORDER BY priority, id) AS n
+                 FROM (SELECT id, priority FROM avail UNION ALL SELECT id, priority FROM retry) c
+                 ORDER BY priority, id LIMIT $7),
+             leased AS (
+                 UPDATE jobs
+                 SET state = 'running', attempt = attempt + 1, lease_token = c.t,
+                     lease_expires_at = $3, worker_id = c.w, claimed_at = $4, updated_at = $4,
+                     retry_at = NULL
+                 FROM pick p JOIN claimers c ON c.n = p.n
+                 WHERE jobs.id = p.id
+                 RETURNING c.n, jobs.id, jobs.kind, jobs.study_id, jobs.attempt, jobs.spec)
+             SELECT EXISTS (SELECT 1 FROM partial) AS declined,
+                    l.n, l.id, l.kind, l.study_id, l.attempt, l.spec
+             FROM (SELECT 1) one LEFT JOIN leased l ON true
+             ORDER BY l.n",
+        )
+        .bind(&workers)
+        .bind(&tokens)
+        .bind(expires_at)
+        .bind(now)
+        .bind(kinds)
+        .bind(own_retry_due)
+        .bind(claimers.len() as i64)
+        .fetch_all(&mut *self.0)
+        .await?;
+        if rows
+            .first()
+            .map(|r| r.try_get::<bool, _>("declined"))
+            .transpose()?
+            != Some(false)
+        {
+            return Ok(None);
+        }
+        let mut leases = vec![None; claimers.len()];
+        for r in &rows {
+            let Some(n) = r.try_get::<Option<i64>, _>("n")? else {
+                continue;
+            };
+            let slot = usize::try_from(n - 1)
+                .ok()
+                .and_then(|i| leases.get_mut(i))
+                .ok_or_else(|| crate::store::StoreError::Corrupt(format!("claimer {n}")))?;
+            *slot = Some(GrantedLease {
+                id: r.try_get("id")?,
+                kind: r.try_get("kind")?,
+                study_id: r.try_get("study_id")?,
+                attempt: r.try_get::<i64, _>("attempt")? as u32,
+                spec: r.try_get("spec")?,
+            });
+        }
+        Ok(Some(leases))
+    }
+
     async fn extend_lease(
         &mut self,
         id: i64,
