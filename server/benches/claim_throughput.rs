@@ -48,6 +48,11 @@ use opesel_server::store::NewDataset;
 use opesel_server::{Config, Coordinator, SystemClock};
 
 const CLIENTS: usize = 16;
+
+/// A `pg_http` run of a quarter of the jobs before the measured `pg_*` runs, not reported: the
+/// first run on a fresh cluster was measured up to 1.7 times slower than the same run after it
+/// (and used 2.7 times the server CPU per job), which would favour whichever run comes second.
+const WARM_UP: &str = "pg_warm_up";
 const TOKEN: &str = "bench";
 
 /// Where a run's coordinators keep their data.
@@ -601,6 +606,7 @@ fn main() {
         ("http_unbatched", true, 1, nice, false, 1, &[]),
         ("http_same_priority", true, grouped, 0, false, 1, &[]),
         ("http", true, grouped, nice, false, 1, &[]),
+        (WARM_UP, true, grouped, nice, true, 1, &[]),
         ("pg_direct", false, grouped, nice, true, 1, &[]),
         ("pg_http", true, grouped, nice, true, 1, &[]),
         ("pg_http_unbatched", true, 1, nice, true, 1, &[]),
@@ -626,7 +632,8 @@ fn main() {
         ),
     ] {
         let flush_claims = name == flushed.0;
-        if !wants(name) {
+        let warm_up = name == WARM_UP;
+        if !(wants(name) || warm_up && pg_runs.iter().any(|r| wants(r))) {
             continue;
         }
         let database = match (&cluster, pg) {
@@ -647,7 +654,13 @@ fn main() {
                 Some(d) => Db::Postgres(d.url()),
                 None => Db::Sqlite(dir.path()),
             };
-            let c = setup(&db, jobs, batch, flush_claims).await;
+            let c = setup(
+                &db,
+                if warm_up { jobs / 4 } else { jobs },
+                batch,
+                flush_claims,
+            )
+            .await;
             let mut all = vec![c];
             for _ in 1..replicas {
                 all.push(open(&db, batch, flush_claims).await);
@@ -677,6 +690,9 @@ fn main() {
             r
         });
         // The AM jobs, then the one FQE job the gate (alpha = 1) enqueues.
+        if warm_up {
+            continue;
+        }
         assert_eq!(r.jobs, jobs + 1, "{name}");
         let mut row = summary(r);
         if let (Some(Ok(cluster)), true, true) = (&cluster, pg, statements) {
