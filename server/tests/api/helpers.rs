@@ -95,6 +95,7 @@ pub fn test_config() -> Config {
         max_simulated_episodes: 10_000,
         max_simulation_cost: 100_000_000,
         max_write_batch: 64,
+        flush_claims: false,
         retention_ms: 24 * 3_600_000,
         // Tests call `maintain()` themselves.
         maintenance_interval_ms: 3_600_000,

@@ -122,6 +122,7 @@ where
 }
 
 /// Handle to one batching task.
+#[derive(Clone)]
 pub(super) struct Batcher {
     tx: mpsc::Sender<Box<dyn Queued>>,
 }

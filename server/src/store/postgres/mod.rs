@@ -343,13 +343,10 @@ struct PendingClaim {
 async fn claim_together(
     claims: &Batcher,
     pending: &Arc<std::sync::Mutex<Vec<PendingClaim>>>,
-    metrics: &Metrics,
+    metrics: &Arc<Metrics>,
     params: &ClaimParams,
     now: i64,
 ) -> Option<Option<ClaimedJob>> {
-    let lock = |p: &std::sync::Mutex<Vec<PendingClaim>>| {
-        std::mem::take(&mut *p.lock().unwrap_or_else(|e| e.into_inner()))
-    };
     let (reply, mine) = tokio::sync::oneshot::channel();
     let leads = {
         let mut waiting = pending.lock().unwrap_or_else(|e| e.into_inner());
@@ -361,6 +358,24 @@ async fn claim_together(
         waiting.len() == 1
     };
     if leads {
+        let (claims, pending, metrics) = (claims.clone(), pending.clone(), metrics.clone());
+        // A task of its own: the claims that joined this one are answered even when this
+        // request is dropped while they wait (its client went away).
+        tokio::spawn(async move { lead(&claims, &pending, &metrics).await });
+    }
+    mine.await.ok()
+}
+
+/// Runs the claims waiting in `pending` as one request of `claims`, and answers them.
+async fn lead(
+    claims: &Batcher,
+    pending: &Arc<std::sync::Mutex<Vec<PendingClaim>>>,
+    metrics: &Metrics,
+) {
+    let lock = |p: &std::sync::Mutex<Vec<PendingClaim>>| {
+        std::mem::take(&mut *p.lock().unwrap_or_else(|e| e.into_inner()))
+    };
+    {
         let queue = pending.clone();
         let batched = claims
             .run(move |conn, rules| {
@@ -400,7 +415,6 @@ async fn claim_together(
             Batched::Alone => drop(lock(pending)),
         }
     }
-    mine.await.ok()
 }
 
 /// The pause before the `n`th run of a request that conflicted: random, up to 2^n ms (at most
