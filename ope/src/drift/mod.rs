@@ -125,7 +125,11 @@ impl DriftEnv {
 
     /// One episode of `policy` from `rng`: the steps (features as f32, logged propensities)
     /// and how it ended.
-    fn episode(&self, policy: &DriftPolicy, rng: &mut Rng) -> (Vec<Step>, EpisodeEnd) {
+    fn episode(
+        &self,
+        policy: &dyn Fn(&[f32]) -> Vec<f64>,
+        rng: &mut Rng,
+    ) -> (Vec<Step>, EpisodeEnd) {
         let features = |x: &[f64]| x.iter().map(|&v| v as f32).collect::<Vec<f32>>();
         let mut x = self.initial(rng);
         let mut steps = Vec::new();
@@ -142,7 +146,7 @@ impl DriftEnv {
             }
             // The policy sees the features the data record (f32), as a scorer will.
             let f = features(&x);
-            let probs = policy.probs(&f);
+            let probs = policy(&f);
             let a = draw(rng, &probs);
             let reward = self.reward(&x, a);
             let next = self.next(&x, a, rng);
@@ -172,7 +176,7 @@ impl DriftEnv {
         let mut rng = Rng::new(derive_seed(seed, 0x5A3B));
         let episodes = (0..episodes)
             .map(|id| {
-                let (steps, end) = self.episode(behaviour, &mut rng);
+                let (steps, end) = self.episode(&|x| behaviour.probs(x), &mut rng);
                 Episode {
                     id: id as u64,
                     end,
@@ -194,10 +198,21 @@ impl DriftEnv {
     /// The Monte Carlo value of `policy`: the mean discounted return of `rollouts` seeded
     /// episodes and its standard error.
     pub fn value(&self, policy: &DriftPolicy, rollouts: usize, seed: u64) -> MonteCarlo {
+        self.value_of(&|x| policy.probs(x), rollouts, seed)
+    }
+
+    /// [`DriftEnv::value`] of a policy given as its `π(·|x)` on the (f32) features, such as an
+    /// ONNX model's: the same rollouts as `value` for the same probabilities.
+    pub fn value_of(
+        &self,
+        probs: &dyn Fn(&[f32]) -> Vec<f64>,
+        rollouts: usize,
+        seed: u64,
+    ) -> MonteCarlo {
         let mut rng = Rng::new(derive_seed(seed, 0x7A1E));
         let (mut sum, mut sum_sq) = (0.0, 0.0);
         for _ in 0..rollouts {
-            let (steps, _) = self.episode(policy, &mut rng);
+            let (steps, _) = self.episode(probs, &mut rng);
             let g: f64 = steps
                 .iter()
                 .enumerate()

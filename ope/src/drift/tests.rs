@@ -291,3 +291,80 @@ fn episodes_are_seeded_and_log_the_behaviour_probability() {
     assert_eq!(v, env.value(&b, 1_000, 1));
     assert!(v.standard_error > 0.0 && v.standard_error < 0.2, "{v:?}");
 }
+
+/// ONNX candidates ranked beside action tables on a 21-feature, 8-action drift environment
+/// (the shape of the committed fixtures, `tools/make_onnx_fixtures.py`): `q.onnx` (its greedy
+/// action) and `logits.onnx` (its softmax, stochastic), run on the transitions' states as the
+/// worker runs them, and three of the near softmax candidates (β −1.5, −1 and 2.5, whose true
+/// values are apart from the models') as action tables. Neural FQE at 2,000 episodes ranks the
+/// five with Spearman > 0.8 against Monte Carlo values (20,000 rollouts of each model, run on
+/// every rollout step; 50,000 of each table), which are apart by more than 3 of their combined
+/// standard errors.
+#[cfg(feature = "onnx")]
+#[test]
+fn fqe_ranks_onnx_and_table_candidates_at_2k_episodes() {
+    use crate::onnx::{OnnxOutput, OnnxPolicy};
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/onnx/");
+    let load = |name: &str, output| {
+        let bytes = std::fs::read(format!("{dir}{name}")).unwrap();
+        OnnxPolicy::from_model(&bytes, output).unwrap()
+    };
+    let q = load("q.onnx", OnnxOutput::Q);
+    let logits = load("logits.onnx", OnnxOutput::Logits);
+    let env = DriftEnv::new(21, 8, 1);
+    let data = env.sample(&DriftPolicy::behaviour(&env), 2_000, 7);
+    let tr = data.transitions();
+    let cfg = fqe_config(&data);
+    let shared = FqeShared::new(&tr, &cfg).unwrap();
+    let (mut truth, mut scores) = (Vec::new(), Vec::new());
+    let t0 = std::time::Instant::now();
+    for (k, model) in [&q, &logits].into_iter().enumerate() {
+        let probs = |x: &[f32]| model.probs(x, 8).unwrap();
+        truth.push(env.value_of(&probs, 20_000, 1_000 + k as u64));
+        let fqe = if model.is_stochastic() {
+            let (next, init) = (probs(&tr.x_next), probs(&tr.x_init));
+            fqe_of(
+                &tr,
+                &shared,
+                PolicyRows::Probs(&next),
+                PolicyRows::Probs(&init),
+                &cfg,
+            )
+        } else {
+            let next = model.greedy_actions(&tr.x_next, 8).unwrap();
+            let init = model.greedy_actions(&tr.x_init, 8).unwrap();
+            fqe_of(
+                &tr,
+                &shared,
+                PolicyRows::Actions(&next),
+                PolicyRows::Actions(&init),
+                &cfg,
+            )
+        };
+        scores.push(fqe.unwrap().score);
+    }
+    eprintln!("ONNX truths and FQE in {:?}", t0.elapsed());
+    let near = DriftPolicy::near_candidates(&env);
+    for k in [0, 1, 8] {
+        let policy = &near[k].1;
+        truth.push(env.value(policy, 50_000, 2_000 + k as u64));
+        scores.push(fqe_of_table(
+            &data,
+            &shared,
+            &policy.action_table(&data).unwrap(),
+        ));
+    }
+    for (t, s) in truth.iter().zip(&scores) {
+        eprintln!("true {:.4} ± {:.4}, FQE {s:.4}", t.mean, t.standard_error);
+    }
+    let mut sorted = truth.clone();
+    sorted.sort_by(|a, b| a.mean.total_cmp(&b.mean));
+    for w in sorted.windows(2) {
+        let se = (w[0].standard_error.powi(2) + w[1].standard_error.powi(2)).sqrt();
+        assert!(w[1].mean - w[0].mean > 3.0 * se, "too close: {w:?}");
+    }
+    let truth: Vec<f64> = truth.iter().map(|m| m.mean).collect();
+    let rho = spearman(&truth, &scores).unwrap();
+    eprintln!("FQE Spearman {rho:.3}");
+    assert!(rho > 0.8, "FQE Spearman {rho}");
+}
