@@ -72,6 +72,33 @@ const AFTER_COMPLETION: &str = "SELECT p.state AS study_state, p.gate_decided,
            AND NOT EXISTS (SELECT 1 FROM job_deps d2 JOIN jobs q ON q.id = d2.depends_on
                            WHERE d2.job_id = j.id AND q.state != 'completed')) r ON true";
 
+/// [`AFTER_COMPLETION`] as the tail of the statement that records a score completion: one row
+/// per ready dependent (or one with NULLs) for each row of `done` (the completed job `$2`,
+/// none when the completion did not match). The statement's snapshot predates its own update,
+/// so job `$2` is counted as completed by excluding it from the unfinished jobs and from the
+/// dependencies still outstanding; everything earlier in the transaction is seen as usual.
+const AFTER_SCORE: &str = "SELECT d.stage AS done_stage, d.study_id AS done_study,
+            p.state AS study_state, p.gate_decided, p.stage1_unfinished, p.unfinished,
+            r.id, r.study_id, r.job_key, r.kind, r.candidate
+     FROM done d
+     LEFT JOIN LATERAL (
+         SELECT s.state, s.gate IS NOT NULL AS gate_decided,
+                EXISTS (SELECT 1 FROM jobs o WHERE o.study_id = s.id AND o.stage = 'stage1'
+                        AND o.state IN ('pending', 'available', 'running', 'retryable',
+                                        'dead', 'cancelled')
+                        AND o.id <> $2) AS stage1_unfinished,
+                EXISTS (SELECT 1 FROM jobs o WHERE o.study_id = s.id
+                        AND o.state IN ('pending', 'available', 'running', 'retryable')
+                        AND o.id <> $2) AS unfinished
+         FROM studies s WHERE s.id = d.study_id) p ON true
+     LEFT JOIN LATERAL (
+         SELECT j.id, j.study_id, j.job_key, j.kind, j.candidate
+         FROM job_deps dep JOIN jobs j ON j.id = dep.job_id
+         WHERE dep.depends_on = $2 AND j.state = 'pending'
+           AND NOT EXISTS (SELECT 1 FROM job_deps d2 JOIN jobs q ON q.id = d2.depends_on
+                           WHERE d2.job_id = j.id AND q.state != 'completed'
+                             AND q.id <> $2)) r ON true";
+
 /// The rows of [`AFTER_COMPLETION`].
 /// A job made ready, from a row with its `study_id`, `job_key`, `kind` and `candidate`.
 fn ready_job(r: &sqlx::postgres::PgRow, id: i64) -> StoreResult<ReadyJob> {
@@ -260,6 +287,100 @@ impl Tx for PgTx<'_> {
         .transpose()
     }
 
+    async fn grant_leases(
+        &mut self,
+        claimers: &[(&str, Uuid)],
+        kinds: &[JobKind],
+        expires_at: i64,
+        now: i64,
+        own_retry_due: i64,
+    ) -> StoreResult<Option<Vec<Option<GrantedLease>>>> {
+        let kinds: Option<Vec<String>> =
+            (!kinds.is_empty()).then(|| kinds.iter().map(|k| k.as_str().to_owned()).collect());
+        let workers: Vec<&str> = claimers.iter().map(|(w, _)| *w).collect();
+        let tokens: Vec<String> = claimers.iter().map(|(_, t)| t.to_string()).collect();
+        // One statement for every claimer. It answers only when each claimable row qualifies
+        // for every claimer (available, or a retry due for all of them), so that the k-th
+        // claimer gets the k-th row in (priority, id) order, as one claim after the other
+        // would give it. A retry that is due for other workers but still held back from its
+        // last worker, one of these claimers, makes it decline (`partial`): nothing is
+        // written and the claims run one by one.
+        let rows = sqlx::query(
+            "WITH claimers AS (
+                 SELECT w, t, n FROM unnest($1::text[], $2::text[]) WITH ORDINALITY AS c(w, t, n)),
+             partial AS (
+                 SELECT 1 FROM jobs
+                 WHERE state = 'retryable' AND retry_at <= $4 AND retry_at > $6
+                   AND worker_id = ANY($1) AND ($5::text[] IS NULL OR kind = ANY($5))
+                 LIMIT 1),
+             avail AS (
+                 SELECT id, priority FROM jobs
+                 WHERE state = 'available' AND ($5::text[] IS NULL OR kind = ANY($5))
+                   AND NOT EXISTS (SELECT 1 FROM partial)
+                 ORDER BY priority, id LIMIT $7
+                 FOR UPDATE SKIP LOCKED),
+             retry AS (
+                 SELECT id, priority FROM jobs
+                 WHERE state = 'retryable' AND retry_at <= $4
+                   AND ($5::text[] IS NULL OR kind = ANY($5))
+                   AND (worker_id IS NULL OR NOT (worker_id = ANY($1)) OR retry_at <= $6)
+                   AND NOT EXISTS (SELECT 1 FROM partial)
+                 ORDER BY priority, id LIMIT $7
+                 FOR UPDATE SKIP LOCKED),
+             pick AS (
+                 SELECT id, row_number() OVER (ORDER BY priority, id) AS n
+                 FROM (SELECT id, priority FROM avail UNION ALL SELECT id, priority FROM retry) c
+                 ORDER BY priority, id LIMIT $7),
+             leased AS (
+                 UPDATE jobs
+                 SET state = 'running', attempt = attempt + 1, lease_token = c.t,
+                     lease_expires_at = $3, worker_id = c.w, claimed_at = $4, updated_at = $4,
+                     retry_at = NULL
+                 FROM pick p JOIN claimers c ON c.n = p.n
+                 WHERE jobs.id = p.id
+                 RETURNING c.n, jobs.id, jobs.kind, jobs.study_id, jobs.attempt, jobs.spec)
+             SELECT EXISTS (SELECT 1 FROM partial) AS declined,
+                    l.n, l.id, l.kind, l.study_id, l.attempt, l.spec
+             FROM (SELECT 1) one LEFT JOIN leased l ON true
+             ORDER BY l.n",
+        )
+        .bind(&workers)
+        .bind(&tokens)
+        .bind(expires_at)
+        .bind(now)
+        .bind(kinds)
+        .bind(own_retry_due)
+        .bind(claimers.len() as i64)
+        .fetch_all(&mut *self.0)
+        .await?;
+        if rows
+            .first()
+            .map(|r| r.try_get::<bool, _>("declined"))
+            .transpose()?
+            != Some(false)
+        {
+            return Ok(None);
+        }
+        let mut leases = vec![None; claimers.len()];
+        for r in &rows {
+            let Some(n) = r.try_get::<Option<i64>, _>("n")? else {
+                continue;
+            };
+            let slot = usize::try_from(n - 1)
+                .ok()
+                .and_then(|i| leases.get_mut(i))
+                .ok_or_else(|| crate::store::StoreError::Corrupt(format!("claimer {n}")))?;
+            *slot = Some(GrantedLease {
+                id: r.try_get("id")?,
+                kind: r.try_get("kind")?,
+                study_id: r.try_get("study_id")?,
+                attempt: r.try_get::<i64, _>("attempt")? as u32,
+                spec: r.try_get("spec")?,
+            });
+        }
+        Ok(Some(leases))
+    }
+
     async fn extend_lease(
         &mut self,
         id: i64,
@@ -317,16 +438,17 @@ impl Tx for PgTx<'_> {
         response: &str,
         now: i64,
     ) -> StoreResult<Option<(Recorded, Vec<ReadyJob>, Option<StudyProgress>)>> {
-        // One statement for the guarded transition and the history, result and score rows
-        // (all from the row it returned, so all or nothing), then the read of
-        // `after_completion`, only when it matched.
+        // One statement, one round trip: the guarded transition and the history, result and
+        // score rows (all from the row it returned, so all or nothing), then the read of
+        // `after_completion` ([`AFTER_SCORE`], which counts this job as completed since the
+        // statement's snapshot does not see its own update), only when it matched.
         let guarded = format!(
             "{COMPLETE_JOB}
                AND kind = $10 AND candidate IS NOT NULL
                AND NOT EXISTS (SELECT 1 FROM results r WHERE r.job_id = jobs.id)
                AND (SELECT COUNT(*) FROM artifacts WHERE sha256 = ANY($11::text[])) = $12"
         );
-        let head = sqlx::query(&format!(
+        let rows = sqlx::query(&format!(
             "WITH done AS ({guarded}
                  RETURNING id, stage, study_id, candidate, attempt, worker_id, lease_token,
                            claimed_at, finished_at),
@@ -342,7 +464,7 @@ impl Tx for PgTx<'_> {
                  ON CONFLICT (study_id, candidate, estimator) DO UPDATE
                      SET score = excluded.score, uncertainty = excluded.uncertainty,
                          job_id = excluded.job_id, undefined_reason = NULL)
-             SELECT stage, study_id FROM done"
+             {AFTER_SCORE}"
         ))
         .bind(now)
         .bind(r.job_id)
@@ -360,16 +482,16 @@ impl Tx for PgTx<'_> {
         .bind(score.estimator.as_str())
         .bind(score.score)
         .bind(score.uncertainty.as_deref())
-        .fetch_optional(&mut *self.0)
+        .fetch_all(&mut *self.0)
         .await?;
-        let Some(head) = head else {
+        let Some(head) = rows.first() else {
             return Ok(None);
         };
         let at = Recorded {
-            stage: parse_stage(&head.try_get::<String, _>("stage")?)?,
-            study_id: head.try_get("study_id")?,
+            stage: parse_stage(&head.try_get::<String, _>("done_stage")?)?,
+            study_id: head.try_get("done_study")?,
         };
-        let (ready, progress) = self.after_completion(r.job_id).await?;
+        let (ready, progress) = after_completion_rows(&rows)?;
         Ok(Some((at, ready, progress)))
     }
 
