@@ -185,3 +185,6 @@ pub(crate) fn clip(y: f64, c: Option<f64>) -> f64 {
 
 #[cfg(test)]
 mod tests;
+
+#[cfg(test)]
+mod pinned;
