@@ -25,8 +25,8 @@ pub use bytes::{ModelBytesError, MODEL_FORMAT_VERSION};
 pub use cancel::CancelToken;
 pub use mlp::{Mlp, MlpShape};
 pub use train::{
-    fit, full_gradient, mean_loss, EarlyStopping, Epoch, FitConfig, FitError, FitReport,
-    RestoreBest, Targets, TrainSet,
+    fit, fit_profiled, full_gradient, mean_loss, EarlyStopping, Epoch, FitConfig, FitError,
+    FitProfile, FitReport, RestoreBest, Targets, TrainSet,
 };
 
 #[cfg(test)]

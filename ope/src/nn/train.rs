@@ -412,6 +412,106 @@ pub struct TrainSet<'a> {
 
 /// Fits `model` in place and reports the loss curves.
 pub fn fit(model: &mut Mlp, data: TrainSet<'_>, cfg: &FitConfig) -> Result<FitReport, FitError> {
+    fit_with(model, data, cfg, &mut NoLaps)
+}
+
+/// Where a fit's wall time went, summed over its minibatches and epochs (see [`fit_profiled`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FitProfile {
+    /// Validation, the structured step's row index, buffers (once per fit).
+    pub setup: f64,
+    /// Reshuffling the training rows each epoch.
+    pub shuffle: f64,
+    /// Copying the batch's dense input rows (only when the step needs them).
+    pub gather: f64,
+    /// The forward pass.
+    pub forward: f64,
+    /// Zeroing the output delta and the per-row losses and their gradients.
+    pub loss: f64,
+    /// Backpropagation.
+    pub backward: f64,
+    /// The Adam update.
+    pub adam: f64,
+    /// The hold-out loss and keeping the best weights.
+    pub holdout: f64,
+    /// Minibatches run.
+    pub batches: usize,
+}
+
+/// A phase of the training loop, for [`FitProfile`].
+#[derive(Debug, Clone, Copy)]
+enum Phase {
+    Setup,
+    Shuffle,
+    Gather,
+    Forward,
+    Loss,
+    Backward,
+    Adam,
+    Holdout,
+}
+
+/// The training loop's stopwatch: a no-op in [`fit`], so both run the same code.
+trait Laps {
+    /// Charges the time since the previous lap to `phase`.
+    fn lap(&mut self, phase: Phase);
+}
+
+struct NoLaps;
+
+impl Laps for NoLaps {
+    #[inline(always)]
+    fn lap(&mut self, _: Phase) {}
+}
+
+struct Stopwatch {
+    last: std::time::Instant,
+    profile: FitProfile,
+}
+
+impl Laps for Stopwatch {
+    fn lap(&mut self, phase: Phase) {
+        let now = std::time::Instant::now();
+        let s = (now - self.last).as_secs_f64();
+        self.last = now;
+        let p = &mut self.profile;
+        match phase {
+            Phase::Setup => p.setup += s,
+            Phase::Shuffle => p.shuffle += s,
+            Phase::Gather => p.gather += s,
+            Phase::Forward => p.forward += s,
+            Phase::Loss => p.loss += s,
+            Phase::Backward => {
+                p.backward += s;
+                p.batches += 1;
+            }
+            Phase::Adam => p.adam += s,
+            Phase::Holdout => p.holdout += s,
+        }
+    }
+}
+
+/// [`fit`] with a stopwatch on each phase of the loop (for the benches): the same arithmetic,
+/// plus about 25 ns per phase and minibatch.
+pub fn fit_profiled(
+    model: &mut Mlp,
+    data: TrainSet<'_>,
+    cfg: &FitConfig,
+) -> Result<(FitReport, FitProfile), FitError> {
+    let mut watch = Stopwatch {
+        last: std::time::Instant::now(),
+        profile: FitProfile::default(),
+    };
+    let report = fit_with(model, data, cfg, &mut watch)?;
+    Ok((report, watch.profile))
+}
+
+fn fit_with(
+    model: &mut Mlp,
+    data: TrainSet<'_>,
+    cfg: &FitConfig,
+    laps: &mut impl Laps,
+) -> Result<FitReport, FitError> {
     let shape: MlpShape = model.shape().clone();
     let inputs = shape.inputs;
     if inputs == 0 || !data.x.len().is_multiple_of(inputs) {
@@ -477,8 +577,11 @@ pub fn fit(model: &mut Mlp, data: TrainSet<'_>, cfg: &FitConfig) -> Result<FitRe
     let mut stopper = EarlyStopping::new(cfg.patience);
     let mut best_params: Option<Vec<f32>> = None;
 
+    laps.lap(Phase::Setup);
     for epoch in 0..cfg.max_epochs {
+        laps.lap(Phase::Holdout);
         rng.shuffle(&mut order);
+        laps.lap(Phase::Shuffle);
         let mut loss_sum = 0.0;
         let mut n_batches = 0usize;
         for idx in order.chunks(batch) {
@@ -492,7 +595,9 @@ pub fn fit(model: &mut Mlp, data: TrainSet<'_>, cfg: &FitConfig) -> Result<FitRe
                 }
             }
             let xb = &xb[..n * inputs];
+            laps.lap(Phase::Gather);
             step::forward(model, &plan, idx, xb, &mut tape, &mut scratch);
+            laps.lap(Phase::Forward);
             let (out, delta) = tape.output_and_delta(n);
             delta.fill(0.0);
             let scale = 1.0 / n as f64;
@@ -504,8 +609,11 @@ pub fn fit(model: &mut Mlp, data: TrainSet<'_>, cfg: &FitConfig) -> Result<FitRe
             }
             loss_sum += batch_loss * scale;
             n_batches += 1;
+            laps.lap(Phase::Loss);
             step::backward(model, &plan, idx, xb, &mut tape, &mut grad, &mut scratch);
+            laps.lap(Phase::Backward);
             adam.step(model.params_mut(), &grad);
+            laps.lap(Phase::Adam);
         }
         report.epochs = epoch + 1;
         report.train_loss.push(if n_batches > 0 {
@@ -536,6 +644,7 @@ pub fn fit(model: &mut Mlp, data: TrainSet<'_>, cfg: &FitConfig) -> Result<FitRe
             }
         }
     }
+    laps.lap(Phase::Holdout);
     let restore = match cfg.restore_best {
         RestoreBest::OnStop => report.stopped_early,
         RestoreBest::Always => true,
