@@ -12,6 +12,9 @@
 //!   on the first `OPESEL_BENCH_GRID_ROWS` (default 20,000) rows: µs per minibatch by phase,
 //!   and GFLOP/s by the 6 × parameters rule (dense-equivalent: the structured step skips zeros).
 //!
+//! Every fit runs twice, with the current kernels and with `FitConfig::reference_kernels` (the
+//! previous row-by-row step, bit-identical results), alternating, and the speed-up is printed.
+//!
 //! Times are CPU seconds of the single thread (each phase's wall time scaled by the fit's CPU /
 //! wall ratio), so other load on the machine inflates them little; print `uptime` beside them. Run: `cargo bench --workspace --bench kernels` (one JSON object;
 //! `OPESEL_BENCH_EPOCHS`, default 2, epochs of the FQE fit).
@@ -56,9 +59,25 @@ fn block(seed: u32, episodes: u64) -> Transitions {
     sepsis::convert::nn_transitions(&ds, conv)
 }
 
+fn add(total: &mut FitProfile, p: &FitProfile) {
+    total.setup += p.setup;
+    total.shuffle += p.shuffle;
+    total.gather += p.gather;
+    total.forward += p.forward;
+    total.loss += p.loss;
+    total.backward += p.backward;
+    total.adam += p.adam;
+    total.holdout += p.holdout;
+    total.batches += p.batches;
+}
+
+fn train_s(p: &FitProfile) -> f64 {
+    p.shuffle + p.gather + p.forward + p.loss + p.backward + p.adam + p.holdout
+}
+
 /// A profile as JSON, each phase in `unit` seconds per `per` (epochs or batches).
 fn phases(p: &FitProfile, per: f64, unit: f64) -> Value {
-    let total = p.shuffle + p.gather + p.forward + p.loss + p.backward + p.adam + p.holdout;
+    let total = train_s(p);
     let f = |s: f64| (s / per * unit * 1e3).round() / 1e3;
     json!({
         "setup": f(p.setup),
@@ -74,7 +93,14 @@ fn phases(p: &FitProfile, per: f64, unit: f64) -> Value {
 }
 
 /// One Q-network fit (selected-output MSE on the taken actions) of `epochs` epochs.
-fn q_fit(tr: &Transitions, rows: usize, hidden: &[usize], epochs: usize, split: f64) -> FitProfile {
+fn q_fit(
+    tr: &Transitions,
+    rows: usize,
+    hidden: &[usize],
+    epochs: usize,
+    split: f64,
+    reference_kernels: bool,
+) -> FitProfile {
     let d = tr.feature_dim;
     let y: Vec<f64> = tr.rewards[..rows]
         .iter()
@@ -85,6 +111,7 @@ fn q_fit(tr: &Transitions, rows: usize, hidden: &[usize], epochs: usize, split: 
         max_epochs: epochs,
         validation_split: split,
         patience: epochs + 1,
+        reference_kernels,
         ..FitConfig::default()
     };
     let data = TrainSet {
@@ -131,7 +158,7 @@ fn gemm_bench(peak: f64) -> Value {
     let mut dw = vec![0.0f32; n * n];
     let reps = 200;
     let flop = 2.0 * (b * n * n) as f64 * reps as f64;
-    let mut time = |f: &mut dyn FnMut()| {
+    let time = |f: &mut dyn FnMut()| {
         f();
         let t = thread_cpu_s();
         for _ in 0..reps {
@@ -189,8 +216,14 @@ fn main() {
     let val = block(2, 10_000);
     let rows = val.len();
 
-    // FQE's per-row fit at the paper's size.
-    let p = q_fit(&val, rows, &[1000], epochs, 0.1);
+    // FQE's per-row fit at the paper's size, with the reference (previous) step and the
+    // current one, alternating so both see the same machine conditions.
+    let mut before = FitProfile::default();
+    let mut p = FitProfile::default();
+    for _ in 0..epochs {
+        add(&mut before, &q_fit(&val, rows, &[1000], 1, 0.1, true));
+        add(&mut p, &q_fit(&val, rows, &[1000], 1, 0.1, false));
+    }
     let batches_per_epoch = p.batches as f64 / epochs as f64;
     // The targets of the next iteration from a fitted network.
     let q = Mlp::glorot(MlpShape::new(val.feature_dim, &[1000], 8), 0);
@@ -216,13 +249,15 @@ fn main() {
     for layers in [1usize, 2] {
         for units in [100usize, 200, 500, 1000] {
             let hidden = vec![units; layers];
-            let p = q_fit(&val, grid_rows, &hidden, 1, 0.0);
+            let before = q_fit(&val, grid_rows, &hidden, 1, 0.0, true);
+            let p = q_fit(&val, grid_rows, &hidden, 1, 0.0, false);
             let shape = MlpShape::new(val.feature_dim, &hidden, 8);
-            let train_s = p.shuffle + p.gather + p.forward + p.loss + p.backward + p.adam;
-            let gflops = shape.train_flops_per_row() * grid_rows as f64 / train_s / 1e9;
+            let gflops = shape.train_flops_per_row() * grid_rows as f64 / train_s(&p) / 1e9;
             grid.push(json!({
                 "hidden": hidden,
                 "us_per_batch": phases(&p, p.batches as f64, 1e6),
+                "reference_us_per_batch": phases(&before, before.batches as f64, 1e6),
+                "speedup": (train_s(&before) / train_s(&p) * 1e3).round() / 1e3,
                 "gflops_6x_params": (gflops * 10.0).round() / 10.0,
             }));
         }
@@ -238,6 +273,8 @@ fn main() {
                 "epochs": epochs,
                 "batches_per_epoch": batches_per_epoch,
                 "s_per_epoch": phases(&p, epochs as f64, 1.0),
+                "reference_s_per_epoch": phases(&before, epochs as f64, 1.0),
+                "speedup": (train_s(&before) / train_s(&p) * 1e3).round() / 1e3,
                 "us_per_batch": phases(&p, p.batches as f64, 1e6),
                 "distinct_successors_s": distinct_s,
                 "targets_s_per_iteration": targets_s,

@@ -19,6 +19,7 @@ mod mlp;
 pub mod rng;
 mod simd;
 mod step;
+mod step_reference;
 mod train;
 
 pub use bytes::{ModelBytesError, MODEL_FORMAT_VERSION};

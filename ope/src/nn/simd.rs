@@ -95,6 +95,24 @@ pub(crate) fn combine_rows(
     dispatch!(combine_rows(dst, src, terms, init, post))
 }
 
+/// [`combine_rows`] for every row of a batch at once: row `i` of `dst` (`rows × w`,
+/// `rows = starts.len() − 1`) sums the terms `terms[starts[i]..starts[i + 1]]` over the rows of
+/// `src` (width `w`); `init` (one row, shared) and `post` as in [`combine_rows`], except that
+/// `Post::MaskBy` reads row `i` of a `rows × w` matrix. The work runs strip by strip across all
+/// rows, so the source columns of a strip stay in the first-level cache while every row uses
+/// them; each element gets exactly the operations [`combine_rows`] gives it, in the same order.
+pub(crate) fn combine_batch(
+    dst: &mut [f32],
+    w: usize,
+    src: &[f32],
+    starts: &[u32],
+    terms: &[(u32, f32)],
+    init: Option<&[f32]>,
+    post: Post<'_>,
+) {
+    dispatch!(combine_batch(dst, w, src, starts, terms, init, post))
+}
+
 /// One Adam update of every parameter, with moments below the smallest normal `f32` flushed to
 /// zero.
 pub(crate) fn adam_update(
@@ -128,6 +146,19 @@ macro_rules! wide_build {
                 post: Post<'_>,
             ) {
                 portable::combine_rows(dst, src, terms, init, post)
+            }
+
+            #[target_feature(enable = $features)]
+            pub(super) fn combine_batch(
+                dst: &mut [f32],
+                w: usize,
+                src: &[f32],
+                starts: &[u32],
+                terms: &[(u32, f32)],
+                init: Option<&[f32]>,
+                post: Post<'_>,
+            ) {
+                portable::combine_batch(dst, w, src, starts, terms, init, post)
             }
 
             #[target_feature(enable = $features)]
@@ -222,6 +253,94 @@ pub(crate) mod portable {
         }
     }
 
+    /// [`combine_strip`] for the batch kernel: a term of weight exactly 1 adds the source value
+    /// itself (`1·x` is `x`, bit for bit), which spares the one-hot inputs' multiplications.
+    #[inline(always)]
+    fn batch_strip<const N: usize>(
+        dst: &mut [f32],
+        src: &[f32],
+        terms: &[(u32, f32)],
+        init: Option<&[f32]>,
+        post: Post<'_>,
+        at: usize,
+    ) {
+        let w = dst.len();
+        let mut acc = [0.0f32; N];
+        if let Some(init) = init {
+            acc.copy_from_slice(&init[at..at + N]);
+        }
+        for &(r, v) in terms {
+            let row = &src[r as usize * w + at..r as usize * w + at + N];
+            if v == 1.0 {
+                for (a, x) in acc.iter_mut().zip(row) {
+                    *a += x;
+                }
+            } else {
+                for (a, x) in acc.iter_mut().zip(row) {
+                    *a += v * x;
+                }
+            }
+        }
+        finish(&mut acc, post, at);
+        dst[at..at + N].copy_from_slice(&acc);
+    }
+
+    #[inline(always)]
+    pub(crate) fn combine_batch(
+        dst: &mut [f32],
+        w: usize,
+        src: &[f32],
+        starts: &[u32],
+        terms: &[(u32, f32)],
+        init: Option<&[f32]>,
+        post: Post<'_>,
+    ) {
+        let rows = starts.len().saturating_sub(1);
+        assert!(dst.len() >= rows * w, "combine_batch: dst too short");
+        if let Post::MaskBy(act) = post {
+            assert!(act.len() >= rows * w, "combine_batch: mask too short");
+        }
+        let row_post = |i: usize| match post {
+            Post::MaskBy(act) => Post::MaskBy(&act[i * w..(i + 1) * w]),
+            p => p,
+        };
+        let row_terms = |i: usize| &terms[starts[i] as usize..starts[i + 1] as usize];
+        let mut at = 0;
+        macro_rules! strips {
+            ($n:expr) => {
+                while at + $n <= w {
+                    for i in 0..rows {
+                        let d = &mut dst[i * w..(i + 1) * w];
+                        batch_strip::<{ $n }>(d, src, row_terms(i), init, row_post(i), at);
+                    }
+                    at += $n;
+                }
+            };
+        }
+        strips!(STRIP);
+        strips!(32);
+        strips!(16);
+        strips!(8);
+        while at < w {
+            for i in 0..rows {
+                let d = &mut dst[i * w..(i + 1) * w];
+                batch_strip::<1>(d, src, row_terms(i), init, row_post(i), at);
+            }
+            at += 1;
+        }
+    }
+
+    /// The horizontal sum and the tail of [`dot`], given its eight lane sums.
+    #[inline(always)]
+    fn dot_finish(acc: &[f32; 8], a: &[f32], b: &[f32]) -> f32 {
+        let mut s =
+            ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+        for (x, y) in a.iter().zip(b) {
+            s += x * y;
+        }
+        s
+    }
+
     #[inline(always)]
     pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
         let n = a.len().min(b.len());
@@ -232,12 +351,7 @@ pub(crate) mod portable {
                 acc[k] += x[k] * y[k];
             }
         }
-        let mut s =
-            ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
-        for (x, y) in a[body..n].iter().zip(&b[body..n]) {
-            s += x * y;
-        }
-        s
+        dot_finish(&acc, &a[body..n], &b[body..n])
     }
 
     #[inline(always)]
@@ -328,6 +442,47 @@ mod tests {
             adam_update(&mut p1, &g, &mut m1, &mut v1, k);
             portable::adam_update(&mut p2, &g, &mut m2, &mut v2, k);
             assert_eq!((p1, m1, v1), (p2, m2, v2));
+        }
+    }
+
+    #[test]
+    fn batch_kernels_equal_the_row_kernels_bit_for_bit() {
+        let mut rng = Rng::new(9);
+        for w in [1usize, 7, 8, 64, 71, 200] {
+            let rows = 5;
+            let src = random(6 * w, &mut rng);
+            let init = random(w, &mut rng);
+            let act = random(rows * w, &mut rng);
+            let row_terms: Vec<Vec<(u32, f32)>> = (0..rows)
+                .map(|i| {
+                    (0..i)
+                        .map(|t| ((t * 7 + i) as u32 % 6, 0.25 * t as f32 - 0.5))
+                        .collect()
+                })
+                .collect();
+            let mut starts = vec![0u32];
+            let mut terms = Vec::new();
+            for t in &row_terms {
+                terms.extend_from_slice(t);
+                starts.push(terms.len() as u32);
+            }
+            for post in [Post::Keep, Post::Relu, Post::MaskBy(&act)] {
+                for with_init in [false, true] {
+                    let init = with_init.then_some(&init[..]);
+                    let mut batch = vec![3.0; rows * w];
+                    combine_batch(&mut batch, w, &src, &starts, &terms, init, post);
+                    let mut rows_out = vec![3.0; rows * w];
+                    for (i, d) in rows_out.chunks_exact_mut(w).enumerate() {
+                        let p = match post {
+                            Post::MaskBy(a) => Post::MaskBy(&a[i * w..(i + 1) * w]),
+                            p => p,
+                        };
+                        combine_rows(d, &src, &row_terms[i], init, p);
+                    }
+                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&batch), bits(&rows_out), "w = {w}");
+                }
+            }
         }
     }
 }

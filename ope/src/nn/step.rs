@@ -11,9 +11,14 @@
 //! Outputs outside the selected block are left at zero: no loss reads them. Everything else
 //! (hidden layers, biases, Adam) is the dense code. The sums are the same terms in another
 //! order, so a fit agrees with the dense step to rounding, and it is as deterministic.
+//!
+//! Each product runs over the whole minibatch strip by strip ([`combine_batch`]): a strip of
+//! the weights (or of the deltas) stays in the first-level cache while all 64 rows use it. The
+//! previous row-by-row loops are kept in [`super::step_reference`]: every element gets the same
+//! operations in the same order from both, and the tests compare them bit for bit.
 
 use super::mlp::{bias_gradient, dense_backward, dense_forward, LayerSpan, Mlp, MlpShape, Tape};
-use super::simd::{combine_rows, dot, Post};
+use super::simd::{combine_batch, dot, Post};
 
 /// Input density at or below which the first layer runs sparse (sepsis features: 0.38). Above
 /// it the dense product's better arithmetic intensity wins.
@@ -51,7 +56,7 @@ impl SparseRows {
     }
 
     /// Row `r`'s (column, value) pairs.
-    fn row(&self, r: usize) -> &[(u32, f32)] {
+    pub(super) fn row(&self, r: usize) -> &[(u32, f32)] {
         &self.entries[self.starts[r]..self.starts[r + 1]]
     }
 }
@@ -63,6 +68,8 @@ pub(crate) struct StepPlan<'a> {
     pub sparse: Option<&'a SparseRows>,
     /// The loss reads only block `select[row]` of width `block` of the output.
     pub select: Option<(&'a [u32], usize)>,
+    /// Run the row-by-row reference loops ([`super::step_reference`]) instead.
+    pub reference: bool,
 }
 
 impl<'a> StepPlan<'a> {
@@ -76,7 +83,11 @@ impl<'a> StepPlan<'a> {
         if shape.hidden.is_empty() {
             return StepPlan::default();
         }
-        StepPlan { sparse, select }
+        StepPlan {
+            sparse,
+            select,
+            reference: false,
+        }
     }
 
     /// True when the step needs the batch's dense input rows.
@@ -89,17 +100,27 @@ impl<'a> StepPlan<'a> {
 #[derive(Debug, Clone, Default)]
 pub(crate) struct StepScratch {
     /// The output layer's weights transposed (`n_out × n_in`).
-    wt: Vec<f32>,
+    pub(super) wt: Vec<f32>,
     /// Their gradient, same layout.
-    dwt: Vec<f32>,
-    /// Per column (of the input or of the output): the batch rows with a non-zero there.
-    columns: Vec<Vec<(u32, f32)>>,
+    pub(super) dwt: Vec<f32>,
+    /// Per column (of the input or of the output): the batch rows with a non-zero there
+    /// (the reference step's layout).
+    pub(super) columns: Vec<Vec<(u32, f32)>>,
     /// A short list of terms.
-    terms: Vec<(u32, f32)>,
+    pub(super) terms: Vec<(u32, f32)>,
+    /// Terms of each row of a batch product, compressed: row `i` is
+    /// `entries[starts[i]..starts[i + 1]]`.
+    starts: Vec<u32>,
+    entries: Vec<(u32, f32)>,
+    /// The same per column.
+    col_starts: Vec<u32>,
+    col_entries: Vec<(u32, f32)>,
+    /// Fill positions of a counting sort.
+    cursor: Vec<u32>,
 }
 
 impl StepScratch {
-    fn clear_columns(&mut self, n: usize) {
+    pub(super) fn clear_columns(&mut self, n: usize) {
         if self.columns.len() < n {
             self.columns.resize_with(n, Vec::new);
         }
@@ -109,12 +130,50 @@ impl StepScratch {
     }
 }
 
+/// Regroups `(column, value)` terms given row by row into terms per column (`n` of them),
+/// `(row, value)` in increasing row order — what pushing each row's terms onto per-column lists
+/// gives — compressed into `starts` (`n + 1` offsets) and `entries`.
+fn by_column<'t>(
+    n: usize,
+    rows: impl Iterator<Item = &'t [(u32, f32)]> + Clone,
+    cursor: &mut Vec<u32>,
+    starts: &mut Vec<u32>,
+    entries: &mut Vec<(u32, f32)>,
+) {
+    cursor.clear();
+    cursor.resize(n + 1, 0);
+    for row in rows.clone() {
+        for &(j, _) in row {
+            cursor[j as usize + 1] += 1;
+        }
+    }
+    for j in 0..n {
+        cursor[j + 1] += cursor[j];
+    }
+    starts.clear();
+    starts.extend_from_slice(cursor);
+    entries.clear();
+    entries.resize(cursor[n] as usize, (0, 0.0));
+    for (k, row) in rows.enumerate() {
+        for &(j, v) in row {
+            let at = &mut cursor[j as usize];
+            entries[*at as usize] = (k as u32, v);
+            *at += 1;
+        }
+    }
+}
+
 /// `dst (cols × rows) = srcᵀ` for `src` stored `rows × cols`.
-fn transpose(dst: &mut Vec<f32>, src: &[f32], rows: usize, cols: usize) {
+pub(super) fn transpose(dst: &mut Vec<f32>, src: &[f32], rows: usize, cols: usize) {
     dst.resize(rows * cols, 0.0);
-    for (i, row) in src.chunks_exact(cols).enumerate() {
-        for (j, v) in row.iter().enumerate() {
-            dst[j * rows + i] = *v;
+    transpose_into(dst, src, rows, cols);
+}
+
+/// [`transpose`] into a slice of `rows × cols` elements.
+fn transpose_into(dst: &mut [f32], src: &[f32], rows: usize, cols: usize) {
+    for (j, out) in dst[..rows * cols].chunks_exact_mut(rows).enumerate() {
+        for (d, row) in out.iter_mut().zip(src.chunks_exact(cols)) {
+            *d = row[j];
         }
     }
 }
@@ -129,6 +188,9 @@ pub(crate) fn forward(
     tape: &mut Tape,
     scratch: &mut StepScratch,
 ) {
+    if plan.reference {
+        return super::step_reference::forward(model, plan, idx, xb, tape, scratch);
+    }
     let n = idx.len();
     tape.ensure(model.shape(), n);
     let params = model.params();
@@ -139,12 +201,23 @@ pub(crate) fn forward(
         let out = &mut after[0][..n * s.n_out];
         match (l, plan.sparse, plan.select) {
             (0, Some(sparse), _) => {
-                // h = ReLU(b + Σ_j x_j·W[j, :]) over the row's non-zeros (layer 0 is hidden).
-                let w = &params[s.w_range()];
-                let bias = &params[s.b_range()];
-                for (row, &r) in out.chunks_exact_mut(s.n_out).zip(idx) {
-                    combine_rows(row, w, sparse.row(r), Some(bias), Post::Relu);
+                // h = ReLU(b + Σ_j x_j·W[j, :]) over each row's non-zeros (layer 0 is hidden).
+                scratch.starts.clear();
+                scratch.entries.clear();
+                scratch.starts.push(0);
+                for &r in idx {
+                    scratch.entries.extend_from_slice(sparse.row(r));
+                    scratch.starts.push(scratch.entries.len() as u32);
                 }
+                combine_batch(
+                    out,
+                    s.n_out,
+                    &params[s.w_range()],
+                    &scratch.starts,
+                    &scratch.entries,
+                    Some(&params[s.b_range()]),
+                    Post::Relu,
+                );
             }
             (l, _, Some((select, block))) if l == last => {
                 transpose(&mut scratch.wt, &params[s.w_range()], s.n_in, s.n_out);
@@ -181,6 +254,9 @@ pub(crate) fn backward(
     grad: &mut [f32],
     scratch: &mut StepScratch,
 ) {
+    if plan.reference {
+        return super::step_reference::backward(model, plan, idx, xb, tape, grad, scratch);
+    }
     let n = idx.len();
     let params = model.params();
     let spans = model.spans();
@@ -189,61 +265,88 @@ pub(crate) fn backward(
         let s: LayerSpan = spans[l];
         match (l, plan.sparse, plan.select) {
             (0, Some(sparse), _) => {
-                // dW[j, :] = Σ_rows x_j·δ_row, gathered per input column; no delta below.
-                scratch.clear_columns(s.n_in);
-                for (k, &r) in idx.iter().enumerate() {
-                    for &(j, v) in sparse.row(r) {
-                        scratch.columns[j as usize].push((k as u32, v));
-                    }
-                }
-                let delta = &tape.deltas[0][..n * s.n_out];
-                let dw = &mut grad[s.w_range()];
-                for (d, terms) in dw.chunks_exact_mut(s.n_out).zip(&scratch.columns) {
-                    combine_rows(d, delta, terms, None, Post::Keep);
-                }
-                scratch.terms.clear();
-                scratch.terms.extend((0..n as u32).map(|k| (k, 1.0)));
-                combine_rows(
-                    &mut grad[s.b_range()],
-                    delta,
-                    &scratch.terms,
+                // dW[j, :] = Σ_rows x_j·δ_row per input column j, then the bias row
+                // Σ_rows 1·δ_row (the bias follows the weights in the buffer); no delta below.
+                let StepScratch {
+                    col_starts,
+                    col_entries,
+                    cursor,
+                    ..
+                } = scratch;
+                by_column(
+                    s.n_in,
+                    idx.iter().map(|&r| sparse.row(r)),
+                    cursor,
+                    col_starts,
+                    col_entries,
+                );
+                col_entries.extend((0..n as u32).map(|k| (k, 1.0)));
+                col_starts.push(col_entries.len() as u32);
+                debug_assert_eq!(s.b, s.w + s.n_in * s.n_out);
+                combine_batch(
+                    &mut grad[s.w..s.b + s.n_out],
+                    s.n_out,
+                    &tape.deltas[0][..n * s.n_out],
+                    col_starts,
+                    col_entries,
                     None,
                     Post::Keep,
                 );
             }
             (l, _, Some((select, block))) if l == last => {
-                // Only the selected block of δ is non-zero: gather it per output column.
-                scratch.clear_columns(s.n_out);
+                // Only the selected block of δ is non-zero.
                 let (lower, upper) = tape.deltas.split_at_mut(l);
                 let delta = &upper[0][..n * s.n_out];
                 let prev = &mut lower[l - 1][..n * s.n_in];
                 let input = &tape.acts[l][..n * s.n_in];
-                for (((k, d), p), &r) in delta
-                    .chunks_exact(s.n_out)
-                    .enumerate()
-                    .zip(prev.chunks_exact_mut(s.n_in))
-                    .zip(idx)
-                {
+                // δ_prev = (Σ_c δ_c·W[:, c]) ⊙ 1[h > 0], row by row over the block.
+                scratch.starts.clear();
+                scratch.entries.clear();
+                scratch.starts.push(0);
+                for (d, &r) in delta.chunks_exact(s.n_out).zip(idx) {
                     let b0 = select[r] as usize * block;
-                    scratch.terms.clear();
                     for (c, dc) in d.iter().enumerate().skip(b0).take(block) {
-                        scratch.columns[c].push((k as u32, *dc));
-                        scratch.terms.push((c as u32, *dc));
+                        scratch.entries.push((c as u32, *dc));
                     }
-                    // δ_prev = (Σ_c δ_c·W[:, c]) ⊙ 1[h > 0]
-                    let h = &input[k * s.n_in..(k + 1) * s.n_in];
-                    combine_rows(p, &scratch.wt, &scratch.terms, None, Post::MaskBy(h));
+                    scratch.starts.push(scratch.entries.len() as u32);
                 }
-                scratch.dwt.resize(s.n_in * s.n_out, 0.0);
-                for (dwt, terms) in scratch.dwt.chunks_exact_mut(s.n_in).zip(&scratch.columns) {
-                    combine_rows(dwt, input, terms, None, Post::Keep);
-                }
-                let dw = &mut grad[s.w_range()];
-                for (c, col) in scratch.dwt.chunks_exact(s.n_in).enumerate() {
-                    for (i, v) in col.iter().enumerate() {
-                        dw[i * s.n_out + c] = *v;
-                    }
-                }
+                combine_batch(
+                    prev,
+                    s.n_in,
+                    &scratch.wt,
+                    &scratch.starts,
+                    &scratch.entries,
+                    None,
+                    Post::MaskBy(input),
+                );
+                // dWᵀ[c, :] = Σ_rows δ_c·h_row, per output column.
+                let StepScratch {
+                    starts,
+                    entries,
+                    col_starts,
+                    col_entries,
+                    cursor,
+                    dwt,
+                    ..
+                } = scratch;
+                by_column(
+                    s.n_out,
+                    (0..n).map(|k| &entries[starts[k] as usize..starts[k + 1] as usize]),
+                    cursor,
+                    col_starts,
+                    col_entries,
+                );
+                dwt.resize(s.n_in * s.n_out, 0.0);
+                combine_batch(
+                    dwt,
+                    s.n_in,
+                    input,
+                    col_starts,
+                    col_entries,
+                    None,
+                    Post::Keep,
+                );
+                transpose_into(&mut grad[s.w_range()], dwt, s.n_out, s.n_in);
                 bias_gradient(&mut grad[s.b_range()], delta);
             }
             _ => dense_backward(s, l, params, xb, n, tape, grad),

@@ -643,3 +643,77 @@ fn a_cancelled_fit_stops_within_a_minibatch() {
         "it trained before the request"
     );
 }
+
+#[test]
+fn batch_kernels_fit_bit_for_bit_like_the_reference_kernels() {
+    // Widths off the strip and lane multiples (64, 8), one and two hidden layers, a selected
+    // output, an AM-like 3-wide block, weighted rows, plain regression and classes; several
+    // epochs with a hold-out, so any changed rounding would compound and show.
+    let rows = 700;
+    let (x, _) = one_hot_rows(rows, 31);
+    let mut rng = Rng::new(32);
+    let actions: Vec<u32> = (0..rows).map(|_| rng.below(8) as u32).collect();
+    let y1: Vec<f64> = (0..rows).map(|_| rng.next_f64() * 2.0 - 1.0).collect();
+    let y3: Vec<f64> = (0..rows * 3).map(|_| rng.next_f64()).collect();
+    let w: Vec<f64> = (0..rows).map(|_| 1.0 + rng.below(5) as f64).collect();
+    let labels: Vec<u32> = (0..rows).map(|_| rng.below(8) as u32).collect();
+    let q = |y| Targets::BlockMse {
+        block: 1,
+        select: Some(&actions),
+        y,
+    };
+    /// Hidden widths, outputs, targets, row weights.
+    type Case<'a> = (Vec<usize>, usize, Targets<'a>, Option<&'a [f64]>);
+    let cases: Vec<Case<'_>> = vec![
+        (vec![137], 8, q(&y1), Some(&w)),
+        (vec![1000], 8, q(&y1), None),
+        (vec![75, 19], 8, q(&y1), None),
+        (
+            vec![70],
+            24,
+            Targets::BlockMse {
+                block: 3,
+                select: Some(&actions),
+                y: &y3,
+            },
+            None,
+        ),
+        (
+            vec![33],
+            3,
+            Targets::BlockMse {
+                block: 3,
+                select: None,
+                y: &y3,
+            },
+            None,
+        ),
+        (vec![65], 8, Targets::Classes { labels: &labels }, None),
+    ];
+    for (hidden, outputs, targets, weights) in cases {
+        let data = TrainSet {
+            x: &x,
+            targets,
+            weights,
+        };
+        let run = |reference_kernels: bool| {
+            let mut m = Mlp::glorot(MlpShape::new(21, &hidden, outputs), 3);
+            let cfg = FitConfig {
+                max_epochs: 3,
+                reference_kernels,
+                ..FitConfig::default()
+            };
+            let report = fit(&mut m, data, &cfg).unwrap();
+            (m, report)
+        };
+        let (fast, fr) = run(false);
+        let (reference, rr) = run(true);
+        assert_eq!(fr, rr, "{hidden:?}→{outputs}: loss curves differ");
+        let bits = |m: &Mlp| m.params().iter().map(|p| p.to_bits()).collect::<Vec<_>>();
+        assert_eq!(
+            bits(&fast),
+            bits(&reference),
+            "{hidden:?}→{outputs}: weights differ"
+        );
+    }
+}

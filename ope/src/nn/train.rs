@@ -90,6 +90,10 @@ pub struct FitConfig {
     pub structured_step: bool,
     /// Checked once per minibatch: when set, the fit stops with [`FitError::Cancelled`].
     pub cancel: Option<super::CancelToken>,
+    /// Run the structured step's previous, row-by-row loops: the same operations in the same
+    /// order (so the same bits) as the default batch-wide ones, only slower. Kept as the
+    /// reference the tests compare with and the `kernels` bench measures against.
+    pub reference_kernels: bool,
 }
 
 impl Default for FitConfig {
@@ -108,6 +112,7 @@ impl Default for FitConfig {
             shuffle_seed: 0,
             structured_step: true,
             cancel: None,
+            reference_kernels: false,
         }
     }
 }
@@ -555,7 +560,10 @@ fn fit_with(
         } if cfg.structured_step => Some((select, block)),
         _ => None,
     };
-    let plan = StepPlan::new(&shape, sparse_rows.as_ref(), select);
+    let plan = StepPlan {
+        reference: cfg.reference_kernels,
+        ..StepPlan::new(&shape, sparse_rows.as_ref(), select)
+    };
     let mut scratch = StepScratch::default();
 
     let mut tape = Tape::new(&shape, batch);
