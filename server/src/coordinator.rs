@@ -134,7 +134,10 @@ impl Coordinator {
             one_step_scores: config.one_step_scores,
         };
         let store = SqliteStore::open(db, settings, metrics.clone()).await?;
-        Ok(Self::with_store(Arc::new(store), config, clock, metrics))
+        let now = clock.now_ms();
+        let this = Self::with_store(Arc::new(store), config, clock, metrics);
+        this.store.resume_planning(now).await?;
+        Ok(this)
     }
 
     /// Opens the PostgreSQL database at `url` (applying migrations; several coordinators may
@@ -731,7 +734,12 @@ impl Coordinator {
                 }
             }
         }
-        self.store.create_study(spec, self.now()).await
+        // Planned on a task of its own: a client that leaves does not stop the plan halfway.
+        let store = self.store.clone();
+        let now = self.now();
+        tokio::spawn(async move { store.create_study(spec, now).await })
+            .await
+            .map_err(|e| StoreError::Corrupt(format!("study creation task failed: {e}")))?
     }
 
     /// The mean discounted return of a stored dataset's episodes (the behaviour policy's own

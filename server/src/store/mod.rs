@@ -170,6 +170,12 @@ pub trait Store: Send + Sync + 'static {
 
     /// Validates the spec's references, plans the study and stores it with its jobs.
     fn create_study(&self, spec: StudySpec, now: i64) -> StoreFuture<'_, StudyId>;
+    /// Finishes planning the studies a previous run stopped in the middle of planning (a
+    /// store that plans a study in one transaction never leaves one); returns how many.
+    fn resume_planning(&self, now: i64) -> StoreFuture<'_, u64> {
+        let _ = now;
+        Box::pin(async { Ok(0) })
+    }
     /// A study's status and progress.
     fn study_status(&self, id: StudyId) -> StoreFuture<'_, Option<StudyStatus>>;
     /// Studies `offset..offset + limit`, newest first, with their progress and the total.

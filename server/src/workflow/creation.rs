@@ -11,7 +11,7 @@ use uuid::Uuid;
 
 use opesel_protocol::datasets::DatasetOrigin;
 use opesel_protocol::jobs::{JobKind, JobResult};
-use opesel_protocol::studies::{CandidateSource, Stage, StudySpec};
+use opesel_protocol::studies::{CandidateSource, Stage, StudySpec, StudyState};
 use opesel_protocol::{Approximator, StudyId};
 
 use super::model::{NewJob, Rules, SpecCache};
@@ -32,18 +32,34 @@ impl SpecCache {
     }
 }
 
-/// Validates the spec's references, plans the study and stores it with its jobs.
+/// Validates the spec's references, plans the study and stores it with its jobs, all in the
+/// caller's transaction.
 pub async fn create_study<T: Tx>(
     tx: &mut T,
     rules: &Rules,
     spec: StudySpec,
     now: i64,
 ) -> StoreResult<StudyId> {
+    let planned = Planned::of(spec.clone())?;
+    let id = begin_study(tx, spec, now).await?;
+    let sid = id.to_string();
+    let mut at = 0;
+    while let Some(next) = plan_step(tx, rules, &sid, &planned, at, None, now).await? {
+        at = next;
+    }
+    Ok(id)
+}
+
+/// The first part of creating a study: validates the spec's references and stores the study
+/// with its candidates, but none of its jobs; [`plan_step`] from position 0 adds them.
+///
+/// A store whose writes queue behind one another (SQLite's single writer) runs each step as a
+/// transaction of its own, so a study of thousands of jobs never holds the writer for more
+/// than a step: heartbeats and claims commit in between. While it is being planned the study
+/// is visible with the jobs planned so far; the store keeps the next position with the study,
+/// so a coordinator that stopped mid-plan finishes the plan when it starts again.
+pub async fn begin_study<T: Tx>(tx: &mut T, spec: StudySpec, now: i64) -> StoreResult<StudyId> {
     let plan = planner::plan(&spec).map_err(|e| StoreError::invalid(e.field, e.message))?;
-    let max_attempts = spec
-        .max_attempts
-        .unwrap_or(rules.default_max_attempts)
-        .max(1);
 
     let mut origins = Vec::new();
     for (field, id) in [
@@ -108,25 +124,151 @@ pub async fn create_study<T: Tx>(
         .await?;
     }
 
+    Ok(id)
+}
+
+/// The auxiliary fit `aux` as a job of the study that plans it.
+fn aux_job(aux: &AuxKey) -> PlannedJob {
+    PlannedJob {
+        key: aux.kind.as_str().to_owned(),
+        kind: aux.kind,
+        stage: Stage::Aux,
+        candidate: None,
+        deps: Vec::new(),
+    }
+}
+
+/// A study's spec and its plan, computed once for all the steps that store it.
+#[derive(Debug)]
+pub struct Planned {
+    /// The spec.
+    pub spec: Arc<StudySpec>,
+    /// What [`planner::plan`] makes of it.
+    pub plan: planner::Plan,
+}
+
+impl Planned {
+    /// Plans `spec` (an error names the field at fault).
+    pub fn of(spec: StudySpec) -> StoreResult<Planned> {
+        let plan = planner::plan(&spec).map_err(|e| StoreError::invalid(e.field, e.message))?;
+        Ok(Planned {
+            spec: Arc::new(spec),
+            plan,
+        })
+    }
+}
+
+/// One step of planning a study begun with [`begin_study`]: the work from position `at` on
+/// until `deadline` passes (at least one item; all of it without a deadline). Returns the
+/// position to go on from, or `None` once the study is fully planned.
+///
+/// With `n` items (the auxiliary fits, then the planned jobs in dependency order), positions
+/// `0..n` insert each job as `pending` with no dependency: such a job is inert (no claim, no
+/// completion elsewhere and no gate touches it), and once they are all in, the study's job
+/// set is whole, so its gate and its end, decided on job counts, are right from then on.
+/// Positions `n..2n` wire each job in the same order: its dependencies, then its spec and
+/// availability once they are complete, exactly as a study planned in one transaction.
+///
+/// Every item is idempotent and the position is stored in the same transaction as the work,
+/// so a step run again (after a crash) changes nothing twice. A study that ended meanwhile
+/// (cancelled, or failed by a dying dependency) is still planned to the end, its new jobs
+/// kept from running and cancelled at the end, so that retrying it finds a whole plan.
+pub async fn plan_step<T: Tx>(
+    tx: &mut T,
+    rules: &Rules,
+    study: &str,
+    planned: &Planned,
+    at: u64,
+    deadline: Option<std::time::Instant>,
+    now: i64,
+) -> StoreResult<Option<u64>> {
     let mut cache = SpecCache::default();
-    cache.0.insert(sid.clone(), Arc::new(spec.clone()));
-    for aux in &plan.aux {
-        let live = tx.live_job_by_dedup_key(&aux.dedup_key()).await?;
-        if live.is_none() && tx.aux_model(aux).await?.is_none() {
-            let job = PlannedJob {
-                key: aux.kind.as_str().to_owned(),
-                kind: aux.kind,
-                stage: Stage::Aux,
-                candidate: None,
-                deps: Vec::new(),
-            };
-            insert_planned(tx, &mut cache, &sid, &job, Some(aux), max_attempts, now).await?;
+    cache.0.insert(study.to_owned(), planned.spec.clone());
+    let (spec, plan) = (&planned.spec, &planned.plan);
+    let max_attempts = spec
+        .max_attempts
+        .unwrap_or(rules.default_max_attempts)
+        .max(1);
+    let running = tx
+        .study_head(study)
+        .await?
+        .is_some_and(|h| h.state == StudyState::Running);
+    let aux: Vec<(PlannedJob, &AuxKey)> = plan.aux.iter().map(|a| (aux_job(a), a)).collect();
+    let items: Vec<(&PlannedJob, Option<&AuxKey>)> = aux
+        .iter()
+        .map(|(j, a)| (j, Some(*a)))
+        .chain(plan.jobs.iter().map(|j| (j, None)))
+        .collect();
+    let n = items.len() as u64;
+    let mut pos = at;
+    while pos < 2 * n {
+        let (job, aux) = items[(pos % n) as usize];
+        if pos < n {
+            insert_inert(tx, study, job, aux, max_attempts, now).await?;
+        } else if let Some(id) = tx.job_id_by_key(study, &job.key).await? {
+            // An auxiliary fit shared with another study, or already stored, has no job here.
+            if !wire(tx, &mut cache, study, id, job, running, now).await? {
+                let reason = format!(
+                    "job {} needs a shared fit that died while the study was being planned",
+                    job.key
+                );
+                super::cascade::end_study(tx, study, StudyState::Failed, Some(&reason), now)
+                    .await?;
+            }
+        } else if aux.is_none() {
+            return Err(StoreError::Corrupt(format!(
+                "planned job {} of study {study} was not inserted",
+                job.key
+            )));
+        }
+        pos += 1;
+        if deadline.is_some_and(|d| std::time::Instant::now() >= d) {
+            break;
         }
     }
-    for job in &plan.jobs {
-        insert_planned(tx, &mut cache, &sid, job, None, max_attempts, now).await?;
+    if pos < 2 * n {
+        return Ok(Some(pos));
     }
-    Ok(id)
+    let ended = !tx
+        .study_head(study)
+        .await?
+        .is_some_and(|h| h.state == StudyState::Running);
+    if ended {
+        // Jobs inserted after the study ended never ran: cancelled like the rest.
+        tx.cancel_study_jobs(study, "study ended while it was being planned", now)
+            .await?;
+    }
+    Ok(None)
+}
+
+/// Inserts a planned job as `pending` with no dependency (skipping a key its study already
+/// has, and an auxiliary fit that a live job of any study or a stored model already covers).
+async fn insert_inert<T: Tx>(
+    tx: &mut T,
+    study: &str,
+    job: &PlannedJob,
+    aux: Option<&AuxKey>,
+    max_attempts: u32,
+    now: i64,
+) -> StoreResult<()> {
+    if let Some(a) = aux {
+        if tx.live_job_by_dedup_key(&a.dedup_key()).await?.is_some()
+            || tx.aux_model(a).await?.is_some()
+        {
+            return Ok(());
+        }
+    }
+    let new = NewJob {
+        study_id: study,
+        key: &job.key,
+        kind: job.kind,
+        stage: job.stage,
+        candidate: job.candidate,
+        dedup_key: aux.map(|a| a.dedup_key()),
+        max_attempts,
+    };
+    tx.insert_job(new, now).await?;
+    Ok(())
 }
 
 /// Inserts a planned job (skipping keys its study already has), wires its dependencies, and
@@ -141,27 +283,12 @@ pub async fn insert_planned<T: Tx>(
     max_attempts: u32,
     now: i64,
 ) -> StoreResult<bool> {
-    let mut dep_ids = Vec::new();
-    for d in &job.deps {
-        match d {
-            Dep::Job(key) => {
-                let id = tx.job_id_by_key(study, key).await?.ok_or_else(|| {
-                    StoreError::Corrupt(format!("job {} depends on unknown {key}", job.key))
-                })?;
-                dep_ids.push(id);
-            }
-            Dep::Aux(a) => {
-                if let Some(id) = tx.live_job_by_dedup_key(&a.dedup_key()).await? {
-                    dep_ids.push(id);
-                } else if tx.aux_model(a).await?.is_none() {
-                    return Err(StoreError::Corrupt(format!(
-                        "job {} needs {} which neither exists nor is stored",
-                        job.key, a.kind
-                    )));
-                }
-            }
-        }
-    }
+    let Some(dep_ids) = dependency_ids(tx, study, job).await? else {
+        return Err(StoreError::Corrupt(format!(
+            "job {} needs a fit which neither exists nor is stored",
+            job.key
+        )));
+    };
     let new = NewJob {
         study_id: study,
         key: &job.key,
@@ -175,13 +302,76 @@ pub async fn insert_planned<T: Tx>(
     let Some(id) = tx.insert_job(new, now).await? else {
         return Ok(false);
     };
+    depend_and_promote(tx, cache, study, id, job, &dep_ids, true, now).await
+}
+
+/// The ids of the jobs `job` waits for: its study's jobs by key, and the live job of each
+/// auxiliary fit it needs that is not stored yet. `None` when a fit it needs is neither.
+async fn dependency_ids<T: Tx>(
+    tx: &mut T,
+    study: &str,
+    job: &PlannedJob,
+) -> StoreResult<Option<Vec<i64>>> {
+    let mut dep_ids = Vec::new();
+    for d in &job.deps {
+        match d {
+            Dep::Job(key) => {
+                let id = tx.job_id_by_key(study, key).await?.ok_or_else(|| {
+                    StoreError::Corrupt(format!("job {} depends on unknown {key}", job.key))
+                })?;
+                dep_ids.push(id);
+            }
+            Dep::Aux(a) => {
+                if let Some(id) = tx.live_job_by_dedup_key(&a.dedup_key()).await? {
+                    dep_ids.push(id);
+                } else if tx.aux_model(a).await?.is_none() {
+                    return Ok(None);
+                }
+            }
+        }
+    }
+    Ok(Some(dep_ids))
+}
+
+/// Wires an inserted job: its dependencies, then (when `promote` and they are all
+/// complete) its spec and availability. False when a fit it needs neither exists nor is
+/// stored (it died).
+async fn wire<T: Tx>(
+    tx: &mut T,
+    cache: &mut SpecCache,
+    study: &str,
+    id: i64,
+    job: &PlannedJob,
+    promote: bool,
+    now: i64,
+) -> StoreResult<bool> {
+    let Some(dep_ids) = dependency_ids(tx, study, job).await? else {
+        return Ok(false);
+    };
+    depend_and_promote(tx, cache, study, id, job, &dep_ids, promote, now).await?;
+    Ok(true)
+}
+
+/// Records `id`'s dependencies and, when `promote` and they are all complete, makes it
+/// available. Returns whether it became available.
+#[allow(clippy::too_many_arguments)]
+async fn depend_and_promote<T: Tx>(
+    tx: &mut T,
+    cache: &mut SpecCache,
+    study: &str,
+    id: i64,
+    job: &PlannedJob,
+    dep_ids: &[i64],
+    promote: bool,
+    now: i64,
+) -> StoreResult<bool> {
     let mut waiting = 0;
-    for dep in &dep_ids {
+    for dep in dep_ids {
         if !tx.add_dependency(id, *dep).await? {
             waiting += 1;
         }
     }
-    if waiting > 0 {
+    if waiting > 0 || !promote {
         return Ok(false);
     }
     let r = PlannedJobRef {

@@ -59,6 +59,7 @@ mod artifacts;
 mod claims;
 mod errors;
 mod maintenance;
+mod planning;
 mod reads;
 mod rows;
 mod tx;
@@ -392,11 +393,11 @@ impl Store for SqliteStore {
     }
 
     fn create_study(&self, spec: StudySpec, now: i64) -> StoreFuture<'_, StudyId> {
-        Box::pin(self.write(Atomicity::Savepoint, move |conn, ctx| {
-            Box::pin(async move {
-                workflow::creation::create_study(&mut SqliteTx(conn), &ctx.rules, spec, now).await
-            })
-        }))
+        Box::pin(self.create_study_in_steps(spec, now))
+    }
+
+    fn resume_planning(&self, now: i64) -> StoreFuture<'_, u64> {
+        Box::pin(self.resume_planning_now(now))
     }
 
     fn study_status(&self, id: StudyId) -> StoreFuture<'_, Option<StudyStatus>> {
@@ -424,6 +425,12 @@ impl Store for SqliteStore {
     fn retry_study(&self, id: StudyId, now: i64) -> StoreFuture<'_, Option<u64>> {
         Box::pin(self.write(Atomicity::Savepoint, move |conn, ctx| {
             Box::pin(async move {
+                // Its jobs not wired yet would look ready: retried once the plan is whole.
+                if planning::is_planning(conn, &id.to_string()).await? {
+                    return Err(StoreError::Conflict(format!(
+                        "study {id} is still being planned: retry it once its plan is complete"
+                    )));
+                }
                 workflow::retry::retry_study(&mut SqliteTx(conn), &ctx.rules, id, now).await
             })
         }))

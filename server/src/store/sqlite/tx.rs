@@ -762,12 +762,19 @@ impl Tx for SqliteTx<'_> {
         only: Option<u32>,
     ) -> StoreResult<Vec<(u32, Option<ArtifactHash>)>> {
         // Policies are written once, by the completing train job, before any dependent runs.
-        let rows = sqlx::query(
-            "SELECT idx, policy FROM candidates
-             WHERE study_id = ?1 AND (?2 IS NULL OR idx = ?2) ORDER BY idx",
-        )
-        .bind(study)
-        .bind(only.map(|c| c as i64))
+        // One candidate is looked up by its key, not found among the study's (planning a
+        // study of K candidates asks K times).
+        let rows = match only {
+            Some(c) => {
+                sqlx::query("SELECT idx, policy FROM candidates WHERE study_id = ?1 AND idx = ?2")
+                    .bind(study)
+                    .bind(c as i64)
+            }
+            None => {
+                sqlx::query("SELECT idx, policy FROM candidates WHERE study_id = ?1 ORDER BY idx")
+                    .bind(study)
+            }
+        }
         .fetch_all(&mut *self.0)
         .await?;
         let mut out = Vec::with_capacity(rows.len());

@@ -1,0 +1,3 @@
+-- A study planned in steps (SQLite's single writer is held one step at a time): the position
+-- its planning goes on from, NULL once the study is fully planned.
+ALTER TABLE studies ADD COLUMN plan_next INTEGER;
