@@ -207,7 +207,7 @@ async fn heartbeats_stay_under_100_ms_while_a_maximal_study_is_submitted() {
 
     let mut quiet = quiet;
     quiet.sort();
-    let beats = beats.lock().unwrap();
+    let beats: Vec<Beat> = beats.lock().unwrap().clone();
     let mut during: Vec<Duration> = beats
         .iter()
         .filter(|(sent, _)| windows.iter().any(|(s, e)| sent >= s && sent <= e))
