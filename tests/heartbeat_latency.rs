@@ -7,7 +7,7 @@
 //! p99 of the heartbeats sent while a submission is under way stays under 100 ms.
 //!
 //! The study is planned in steps, each a transaction of its own, so the same test kills the
-//! coordinator (SIGKILL) in the middle of planning one more such study, starts it again on the
+//! coordinator (SIGKILL) once the file shows one more such study half planned, starts it again on the
 //! file, and checks that the study was finished with exactly the jobs, states and
 //! dependencies of one planned without interruption.
 
@@ -236,14 +236,21 @@ async fn heartbeats_stay_under_100_ms_while_a_maximal_study_is_submitted() {
         p(&during, 0.99)
     );
 
-    // A crash in the middle of planning: killed a third of the way through a submission.
-    let (start, end) = windows[0];
+    // A crash in the middle of planning: killed once the plan is under way, as soon as the
+    // file shows the study with some of its jobs but not all wired.
     let submit = {
         let api = api.clone();
         let big = study(CANDIDATES, 200, json!(["wis", "wdr_fqe"]));
         tokio::spawn(async move { api.post_json("/v1/studies", &big).await })
     };
-    tokio::time::sleep((end - start) / 3).await;
+    let watching = Instant::now();
+    while !half_planned(&db).await.iter().any(|(_, jobs)| *jobs > 0) {
+        assert!(
+            watching.elapsed() < Duration::from_secs(120),
+            "the fourth study never showed up half planned"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
     server.0.kill().unwrap();
     server.0.wait().unwrap();
     assert!(

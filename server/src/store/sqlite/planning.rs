@@ -76,15 +76,18 @@ impl SqliteStore {
                 })
             })
             .await?;
-        self.finish_planning(&id.to_string(), planned, now).await?;
+        self.finish_planning(&id.to_string(), planned, Some(PLAN_STEP), now)
+            .await?;
         Ok(id)
     }
 
-    /// Runs a study's remaining planning steps, each a write of its own.
+    /// Runs a study's remaining planning steps, each a write of its own of at most `step`
+    /// (without a bound, the rest of the plan in one write).
     async fn finish_planning(
         &self,
         study: &str,
         planned: Arc<Planned>,
+        step: Option<Duration>,
         now: i64,
     ) -> StoreResult<()> {
         loop {
@@ -96,14 +99,14 @@ impl SqliteStore {
                         let Some(at) = plan_next(conn, &s).await? else {
                             return Ok(false);
                         };
-                        let deadline = Instant::now() + PLAN_STEP;
+                        let deadline = step.map(|d| Instant::now() + d);
                         let next = workflow::creation::plan_step(
                             &mut SqliteTx(conn),
                             &ctx.rules,
                             &s,
                             &planned,
                             at,
-                            Some(deadline),
+                            deadline,
                             now,
                         )
                         .await?;
@@ -131,7 +134,9 @@ impl SqliteStore {
             let spec: StudySpec = from_json("study spec", &r.try_get::<String, _>("spec")?)?;
             tracing::info!(study = %id, "finishing the plan of a study left half planned");
             let planned = Planned::of(spec).map_err(|e| StoreError::Corrupt(e.to_string()))?;
-            self.finish_planning(&id, Arc::new(planned), now).await?;
+            // Before the coordinator listens nothing waits for the writer: one write.
+            self.finish_planning(&id, Arc::new(planned), None, now)
+                .await?;
         }
         Ok(rows.len() as u64)
     }
