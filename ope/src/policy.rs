@@ -369,6 +369,10 @@ pub enum CandidateArtifact {
     Neural(crate::nn::Mlp),
     /// Action probabilities on every step of the evaluation dataset (used as given).
     Table(ActionTable),
+    /// An ONNX model over state features: greedy (Q-values, an action) or stochastic
+    /// (logits, probabilities), evaluated on any state.
+    #[cfg(feature = "onnx")]
+    Onnx(std::sync::Arc<crate::onnx::OnnxPolicy>),
 }
 
 /// The problem a candidate must fit: the evaluation dataset's facts.
@@ -386,7 +390,8 @@ pub struct ProblemShape {
 }
 
 impl CandidateArtifact {
-    /// Reads a candidate — an [`ActionTable`] in any study, else the tabular
+    /// Reads a candidate — an [`ActionTable`] or an ONNX model (feature `onnx`) in any study,
+    /// else the tabular
     /// (`tabular = true`, [`TabularGreedyPolicy`] JSON) or neural (`ope::nn` bytes) format —
     /// and checks it fits `problem`; the error says what is
     /// wrong in words a user can act on. The one rule the coordinator applies at study
@@ -398,6 +403,9 @@ impl CandidateArtifact {
             n_states,
             n_steps,
         } = problem;
+        if crate::onnx::is_onnx(bytes) {
+            return Self::decode_onnx(bytes, feature_dim, n_actions);
+        }
         if let Some(table) = ActionTable::decode(bytes) {
             let table = table?;
             if table.n_actions != n_actions {
@@ -467,6 +475,35 @@ impl CandidateArtifact {
     }
 }
 
+impl CandidateArtifact {
+    #[cfg(feature = "onnx")]
+    fn decode_onnx(bytes: &[u8], feature_dim: usize, n_actions: usize) -> Result<Self, String> {
+        let policy = crate::onnx::OnnxPolicy::from_artifact(bytes)
+            .map_err(|e| format!("not a usable ONNX policy: {e}"))?;
+        policy
+            .check_shape(feature_dim, n_actions)
+            .map_err(|e| e.to_string())?;
+        Ok(CandidateArtifact::Onnx(std::sync::Arc::new(policy)))
+    }
+
+    #[cfg(not(feature = "onnx"))]
+    fn decode_onnx(_: &[u8], _: usize, _: usize) -> Result<Self, String> {
+        Err("this build of opesel reads no ONNX models (the `ope` crate's `onnx` feature)".into())
+    }
+}
+
+/// Whether a candidate artifact is scored as a stochastic policy, read from its format alone
+/// (no model is loaded): an action table (its probabilities are used as given, one-hot rows
+/// included) or an ONNX model declared `logits` or `probs`. Every other candidate is a
+/// deterministic policy, which the ratio estimators ε-soften: the rule the worker's
+/// estimators follow, and the one the report states.
+pub fn is_stochastic_artifact(bytes: &[u8]) -> bool {
+    if crate::onnx::is_onnx(bytes) {
+        return crate::onnx::declared_output(bytes).is_some_and(|o| o.is_stochastic());
+    }
+    ActionTable::decode(bytes).is_some()
+}
+
 /// Index of the first maximum (the reference's `argmax` tie rule); 0 for an empty slice.
 pub fn first_argmax(values: &[f64]) -> usize {
     let mut best = 0;
@@ -481,6 +518,33 @@ pub fn first_argmax(values: &[f64]) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn stochastic_candidates_are_told_from_their_format() {
+        use crate::onnx::{artifact, OnnxOutput};
+        let model = b"\x08\x07 the model";
+        let one_hot = ActionTable::new(2, vec![1.0, 0.0]).unwrap().to_bytes();
+        assert!(is_stochastic_artifact(&one_hot));
+        assert!(is_stochastic_artifact(&artifact(OnnxOutput::Logits, model)));
+        assert!(is_stochastic_artifact(&artifact(OnnxOutput::Probs, model)));
+        assert!(!is_stochastic_artifact(&artifact(OnnxOutput::Q, model)));
+        assert!(!is_stochastic_artifact(&artifact(
+            OnnxOutput::Action,
+            model
+        )));
+        // Bare .onnx bytes are read as an `action` model.
+        assert!(!is_stochastic_artifact(model));
+        let greedy = TabularGreedyPolicy {
+            format: TABULAR_GREEDY_POLICY_FORMAT.to_owned(),
+            n_states: 2,
+            n_actions: 2,
+            actions: vec![0, 1],
+        };
+        assert!(!is_stochastic_artifact(
+            &serde_json::to_vec(&greedy).unwrap()
+        ));
+        assert!(!is_stochastic_artifact(b"OPNN\x01\x00\x00\x00"));
+    }
 
     #[test]
     fn action_tables_are_checked_row_by_row() {

@@ -444,7 +444,9 @@ pub struct CandidateReport {
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub uncertainty: BTreeMap<Estimator, ScoreUncertainty>,
     /// P(best) and the rank interval under each estimator with paired replicates, among the
-    /// candidates it scored.
+    /// candidates it scored. With `uncertainty.fqe_refits`, once every kept candidate's
+    /// refits completed, FQE's are from the refits instead, among the kept candidates (the
+    /// replicates the `p_best` rule chooses by; `method` says which).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub ranking: BTreeMap<Estimator, CandidateRanking>,
     /// FQE's interval from its refits on bootstrap resamples (`uncertainty.fqe_refits`; method
@@ -452,6 +454,27 @@ pub struct CandidateReport {
     /// `uncertainty.fqe` stays the initial-state bootstrap.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fqe_refit: Option<ScoreUncertainty>,
+    /// Where ε-softening (`selection.epsilon`) was applied to this candidate; absent while
+    /// its policy artifact is not there to read.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub softening: Option<Softening>,
+}
+
+/// Where a candidate's policy was ε-softened. A deterministic candidate (a trained policy, a
+/// Q network, an ONNX `q` or `action` model) is scored by the ratio estimators as π̃(a|x):
+/// 1 − ε on its action, ε/(A − 1) on each other; FQE, AM and the ground truth evaluate the
+/// policy itself. A stochastic candidate (an action table, an ONNX `logits` or `probs`
+/// model) is used as given everywhere.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Softening {
+    /// Whether the candidate is deterministic (and so softened in the ratio estimators).
+    pub deterministic: bool,
+    /// The ε applied: the study's `selection.epsilon`, 0 for a stochastic candidate.
+    pub epsilon: f64,
+    /// The candidate's estimates that scored π̃ rather than the policy itself (those of WIS
+    /// and WDR-FQE that scored it); empty for a stochastic candidate and when ε = 0.
+    pub estimators: Vec<Estimator>,
 }
 
 /// How well one estimator ranked the candidates (needs ground truth).
@@ -482,12 +505,19 @@ pub struct ComputeReport {
     pub cpu_seconds_failed_attempts: f64,
     /// Candidates that went through stage 2.
     pub stage2_candidates: u32,
-    /// Stage-2 jobs the gate did not enqueue (pruned candidates × stage-2 kinds).
+    /// Stage-2 jobs the gate did not enqueue: for each pruned candidate, each stage-2 kind
+    /// (`fqe`, and `wdr_fqe` with `stage2 = wdr_fqe`) that no extra estimator ran anyway, and
+    /// its `uncertainty.fqe_refits` refit jobs.
     pub stage2_jobs_avoided: u32,
-    /// Measured mean CPU-seconds of stage 2 per candidate (all stage-2 kinds of one
-    /// candidate summed).
+    /// Measured mean CPU-seconds of stage 2 per candidate: the CPU-seconds of one candidate's
+    /// stage-2 kinds and refit jobs summed, averaged over the candidates whose every one of
+    /// them completed.
     pub stage2_mean_cpu_seconds_per_candidate: Option<f64>,
-    /// CPU-seconds actually spent on stage 2.
+    /// CPU-seconds reported by the completed stage-2 jobs of the kept candidates: their
+    /// stage-2 kinds (`fqe`, and `wdr_fqe` with `stage2 = wdr_fqe`) and their `fqe_refit`
+    /// jobs. Failed attempts (in `cpu_seconds_failed_attempts`) and the same kinds run on
+    /// pruned candidates as extra estimators are not counted; before the gate, every
+    /// completed job of the stage-2 kinds is.
     pub stage2_cpu_seconds: f64,
     /// Estimated CPU-seconds of running stage 2 on all K candidates (K × the mean).
     pub stage2_all_k_estimated_cpu_seconds: Option<f64>,

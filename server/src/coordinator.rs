@@ -18,7 +18,7 @@ use opesel_protocol::jobs::{
     ReleaseResponse,
 };
 use opesel_protocol::studies::{BehaviorSource, CandidateSource, Estimator, Stage1, StudySpec};
-use opesel_protocol::studies::{StudyList, StudyStatus};
+use opesel_protocol::studies::{StudyList, StudyReport, StudyStatus};
 use opesel_protocol::views::{DatasetStats, WorkerList, WorkerView};
 use opesel_protocol::JobId;
 use opesel_protocol::{Approximator, ArtifactHash, Convention, StudyId};
@@ -108,6 +108,16 @@ pub struct Coordinator {
     dataset_stats: StatsCache,
     /// Mean discounted return of each dataset a report has asked about.
     behavior_values: Mutex<HashMap<ArtifactHash, f64>>,
+    /// Whether each uploaded policy a report has asked about is deterministic.
+    deterministic: Mutex<HashMap<ArtifactHash, bool>>,
+}
+
+/// Locks one of the coordinator's caches. A poisoned cache only holds finished values: keep
+/// using it.
+fn lock<T>(cache: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    cache
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
 /// The content hash of bytes.
@@ -157,7 +167,7 @@ impl Coordinator {
             retry_elsewhere_ms: config.retry_elsewhere_ms,
             one_step_scores: config.one_step_scores,
         };
-        let store = PgStore::open(url, rules).await?;
+        let store = PgStore::open(url, rules, config.max_write_batch, metrics.clone()).await?;
         Ok(Self::with_store(Arc::new(store), config, clock, metrics))
     }
 
@@ -184,6 +194,7 @@ impl Coordinator {
             sightings: Sightings::default(),
             dataset_stats: StatsCache::default(),
             behavior_values: Mutex::new(HashMap::new()),
+            deterministic: Mutex::new(HashMap::new()),
         })
     }
 
@@ -421,6 +432,48 @@ impl Coordinator {
         id: StudyId,
     ) -> StoreResult<Option<crate::report::ReportInputs>> {
         self.store.report_inputs(id).await
+    }
+
+    /// The study's report: [`crate::report::build`] on what the store recorded, with what the
+    /// coordinator reads beside it: the behaviour policy's own value, and whether each
+    /// candidate is deterministic (where ε-softening was applied).
+    pub async fn study_report(&self, id: StudyId) -> StoreResult<Option<StudyReport>> {
+        let Some(inputs) = self.store.report_inputs(id).await? else {
+            return Ok(None);
+        };
+        let mut report = crate::report::build(&inputs);
+        report.behavior_value = self.behavior_value(&inputs.spec.validation_dataset).await?;
+        let mut deterministic = Vec::with_capacity(inputs.candidates.len());
+        for c in &inputs.candidates {
+            deterministic.push(match (&inputs.spec.candidates, &c.policy) {
+                // Trained candidates are greedy policies, before and after training.
+                (CandidateSource::FqiGrid(_), _) => Some(true),
+                (CandidateSource::Uploaded { .. }, Some(policy)) => {
+                    self.is_deterministic(policy).await?
+                }
+                (CandidateSource::Uploaded { .. }, None) => None,
+            });
+        }
+        crate::report::set_softening(&mut report, inputs.spec.selection.epsilon, &deterministic);
+        Ok(Some(report))
+    }
+
+    /// Whether an uploaded policy is deterministic (`ope::policy::is_stochastic_artifact`),
+    /// read once per artifact and remembered: artifacts never change. `None` when it is not
+    /// stored.
+    async fn is_deterministic(&self, policy: &ArtifactHash) -> StoreResult<Option<bool>> {
+        if let Some(d) = lock(&self.deterministic).get(policy) {
+            return Ok(Some(*d));
+        }
+        let Some(bytes) = self.store.get_artifact(policy.clone()).await? else {
+            return Ok(None);
+        };
+        let deterministic =
+            tokio::task::spawn_blocking(move || !ope::policy::is_stochastic_artifact(&bytes))
+                .await
+                .map_err(|e| StoreError::Corrupt(format!("policy kind task failed: {e}")))?;
+        lock(&self.deterministic).insert(policy.clone(), deterministic);
+        Ok(Some(deterministic))
     }
 
     /// Lets queued writes commit, then closes the store (at shutdown).
@@ -765,16 +818,15 @@ impl Coordinator {
     }
 
     fn lock_values(&self) -> std::sync::MutexGuard<'_, HashMap<ArtifactHash, f64>> {
-        // A poisoned cache only holds finished values: keep using it.
-        self.behavior_values
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
+        lock(&self.behavior_values)
     }
 
     /// Decodes every uploaded candidate and checks it fits the validation dataset, so that a
     /// policy no worker could run is refused now (422 naming `candidates.policies[i].policy`,
-    /// the policy and the problem) instead of failing a job later. Missing datasets and
-    /// artifacts are left to the store, which names them.
+    /// the policy and the problem) instead of failing a job later. An ONNX model is loaded and
+    /// run on every state of the dataset (its input width, output width or action range, and
+    /// finite outputs checked, on a blocking thread). Missing datasets and artifacts are left
+    /// to the store, which names them.
     async fn check_uploaded_policies(&self, spec: &StudySpec) -> StoreResult<()> {
         let CandidateSource::Uploaded { policies } = &spec.candidates else {
             return Ok(());
@@ -795,6 +847,8 @@ impl Coordinator {
         let sel = &spec.selection;
         let uses_am = sel.stage1 == Stage1::Am || sel.extra_estimators.contains(&Estimator::Am);
         let tabular = spec.approximator == Approximator::Tabular;
+        // ONNX candidates are run on every state of the validation dataset, read once.
+        let mut states: Option<Arc<ope::dataset::Dataset>> = None;
         for (i, p) in policies.iter().enumerate() {
             let Some(bytes) = self.store.get_artifact(p.policy.clone()).await? else {
                 continue;
@@ -808,6 +862,58 @@ impl Coordinator {
                     ),
                 )
             };
+            if ope::onnx::is_onnx(&bytes) {
+                if tabular {
+                    return Err(refuse(
+                        "ONNX models are scored by the neural estimators (approximator: neural)"
+                            .into(),
+                    ));
+                }
+                let data = match &states {
+                    Some(d) => d.clone(),
+                    None => {
+                        let Some(raw) = self
+                            .store
+                            .get_artifact(spec.validation_dataset.clone())
+                            .await?
+                        else {
+                            return Ok(());
+                        };
+                        let data = tokio::task::spawn_blocking(move || {
+                            ope::dataset::Dataset::from_json_slice(&raw).map(Arc::new)
+                        })
+                        .await
+                        .map_err(|e| StoreError::Corrupt(format!("dataset read failed: {e}")))?
+                        .map_err(|e| StoreError::Corrupt(format!("stored dataset: {e}")))?;
+                        states = Some(data.clone());
+                        data
+                    }
+                };
+                let native = spec.convention == Convention::Native;
+                let refits = spec.uncertainty.fqe_refits > 0;
+                let checked = tokio::task::spawn_blocking(move || {
+                    let model = ope::onnx::OnnxPolicy::from_artifact(&bytes)
+                        .map_err(|e| format!("not a usable ONNX policy: {e}"))?;
+                    if model.is_stochastic() && !native {
+                        return Err(format!(
+                            "a stochastic ONNX policy (`{}` output) needs the native convention",
+                            model.output().name()
+                        ));
+                    }
+                    if model.is_stochastic() && refits {
+                        return Err(format!(
+                            "FQE refits take greedy candidates; a stochastic ONNX policy (`{}` \
+                             output) is scored without them: set uncertainty.fqe_refits to 0",
+                            model.output().name()
+                        ));
+                    }
+                    model.check_on(&data).map_err(|e| e.to_string())
+                })
+                .await
+                .map_err(|e| StoreError::Corrupt(format!("ONNX policy check failed: {e}")))?;
+                checked.map_err(refuse)?;
+                continue;
+            }
             match CandidateArtifact::decode(tabular, &bytes, problem) {
                 Err(problem) => return Err(refuse(problem)),
                 Ok(CandidateArtifact::Table(_)) => {

@@ -62,6 +62,7 @@ pub async fn begin_study<T: Tx>(tx: &mut T, spec: StudySpec, now: i64) -> StoreR
     let plan = planner::plan(&spec).map_err(|e| StoreError::invalid(e.field, e.message))?;
 
     let mut origins = Vec::new();
+    let mut shapes = Vec::new();
     for (field, id) in [
         ("training_dataset", &spec.training_dataset),
         ("validation_dataset", &spec.validation_dataset),
@@ -78,7 +79,11 @@ pub async fn begin_study<T: Tx>(tx: &mut T, spec: StudySpec, now: i64) -> StoreR
                 "tabular studies need a dataset with discrete states (n_states)",
             ));
         }
+        shapes.push((ds.n_states, ds.n_actions, ds.feature_dim));
         origins.push(ds.origin);
+    }
+    if spec.approximator == Approximator::Tabular {
+        check_tabular_spaces(&spec, &shapes)?;
     }
     if spec.ground_truth
         && origins
@@ -268,6 +273,41 @@ async fn insert_inert<T: Tx>(
         max_attempts,
     };
     tx.insert_job(new, now).await?;
+    Ok(())
+}
+
+/// A tabular study's state space is its datasets' (`ope::tabular::space`): both datasets must
+/// share their state and action counts (a candidate trained on one lists an action per state
+/// of the other), and the reference convention reads the sepsis simulator's layout only.
+fn check_tabular_spaces(spec: &StudySpec, shapes: &[(Option<u32>, u32, u32)]) -> StoreResult<()> {
+    let [(train_states, train_actions, _), (val_states, val_actions, val_dim)] = shapes else {
+        return Ok(());
+    };
+    if (train_states, train_actions) != (val_states, val_actions) {
+        return Err(StoreError::invalid(
+            "validation_dataset",
+            format!(
+                "a tabular study needs one state space: the training dataset has {} states and \
+                 {train_actions} actions, the validation dataset {} states and {val_actions} \
+                 actions",
+                train_states.unwrap_or(0),
+                val_states.unwrap_or(0)
+            ),
+        ));
+    }
+    let sepsis = ope::tabular::space::is_sepsis_layout(
+        val_states.map(|n| n as usize),
+        *val_actions as usize,
+        *val_dim as usize,
+    );
+    if !sepsis && spec.convention != opesel_protocol::Convention::Native {
+        return Err(StoreError::invalid(
+            "convention",
+            "the tang-wiens-2021 convention reads the sepsis simulator's layout (1442 states, \
+             8 actions, 21 features) only; a tabular study of another state space needs the \
+             native convention",
+        ));
+    }
     Ok(())
 }
 

@@ -297,3 +297,318 @@ async fn a_behaviour_table_is_checked_like_logged_propensities() {
         other => panic!("expected fit_behavior first, got {other:?}"),
     }
 }
+
+/// A committed ONNX fixture (`tools/make_onnx_fixtures.py`: sepsis's 21 features, 8 actions).
+fn onnx_fixture(name: &str) -> Vec<u8> {
+    let path = format!(
+        "{}/../ope/tests/fixtures/onnx/{name}",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    std::fs::read(&path).unwrap_or_else(|e| panic!("{path}: {e}"))
+}
+
+#[tokio::test]
+async fn onnx_candidates_are_loaded_and_run_on_the_dataset_at_study_creation() {
+    use ope::onnx::{artifact, OnnxOutput};
+    let app = TestApp::spawn().await;
+    let val = app.simulate(5, 2).await;
+    let spec = |policy: &str, stage1: &str| {
+        json!({
+            "training_dataset": val,
+            "validation_dataset": val,
+            "candidates": {"type": "uploaded", "policies": [
+                {"name": "fits", "policy": policy},
+            ]},
+            "selection": {"stage1": stage1, "stage2": "fqe", "alpha": 1},
+        })
+    };
+    let q = onnx_fixture("q.onnx");
+    let fits = app.put_artifact(&artifact(OnnxOutput::Q, &q)).await;
+    let mut refused = Vec::new();
+    for (name, bytes, problem) in [
+        (
+            "undeclared",
+            q.clone(),
+            "with a float output could give Q-values, logits or probabilities",
+        ),
+        (
+            "garbage",
+            b"\x08\x07garbage that is not a model".to_vec(),
+            "not a usable ONNX policy: not an ONNX model",
+        ),
+        (
+            "truncated",
+            artifact(OnnxOutput::Q, &q[..q.len() / 2]),
+            "not a usable ONNX policy",
+        ),
+        (
+            "action-as-q",
+            artifact(OnnxOutput::Q, &onnx_fixture("action.onnx")),
+            "an integer output is `--output action`",
+        ),
+        (
+            "nonfinite",
+            artifact(OnnxOutput::Q, &onnx_fixture("nonfinite.onnx")),
+            "on the state of episodes[0].steps[0]: Q-value 0 is",
+        ),
+        (
+            "logits-as-probs",
+            artifact(OnnxOutput::Probs, &onnx_fixture("logits.onnx")),
+            "on the state of episodes[0].steps[0]:",
+        ),
+    ] {
+        let h = app.put_artifact(&bytes).await;
+        let mut bad = spec(fits.as_str(), "wis");
+        bad["candidates"]["policies"] = json!([
+            {"name": "fits", "policy": fits},
+            {"name": name, "policy": h},
+        ]);
+        let (s, v) = app.post("/v1/studies", &bad).await;
+        assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{name}: {v}");
+        assert_eq!(v["error"]["field"], "candidates.policies[1].policy", "{v}");
+        let message = v["error"]["message"].as_str().unwrap();
+        assert!(
+            message.contains(name) && message.contains(problem),
+            "{name}: {message}"
+        );
+        refused.push(h);
+    }
+    // A model of the wrong width for a 2-feature dataset; a tabular study; a stochastic
+    // model under the reference convention.
+    let (s, v) = app
+        .send(Method::POST, "/v1/datasets", Some(logged_dataset(0.5)))
+        .await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    let narrow = v["id"].as_str().unwrap().to_owned();
+    let mut wrong = spec(fits.as_str(), "wis");
+    wrong["validation_dataset"] = json!(narrow);
+    wrong["training_dataset"] = json!(narrow);
+    let (s, v) = app.post("/v1/studies", &wrong).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("takes 21 features, the data has 2"),
+        "{v}"
+    );
+    let mut tabular = spec(fits.as_str(), "wis");
+    tabular["approximator"] = json!("tabular");
+    let (s, v) = app.post("/v1/studies", &tabular).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("approximator: neural"),
+        "{v}"
+    );
+    let logits = app
+        .put_artifact(&artifact(OnnxOutput::Logits, &onnx_fixture("logits.onnx")))
+        .await;
+    let mut reference = spec(logits.as_str(), "wis");
+    reference["convention"] = json!("tang-wiens-2021");
+    let (s, v) = app.post("/v1/studies", &reference).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("native convention"),
+        "{v}"
+    );
+    // Nothing was stored by the refusals.
+    let (_, list) = app.get("/v1/studies").await;
+    assert_eq!(list["studies"].as_array().unwrap().len(), 0, "{list}");
+    // Every usable form makes a study, AM included: the declared Q network, the bare d3rlpy
+    // export, a stochastic model.
+    create_study(&app, &spec(fits.as_str(), "wis")).await;
+    let d3rlpy = app.put_artifact(&onnx_fixture("action.onnx")).await;
+    create_study(&app, &spec(d3rlpy.as_str(), "am")).await;
+    create_study(&app, &spec(logits.as_str(), "am")).await;
+    let probs = app
+        .put_artifact(&artifact(OnnxOutput::Probs, &onnx_fixture("probs.onnx")))
+        .await;
+    create_study(&app, &spec(probs.as_str(), "wis")).await;
+}
+
+#[tokio::test]
+async fn the_report_says_where_epsilon_softening_was_applied() {
+    let app = TestApp::spawn().await;
+    let (s, v) = app
+        .send(Method::POST, "/v1/datasets", Some(logged_dataset(0.5)))
+        .await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    let val = v["id"].as_str().unwrap().to_owned();
+    let net = ope::nn::Mlp::glorot(ope::nn::MlpShape::new(2, &[3], 2), 1);
+    let table = |row: [f64; 2]| {
+        ope::policy::ActionTable::new(2, row.repeat(6))
+            .unwrap()
+            .to_bytes()
+    };
+    let policies = json!([
+        {"name": "net", "policy": app.put_artifact(&net.to_bytes()).await},
+        {"name": "softmax", "policy": app.put_artifact(&table([0.25, 0.75])).await},
+        // One-hot rows are deterministic steps, but a table is used as given.
+        {"name": "one-hot", "policy": app.put_artifact(&table([0.0, 1.0])).await},
+    ]);
+    let spec = |epsilon: f64| {
+        json!({
+            "training_dataset": val,
+            "validation_dataset": val,
+            "candidates": {"type": "uploaded", "policies": policies},
+            "selection": {"stage1": "wis", "stage2": "wdr_fqe", "alpha": 3, "epsilon": epsilon},
+        })
+    };
+    let id = create_study(&app, &spec(0.05)).await;
+    let softening = |report: &Value| -> Vec<Value> {
+        report["candidates"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c["softening"].clone())
+            .collect()
+    };
+    let as_given = json!({"deterministic": false, "epsilon": 0.0, "estimators": []});
+    // Before any estimate: what each candidate is, and no estimate softened yet.
+    let (s, report) = app.get(&format!("/v1/studies/{id}/report")).await;
+    assert_eq!(s, StatusCode::OK, "{report}");
+    assert_eq!(
+        softening(&report),
+        [
+            json!({"deterministic": true, "epsilon": 0.05, "estimators": []}),
+            as_given.clone(),
+            as_given.clone(),
+        ]
+    );
+    drain(&app, "w").await;
+    let (_, report) = app.get(&format!("/v1/studies/{id}/report")).await;
+    assert_eq!(report["state"], "completed", "{report}");
+    assert_eq!(
+        softening(&report),
+        [
+            json!({"deterministic": true, "epsilon": 0.05, "estimators": ["wis", "wdr_fqe"]}),
+            as_given.clone(),
+            as_given.clone(),
+        ],
+        "{report}"
+    );
+    // ε = 0 softens nothing.
+    let id = create_study(&app, &spec(0.0)).await;
+    drain(&app, "w").await;
+    let (_, report) = app.get(&format!("/v1/studies/{id}/report")).await;
+    assert_eq!(
+        softening(&report)[0],
+        json!({"deterministic": true, "epsilon": 0.0, "estimators": []}),
+        "{report}"
+    );
+    // Trained candidates are greedy policies, before they are trained.
+    let sim = app.simulate(5, 1).await;
+    let id = create_study(&app, &grid_study(&sim, &sim, 2, "fqe", false)).await;
+    let (_, report) = app.get(&format!("/v1/studies/{id}/report")).await;
+    let all = softening(&report);
+    assert_eq!(all.len(), 12);
+    assert!(all.iter().all(|s| s["deterministic"] == true), "{report}");
+}
+
+/// A tabular study of a discrete MDP other than the sepsis simulator's: states and actions
+/// come from its datasets. Out-of-range states and actions are refused at upload (422 naming
+/// the step's field), and at study creation a tabular policy that does not fit the dataset's
+/// state space (wrong length, an action out of range), datasets of two state spaces and the
+/// sepsis-only reference convention are refused naming the field; nothing is stored.
+#[tokio::test]
+async fn a_tabular_study_of_another_state_space_is_checked_against_it() {
+    use ope::policy::{TabularGreedyPolicy, TabularPolicy};
+    use ope::tabular::random_mdp::RandomMdp;
+
+    let app = TestApp::spawn().await;
+    let unprocessable = StatusCode::UNPROCESSABLE_ENTITY;
+    let uniform = TabularPolicy::uniform(5, 3).unwrap();
+    let data = RandomMdp::new(5, 3, 0.9, 1).sample(&uniform, 30, 10, 2);
+
+    for (field, bad) in [
+        ("episodes[0].steps[1].state", {
+            let mut d = data.clone();
+            d.episodes[0].steps[1].state = Some(5);
+            d
+        }),
+        ("episodes[0].steps[0].action", {
+            let mut d = data.clone();
+            d.episodes[0].steps[0].action = Some(3);
+            d
+        }),
+    ] {
+        let (s, v) = app
+            .send(Method::POST, "/v1/datasets", Some(bad.to_json_vec()))
+            .await;
+        assert_eq!(s, unprocessable, "{field}: {v}");
+        assert_eq!(v["error"]["field"], field, "{v}");
+    }
+    let (s, v) = app
+        .send(Method::POST, "/v1/datasets", Some(data.to_json_vec()))
+        .await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    let val = v["id"].as_str().unwrap().to_owned();
+    let other =
+        RandomMdp::new(4, 3, 0.9, 1).sample(&TabularPolicy::uniform(4, 3).unwrap(), 30, 10, 2);
+    let (s, v) = app
+        .send(Method::POST, "/v1/datasets", Some(other.to_json_vec()))
+        .await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    let other = v["id"].as_str().unwrap().to_owned();
+
+    let policy = |actions: Vec<u32>| TabularGreedyPolicy {
+        format: ope::policy::TABULAR_GREEDY_POLICY_FORMAT.into(),
+        n_states: actions.len(),
+        n_actions: 3,
+        actions,
+    };
+    let fits = app
+        .put_artifact(&serde_json::to_vec(&policy(vec![0, 1, 2, 0, 1])).unwrap())
+        .await;
+    let spec = |train: &str, policy: &str| {
+        json!({
+            "training_dataset": train,
+            "validation_dataset": val,
+            "approximator": "tabular",
+            "candidates": {"type": "uploaded", "policies": [{"name": "p", "policy": policy}]},
+            "selection": {"stage1": "wis", "stage2": "fqe", "alpha": 1},
+        })
+    };
+    for (name, actions, problem) in [
+        (
+            "with-the-sink",
+            vec![0, 1, 2, 0, 1, 0],
+            "covers 6 states, the data 5",
+        ),
+        ("action-3", vec![0, 1, 3, 0, 1], "action 3"),
+    ] {
+        let h = app
+            .put_artifact(&serde_json::to_vec(&policy(actions)).unwrap())
+            .await;
+        let (s, v) = app.post("/v1/studies", &spec(&val, h.as_str())).await;
+        assert_eq!(s, unprocessable, "{name}: {v}");
+        assert_eq!(v["error"]["field"], "candidates.policies[0].policy", "{v}");
+        let message = v["error"]["message"].as_str().unwrap();
+        assert!(message.contains(problem), "{name}: {message}");
+    }
+    let (s, v) = app.post("/v1/studies", &spec(&other, fits.as_str())).await;
+    assert_eq!(s, unprocessable, "{v}");
+    assert_eq!(v["error"]["field"], "validation_dataset", "{v}");
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("4 states and 3 actions, the validation dataset 5 states"),
+        "{v}"
+    );
+    let mut reference = spec(&val, fits.as_str());
+    reference["convention"] = json!("tang-wiens-2021");
+    let (s, v) = app.post("/v1/studies", &reference).await;
+    assert_eq!(s, unprocessable, "{v}");
+    assert_eq!(v["error"]["field"], "convention", "{v}");
+
+    let (_, list) = app.get("/v1/studies").await;
+    assert_eq!(list["studies"].as_array().unwrap().len(), 0, "{list}");
+    create_study(&app, &spec(&val, fits.as_str())).await;
+}

@@ -373,7 +373,28 @@ class CandidateRanking:
     p_best: float
     rank_lower: int
     rank_upper: int
+    #: Which replicates ranked it: the estimator's own bootstrap, or FQE's refits
+    #: (``refit_bootstrap``, with ``uncertainty.fqe_refits``, among the kept candidates).
+    method: UncertaintyMethod
+    #: How many paired replicates ranked it.
+    replicates: int
+    #: How many candidates were ranked together (P(best) sums to 1 over them).
+    among: int
     SCHEMA: ClassVar[str] = "CandidateRanking"
+
+
+@dataclass
+class Softening:
+    """Where ε-softening was applied to a candidate: a deterministic one is scored by the
+    ratio estimators (WIS, WDR-FQE) as 1 − ε on its action, ε/(A − 1) on each other; a
+    stochastic one (an action table, an ONNX ``logits``/``probs`` model) is used as given."""
+
+    deterministic: bool
+    #: The ε applied (the study's ``selection.epsilon``; 0 for a stochastic candidate).
+    epsilon: float
+    #: The candidate's estimates that scored the softened policy; empty when none did.
+    estimators: List[Estimator]
+    SCHEMA: ClassVar[str] = "Softening"
 
 
 @dataclass
@@ -393,6 +414,8 @@ class CandidateReport:
     ranking: Dict[Estimator, CandidateRanking] = field(default_factory=dict)
     #: FQE's interval from its refits (``uncertainty.fqe_refits``), once they all completed.
     fqe_refit: Optional[ScoreUncertainty] = None
+    #: Where ε-softening was applied (absent while the policy artifact is not there).
+    softening: Optional[Softening] = None
     SCHEMA: ClassVar[str] = "CandidateReport"
 
 
@@ -489,6 +512,7 @@ WIRE_CLASSES = (
     ScoreUncertainty,
     CandidateRanking,
     CandidateReport,
+    Softening,
     EstimatorMetrics,
     ComputeReport,
     StudyReport,
