@@ -230,6 +230,22 @@ async fn heartbeats_stay_under_100_ms_while_a_maximal_study_is_submitted() {
     };
     line("quiet", &quiet);
     line("during submission", &during);
+    // Where the slowest heartbeats' time went: the coordinator logs every write batch that
+    // held the writer for long (its run and commit time, how long its oldest request waited).
+    let t0 = windows[0].0;
+    let slow: Vec<String> = beats
+        .iter()
+        .filter(|b| b.1 >= P99_BOUND)
+        .map(|(sent, took)| format!("{:?}+{took:?}", *sent - t0))
+        .collect();
+    eprintln!("heartbeats of {P99_BOUND:?} or more (sent after the first submission began + took): {slow:?}");
+    let log = std::fs::read_to_string(dir.path().join("server.log")).unwrap_or_default();
+    for l in log
+        .lines()
+        .filter(|l| l.contains("slow write batch") && l.contains("WARN"))
+    {
+        eprintln!("  {l}");
+    }
     assert!(
         p(&during, 0.99) < P99_BOUND,
         "heartbeat p99 {:?} while a maximal study was submitted (bound {P99_BOUND:?})",

@@ -12,9 +12,9 @@ use uuid::Uuid;
 use opesel_protocol::datasets::DatasetOrigin;
 use opesel_protocol::jobs::{JobKind, JobResult};
 use opesel_protocol::studies::{CandidateSource, Stage, StudySpec, StudyState};
-use opesel_protocol::{Approximator, StudyId};
+use opesel_protocol::{Approximator, ArtifactHash, StudyId};
 
-use super::model::{NewJob, Rules, SpecCache};
+use super::model::{NewCandidate, NewJob, Rules, SpecCache};
 use super::Tx;
 use crate::planner::{self, AuxKey, Dep, PlannedJob, PlannedJobRef, SpecInputs};
 use crate::store::codec::{from_json, to_json};
@@ -40,8 +40,8 @@ pub async fn create_study<T: Tx>(
     spec: StudySpec,
     now: i64,
 ) -> StoreResult<StudyId> {
-    let planned = Planned::of(spec.clone())?;
-    let id = begin_study(tx, spec, now).await?;
+    let planned = Planned::of(spec)?;
+    let id = begin_study(tx, &planned, now).await?;
     let sid = id.to_string();
     let mut at = 0;
     while let Some(next) = plan_step(tx, rules, &sid, &planned, at, None, now).await? {
@@ -58,8 +58,11 @@ pub async fn create_study<T: Tx>(
 /// than a step: heartbeats and claims commit in between. While it is being planned the study
 /// is visible with the jobs planned so far; the store keeps the next position with the study,
 /// so a coordinator that stopped mid-plan finishes the plan when it starts again.
-pub async fn begin_study<T: Tx>(tx: &mut T, spec: StudySpec, now: i64) -> StoreResult<StudyId> {
-    let plan = planner::plan(&spec).map_err(|e| StoreError::invalid(e.field, e.message))?;
+///
+/// It is one write whatever the study's size, so it costs a fixed number of statements: the
+/// uploaded policies are checked, and the candidates inserted, each by one request.
+pub async fn begin_study<T: Tx>(tx: &mut T, planned: &Planned, now: i64) -> StoreResult<StudyId> {
+    let (spec, plan) = (&*planned.spec, &planned.plan);
 
     let mut origins = Vec::new();
     let mut shapes = Vec::new();
@@ -83,7 +86,7 @@ pub async fn begin_study<T: Tx>(tx: &mut T, spec: StudySpec, now: i64) -> StoreR
         origins.push(ds.origin);
     }
     if spec.approximator == Approximator::Tabular {
-        check_tabular_spaces(&spec, &shapes)?;
+        check_tabular_spaces(spec, &shapes)?;
     }
     if spec.ground_truth
         && origins
@@ -96,13 +99,17 @@ pub async fn begin_study<T: Tx>(tx: &mut T, spec: StudySpec, now: i64) -> StoreR
         ));
     }
     if let CandidateSource::Uploaded { policies } = &spec.candidates {
-        for (i, p) in policies.iter().enumerate() {
-            if !tx.artifact_exists(&p.policy).await? {
-                return Err(StoreError::invalid(
-                    format!("candidates.policies[{i}].policy"),
-                    format!("artifact {} was not uploaded", p.policy),
-                ));
-            }
+        let hashes: Vec<&ArtifactHash> = policies.iter().map(|p| &p.policy).collect();
+        let missing = tx.missing_artifacts(&hashes).await?;
+        if let Some((i, p)) = policies
+            .iter()
+            .enumerate()
+            .find(|(_, p)| missing.contains(&p.policy))
+        {
+            return Err(StoreError::invalid(
+                format!("candidates.policies[{i}].policy"),
+                format!("artifact {} was not uploaded", p.policy),
+            ));
         }
     }
 
@@ -111,23 +118,25 @@ pub async fn begin_study<T: Tx>(tx: &mut T, spec: StudySpec, now: i64) -> StoreR
     tx.insert_study(
         &sid,
         spec.name.as_deref(),
-        &to_json(&spec)?,
+        &to_json(spec)?,
         plan.candidates.len() as u32,
         now,
     )
     .await?;
-    for c in &plan.candidates {
-        let hyper = c.hyper.as_ref().map(to_json).transpose()?;
-        tx.insert_candidate(
-            &sid,
-            c.idx,
-            &c.name,
-            hyper.as_deref(),
-            c.train_key.as_deref(),
-            c.policy.as_ref(),
-        )
-        .await?;
-    }
+    let candidates = plan
+        .candidates
+        .iter()
+        .map(|c| {
+            Ok(NewCandidate {
+                idx: c.idx,
+                name: &c.name,
+                hyper: c.hyper.as_ref().map(to_json).transpose()?,
+                train_key: c.train_key.as_deref(),
+                policy: c.policy.as_ref(),
+            })
+        })
+        .collect::<StoreResult<Vec<_>>>()?;
+    tx.insert_candidates(&sid, &candidates).await?;
 
     Ok(id)
 }
@@ -153,6 +162,11 @@ pub struct Planned {
 }
 
 impl Planned {
+    /// The position [`plan_step`] ends at: each job is inserted, then wired.
+    pub fn positions(&self) -> u64 {
+        2 * (self.plan.aux.len() + self.plan.jobs.len()) as u64
+    }
+
     /// Plans `spec` (an error names the field at fault).
     pub fn of(spec: StudySpec) -> StoreResult<Planned> {
         let plan = planner::plan(&spec).map_err(|e| StoreError::invalid(e.field, e.message))?;
@@ -208,6 +222,7 @@ pub async fn plan_step<T: Tx>(
     let mut pos = at;
     while pos < 2 * n {
         let (job, aux) = items[(pos % n) as usize];
+        let item_began = std::time::Instant::now();
         if pos < n {
             insert_inert(tx, study, job, aux, max_attempts, now).await?;
         } else if let Some(id) = tx.job_id_by_key(study, &job.key).await? {
@@ -225,6 +240,13 @@ pub async fn plan_step<T: Tx>(
                 "planned job {} of study {study} was not inserted",
                 job.key
             )));
+        }
+        let item_took = item_began.elapsed();
+        if item_took >= std::time::Duration::from_millis(20) {
+            tracing::debug!(
+                study, pos, key = %job.key, wiring = pos >= n,
+                ms = item_took.as_secs_f64() * 1e3, "slow plan item"
+            );
         }
         pos += 1;
         if deadline.is_some_and(|d| std::time::Instant::now() >= d) {

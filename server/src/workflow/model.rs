@@ -186,6 +186,21 @@ pub struct NewJob<'a> {
     pub max_attempts: u32,
 }
 
+/// A candidate to insert with its study.
+#[derive(Debug, Clone)]
+pub struct NewCandidate<'a> {
+    /// Index in candidate order.
+    pub idx: u32,
+    /// Label.
+    pub name: &'a str,
+    /// FQI hyperparameters (JSON), for trained candidates.
+    pub hyper: Option<String>,
+    /// Key of the training job that produces it.
+    pub train_key: Option<&'a str>,
+    /// The policy, for uploaded candidates.
+    pub policy: Option<&'a opesel_protocol::ArtifactHash>,
+}
+
 /// How an attempt ended, for its history row.
 #[derive(Debug, Clone, Copy)]
 pub struct AttemptEnd<'a> {

@@ -15,8 +15,8 @@ use opesel_protocol::ArtifactHash;
 use uuid::Uuid;
 
 use super::model::{
-    AttemptEnd, GrantedLease, JobRow, NewJob, NewResult, PlainScore, ReadyJob, Recorded,
-    StoredResult, StudyHead, StudyProgress,
+    AttemptEnd, GrantedLease, JobRow, NewCandidate, NewJob, NewResult, PlainScore, ReadyJob,
+    Recorded, StoredResult, StudyHead, StudyProgress,
 };
 use crate::planner::AuxKey;
 use crate::store::StoreResult;
@@ -185,6 +185,22 @@ pub trait Tx: Send {
         &mut self,
         hash: &ArtifactHash,
     ) -> impl Future<Output = StoreResult<bool>> + Send;
+    /// Which of `hashes` are not stored (a backend whose statements are costly round trips
+    /// asks once for all of them).
+    fn missing_artifacts<'a>(
+        &'a mut self,
+        hashes: &'a [&'a ArtifactHash],
+    ) -> impl Future<Output = StoreResult<Vec<ArtifactHash>>> + Send + 'a {
+        async move {
+            let mut missing = Vec::new();
+            for h in hashes {
+                if !self.artifact_exists(h).await? {
+                    missing.push((*h).clone());
+                }
+            }
+            Ok(missing)
+        }
+    }
     /// Stores the response replayed to identical re-posts of the completion.
     fn set_result_response(
         &mut self,
@@ -245,6 +261,28 @@ pub trait Tx: Send {
         train_key: Option<&str>,
         policy: Option<&ArtifactHash>,
     ) -> impl Future<Output = StoreResult<()>> + Send;
+    /// Inserts a study's candidates (a backend whose statements are costly round trips
+    /// inserts them in one).
+    fn insert_candidates<'a>(
+        &'a mut self,
+        study: &'a str,
+        candidates: &'a [NewCandidate<'a>],
+    ) -> impl Future<Output = StoreResult<()>> + Send + 'a {
+        async move {
+            for c in candidates {
+                self.insert_candidate(
+                    study,
+                    c.idx,
+                    c.name,
+                    c.hyper.as_deref(),
+                    c.train_key,
+                    c.policy,
+                )
+                .await?;
+            }
+            Ok(())
+        }
+    }
     /// A study's spec (JSON).
     fn study_spec(&mut self, study: &str) -> impl Future<Output = StoreResult<String>> + Send;
     /// A study's state and gate.

@@ -250,6 +250,22 @@ impl SqliteStore {
         r
     }
 
+    /// [`SqliteStore::write`] for background work (a step of planning a study): it runs in a
+    /// batch of its own, after the requests queued before it ([`Writer::write_background`]).
+    async fn write_background<T, F>(&self, atomicity: Atomicity, op: F) -> StoreResult<T>
+    where
+        T: Send + 'static,
+        F: for<'c> FnOnce(&'c mut SqliteConnection, &'c WriteCtx) -> WriteFuture<'c, T>
+            + Send
+            + 'static,
+    {
+        let r = self.observe(self.writer.write_background(atomicity, op).await);
+        if r.is_ok() {
+            self.ctx.health.write_succeeded();
+        }
+        r
+    }
+
     /// Counts busy errors on the way out, so the metric proves the single-writer claim, and
     /// notes a full disk or a damaged file for readiness.
     fn observe<T>(&self, r: StoreResult<T>) -> StoreResult<T> {

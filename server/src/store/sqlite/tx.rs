@@ -19,10 +19,10 @@ use crate::planner::AuxKey;
 use crate::store::codec::{
     parse_hash, parse_stage, parse_state, parse_study_state, stage_str, study_state_str,
 };
-use crate::store::StoreResult;
+use crate::store::{StoreError, StoreResult};
 use crate::workflow::model::{
-    AttemptEnd, GrantedLease, JobRow, NewJob, NewResult, PlainScore, ReadyJob, Recorded,
-    StoredResult, StudyHead, StudyProgress,
+    AttemptEnd, GrantedLease, JobRow, NewCandidate, NewJob, NewResult, PlainScore, ReadyJob,
+    Recorded, StoredResult, StudyHead, StudyProgress,
 };
 use crate::workflow::Tx;
 
@@ -53,6 +53,13 @@ static COMPLETION_LOOK: std::sync::LazyLock<String> = std::sync::LazyLock::new(|
 /// Its two `?`s are both the completed job's id (the study is the job's). The IN lists (every
 /// state but completed; every non-terminal state) let jobs_study_state answer with a few index
 /// probes. Ends in a WHERE clause, so callers can add a condition.
+/// The live job carrying a sharing key. It repeats the partial index `jobs_dedup_live`'s own
+/// condition word for word, then adds the extra state: SQLite uses a partial index only when
+/// the query repeats its WHERE terms, and without it this scanned every job of the database,
+/// once for each job a study plans.
+pub(super) const LIVE_JOB_BY_DEDUP_KEY: &str = "SELECT id FROM jobs WHERE dedup_key = ?1
+     AND state NOT IN ('dead', 'cancelled') AND state <> 'completed'";
+
 const AFTER_COMPLETION: &str = "SELECT p.state AS study_state, p.gate_decided,
             p.stage1_unfinished, p.unfinished,
             r.id, r.study_id, r.job_key, r.kind, r.candidate
@@ -166,13 +173,10 @@ impl Tx for SqliteTx<'_> {
 
     async fn live_job_by_dedup_key(&mut self, dedup_key: &str) -> StoreResult<Option<i64>> {
         // The partial unique index jobs_dedup_live guarantees at most one such row.
-        let row = sqlx::query(
-            "SELECT id FROM jobs WHERE dedup_key = ?1
-             AND state NOT IN ('dead', 'cancelled', 'completed')",
-        )
-        .bind(dedup_key)
-        .fetch_optional(&mut *self.0)
-        .await?;
+        let row = sqlx::query(LIVE_JOB_BY_DEDUP_KEY)
+            .bind(dedup_key)
+            .fetch_optional(&mut *self.0)
+            .await?;
         Ok(row.map(|r| r.try_get("id")).transpose()?)
     }
 
@@ -584,6 +588,25 @@ impl Tx for SqliteTx<'_> {
             .is_some())
     }
 
+    async fn missing_artifacts(
+        &mut self,
+        hashes: &[&ArtifactHash],
+    ) -> StoreResult<Vec<ArtifactHash>> {
+        // One statement for all of them: a study of thousands of uploaded policies checked
+        // one by one held the single writer for up to a second.
+        let list: Vec<&str> = hashes.iter().map(|h| h.as_str()).collect();
+        let rows = sqlx::query(
+            "SELECT DISTINCT j.value AS h FROM json_each(?1) j
+             WHERE NOT EXISTS (SELECT 1 FROM artifacts a WHERE a.sha256 = j.value)",
+        )
+        .bind(serde_json::to_string(&list).map_err(|e| StoreError::Corrupt(e.to_string()))?)
+        .fetch_all(&mut *self.0)
+        .await?;
+        rows.iter()
+            .map(|r| parse_hash(&r.try_get::<String, _>("h")?))
+            .collect()
+    }
+
     async fn set_result_response(&mut self, job: i64, response: &str) -> StoreResult<()> {
         sqlx::query("UPDATE results SET response = ?1 WHERE job_id = ?2")
             .bind(response)
@@ -709,6 +732,39 @@ impl Tx for SqliteTx<'_> {
         .bind(hyper)
         .bind(train_key)
         .bind(policy.map(|p| p.as_str().to_owned()))
+        .execute(&mut *self.0)
+        .await?;
+        Ok(())
+    }
+
+    async fn insert_candidates(
+        &mut self,
+        study: &str,
+        candidates: &[NewCandidate<'_>],
+    ) -> StoreResult<()> {
+        // One statement for all of them (see missing_artifacts): each row is
+        // [idx, name, hyper, train_key, policy].
+        let rows: Vec<serde_json::Value> = candidates
+            .iter()
+            .map(|c| {
+                serde_json::json!([
+                    c.idx,
+                    c.name,
+                    c.hyper,
+                    c.train_key,
+                    c.policy.map(|p| p.as_str())
+                ])
+            })
+            .collect();
+        sqlx::query(
+            "INSERT INTO candidates (study_id, idx, name, hyper, train_key, policy)
+             SELECT ?1, json_extract(value, '$[0]'), json_extract(value, '$[1]'),
+                    json_extract(value, '$[2]'), json_extract(value, '$[3]'),
+                    json_extract(value, '$[4]')
+             FROM json_each(?2) ORDER BY key",
+        )
+        .bind(study)
+        .bind(serde_json::Value::Array(rows).to_string())
         .execute(&mut *self.0)
         .await?;
         Ok(())

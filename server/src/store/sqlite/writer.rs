@@ -18,11 +18,22 @@
 //! besides the fsync: hence the fewest statements per request, and control statements that
 //! share a round trip.
 //!
+//! A request queued as background work ([`Writer::write_background`]: a step of planning a big
+//! study) never shares a batch: it runs alone, after the batch of what was queued before it,
+//! so a heartbeat queued behind a planning step waits for at most that one step, never for
+//! the next as well. Background requests run one at a time, in order, one after each batch of
+//! other requests, so they are never starved either. A background request's commit does not
+//! wait for the fsync (`synchronous = NORMAL` for that one transaction): its reply means
+//! committed, durable once the next ordinary commit returns (the log is one file, synced up
+//! to its end), which is what its caller waits for before it answers a client. A heartbeat
+//! queued behind it then waits for its statements, not for a disk flush as well.
+//!
 //! Requests in one batch see each other's writes (same connection, same transaction), which
 //! is the serial order they ran in. A request never depends on another request of its own
 //! batch: its caller only sends it after the reply to anything it depends on, and that reply
 //! comes after the commit. So any order of one batch's requests is a valid serial order.
 
+use std::collections::VecDeque;
 use std::future::Future;
 use std::pin::Pin;
 use std::sync::Arc;
@@ -39,6 +50,10 @@ use crate::workflow::model::Applied;
 
 /// Requests that may wait for the writer before senders are slowed down.
 const QUEUE_DEPTH: usize = 1024;
+
+/// A batch that held the writer this long is logged (warn) with where its time went: every
+/// request queued behind it waited as long (the heartbeat p99 bound is 100 ms).
+const SLOW_BATCH: std::time::Duration = std::time::Duration::from_millis(100);
 
 /// What every write request may use besides the connection: the scheduling settings and the
 /// counters.
@@ -131,6 +146,7 @@ where
 
 enum Msg {
     Write(Box<dyn QueuedWrite>),
+    Background(Box<dyn QueuedWrite>),
     Claim(Box<QueuedClaim>),
     Close(oneshot::Sender<()>),
 }
@@ -176,6 +192,8 @@ fn reply<T>(
 struct Batch {
     claims: Vec<QueuedClaim>,
     writes: Vec<Box<dyn QueuedWrite>>,
+    /// A background request's batch (one write): committed without waiting for the fsync.
+    unsynced: bool,
 }
 
 impl Batch {
@@ -183,9 +201,16 @@ impl Batch {
         self.claims.len() + self.writes.len()
     }
 
-    fn push(&mut self, msg: Msg) -> Option<oneshot::Sender<()>> {
+    /// Adds `msg` to the batch (a background request to `background`); the reply channel
+    /// of a close request.
+    fn push(
+        &mut self,
+        msg: Msg,
+        background: &mut VecDeque<Box<dyn QueuedWrite>>,
+    ) -> Option<oneshot::Sender<()>> {
         match msg {
             Msg::Write(w) => self.writes.push(w),
+            Msg::Background(w) => background.push_back(w),
             Msg::Claim(c) => self.claims.push(*c),
             Msg::Close(done) => return Some(done),
         }
@@ -245,6 +270,26 @@ impl Writer {
         self.submit(Msg::Write(Box::new(q)), rx).await
     }
 
+    /// [`Writer::write`] for background work: it runs in a batch of its own, after the
+    /// requests queued before it (see the module docs).
+    pub(super) async fn write_background<T, F>(&self, atomicity: Atomicity, op: F) -> StoreResult<T>
+    where
+        T: Send + 'static,
+        F: for<'c> FnOnce(&'c mut SqliteConnection, &'c WriteCtx) -> WriteFuture<'c, T>
+            + Send
+            + 'static,
+    {
+        let (reply, rx) = oneshot::channel();
+        let q = Queued {
+            queued_at: std::time::Instant::now(),
+            atomicity,
+            op: Some(op),
+            outcome: None,
+            reply,
+        };
+        self.submit(Msg::Background(Box::new(q)), rx).await
+    }
+
     /// Queues a claim at time `now` and waits until the batch it ran in has committed.
     pub(super) async fn claim(
         &self,
@@ -287,21 +332,36 @@ impl Writer {
 async fn run(mut conn: SqliteConnection, ctx: Arc<WriteCtx>, mut rx: mpsc::Receiver<Msg>) {
     let max_batch = ctx.settings.max_write_batch.max(1);
     let mut batch = Batch::default();
+    let mut background = VecDeque::new();
     let mut closing = None;
     while closing.is_none() {
-        match rx.recv().await {
-            Some(msg) => closing = batch.push(msg),
-            None => break,
+        if background.is_empty() {
+            match rx.recv().await {
+                Some(msg) => closing = batch.push(msg, &mut background),
+                None => break,
+            }
         }
         while closing.is_none() && batch.len() < max_batch {
             match rx.try_recv() {
-                Ok(msg) => closing = batch.push(msg),
+                Ok(msg) => closing = batch.push(msg, &mut background),
                 Err(_) => break,
             }
         }
         if batch.len() > 0 {
             run_batch(&mut conn, &ctx, &mut batch).await;
         }
+        // Then one background request, alone.
+        if let Some(w) = background.pop_front() {
+            batch.writes.push(w);
+            batch.unsynced = true;
+            run_batch(&mut conn, &ctx, &mut batch).await;
+        }
+    }
+    // Closing: what is queued in the background still runs, as before a close.
+    while let Some(w) = background.pop_front() {
+        batch.writes.push(w);
+        batch.unsynced = true;
+        run_batch(&mut conn, &ctx, &mut batch).await;
     }
     let _ = conn.close().await;
     if let Some(done) = closing {
@@ -322,8 +382,45 @@ async fn run_batch(conn: &mut SqliteConnection, ctx: &WriteCtx, batch: &mut Batc
             .write_queue_wait
             .observe(started.saturating_duration_since(at));
     }
-    let result = execute(conn, ctx, batch).await;
-    ctx.metrics.write_transaction.observe(started.elapsed());
+    let oldest = batch
+        .claims
+        .iter()
+        .map(|c| c.queued_at)
+        .chain(batch.writes.iter().map(|w| w.queued_at()))
+        .min()
+        .map(|at| started.saturating_duration_since(at))
+        .unwrap_or_default();
+    let mut commit_took = std::time::Duration::ZERO;
+    let result = execute(conn, ctx, batch, &mut commit_took).await;
+    let took = started.elapsed();
+    ctx.metrics.write_transaction.observe(took);
+    if took >= SLOW_BATCH / 5 {
+        let (claims, writes) = (batch.claims.len(), batch.writes.len());
+        let (run_ms, commit_ms) = (
+            (took - commit_took).as_secs_f64() * 1e3,
+            commit_took.as_secs_f64() * 1e3,
+        );
+        let waited_ms = oldest.as_secs_f64() * 1e3;
+        if took >= SLOW_BATCH {
+            tracing::warn!(
+                claims,
+                writes,
+                run_ms,
+                commit_ms,
+                waited_ms,
+                "slow write batch"
+            );
+        } else {
+            tracing::debug!(
+                claims,
+                writes,
+                run_ms,
+                commit_ms,
+                waited_ms,
+                "slow write batch"
+            );
+        }
+    }
     let commit = match &result {
         Ok(()) => {
             Metrics::add(&ctx.metrics.write_batches, 1);
@@ -347,6 +444,7 @@ async fn run_batch(conn: &mut SqliteConnection, ctx: &WriteCtx, batch: &mut Batc
     for w in batch.writes.drain(..) {
         w.finish(commit);
     }
+    batch.unsynced = false;
 }
 
 /// `BEGIN IMMEDIATE` together with the batch's claims, then each other request in its
@@ -358,6 +456,7 @@ fn execute<'c>(
     conn: &'c mut SqliteConnection,
     ctx: &'c WriteCtx,
     batch: &'c mut Batch,
+    commit_took: &'c mut std::time::Duration,
 ) -> Pin<Box<dyn Future<Output = StoreResult<()>> + Send + 'c>> {
     Box::pin(async move {
         // BEGIN IMMEDIATE takes the write lock up front: no read-then-write inside the batch
@@ -377,9 +476,33 @@ fn execute<'c>(
             begun = true;
         }
         if let ([single], false) = (batch.writes.as_mut_slice(), begun) {
+            if batch.unsynced {
+                // Set outside the transaction, and set back whatever the outcome.
+                run_control(conn, "PRAGMA synchronous = NORMAL").await?;
+                let r = async {
+                    run_control(conn, "BEGIN IMMEDIATE").await?;
+                    let ok = single.run(conn, ctx).await;
+                    end(
+                        conn,
+                        ctx,
+                        if ok { "COMMIT" } else { "ROLLBACK" },
+                        commit_took,
+                    )
+                    .await
+                }
+                .await;
+                let reset = run_control(conn, "PRAGMA synchronous = FULL").await;
+                return r.and(reset);
+            }
             run_control(conn, "BEGIN IMMEDIATE").await?;
             let ok = single.run(conn, ctx).await;
-            return end(conn, ctx, if ok { "COMMIT" } else { "ROLLBACK" }).await;
+            return end(
+                conn,
+                ctx,
+                if ok { "COMMIT" } else { "ROLLBACK" },
+                commit_took,
+            )
+            .await;
         }
         let mut control = String::from(if begun { "" } else { "BEGIN IMMEDIATE" });
         // Whether `control` must run before the next request: BEGIN and ROLLBACK TO must
@@ -417,15 +540,22 @@ fn execute<'c>(
             control.push_str("; ");
         }
         control.push_str("COMMIT");
-        end(conn, ctx, &control).await
+        end(conn, ctx, &control, commit_took).await
     })
 }
 
-/// Runs the control statements that end the transaction, timing them (the fsync).
-async fn end(conn: &mut SqliteConnection, ctx: &WriteCtx, sql: &str) -> StoreResult<()> {
+/// Runs the control statements that end the transaction, timing them (the fsync, and an
+/// automatic checkpoint when the commit triggers one) into `took`.
+async fn end(
+    conn: &mut SqliteConnection,
+    ctx: &WriteCtx,
+    sql: &str,
+    took: &mut std::time::Duration,
+) -> StoreResult<()> {
     let started = std::time::Instant::now();
     let r = run_control(conn, sql).await;
-    ctx.metrics.write_commit.observe(started.elapsed());
+    *took = started.elapsed();
+    ctx.metrics.write_commit.observe(*took);
     r
 }
 
@@ -601,6 +731,100 @@ mod tests {
             .load(std::sync::atomic::Ordering::Relaxed);
         assert_eq!(requests, 1 + QUEUED as u64);
         assert_eq!(batches, 2, "the queued requests shared one commit");
+        w.close().await;
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn background_work_runs_alone_after_what_was_queued_before_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let (w, ctx, _opts) = writer(dir.path()).await;
+        let w = Arc::new(w);
+        // A first request holds the writer while a background request and then two ordinary
+        // ones queue up behind it.
+        let (started, is_running) = oneshot::channel::<()>();
+        let (release, hold) = oneshot::channel::<()>();
+        let first = {
+            let w = w.clone();
+            tokio::spawn(async move {
+                w.write(Atomicity::Savepoint, move |conn, _| {
+                    Box::pin(async move {
+                        let _ = started.send(());
+                        let _ = hold.await;
+                        insert(conn, 0, false).await
+                    })
+                })
+                .await
+            })
+        };
+        is_running.await.unwrap();
+        let queued = |w: &Arc<Writer>, n: usize| {
+            let w = w.clone();
+            async move {
+                while w.tx.max_capacity() - w.tx.capacity() < n {
+                    tokio::task::yield_now().await;
+                }
+            }
+        };
+        // Each request records the rows it saw and the connection's synchronous setting.
+        async fn seen(conn: &mut SqliteConnection, id: i64) -> StoreResult<(i64, i64)> {
+            insert(conn, id, false).await?;
+            let rows: i64 = sqlx::query("SELECT COUNT(*) AS n FROM t")
+                .fetch_one(&mut *conn)
+                .await?
+                .get("n");
+            let sync: i64 = sqlx::query("PRAGMA synchronous")
+                .fetch_one(&mut *conn)
+                .await?
+                .get(0);
+            Ok((rows, sync))
+        }
+        let background = {
+            let w = w.clone();
+            tokio::spawn(async move {
+                w.write_background(Atomicity::Savepoint, |conn, _| Box::pin(seen(conn, 1)))
+                    .await
+            })
+        };
+        queued(&w, 1).await;
+        let mut ordinary = Vec::new();
+        for id in [2, 3] {
+            let w2 = w.clone();
+            ordinary.push(tokio::spawn(async move {
+                w2.write(Atomicity::Savepoint, move |conn, _| {
+                    Box::pin(seen(conn, id))
+                })
+                .await
+            }));
+            queued(&w, id as usize).await;
+        }
+        release.send(()).unwrap();
+        first.await.unwrap().unwrap();
+        // The two ordinary requests, queued after the background one, ran first, in one batch
+        // (each saw row 0 and both their rows at most), fsynced (FULL = 2); the background one
+        // ran alone after them, without the fsync (NORMAL = 1).
+        for t in ordinary {
+            let (rows, sync) = t.await.unwrap().unwrap();
+            assert!(
+                rows <= 3,
+                "an ordinary request ran after the background one: {rows}"
+            );
+            assert_eq!(sync, 2);
+        }
+        assert_eq!(background.await.unwrap().unwrap(), (4, 1));
+        // The setting is back for what follows.
+        let (_, sync) = w
+            .write(Atomicity::Savepoint, |conn, _| Box::pin(seen(conn, 4)))
+            .await
+            .unwrap();
+        assert_eq!(sync, 2);
+        let batches = ctx
+            .metrics
+            .write_batches
+            .load(std::sync::atomic::Ordering::Relaxed);
+        assert_eq!(
+            batches, 4,
+            "the first, the ordinary two, the background one, the last"
+        );
         w.close().await;
     }
 
