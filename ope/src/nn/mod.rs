@@ -19,14 +19,15 @@ mod mlp;
 pub mod rng;
 mod simd;
 mod step;
+mod step_reference;
 mod train;
 
 pub use bytes::{ModelBytesError, MODEL_FORMAT_VERSION};
 pub use cancel::CancelToken;
 pub use mlp::{Mlp, MlpShape};
 pub use train::{
-    fit, full_gradient, mean_loss, EarlyStopping, Epoch, FitConfig, FitError, FitReport,
-    RestoreBest, Targets, TrainSet,
+    fit, fit_profiled, full_gradient, mean_loss, EarlyStopping, Epoch, FitConfig, FitError,
+    FitProfile, FitReport, RestoreBest, Targets, TrainSet,
 };
 
 #[cfg(test)]

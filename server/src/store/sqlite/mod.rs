@@ -59,6 +59,7 @@ mod artifacts;
 mod claims;
 mod errors;
 mod maintenance;
+mod planning;
 mod reads;
 mod rows;
 mod tx;
@@ -249,6 +250,22 @@ impl SqliteStore {
         r
     }
 
+    /// [`SqliteStore::write`] for background work (a step of planning a study): it runs in a
+    /// batch of its own, after the requests queued before it ([`Writer::write_background`]).
+    async fn write_background<T, F>(&self, atomicity: Atomicity, op: F) -> StoreResult<T>
+    where
+        T: Send + 'static,
+        F: for<'c> FnOnce(&'c mut SqliteConnection, &'c WriteCtx) -> WriteFuture<'c, T>
+            + Send
+            + 'static,
+    {
+        let r = self.observe(self.writer.write_background(atomicity, op).await);
+        if r.is_ok() {
+            self.ctx.health.write_succeeded();
+        }
+        r
+    }
+
     /// Counts busy errors on the way out, so the metric proves the single-writer claim, and
     /// notes a full disk or a damaged file for readiness.
     fn observe<T>(&self, r: StoreResult<T>) -> StoreResult<T> {
@@ -392,11 +409,11 @@ impl Store for SqliteStore {
     }
 
     fn create_study(&self, spec: StudySpec, now: i64) -> StoreFuture<'_, StudyId> {
-        Box::pin(self.write(Atomicity::Savepoint, move |conn, ctx| {
-            Box::pin(async move {
-                workflow::creation::create_study(&mut SqliteTx(conn), &ctx.rules, spec, now).await
-            })
-        }))
+        Box::pin(self.create_study_in_steps(spec, now))
+    }
+
+    fn resume_planning(&self, now: i64) -> StoreFuture<'_, u64> {
+        Box::pin(self.resume_planning_now(now))
     }
 
     fn study_status(&self, id: StudyId) -> StoreFuture<'_, Option<StudyStatus>> {
@@ -424,6 +441,12 @@ impl Store for SqliteStore {
     fn retry_study(&self, id: StudyId, now: i64) -> StoreFuture<'_, Option<u64>> {
         Box::pin(self.write(Atomicity::Savepoint, move |conn, ctx| {
             Box::pin(async move {
+                // Its jobs not wired yet would look ready: retried once the plan is whole.
+                if planning::is_planning(conn, &id.to_string()).await? {
+                    return Err(StoreError::Conflict(format!(
+                        "study {id} is still being planned: retry it once its plan is complete"
+                    )));
+                }
                 workflow::retry::retry_study(&mut SqliteTx(conn), &ctx.rules, id, now).await
             })
         }))
