@@ -1,6 +1,7 @@
 //! Bring-your-own data through the real binary: a cohort-style CSV export (other column names,
 //! metadata columns, a `bloc` from 1, a done flag, logged propensities) and the same data as
-//! `.npz` arrays are read with a column mapping; the export is uploaded to an `opesel server`
+//! `.npz` arrays are read with a column mapping (and the same table as Parquet gives the same
+//! dataset); the export is uploaded to an `opesel server`
 //! process, split by episode, and a `behavior: logged` study over two policies uploaded with
 //! `opesel policy upload` runs to completion on an `opesel worker` process.
 
@@ -389,4 +390,265 @@ fn a_cohort_export_runs_a_logged_behaviour_study_end_to_end() {
         "{text}"
     );
     assert!(text.contains("Behaviour policy's own value"), "{text}");
+}
+
+/// One column of a Parquet file written by the test, nulls as `None`.
+enum Col {
+    I32(Vec<Option<i32>>),
+    I64(Vec<Option<i64>>),
+    F32(Vec<Option<f32>>),
+    F64(Vec<Option<f64>>),
+    Bool(Vec<Option<bool>>),
+    Str(Vec<Option<String>>),
+}
+
+/// Writes `columns` (all OPTIONAL) as a Parquet file of two row groups with the `parquet`
+/// crate's own writer, then checks every column chunk carries `compression`.
+fn write_parquet(path: &Path, compression: parquet::basic::Compression, columns: &[(&str, Col)]) {
+    use parquet::data_type::{
+        BoolType, ByteArray, ByteArrayType, DoubleType, FloatType, Int32Type, Int64Type,
+    };
+    use parquet::file::properties::WriterProperties;
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    use parquet::file::writer::SerializedFileWriter;
+    use std::sync::Arc;
+
+    fn split<T: Clone>(v: &[Option<T>]) -> (Vec<T>, Vec<i16>) {
+        let values = v.iter().flatten().cloned().collect();
+        let defs = v.iter().map(|x| i16::from(x.is_some())).collect();
+        (values, defs)
+    }
+    let fields: Vec<String> = columns
+        .iter()
+        .map(|(name, col)| {
+            let ty = match col {
+                Col::I32(_) => "INT32",
+                Col::I64(_) => "INT64",
+                Col::F32(_) => "FLOAT",
+                Col::F64(_) => "DOUBLE",
+                Col::Bool(_) => "BOOLEAN",
+                Col::Str(_) => "BYTE_ARRAY",
+            };
+            let utf8 = if matches!(col, Col::Str(_)) { " (UTF8)" } else { "" };
+            format!("OPTIONAL {ty} {name}{utf8};")
+        })
+        .collect();
+    let schema = parquet::schema::parser::parse_message_type(&format!(
+        "message export {{ {} }}",
+        fields.join(" ")
+    ))
+    .unwrap();
+    let props = WriterProperties::builder()
+        .set_compression(compression)
+        .build();
+    let file = std::fs::File::create(path).unwrap();
+    let mut writer = SerializedFileWriter::new(file, Arc::new(schema), Arc::new(props)).unwrap();
+    let n = match &columns[0].1 {
+        Col::I64(v) => v.len(),
+        _ => panic!("the first column is the INT64 episode id"),
+    };
+    for range in [0..n / 2, n / 2..n] {
+        let mut group = writer.next_row_group().unwrap();
+        for (_, col) in columns {
+            let mut w = group.next_column().unwrap().unwrap();
+            match col {
+                Col::I32(v) => {
+                    let (values, defs) = split(&v[range.clone()]);
+                    w.typed::<Int32Type>().write_batch(&values, Some(&defs), None)
+                }
+                Col::I64(v) => {
+                    let (values, defs) = split(&v[range.clone()]);
+                    w.typed::<Int64Type>().write_batch(&values, Some(&defs), None)
+                }
+                Col::F32(v) => {
+                    let (values, defs) = split(&v[range.clone()]);
+                    w.typed::<FloatType>().write_batch(&values, Some(&defs), None)
+                }
+                Col::F64(v) => {
+                    let (values, defs) = split(&v[range.clone()]);
+                    w.typed::<DoubleType>().write_batch(&values, Some(&defs), None)
+                }
+                Col::Bool(v) => {
+                    let (values, defs) = split(&v[range.clone()]);
+                    w.typed::<BoolType>().write_batch(&values, Some(&defs), None)
+                }
+                Col::Str(v) => {
+                    let (values, defs) = split(&v[range.clone()]);
+                    let values: Vec<ByteArray> =
+                        values.iter().map(|s| ByteArray::from(s.as_str())).collect();
+                    w.typed::<ByteArrayType>().write_batch(&values, Some(&defs), None)
+                }
+            }
+            .unwrap();
+            w.close().unwrap();
+        }
+        group.close().unwrap();
+    }
+    writer.close().unwrap();
+
+    let reader = SerializedFileReader::new(std::fs::File::open(path).unwrap()).unwrap();
+    assert_eq!(reader.num_row_groups(), 2);
+    for g in reader.metadata().row_groups() {
+        for c in g.columns() {
+            assert_eq!(c.compression(), compression);
+        }
+    }
+}
+
+/// The export's CSV rows as typed Parquet columns: ids and steps as integers, `SysBP` as
+/// float32, the death flag as booleans (or, with `died_as_int`, int32), plus a free-text
+/// metadata column with commas and quotes that the mapping ignores.
+fn export_columns(rows: &[String], died_as_int: bool) -> Vec<(&'static str, Col)> {
+    let cells: Vec<Vec<&str>> = rows[1..].iter().map(|r| r.split(',').collect()).collect();
+    let i64s = |k: usize| Col::I64(cells.iter().map(|c| Some(c[k].parse().unwrap())).collect());
+    let i32s = |k: usize| Col::I32(cells.iter().map(|c| Some(c[k].parse().unwrap())).collect());
+    let f64s = |k: usize| Col::F64(cells.iter().map(|c| Some(c[k].parse().unwrap())).collect());
+    let died = if died_as_int {
+        i32s(9)
+    } else {
+        Col::Bool(cells.iter().map(|c| Some(c[9] == "1")).collect())
+    };
+    vec![
+        ("icustay_id", i64s(0)),
+        ("bloc", i32s(1)),
+        ("charttime", i64s(2)),
+        ("HR", f64s(3)),
+        (
+            "SysBP",
+            Col::F32(cells.iter().map(|c| Some(c[4].parse().unwrap())).collect()),
+        ),
+        ("gender", i32s(5)),
+        ("act", i64s(6)),
+        ("reward", f64s(7)),
+        ("prob", f64s(8)),
+        ("died", died),
+        (
+            "note",
+            Col::Str(
+                (0..cells.len())
+                    .map(|i| (i % 3 != 0).then(|| format!("ward {i}, \"bed\" 2")))
+                    .collect(),
+            ),
+        ),
+    ]
+}
+
+#[test]
+fn a_parquet_export_gives_the_same_dataset_as_its_csv() {
+    use parquet::basic::Compression;
+
+    let dir = tempfile::tempdir().unwrap();
+    let mut rows = Vec::new();
+    export(&mut rows);
+    let csv = dir.path().join("cohort.csv");
+    std::fs::write(&csv, rows.join("\n") + "\n").unwrap();
+
+    // Snappy (what pandas writes by default) with a boolean done flag, and uncompressed with
+    // an integer one.
+    let snappy = dir.path().join("cohort.parquet");
+    write_parquet(&snappy, Compression::SNAPPY, &export_columns(&rows, false));
+    let plain = dir.path().join("cohort-plain.parquet");
+    write_parquet(&plain, Compression::UNCOMPRESSED, &export_columns(&rows, true));
+    // The end told in words on last rows (null elsewhere), as `terminated`/`truncated`.
+    let worded = dir.path().join("cohort-worded.parquet");
+    let mut columns = export_columns(&rows, false);
+    let Some((_, Col::Bool(died))) = columns.iter().find(|(n, _)| *n == "died") else {
+        unreachable!()
+    };
+    let ids: Vec<&str> = rows[1..].iter().map(|r| r.split(',').next().unwrap()).collect();
+    let outcome: Vec<Option<String>> = (0..ids.len())
+        .map(|i| {
+            let last = ids.get(i + 1) != Some(&ids[i]);
+            last.then(|| match died[i] {
+                Some(true) => "terminated".to_owned(),
+                _ => "truncated".to_owned(),
+            })
+        })
+        .collect();
+    columns.retain(|(n, _)| *n != "died");
+    columns.push(("outcome", Col::Str(outcome)));
+    write_parquet(&worded, Compression::SNAPPY, &columns);
+
+    let (_server, url) = start_server(&dir.path().join("opesel.db"));
+    let upload = |path: &Path, end_col: &str| {
+        let mut args = vec!["dataset", "upload", path.to_str().unwrap()];
+        args.extend(MAPPING);
+        let k = args.iter().position(|a| *a == "--end-col").unwrap();
+        args[k + 1] = end_col;
+        stdout_of(&cli(&url, &args))
+    };
+    let from_csv = upload(&csv, "died");
+    assert_eq!(from_csv.len(), 64, "{from_csv}");
+    assert_eq!(upload(&snappy, "died"), from_csv, "snappy Parquet vs CSV");
+    assert_eq!(upload(&plain, "died"), from_csv, "uncompressed Parquet vs CSV");
+    assert_eq!(upload(&worded, "outcome"), from_csv, "worded end column vs CSV");
+
+    // The summary agrees too: names kept, propensities counted, episodes ended as flagged.
+    let out = Command::new(bin())
+        .args(["dataset", "check", snappy.to_str().unwrap(), "--json"])
+        .args(MAPPING)
+        .output()
+        .unwrap();
+    let summary: serde_json::Value = serde_json::from_str(&stdout_of(&out)).unwrap();
+    assert_eq!(summary["episodes"], 120);
+    assert_eq!(summary["feature_names"], serde_json::json!(["HR", "SysBP"]));
+    assert_eq!(summary["logged_propensities"], rows.len() - 1);
+    let died_count = rows[1..].iter().filter(|r| r.ends_with(",1")).count();
+    assert!(died_count > 0);
+    assert_eq!(summary["terminated"], died_count);
+}
+
+#[test]
+fn a_parquet_export_with_a_null_or_an_unknown_column_is_refused_by_name() {
+    use parquet::basic::Compression;
+
+    let dir = tempfile::tempdir().unwrap();
+    let mut rows = Vec::new();
+    export(&mut rows);
+    let check = |path: &Path, extra: &[&str]| {
+        let out = Command::new(bin())
+            .args(["dataset", "check", path.to_str().unwrap()])
+            .args(MAPPING)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(1), "{out:?}");
+        assert!(out.stdout.is_empty());
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+
+    // A null SysBP on data row 7 (counted from 1).
+    let mut columns = export_columns(&rows, false);
+    if let Some((_, Col::F32(sbp))) = columns.iter_mut().find(|(n, _)| *n == "SysBP") {
+        sbp[6] = None;
+    }
+    let nulls = dir.path().join("nulls.parquet");
+    write_parquet(&nulls, Compression::SNAPPY, &columns);
+    let err = check(&nulls, &[]);
+    assert!(err.contains("row 7, column SysBP: missing value"), "{err}");
+
+    // A null in a column the mapping ignores is harmless (`note` has nulls on every third
+    // row); a null episode id is not.
+    let mut columns = export_columns(&rows, false);
+    if let Some((_, Col::I64(ids))) = columns.iter_mut().find(|(n, _)| *n == "icustay_id") {
+        ids[99] = None;
+    }
+    let null_id = dir.path().join("null-id.parquet");
+    write_parquet(&null_id, Compression::UNCOMPRESSED, &columns);
+    let err = check(&null_id, &[]);
+    assert!(err.contains("row 100, column icustay_id: missing value"), "{err}");
+
+    // A mapped column the file does not have is named.
+    let fine = dir.path().join("fine.parquet");
+    write_parquet(&fine, Compression::SNAPPY, &export_columns(&rows, false));
+    let err = check(&fine, &["--feature-cols", "HR,Weight"]);
+    assert!(err.contains("column Weight: missing feature column"), "{err}");
+    let err = check(&fine, &["--reward-col", "outcome_reward"]);
+    assert!(err.contains("outcome_reward"), "{err}");
+
+    // Not Parquet at all: a clear error, no panic.
+    let junk = dir.path().join("junk.parquet");
+    std::fs::write(&junk, b"icustay_id,bloc\n1,2\n").unwrap();
+    let err = check(&junk, &[]);
+    assert!(err.contains("not a readable Parquet file"), "{err}");
 }

@@ -21,12 +21,12 @@ pub struct DatasetArgs {
 /// The `opesel dataset` subcommands.
 #[derive(Debug, Subcommand)]
 pub enum DatasetCommand {
-    /// Validate a dataset file (canonical JSON or CSV) and print its size.
+    /// Validate a dataset file (canonical JSON, CSV, Parquet or .npz) and print its size.
     ///
     /// Exit status: 0 when valid, 1 when the file is unreadable or invalid (one-line error on
     /// stderr naming the place), 2 on a usage error.
     Check(CheckArgs),
-    /// Upload a dataset file (canonical JSON or CSV) to a coordinator; prints its id.
+    /// Upload a dataset file (canonical JSON, CSV, Parquet or .npz) to a coordinator; prints its id.
     ///
     /// The file is validated locally first, then sent in the canonical format; the
     /// coordinator names it by the SHA-256 of those bytes (uploading it again is harmless).
@@ -81,8 +81,9 @@ pub struct CheckArgs {
 /// A dataset file and what a CSV or `.npz` file cannot say about itself.
 #[derive(Debug, Args)]
 pub struct SourceArgs {
-    /// Path to the dataset: `.json` (canonical format), `.csv` (one row per step) or `.npz`
-    /// (d3rlpy/Minari arrays: observations, actions, rewards, terminals, timeouts).
+    /// Path to the dataset: `.json` (canonical format), `.csv` (one row per step), `.parquet`
+    /// (the same table as Parquet) or `.npz` (d3rlpy/Minari arrays: observations, actions,
+    /// rewards, terminals, timeouts).
     pub file: PathBuf,
     /// File format, when the extension does not say it.
     #[arg(long, value_enum)]
@@ -100,7 +101,7 @@ pub struct SourceArgs {
     pub columns: ColumnArgs,
 }
 
-/// The column mapping of a CSV export. Giving any of these reads the file as an export:
+/// The column mapping of a CSV or Parquet export. Giving any of these reads the file as an export:
 /// columns not mapped are ignored, the step column need only increase within an episode, and
 /// the end column may hold a done flag (1/0, true/false).
 #[derive(Debug, Args, Default)]
@@ -257,6 +258,8 @@ pub enum Format {
     Csv,
     /// NumPy `.npz` arrays in the d3rlpy/Minari layout.
     Npz,
+    /// Parquet, read as the CSV table it holds (same columns, same mapping flags).
+    Parquet,
 }
 
 /// Runs `opesel dataset`.
@@ -282,6 +285,7 @@ fn format_of(path: &Path) -> Option<Format> {
         "json" => Some(Format::Json),
         "csv" => Some(Format::Csv),
         "npz" => Some(Format::Npz),
+        "parquet" | "pq" => Some(Format::Parquet),
         _ => None,
     }
 }
@@ -290,7 +294,8 @@ fn format_of(path: &Path) -> Option<Format> {
 fn load(source: &SourceArgs) -> anyhow::Result<Result<Dataset, String>> {
     let Some(format) = source.format.or_else(|| format_of(&source.file)) else {
         return Ok(Err(format!(
-            "cannot tell the format of {}: name it .json, .csv or .npz, or pass --format",
+            "cannot tell the format of {}: name it .json, .csv, .parquet or .npz, or pass \
+             --format",
             source.file.display()
         )));
     };
@@ -299,9 +304,10 @@ fn load(source: &SourceArgs) -> anyhow::Result<Result<Dataset, String>> {
         Ok(c) => c,
         Err(message) => return Ok(Err(message)),
     };
-    if columns.is_some() && format != Format::Csv {
+    if columns.is_some() && !matches!(format, Format::Csv | Format::Parquet) {
         return Ok(Err(
-            "the column flags (--episode-col, --feature-cols, …) are for CSV files".into(),
+            "the column flags (--episode-col, --feature-cols, …) are for CSV and Parquet files"
+                .into(),
         ));
     }
     let dataset = match format {
@@ -333,6 +339,18 @@ fn load(source: &SourceArgs) -> anyhow::Result<Result<Dataset, String>> {
                 Some(columns) => Dataset::from_csv_reader_mapped(reader, options, columns),
             }
             .map_err(|e| anyhow::anyhow!("{file}: {e}"))?
+        }
+        Format::Parquet => {
+            let (Some(n_actions), Some(gamma)) = (source.n_actions, source.gamma) else {
+                return Ok(Err("a Parquet dataset needs --n-actions and --gamma".into()));
+            };
+            let options = CsvOptions {
+                n_actions,
+                gamma,
+                n_states: source.n_states,
+            };
+            super::dataset_parquet::read(&source.file, options, columns.as_ref())
+                .map_err(|message| anyhow::anyhow!(message))?
         }
         Format::Npz => {
             let (Some(n_actions), Some(gamma)) = (source.n_actions, source.gamma) else {

@@ -15,7 +15,7 @@ pub struct Cli {
 /// Every subcommand of the binary.
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Check a dataset file (canonical JSON, CSV or .npz), upload, simulate or split one.
+    /// Check a dataset file (canonical JSON, CSV, Parquet or .npz), upload, simulate or split one.
     Dataset(dataset::DatasetArgs),
     /// Run a worker: claim jobs from a coordinator and run them until SIGTERM/SIGINT.
     Worker(worker::WorkerArgs),
@@ -35,6 +35,7 @@ pub enum Command {
 }
 
 mod dataset;
+mod dataset_parquet;
 mod demo;
 #[cfg(test)]
 mod deploy_tests;
