@@ -429,7 +429,11 @@ fn write_parquet(path: &Path, compression: parquet::basic::Compression, columns:
                 Col::Bool(_) => "BOOLEAN",
                 Col::Str(_) => "BYTE_ARRAY",
             };
-            let utf8 = if matches!(col, Col::Str(_)) { " (UTF8)" } else { "" };
+            let utf8 = if matches!(col, Col::Str(_)) {
+                " (UTF8)"
+            } else {
+                ""
+            };
             format!("OPTIONAL {ty} {name}{utf8};")
         })
         .collect();
@@ -454,29 +458,35 @@ fn write_parquet(path: &Path, compression: parquet::basic::Compression, columns:
             match col {
                 Col::I32(v) => {
                     let (values, defs) = split(&v[range.clone()]);
-                    w.typed::<Int32Type>().write_batch(&values, Some(&defs), None)
+                    w.typed::<Int32Type>()
+                        .write_batch(&values, Some(&defs), None)
                 }
                 Col::I64(v) => {
                     let (values, defs) = split(&v[range.clone()]);
-                    w.typed::<Int64Type>().write_batch(&values, Some(&defs), None)
+                    w.typed::<Int64Type>()
+                        .write_batch(&values, Some(&defs), None)
                 }
                 Col::F32(v) => {
                     let (values, defs) = split(&v[range.clone()]);
-                    w.typed::<FloatType>().write_batch(&values, Some(&defs), None)
+                    w.typed::<FloatType>()
+                        .write_batch(&values, Some(&defs), None)
                 }
                 Col::F64(v) => {
                     let (values, defs) = split(&v[range.clone()]);
-                    w.typed::<DoubleType>().write_batch(&values, Some(&defs), None)
+                    w.typed::<DoubleType>()
+                        .write_batch(&values, Some(&defs), None)
                 }
                 Col::Bool(v) => {
                     let (values, defs) = split(&v[range.clone()]);
-                    w.typed::<BoolType>().write_batch(&values, Some(&defs), None)
+                    w.typed::<BoolType>()
+                        .write_batch(&values, Some(&defs), None)
                 }
                 Col::Str(v) => {
                     let (values, defs) = split(&v[range.clone()]);
                     let values: Vec<ByteArray> =
                         values.iter().map(|s| ByteArray::from(s.as_str())).collect();
-                    w.typed::<ByteArrayType>().write_batch(&values, Some(&defs), None)
+                    w.typed::<ByteArrayType>()
+                        .write_batch(&values, Some(&defs), None)
                 }
             }
             .unwrap();
@@ -548,14 +558,21 @@ fn a_parquet_export_gives_the_same_dataset_as_its_csv() {
     let snappy = dir.path().join("cohort.parquet");
     write_parquet(&snappy, Compression::SNAPPY, &export_columns(&rows, false));
     let plain = dir.path().join("cohort-plain.parquet");
-    write_parquet(&plain, Compression::UNCOMPRESSED, &export_columns(&rows, true));
+    write_parquet(
+        &plain,
+        Compression::UNCOMPRESSED,
+        &export_columns(&rows, true),
+    );
     // The end told in words on last rows (null elsewhere), as `terminated`/`truncated`.
     let worded = dir.path().join("cohort-worded.parquet");
     let mut columns = export_columns(&rows, false);
     let Some((_, Col::Bool(died))) = columns.iter().find(|(n, _)| *n == "died") else {
         unreachable!()
     };
-    let ids: Vec<&str> = rows[1..].iter().map(|r| r.split(',').next().unwrap()).collect();
+    let ids: Vec<&str> = rows[1..]
+        .iter()
+        .map(|r| r.split(',').next().unwrap())
+        .collect();
     let outcome: Vec<Option<String>> = (0..ids.len())
         .map(|i| {
             let last = ids.get(i + 1) != Some(&ids[i]);
@@ -580,8 +597,16 @@ fn a_parquet_export_gives_the_same_dataset_as_its_csv() {
     let from_csv = upload(&csv, "died");
     assert_eq!(from_csv.len(), 64, "{from_csv}");
     assert_eq!(upload(&snappy, "died"), from_csv, "snappy Parquet vs CSV");
-    assert_eq!(upload(&plain, "died"), from_csv, "uncompressed Parquet vs CSV");
-    assert_eq!(upload(&worded, "outcome"), from_csv, "worded end column vs CSV");
+    assert_eq!(
+        upload(&plain, "died"),
+        from_csv,
+        "uncompressed Parquet vs CSV"
+    );
+    assert_eq!(
+        upload(&worded, "outcome"),
+        from_csv,
+        "worded end column vs CSV"
+    );
 
     // The summary agrees too: names kept, propensities counted, episodes ended as flagged.
     let out = Command::new(bin())
@@ -636,13 +661,19 @@ fn a_parquet_export_with_a_null_or_an_unknown_column_is_refused_by_name() {
     let null_id = dir.path().join("null-id.parquet");
     write_parquet(&null_id, Compression::UNCOMPRESSED, &columns);
     let err = check(&null_id, &[]);
-    assert!(err.contains("row 100, column icustay_id: missing value"), "{err}");
+    assert!(
+        err.contains("row 100, column icustay_id: missing value"),
+        "{err}"
+    );
 
     // A mapped column the file does not have is named.
     let fine = dir.path().join("fine.parquet");
     write_parquet(&fine, Compression::SNAPPY, &export_columns(&rows, false));
     let err = check(&fine, &["--feature-cols", "HR,Weight"]);
-    assert!(err.contains("column Weight: missing feature column"), "{err}");
+    assert!(
+        err.contains("column Weight: missing feature column"),
+        "{err}"
+    );
     let err = check(&fine, &["--reward-col", "outcome_reward"]);
     assert!(err.contains("outcome_reward"), "{err}");
 

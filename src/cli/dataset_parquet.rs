@@ -26,8 +26,8 @@ pub fn read(
     let handle = std::fs::File::open(path).map_err(|e| format!("cannot read {file}: {e}"))?;
     let reader = SerializedFileReader::new(handle)
         .map_err(|e| format!("{file}: not a readable Parquet file: {e}"))?;
-    let mut table =
-        CsvText::new(Box::new(reader)).map_err(|e| format!("{file}: not a readable Parquet file: {e}"))?;
+    let mut table = CsvText::new(Box::new(reader))
+        .map_err(|e| format!("{file}: not a readable Parquet file: {e}"))?;
     let result = match columns {
         None => Dataset::from_csv_reader(&mut table, options),
         Some(columns) => Dataset::from_csv_reader_mapped(&mut table, options, columns),
@@ -206,9 +206,8 @@ fn push_field(buf: &mut Vec<u8>, field: &Field) {
 /// become spaces, since the importer reads one row per line.
 fn push_text(buf: &mut Vec<u8>, text: &str) {
     let text = text.replace(['\n', '\r'], " ");
-    let quote = text.contains([',', '"'])
-        || text.starts_with([' ', '\t'])
-        || text.ends_with([' ', '\t']);
+    let quote =
+        text.contains([',', '"']) || text.starts_with([' ', '\t']) || text.ends_with([' ', '\t']);
     if quote {
         buf.push(b'"');
         buf.extend_from_slice(text.replace('"', "\"\"").as_bytes());
