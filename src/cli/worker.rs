@@ -35,6 +35,10 @@ pub struct WorkerArgs {
     /// Seconds running jobs may take to finish after SIGTERM/SIGINT before they are released.
     #[arg(long, default_value_t = 30)]
     pub grace_seconds: u64,
+    /// Megabytes of parsed datasets kept in memory for the next job (least recently used
+    /// evicted first; 0 keeps none and reads the binary copy on disk each time).
+    #[arg(long, value_name = "MB", default_value_t = opesel_worker::DEFAULT_DATASET_MEMORY_BYTES >> 20)]
+    pub dataset_memory_mb: u64,
     /// Serve this worker's counters (and whether claiming is paused) at
     /// `http://ADDR/metrics`, e.g. 127.0.0.1:9101 [default: not served].
     #[arg(long, value_name = "ADDR")]
@@ -68,6 +72,7 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<ExitCode> {
         config.worker_id = id;
     }
     config.kinds = args.kinds;
+    config.dataset_memory_bytes = args.dataset_memory_mb.saturating_mul(1 << 20);
     config.shutdown_grace = Duration::from_secs(args.grace_seconds);
 
     let runtime = tokio::runtime::Builder::new_multi_thread()

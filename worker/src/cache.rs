@@ -153,11 +153,19 @@ pub(crate) fn write_file_atomically(
     dest: &Path,
     bytes: &[u8],
 ) -> Result<(), CacheError> {
+    write_atomically_with(tmp_dir, dest, |file| file.write_all(bytes))
+}
+
+/// [`write_file_atomically`] of whatever `write` writes into the temporary file.
+pub(crate) fn write_atomically_with(
+    tmp_dir: &Path,
+    dest: &Path,
+    write: impl FnOnce(&mut fs::File) -> std::io::Result<()>,
+) -> Result<(), CacheError> {
     let tmp = tmp_dir.join(format!("{}.tmp", uuid::Uuid::new_v4()));
     let result = (|| {
         let mut file = fs::File::create(&tmp).map_err(|source| io_error(&tmp, source))?;
-        file.write_all(bytes)
-            .map_err(|source| io_error(&tmp, source))?;
+        write(&mut file).map_err(|source| io_error(&tmp, source))?;
         file.sync_all().map_err(|source| io_error(&tmp, source))?;
         fs::rename(&tmp, dest).map_err(|source| io_error(dest, source))?;
         if let Some(parent) = dest.parent() {

@@ -4,6 +4,8 @@
 //! coordinator over HTTP only. Its building blocks:
 //!
 //! - [`cache`]: content-addressed artifacts on local disk, verified on every read and write;
+//! - [`datasets`]: datasets parsed once per worker, kept in memory and in a compact binary
+//!   form on disk;
 //! - [`outbox`]: computed results kept on disk until the coordinator acknowledges them;
 //! - [`cputime`]: the thread CPU time each result reports;
 //! - [`backoff`]: exponential backoff with jitter for network faults;
@@ -24,6 +26,7 @@ pub mod cache;
 pub mod cancel;
 pub mod client;
 pub mod cputime;
+pub mod datasets;
 pub mod error;
 pub mod kinds;
 pub mod metrics;
@@ -34,4 +37,6 @@ pub mod worker;
 pub use cancel::CancelFlag;
 pub use error::JobError;
 pub use runner::{JobInputs, JobOutput, JobRunner, OutputArtifacts};
-pub use worker::{StatsSnapshot, Worker, WorkerConfig, WorkerError, WorkerStats};
+pub use worker::{
+    StatsSnapshot, Worker, WorkerConfig, WorkerError, WorkerStats, DEFAULT_DATASET_MEMORY_BYTES,
+};

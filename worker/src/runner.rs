@@ -7,6 +7,7 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
+use ope::dataset::Dataset;
 use opesel_protocol::jobs::{JobResult, JobSpec};
 use opesel_protocol::ArtifactHash;
 use serde::de::DeserializeOwned;
@@ -27,10 +28,13 @@ pub trait JobRunner: Send + Sync + 'static {
     ) -> Result<JobOutput, JobError>;
 }
 
-/// The artifacts a job's spec names, fetched and hash-verified before the job starts.
+/// The artifacts a job's spec names, fetched and hash-verified before the job starts; its
+/// datasets already parsed when the worker's dataset cache loaded them
+/// ([`crate::datasets`]).
 #[derive(Debug, Clone, Default)]
 pub struct JobInputs {
     artifacts: HashMap<ArtifactHash, Arc<Vec<u8>>>,
+    datasets: HashMap<ArtifactHash, Arc<Dataset>>,
 }
 
 impl JobInputs {
@@ -44,14 +48,35 @@ impl JobInputs {
         self.artifacts.insert(hash, bytes);
     }
 
-    /// Number of distinct artifacts.
+    /// Adds the parsed, validated dataset artifact `hash`.
+    pub fn insert_dataset(&mut self, hash: ArtifactHash, dataset: Arc<Dataset>) {
+        self.datasets.insert(hash, dataset);
+    }
+
+    /// Number of distinct artifacts (bytes and parsed datasets).
     pub fn len(&self) -> usize {
         self.artifacts.len()
+            + self
+                .datasets
+                .keys()
+                .filter(|h| !self.artifacts.contains_key(*h))
+                .count()
     }
 
     /// True when there are no inputs.
     pub fn is_empty(&self) -> bool {
-        self.artifacts.is_empty()
+        self.artifacts.is_empty() && self.datasets.is_empty()
+    }
+
+    /// The dataset artifact `hash`: the parsed copy the worker inserted, else its bytes
+    /// parsed and validated now. A dataset that does not parse is invalid input.
+    pub fn dataset(&self, hash: &ArtifactHash) -> Result<Arc<Dataset>, JobError> {
+        if let Some(dataset) = self.datasets.get(hash) {
+            return Ok(Arc::clone(dataset));
+        }
+        Dataset::from_json_slice(self.bytes(hash)?)
+            .map(Arc::new)
+            .map_err(|e| JobError::InvalidInput(format!("dataset {hash}: {e}")))
     }
 
     /// The bytes of `hash`. Missing bytes mean the worker did not fetch what the spec names, a
@@ -129,33 +154,63 @@ impl OutputArtifacts {
 /// Every artifact a spec names, deduplicated, in a stable order: what the worker fetches
 /// before starting the job.
 pub fn spec_inputs(spec: &JobSpec) -> Vec<ArtifactHash> {
-    let mut hashes: Vec<&ArtifactHash> = Vec::new();
-    match spec {
-        JobSpec::GenerateDataset(_) => {}
-        JobSpec::TrainCandidates(s) => hashes.push(&s.dataset),
+    let (dataset, others) = spec_roles(spec);
+    unique(dataset.into_iter().chain(others))
+}
+
+/// The dataset a spec names (every kind but `generate_dataset` has one): the worker loads it
+/// through its dataset cache, parsed, rather than as bytes.
+pub fn spec_dataset(spec: &JobSpec) -> Option<ArtifactHash> {
+    spec_roles(spec).0.cloned()
+}
+
+/// The artifacts other than the dataset a spec names, deduplicated, in a stable order: what
+/// the worker fetches as bytes (a hash named both as the dataset and otherwise is here too).
+pub fn spec_byte_inputs(spec: &JobSpec) -> Vec<ArtifactHash> {
+    unique(spec_roles(spec).1)
+}
+
+/// The spec's dataset, and every other artifact it names.
+fn spec_roles(spec: &JobSpec) -> (Option<&ArtifactHash>, Vec<&ArtifactHash>) {
+    let mut others: Vec<&ArtifactHash> = Vec::new();
+    let dataset = match spec {
+        JobSpec::GenerateDataset(_) => None,
+        JobSpec::TrainCandidates(s) => Some(&s.dataset),
         JobSpec::FitBehavior(s) | JobSpec::FitAmModels(s) => {
-            hashes.push(&s.dataset);
-            hashes.extend(&s.behavior_table);
+            others.extend(&s.behavior_table);
+            Some(&s.dataset)
         }
         JobSpec::Wis(s) => {
-            hashes.extend([&s.dataset, &s.behavior_model]);
-            hashes.extend(s.candidates.iter().map(|c| &c.policy));
+            others.push(&s.behavior_model);
+            others.extend(s.candidates.iter().map(|c| &c.policy));
+            Some(&s.dataset)
         }
-        JobSpec::Am(s) => hashes.extend([&s.dataset, &s.am_model, &s.candidate.policy]),
-        JobSpec::Fqe(s) => hashes.extend([&s.dataset, &s.candidate.policy]),
-        JobSpec::FqeRefit(s) => hashes.extend([&s.dataset, &s.candidate.policy]),
-        JobSpec::WdrFqe(s) => hashes.extend([
-            &s.dataset,
-            &s.behavior_model,
-            &s.q_model,
-            &s.candidate.policy,
-        ]),
+        JobSpec::Am(s) => {
+            others.extend([&s.am_model, &s.candidate.policy]);
+            Some(&s.dataset)
+        }
+        JobSpec::Fqe(s) => {
+            others.push(&s.candidate.policy);
+            Some(&s.dataset)
+        }
+        JobSpec::FqeRefit(s) => {
+            others.push(&s.candidate.policy);
+            Some(&s.dataset)
+        }
+        JobSpec::WdrFqe(s) => {
+            others.extend([&s.behavior_model, &s.q_model, &s.candidate.policy]);
+            Some(&s.dataset)
+        }
         JobSpec::GroundTruth(s) => {
-            hashes.push(&s.dataset);
-            hashes.extend(s.candidates.iter().map(|c| &c.policy));
+            others.extend(s.candidates.iter().map(|c| &c.policy));
+            Some(&s.dataset)
         }
-    }
-    let mut unique: Vec<ArtifactHash> = Vec::with_capacity(hashes.len());
+    };
+    (dataset, others)
+}
+
+fn unique<'a>(hashes: impl IntoIterator<Item = &'a ArtifactHash>) -> Vec<ArtifactHash> {
+    let mut unique: Vec<ArtifactHash> = Vec::new();
     for h in hashes {
         if !unique.contains(h) {
             unique.push(h.clone());
@@ -201,6 +256,11 @@ mod tests {
         assert_eq!(
             spec_inputs(&spec),
             vec![hash('a'), hash('b'), hash('c'), hash('d')]
+        );
+        assert_eq!(spec_dataset(&spec), Some(hash('a')));
+        assert_eq!(
+            spec_byte_inputs(&spec),
+            vec![hash('b'), hash('c'), hash('d')]
         );
     }
 

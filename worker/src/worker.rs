@@ -7,7 +7,9 @@
 //! 2. A task is spawned for the job. It starts a heartbeat task right away, on the async
 //!    runtime, so a kernel busy on its blocking thread can never starve it. A heartbeat that
 //!    reports the job cancelled, or a 409 (the lease was lost), sets the job's cancel flag.
-//! 3. Inputs are fetched by hash through the local [`ArtifactCache`].
+//! 3. Inputs are fetched by hash through the local [`ArtifactCache`]; the spec's dataset is
+//!    loaded parsed through the [`DatasetCache`] (parsed once per worker, see
+//!    [`crate::datasets`]).
 //! 4. The kernel runs on a blocking thread (`spawn_blocking`) under `catch_unwind`; its thread
 //!    CPU time is measured there.
 //! 5. A result is made durable first, without the coordinator: its artifacts go to the local
@@ -49,8 +51,9 @@ use crate::breaker::{BreakerPolicy, CircuitBreaker};
 use crate::cache::{artifact_hash, ArtifactCache, CacheError};
 use crate::client::{ClientError, CoordinatorClient};
 use crate::cputime::{JobCost, Stopwatch};
+use crate::datasets::{DatasetCache, Loaded, Source};
 use crate::outbox::{Outbox, OutboxError};
-use crate::runner::{spec_inputs, JobInputs, JobOutput, JobRunner};
+use crate::runner::{spec_byte_inputs, spec_dataset, JobInputs, JobOutput, JobRunner};
 use crate::{CancelFlag, JobError};
 
 /// Everything a worker needs to know to start.
@@ -79,7 +82,15 @@ pub struct WorkerConfig {
     pub fetch_attempts: u32,
     /// When repeated failures of this machine pause claiming, and how it is probed.
     pub breaker: BreakerPolicy,
+    /// Estimated bytes of parsed datasets kept in memory for the next job (least recently
+    /// used evicted first; 0 keeps none, and every load after the first reads the binary
+    /// file on disk).
+    pub dataset_memory_bytes: u64,
 }
+
+/// The default [`WorkerConfig::dataset_memory_bytes`]: 1 GiB, three datasets of a million
+/// steps of 48 features.
+pub const DEFAULT_DATASET_MEMORY_BYTES: u64 = 1 << 30;
 
 impl WorkerConfig {
     /// A configuration with the defaults: one job per core, every kind, 10 s long-polls, 30 s
@@ -99,6 +110,7 @@ impl WorkerConfig {
             backoff: BackoffPolicy::default(),
             fetch_attempts: 5,
             breaker: BreakerPolicy::default(),
+            dataset_memory_bytes: DEFAULT_DATASET_MEMORY_BYTES,
         }
     }
 }
@@ -156,6 +168,20 @@ pub struct WorkerStats {
     pub breaker_opened: AtomicU64,
     /// Whether claiming is paused right now.
     pub claiming_paused: AtomicBool,
+    /// Dataset loads that fetched and parsed the JSON.
+    pub dataset_parses: AtomicU64,
+    /// Dataset loads served by the binary file on disk.
+    pub dataset_disk_hits: AtomicU64,
+    /// Dataset loads served from memory.
+    pub dataset_memory_hits: AtomicU64,
+    /// Binary dataset files that failed their checks (removed and rebuilt).
+    pub dataset_cache_rejected: AtomicU64,
+    /// Wall microseconds of the loads that parsed.
+    pub dataset_parse_micros: AtomicU64,
+    /// Wall microseconds of the loads from disk.
+    pub dataset_disk_micros: AtomicU64,
+    /// Wall microseconds of the loads from memory.
+    pub dataset_memory_micros: AtomicU64,
 }
 
 impl WorkerStats {
@@ -172,6 +198,27 @@ impl WorkerStats {
             infrastructure_failures: self.infrastructure_failures.load(Ordering::Relaxed),
             breaker_opened: self.breaker_opened.load(Ordering::Relaxed),
             claiming_paused: self.claiming_paused.load(Ordering::Relaxed),
+            dataset_parses: self.dataset_parses.load(Ordering::Relaxed),
+            dataset_disk_hits: self.dataset_disk_hits.load(Ordering::Relaxed),
+            dataset_memory_hits: self.dataset_memory_hits.load(Ordering::Relaxed),
+            dataset_cache_rejected: self.dataset_cache_rejected.load(Ordering::Relaxed),
+            dataset_parse_micros: self.dataset_parse_micros.load(Ordering::Relaxed),
+            dataset_disk_micros: self.dataset_disk_micros.load(Ordering::Relaxed),
+            dataset_memory_micros: self.dataset_memory_micros.load(Ordering::Relaxed),
+        }
+    }
+
+    /// Counts one dataset load.
+    fn record_load(&self, loaded: &Loaded) {
+        let (count, micros) = match loaded.source {
+            Source::Parsed => (&self.dataset_parses, &self.dataset_parse_micros),
+            Source::Disk => (&self.dataset_disk_hits, &self.dataset_disk_micros),
+            Source::Memory => (&self.dataset_memory_hits, &self.dataset_memory_micros),
+        };
+        count.fetch_add(1, Ordering::Relaxed);
+        micros.fetch_add((loaded.seconds * 1e6) as u64, Ordering::Relaxed);
+        if loaded.rejected {
+            self.dataset_cache_rejected.fetch_add(1, Ordering::Relaxed);
         }
     }
 }
@@ -199,6 +246,20 @@ pub struct StatsSnapshot {
     pub breaker_opened: u64,
     /// See [`WorkerStats::claiming_paused`].
     pub claiming_paused: bool,
+    /// See [`WorkerStats::dataset_parses`].
+    pub dataset_parses: u64,
+    /// See [`WorkerStats::dataset_disk_hits`].
+    pub dataset_disk_hits: u64,
+    /// See [`WorkerStats::dataset_memory_hits`].
+    pub dataset_memory_hits: u64,
+    /// See [`WorkerStats::dataset_cache_rejected`].
+    pub dataset_cache_rejected: u64,
+    /// See [`WorkerStats::dataset_parse_micros`].
+    pub dataset_parse_micros: u64,
+    /// See [`WorkerStats::dataset_disk_micros`].
+    pub dataset_disk_micros: u64,
+    /// See [`WorkerStats::dataset_memory_micros`].
+    pub dataset_memory_micros: u64,
 }
 
 /// A completion waiting in the outbox.
@@ -213,6 +274,7 @@ struct Shared {
     config: WorkerConfig,
     client: CoordinatorClient,
     cache: ArtifactCache,
+    datasets: DatasetCache,
     outbox: Outbox,
     runner: Arc<dyn JobRunner>,
     stats: Arc<WorkerStats>,
@@ -261,6 +323,8 @@ impl Worker {
         )
         .map_err(|e| WorkerError::Config(e.to_string()))?;
         let cache = ArtifactCache::open(&self.config.cache_dir)?;
+        let datasets =
+            DatasetCache::open(&self.config.cache_dir, self.config.dataset_memory_bytes)?;
         let outbox = Outbox::open(&self.config.cache_dir)?;
         let (abandon_tx, abandon) = watch::channel(false);
         let (give_up_tx, give_up) = watch::channel(false);
@@ -270,6 +334,7 @@ impl Worker {
             config: self.config,
             client,
             cache,
+            datasets,
             outbox,
             runner: self.runner,
             stats: Arc::clone(&self.stats),
@@ -515,7 +580,12 @@ async fn run_job(shared: &Arc<Shared>, job: ClaimedJob) {
         stop_rx,
     ));
     let outcome = match fetch_inputs(shared, &job, &cancel).await {
-        Ok(inputs) => compute(shared, &job, inputs, &cancel).await,
+        Ok((inputs, load_cpu)) => {
+            // Parsing the dataset is part of what the job costs, as when the kernel did it.
+            let (result, mut cost) = compute(shared, &job, inputs, &cancel).await;
+            cost.cpu_seconds += load_cpu;
+            (result, cost)
+        }
         Err(err) => (
             Err(err),
             JobCost {
@@ -606,25 +676,43 @@ async fn heartbeat_loop(
     }
 }
 
-/// Fetches every input through the cache, verifying hashes.
+/// Fetches every input through the cache, verifying hashes, and loads the dataset parsed
+/// through the dataset cache; also returns the CPU seconds the dataset load took.
 async fn fetch_inputs(
     shared: &Arc<Shared>,
     job: &ClaimedJob,
     cancel: &CancelFlag,
-) -> Result<JobInputs, JobError> {
+) -> Result<(JobInputs, f64), JobError> {
     let mut inputs = JobInputs::new();
-    for hash in spec_inputs(&job.spec) {
+    let mut load_cpu = 0.0;
+    if let Some(hash) = spec_dataset(&job.spec) {
         cancel.check()?;
-        let bytes = fetch_artifact(shared, &hash, cancel).await?;
+        // The JSON is not kept in the artifact cache: the dataset cache's binary file is the
+        // local copy.
+        let loaded = shared
+            .datasets
+            .load(&hash, || fetch_artifact(shared, &hash, cancel, false))
+            .await?;
+        shared.stats.record_load(&loaded);
+        tracing::debug!(%hash, source = loaded.source.as_str(), seconds = loaded.seconds, "dataset loaded");
+        load_cpu = loaded.cpu_seconds;
+        inputs.insert_dataset(hash, loaded.dataset);
+    }
+    for hash in spec_byte_inputs(&job.spec) {
+        cancel.check()?;
+        let bytes = fetch_artifact(shared, &hash, cancel, true).await?;
         inputs.insert(hash, Arc::new(bytes));
     }
-    Ok(inputs)
+    Ok((inputs, load_cpu))
 }
 
+/// The verified bytes of `hash`: from the artifact cache, else from the coordinator (then
+/// kept in the artifact cache when `keep`).
 async fn fetch_artifact(
     shared: &Arc<Shared>,
     hash: &ArtifactHash,
     cancel: &CancelFlag,
+    keep: bool,
 ) -> Result<Vec<u8>, JobError> {
     let cache = shared.cache.clone();
     let key = hash.clone();
@@ -650,6 +738,9 @@ async fn fetch_artifact(
                         )));
                     }
                     continue;
+                }
+                if !keep {
+                    return Ok(bytes);
                 }
                 let cache = shared.cache.clone();
                 let key = hash.clone();

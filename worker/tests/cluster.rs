@@ -724,3 +724,210 @@ async fn a_worker_whose_disk_fails_stops_claiming_and_the_study_completes_elsewh
     a.shutdown().await;
     coordinator.stop().await;
 }
+
+/// The real kernels, and each job run a second time on inputs without the worker's parsed
+/// dataset (its JSON bytes instead, parsed by the kernel as before there was a cache): the
+/// two outputs must be byte-identical.
+struct ComparingRunner {
+    inner: OpeRunner,
+    /// The canonical JSON of every dataset the test uploaded, by id.
+    json: std::collections::HashMap<opesel_protocol::ArtifactHash, Vec<u8>>,
+    compared: AtomicUsize,
+    mismatches: std::sync::Mutex<Vec<String>>,
+}
+
+impl JobRunner for ComparingRunner {
+    fn run(
+        &self,
+        spec: &JobSpec,
+        inputs: &JobInputs,
+        cancel: &CancelFlag,
+    ) -> Result<JobOutput, JobError> {
+        let cached = self.inner.run(spec, inputs, cancel);
+        let mut plain = JobInputs::new();
+        for hash in opesel_worker::runner::spec_byte_inputs(spec) {
+            plain.insert(hash.clone(), Arc::new(inputs.bytes(&hash)?.to_vec()));
+        }
+        if let Some(hash) = opesel_worker::runner::spec_dataset(spec) {
+            let json = self.json.get(&hash).expect("an uploaded dataset").clone();
+            plain.insert(hash, Arc::new(json));
+        }
+        let uncached = self.inner.run(spec, &plain, cancel);
+        let show = |r: &Result<JobOutput, JobError>| match r {
+            Ok(out) => format!(
+                "{} {:?}",
+                serde_json::to_string(&out.result).unwrap(),
+                out.artifacts.items()
+            ),
+            Err(e) => format!("error {e}"),
+        };
+        self.compared.fetch_add(1, Ordering::SeqCst);
+        if show(&cached) != show(&uncached) {
+            self.mismatches.lock().unwrap().push(format!(
+                "{}: {} vs {}",
+                spec.kind(),
+                show(&cached),
+                show(&uncached)
+            ));
+        }
+        cached
+    }
+}
+
+/// A continuous dataset with logged propensities: `episodes` episodes of 3 to 7 steps, 6
+/// features, 3 actions, reward ±1 at the end (seeded).
+fn continuous_dataset(seed: u64, episodes: u64) -> ope::dataset::Dataset {
+    use ope::dataset::{Dataset, Episode, EpisodeEnd, Step};
+    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let mut next = move || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        x
+    };
+    Dataset {
+        schema_version: ope::dataset::SCHEMA_VERSION,
+        feature_dim: 6,
+        n_actions: 3,
+        gamma: 0.9,
+        n_states: None,
+        feature_names: Vec::new(),
+        episodes: (0..episodes)
+            .map(|id| {
+                let len = 3 + next() % 5;
+                Episode {
+                    id,
+                    end: EpisodeEnd::Truncated,
+                    steps: (0..len)
+                        .map(|t| Step {
+                            features: (0..6)
+                                .map(|_| (next() % 2001) as f32 / 1000.0 - 1.0)
+                                .collect(),
+                            state: None,
+                            action: Some((next() % 3) as u32),
+                            reward: if t + 1 == len {
+                                [1.0, -1.0][(next() % 2) as usize]
+                            } else {
+                                0.0
+                            },
+                            propensity: Some(1.0 / 3.0),
+                        })
+                        .collect(),
+                }
+            })
+            .collect(),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_parses_a_dataset_once_and_rebuilds_a_corrupt_cached_copy() {
+    let (dir, db) = temp();
+    let coordinator = Coordinator::start(&db, coordinator_config(0), any_port()).await;
+    let api = Api::new(&coordinator.url());
+    let dataset = continuous_dataset(3, 150);
+    let info: DatasetInfo = api.post("/v1/datasets", &dataset).await;
+    let json = dataset.to_json_vec();
+    assert_eq!(info.id.as_str(), opesel_worker::cache::sha256_hex(&json));
+    let mut policies = Vec::new();
+    for seed in 1..=3u64 {
+        let bytes = ope::nn::Mlp::glorot(ope::nn::MlpShape::new(6, &[4], 3), seed).to_bytes();
+        let hash = opesel_worker::cache::sha256_hex(&bytes);
+        let resp = api
+            .http
+            .put(format!("{}/v1/artifacts/{hash}", api.base))
+            .bearer_auth(TOKEN)
+            .body(bytes)
+            .send()
+            .await
+            .unwrap();
+        assert!(resp.status().is_success(), "{}", resp.status());
+        policies.push(serde_json::json!({"name": format!("q{seed}"), "policy": hash}));
+    }
+    let spec = |seed: u64| {
+        serde_json::json!({
+            "name": format!("parse once {seed}"),
+            "training_dataset": info.id,
+            "validation_dataset": info.id,
+            "candidates": {"type": "uploaded", "policies": policies},
+            "selection": {"stage1": "wis", "stage2": "fqe", "alpha": 2, "horizon": 2},
+            "approximator": "neural",
+            "behavior": "logged",
+            "networks": {"auxiliary_hidden": [4], "auxiliary_max_epochs": 2, "patience": 1},
+            "seed": seed,
+        })
+    };
+    let runner = Arc::new(ComparingRunner {
+        inner: OpeRunner::new(),
+        json: [(info.id.clone(), json.clone())].into_iter().collect(),
+        compared: AtomicUsize::new(0),
+        mismatches: std::sync::Mutex::new(Vec::new()),
+    });
+    let cache = dir.path().join("cache");
+    let run_study = |seed: u64| {
+        let (api, runner, url, cache, spec) =
+            (&api, &runner, coordinator.url(), &cache, spec(seed));
+        async move {
+            let study: StudyStatus = api.post("/v1/studies", &spec).await;
+            let worker = spawn_worker(worker_config(&url, cache, "w", 1), runner.clone());
+            let status = api.wait_for_study(study.id).await;
+            assert_eq!(status.state, StudyState::Completed, "{:?}", status.error);
+            worker.shutdown().await
+        }
+    };
+
+    // The first study: its first job parses the dataset, every later one gets it from memory.
+    let first = run_study(1).await;
+    let loads = first.dataset_parses + first.dataset_disk_hits + first.dataset_memory_hits;
+    assert_eq!(first.dataset_parses, 1, "{first:?}");
+    assert!(
+        loads >= 3,
+        "fit_behavior, wis and fqe jobs load it: {first:?}"
+    );
+    assert_eq!(loads, first.kernel_runs, "{first:?}");
+    assert_eq!(first.dataset_memory_hits, loads - 1, "{first:?}");
+    assert_eq!(first.dataset_cache_rejected, 0);
+    let text = opesel_worker::metrics::render(&first);
+    assert!(
+        text.contains("opesel_worker_dataset_loads_total{source=\"parse\"} 1\n"),
+        "{text}"
+    );
+    let file = cache
+        .join("datasets")
+        .join(format!("{}.v1.bin", info.id.as_str()));
+    let good = std::fs::read(&file).unwrap();
+    assert!(
+        good.len() < json.len(),
+        "the binary form is the compact one"
+    );
+
+    // A worker restarted on the same directory reads the binary file, parsing nothing.
+    let second = run_study(2).await;
+    assert_eq!(
+        (second.dataset_parses, second.dataset_disk_hits),
+        (0, 1),
+        "{second:?}"
+    );
+
+    // The file corrupted on disk: detected, removed, re-fetched, re-parsed and rebuilt.
+    let mut bad = good.clone();
+    let mid = bad.len() / 2;
+    bad[mid] ^= 0x40;
+    std::fs::write(&file, &bad).unwrap();
+    let third = run_study(3).await;
+    assert_eq!(
+        (
+            third.dataset_cache_rejected,
+            third.dataset_parses,
+            third.dataset_disk_hits
+        ),
+        (1, 1, 0),
+        "{third:?}"
+    );
+    assert_eq!(std::fs::read(&file).unwrap(), good, "rebuilt as it was");
+
+    // Every job gave the same bytes as the same job on the dataset parsed from its JSON.
+    assert!(runner.compared.load(Ordering::SeqCst) >= 6);
+    let mismatches = runner.mismatches.lock().unwrap();
+    assert!(mismatches.is_empty(), "{mismatches:?}");
+    coordinator.stop().await;
+}

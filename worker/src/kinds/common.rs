@@ -1,5 +1,7 @@
 //! Helpers shared by the job kinds: decoding datasets and policies from the fetched inputs.
 
+use std::sync::Arc;
+
 use ope::dataset::Dataset;
 use opesel_protocol::jobs::{CandidatePolicy, FitModelSpec, JobResult};
 use opesel_protocol::{Approximator, ArtifactHash};
@@ -8,10 +10,10 @@ use crate::artifacts::{LoggedBehaviorArtifact, Policy};
 use crate::runner::{JobInputs, JobOutput, OutputArtifacts};
 use crate::JobError;
 
-/// Parses and validates the dataset artifact `hash`.
-pub(crate) fn dataset(inputs: &JobInputs, hash: &ArtifactHash) -> Result<Dataset, JobError> {
-    Dataset::from_json_slice(inputs.bytes(hash)?)
-        .map_err(|e| JobError::InvalidInput(format!("dataset {hash}: {e}")))
+/// The parsed, validated dataset artifact `hash` (parsed once per worker: see
+/// [`crate::datasets`]).
+pub(crate) fn dataset(inputs: &JobInputs, hash: &ArtifactHash) -> Result<Arc<Dataset>, JobError> {
+    inputs.dataset(hash)
 }
 
 /// The validation dataset of a refit job resampled as its spec says: the episodes of the study

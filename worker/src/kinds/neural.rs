@@ -147,7 +147,7 @@ fn check_aux_size(p: &Prepared, n: &NetworkSettings) -> Result<(), JobError> {
 }
 
 struct Prepared {
-    dataset: Dataset,
+    dataset: Arc<Dataset>,
     tr: Transitions,
     convention: Convention,
 }
@@ -161,7 +161,7 @@ fn prepare(
 }
 
 fn prepare_dataset(
-    dataset: Dataset,
+    dataset: Arc<Dataset>,
     conv: opesel_protocol::Convention,
 ) -> Result<Prepared, JobError> {
     let convention = convention(conv);
@@ -424,7 +424,7 @@ pub(crate) fn train_candidates(
 /// early stopping).
 pub fn fqi_run(
     spec: &TrainCandidatesSpec,
-    dataset: Dataset,
+    dataset: impl Into<Arc<Dataset>>,
     cancel: &CancelFlag,
 ) -> Result<FqiRun, JobError> {
     common::check_snapshots(&spec.snapshots, &spec.candidates, spec.iterations)?;
@@ -440,7 +440,7 @@ pub fn fqi_run(
         )));
     }
     check_networks(&spec.networks)?;
-    let p = prepare_dataset(dataset, spec.convention)?;
+    let p = prepare_dataset(dataset.into(), spec.convention)?;
     check_size(
         &p,
         &vec![spec.units as usize; spec.layers as usize],
@@ -774,7 +774,10 @@ pub(crate) fn fqe_refit(
         ));
     }
     check_networks(&spec.networks)?;
-    let p = prepare_dataset(common::refit_dataset(inputs, spec)?, spec.convention)?;
+    let p = prepare_dataset(
+        Arc::new(common::refit_dataset(inputs, spec)?),
+        spec.convention,
+    )?;
     check_aux_size(&p, &spec.networks)?;
     let Candidate::Greedy(policy) = candidate(inputs, &spec.candidate, &p)? else {
         return Err(JobError::InvalidInput(format!(

@@ -8,6 +8,8 @@
 //! An estimate that is undefined (every importance weight zero) is scored `G_min`, the
 //! lowest possible return, so the candidate ranks last instead of failing the whole study.
 
+use std::sync::Arc;
+
 use ope::dataset::{Convention, Dataset};
 use ope::policy::TabularPolicy;
 use ope::tabular::am::ApproximateModel;
@@ -46,7 +48,7 @@ struct Prepared {
     space: TabularSpace,
     opts: TabularOptions,
     data: TabularData,
-    dataset: Dataset,
+    dataset: Arc<Dataset>,
 }
 
 fn prepare(
@@ -58,7 +60,7 @@ fn prepare(
 }
 
 fn prepare_dataset(
-    dataset: Dataset,
+    dataset: Arc<Dataset>,
     conv: opesel_protocol::Convention,
 ) -> Result<Prepared, JobError> {
     let space = TabularSpace::of(&dataset, convention(conv)).map_err(invalid("dataset"))?;
@@ -281,7 +283,10 @@ fn fqe_fit(
 
 /// `fqe_refit`: FQE of the candidate on the spec's resample of the validation episodes.
 pub(crate) fn fqe_refit(spec: &FqeRefitSpec, inputs: &JobInputs) -> Result<JobOutput, JobError> {
-    let p = prepare_dataset(common::refit_dataset(inputs, spec)?, spec.convention)?;
+    let p = prepare_dataset(
+        Arc::new(common::refit_dataset(inputs, spec)?),
+        spec.convention,
+    )?;
     let (_, _, _, score) = fqe_fit(p, spec.horizon, inputs, &spec.candidate)?;
     output(
         JobResult::FqeRefit {
