@@ -927,7 +927,7 @@ async fn a_worker_parses_a_dataset_once_and_rebuilds_a_corrupt_cached_copy() {
 
     // Every job gave the same bytes as the same job on the dataset parsed from its JSON.
     assert!(runner.compared.load(Ordering::SeqCst) >= 6);
-    let mismatches = runner.mismatches.lock().unwrap();
+    let mismatches = runner.mismatches.lock().unwrap().clone();
     assert!(mismatches.is_empty(), "{mismatches:?}");
     coordinator.stop().await;
 }

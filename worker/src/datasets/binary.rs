@@ -118,9 +118,17 @@ pub fn encode(dataset: &Dataset, hash: &ArtifactHash, out: impl Write) -> io::Re
     w.put(&ends)?;
     let flags: Vec<u8> = steps()
         .map(|s| {
-            u8::from(s.state.is_some()) * HAS_STATE
-                | u8::from(s.action.is_some()) * HAS_ACTION
-                | u8::from(s.propensity.is_some()) * HAS_PROPENSITY
+            let mut f = 0;
+            if s.state.is_some() {
+                f |= HAS_STATE;
+            }
+            if s.action.is_some() {
+                f |= HAS_ACTION;
+            }
+            if s.propensity.is_some() {
+                f |= HAS_PROPENSITY;
+            }
+            f
         })
         .collect();
     w.put(&flags)?;
@@ -307,8 +315,8 @@ pub fn decode(bytes: &[u8], hash: &ArtifactHash) -> Result<Dataset, DecodeError>
     }
     let mut episodes = Vec::with_capacity(n_episodes);
     let mut i = 0usize;
-    for e in 0..n_episodes {
-        let end = match ends[e] {
+    for (e, &end) in ends.iter().enumerate() {
+        let end = match end {
             0 => EpisodeEnd::Terminated,
             1 => EpisodeEnd::Truncated,
             other => return Err(bad(format!("episode end code {other}"))),

@@ -204,12 +204,11 @@ impl DatasetCache {
             let watch = Stopwatch::start();
             let parsed = Dataset::from_json_slice(&bytes);
             drop(bytes);
-            let parsed = parsed.map(|dataset| {
-                if let Err(err) = this.write_disk(&key, &dataset) {
+            if let Ok(dataset) = &parsed {
+                if let Err(err) = this.write_disk(&key, dataset) {
                     tracing::warn!(hash = %key, %err, "cannot cache a parsed dataset on disk; continuing without");
                 }
-                dataset
-            });
+            }
             (parsed, watch.stop().cpu_seconds)
         })
         .await?;
