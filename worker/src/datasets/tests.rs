@@ -216,3 +216,44 @@ async fn a_dataset_that_does_not_parse_is_invalid_input_and_nothing_is_cached() 
         .unwrap_err();
     assert!(matches!(err, JobError::Internal(_)), "{err}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_workers_sharing_a_directory_both_write_and_leave_one_whole_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dataset(6, 2_000).to_json_vec();
+    let hash = artifact_hash(&json);
+    // Two caches on one directory: what two worker processes on one machine share.
+    let (a, b) = (
+        DatasetCache::open(dir.path(), BUDGET).unwrap(),
+        DatasetCache::open(dir.path(), BUDGET).unwrap(),
+    );
+    let load = |cache: DatasetCache| {
+        let (hash, json) = (hash.clone(), json.clone());
+        tokio::spawn(async move {
+            cache
+                .load(&hash, move || async move { Ok(json) })
+                .await
+                .unwrap()
+        })
+    };
+    let (la, lb) = (load(a), load(b));
+    let (la, lb) = (la.await.unwrap(), lb.await.unwrap());
+    // Neither saw the other's file half-written: both parsed, or one read the other's file.
+    assert!(la.source != Source::Memory && lb.source != Source::Memory);
+    assert!(!la.rejected && !lb.rejected);
+    assert_eq!(la.dataset, lb.dataset);
+    let fresh = DatasetCache::open(dir.path(), BUDGET).unwrap();
+    let read = fresh
+        .load(&hash, || async {
+            Err(JobError::Internal("must not fetch".into()))
+        })
+        .await
+        .unwrap();
+    assert_eq!(read.source, Source::Disk);
+    assert_eq!(read.dataset.to_json_vec(), json);
+    assert_eq!(fs::read_dir(dir.path().join("tmp")).unwrap().count(), 0);
+    assert_eq!(
+        fs::read_dir(dir.path().join("datasets")).unwrap().count(),
+        1
+    );
+}
