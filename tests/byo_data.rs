@@ -4,90 +4,17 @@
 //! process, split by episode, and a `behavior: logged` study over two policies uploaded with
 //! `opesel policy upload` runs to completion on an `opesel worker` process.
 
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Child, Command, Output, Stdio};
-use std::time::Duration;
+use std::process::{Command, Output};
 
+use opesel_testkit::processes::{self, bin, start_server, start_worker, stdout_of};
 use opesel_protocol::studies::{BehaviorSource, Estimator, StudyReport, StudyState};
 
 const TOKEN: &str = "byo-test-token";
 
-fn bin() -> &'static str {
-    env!("CARGO_BIN_EXE_opesel")
-}
-
-/// A child that is killed when dropped, so a failing test leaves no process behind.
-struct Proc(Child);
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn start_server(db: &Path) -> (Proc, String) {
-    let mut child = Command::new(bin())
-        .args([
-            "server",
-            "--db",
-            db.to_str().unwrap(),
-            "--listen",
-            "127.0.0.1:0",
-        ])
-        .args(["--token", TOKEN])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("opesel server starts");
-    let stdout = child.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        let mut line = String::new();
-        let _ = BufReader::new(stdout).read_line(&mut line);
-        let _ = tx.send(line);
-    });
-    let line = rx
-        .recv_timeout(Duration::from_secs(30))
-        .expect("the server prints its address");
-    let url = line
-        .split_whitespace()
-        .find(|w| w.starts_with("http://"))
-        .unwrap_or_else(|| panic!("no URL in {line:?}"))
-        .to_owned();
-    (Proc(child), url)
-}
-
-fn start_worker(url: &str, cache: &Path) -> Proc {
-    let child = Command::new(bin())
-        .args(["worker", "--coordinator", url, "--token", TOKEN])
-        .args(["--concurrency", "1", "--grace-seconds", "2"])
-        .args(["--cache-dir", cache.to_str().unwrap()])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("opesel worker starts");
-    Proc(child)
-}
-
+/// The CLI against the coordinator at `url`, with this test's token.
 fn cli(url: &str, args: &[&str]) -> Output {
-    Command::new(bin())
-        .args(args)
-        .env("OPESEL_COORDINATOR", url)
-        .env("OPESEL_TOKEN", TOKEN)
-        .output()
-        .expect("the CLI runs")
-}
-
-fn stdout_of(out: &Output) -> String {
-    assert!(
-        out.status.success(),
-        "exit {:?}: {}",
-        out.status.code(),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).trim().to_owned()
+    processes::cli(url, TOKEN, args)
 }
 
 /// A seeded cohort export: 120 stays of 3 to 5 four-hour blocks, two actions, the behaviour
@@ -187,8 +114,12 @@ fn a_cohort_export_runs_a_logged_behaviour_study_end_to_end() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("line 8, column SysBP"), "{err}");
 
-    let (_server, url) = start_server(&dir.path().join("opesel.db"));
-    let _worker = start_worker(&url, &dir.path().join("cache"));
+    let (_server, url) = start_server(
+        &dir.path().join("opesel.db"),
+        TOKEN,
+        &dir.path().join("server.log"),
+    );
+    let _worker = start_worker(&url, TOKEN, &dir.path().join("cache"), "w1", &[]);
     let mut upload = vec!["dataset", "upload", csv];
     upload.extend(MAPPING);
     let all = stdout_of(&cli(&url, &upload));

@@ -4,37 +4,22 @@
 //! network in opesel's format: the two forms of one policy get the same WIS and FQE scores,
 //! and every estimator, AM included, scores the ONNX forms.
 
-mod common;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use common::processes::{bin, start_server, start_worker};
+use opesel_testkit::processes::{self, start_server, start_worker, stdout_of};
 use opesel_protocol::studies::{Estimator, StudyReport, StudyState};
 
 const TOKEN: &str = "onnx-test-token";
 
+/// The CLI against the coordinator at `url`, with this test's token.
+fn cli(url: &str, args: &[&str]) -> Output {
+    processes::cli(url, TOKEN, args)
+}
+
 fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("ope/tests/fixtures/onnx/{name}"))
-}
-
-fn cli(url: &str, args: &[&str]) -> Output {
-    Command::new(bin())
-        .args(args)
-        .env("OPESEL_COORDINATOR", url)
-        .env("OPESEL_TOKEN", TOKEN)
-        .output()
-        .expect("the CLI runs")
-}
-
-fn stdout_of(out: &Output) -> String {
-    assert!(
-        out.status.success(),
-        "exit {:?}: {}",
-        out.status.code(),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).trim().to_owned()
 }
 
 fn upload(url: &str, file: &Path, format: &str, extra: &[&str]) -> Output {

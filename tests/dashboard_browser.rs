@@ -19,7 +19,6 @@
 //! Without Chromium and chromedriver the test prints that it was skipped; with `CI=true` it
 //! fails instead (`.ci/run` installs both).
 
-mod common;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -28,8 +27,9 @@ use std::time::{Duration, Instant};
 use fantoccini::{Client, ClientBuilder, Locator};
 use serde_json::{json, Value};
 
-use common::processes::{start_server, start_worker, Proc};
-use common::{sim, tabular_spec, Api};
+use opesel_testkit::processes::{start_server, start_worker, Proc};
+use opesel_testkit::client::Api;
+use opesel_testkit::fixtures::{sim, tabular_spec};
 use opesel_protocol::studies::{Stage1, StudyState};
 
 const TOKEN: &str = "dashboard-browser-token";
@@ -1197,7 +1197,7 @@ async fn the_demo_prints_the_dashboard_url_and_serves_it() {
     use std::io::{BufRead, BufReader};
     let dir = tempfile::tempdir().unwrap();
     let demo_dir = dir.path().join("demo");
-    let mut child = Command::new(common::processes::bin())
+    let mut child = Command::new(opesel_testkit::processes::bin())
         .args([
             "demo",
             "--approximator",

@@ -5,7 +5,6 @@
 //! (The neural default takes minutes and is never run here; its training settings are tested
 //! in the binary's unit tests.)
 
-mod common;
 
 use std::process::Command;
 
@@ -32,7 +31,7 @@ fn two_stage_regret(rep: &Value, alpha: usize) -> f64 {
 fn the_demo_reports_wis_alone_fqe_alone_and_two_stage_at_every_alpha() {
     let dir = tempfile::tempdir().unwrap();
     let demo_dir = dir.path().join("demo");
-    let out = Command::new(common::processes::bin())
+    let out = Command::new(opesel_testkit::processes::bin())
         .args(["demo", "--approximator", "tabular", "--workers", "1"])
         .arg("--dir")
         .arg(&demo_dir)

@@ -4,7 +4,6 @@
 //! stage-2 argmax among the kept, the metrics agree with the candidates' scores, and every
 //! score carries its interval (and P(best) its paired replicates).
 
-mod common;
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -16,7 +15,9 @@ use opesel_server::Config;
 use opesel_worker::kinds::OpeRunner;
 use opesel_worker::{Worker, WorkerConfig, WorkerError};
 
-use common::{sim, tabular_spec, Api};
+use opesel_testkit::client::Api;
+use opesel_testkit::serve::{any_port, Served};
+use opesel_testkit::fixtures::{sim, tabular_spec};
 use opesel_protocol::datasets::DatasetInfo;
 
 /// A coordinator on a fresh SQLite file and two workers with the real kernels, on loopback.
@@ -24,7 +25,7 @@ struct Service {
     _dir: tempfile::TempDir,
     api: Api,
     stop_tx: tokio::sync::watch::Sender<bool>,
-    server: tokio::task::JoinHandle<Result<(), opesel_server::ServeError>>,
+    server: Served,
     workers: Vec<tokio::task::JoinHandle<Result<opesel_worker::StatsSnapshot, WorkerError>>>,
     stats: Vec<Arc<opesel_worker::WorkerStats>>,
 }
@@ -33,8 +34,6 @@ impl Service {
     async fn start() -> Self {
         let dir = tempfile::tempdir().unwrap();
         let token = "e2e-token";
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let url = format!("http://{}", listener.local_addr().unwrap());
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let stop = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
             let _ = rx.wait_for(|s| *s).await;
@@ -43,11 +42,8 @@ impl Service {
             tokens: vec![token.into()],
             ..Config::default()
         };
-        let db = dir.path().join("opesel.db");
-        let server = {
-            let s = stop(stop_rx.clone());
-            tokio::spawn(async move { opesel_server::serve(&db, config, listener, s).await })
-        };
+        let server = Served::open(&dir.path().join("opesel.db"), config, any_port()).await;
+        let url = server.url();
         let mut workers = Vec::new();
         let mut stats = Vec::new();
         for i in 0..2 {
@@ -90,7 +86,7 @@ impl Service {
         for w in self.workers {
             w.await.unwrap().unwrap();
         }
-        self.server.await.unwrap().unwrap();
+        self.server.stop().await;
         self.stats
             .iter()
             .map(|s| s.snapshot().kernel_runs)

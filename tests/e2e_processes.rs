@@ -4,113 +4,48 @@
 //! same database file — the study still completes, every job has exactly one stored result
 //! and none is left running. Every loop is bounded in count and time.
 
-mod common;
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Output;
 use std::time::{Duration, Instant};
 
 use opesel_protocol::studies::{Stage1, StudyState};
 use sqlx::Row;
 
-use common::{sim, tabular_spec, Api};
+use opesel_testkit::client::Api;
+use opesel_testkit::fixtures::{sim, tabular_spec};
+use opesel_testkit::processes::{self, start_server_at, stdout_of, Proc};
 
 const TOKEN: &str = "process-test-token";
 
-fn bin() -> &'static str {
-    env!("CARGO_BIN_EXE_opesel")
-}
-
-/// A child that is killed when dropped, so a failing test leaves no process behind.
-struct Proc(Child);
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// Starts `opesel server` on `listen` and returns it with its base URL (read from the line it
-/// prints once listening).
-fn start_server(db: &Path, listen: &str, extra: &[&str]) -> (Proc, String) {
-    let mut child = Command::new(bin())
-        .args(["server", "--db", db.to_str().unwrap(), "--listen", listen])
-        .args(["--token", TOKEN])
-        .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("opesel server starts");
-    let stdout = child.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        let mut line = String::new();
-        let _ = BufReader::new(stdout).read_line(&mut line);
-        let _ = tx.send(line);
-    });
-    let line = rx
-        .recv_timeout(Duration::from_secs(30))
-        .expect("the server prints its address");
-    let url = line
-        .split_whitespace()
-        .find(|w| w.starts_with("http://"))
-        .unwrap_or_else(|| panic!("no URL in {line:?}"))
-        .to_owned();
-    (Proc(child), url)
+/// `opesel server` on `db` at `listen` with `extra` flags, its log kept in `log` beside the
+/// database.
+fn start_server(db: &Path, listen: &str, extra: &[&str], log: &str) -> (Proc, String) {
+    let log = db.with_file_name(log);
+    start_server_at(db.to_str().unwrap(), listen, TOKEN, extra, &log)
 }
 
 fn start_worker(url: &str, cache: &Path, id: &str) -> Proc {
-    let child = Command::new(bin())
-        .args(["worker", "--coordinator", url, "--token", TOKEN])
-        .args([
-            "--concurrency",
-            "1",
-            "--grace-seconds",
-            "2",
-            "--worker-id",
-            id,
-        ])
-        .args(["--cache-dir", cache.to_str().unwrap()])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("opesel worker starts");
-    Proc(child)
+    processes::start_worker(url, TOKEN, cache, id, &[])
 }
 
-fn cli(url: &str, args: &[&str]) -> std::process::Output {
-    Command::new(bin())
-        .args(args)
-        .env("OPESEL_COORDINATOR", url)
-        .env("OPESEL_TOKEN", TOKEN)
-        .output()
-        .expect("the CLI runs")
-}
-
-fn stdout_line(out: &std::process::Output) -> String {
-    assert!(
-        out.status.success(),
-        "exit {:?}: {}",
-        out.status.code(),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).trim().to_owned()
+/// The CLI against the coordinator at `url`, with this test's token.
+fn cli(url: &str, args: &[&str]) -> Output {
+    processes::cli(url, TOKEN, args)
 }
 
 #[test]
 fn server_and_two_worker_processes_run_a_study_submitted_by_the_cli() {
     let dir = tempfile::tempdir().unwrap();
-    let (_server, url) = start_server(&dir.path().join("opesel.db"), "127.0.0.1:0", &[]);
+    let (_server, url) = start_server(&dir.path().join("opesel.db"), "127.0.0.1:0", &[], "server.log");
     let _w1 = start_worker(&url, &dir.path().join("c1"), "w1");
     let _w2 = start_worker(&url, &dir.path().join("c2"), "w2");
 
-    let train = stdout_line(&cli(
+    let train = stdout_of(&cli(
         &url,
         &["dataset", "simulate", "--episodes", "300", "--seed", "1"],
     ));
-    let val = stdout_line(&cli(
+    let val = stdout_of(&cli(
         &url,
         &["dataset", "simulate", "--episodes", "300", "--seed", "2"],
     ));
@@ -122,7 +57,7 @@ fn server_and_two_worker_processes_run_a_study_submitted_by_the_cli() {
     );
     let spec_path = dir.path().join("spec.json");
     std::fs::write(&spec_path, spec).unwrap();
-    let id = stdout_line(&cli(
+    let id = stdout_of(&cli(
         &url,
         &["study", "submit", spec_path.to_str().unwrap()],
     ));
@@ -145,7 +80,7 @@ fn server_and_two_worker_processes_run_a_study_submitted_by_the_cli() {
         ],
     );
     let report: opesel_protocol::studies::StudyReport =
-        serde_json::from_str(&stdout_line(&out)).expect("report JSON");
+        serde_json::from_str(&stdout_of(&out)).expect("report JSON");
     assert_eq!(report.state, StudyState::Completed);
     assert_eq!(report.candidates.len(), 10);
     assert_eq!(report.compute.stage2_candidates, 3);
@@ -158,7 +93,7 @@ fn server_and_two_worker_processes_run_a_study_submitted_by_the_cli() {
         let svg = std::fs::read_to_string(figs.join(name)).expect(name);
         assert!(svg.contains("class=\"point\""), "{name} has points");
     }
-    let text = stdout_line(&cli(&url, &["study", "report", &id]));
+    let text = stdout_of(&cli(&url, &["study", "report", &id]));
     let chosen = report.chosen.unwrap();
     assert!(
         text.contains(&format!("Chosen policy: candidate {} ", chosen.candidate)),
@@ -196,7 +131,7 @@ fn study_survives_killed_workers_and_two_coordinator_restarts() {
         "--max-attempts",
         "25",
     ];
-    let (server, url) = start_server(&db, "127.0.0.1:0", &server_opts);
+    let (server, url) = start_server(&db, "127.0.0.1:0", &server_opts, "server-0.log");
     let listen = url.trim_start_matches("http://").to_owned();
     let mut server = Some(server);
     let caches: Vec<PathBuf> = (0..2)
@@ -249,7 +184,7 @@ fn study_survives_killed_workers_and_two_coordinator_restarts() {
         ));
         if restarts < 2 && (round == 0 || round == 2) {
             drop(server.take()); // SIGKILL the coordinator too
-            let (s, u) = start_server(&db, &listen, &server_opts);
+            let (s, u) = start_server(&db, &listen, &server_opts, &format!("server-{}.log", restarts + 1));
             assert_eq!(u, url, "restarted on the same address");
             server = Some(s);
             restarts += 1;

@@ -11,7 +11,6 @@
 //! `cargo test --release --test idle_workers -- --ignored --nocapture` (WORKERS=n to change
 //! the number of workers; prints one JSON object).
 
-mod common;
 
 use std::collections::BTreeSet;
 use std::path::Path;
@@ -27,8 +26,9 @@ use opesel_server::coordinator::sha256_hex;
 use serde_json::json;
 use tokio::sync::Mutex;
 
-use common::processes::{start_server_logging, Proc};
-use common::{sim, Api};
+use opesel_testkit::processes::{start_server_logging, Proc};
+use opesel_testkit::client::Api;
+use opesel_testkit::fixtures::sim;
 
 const TOKEN: &str = "idle-workers";
 /// How long each claim waits for a job (the worker's default long-poll is 10 s).

@@ -8,7 +8,6 @@
 //!
 //! Every wait is bounded in time; every process is killed when the test ends.
 
-mod common;
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -18,8 +17,9 @@ use opesel_protocol::studies::{ChosenPolicy, Stage1, StudySpec, StudyState, Stud
 use opesel_testkit::postgres;
 use sqlx::Row as _;
 
-use common::processes::{start_server_at, start_worker, Proc};
-use common::{sim, tabular_spec, Api};
+use opesel_testkit::processes::{start_server_at, start_worker, Proc};
+use opesel_testkit::client::Api;
+use opesel_testkit::fixtures::{sim, tabular_spec};
 
 const TOKEN: &str = "replicas-test-token";
 

@@ -3,25 +3,21 @@
 //! retries it, a real `opesel worker` finishes it, and the study completes with the failed job's
 //! attempt history kept. Retrying a study that did not fail is one line and a non-zero exit.
 
-mod common;
 
-use std::process::{Command, Output};
+use std::process::Output;
 use std::time::Duration;
 
-use common::processes::{bin, start_server, start_worker};
-use common::{sim, tabular_spec, Api};
+use opesel_testkit::processes::{self, start_server, start_worker};
+use opesel_testkit::client::Api;
+use opesel_testkit::fixtures::{sim, tabular_spec};
 use opesel_protocol::jobs::{ClaimRequest, ClaimResponse, FailRequest, JobInfo};
 use opesel_protocol::studies::{Stage1, StudyState};
 
 const TOKEN: &str = "retry-token";
 
+/// The CLI against the coordinator at `url`, with this test's token.
 fn cli(url: &str, args: &[&str]) -> Output {
-    Command::new(bin())
-        .args(args)
-        .env("OPESEL_COORDINATOR", url)
-        .env("OPESEL_TOKEN", TOKEN)
-        .output()
-        .expect("the CLI runs")
+    processes::cli(url, TOKEN, args)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -2,13 +2,13 @@
 //! jobs it ran and whether its circuit breaker holds claims back, and a listen address it
 //! cannot take is one clear line and exit 2.
 
-mod common;
 
 use std::net::TcpListener;
 use std::time::{Duration, Instant};
 
-use common::processes::{bin, start_server, start_worker};
-use common::{sim, tabular_spec, Api};
+use opesel_testkit::processes::{bin, start_server, start_worker};
+use opesel_testkit::client::Api;
+use opesel_testkit::fixtures::{sim, tabular_spec};
 use opesel_protocol::studies::{Stage1, StudyState};
 
 const TOKEN: &str = "worker-cli-token";

@@ -8,19 +8,20 @@
 //!
 //! Every wait is bounded in time (`DEADLINE`) and polls at a fixed period.
 
-use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use opesel_protocol::datasets::{DatasetInfo, SimBehavior, SimulateRequest};
-use opesel_protocol::jobs::{JobInfo, JobSpec, JobState};
+use opesel_protocol::jobs::{JobSpec, JobState};
 use opesel_protocol::studies::{
-    CandidateSource, FqiGrid, SelectionPlan, Stage1, Stage2, StudyReport, StudySpec, StudyState,
-    StudyStatus,
+    CandidateSource, FqiGrid, Stage1, Stage2, StudyReport, StudyState, StudyStatus,
 };
-use opesel_protocol::{Approximator, Convention, StudyId};
+use opesel_protocol::StudyId;
+use opesel_testkit::client::Api;
+use opesel_testkit::fixtures::{sim, tabular_spec};
+use opesel_testkit::serve::{any_port, Served};
+use opesel_testkit::wait::until;
 use opesel_server::Config;
 use opesel_worker::backoff::BackoffPolicy;
 use opesel_worker::kinds::OpeRunner;
@@ -33,7 +34,6 @@ use tokio::task::JoinHandle;
 const TOKEN: &str = "test-token";
 /// Upper bound of every wait in these tests.
 const DEADLINE: Duration = Duration::from_secs(20);
-const POLL: Duration = Duration::from_millis(50);
 
 /// Shows the worker's and coordinator's logs of a failing test (`RUST_LOG` to change the level).
 fn init_logs() {
@@ -60,191 +60,22 @@ fn coordinator_config(startup_grace_ms: i64) -> Config {
     }
 }
 
-/// A coordinator serving on loopback until stopped.
-struct Coordinator {
-    addr: SocketAddr,
-    stop: Option<oneshot::Sender<()>>,
-    task: JoinHandle<()>,
-}
-
-impl Coordinator {
-    /// Serves `db` on `addr` (port 0 for any), retrying the bind briefly so that a restart can
-    /// take the port its predecessor just released.
-    async fn start(db: &Path, config: Config, addr: SocketAddr) -> Coordinator {
-        let started = Instant::now();
-        let listener = loop {
-            match tokio::net::TcpListener::bind(addr).await {
-                Ok(l) => break l,
-                Err(err) if started.elapsed() < Duration::from_secs(10) => {
-                    eprintln!("bind {addr}: {err}; retrying");
-                    tokio::time::sleep(Duration::from_millis(100)).await;
-                }
-                Err(err) => panic!("cannot bind {addr}: {err}"),
-            }
-        };
-        let addr = listener.local_addr().unwrap();
-        let (stop, stopped) = oneshot::channel::<()>();
-        let db = db.to_owned();
-        let task = tokio::spawn(async move {
-            opesel_server::serve(&db, config, listener, async {
-                let _ = stopped.await;
-            })
-            .await
-            .expect("coordinator failed");
-        });
-        Coordinator {
-            addr,
-            stop: Some(stop),
-            task,
-        }
-    }
-
-    fn url(&self) -> String {
-        format!("http://{}", self.addr)
-    }
-
-    /// Graceful stop: no new connections, in-flight requests drained, database closed.
-    async fn stop(mut self) {
-        if let Some(stop) = self.stop.take() {
-            let _ = stop.send(());
-        }
-        tokio::time::timeout(Duration::from_secs(30), self.task)
-            .await
-            .expect("coordinator did not stop in time")
-            .expect("coordinator task panicked");
-    }
-}
-
-/// A small REST client for the study side of the API.
-struct Api {
-    http: reqwest::Client,
-    base: String,
-}
-
-impl Api {
-    fn new(base: &str) -> Api {
-        Api {
-            http: reqwest::Client::new(),
-            base: base.to_owned(),
-        }
-    }
-
-    async fn post<B: serde::Serialize, R: serde::de::DeserializeOwned>(
-        &self,
-        path: &str,
-        body: &B,
-    ) -> R {
-        let resp = self
-            .http
-            .post(format!("{}{path}", self.base))
-            .bearer_auth(TOKEN)
-            .json(body)
-            .send()
-            .await
-            .unwrap();
-        let status = resp.status();
-        let text = resp.text().await.unwrap();
-        assert!(status.is_success(), "POST {path}: {status} {text}");
-        serde_json::from_str(&text).unwrap()
-    }
-
-    async fn get<R: serde::de::DeserializeOwned>(&self, path: &str) -> Option<R> {
-        let resp = self
-            .http
-            .get(format!("{}{path}", self.base))
-            .bearer_auth(TOKEN)
-            .send()
-            .await
-            .unwrap();
-        if resp.status() == reqwest::StatusCode::NOT_FOUND {
-            return None;
-        }
-        let status = resp.status();
-        let text = resp.text().await.unwrap();
-        assert!(status.is_success(), "GET {path}: {status} {text}");
-        Some(serde_json::from_str(&text).unwrap())
-    }
-
-    async fn simulate(&self, seed: u32, episodes: u32) -> DatasetInfo {
-        let request = SimulateRequest {
-            behavior: SimBehavior::Uniform,
-            episodes,
-            seed,
-            skip: 0,
-            convention: Convention::Native,
-        };
-        self.post("/v1/datasets/simulate", &request).await
-    }
-
-    /// A tabular study of 4 FQI snapshots, WIS then WDR-FQE on the best 2, with ground truth.
-    async fn create_study(&self) -> StudyStatus {
-        let train = self.simulate(1, 200).await;
-        let val = self.simulate(2, 200).await;
-        let spec = StudySpec {
-            name: Some("cluster test".into()),
-            training_dataset: train.id,
-            validation_dataset: val.id,
-            candidates: CandidateSource::FqiGrid(FqiGrid {
-                layers: vec![],
-                units: vec![],
-                learning_rates: vec![],
-                iterations: 10,
-                snapshots: vec![1, 2, 5, 10],
-            }),
-            selection: SelectionPlan {
-                stage1: Stage1::Wis,
-                stage2: Stage2::WdrFqe,
-                alpha: 2,
-                epsilon: 0.01,
-                horizon: 20,
-                extra_estimators: vec![],
-                rule: Default::default(),
-                gate_rule: Default::default(),
-            },
-            ground_truth: true,
-            convention: Convention::Native,
-            approximator: Approximator::Tabular,
-            networks: Default::default(),
-            seed: 7,
-            max_attempts: Some(3),
-            uncertainty: Default::default(),
-            behavior: Default::default(),
-            behavior_table: None,
-        };
-        self.post("/v1/studies", &spec).await
-    }
-
-    async fn study(&self, id: StudyId) -> StudyStatus {
-        self.get(&format!("/v1/studies/{id}")).await.unwrap()
-    }
-
-    /// Every job of a fresh database (ids are allocated from 1).
-    async fn jobs(&self) -> Vec<JobInfo> {
-        let mut jobs = Vec::new();
-        for id in 1..=1_000 {
-            match self.get::<JobInfo>(&format!("/v1/jobs/{id}")).await {
-                Some(job) => jobs.push(job),
-                None => break,
-            }
-        }
-        jobs
-    }
-
-    async fn wait_for_study(&self, id: StudyId) -> StudyStatus {
-        let started = Instant::now();
-        loop {
-            let status = self.study(id).await;
-            if status.state != StudyState::Running {
-                return status;
-            }
-            assert!(
-                started.elapsed() < DEADLINE,
-                "study still running after {DEADLINE:?}: {:?}",
-                status.jobs_by_state
-            );
-            tokio::time::sleep(POLL).await;
-        }
-    }
+/// A tabular study of 4 FQI snapshots, WIS then WDR-FQE on the best 2, with ground truth.
+async fn create_study(api: &Api) -> StudyStatus {
+    let train = api.simulate(&sim(200, 1)).await.unwrap();
+    let val = api.simulate(&sim(200, 2)).await.unwrap();
+    let mut spec = tabular_spec(&train, &val, 4, Stage1::Wis, 2);
+    spec.name = Some("cluster test".into());
+    spec.candidates = CandidateSource::FqiGrid(FqiGrid {
+        layers: vec![],
+        units: vec![],
+        learning_rates: vec![],
+        iterations: 10,
+        snapshots: vec![1, 2, 5, 10],
+    });
+    spec.selection.stage2 = Stage2::WdrFqe;
+    spec.max_attempts = Some(3);
+    api.submit(&spec).await.unwrap()
 }
 
 fn worker_config(coordinator: &str, cache: &Path, id: &str, concurrency: usize) -> WorkerConfig {
@@ -339,14 +170,6 @@ impl JobRunner for GatedRunner {
     }
 }
 
-async fn wait_until(what: &str, mut condition: impl FnMut() -> bool) {
-    let started = Instant::now();
-    while !condition() {
-        assert!(started.elapsed() < DEADLINE, "timed out waiting for {what}");
-        tokio::time::sleep(POLL).await;
-    }
-}
-
 fn outbox_len(cache: &Path) -> usize {
     std::fs::read_dir(cache.join("outbox"))
         .map(|d| d.count())
@@ -359,13 +182,9 @@ fn temp() -> (tempfile::TempDir, PathBuf) {
     (dir, db)
 }
 
-fn any_port() -> SocketAddr {
-    "127.0.0.1:0".parse().unwrap()
-}
-
 /// Checks the properties every finished test study must have.
 async fn assert_study_complete(api: &Api, id: StudyId) {
-    let status = api.wait_for_study(id).await;
+    let status = api.wait(id, DEADLINE).await;
     assert_eq!(status.state, StudyState::Completed, "{:?}", status.error);
     let gate = status.gate.expect("gate decision");
     assert_eq!(gate.kept.len(), 2);
@@ -388,9 +207,9 @@ async fn assert_study_complete(api: &Api, id: StudyId) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_worker_runs_a_small_study_to_completion() {
     let (dir, db) = temp();
-    let coordinator = Coordinator::start(&db, coordinator_config(0), any_port()).await;
-    let api = Api::new(&coordinator.url());
-    let study = api.create_study().await;
+    let coordinator = Served::open(&db, coordinator_config(0), any_port()).await;
+    let api = Api::new(&coordinator.url(), TOKEN);
+    let study = create_study(&api).await;
 
     let worker = spawn_worker(
         worker_config(&coordinator.url(), &dir.path().join("cache"), "w1", 2),
@@ -399,7 +218,7 @@ async fn a_worker_runs_a_small_study_to_completion() {
     assert_study_complete(&api, study.id).await;
     let stats = worker.shutdown().await;
 
-    let jobs = api.jobs().await;
+    let jobs = api.jobs().await.unwrap();
     assert!(!jobs.is_empty());
     for job in &jobs {
         assert_eq!(
@@ -428,9 +247,9 @@ async fn a_worker_runs_a_small_study_to_completion() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_killed_workers_job_is_leased_again_and_completed_by_another() {
     let (dir, db) = temp();
-    let coordinator = Coordinator::start(&db, coordinator_config(0), any_port()).await;
-    let api = Api::new(&coordinator.url());
-    let study = api.create_study().await;
+    let coordinator = Served::open(&db, coordinator_config(0), any_port()).await;
+    let api = Api::new(&coordinator.url(), TOKEN);
+    let study = create_study(&api).await;
 
     // Worker A takes one job and hangs in it; then it is killed (its task dropped: no
     // heartbeat, no report, ever again).
@@ -439,7 +258,7 @@ async fn a_killed_workers_job_is_leased_again_and_completed_by_another() {
         worker_config(&coordinator.url(), &dir.path().join("cache-a"), "killed", 1),
         gated,
     );
-    wait_until("worker A to start its job", || {
+    until(DEADLINE, "worker A to start its job", || {
         started.load(Ordering::SeqCst)
     })
     .await;
@@ -462,7 +281,7 @@ async fn a_killed_workers_job_is_leased_again_and_completed_by_another() {
     let b_stats = b.shutdown().await;
     gate.store(true, Ordering::SeqCst);
 
-    let jobs = api.jobs().await;
+    let jobs = api.jobs().await.unwrap();
     let reclaimed: Vec<&JobInfo> = jobs.iter().filter(|j| j.attempt > 1).collect();
     assert_eq!(reclaimed.len(), 1, "exactly A's job ran twice");
     let job = reclaimed[0];
@@ -483,22 +302,22 @@ async fn a_result_computed_while_the_coordinator_restarts_arrives_exactly_once()
     let (dir, db) = temp();
     // A long restart grace: the lease lapses during the downtime, and the result must still be
     // accepted when it arrives after the restart.
-    let coordinator = Coordinator::start(&db, coordinator_config(30_000), any_port()).await;
-    let addr = coordinator.addr;
-    let api = Api::new(&coordinator.url());
-    let study = api.create_study().await;
+    let coordinator = Served::open(&db, coordinator_config(30_000), any_port()).await;
+    let addr = coordinator.addr();
+    let api = Api::new(&coordinator.url(), TOKEN);
+    let study = create_study(&api).await;
     let cache = dir.path().join("cache");
 
     let (gated, started, gate) = GatedRunner::new();
     let runner = Arc::clone(&gated);
     let worker = spawn_worker(worker_config(&coordinator.url(), &cache, "w1", 1), runner);
-    wait_until("the job to start", || started.load(Ordering::SeqCst)).await;
+    until(DEADLINE, "the job to start", || started.load(Ordering::SeqCst)).await;
 
     // The coordinator goes down while the job computes; the job then finishes, and its result
     // waits on disk.
     coordinator.stop().await;
     gate.store(true, Ordering::SeqCst);
-    wait_until("the result to reach the outbox", || outbox_len(&cache) == 1).await;
+    until(DEADLINE, "the result to reach the outbox", || outbox_len(&cache) == 1).await;
     tokio::time::sleep(Duration::from_millis(2_000)).await; // longer than the lease
     assert_eq!(
         outbox_len(&cache),
@@ -506,11 +325,11 @@ async fn a_result_computed_while_the_coordinator_restarts_arrives_exactly_once()
         "the result is kept until acknowledged"
     );
 
-    let coordinator = Coordinator::start(&db, coordinator_config(30_000), addr).await;
+    let coordinator = Served::open(&db, coordinator_config(30_000), addr).await;
     assert_study_complete(&api, study.id).await;
     let stats = worker.shutdown().await;
 
-    let jobs = api.jobs().await;
+    let jobs = api.jobs().await.unwrap();
     for job in &jobs {
         assert_eq!(job.state, JobState::Completed, "{}", job.key);
         assert_eq!(job.attempt, 1, "{} was leased again", job.key);
@@ -528,9 +347,9 @@ async fn a_result_computed_while_the_coordinator_restarts_arrives_exactly_once()
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_releases_a_job_that_outlasts_the_grace_period() {
     let (dir, db) = temp();
-    let coordinator = Coordinator::start(&db, coordinator_config(0), any_port()).await;
-    let api = Api::new(&coordinator.url());
-    let study = api.create_study().await;
+    let coordinator = Served::open(&db, coordinator_config(0), any_port()).await;
+    let api = Api::new(&coordinator.url(), TOKEN);
+    let study = create_study(&api).await;
 
     let (gated, started, _gate) = GatedRunner::new();
     let mut config = worker_config(
@@ -541,7 +360,7 @@ async fn shutdown_releases_a_job_that_outlasts_the_grace_period() {
     );
     config.shutdown_grace = Duration::from_millis(300);
     let a = spawn_worker(config, gated);
-    wait_until("the job to start", || started.load(Ordering::SeqCst)).await;
+    until(DEADLINE, "the job to start", || started.load(Ordering::SeqCst)).await;
     let stopping = Instant::now();
     let a_stats = a.shutdown().await;
     assert!(
@@ -559,7 +378,7 @@ async fn shutdown_releases_a_job_that_outlasts_the_grace_period() {
     );
     assert_study_complete(&api, study.id).await;
     b.shutdown().await;
-    let jobs = api.jobs().await;
+    let jobs = api.jobs().await.unwrap();
     let released: Vec<&JobInfo> = jobs
         .iter()
         .filter(|j| j.attempts.iter().any(|a| a.outcome == "released"))
@@ -576,34 +395,35 @@ async fn shutdown_releases_a_job_that_outlasts_the_grace_period() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_cancelled_study_stops_its_running_job_promptly() {
     let (dir, db) = temp();
-    let coordinator = Coordinator::start(&db, coordinator_config(0), any_port()).await;
-    let api = Api::new(&coordinator.url());
-    let study = api.create_study().await;
+    let coordinator = Served::open(&db, coordinator_config(0), any_port()).await;
+    let api = Api::new(&coordinator.url(), TOKEN);
+    let study = create_study(&api).await;
 
     let (gated, started, _gate) = GatedRunner::new();
     let worker = spawn_worker(
         worker_config(&coordinator.url(), &dir.path().join("cache"), "w1", 1),
         gated,
     );
-    wait_until("the job to start", || started.load(Ordering::SeqCst)).await;
+    until(DEADLINE, "the job to start", || started.load(Ordering::SeqCst)).await;
     let status: StudyStatus = api
         .post(
             &format!("/v1/studies/{}/cancel", study.id),
             &serde_json::json!({}),
         )
-        .await;
+        .await
+        .unwrap();
     assert_eq!(status.state, StudyState::Cancelled);
     // The next heartbeat (every 250 ms) tells the worker; the kernel sees its cancel flag.
     let stats = Arc::clone(&worker.stats);
     let cancelled_at = Instant::now();
-    wait_until("the worker to drop the cancelled job", || {
+    until(DEADLINE, "the worker to drop the cancelled job", || {
         stats.cancelled.load(Ordering::SeqCst) == 1
     })
     .await;
     assert!(cancelled_at.elapsed() < Duration::from_secs(3));
     let final_stats = worker.shutdown().await;
     assert_eq!(final_stats.completed, 0);
-    let jobs = api.jobs().await;
+    let jobs = api.jobs().await.unwrap();
     assert!(
         jobs.iter().all(|j| j.state == JobState::Cancelled),
         "{:?}",
@@ -640,9 +460,9 @@ impl JobRunner for BreakingRunner {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_worker_whose_disk_fails_stops_claiming_and_the_study_completes_elsewhere() {
     let (dir, db) = temp();
-    let coordinator = Coordinator::start(&db, coordinator_config(0), any_port()).await;
-    let api = Api::new(&coordinator.url());
-    let study = api.create_study().await;
+    let coordinator = Served::open(&db, coordinator_config(0), any_port()).await;
+    let api = Api::new(&coordinator.url(), TOKEN);
+    let study = create_study(&api).await;
 
     // Worker A breaks its own cache during its first job. Two infrastructure failures in a
     // row open its breaker; the study allows three attempts per job, so A alone cannot kill
@@ -664,7 +484,7 @@ async fn a_worker_whose_disk_fails_stops_claiming_and_the_study_completes_elsewh
         }),
     );
     // The breaker opens before the second failure's report returns: wait for both.
-    wait_until(
+    until(DEADLINE, 
         "worker A to pause its claims and report its failures",
         || {
             let s = a.stats.snapshot();
@@ -679,7 +499,7 @@ async fn a_worker_whose_disk_fails_stops_claiming_and_the_study_completes_elsewh
     assert_eq!(paused.completed, 0);
     assert!(paused.infrastructure_failures >= 2);
     assert_eq!(
-        api.study(study.id).await.state,
+        api.status(study.id).await.unwrap().state,
         StudyState::Running,
         "a broken worker must not fail the study"
     );
@@ -698,7 +518,7 @@ async fn a_worker_whose_disk_fails_stops_claiming_and_the_study_completes_elsewh
     let during = a.stats.snapshot();
     assert_eq!(during.claimed, 2, "A must not claim while its disk fails");
     assert!(during.claiming_paused);
-    let jobs = api.jobs().await;
+    let jobs = api.jobs().await.unwrap();
     assert!(jobs.iter().all(|j| j.state == JobState::Completed));
     let failed_on_a: Vec<_> = jobs
         .iter()
@@ -715,7 +535,7 @@ async fn a_worker_whose_disk_fails_stops_claiming_and_the_study_completes_elsewh
     // The disk is repaired: A's probe succeeds and it claims again.
     std::fs::remove_file(cache_a.join("artifacts")).unwrap();
     std::fs::create_dir(cache_a.join("artifacts")).unwrap();
-    wait_until("worker A to resume claiming", || {
+    until(DEADLINE, "worker A to resume claiming", || {
         !a.stats.snapshot().claiming_paused
     })
     .await;

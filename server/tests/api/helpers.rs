@@ -14,6 +14,7 @@ use opesel_server::config::{Backoff, Config};
 use opesel_server::coordinator::sha256_hex;
 pub use opesel_server::Clock;
 use opesel_server::{Coordinator, FakeClock};
+use opesel_testkit::serve::{any_port, Served};
 
 pub const TOKEN: &str = "test-token";
 /// A token of the worker role only.
@@ -119,8 +120,7 @@ pub struct TestApp {
     pub db: PathBuf,
     pub config: Config,
     _dir: Arc<tempfile::TempDir>,
-    server: tokio::task::JoinHandle<Result<(), String>>,
-    stop: std::sync::Mutex<Option<tokio::sync::oneshot::Sender<()>>>,
+    served: Served,
 }
 
 impl TestApp {
@@ -144,41 +144,23 @@ impl TestApp {
         let coordinator = Coordinator::open(&db, config.clone(), Arc::new(clock.clone()))
             .await
             .expect("open coordinator");
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-            .await
-            .expect("bind");
-        let addr = listener.local_addr().expect("addr");
-        let c = coordinator.clone();
-        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let server = tokio::spawn(async move {
-            let shutdown = async {
-                // A dropped sender (the test ended) is not a shutdown request.
-                if stopped.await.is_err() {
-                    std::future::pending::<()>().await;
-                }
-            };
-            opesel_server::serve_with(c, listener, shutdown)
-                .await
-                .map_err(|e| e.to_string())
-        });
+        let served = Served::with(coordinator.clone(), any_port()).await;
         TestApp {
-            base: format!("http://{addr}"),
+            base: served.url(),
             client: reqwest::Client::new(),
             clock,
             coordinator,
             db,
             config,
             _dir: dir,
-            server,
-            stop: std::sync::Mutex::new(Some(stop)),
+            served,
         }
     }
 
     /// Kills the server abruptly (no drain, no close) and starts a new one on the same file,
     /// with the clock moved on by `downtime_ms` and the given startup grace.
     pub async fn crash_and_restart(mut self, downtime_ms: i64, grace_ms: i64) -> TestApp {
-        self.server.abort();
-        let _ = (&mut self.server).await;
+        self.served.abort().await;
         self.reopen(downtime_ms, grace_ms).await
     }
 
@@ -203,10 +185,7 @@ impl TestApp {
     /// Asks the server to shut down gracefully (what SIGTERM does) and returns once it is
     /// draining.
     pub async fn begin_shutdown(&self) {
-        let stop = self.stop.lock().expect("stop sender").take();
-        if let Some(stop) = stop {
-            let _ = stop.send(());
-        }
+        self.served.begin_stop();
         while !self.coordinator.is_draining() {
             tokio::task::yield_now().await;
         }
@@ -214,10 +193,7 @@ impl TestApp {
 
     /// Waits (at most `limit`, real time) for the server to return after [`begin_shutdown`].
     pub async fn stopped(&mut self, limit: std::time::Duration) -> Result<(), String> {
-        match tokio::time::timeout(limit, &mut self.server).await {
-            Ok(joined) => joined.map_err(|e| e.to_string())?,
-            Err(_) => Err(format!("the server did not stop within {limit:?}")),
-        }
+        self.served.stopped(limit).await
     }
 
     pub fn url(&self, path: &str) -> String {
