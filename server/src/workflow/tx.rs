@@ -15,8 +15,8 @@ use opesel_protocol::ArtifactHash;
 use uuid::Uuid;
 
 use super::model::{
-    AttemptEnd, GrantedLease, JobRow, NewJob, NewResult, PlainScore, ReadyJob, Recorded,
-    StoredResult, StudyHead, StudyProgress,
+    AttemptEnd, GrantedLease, JobRow, NewCandidate, NewJob, NewResult, PlainScore, ReadyJob,
+    Recorded, StoredResult, StudyHead, StudyProgress,
 };
 use crate::planner::AuxKey;
 use crate::store::StoreResult;
@@ -70,6 +70,32 @@ pub trait Tx: Send {
         now: i64,
         own_retry_due: i64,
     ) -> impl Future<Output = StoreResult<Option<GrantedLease>>> + Send;
+    /// [`Tx::grant_lease`] for several claimers of the same `kinds` in one step: the result
+    /// has one entry per claimer, the lease that `grant_lease(worker, kinds, token, …)` called
+    /// for each `(worker, token)` in order would have granted. A backend may decline, writing
+    /// nothing and returning `None`, whenever it cannot tell that answer in one step (e.g. a
+    /// retry is due for some of the claimers and not for others); the caller then claims one
+    /// by one. The default claims one by one.
+    #[allow(clippy::type_complexity)]
+    fn grant_leases(
+        &mut self,
+        claimers: &[(&str, Uuid)],
+        kinds: &[JobKind],
+        expires_at: i64,
+        now: i64,
+        own_retry_due: i64,
+    ) -> impl Future<Output = StoreResult<Option<Vec<Option<GrantedLease>>>>> + Send {
+        async move {
+            let mut leases = Vec::with_capacity(claimers.len());
+            for (worker, token) in claimers {
+                let lease = self
+                    .grant_lease(worker, kinds, *token, expires_at, now, own_retry_due)
+                    .await?;
+                leases.push(lease);
+            }
+            Ok(Some(leases))
+        }
+    }
     /// Extends the lease if `(attempt, token)` still holds it (running).
     fn extend_lease(
         &mut self,
@@ -185,6 +211,22 @@ pub trait Tx: Send {
         &mut self,
         hash: &ArtifactHash,
     ) -> impl Future<Output = StoreResult<bool>> + Send;
+    /// Which of `hashes` are not stored (a backend whose statements are costly round trips
+    /// asks once for all of them).
+    fn missing_artifacts<'a>(
+        &'a mut self,
+        hashes: &'a [&'a ArtifactHash],
+    ) -> impl Future<Output = StoreResult<Vec<ArtifactHash>>> + Send + 'a {
+        async move {
+            let mut missing = Vec::new();
+            for h in hashes {
+                if !self.artifact_exists(h).await? {
+                    missing.push((*h).clone());
+                }
+            }
+            Ok(missing)
+        }
+    }
     /// Stores the response replayed to identical re-posts of the completion.
     fn set_result_response(
         &mut self,
@@ -245,6 +287,28 @@ pub trait Tx: Send {
         train_key: Option<&str>,
         policy: Option<&ArtifactHash>,
     ) -> impl Future<Output = StoreResult<()>> + Send;
+    /// Inserts a study's candidates (a backend whose statements are costly round trips
+    /// inserts them in one).
+    fn insert_candidates<'a>(
+        &'a mut self,
+        study: &'a str,
+        candidates: &'a [NewCandidate<'a>],
+    ) -> impl Future<Output = StoreResult<()>> + Send + 'a {
+        async move {
+            for c in candidates {
+                self.insert_candidate(
+                    study,
+                    c.idx,
+                    c.name,
+                    c.hyper.as_deref(),
+                    c.train_key,
+                    c.policy,
+                )
+                .await?;
+            }
+            Ok(())
+        }
+    }
     /// A study's spec (JSON).
     fn study_spec(&mut self, study: &str) -> impl Future<Output = StoreResult<String>> + Send;
     /// A study's state and gate.

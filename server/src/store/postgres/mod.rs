@@ -15,15 +15,30 @@
 //!   wait for each other nor take the same job, and cannot fail to serialize. A claim that
 //!   must bury a job whose spec cannot be read (the workflow then writes its cascade) is
 //!   rolled back and run again at SERIALIZABLE.
+//! - A claim's commit waits for no WAL flush (`SET LOCAL synchronous_commit = off`, for that
+//!   transaction only: the server's setting stays on, and every other write waits for its
+//!   flush, completions first of all, and so does a claim that buries a job). A claim changes
+//!   only a lease, and nothing recorded after it can outlive it: the WAL is flushed in order,
+//!   so the flush of any later commit (the job's own completion, to begin with) makes the
+//!   claim durable too, and an acknowledged completion, failure or release is never lost. What
+//!   a crash of the PostgreSQL server can lose is the last claims (at most
+//!   3 × `wal_writer_delay`, 600 ms by default) that no flushed commit followed: their jobs
+//!   are claimable again as before, and the worker holding such a lease is fenced at its next
+//!   heartbeat or completion (its token is unknown), as after its lease expired. This halves
+//!   the WAL flushes of a job (its claim's, its completion's), which bound the throughput on
+//!   a disk whose flush takes milliseconds; [`crate::Config::flush_claims`] flushes claims
+//!   as well.
 //! - Heartbeats are one fenced `UPDATE` (then reads only), safe at READ COMMITTED.
 //! - Reads run in a `REPEATABLE READ READ ONLY` transaction: one snapshot each.
 //! - The reaper and pruning take a transaction-scoped advisory lock first
 //!   (`pg_try_advisory_xact_lock`): with N replicas one pass runs at a time and the others skip
 //!   theirs; their statements are safe under concurrency regardless (fenced, SERIALIZABLE).
 //! - Group commit: concurrent claims share one READ COMMITTED transaction and concurrent
-//!   completions one SERIALIZABLE transaction ([`batch`]), one flushed commit for many
-//!   requests; a batch any of whose requests fails is rolled back and each of its requests
-//!   runs again alone, as above. `max_write_batch = 1` turns it off.
+//!   completions one SERIALIZABLE transaction ([`batch`]), one commit for many requests; a
+//!   batch any of whose requests fails is rolled back and each of its requests runs again
+//!   alone, as above. The claims waiting at once are even one request of their batch, and
+//!   one statement when they can be ([`workflow::claims::claim_many`]). `max_write_batch = 1`
+//!   turns it off.
 //! - A request is answered after its `COMMIT` returned: with the server's default
 //!   `synchronous_commit = on` that is after the commit record was flushed.
 //! - A job made claimable through one replica wakes the claimers waiting on the others
@@ -122,6 +137,16 @@ impl Isolation {
     }
 }
 
+/// How a claim transaction opens: READ COMMITTED, its commit flushed or not (see the module's
+/// doc). One simple query, so the setting costs no round trip.
+fn claim_begin(flush_claims: bool) -> &'static str {
+    if flush_claims {
+        Isolation::ReadCommitted.begin()
+    } else {
+        "BEGIN ISOLATION LEVEL READ COMMITTED; SET LOCAL synchronous_commit = off"
+    }
+}
+
 /// One snapshot for a read of several statements.
 pub(super) async fn snapshot(pool: &PgPool) -> sqlx::Result<Transaction<'static, Postgres>> {
     pool.begin_with("BEGIN ISOLATION LEVEL REPEATABLE READ READ ONLY")
@@ -136,6 +161,12 @@ pub struct PgStore {
     replica: String,
     /// The queue of the announcer task ([`announce`]).
     announcements: tokio::sync::mpsc::Sender<()>,
+    /// How claim transactions open ([`claim_begin`]).
+    claim_begin: &'static str,
+    /// Claims waiting to be run together ([`PgStore::claim`]).
+    pending_claims: Arc<std::sync::Mutex<Vec<PendingClaim>>>,
+    /// The coordinator's figures (how many claims a batch held).
+    metrics: Arc<Metrics>,
     /// Group commit of claims, and of completions ([`batch`]); none with batches of one.
     batchers: Option<(Batcher, Batcher)>,
     /// The announcer and listener tasks, stopped at close.
@@ -165,11 +196,12 @@ impl PgStore {
     /// migrations and opens the pool. Every failure is one line ([`StoreError::Open`]) naming
     /// the URL without its password. Claims and completions are group-committed up to
     /// `max_batch` requests per transaction (1: each its own transaction), counted in
-    /// `metrics`' write-batch figures.
+    /// `metrics`' write-batch figures; claims' commits are flushed only with `flush_claims`.
     pub async fn open(
         url: &str,
         rules: Rules,
         max_batch: usize,
+        flush_claims: bool,
         metrics: Arc<Metrics>,
     ) -> StoreResult<PgStore> {
         let shown = crate::dburl::DbUrl::Postgres(url.to_owned()).to_string();
@@ -204,12 +236,13 @@ impl PgStore {
         let replica = uuid::Uuid::new_v4().to_string();
         let (announcements, announcer) = announce::spawn_announcer(pool.clone(), replica.clone());
         let mut tasks = vec![announcer];
+        let store_metrics = metrics.clone();
         let batchers = (max_batch > 1).then(|| {
-            let mut spawn = |level, runners| {
+            let mut spawn = |begin, runners| {
                 let (b, runs) = Batcher::spawn(
                     pool.clone(),
                     rules.clone(),
-                    level,
+                    begin,
                     max_batch,
                     runners,
                     metrics.clone(),
@@ -217,14 +250,20 @@ impl PgStore {
                 tasks.extend(runs);
                 b
             };
-            let claims = spawn(Isolation::ReadCommitted, CLAIM_RUNNERS);
-            (claims, spawn(Isolation::Serializable, COMPLETION_RUNNERS))
+            let claims = spawn(claim_begin(flush_claims), CLAIM_RUNNERS);
+            (
+                claims,
+                spawn(Isolation::Serializable.begin(), COMPLETION_RUNNERS),
+            )
         });
         Ok(PgStore {
             pool,
             rules,
             replica,
             announcements,
+            claim_begin: claim_begin(flush_claims),
+            pending_claims: Arc::default(),
+            metrics: store_metrics,
             batchers,
             tasks: std::sync::Mutex::new(tasks),
         })
@@ -258,7 +297,11 @@ impl PgStore {
         params: &ClaimParams,
         now: i64,
     ) -> StoreResult<Option<Applied<Option<ClaimedJob>>>> {
-        let mut conn = self.pool.begin_with(level.begin()).await?;
+        let begin = match level {
+            Isolation::ReadCommitted => self.claim_begin,
+            Isolation::Serializable => level.begin(),
+        };
+        let mut conn = self.pool.begin_with(begin).await?;
         let mut fx = Effects::default();
         let job = workflow::claims::claim(&mut PgTx(&mut conn), &self.rules, &mut fx, params, now)
             .await?;
@@ -280,6 +323,97 @@ impl PgStore {
             task.abort();
         }
         self.pool.close().await;
+    }
+}
+
+/// A claim waiting for the next claim batch: what it asks, when, and where its job goes
+/// (`None` when the batch did not commit: it claims alone).
+struct PendingClaim {
+    params: ClaimParams,
+    now: i64,
+    reply: tokio::sync::oneshot::Sender<Option<ClaimedJob>>,
+}
+
+/// The claims waiting at once, run as ONE request of the claim batcher: its caller is the
+/// first of them, and whoever comes while that request waits for its batch joins it. They
+/// run when the batch does, at the latest of their times, as one call of
+/// [`workflow::claims::claim_many`], and each gets its job after the commit; when the batch
+/// did not commit, each claims alone. `None` when the batch did not commit (nor did anything
+/// else of the claim).
+async fn claim_together(
+    claims: &Batcher,
+    pending: &Arc<std::sync::Mutex<Vec<PendingClaim>>>,
+    metrics: &Arc<Metrics>,
+    params: &ClaimParams,
+    now: i64,
+) -> Option<Option<ClaimedJob>> {
+    let (reply, mine) = tokio::sync::oneshot::channel();
+    let leads = {
+        let mut waiting = pending.lock().unwrap_or_else(|e| e.into_inner());
+        waiting.push(PendingClaim {
+            params: params.clone(),
+            now,
+            reply,
+        });
+        waiting.len() == 1
+    };
+    if leads {
+        let (claims, pending, metrics) = (claims.clone(), pending.clone(), metrics.clone());
+        // A task of its own: the claims that joined this one are answered even when this
+        // request is dropped while they wait (its client went away).
+        tokio::spawn(async move { lead(&claims, &pending, &metrics).await });
+    }
+    mine.await.ok()
+}
+
+/// Runs the claims waiting in `pending` as one request of `claims`, and answers them.
+async fn lead(
+    claims: &Batcher,
+    pending: &Arc<std::sync::Mutex<Vec<PendingClaim>>>,
+    metrics: &Metrics,
+) {
+    let lock = |p: &std::sync::Mutex<Vec<PendingClaim>>| {
+        std::mem::take(&mut *p.lock().unwrap_or_else(|e| e.into_inner()))
+    };
+    {
+        let queue = pending.clone();
+        let batched = claims
+            .run(move |conn, rules| {
+                Box::pin(async move {
+                    let taken = lock(&queue);
+                    let now = taken.iter().map(|c| c.now).max().unwrap_or_default();
+                    let asks: Vec<ClaimParams> = taken.iter().map(|c| c.params.clone()).collect();
+                    let mut fx = Effects::default();
+                    let jobs =
+                        workflow::claims::claim_many(&mut PgTx(conn), rules, &mut fx, &asks, now)
+                            .await?;
+                    if fx != Effects::default() {
+                        // It buried a job: that cascade runs alone, at SERIALIZABLE.
+                        return Err(StoreError::Commit("a claim that buries".into()));
+                    }
+                    Ok(taken
+                        .into_iter()
+                        .map(|c| c.reply)
+                        .zip(jobs)
+                        .collect::<Vec<_>>())
+                })
+            })
+            .await;
+        match batched {
+            Batched::Done(replies) => {
+                Metrics::add(
+                    &metrics.write_batch_requests,
+                    replies.len().saturating_sub(1) as u64,
+                );
+                for (reply, job) in replies {
+                    // The claimer may have gone away; its lease expires.
+                    let _ = reply.send(job);
+                }
+            }
+            // The claims it took were answered by dropping their replies; any that came
+            // since (and whose own request may not run) claim alone as well.
+            Batched::Alone => drop(lock(pending)),
+        }
     }
 }
 
@@ -382,27 +516,13 @@ impl Store for PgStore {
     fn claim(&self, params: ClaimParams, now: i64) -> StoreFuture<'_, Applied<Option<ClaimedJob>>> {
         Box::pin(async move {
             if let Some((claims, _)) = &self.batchers {
-                let p = params.clone();
-                let batched = claims
-                    .run(move |conn, rules| {
-                        Box::pin(async move {
-                            let mut fx = Effects::default();
-                            let mut tx = PgTx(conn);
-                            let job =
-                                workflow::claims::claim(&mut tx, rules, &mut fx, &p, now).await?;
-                            if fx != Effects::default() {
-                                // It buried a job: that cascade runs alone, at SERIALIZABLE.
-                                return Err(StoreError::Commit("a claim that buries".into()));
-                            }
-                            Ok(Applied {
-                                value: job,
-                                effects: fx,
-                            })
-                        })
-                    })
-                    .await;
-                if let Batched::Done(claimed) = batched {
-                    return Ok(claimed);
+                let together =
+                    claim_together(claims, &self.pending_claims, &self.metrics, &params, now);
+                if let Some(job) = together.await {
+                    return Ok(Applied {
+                        value: job,
+                        effects: Effects::default(),
+                    });
                 }
             }
             let params = &params;
@@ -603,5 +723,52 @@ impl Store for PgStore {
             PgStore::close(self).await;
             Ok(())
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use sqlx::Row as _;
+
+    use super::*;
+
+    /// `synchronous_commit` as a transaction opened with `begin` sees it, then as the next
+    /// transaction on the same connection does.
+    async fn settings(pool: &PgPool, begin: &'static str) -> (String, String) {
+        let mut tx = pool.begin_with(begin).await.expect("begin");
+        let inside: String = sqlx::query("SHOW synchronous_commit")
+            .fetch_one(&mut *tx)
+            .await
+            .expect("show")
+            .get(0);
+        tx.commit().await.expect("commit");
+        let mut tx = snapshot(pool).await.expect("begin");
+        let after: String = sqlx::query("SHOW synchronous_commit")
+            .fetch_one(&mut *tx)
+            .await
+            .expect("show")
+            .get(0);
+        (inside, after)
+    }
+
+    /// A claim's commit skips the flush in its own transaction only: the pooled connection
+    /// goes back to flushing commits, so the completion that runs on it next is durable.
+    #[tokio::test]
+    async fn a_claim_skips_the_flush_and_leaves_the_connection_flushing() {
+        let Some(db) = opesel_testkit::postgres::postgres_or_skip() else {
+            return;
+        };
+        // One connection: every transaction below runs on the same session.
+        let pool = PgPoolOptions::new()
+            .max_connections(1)
+            .connect(db.url())
+            .await
+            .expect("connect");
+        let off = ("off".to_owned(), "on".to_owned());
+        assert_eq!(settings(&pool, claim_begin(false)).await, off);
+        let on = ("on".to_owned(), "on".to_owned());
+        assert_eq!(settings(&pool, claim_begin(true)).await, on);
+        assert_eq!(settings(&pool, Isolation::Serializable.begin()).await, on);
+        pool.close().await;
     }
 }
