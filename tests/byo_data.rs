@@ -7,8 +7,10 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
-use opesel_testkit::processes::{self, bin, start_server, start_worker, stdout_of};
 use opesel_protocol::studies::{BehaviorSource, Estimator, StudyReport, StudyState};
+use opesel_testkit::processes::{
+    self, bin, start_server, start_worker, stdout_of, submit_and_watch,
+};
 
 const TOKEN: &str = "byo-test-token";
 
@@ -287,17 +289,12 @@ fn a_cohort_export_runs_a_logged_behaviour_study_end_to_end() {
         "networks": {"auxiliary_hidden": [8], "auxiliary_max_epochs": 3, "patience": 2},
         "seed": 5,
     });
-    let spec_path = dir.path().join("spec.json");
-    std::fs::write(&spec_path, spec.to_string()).unwrap();
-    let id = stdout_of(&cli(
+    let id = submit_and_watch(
         &url,
-        &["study", "submit", spec_path.to_str().unwrap()],
-    ));
-    let watch = cli(&url, &["study", "watch", &id, "--timeout", "120"]);
-    assert!(
-        watch.status.success(),
-        "watch: {}",
-        String::from_utf8_lossy(&watch.stderr)
+        TOKEN,
+        &dir.path().join("spec.json"),
+        &spec.to_string(),
+        120,
     );
     let report: StudyReport =
         serde_json::from_str(&stdout_of(&cli(&url, &["study", "report", &id, "--json"]))).unwrap();

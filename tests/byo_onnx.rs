@@ -4,12 +4,11 @@
 //! network in opesel's format: the two forms of one policy get the same WIS and FQE scores,
 //! and every estimator, AM included, scores the ONNX forms.
 
-
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
-use opesel_testkit::processes::{self, start_server, start_worker, stdout_of};
 use opesel_protocol::studies::{Estimator, StudyReport, StudyState};
+use opesel_testkit::processes::{self, start_server, start_worker, stdout_of, submit_and_watch};
 
 const TOKEN: &str = "onnx-test-token";
 
@@ -134,17 +133,12 @@ fn onnx_and_opesel_forms_of_one_policy_get_the_same_scores() {
         "ground_truth": true,
         "seed": 5,
     });
-    let spec_path = dir.path().join("spec.json");
-    std::fs::write(&spec_path, spec.to_string()).unwrap();
-    let id = stdout_of(&cli(
+    let id = submit_and_watch(
         &url,
-        &["study", "submit", spec_path.to_str().unwrap()],
-    ));
-    let watch = cli(&url, &["study", "watch", &id, "--timeout", "300"]);
-    assert!(
-        watch.status.success(),
-        "watch: {}",
-        String::from_utf8_lossy(&watch.stderr)
+        TOKEN,
+        &dir.path().join("spec.json"),
+        &spec.to_string(),
+        300,
     );
     let report: StudyReport =
         serde_json::from_str(&stdout_of(&cli(&url, &["study", "report", &id, "--json"]))).unwrap();

@@ -19,7 +19,6 @@
 //! Without Chromium and chromedriver the test prints that it was skipped; with `CI=true` it
 //! fails instead (`.ci/run` installs both).
 
-
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -27,10 +26,10 @@ use std::time::{Duration, Instant};
 use fantoccini::{Client, ClientBuilder, Locator};
 use serde_json::{json, Value};
 
-use opesel_testkit::processes::{start_server, start_worker, Proc};
-use opesel_testkit::client::Api;
-use opesel_testkit::fixtures::{sim, tabular_spec};
 use opesel_protocol::studies::{Stage1, StudyState};
+use opesel_testkit::client::Api;
+use opesel_testkit::fixtures::tabular_spec;
+use opesel_testkit::processes::{start_server, start_worker, Proc};
 
 const TOKEN: &str = "dashboard-browser-token";
 const ENTER: char = '\u{e007}';
@@ -481,8 +480,7 @@ async fn the_dashboard_in_headless_chromium() {
     let log = dir.path().join("server.log");
     let (_server, url) = start_server(&dir.path().join("opesel.db"), TOKEN, &log);
     let api = Api::new(&url, TOKEN);
-    let train = api.simulate(&sim(300, 1)).await.unwrap();
-    let val = api.simulate(&sim(300, 2)).await.unwrap();
+    let (train, val) = api.train_and_validation(300).await.unwrap();
     let mut spec = tabular_spec(&train, &val, 10, Stage1::Wis, 3);
     spec.name = Some("dashboard study".into());
     let study = api.submit(&spec).await.unwrap();

@@ -5,7 +5,6 @@
 //! (The neural default takes minutes and is never run here; its training settings are tested
 //! in the binary's unit tests.)
 
-
 use std::process::Command;
 
 use serde_json::Value;

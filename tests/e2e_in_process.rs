@@ -4,7 +4,6 @@
 //! stage-2 argmax among the kept, the metrics agree with the candidates' scores, and every
 //! score carries its interval (and P(best) its paired replicates).
 
-
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -15,10 +14,10 @@ use opesel_server::Config;
 use opesel_worker::kinds::OpeRunner;
 use opesel_worker::{Worker, WorkerConfig, WorkerError};
 
-use opesel_testkit::client::Api;
-use opesel_testkit::serve::{any_port, Served};
-use opesel_testkit::fixtures::{sim, tabular_spec};
 use opesel_protocol::datasets::DatasetInfo;
+use opesel_testkit::client::Api;
+use opesel_testkit::fixtures::{sim, tabular_spec};
+use opesel_testkit::serve::{any_port, Served};
 
 /// A coordinator on a fresh SQLite file and two workers with the real kernels, on loopback.
 struct Service {

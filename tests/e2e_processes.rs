@@ -4,7 +4,6 @@
 //! same database file — the study still completes, every job has exactly one stored result
 //! and none is left running. Every loop is bounded in count and time.
 
-
 use std::path::{Path, PathBuf};
 use std::process::Output;
 use std::time::{Duration, Instant};
@@ -13,8 +12,8 @@ use opesel_protocol::studies::{Stage1, StudyState};
 use sqlx::Row;
 
 use opesel_testkit::client::Api;
-use opesel_testkit::fixtures::{sim, tabular_spec};
-use opesel_testkit::processes::{self, start_server_at, stdout_of, Proc};
+use opesel_testkit::fixtures::tabular_spec;
+use opesel_testkit::processes::{self, start_server_at, stdout_of, submit_and_watch, Proc};
 
 const TOKEN: &str = "process-test-token";
 
@@ -37,7 +36,12 @@ fn cli(url: &str, args: &[&str]) -> Output {
 #[test]
 fn server_and_two_worker_processes_run_a_study_submitted_by_the_cli() {
     let dir = tempfile::tempdir().unwrap();
-    let (_server, url) = start_server(&dir.path().join("opesel.db"), "127.0.0.1:0", &[], "server.log");
+    let (_server, url) = start_server(
+        &dir.path().join("opesel.db"),
+        "127.0.0.1:0",
+        &[],
+        "server.log",
+    );
     let _w1 = start_worker(&url, &dir.path().join("c1"), "w1");
     let _w2 = start_worker(&url, &dir.path().join("c2"), "w2");
 
@@ -55,18 +59,7 @@ fn server_and_two_worker_processes_run_a_study_submitted_by_the_cli() {
         "selection":{{"stage1":"wis","stage2":"fqe","alpha":3}},
         "ground_truth":true,"approximator":"tabular","seed":1}}"#
     );
-    let spec_path = dir.path().join("spec.json");
-    std::fs::write(&spec_path, spec).unwrap();
-    let id = stdout_of(&cli(
-        &url,
-        &["study", "submit", spec_path.to_str().unwrap()],
-    ));
-    let watch = cli(&url, &["study", "watch", &id, "--timeout", "120"]);
-    assert!(
-        watch.status.success(),
-        "watch: {}",
-        String::from_utf8_lossy(&watch.stderr)
-    );
+    let id = submit_and_watch(&url, TOKEN, &dir.path().join("spec.json"), &spec, 120);
     let figs = dir.path().join("figs");
     let out = cli(
         &url,
@@ -146,8 +139,7 @@ fn study_survives_killed_workers_and_two_coordinator_restarts() {
         .build()
         .unwrap();
     let api = Api::new(&url, TOKEN);
-    let train = rt.block_on(api.simulate(&sim(5000, 1))).unwrap();
-    let val = rt.block_on(api.simulate(&sim(5000, 2))).unwrap();
+    let (train, val) = rt.block_on(api.train_and_validation(5000)).unwrap();
     // AM as stage 1 is one job per candidate: 96 AM + 24 FQE + training, models and truth.
     let spec = tabular_spec(&train, &val, 96, Stage1::Am, 24);
     let study = rt.block_on(api.submit(&spec)).unwrap();
@@ -184,7 +176,12 @@ fn study_survives_killed_workers_and_two_coordinator_restarts() {
         ));
         if restarts < 2 && (round == 0 || round == 2) {
             drop(server.take()); // SIGKILL the coordinator too
-            let (s, u) = start_server(&db, &listen, &server_opts, &format!("server-{}.log", restarts + 1));
+            let (s, u) = start_server(
+                &db,
+                &listen,
+                &server_opts,
+                &format!("server-{}.log", restarts + 1),
+            );
             assert_eq!(u, url, "restarted on the same address");
             server = Some(s);
             restarts += 1;

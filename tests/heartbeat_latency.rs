@@ -11,8 +11,6 @@
 //! file, and checks that the study was finished with exactly the jobs, states and
 //! dependencies of one planned without interruption.
 
-mod common;
-
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -21,8 +19,9 @@ use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
 
-use common::processes::start_server;
-use common::Api;
+use opesel_testkit::client::Api;
+use opesel_testkit::fixtures::{policy_net, sim};
+use opesel_testkit::processes::start_server;
 
 const TOKEN: &str = "heartbeat-latency-token";
 /// The bound the hardening issue sets on heartbeat p99 while a maximal study is submitted.
@@ -115,19 +114,9 @@ async fn heartbeats_stay_under_100_ms_while_a_maximal_study_is_submitted() {
         .build()
         .unwrap();
     let api = Arc::new(api);
-    let val = api.simulate(&common::sim(30, 2)).await.unwrap();
+    let val = api.simulate(&sim(30, 2)).await.unwrap();
 
-    let net = ope::nn::Mlp::glorot(ope::nn::MlpShape::new(21, &[2], 8), 1).to_bytes();
-    let policy = opesel_server::coordinator::sha256_hex(&net);
-    let resp = api
-        .http
-        .put(format!("{url}/v1/artifacts/{policy}"))
-        .bearer_auth(TOKEN)
-        .body(net)
-        .send()
-        .await
-        .unwrap();
-    assert!(resp.status().is_success(), "{}", resp.status());
+    let policy = api.put_artifact(policy_net(1)).await.unwrap();
     let study = |k: usize, seed: u32, extra: Value| {
         let policies: Vec<Value> = (0..k)
             .map(|i| json!({"name": format!("p{i}"), "policy": policy}))

@@ -11,24 +11,21 @@
 //! `cargo test --release --test idle_workers -- --ignored --nocapture` (WORKERS=n to change
 //! the number of workers; prints one JSON object).
 
-
 use std::collections::BTreeSet;
 use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use opesel_protocol::jobs::{ClaimResponse, CompleteRequest, JobKind, JobResult};
-use opesel_protocol::studies::{
-    CandidateSource, SelectionPlan, Stage1, Stage2, StudySpec, UploadedPolicy,
+use opesel_testkit::client::Api;
+use opesel_testkit::fixtures::{policy_net, sim, uploaded_am_spec};
+use opesel_testkit::measure::{
+    cpu_seconds as process_cpu_seconds, latency_summary_ms, load_average, postgres_cpu_seconds,
+    status_kb, Reaped,
 };
-use opesel_protocol::{Approximator, Convention};
-use opesel_server::coordinator::sha256_hex;
+use opesel_testkit::processes::{start_server_logging, Proc};
 use serde_json::json;
 use tokio::sync::Mutex;
-
-use opesel_testkit::processes::{start_server_logging, Proc};
-use opesel_testkit::client::Api;
-use opesel_testkit::fixtures::sim;
 
 const TOKEN: &str = "idle-workers";
 /// How long each claim waits for a job (the worker's default long-poll is 10 s).
@@ -38,75 +35,19 @@ const IDLE: Duration = Duration::from_secs(10);
 /// Upper bound of every phase.
 const PHASE_LIMIT: Duration = Duration::from_secs(120);
 
-/// A field of /proc/PID/status in kB (`VmRSS`, `VmHWM`).
-fn status_kb(pid: u32, field: &str) -> f64 {
-    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
-    s.lines()
-        .find_map(|l| l.strip_prefix(field)?.strip_prefix(':'))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
-        .unwrap_or(f64::NAN)
-}
-
-fn rss_mib(pid: u32) -> f64 {
-    status_kb(pid, "VmRSS") / 1024.0
+fn rss_mib(pid: u32) -> Option<f64> {
+    status_kb(pid, "VmRSS").map(|kb| kb / 1024.0)
 }
 
 /// CPU seconds (user + system) the process has used.
 fn cpu_seconds(pid: u32) -> f64 {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
-    let rest = stat.rsplit(')').next().unwrap_or("");
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
-    (ticks(11) + ticks(12)) / 100.0
+    process_cpu_seconds(&pid.to_string()).unwrap_or(0.0)
 }
 
 /// CPU seconds of a PostgreSQL cluster: its postmaster (with the children it has reaped) and
-/// its live backends, found through `postmaster.pid` in the data directory.
+/// its live backends.
 fn cluster_cpu_seconds(data_dir: &Path) -> f64 {
-    let Some(postmaster) = std::fs::read_to_string(data_dir.join("postmaster.pid"))
-        .ok()
-        .and_then(|s| s.lines().next()?.trim().parse::<u32>().ok())
-    else {
-        return f64::NAN;
-    };
-    let fields = |pid: &str| -> Vec<String> {
-        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
-        let rest = stat.rsplit(')').next().unwrap_or("");
-        rest.split_whitespace().map(str::to_owned).collect()
-    };
-    let ticks =
-        |f: &[String], i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
-    let me = fields(&postmaster.to_string());
-    let mut total = ticks(&me, 11) + ticks(&me, 12) + ticks(&me, 13) + ticks(&me, 14);
-    for entry in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
-        let name = entry.file_name().to_string_lossy().into_owned();
-        if !name.bytes().all(|b| b.is_ascii_digit()) {
-            continue;
-        }
-        let f = fields(&name);
-        // Field 4 of stat is the parent's pid (index 1 after the command name).
-        if f.get(1).map(String::as_str) == Some(&postmaster.to_string()) {
-            total += ticks(&f, 11) + ticks(&f, 12);
-        }
-    }
-    total / 100.0
-}
-
-fn load_average() -> Option<f64> {
-    std::fs::read_to_string("/proc/loadavg")
-        .ok()?
-        .split_whitespace()
-        .next()?
-        .parse()
-        .ok()
-}
-
-fn percentile(sorted: &[Duration], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
-    sorted[i].as_secs_f64() * 1e3
+    postgres_cpu_seconds(data_dir, Reaped::Counted).unwrap_or(f64::NAN)
 }
 
 /// A study of `n` uploaded candidates with AM as stage 1: its one `fit_am_models` job is
@@ -115,53 +56,12 @@ async fn am_study(api: &Api, n: usize) -> serde_json::Value {
     let val = api.simulate(&sim(20, 2)).await.unwrap();
     let mut policies = Vec::new();
     for i in 0..n {
-        let bytes = ope::nn::Mlp::glorot(ope::nn::MlpShape::new(21, &[2], 8), i as u64).to_bytes();
-        let hash = sha256_hex(&bytes);
-        put_artifact(api, &hash.to_string(), bytes).await;
-        policies.push(UploadedPolicy {
-            name: format!("p{i}"),
-            policy: hash,
-        });
+        policies.push(api.put_artifact(policy_net(i as u64)).await.unwrap());
     }
-    let spec = StudySpec {
-        name: Some("idle-workers".into()),
-        training_dataset: val.id.clone(),
-        validation_dataset: val.id,
-        candidates: CandidateSource::Uploaded { policies },
-        selection: SelectionPlan {
-            stage1: Stage1::Am,
-            stage2: Stage2::Fqe,
-            alpha: 1,
-            epsilon: 0.01,
-            horizon: 20,
-            extra_estimators: vec![],
-            rule: Default::default(),
-            gate_rule: Default::default(),
-        },
-        ground_truth: false,
-        convention: Convention::Native,
-        approximator: Approximator::Neural,
-        networks: Default::default(),
-        seed: 0,
-        max_attempts: None,
-        uncertainty: Default::default(),
-        behavior: Default::default(),
-        behavior_table: None,
-    };
+    let mut spec = uploaded_am_spec(&val.id, &policies, 1);
+    spec.name = Some("idle-workers".into());
     let status = api.submit(&spec).await.unwrap();
     json!({ "id": status.id })
-}
-
-async fn put_artifact(api: &Api, hash: &str, bytes: Vec<u8>) {
-    let r = api
-        .http
-        .put(format!("{}/v1/artifacts/{hash}", api.base))
-        .bearer_auth(&api.token)
-        .body(bytes)
-        .send()
-        .await
-        .unwrap();
-    assert!(r.status().is_success(), "artifact: {}", r.status());
 }
 
 /// One backend's figures.
@@ -260,8 +160,7 @@ async fn measure(
 
     // The jobs arrive: the fit job's completion makes every AM job available at once.
     let model = b"am-model".to_vec();
-    let hash = sha256_hex(&model);
-    put_artifact(&api, &hash.to_string(), model).await;
+    let hash = api.put_artifact(model).await.unwrap();
     let complete = serde_json::to_value(CompleteRequest {
         attempt: fit.attempt,
         lease_token: fit.lease_token,
@@ -288,25 +187,19 @@ async fn measure(
         latencies.push(latency);
         empty_answers += u64::from(empty);
     }
-    latencies.sort();
-    let all_claimed_ms = percentile(&latencies, 1.0);
     json!({
         "workers": workers,
         "rss_mib": {
             "at_start": rss_start,
             "with_the_study_before_workers": rss_before_workers,
             "with_workers_parked": rss_parked,
-            "peak": status_kb(pid, "VmHWM") / 1024.0,
+            "peak": status_kb(pid, "VmHWM").map(|kb| kb / 1024.0),
         },
         "seconds_until_all_parked": parked_after.as_secs_f64(),
         "idle_cpu_utilisation": idle_cpu,
         "idle_cpu_utilisation_of_postgres": idle_pg_cpu,
         "empty_claim_answers_while_idle": empty_answers,
-        "claim_latency_after_arrival_ms": {
-            "p50": percentile(&latencies, 0.50),
-            "p99": percentile(&latencies, 0.99),
-            "max": all_claimed_ms,
-        },
+        "claim_latency_after_arrival_ms": latency_summary_ms(&mut latencies),
         "jobs_claimed": ids.len(),
     })
 }
@@ -339,22 +232,7 @@ fn run_backend(
 /// A cluster with durable commits, as the claim-throughput bench runs it.
 fn durable_cluster() -> opesel_testkit::postgres::Cluster {
     let cluster = opesel_testkit::postgres::Cluster::start().expect("a PostgreSQL cluster");
-    let rt = tokio::runtime::Runtime::new().unwrap();
-    rt.block_on(async {
-        use sqlx::Connection as _;
-        let mut conn = sqlx::PgConnection::connect(&cluster.url("postgres"))
-            .await
-            .unwrap();
-        for s in [
-            "ALTER SYSTEM SET fsync = on",
-            "ALTER SYSTEM SET full_page_writes = on",
-            "ALTER SYSTEM SET synchronous_commit = on",
-            "SELECT pg_reload_conf()",
-        ] {
-            sqlx::raw_sql(s).execute(&mut conn).await.unwrap();
-        }
-        conn.close().await.unwrap();
-    });
+    cluster.make_durable().expect("durable commits");
     cluster
 }
 

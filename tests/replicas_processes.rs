@@ -8,7 +8,6 @@
 //!
 //! Every wait is bounded in time; every process is killed when the test ends.
 
-
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -17,9 +16,9 @@ use opesel_protocol::studies::{ChosenPolicy, Stage1, StudySpec, StudyState, Stud
 use opesel_testkit::postgres;
 use sqlx::Row as _;
 
-use opesel_testkit::processes::{start_server_at, start_worker, Proc};
 use opesel_testkit::client::Api;
 use opesel_testkit::fixtures::{sim, tabular_spec};
+use opesel_testkit::processes::{start_server_at, start_worker, Proc};
 
 const TOKEN: &str = "replicas-test-token";
 

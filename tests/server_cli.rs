@@ -2,8 +2,9 @@
 //! API on a free port, answers health and authenticated requests, keeps its data across a
 //! restart on the same file, and stops on SIGTERM.
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
+
+use opesel_testkit::processes::{refused_server, start_server_quiet, Proc};
 
 fn opesel() -> Command {
     Command::new(env!("CARGO_BIN_EXE_opesel"))
@@ -41,38 +42,8 @@ fn usage_errors_exit_2_with_one_line() {
 }
 
 /// Starts the server on port 0 and returns it with its base URL.
-fn start(db: &str) -> (Child, String) {
-    let mut child = opesel()
-        .args([
-            "server",
-            "--db",
-            db,
-            "--listen",
-            "127.0.0.1:0",
-            "--token",
-            "secret",
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let url = line
-        .split_whitespace()
-        .find(|w| w.starts_with("http://"))
-        .unwrap_or_else(|| panic!("no address in {line:?}"))
-        .to_owned();
-    (child, url)
-}
-
-fn stop(mut child: Child) {
-    let pid = child.id().to_string();
-    let _ = Command::new("kill").args(["-TERM", &pid]).status();
-    let status = child.wait().unwrap();
-    assert!(status.success(), "graceful stop on SIGTERM: {status:?}");
+fn start(db: &str) -> (Proc, String) {
+    start_server_quiet(db, "secret")
 }
 
 #[test]
@@ -103,7 +74,7 @@ fn serves_and_keeps_data_across_restarts() {
         let v: serde_json::Value = r.json().await.unwrap();
         v["id"].as_str().unwrap().to_owned()
     });
-    stop(child);
+    child.terminate();
     let (child, url) = start(db);
     rt.block_on(async {
         let r = client
@@ -116,37 +87,13 @@ fn serves_and_keeps_data_across_restarts() {
         let v: serde_json::Value = r.json().await.unwrap();
         assert_eq!(v["episodes"], 5);
     });
-    stop(child);
+    child.terminate();
 }
 
 /// Runs `opesel server` on `db` expecting it to refuse to start: returns its exit code,
 /// stdout and stderr.
 fn refused(db: &str, extra: &[&str]) -> (Option<i32>, String, String) {
-    let mut child = opesel()
-        .args([
-            "server",
-            "--db",
-            db,
-            "--listen",
-            "127.0.0.1:0",
-            "--token",
-            "t",
-        ])
-        .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    // A coordinator that started anyway would serve forever: give it a bounded time.
-    let started = std::time::Instant::now();
-    while child.try_wait().unwrap().is_none() {
-        if started.elapsed() > std::time::Duration::from_secs(30) {
-            let _ = child.kill();
-            break;
-        }
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
-    let out = child.wait_with_output().unwrap();
+    let out = refused_server(db, "t", extra);
     (
         out.status.code(),
         String::from_utf8_lossy(&out.stdout).into_owned(),
@@ -173,10 +120,10 @@ fn a_second_coordinator_on_the_same_file_refuses_to_start() {
         let r = reqwest::get(format!("{url}/readyz")).await.unwrap();
         assert_eq!(r.status(), 200);
     });
-    stop(first);
+    first.terminate();
     // Once it stopped, the file can be served again.
     let (again, _) = start(db);
-    stop(again);
+    again.terminate();
 }
 
 #[test]
@@ -200,7 +147,7 @@ fn a_damaged_database_is_refused_at_start_with_a_clear_message() {
             assert_eq!(r.status(), 201);
         }
     });
-    stop(child);
+    child.terminate();
     // Overwrite pages in the middle of the file (not the header page) with garbage.
     let mut bytes = std::fs::read(db).unwrap();
     let pages = bytes.len() / 4096;
@@ -222,7 +169,7 @@ fn a_database_with_a_newer_schema_is_refused_with_one_line_and_exit_2() {
     let db = dir.path().join("c.db");
     let db = db.to_str().unwrap();
     let (child, _) = start(db);
-    stop(child);
+    child.terminate();
     // What a newer opesel would leave behind: one more applied migration.
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {

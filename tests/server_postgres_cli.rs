@@ -3,45 +3,13 @@
 //! newer than the binary each stop it before it listens, with one line on stderr and exit 2
 //! (never a panic); two replicas started at once on one database both serve it.
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
-
 use opesel_testkit::postgres;
+use opesel_testkit::processes::{refused_server, start_server_quiet, Proc};
 use sqlx::Connection as _;
-
-fn opesel() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_opesel"));
-    c.env_remove("OPESEL_TOKENS").env_remove("RUST_LOG");
-    c
-}
 
 /// Runs `opesel server --db DB` expecting it to refuse to start: its exit code and stderr.
 fn refused(db: &str) -> (Option<i32>, String) {
-    let mut child = opesel()
-        .args([
-            "server",
-            "--db",
-            db,
-            "--listen",
-            "127.0.0.1:0",
-            "--token",
-            "t",
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    // A coordinator that started anyway would serve forever: give it a bounded time.
-    let started = Instant::now();
-    while child.try_wait().unwrap().is_none() {
-        if started.elapsed() > Duration::from_secs(60) {
-            let _ = child.kill();
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let out = child.wait_with_output().unwrap();
+    let out = refused_server(db, "t", &[]);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(!stdout.contains("listening"), "it started: {stdout}");
     (
@@ -62,38 +30,8 @@ fn assert_one_line(db: &str, want: &str) -> String {
 }
 
 /// Starts a replica on `db` and returns it with its base URL once it listens.
-fn start(db: &str) -> (Child, String) {
-    let mut child = opesel()
-        .args([
-            "server",
-            "--db",
-            db,
-            "--listen",
-            "127.0.0.1:0",
-            "--token",
-            "secret",
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let url = line
-        .split_whitespace()
-        .find(|w| w.starts_with("http://"))
-        .unwrap_or_else(|| panic!("no address in {line:?}"))
-        .to_owned();
-    (child, url)
-}
-
-fn stop(mut child: Child) {
-    let pid = child.id().to_string();
-    let _ = Command::new("kill").args(["-TERM", &pid]).status();
-    let status = child.wait().unwrap();
-    assert!(status.success(), "graceful stop on SIGTERM: {status:?}");
+fn start(db: &str) -> (Proc, String) {
+    start_server_quiet(db, "secret")
 }
 
 /// Runs statements on `url` (a superuser's).
@@ -175,7 +113,7 @@ fn refused_credentials_exit_2_with_one_line() {
         &["GRANT ALL ON SCHEMA public TO opesel_pw"],
     );
     let (child, _) = start(&right);
-    stop(child);
+    child.terminate();
 }
 
 #[test]
@@ -184,7 +122,7 @@ fn a_database_with_a_newer_schema_exits_2_with_one_line() {
         return;
     };
     let (child, _) = start(db.url());
-    stop(child);
+    child.terminate();
     // What a newer opesel would leave behind: one more applied migration.
     sql(
         db.url(),
@@ -239,6 +177,6 @@ fn two_replicas_starting_at_once_share_the_database() {
         let v: serde_json::Value = r.json().await.unwrap();
         assert_eq!(v["episodes"], 5);
     });
-    stop(a);
-    stop(b);
+    a.terminate();
+    b.terminate();
 }

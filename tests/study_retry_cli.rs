@@ -3,15 +3,14 @@
 //! retries it, a real `opesel worker` finishes it, and the study completes with the failed job's
 //! attempt history kept. Retrying a study that did not fail is one line and a non-zero exit.
 
-
 use std::process::Output;
 use std::time::Duration;
 
-use opesel_testkit::processes::{self, start_server, start_worker};
-use opesel_testkit::client::Api;
-use opesel_testkit::fixtures::{sim, tabular_spec};
 use opesel_protocol::jobs::{ClaimRequest, ClaimResponse, FailRequest, JobInfo};
 use opesel_protocol::studies::{Stage1, StudyState};
+use opesel_testkit::client::Api;
+use opesel_testkit::fixtures::tabular_spec;
+use opesel_testkit::processes::{self, start_server, start_worker};
 
 const TOKEN: &str = "retry-token";
 
@@ -29,8 +28,7 @@ async fn a_failed_study_is_retried_from_the_cli_and_completes() {
         &dir.path().join("server.log"),
     );
     let api = Api::new(&url, TOKEN);
-    let train = api.simulate(&sim(200, 1)).await.unwrap();
-    let val = api.simulate(&sim(200, 2)).await.unwrap();
+    let (train, val) = api.train_and_validation(200).await.unwrap();
     let study = api
         .submit(&tabular_spec(&train, &val, 3, Stage1::Wis, 1))
         .await

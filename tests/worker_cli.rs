@@ -2,14 +2,13 @@
 //! jobs it ran and whether its circuit breaker holds claims back, and a listen address it
 //! cannot take is one clear line and exit 2.
 
-
 use std::net::TcpListener;
 use std::time::{Duration, Instant};
 
-use opesel_testkit::processes::{bin, start_server, start_worker};
-use opesel_testkit::client::Api;
-use opesel_testkit::fixtures::{sim, tabular_spec};
 use opesel_protocol::studies::{Stage1, StudyState};
+use opesel_testkit::client::Api;
+use opesel_testkit::fixtures::tabular_spec;
+use opesel_testkit::processes::{bin, start_server, start_worker};
 
 const TOKEN: &str = "worker-cli-token";
 
@@ -53,8 +52,7 @@ async fn a_worker_serves_its_counters_and_breaker_state_on_metrics_listen() {
     let metrics_url = format!("http://{addr}/metrics");
 
     let api = Api::new(&url, TOKEN);
-    let train = api.simulate(&sim(200, 1)).await.unwrap();
-    let val = api.simulate(&sim(200, 2)).await.unwrap();
+    let (train, val) = api.train_and_validation(200).await.unwrap();
     let study = api
         .submit(&tabular_spec(&train, &val, 3, Stage1::Wis, 1))
         .await

@@ -39,13 +39,11 @@ use std::time::{Duration, Instant};
 use serde_json::json;
 
 use opesel_protocol::jobs::{ClaimRequest, ClaimResponse, CompleteRequest, JobResult, JobSpec};
-use opesel_protocol::studies::{
-    CandidateSource, SelectionPlan, Stage1, Stage2, StudySpec, UploadedPolicy,
-};
-use opesel_protocol::{Approximator, Convention, JobId};
+use opesel_protocol::JobId;
 use opesel_server::coordinator::sha256_hex;
-use opesel_server::store::NewDataset;
 use opesel_server::{Config, Coordinator, SystemClock};
+use opesel_testkit::fixtures::{policy_net, simulated_dataset, uploaded_am_spec};
+use opesel_testkit::measure;
 
 const CLIENTS: usize = 16;
 
@@ -89,61 +87,20 @@ async fn setup(
     flush_claims: bool,
 ) -> Arc<Coordinator> {
     let c = open(db, max_write_batch, flush_claims).await;
-    let ds = ope::sepsis::convert::generate(
-        &ope::sepsis::SepsisMdp::new(),
-        &ope::sepsis::convert::GenerateOptions {
-            behavior: ope::sepsis::Behavior::Uniform,
-            episodes: 20,
-            seed: 2,
-            skip: 0,
-            convention: ope::dataset::Convention::Native,
-        },
-    )
-    .expect("simulate");
-    let dataset = NewDataset::of(
-        &ds,
-        ds.to_json_vec(),
-        opesel_protocol::datasets::DatasetOrigin::Uploaded,
-    );
+    let dataset = simulated_dataset(20, 2);
     let id = dataset.info.id.clone();
     c.put_dataset(dataset).await.expect("dataset");
     let mut policies = Vec::new();
     for i in 0..jobs {
         // Real networks of the simulator's shape: the coordinator checks uploaded candidates
         // against the validation data when the study is created.
-        let b = ope::nn::Mlp::glorot(ope::nn::MlpShape::new(21, &[2], 8), i as u64).to_bytes();
+        let b = policy_net(i as u64);
         let h = sha256_hex(&b);
         c.put_artifact(h.clone(), b).await.expect("artifact");
-        policies.push(UploadedPolicy {
-            name: format!("p{i}"),
-            policy: h,
-        });
+        policies.push(h);
     }
-    let spec = StudySpec {
-        name: Some("bench".into()),
-        training_dataset: id.clone(),
-        validation_dataset: id,
-        candidates: CandidateSource::Uploaded { policies },
-        selection: SelectionPlan {
-            stage1: Stage1::Am,
-            stage2: Stage2::Fqe,
-            alpha: 1,
-            epsilon: 0.01,
-            horizon: 20,
-            extra_estimators: vec![],
-            rule: Default::default(),
-            gate_rule: Default::default(),
-        },
-        ground_truth: false,
-        convention: Convention::Native,
-        approximator: Approximator::Neural,
-        networks: Default::default(),
-        seed: 0,
-        max_attempts: None,
-        uncertainty: Default::default(),
-        behavior: Default::default(),
-        behavior_table: None,
-    };
+    let mut spec = uploaded_am_spec(&id, &policies, 1);
+    spec.name = Some("bench".into());
     c.create_study(spec).await.expect("study");
     c.put_artifact(q_model(), b"q-model".to_vec())
         .await
@@ -204,14 +161,6 @@ fn complete_req(
     }
 }
 
-fn percentile(sorted: &[Duration], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
-    sorted[i].as_secs_f64() * 1e3
-}
-
 struct Run {
     jobs: usize,
     seconds: f64,
@@ -226,43 +175,14 @@ struct Run {
 
 /// CPU time (user + system) of this process so far, from /proc (Linux; 0 elsewhere).
 fn process_cpu_seconds() -> f64 {
-    stat_fields("self").map_or(0.0, |(cpu, _)| cpu)
-}
-
-/// CPU seconds (user + system) and parent pid of process `pid`, from /proc/PID/stat.
-fn stat_fields(pid: &str) -> Option<(f64, u32)> {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    // Fields after the parenthesised command name: ppid is field 4, utime and stime 14 and 15.
-    let rest = stat.rsplit(')').next()?;
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
-    let ppid = f.get(1)?.parse().ok()?;
-    // Clock ticks are 100 per second on every Linux configuration that matters here.
-    Some(((ticks(11) + ticks(12)) / 100.0, ppid))
+    measure::cpu_seconds("self").unwrap_or(0.0)
 }
 
 /// CPU seconds used so far by a PostgreSQL server: its postmaster and every process it
 /// started (backends, WAL writer, checkpointer); a backend that exited is no longer counted,
 /// so the runs keep their connections open while measured.
 fn postgres_cpu_seconds(cluster: &opesel_testkit::postgres::Cluster) -> Option<f64> {
-    let pid_file = std::fs::read_to_string(cluster.dir().join("data/postmaster.pid")).ok()?;
-    let postmaster: u32 = pid_file.lines().next()?.trim().parse().ok()?;
-    let mut total = stat_fields(&postmaster.to_string())?.0;
-    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
-        let name = entry.file_name();
-        let Some(pid) = name
-            .to_str()
-            .filter(|n| n.bytes().all(|b| b.is_ascii_digit()))
-        else {
-            continue;
-        };
-        if let Some((cpu, ppid)) = stat_fields(pid) {
-            if ppid == postmaster {
-                total += cpu;
-            }
-        }
-    }
-    Some(total)
+    measure::postgres_cpu_seconds(&cluster.dir().join("data"), measure::Reaped::Left)
 }
 
 /// The writer's counters at one moment; two of them give a run's figures.
@@ -437,16 +357,11 @@ async fn run_direct(c: Arc<Coordinator>) -> Run {
 }
 
 fn summary(mut r: Run) -> serde_json::Value {
-    r.claim_latencies.sort();
     json!({
         "jobs": r.jobs,
         "seconds": r.seconds,
         "jobs_per_second": r.jobs as f64 / r.seconds,
-        "claim_latency_ms": {
-            "p50": percentile(&r.claim_latencies, 0.50),
-            "p99": percentile(&r.claim_latencies, 0.99),
-            "max": percentile(&r.claim_latencies, 1.0),
-        },
+        "claim_latency_ms": measure::latency_summary_ms(&mut r.claim_latencies),
         "writer": r.writer,
         "cpu_ms_per_job": r.cpu_seconds * 1e3 / r.jobs.max(1) as f64,
         "cpu_utilisation": r.cpu_seconds / r.seconds,
@@ -460,17 +375,13 @@ fn summary(mut r: Run) -> serde_json::Value {
 fn postgres_cluster(statements: bool) -> Result<opesel_testkit::postgres::Cluster, String> {
     let cluster = opesel_testkit::postgres::Cluster::start().map_err(|e| e.to_string())?;
     // The test kit's clusters skip fsync; the bench compares durable commits.
-    let mut settings = vec![
-        "ALTER SYSTEM SET fsync = on",
-        "ALTER SYSTEM SET full_page_writes = on",
-        "ALTER SYSTEM SET synchronous_commit = on",
-        "SELECT pg_reload_conf()",
-    ];
+    cluster.make_durable().map_err(|e| e.to_string())?;
     if statements {
-        settings.push("ALTER SYSTEM SET shared_preload_libraries = 'pg_stat_statements'");
-    }
-    admin_sql(&cluster, &settings).map_err(|e| e.to_string())?;
-    if statements {
+        admin_sql(
+            &cluster,
+            &["ALTER SYSTEM SET shared_preload_libraries = 'pg_stat_statements'"],
+        )
+        .map_err(|e| e.to_string())?;
         cluster.crash().map_err(|e| e.to_string())?;
         cluster.start_again().map_err(|e| e.to_string())?;
         admin_sql(&cluster, &["CREATE EXTENSION pg_stat_statements"]).map_err(|e| e.to_string())?;
@@ -548,16 +459,6 @@ fn set_database(cluster: &opesel_testkit::postgres::Cluster, name: &str, setting
         conn.close().await
     })
     .expect("database settings");
-}
-
-/// The 1-minute load average, read at the end (Linux; null elsewhere).
-fn load_average() -> Option<f64> {
-    std::fs::read_to_string("/proc/loadavg")
-        .ok()?
-        .split_whitespace()
-        .next()?
-        .parse()
-        .ok()
 }
 
 fn main() {
@@ -729,7 +630,7 @@ fn main() {
             Some(Ok(_)) => json!("a throwaway cluster on loopback, fsync on, synchronous_commit on"),
             Some(Err(e)) => json!(format!("left out: {e}")),
         },
-        "load_average_1m": load_average(),
+        "load_average_1m": measure::load_average(),
     });
     println!("{}", serde_json::to_string_pretty(&out).unwrap_or_default());
 }

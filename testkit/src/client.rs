@@ -7,7 +7,10 @@ use std::time::{Duration, Instant};
 use opesel_protocol::datasets::{DatasetInfo, SimulateRequest};
 use opesel_protocol::jobs::JobInfo;
 use opesel_protocol::studies::{StudyReport, StudySpec, StudyState, StudyStatus};
-use opesel_protocol::StudyId;
+use opesel_protocol::{ArtifactHash, StudyId};
+use opesel_server::coordinator::sha256_hex;
+
+use crate::fixtures::sim;
 
 /// The study API over real HTTP, with one bearer token.
 pub struct Api {
@@ -104,8 +107,38 @@ impl Api {
         self.post(path, body).await
     }
 
+    /// PUT `bytes` as the artifact named by their hash; returns the hash.
+    pub async fn put_artifact(&self, bytes: Vec<u8>) -> Result<ArtifactHash, String> {
+        let hash = sha256_hex(&bytes);
+        let resp = self
+            .http
+            .put(format!("{}/v1/artifacts/{hash}", self.base))
+            .bearer_auth(&self.token)
+            .body(bytes)
+            .send()
+            .await
+            .map_err(|e| e.to_string())?;
+        let status = resp.status();
+        if !status.is_success() {
+            let text = resp.text().await.unwrap_or_default();
+            return Err(format!("{status}: {text}"));
+        }
+        Ok(hash)
+    }
+
     pub async fn simulate(&self, req: &SimulateRequest) -> Result<DatasetInfo, String> {
         self.post("/v1/datasets/simulate", req).await
+    }
+
+    /// The training (seed 1) and validation (seed 2) datasets most studies run on: `episodes`
+    /// simulated episodes each.
+    pub async fn train_and_validation(
+        &self,
+        episodes: u32,
+    ) -> Result<(DatasetInfo, DatasetInfo), String> {
+        let train = self.simulate(&sim(episodes, 1)).await?;
+        let val = self.simulate(&sim(episodes, 2)).await?;
+        Ok((train, val))
     }
 
     pub async fn submit(&self, spec: &StudySpec) -> Result<StudyStatus, String> {

@@ -206,6 +206,23 @@ impl Cluster {
         self.start_server(self.port).map_err(|(e, _)| e)
     }
 
+    /// Turns on what a throwaway cluster leaves off (`fsync`, `full_page_writes`,
+    /// `synchronous_commit`) and reloads the configuration, so that a commit is as durable as
+    /// on a production server: for measurements that compare commit costs.
+    pub fn make_durable(&self) -> Result<(), PgError> {
+        let admin_url = self.url("postgres");
+        for statement in [
+            "ALTER SYSTEM SET fsync = on",
+            "ALTER SYSTEM SET full_page_writes = on",
+            "ALTER SYSTEM SET synchronous_commit = on",
+            "SELECT pg_reload_conf()",
+        ] {
+            run_sql(&admin_url, statement)
+                .map_err(|e| PgError::Failed(format!("{statement}: {e}")))?;
+        }
+        Ok(())
+    }
+
     /// The server's log so far (for failure messages).
     pub fn log(&self) -> String {
         std::fs::read_to_string(self.log_path()).unwrap_or_default()

@@ -53,7 +53,10 @@ impl Served {
     /// test ended) is not a stop.
     async fn spawn<F, Fut>(addr: SocketAddr, serve: F) -> Served
     where
-        F: FnOnce(tokio::net::TcpListener, std::pin::Pin<Box<dyn Future<Output = ()> + Send>>) -> Fut,
+        F: FnOnce(
+            tokio::net::TcpListener,
+            std::pin::Pin<Box<dyn Future<Output = ()> + Send>>,
+        ) -> Fut,
         Fut: Future<Output = Result<(), String>> + Send + 'static,
     {
         let started = Instant::now();

@@ -13,16 +13,16 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use opesel_protocol::jobs::{JobSpec, JobState};
+use opesel_protocol::jobs::{JobInfo, JobSpec, JobState};
 use opesel_protocol::studies::{
     CandidateSource, FqiGrid, Stage1, Stage2, StudyReport, StudyState, StudyStatus,
 };
 use opesel_protocol::StudyId;
+use opesel_server::Config;
 use opesel_testkit::client::Api;
-use opesel_testkit::fixtures::{sim, tabular_spec};
+use opesel_testkit::fixtures::tabular_spec;
 use opesel_testkit::serve::{any_port, Served};
 use opesel_testkit::wait::until;
-use opesel_server::Config;
 use opesel_worker::backoff::BackoffPolicy;
 use opesel_worker::kinds::OpeRunner;
 use opesel_worker::{
@@ -62,8 +62,7 @@ fn coordinator_config(startup_grace_ms: i64) -> Config {
 
 /// A tabular study of 4 FQI snapshots, WIS then WDR-FQE on the best 2, with ground truth.
 async fn create_study(api: &Api) -> StudyStatus {
-    let train = api.simulate(&sim(200, 1)).await.unwrap();
-    let val = api.simulate(&sim(200, 2)).await.unwrap();
+    let (train, val) = api.train_and_validation(200).await.unwrap();
     let mut spec = tabular_spec(&train, &val, 4, Stage1::Wis, 2);
     spec.name = Some("cluster test".into());
     spec.candidates = CandidateSource::FqiGrid(FqiGrid {
@@ -176,10 +175,20 @@ fn outbox_len(cache: &Path) -> usize {
         .unwrap_or(0)
 }
 
-fn temp() -> (tempfile::TempDir, PathBuf) {
+/// The coordinator's database file in a test's directory.
+fn db_in(dir: &tempfile::TempDir) -> PathBuf {
+    dir.path().join("coordinator.db")
+}
+
+/// A coordinator (with `startup_grace_ms`) on a fresh SQLite file in a new directory, where
+/// the workers' caches go too; a client of it; and the small study, submitted.
+async fn start(startup_grace_ms: i64) -> (tempfile::TempDir, Served, Api, StudyStatus) {
     let dir = tempfile::tempdir().unwrap();
-    let db = dir.path().join("coordinator.db");
-    (dir, db)
+    let config = coordinator_config(startup_grace_ms);
+    let coordinator = Served::open(&db_in(&dir), config, any_port()).await;
+    let api = Api::new(&coordinator.url(), TOKEN);
+    let study = create_study(&api).await;
+    (dir, coordinator, api, study)
 }
 
 /// Checks the properties every finished test study must have.
@@ -206,10 +215,7 @@ async fn assert_study_complete(api: &Api, id: StudyId) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_worker_runs_a_small_study_to_completion() {
-    let (dir, db) = temp();
-    let coordinator = Served::open(&db, coordinator_config(0), any_port()).await;
-    let api = Api::new(&coordinator.url(), TOKEN);
-    let study = create_study(&api).await;
+    let (dir, coordinator, api, study) = start(0).await;
 
     let worker = spawn_worker(
         worker_config(&coordinator.url(), &dir.path().join("cache"), "w1", 2),
@@ -246,10 +252,7 @@ async fn a_worker_runs_a_small_study_to_completion() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_killed_workers_job_is_leased_again_and_completed_by_another() {
-    let (dir, db) = temp();
-    let coordinator = Served::open(&db, coordinator_config(0), any_port()).await;
-    let api = Api::new(&coordinator.url(), TOKEN);
-    let study = create_study(&api).await;
+    let (dir, coordinator, api, study) = start(0).await;
 
     // Worker A takes one job and hangs in it; then it is killed (its task dropped: no
     // heartbeat, no report, ever again).
@@ -299,25 +302,28 @@ async fn a_killed_workers_job_is_leased_again_and_completed_by_another() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_result_computed_while_the_coordinator_restarts_arrives_exactly_once() {
-    let (dir, db) = temp();
     // A long restart grace: the lease lapses during the downtime, and the result must still be
     // accepted when it arrives after the restart.
-    let coordinator = Served::open(&db, coordinator_config(30_000), any_port()).await;
+    let (dir, coordinator, api, study) = start(30_000).await;
     let addr = coordinator.addr();
-    let api = Api::new(&coordinator.url(), TOKEN);
-    let study = create_study(&api).await;
     let cache = dir.path().join("cache");
 
     let (gated, started, gate) = GatedRunner::new();
     let runner = Arc::clone(&gated);
     let worker = spawn_worker(worker_config(&coordinator.url(), &cache, "w1", 1), runner);
-    until(DEADLINE, "the job to start", || started.load(Ordering::SeqCst)).await;
+    until(DEADLINE, "the job to start", || {
+        started.load(Ordering::SeqCst)
+    })
+    .await;
 
     // The coordinator goes down while the job computes; the job then finishes, and its result
     // waits on disk.
     coordinator.stop().await;
     gate.store(true, Ordering::SeqCst);
-    until(DEADLINE, "the result to reach the outbox", || outbox_len(&cache) == 1).await;
+    until(DEADLINE, "the result to reach the outbox", || {
+        outbox_len(&cache) == 1
+    })
+    .await;
     tokio::time::sleep(Duration::from_millis(2_000)).await; // longer than the lease
     assert_eq!(
         outbox_len(&cache),
@@ -325,7 +331,7 @@ async fn a_result_computed_while_the_coordinator_restarts_arrives_exactly_once()
         "the result is kept until acknowledged"
     );
 
-    let coordinator = Served::open(&db, coordinator_config(30_000), addr).await;
+    let coordinator = Served::open(&db_in(&dir), coordinator_config(30_000), addr).await;
     assert_study_complete(&api, study.id).await;
     let stats = worker.shutdown().await;
 
@@ -346,10 +352,7 @@ async fn a_result_computed_while_the_coordinator_restarts_arrives_exactly_once()
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_releases_a_job_that_outlasts_the_grace_period() {
-    let (dir, db) = temp();
-    let coordinator = Served::open(&db, coordinator_config(0), any_port()).await;
-    let api = Api::new(&coordinator.url(), TOKEN);
-    let study = create_study(&api).await;
+    let (dir, coordinator, api, study) = start(0).await;
 
     let (gated, started, _gate) = GatedRunner::new();
     let mut config = worker_config(
@@ -360,7 +363,10 @@ async fn shutdown_releases_a_job_that_outlasts_the_grace_period() {
     );
     config.shutdown_grace = Duration::from_millis(300);
     let a = spawn_worker(config, gated);
-    until(DEADLINE, "the job to start", || started.load(Ordering::SeqCst)).await;
+    until(DEADLINE, "the job to start", || {
+        started.load(Ordering::SeqCst)
+    })
+    .await;
     let stopping = Instant::now();
     let a_stats = a.shutdown().await;
     assert!(
@@ -394,17 +400,17 @@ async fn shutdown_releases_a_job_that_outlasts_the_grace_period() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_cancelled_study_stops_its_running_job_promptly() {
-    let (dir, db) = temp();
-    let coordinator = Served::open(&db, coordinator_config(0), any_port()).await;
-    let api = Api::new(&coordinator.url(), TOKEN);
-    let study = create_study(&api).await;
+    let (dir, coordinator, api, study) = start(0).await;
 
     let (gated, started, _gate) = GatedRunner::new();
     let worker = spawn_worker(
         worker_config(&coordinator.url(), &dir.path().join("cache"), "w1", 1),
         gated,
     );
-    until(DEADLINE, "the job to start", || started.load(Ordering::SeqCst)).await;
+    until(DEADLINE, "the job to start", || {
+        started.load(Ordering::SeqCst)
+    })
+    .await;
     let status: StudyStatus = api
         .post(
             &format!("/v1/studies/{}/cancel", study.id),
@@ -459,10 +465,7 @@ impl JobRunner for BreakingRunner {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_worker_whose_disk_fails_stops_claiming_and_the_study_completes_elsewhere() {
-    let (dir, db) = temp();
-    let coordinator = Served::open(&db, coordinator_config(0), any_port()).await;
-    let api = Api::new(&coordinator.url(), TOKEN);
-    let study = create_study(&api).await;
+    let (dir, coordinator, api, study) = start(0).await;
 
     // Worker A breaks its own cache during its first job. Two infrastructure failures in a
     // row open its breaker; the study allows three attempts per job, so A alone cannot kill
@@ -484,7 +487,8 @@ async fn a_worker_whose_disk_fails_stops_claiming_and_the_study_completes_elsewh
         }),
     );
     // The breaker opens before the second failure's report returns: wait for both.
-    until(DEADLINE, 
+    until(
+        DEADLINE,
         "worker A to pause its claims and report its failures",
         || {
             let s = a.stats.snapshot();

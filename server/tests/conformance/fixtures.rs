@@ -5,8 +5,8 @@ use opesel_protocol::jobs::{ClaimRequest, ClaimedJob, CompleteRequest, JobResult
 use opesel_protocol::studies::StudySpec;
 use opesel_protocol::{ArtifactHash, StudyId};
 use opesel_server::coordinator::sha256_hex;
-use opesel_server::store::NewDataset;
 use opesel_server::Coordinator;
+use opesel_testkit::fixtures::{policy_net, simulated_dataset, uploaded_am_spec};
 
 /// The hash of an artifact the fixtures upload.
 pub fn artifact(name: &str) -> ArtifactHash {
@@ -16,22 +16,7 @@ pub fn artifact(name: &str) -> ArtifactHash {
 /// Uploads a small simulated dataset and `n` policies plus the model artifacts the scripted
 /// results name; returns the dataset's id and the policies.
 pub async fn upload(c: &Coordinator, n: usize) -> (ArtifactHash, Vec<ArtifactHash>) {
-    let ds = ope::sepsis::convert::generate(
-        &ope::sepsis::SepsisMdp::new(),
-        &ope::sepsis::convert::GenerateOptions {
-            behavior: ope::sepsis::Behavior::Uniform,
-            episodes: 5,
-            seed: 3,
-            skip: 0,
-            convention: ope::dataset::Convention::Native,
-        },
-    )
-    .expect("simulate");
-    let dataset = NewDataset::of(
-        &ds,
-        ds.to_json_vec(),
-        opesel_protocol::datasets::DatasetOrigin::Uploaded,
-    );
+    let dataset = simulated_dataset(5, 3);
     let id = dataset.info.id.clone();
     c.put_dataset(dataset).await.expect("dataset");
     for name in ["am-model", "q-model"] {
@@ -43,8 +28,7 @@ pub async fn upload(c: &Coordinator, n: usize) -> (ArtifactHash, Vec<ArtifactHas
     for i in 0..n {
         // Real networks of the simulator's shape: the coordinator checks uploaded candidates
         // against the validation data when the study is created.
-        let net = ope::nn::Mlp::glorot(ope::nn::MlpShape::new(21, &[2], 8), i as u64);
-        let bytes = net.to_bytes();
+        let bytes = policy_net(i as u64);
         let h = sha256_hex(&bytes);
         c.put_artifact(h.clone(), bytes).await.expect("policy");
         policies.push(h);
@@ -54,21 +38,9 @@ pub async fn upload(c: &Coordinator, n: usize) -> (ArtifactHash, Vec<ArtifactHas
 
 /// The spec of an AM → FQE study of uploaded policies keeping `alpha`.
 pub fn spec(dataset: &ArtifactHash, policies: &[ArtifactHash], alpha: u32) -> StudySpec {
-    let policies: Vec<_> = policies
-        .iter()
-        .enumerate()
-        .map(|(i, p)| serde_json::json!({ "name": format!("p{i}"), "policy": p }))
-        .collect();
-    serde_json::from_value(serde_json::json!({
-        "name": "conformance",
-        "training_dataset": dataset,
-        "validation_dataset": dataset,
-        "candidates": { "type": "uploaded", "policies": policies },
-        "selection": { "stage1": "am", "stage2": "fqe", "alpha": alpha },
-        "approximator": "neural",
-        "seed": 0,
-    }))
-    .expect("a valid study spec")
+    let mut spec = uploaded_am_spec(dataset, policies, alpha);
+    spec.name = Some("conformance".into());
+    spec
 }
 
 /// Uploads what a study of `n` candidates needs and submits it.
