@@ -7,9 +7,9 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
-use opesel_protocol::studies::{BehaviorSource, Estimator, StudyReport, StudyState};
+use opesel_protocol::studies::{BehaviorSource, Estimator, StudyState};
 use opesel_testkit::processes::{
-    self, bin, start_server, start_worker, stdout_of, submit_and_watch,
+    self, bin, report_of, start_server_in, start_worker, stdout_of, submit_and_watch,
 };
 
 const TOKEN: &str = "byo-test-token";
@@ -116,11 +116,7 @@ fn a_cohort_export_runs_a_logged_behaviour_study_end_to_end() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("line 8, column SysBP"), "{err}");
 
-    let (_server, url) = start_server(
-        &dir.path().join("opesel.db"),
-        TOKEN,
-        &dir.path().join("server.log"),
-    );
+    let (_server, url) = start_server_in(dir.path(), TOKEN);
     let _worker = start_worker(&url, TOKEN, &dir.path().join("cache"), "w1", &[]);
     let mut upload = vec!["dataset", "upload", csv];
     upload.extend(MAPPING);
@@ -296,8 +292,7 @@ fn a_cohort_export_runs_a_logged_behaviour_study_end_to_end() {
         &spec.to_string(),
         120,
     );
-    let report: StudyReport =
-        serde_json::from_str(&stdout_of(&cli(&url, &["study", "report", &id, "--json"]))).unwrap();
+    let report = report_of(&url, TOKEN, &id);
     assert_eq!(report.state, StudyState::Completed);
     assert_eq!(report.behavior, BehaviorSource::Logged);
     for c in &report.candidates {

@@ -7,8 +7,10 @@
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
-use opesel_protocol::studies::{Estimator, StudyReport, StudyState};
-use opesel_testkit::processes::{self, start_server, start_worker, stdout_of, submit_and_watch};
+use opesel_protocol::studies::{Estimator, StudyState};
+use opesel_testkit::processes::{
+    self, report_of, start_server_in, start_worker, stdout_of, submit_and_watch,
+};
 
 const TOKEN: &str = "onnx-test-token";
 
@@ -36,11 +38,7 @@ fn upload(url: &str, file: &Path, format: &str, extra: &[&str]) -> Output {
 #[test]
 fn onnx_and_opesel_forms_of_one_policy_get_the_same_scores() {
     let dir = tempfile::tempdir().unwrap();
-    let (_server, url) = start_server(
-        &dir.path().join("opesel.db"),
-        TOKEN,
-        &dir.path().join("server.log"),
-    );
+    let (_server, url) = start_server_in(dir.path(), TOKEN);
     let _worker = start_worker(&url, TOKEN, &dir.path().join("cache"), "w1", &[]);
     let sim = |seed: &str| {
         stdout_of(&cli(
@@ -140,8 +138,7 @@ fn onnx_and_opesel_forms_of_one_policy_get_the_same_scores() {
         &spec.to_string(),
         300,
     );
-    let report: StudyReport =
-        serde_json::from_str(&stdout_of(&cli(&url, &["study", "report", &id, "--json"]))).unwrap();
+    let report = report_of(&url, TOKEN, &id);
     assert_eq!(report.state, StudyState::Completed);
     let (opesel, onnx) = (&report.candidates[0], &report.candidates[1]);
     assert_eq!(onnx.name, "onnx-q");

@@ -10,7 +10,7 @@ use opesel_protocol::jobs::{ClaimRequest, ClaimResponse, FailRequest, JobInfo};
 use opesel_protocol::studies::{Stage1, StudyState};
 use opesel_testkit::client::Api;
 use opesel_testkit::fixtures::tabular_spec;
-use opesel_testkit::processes::{self, start_server, start_worker};
+use opesel_testkit::processes::{self, start_server_in, start_worker};
 
 const TOKEN: &str = "retry-token";
 
@@ -22,11 +22,7 @@ fn cli(url: &str, args: &[&str]) -> Output {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_failed_study_is_retried_from_the_cli_and_completes() {
     let dir = tempfile::tempdir().unwrap();
-    let (_server, url) = start_server(
-        &dir.path().join("c.db"),
-        TOKEN,
-        &dir.path().join("server.log"),
-    );
+    let (_server, url) = start_server_in(dir.path(), TOKEN);
     let api = Api::new(&url, TOKEN);
     let (train, val) = api.train_and_validation(200).await.unwrap();
     let study = api

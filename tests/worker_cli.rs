@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use opesel_protocol::studies::{Stage1, StudyState};
 use opesel_testkit::client::Api;
 use opesel_testkit::fixtures::tabular_spec;
-use opesel_testkit::processes::{bin, start_server, start_worker};
+use opesel_testkit::processes::{bin, start_server_in, start_worker};
 
 const TOKEN: &str = "worker-cli-token";
 
@@ -36,11 +36,7 @@ fn value_of(metrics: &str, name: &str) -> Option<u64> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_worker_serves_its_counters_and_breaker_state_on_metrics_listen() {
     let dir = tempfile::tempdir().unwrap();
-    let (_server, url) = start_server(
-        &dir.path().join("c.db"),
-        TOKEN,
-        &dir.path().join("server.log"),
-    );
+    let (_server, url) = start_server_in(dir.path(), TOKEN);
     let addr = format!("127.0.0.1:{}", free_port());
     let _worker = start_worker(
         &url,

@@ -7,6 +7,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
+use opesel_protocol::studies::StudyReport;
+
 /// The `opesel` binary under test: `$OPESEL_BIN` if set, otherwise the one cargo built beside
 /// the running test executable (`target/<profile>/opesel` for `target/<profile>/deps/<test>`).
 /// Cargo builds that binary before it runs the root package's integration tests, which are
@@ -60,6 +62,12 @@ pub fn start_server(db: &Path, token: &str, log: &Path) -> (Proc, String) {
         &[],
         log,
     )
+}
+
+/// Starts `opesel server` on a fresh database `opesel.db` in `dir`, its log (at debug level)
+/// in `dir/server.log`; returns it with its base URL.
+pub fn start_server_in(dir: &Path, token: &str) -> (Proc, String) {
+    start_server(&dir.join("opesel.db"), token, &dir.join("server.log"))
 }
 
 /// Starts `opesel server --db DB` (a path, `sqlite://…` or `postgres://…`) on `listen`
@@ -213,6 +221,12 @@ pub fn submit_and_watch(
         String::from_utf8_lossy(&watch.stderr)
     );
     id
+}
+
+/// The report of study `id` as `opesel study report ID --json` prints it.
+pub fn report_of(url: &str, token: &str, id: &str) -> StudyReport {
+    let out = stdout_of(&cli(url, token, &["study", "report", id, "--json"]));
+    serde_json::from_str(&out).unwrap_or_else(|e| panic!("a report ({e}): {out}"))
 }
 
 /// The trimmed standard output of a command that must have succeeded (its stderr shown if not).
