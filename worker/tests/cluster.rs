@@ -146,6 +146,20 @@ impl GatedRunner {
     }
 }
 
+/// Spawns a worker with `config` whose first job holds until its gate opens, and returns once
+/// that job has started: the worker, its runner (which counts the kernel runs) and the gate.
+async fn held_in_first_job(
+    config: WorkerConfig,
+) -> (RunningWorker, Arc<GatedRunner>, Arc<AtomicBool>) {
+    let (gated, started, gate) = GatedRunner::new();
+    let worker = spawn_worker(config, Arc::clone(&gated) as Arc<dyn JobRunner>);
+    until(DEADLINE, "the worker's first job to start", || {
+        started.load(Ordering::SeqCst)
+    })
+    .await;
+    (worker, gated, gate)
+}
+
 impl JobRunner for GatedRunner {
     fn run(
         &self,
@@ -256,14 +270,12 @@ async fn a_killed_workers_job_is_leased_again_and_completed_by_another() {
 
     // Worker A takes one job and hangs in it; then it is killed (its task dropped: no
     // heartbeat, no report, ever again).
-    let (gated, started, gate) = GatedRunner::new();
-    let a = spawn_worker(
-        worker_config(&coordinator.url(), &dir.path().join("cache-a"), "killed", 1),
-        gated,
-    );
-    until(DEADLINE, "worker A to start its job", || {
-        started.load(Ordering::SeqCst)
-    })
+    let (a, _, gate) = held_in_first_job(worker_config(
+        &coordinator.url(),
+        &dir.path().join("cache-a"),
+        "killed",
+        1,
+    ))
     .await;
     a.task.abort();
     let _ = a.task.await;
@@ -308,13 +320,8 @@ async fn a_result_computed_while_the_coordinator_restarts_arrives_exactly_once()
     let addr = coordinator.addr();
     let cache = dir.path().join("cache");
 
-    let (gated, started, gate) = GatedRunner::new();
-    let runner = Arc::clone(&gated);
-    let worker = spawn_worker(worker_config(&coordinator.url(), &cache, "w1", 1), runner);
-    until(DEADLINE, "the job to start", || {
-        started.load(Ordering::SeqCst)
-    })
-    .await;
+    let (worker, gated, gate) =
+        held_in_first_job(worker_config(&coordinator.url(), &cache, "w1", 1)).await;
 
     // The coordinator goes down while the job computes; the job then finishes, and its result
     // waits on disk.
@@ -354,7 +361,6 @@ async fn a_result_computed_while_the_coordinator_restarts_arrives_exactly_once()
 async fn shutdown_releases_a_job_that_outlasts_the_grace_period() {
     let (dir, coordinator, api, study) = start(0).await;
 
-    let (gated, started, _gate) = GatedRunner::new();
     let mut config = worker_config(
         &coordinator.url(),
         &dir.path().join("cache-a"),
@@ -362,11 +368,7 @@ async fn shutdown_releases_a_job_that_outlasts_the_grace_period() {
         1,
     );
     config.shutdown_grace = Duration::from_millis(300);
-    let a = spawn_worker(config, gated);
-    until(DEADLINE, "the job to start", || {
-        started.load(Ordering::SeqCst)
-    })
-    .await;
+    let (a, _, _gate) = held_in_first_job(config).await;
     let stopping = Instant::now();
     let a_stats = a.shutdown().await;
     assert!(
@@ -402,14 +404,12 @@ async fn shutdown_releases_a_job_that_outlasts_the_grace_period() {
 async fn a_cancelled_study_stops_its_running_job_promptly() {
     let (dir, coordinator, api, study) = start(0).await;
 
-    let (gated, started, _gate) = GatedRunner::new();
-    let worker = spawn_worker(
-        worker_config(&coordinator.url(), &dir.path().join("cache"), "w1", 1),
-        gated,
-    );
-    until(DEADLINE, "the job to start", || {
-        started.load(Ordering::SeqCst)
-    })
+    let (worker, _, _gate) = held_in_first_job(worker_config(
+        &coordinator.url(),
+        &dir.path().join("cache"),
+        "w1",
+        1,
+    ))
     .await;
     let status: StudyStatus = api
         .post(
