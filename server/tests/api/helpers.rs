@@ -14,6 +14,7 @@ use opesel_server::config::{Backoff, Config};
 use opesel_server::coordinator::sha256_hex;
 pub use opesel_server::Clock;
 use opesel_server::{Coordinator, FakeClock};
+use opesel_testkit::fixtures::policy_net;
 use opesel_testkit::serve::{any_port, Served};
 
 pub const TOKEN: &str = "test-token";
@@ -484,8 +485,7 @@ pub async fn uploaded_am_study(app: &TestApp, val: &str, k: u32, alpha: u32) -> 
     for i in 0..k {
         // Real networks of the simulator's shape: the coordinator decodes uploaded
         // candidates against the validation data when the study is created.
-        let net = ope::nn::Mlp::glorot(ope::nn::MlpShape::new(21, &[2], 8), u64::from(i));
-        let h = app.put_artifact(&net.to_bytes()).await;
+        let h = app.put_artifact(&policy_net(u64::from(i))).await;
         policies.push(json!({"name": format!("p{i}"), "policy": h}));
     }
     json!({

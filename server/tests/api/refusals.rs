@@ -222,8 +222,9 @@ async fn every_error_is_json_and_ids_are_canonical() {
 async fn a_study_planning_too_many_jobs_is_refused_naming_the_limit() {
     let app = TestApp::spawn().await;
     let val = app.simulate(10, 2).await;
-    let net = ope::nn::Mlp::glorot(ope::nn::MlpShape::new(21, &[2], 8), 0);
-    let h = app.put_artifact(&net.to_bytes()).await;
+    let h = app
+        .put_artifact(&opesel_testkit::fixtures::policy_net(0))
+        .await;
     let policies: Vec<Value> = (0..2_000)
         .map(|i| json!({"name": format!("p{i}"), "policy": h}))
         .collect();
