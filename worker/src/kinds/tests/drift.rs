@@ -71,7 +71,7 @@ fn score(
     .unwrap() else {
         panic!("wrong result")
     };
-    let JobResult::Wis { scores } = run(
+    let JobResult::Wis { scores, .. } = run(
         store,
         JobSpec::Wis(WisSpec {
             dataset: val.clone(),
@@ -97,7 +97,11 @@ fn score(
         wdr: Vec::new(),
     };
     for c in cands {
-        let JobResult::Fqe { score, q_model, .. } = run(
+        let JobResult::Fqe {
+            score: Some(score),
+            q_model,
+            ..
+        } = run(
             store,
             JobSpec::Fqe(FqeSpec {
                 dataset: val.clone(),
@@ -110,11 +114,14 @@ fn score(
                 uncertainty: None,
             }),
         )
-        .unwrap() else {
+        .unwrap()
+        else {
             panic!("wrong result")
         };
         out.fqe.push(score);
-        let JobResult::WdrFqe { score, .. } = run(
+        let JobResult::WdrFqe {
+            score: Some(score), ..
+        } = run(
             store,
             JobSpec::WdrFqe(WdrFqeSpec {
                 dataset: val.clone(),
@@ -127,7 +134,8 @@ fn score(
                 uncertainty: None,
             }),
         )
-        .unwrap() else {
+        .unwrap()
+        else {
             panic!("wrong result")
         };
         out.q_models.push(q_model);
