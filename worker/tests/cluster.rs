@@ -13,6 +13,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use opesel_protocol::datasets::DatasetInfo;
 use opesel_protocol::jobs::{JobInfo, JobSpec, JobState};
 use opesel_protocol::studies::{
     CandidateSource, FqiGrid, Stage1, Stage2, StudyReport, StudyState, StudyStatus,
@@ -645,26 +646,17 @@ fn continuous_dataset(seed: u64, episodes: u64) -> ope::dataset::Dataset {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_worker_parses_a_dataset_once_and_rebuilds_a_corrupt_cached_copy() {
-    let (dir, db) = temp();
-    let coordinator = Coordinator::start(&db, coordinator_config(0), any_port()).await;
-    let api = Api::new(&coordinator.url());
+    let dir = tempfile::tempdir().unwrap();
+    let coordinator = Served::open(&db_in(&dir), coordinator_config(0), any_port()).await;
+    let api = Api::new(&coordinator.url(), TOKEN);
     let dataset = continuous_dataset(3, 150);
-    let info: DatasetInfo = api.post("/v1/datasets", &dataset).await;
+    let info: DatasetInfo = api.post("/v1/datasets", &dataset).await.unwrap();
     let json = dataset.to_json_vec();
     assert_eq!(info.id.as_str(), opesel_worker::cache::sha256_hex(&json));
     let mut policies = Vec::new();
     for seed in 1..=3u64 {
         let bytes = ope::nn::Mlp::glorot(ope::nn::MlpShape::new(6, &[4], 3), seed).to_bytes();
-        let hash = opesel_worker::cache::sha256_hex(&bytes);
-        let resp = api
-            .http
-            .put(format!("{}/v1/artifacts/{hash}", api.base))
-            .bearer_auth(TOKEN)
-            .body(bytes)
-            .send()
-            .await
-            .unwrap();
-        assert!(resp.status().is_success(), "{}", resp.status());
+        let hash = api.put_artifact(bytes).await.unwrap();
         policies.push(serde_json::json!({"name": format!("q{seed}"), "policy": hash}));
     }
     let spec = |seed: u64| {
@@ -691,9 +683,9 @@ async fn a_worker_parses_a_dataset_once_and_rebuilds_a_corrupt_cached_copy() {
         let (api, runner, url, cache, spec) =
             (&api, &runner, coordinator.url(), &cache, spec(seed));
         async move {
-            let study: StudyStatus = api.post("/v1/studies", &spec).await;
+            let study: StudyStatus = api.post("/v1/studies", &spec).await.unwrap();
             let worker = spawn_worker(worker_config(&url, cache, "w", 1), runner.clone());
-            let status = api.wait_for_study(study.id).await;
+            let status = api.wait(study.id, DEADLINE).await;
             assert_eq!(status.state, StudyState::Completed, "{:?}", status.error);
             worker.shutdown().await
         }
