@@ -4,37 +4,23 @@
 //! network in opesel's format: the two forms of one policy get the same WIS and FQE scores,
 //! and every estimator, AM included, scores the ONNX forms.
 
-mod common;
-
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
-use common::processes::{bin, start_server, start_worker};
-use opesel_protocol::studies::{Estimator, StudyReport, StudyState};
+use opesel_protocol::studies::{Estimator, StudyState};
+use opesel_testkit::processes::{
+    self, report_of, start_server_in, start_worker, stdout_of, submit_and_watch,
+};
 
 const TOKEN: &str = "onnx-test-token";
 
+/// The CLI against the coordinator at `url`, with this test's token.
+fn cli(url: &str, args: &[&str]) -> Output {
+    processes::cli(url, TOKEN, args)
+}
+
 fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("ope/tests/fixtures/onnx/{name}"))
-}
-
-fn cli(url: &str, args: &[&str]) -> Output {
-    Command::new(bin())
-        .args(args)
-        .env("OPESEL_COORDINATOR", url)
-        .env("OPESEL_TOKEN", TOKEN)
-        .output()
-        .expect("the CLI runs")
-}
-
-fn stdout_of(out: &Output) -> String {
-    assert!(
-        out.status.success(),
-        "exit {:?}: {}",
-        out.status.code(),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).trim().to_owned()
 }
 
 fn upload(url: &str, file: &Path, format: &str, extra: &[&str]) -> Output {
@@ -52,11 +38,7 @@ fn upload(url: &str, file: &Path, format: &str, extra: &[&str]) -> Output {
 #[test]
 fn onnx_and_opesel_forms_of_one_policy_get_the_same_scores() {
     let dir = tempfile::tempdir().unwrap();
-    let (_server, url) = start_server(
-        &dir.path().join("opesel.db"),
-        TOKEN,
-        &dir.path().join("server.log"),
-    );
+    let (_server, url) = start_server_in(dir.path(), TOKEN);
     let _worker = start_worker(&url, TOKEN, &dir.path().join("cache"), "w1", &[]);
     let sim = |seed: &str| {
         stdout_of(&cli(
@@ -149,20 +131,14 @@ fn onnx_and_opesel_forms_of_one_policy_get_the_same_scores() {
         "ground_truth": true,
         "seed": 5,
     });
-    let spec_path = dir.path().join("spec.json");
-    std::fs::write(&spec_path, spec.to_string()).unwrap();
-    let id = stdout_of(&cli(
+    let id = submit_and_watch(
         &url,
-        &["study", "submit", spec_path.to_str().unwrap()],
-    ));
-    let watch = cli(&url, &["study", "watch", &id, "--timeout", "300"]);
-    assert!(
-        watch.status.success(),
-        "watch: {}",
-        String::from_utf8_lossy(&watch.stderr)
+        TOKEN,
+        &dir.path().join("spec.json"),
+        &spec.to_string(),
+        300,
     );
-    let report: StudyReport =
-        serde_json::from_str(&stdout_of(&cli(&url, &["study", "report", &id, "--json"]))).unwrap();
+    let report = report_of(&url, TOKEN, &id);
     assert_eq!(report.state, StudyState::Completed);
     let (opesel, onnx) = (&report.candidates[0], &report.candidates[1]);
     assert_eq!(onnx.name, "onnx-q");

@@ -19,8 +19,6 @@
 //! Without Chromium and chromedriver the test prints that it was skipped; with `CI=true` it
 //! fails instead (`.ci/run` installs both).
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -28,9 +26,10 @@ use std::time::{Duration, Instant};
 use fantoccini::{Client, ClientBuilder, Locator};
 use serde_json::{json, Value};
 
-use common::processes::{start_server, start_worker, Proc};
-use common::{sim, tabular_spec, Api};
 use opesel_protocol::studies::{Stage1, StudyState};
+use opesel_testkit::client::Api;
+use opesel_testkit::fixtures::tabular_spec;
+use opesel_testkit::processes::{start_server, start_worker, Proc};
 
 const TOKEN: &str = "dashboard-browser-token";
 const ENTER: char = '\u{e007}';
@@ -481,8 +480,7 @@ async fn the_dashboard_in_headless_chromium() {
     let log = dir.path().join("server.log");
     let (_server, url) = start_server(&dir.path().join("opesel.db"), TOKEN, &log);
     let api = Api::new(&url, TOKEN);
-    let train = api.simulate(&sim(300, 1)).await.unwrap();
-    let val = api.simulate(&sim(300, 2)).await.unwrap();
+    let (train, val) = api.train_and_validation(300).await.unwrap();
     let mut spec = tabular_spec(&train, &val, 10, Stage1::Wis, 3);
     spec.name = Some("dashboard study".into());
     let study = api.submit(&spec).await.unwrap();
@@ -1197,7 +1195,7 @@ async fn the_demo_prints_the_dashboard_url_and_serves_it() {
     use std::io::{BufRead, BufReader};
     let dir = tempfile::tempdir().unwrap();
     let demo_dir = dir.path().join("demo");
-    let mut child = Command::new(common::processes::bin())
+    let mut child = Command::new(opesel_testkit::processes::bin())
         .args([
             "demo",
             "--approximator",

@@ -3,38 +3,28 @@
 //! retries it, a real `opesel worker` finishes it, and the study completes with the failed job's
 //! attempt history kept. Retrying a study that did not fail is one line and a non-zero exit.
 
-mod common;
-
-use std::process::{Command, Output};
+use std::process::Output;
 use std::time::Duration;
 
-use common::processes::{bin, start_server, start_worker};
-use common::{sim, tabular_spec, Api};
 use opesel_protocol::jobs::{ClaimRequest, ClaimResponse, FailRequest, JobInfo};
 use opesel_protocol::studies::{Stage1, StudyState};
+use opesel_testkit::client::Api;
+use opesel_testkit::fixtures::tabular_spec;
+use opesel_testkit::processes::{self, start_server_in, start_worker};
 
 const TOKEN: &str = "retry-token";
 
+/// The CLI against the coordinator at `url`, with this test's token.
 fn cli(url: &str, args: &[&str]) -> Output {
-    Command::new(bin())
-        .args(args)
-        .env("OPESEL_COORDINATOR", url)
-        .env("OPESEL_TOKEN", TOKEN)
-        .output()
-        .expect("the CLI runs")
+    processes::cli(url, TOKEN, args)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_failed_study_is_retried_from_the_cli_and_completes() {
     let dir = tempfile::tempdir().unwrap();
-    let (_server, url) = start_server(
-        &dir.path().join("c.db"),
-        TOKEN,
-        &dir.path().join("server.log"),
-    );
+    let (_server, url) = start_server_in(dir.path(), TOKEN);
     let api = Api::new(&url, TOKEN);
-    let train = api.simulate(&sim(200, 1)).await.unwrap();
-    let val = api.simulate(&sim(200, 2)).await.unwrap();
+    let (train, val) = api.train_and_validation(200).await.unwrap();
     let study = api
         .submit(&tabular_spec(&train, &val, 3, Stage1::Wis, 1))
         .await
