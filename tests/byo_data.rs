@@ -509,7 +509,7 @@ fn a_parquet_export_gives_the_same_dataset_as_its_csv() {
     columns.push(("outcome", Col::Str(outcome)));
     write_parquet(&worded, Compression::SNAPPY, &columns);
 
-    let (_server, url) = start_server(&dir.path().join("opesel.db"));
+    let (_server, url) = start_server_in(dir.path(), TOKEN);
     let upload = |path: &Path, end_col: &str| {
         let mut args = vec!["dataset", "upload", path.to_str().unwrap()];
         args.extend(MAPPING);
