@@ -257,3 +257,107 @@ fn kept_runs_resume_and_summarize() {
     let text = String::from_utf8_lossy(&text.stdout);
     assert!(text.contains("0.89 ± 0.05"), "{text}");
 }
+
+/// `experiment compare` matches one run's candidates across two paths (merged rows against the
+/// paper's per-row fits here) and reports, per estimator, each path's ρ against its own truth —
+/// the ρ each run file reports — and how alike the two paths' scores are; a run compared with
+/// itself agrees perfectly. `--layers` outside the scale's grid, and runs that are not one
+/// run's two paths, are refused.
+#[test]
+fn compare_reports_each_paths_rho_and_their_agreement() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let (merged, per_row) = (tmp.path().join("merged"), tmp.path().join("per-row"));
+    let base = [
+        "experiment",
+        "main",
+        "--scale",
+        "smoke",
+        "--runs",
+        "0",
+        "--out",
+    ];
+    let mut args = base.to_vec();
+    args.push(per_row.to_str().unwrap());
+    run_ok(&args);
+    let mut args = base.to_vec();
+    args.push(merged.to_str().unwrap());
+    args.extend(["--merge-rows", "--layers", "1"]);
+    run_ok(&args);
+    let (a, b) = (merged.join("run-0.json"), per_row.join("run-0.json"));
+    // The whole smoke grid is one layer: the restriction to it is the whole grid.
+    assert!(read(&a)["key"].get("layers").is_none());
+
+    let out = run_ok(&[
+        "experiment",
+        "compare",
+        a.to_str().unwrap(),
+        b.to_str().unwrap(),
+        "--json",
+    ]);
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    assert_eq!(doc["shared"], 4);
+    assert_eq!(doc["a"]["path"], "merged rows");
+    assert_eq!(doc["b"]["path"], "per-row fits (the paper's procedure)");
+    let (ra, rb) = (read(&a), read(&b));
+    for (m, method) in doc["methods"].as_array().unwrap().iter().enumerate() {
+        for (col, run) in [("a_vs_truth", &ra), ("b_vs_truth", &rb)] {
+            let want = &run["report"]["methods"][m]["spearman"];
+            match (method[col].as_f64(), want.as_f64()) {
+                (Some(got), Some(want)) => assert!((got - want).abs() < 1e-12, "{method}"),
+                (got, want) => assert_eq!(got, want, "{method}"),
+            }
+        }
+        for (col, run) in [("a_regret1", &ra), ("b_regret1", &rb)] {
+            let want = run["report"]["methods"][m]["regret1"].as_f64().unwrap();
+            assert!(
+                (method[col].as_f64().unwrap() - want).abs() < 1e-12,
+                "{method}"
+            );
+        }
+        if let Some(r) = method["between_paths"].as_f64() {
+            assert!((-1.0..=1.0).contains(&r), "{method}");
+        }
+    }
+
+    let same = run_ok(&[
+        "experiment",
+        "compare",
+        a.to_str().unwrap(),
+        a.to_str().unwrap(),
+        "--json",
+    ]);
+    let same: serde_json::Value = serde_json::from_slice(&same.stdout).expect("JSON");
+    assert_eq!(same["truth_mean_abs_difference"], 0.0);
+    for method in same["methods"].as_array().unwrap() {
+        if method["a_vs_truth"].is_number() {
+            assert_eq!(method["between_paths"], 1.0, "{method}");
+        }
+    }
+
+    let out = opesel(&[
+        "experiment",
+        "main",
+        "--scale",
+        "smoke",
+        "--runs",
+        "0",
+        "--layers",
+        "2",
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr)
+        .contains("--layers: the smoke scale's grid has layers [1]; 2 is not one of them"));
+
+    let mut args = base.to_vec();
+    args[5] = "1";
+    args.push(per_row.to_str().unwrap());
+    run_ok(&args);
+    let out = opesel(&[
+        "experiment",
+        "compare",
+        a.to_str().unwrap(),
+        per_row.join("run-1.json").to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("compare one run's two paths"));
+}

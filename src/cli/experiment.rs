@@ -28,6 +28,9 @@ pub enum ExperimentCommand {
     Main(super::experiment_main::MainArgs),
     /// The paper's table and figures from runs kept by `experiment main --out DIR`.
     Summarize(super::experiment_summary::SummarizeArgs),
+    /// One run computed by two paths (per-row fits and merged rows, say), candidate by
+    /// candidate: how alike each estimator's scores are, and each path's ρ against the truth.
+    Compare(super::experiment_compare::CompareArgs),
     /// Calibration of the bootstrap intervals: over many independent simulated datasets, how
     /// often each estimator's nominal interval covers the exact true value, and how often
     /// argmax, lower_bound and p_best pick a near-best candidate (tabular approximator).
@@ -92,6 +95,7 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<ExitCode> {
         ExperimentCommand::Tabular(a) => tabular(a),
         ExperimentCommand::Main(a) => super::experiment_main::run(a),
         ExperimentCommand::Summarize(a) => super::experiment_summary::run(a),
+        ExperimentCommand::Compare(a) => super::experiment_compare::run(a),
         ExperimentCommand::Calibration(a) => super::experiment_calibration::run(a),
     }
 }

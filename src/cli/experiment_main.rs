@@ -47,6 +47,11 @@ pub struct MainArgs {
     /// Start every FQI/FQE iteration from the previous network.
     #[arg(long)]
     pub warm_start: bool,
+    /// Restrict the FQI grid to these layer counts (comma-separated, each one of the scale's),
+    /// e.g. `--layers 1` for the 48 one-layer candidates of the paper's grid: a costly path
+    /// (per-row fits) computed for part of the grid, to compare with the whole grid's run.
+    #[arg(long, value_delimiter = ',', value_name = "N,...")]
+    pub layers: Option<Vec<usize>>,
     /// Print JSON instead of tables.
     #[arg(long)]
     pub json: bool,
@@ -122,11 +127,16 @@ fn convention_of(scale: ScaleArg, asked: Option<ConventionArg>) -> Convention {
 
 /// Runs `opesel experiment main`.
 pub fn run(args: MainArgs) -> anyhow::Result<ExitCode> {
-    let sizes = match args.scale {
+    let mut sizes = match args.scale {
         ScaleArg::Paper => ScaleSizes::paper(),
         ScaleArg::Quick => ScaleSizes::quick(),
         ScaleArg::Smoke => ScaleSizes::smoke(),
     };
+    if let Some(layers) = &args.layers {
+        sizes = sizes
+            .restricted_to_layers(layers)
+            .map_err(|e| anyhow::anyhow!("--layers: {e}"))?;
+    }
     let convention = convention_of(args.scale, args.convention);
     let threads = args
         .threads

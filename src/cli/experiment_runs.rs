@@ -16,7 +16,8 @@ use serde::{Deserialize, Serialize};
 
 use ope::dataset::Convention;
 use ope::neural::experiment::{
-    assemble, par_map, prepare_run, run_setting, MainConfig, PhaseSeconds, RunReport, SettingResult,
+    assemble, par_map, prepare_run, run_setting, MainConfig, PhaseSeconds, RunReport, ScaleSizes,
+    SettingResult,
 };
 use ope::neural::Speedups;
 
@@ -38,10 +39,25 @@ pub struct RunKey {
     pub warm_start: bool,
     /// ε of the softened evaluation policy.
     pub eps: f64,
+    /// The layer counts of the FQI grid when it was restricted to part of the scale's
+    /// (`--layers`); absent for the whole grid, so files of whole-grid runs read unchanged.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub layers: Option<Vec<usize>>,
+}
+
+/// The sizes of a scale by its name.
+pub fn scale_named(name: &str) -> Option<ScaleSizes> {
+    match name {
+        "paper" => Some(ScaleSizes::paper()),
+        "quick" => Some(ScaleSizes::quick()),
+        "smoke" => Some(ScaleSizes::smoke()),
+        _ => None,
+    }
 }
 
 impl RunKey {
     fn of(cfg: &MainConfig) -> Self {
+        let whole = scale_named(cfg.sizes.name).map(|s| s.layers);
         RunKey {
             scale: cfg.sizes.name.to_string(),
             sizes: cfg.sizes.describe(),
@@ -49,7 +65,29 @@ impl RunKey {
             merge_rows: cfg.speedups.merge_rows,
             warm_start: cfg.speedups.warm_start,
             eps: cfg.eps,
+            layers: (whole.as_ref() != Some(&cfg.sizes.layers)).then(|| cfg.sizes.layers.clone()),
         }
+    }
+
+    /// The sizes the run was computed at, as this binary defines its scale (restricted as the
+    /// key says); an error when they are not the sizes the file states.
+    pub fn sizes(&self, run: usize) -> anyhow::Result<ScaleSizes> {
+        let Some(mut sizes) = scale_named(&self.scale) else {
+            bail!("run {run} has an unknown scale {:?}", self.scale);
+        };
+        if let Some(layers) = &self.layers {
+            sizes = sizes
+                .restricted_to_layers(layers)
+                .map_err(|e| anyhow::anyhow!("run {run}: {e}"))?;
+        }
+        if sizes.describe() != self.sizes {
+            bail!(
+                "run {run} was computed at other sizes than this binary's {:?} scale: {}",
+                self.scale,
+                self.sizes
+            );
+        }
+        Ok(sizes)
     }
 }
 
@@ -360,6 +398,19 @@ impl RunStore {
     }
 }
 
+/// One kept run file (`run-N.json`), its format checked.
+pub fn load_run(path: &Path) -> anyhow::Result<RunFile> {
+    let f: RunFile = read_json(path)?;
+    if f.format != FORMAT {
+        bail!(
+            "{} has format {:?}, expected {FORMAT}",
+            path.display(),
+            f.format
+        );
+    }
+    Ok(f)
+}
+
 /// Every `run-N.json` of a directory, by run index; all of one key.
 pub fn load_runs(dir: &Path) -> anyhow::Result<Vec<RunFile>> {
     let mut runs = Vec::new();
@@ -369,15 +420,7 @@ pub fn load_runs(dir: &Path) -> anyhow::Result<Vec<RunFile>> {
         let path = e?.path();
         let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
         if name.starts_with("run-") && name.ends_with(".json") {
-            let f: RunFile = read_json(&path)?;
-            if f.format != FORMAT {
-                bail!(
-                    "{} has format {:?}, expected {FORMAT}",
-                    path.display(),
-                    f.format
-                );
-            }
-            runs.push(f);
+            runs.push(load_run(&path)?);
         }
     }
     if runs.is_empty() {

@@ -10,7 +10,7 @@ use clap::Args;
 use serde::Serialize;
 
 use ope::metrics;
-use ope::neural::experiment::{mean_std, RunReport, ScaleSizes, METHODS};
+use ope::neural::experiment::{mean_std, RunReport, METHODS};
 
 use super::experiment_runs::{convention_name, load_runs, RunFile};
 use crate::report::experiment_svg::{self, AlphaCurve, ScorePanel};
@@ -72,24 +72,6 @@ struct Summary {
     alphas: Vec<AlphaRow>,
 }
 
-fn sizes_of(file: &RunFile) -> anyhow::Result<ScaleSizes> {
-    let sizes = match file.key.scale.as_str() {
-        "paper" => ScaleSizes::paper(),
-        "quick" => ScaleSizes::quick(),
-        "smoke" => ScaleSizes::smoke(),
-        other => bail!("run {} has an unknown scale {other:?}", file.run),
-    };
-    if sizes.describe() != file.key.sizes {
-        bail!(
-            "run {} was computed at other sizes than this binary's {:?} scale: {}",
-            file.run,
-            file.key.scale,
-            file.key.sizes
-        );
-    }
-    Ok(sizes)
-}
-
 /// Two-stage regret and measured CPU-seconds of one run for α: WIS on every candidate, then FQE
 /// on the α with the highest WIS scores (none for α = 1, which is WIS alone).
 fn two_stage_point(file: &RunFile, report: &RunReport, alpha: usize) -> anyhow::Result<(f64, f64)> {
@@ -109,7 +91,7 @@ fn two_stage_point(file: &RunFile, report: &RunReport, alpha: usize) -> anyhow::
 /// Runs `opesel experiment summarize`.
 pub fn run(args: SummarizeArgs) -> anyhow::Result<ExitCode> {
     let files = load_runs(&args.dir)?;
-    let sizes = sizes_of(&files[0])?;
+    let sizes = files[0].key.sizes(files[0].run)?;
     let reports: Vec<RunReport> = files
         .iter()
         .map(|f| f.report(&sizes))

@@ -41,6 +41,7 @@ mod demo;
 mod deploy_tests;
 mod experiment;
 mod experiment_calibration;
+mod experiment_compare;
 mod experiment_main;
 mod experiment_runs;
 mod experiment_summary;

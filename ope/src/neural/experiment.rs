@@ -138,6 +138,25 @@ impl ScaleSizes {
         )
     }
 
+    /// The same sizes with the FQI grid restricted to `layers` (each one of this scale's; the
+    /// canonical order is kept), so a costly path can be computed for part of the grid: the
+    /// per-row comparison of the paper-scale runs covers the one-layer configurations. Seeds do
+    /// not depend on a setting's position, so each kept candidate is the one the whole grid
+    /// trains; a candidate is matched across runs by its hyperparameters, not by its index.
+    pub fn restricted_to_layers(mut self, layers: &[usize]) -> Result<Self, String> {
+        if layers.is_empty() {
+            return Err("no layer count given".into());
+        }
+        if let Some(l) = layers.iter().find(|l| !self.layers.contains(l)) {
+            return Err(format!(
+                "the {} scale's grid has layers {:?}; {l} is not one of them",
+                self.name, self.layers
+            ));
+        }
+        self.layers.retain(|l| layers.contains(l));
+        Ok(self)
+    }
+
     /// α values of the two-stage rule: the paper's {1, 6, 12, 24, 48, 96} scaled to K.
     pub fn alphas(&self) -> Vec<usize> {
         let k = self.grid().len();

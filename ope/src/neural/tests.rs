@@ -435,6 +435,24 @@ fn main_experiment_runs_end_to_end_and_does_not_depend_on_the_thread_count() {
     assert_eq!(a.true_values, b.true_values);
 }
 
+#[test]
+fn a_grid_restricted_to_one_layer_keeps_the_full_grids_first_candidates() {
+    let full = ScaleSizes::paper();
+    let one = ScaleSizes::paper().restricted_to_layers(&[1]).unwrap();
+    assert_eq!(one.grid().len(), 48);
+    assert_eq!(one.grid()[..], full.grid()[..48]);
+    assert_eq!(one.fqi_settings()[..], full.fqi_settings()[..8]);
+    assert!(one.describe().contains("K = 48 candidates (layers [1] ×"));
+    let two = ScaleSizes::paper().restricted_to_layers(&[2, 1]).unwrap();
+    assert_eq!(two, full, "order of the request is not the grid's order");
+    let err = ScaleSizes::paper().restricted_to_layers(&[3]).unwrap_err();
+    assert_eq!(
+        err,
+        "the paper scale's grid has layers [1, 2]; 3 is not one of them"
+    );
+    assert!(ScaleSizes::paper().restricted_to_layers(&[]).is_err());
+}
+
 /// One-hot rows of `actions`.
 fn one_hot(actions: &[u32], n_actions: usize) -> Vec<f64> {
     let mut p = vec![0.0; actions.len() * n_actions];
