@@ -437,6 +437,7 @@ fn main_experiment_runs_end_to_end_and_does_not_depend_on_the_thread_count() {
 
 #[test]
 fn a_grid_restricted_to_one_layer_keeps_the_full_grids_first_candidates() {
+    use super::experiment::ScaleSizes;
     let full = ScaleSizes::paper();
     let one = ScaleSizes::paper().restricted_to_layers(&[1]).unwrap();
     assert_eq!(one.grid().len(), 48);
