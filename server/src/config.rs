@@ -30,8 +30,23 @@ impl Default for Backoff {
 /// so an upload over this could never be stored.
 pub const SQLITE_MAX_BLOB_BYTES: usize = 1_000_000_000;
 
-/// The default upload limit: 512 MiB, well below [`SQLITE_MAX_BLOB_BYTES`].
+/// The default upload limit: 512 MiB, well below [`SQLITE_MAX_BLOB_BYTES`] (the limit when
+/// artifacts are stored in the database only). With artifact files it may be raised up to
+/// [`MAX_FILE_UPLOAD_BYTES`].
 pub const DEFAULT_MAX_UPLOAD_BYTES: usize = 512 << 20;
+
+/// The default upload limit with artifact files: 2 GiB, twice what one SQLite blob held,
+/// and a dataset of that size still parses in a few GiB of memory.
+pub const DEFAULT_FILE_UPLOAD_BYTES: usize = 2 << 30;
+
+/// The largest upload limit with artifact files (64 GiB): files have no blob limit, but a
+/// dataset is parsed into memory (several times its JSON size), so a larger one could not be
+/// used anyway; plain artifacts of that size stream through in bounded memory.
+pub const MAX_FILE_UPLOAD_BYTES: usize = 64 << 30;
+
+/// The default inline threshold: artifacts of at most 1 MiB stay in the database (one read,
+/// no file), larger ones are files when an artifact directory is in use.
+pub const DEFAULT_INLINE_ARTIFACT_BYTES: usize = 1 << 20;
 
 /// Everything the coordinator needs to know besides its database and clock.
 #[derive(Debug, Clone)]
@@ -67,9 +82,18 @@ pub struct Config {
     pub startup_grace_ms: i64,
     /// Longest long-poll a claim may ask for.
     pub max_claim_wait_ms: u64,
-    /// Body limit of dataset and artifact uploads, and the largest dataset stored. Must stay
-    /// below SQLite's blob limit ([`SQLITE_MAX_BLOB_BYTES`]), which every stored artifact is.
+    /// Body limit of dataset and artifact uploads, and the largest dataset stored. Without an
+    /// artifact directory it must stay below SQLite's blob limit ([`SQLITE_MAX_BLOB_BYTES`]),
+    /// which every stored artifact then is; with one, at most [`MAX_FILE_UPLOAD_BYTES`].
     pub max_upload_bytes: usize,
+    /// Where artifacts larger than `inline_artifact_bytes` are stored as files named by their
+    /// hash. SQLite: `None` means the directory `<db>.artifacts` beside the database file;
+    /// PostgreSQL: files only when this is set (every replica must see the same directory),
+    /// otherwise artifacts stay in the database.
+    pub artifact_dir: Option<std::path::PathBuf>,
+    /// Artifacts of at most this many bytes stay in the database even with an artifact
+    /// directory.
+    pub inline_artifact_bytes: usize,
     /// Body limit of every other request.
     pub max_body_bytes: usize,
     /// Largest simulation a `POST /v1/datasets/simulate` may ask for.
@@ -135,6 +159,8 @@ impl Default for Config {
             startup_grace_ms: 60_000,
             max_claim_wait_ms: 30_000,
             max_upload_bytes: DEFAULT_MAX_UPLOAD_BYTES,
+            artifact_dir: None,
+            inline_artifact_bytes: DEFAULT_INLINE_ARTIFACT_BYTES,
             max_body_bytes: 4 << 20,
             max_simulated_episodes: 1_000_000,
             max_simulation_cost: 4_000_000,

@@ -28,7 +28,10 @@ use crate::config::Config;
 use crate::metrics::Metrics;
 use crate::store::postgres::PgStore;
 use crate::store::sqlite::{SqliteStore, StoreSettings};
-use crate::store::{ClaimParams, LogStats, NewDataset, ReapStats, Store, StoreError, StoreResult};
+use crate::store::blobs::{BlobError, Blobs, Intake, Received, SpillTo, Staged};
+use crate::store::{
+    ClaimParams, LogStats, NewDataset, ReapStats, Store, StoreError, StoreResult, StoredArtifact,
+};
 use crate::views::dataset::{dataset_stats, StatsCache};
 use crate::views::sightings::Sightings;
 use crate::workflow::claims::retry_due_spans;
@@ -110,6 +113,41 @@ pub struct Coordinator {
     behavior_values: Mutex<HashMap<ArtifactHash, f64>>,
     /// Whether each uploaded policy a report has asked about is deterministic.
     deterministic: Mutex<HashMap<ArtifactHash, bool>>,
+    /// The directory of artifact files (large artifacts), when one is in use.
+    blobs: Option<Arc<Blobs>>,
+}
+
+/// An artifact's bytes for a download.
+pub enum ArtifactBody {
+    /// In memory (it was stored in the database).
+    Bytes(Vec<u8>),
+    /// A file, streamed in chunks and verified on the way ([`Blobs::stream`]): the stream
+    /// ends with an error instead of its last chunk if the bytes do not match their hash.
+    Stream {
+        /// Its size in bytes.
+        size: u64,
+        /// The chunks.
+        chunks: tokio::sync::mpsc::Receiver<std::io::Result<Vec<u8>>>,
+    },
+}
+
+/// The artifact directory of a SQLite database without `--artifact-dir`: `<db>.artifacts`.
+pub fn default_artifact_dir(db: &Path) -> std::path::PathBuf {
+    let mut name = db.as_os_str().to_owned();
+    name.push(".artifacts");
+    std::path::PathBuf::from(name)
+}
+
+impl From<BlobError> for StoreError {
+    fn from(e: BlobError) -> Self {
+        match e {
+            BlobError::Full(m) => StoreError::Full(m),
+            BlobError::TooLarge { limit } => {
+                StoreError::invalid("body", format!("over the limit of {limit} bytes"))
+            }
+            other => StoreError::Corrupt(other.to_string()),
+        }
+    }
 }
 
 /// Locks one of the coordinator's caches. A poisoned cache only holds finished values: keep
@@ -144,8 +182,13 @@ impl Coordinator {
             one_step_scores: config.one_step_scores,
         };
         let store = SqliteStore::open(db, settings, metrics.clone()).await?;
+        let dir = config
+            .artifact_dir
+            .clone()
+            .unwrap_or_else(|| default_artifact_dir(db));
+        let blobs = open_blobs(&dir, &config, false, &metrics)?;
         let now = clock.now_ms();
-        let this = Self::with_store(Arc::new(store), config, clock, metrics);
+        let this = Self::assemble(Arc::new(store), config, clock, metrics, Some(blobs));
         this.store.resume_planning(now).await?;
         Ok(this)
     }
@@ -175,15 +218,35 @@ impl Coordinator {
             metrics.clone(),
         )
         .await?;
-        Ok(Self::with_store(Arc::new(store), config, clock, metrics))
+        let blobs = match &config.artifact_dir {
+            Some(dir) => Some(open_blobs(dir, &config, true, &metrics)?),
+            None => None,
+        };
+        Ok(Self::assemble(
+            Arc::new(store),
+            config,
+            clock,
+            metrics,
+            blobs,
+        ))
     }
 
-    /// Builds the service over any store.
+    /// Builds the service over any store, its artifacts all in the store (no files).
     pub fn with_store(
         store: Arc<dyn Store>,
         config: Config,
         clock: Arc<dyn Clock>,
         metrics: Arc<Metrics>,
+    ) -> Arc<Self> {
+        Self::assemble(store, config, clock, metrics, None)
+    }
+
+    fn assemble(
+        store: Arc<dyn Store>,
+        config: Config,
+        clock: Arc<dyn Clock>,
+        metrics: Arc<Metrics>,
+        blobs: Option<Arc<Blobs>>,
     ) -> Arc<Self> {
         let started_at = clock.now_ms();
         let jobs_ready = Arc::new(Notify::new());
@@ -202,6 +265,7 @@ impl Coordinator {
             dataset_stats: StatsCache::default(),
             behavior_values: Mutex::new(HashMap::new()),
             deterministic: Mutex::new(HashMap::new()),
+            blobs,
         })
     }
 
@@ -384,9 +448,13 @@ impl Coordinator {
         Ok(revived)
     }
 
-    /// Checks the database answers (readiness).
+    /// Checks the database answers and no artifact file was found damaged (readiness).
     pub async fn ready(&self) -> StoreResult<()> {
-        self.store.ready().await
+        self.store.ready().await?;
+        match self.blobs.as_ref().and_then(|b| b.damage()) {
+            Some(damage) => Err(StoreError::Damaged(damage)),
+            None => Ok(()),
+        }
     }
 
     /// Number of jobs in each state.
@@ -399,23 +467,126 @@ impl Coordinator {
         self.store.job_info(job).await
     }
 
-    /// Stores bytes under their (already verified) hash; idempotent.
+    /// Stores bytes under their (already verified) hash; idempotent. Above the inline
+    /// threshold, with an artifact directory, they become a file.
     pub async fn put_artifact(
         &self,
         hash: ArtifactHash,
         bytes: Vec<u8>,
     ) -> StoreResult<ArtifactInfo> {
-        self.store.put_artifact(hash, bytes, self.now()).await
+        match &self.blobs {
+            Some(blobs) if bytes.len() > blobs.inline_max() => {
+                let size = bytes.len() as u64;
+                let (b, h) = (blobs.clone(), hash.clone());
+                tokio::task::spawn_blocking(move || b.write_bytes(&h, &bytes))
+                    .await
+                    .map_err(|e| StoreError::Corrupt(format!("artifact file task: {e}")))??;
+                self.store.put_artifact_file(hash, size, self.now()).await
+            }
+            _ => self.store.put_artifact(hash, bytes, self.now()).await,
+        }
+    }
+
+    /// Where an upload's bytes go as they arrive: memory up to the inline threshold, then a
+    /// file in the artifact directory (without one, memory up to the upload limit, which
+    /// then stays below what the database holds in one value).
+    pub fn artifact_intake(&self) -> Intake {
+        let to = match &self.blobs {
+            Some(b) => SpillTo::Artifact(b.clone()),
+            None => SpillTo::Memory,
+        };
+        Intake::new(to, self.config.max_upload_bytes as u64)
+    }
+
+    /// Where a dataset upload's raw body goes before it is parsed: a scratch file (in the
+    /// artifact directory, else the system's temporary directory), never memory.
+    pub fn scratch_intake(&self) -> Intake {
+        let dir = match &self.blobs {
+            Some(b) => b.dir().to_owned(),
+            None => std::env::temp_dir(),
+        };
+        Intake::new(SpillTo::Scratch(dir), self.config.max_upload_bytes as u64)
+    }
+
+    /// Stores an upload received by [`Coordinator::artifact_intake`] whose hash the caller
+    /// has checked: a file is installed under its hash (durable) before its row is written.
+    pub async fn put_received(&self, received: Received) -> StoreResult<ArtifactInfo> {
+        match received {
+            Received::Memory(bytes, hash) => {
+                self.store.put_artifact(hash, bytes, self.now()).await
+            }
+            Received::File(staged) => {
+                let size = staged.size;
+                let hash = tokio::task::spawn_blocking(move || staged.install())
+                    .await
+                    .map_err(|e| StoreError::Corrupt(format!("artifact file task: {e}")))??;
+                self.store.put_artifact_file(hash, size, self.now()).await
+            }
+        }
     }
 
     /// Stores a validated dataset (and its bytes as an artifact); idempotent.
     pub async fn put_dataset(&self, dataset: NewDataset) -> StoreResult<DatasetInfo> {
+        let dataset = self.to_file_if_large(dataset).await?;
         self.store.put_dataset(dataset, self.now()).await
     }
 
-    /// An artifact's bytes.
+    /// A dataset whose canonical bytes are above the inline threshold, as a file (with an
+    /// artifact directory).
+    async fn to_file_if_large(&self, mut dataset: NewDataset) -> StoreResult<NewDataset> {
+        let Some(blobs) = &self.blobs else {
+            return Ok(dataset);
+        };
+        if dataset.in_file || dataset.bytes.len() <= blobs.inline_max() {
+            return Ok(dataset);
+        }
+        let (b, h) = (blobs.clone(), dataset.info.id.clone());
+        let bytes = std::mem::take(&mut dataset.bytes);
+        tokio::task::spawn_blocking(move || b.write_bytes(&h, &bytes))
+            .await
+            .map_err(|e| StoreError::Corrupt(format!("artifact file task: {e}")))??;
+        dataset.in_file = true;
+        Ok(dataset)
+    }
+
+    /// An artifact's bytes (a file is read whole and verified against its hash).
     pub async fn get_artifact(&self, hash: ArtifactHash) -> StoreResult<Option<Vec<u8>>> {
-        self.store.get_artifact(hash).await
+        self.read_artifact(hash).await
+    }
+
+    async fn read_artifact(&self, hash: ArtifactHash) -> StoreResult<Option<Vec<u8>>> {
+        match self.store.get_artifact(hash.clone()).await? {
+            None => Ok(None),
+            Some(StoredArtifact::Inline(bytes)) => Ok(Some(bytes)),
+            Some(StoredArtifact::File { size }) => {
+                let blobs = self.blobs_for(&hash)?;
+                let bytes = tokio::task::spawn_blocking(move || blobs.read_verified(&hash, size))
+                    .await
+                    .map_err(|e| StoreError::Corrupt(format!("artifact file task: {e}")))??;
+                Ok(Some(bytes))
+            }
+        }
+    }
+
+    /// An artifact for a download: its bytes, or a verified stream of its file.
+    pub async fn open_artifact(&self, hash: ArtifactHash) -> StoreResult<Option<ArtifactBody>> {
+        match self.store.get_artifact(hash.clone()).await? {
+            None => Ok(None),
+            Some(StoredArtifact::Inline(bytes)) => Ok(Some(ArtifactBody::Bytes(bytes))),
+            Some(StoredArtifact::File { size }) => {
+                let chunks = self.blobs_for(&hash)?.stream(&hash, size)?;
+                Ok(Some(ArtifactBody::Stream { size, chunks }))
+            }
+        }
+    }
+
+    fn blobs_for(&self, hash: &ArtifactHash) -> StoreResult<Arc<Blobs>> {
+        self.blobs.clone().ok_or_else(|| {
+            StoreError::Corrupt(format!(
+                "artifact {hash} is stored as a file, but this coordinator has no artifact \
+                 directory (--artifact-dir)"
+            ))
+        })
     }
 
     /// A dataset's summary.
@@ -472,7 +643,7 @@ impl Coordinator {
         if let Some(d) = lock(&self.deterministic).get(policy) {
             return Ok(Some(*d));
         }
-        let Some(bytes) = self.store.get_artifact(policy.clone()).await? else {
+        let Some(bytes) = self.read_artifact(policy.clone()).await? else {
             return Ok(None);
         };
         let deterministic =
@@ -591,7 +762,7 @@ impl Coordinator {
         if self.store.get_dataset(id.clone()).await?.is_none() {
             return Ok(None);
         }
-        let Some(bytes) = self.store.get_artifact(id.clone()).await? else {
+        let Some(bytes) = self.read_artifact(id.clone()).await? else {
             return Ok(None);
         };
         let stats = tokio::task::spawn_blocking(move || {
@@ -605,29 +776,41 @@ impl Coordinator {
         Ok(Some(stats))
     }
 
-    /// Validates an uploaded dataset (canonical JSON) and stores it under its content hash.
-    pub async fn upload_dataset(&self, bytes: Vec<u8>) -> Result<DatasetInfo, DatasetRejection> {
-        // Parsing, writing the canonical form, hashing it and freeing the parsed episodes all
-        // take time in proportion to the size: none of it runs on the async runtime.
-        let parsed = tokio::task::spawn_blocking(move || {
-            ope::dataset::Dataset::from_json_slice(&bytes)
-                .map(|d| NewDataset::of(&d, d.to_json_vec(), DatasetOrigin::Uploaded))
-        })
-        .await
-        .map_err(|e| StoreError::Corrupt(format!("validation task failed: {e}")))?;
-        let new = parsed.map_err(|e| DatasetRejection::Invalid {
-            code: e.code(),
-            message: e.to_string(),
-            field: e.field(),
-        })?;
-        // The canonical form can be longer than what was sent (`1` becomes `1.0`); it is
-        // what is stored, so it is what the limit holds.
-        if new.bytes.len() > self.config.max_upload_bytes {
-            return Err(DatasetRejection::TooLarge {
-                limit: self.config.max_upload_bytes,
-            });
+    /// Validates an uploaded dataset (its raw body in a scratch file from
+    /// [`Coordinator::scratch_intake`]) and stores its canonical JSON under its content hash.
+    pub async fn upload_dataset(&self, raw: Staged) -> Result<DatasetInfo, DatasetRejection> {
+        // Parsing (from the file, buffered: never a copy of the body in memory), writing the
+        // canonical form (to a file when large), hashing it and freeing the parsed episodes
+        // all take time in proportion to the size: none of it runs on the async runtime.
+        let to = match &self.blobs {
+            Some(b) => SpillTo::Artifact(b.clone()),
+            None => SpillTo::Memory,
+        };
+        let limit = self.config.max_upload_bytes as u64;
+        let parsed = tokio::task::spawn_blocking(move || canonical_of_upload(&raw, to, limit))
+            .await
+            .map_err(|e| StoreError::Corrupt(format!("validation task failed: {e}")))??;
+        let (info, canonical) = parsed;
+        match canonical {
+            Received::Memory(bytes, _) => self.store_dataset(NewDataset {
+                info,
+                bytes,
+                in_file: false,
+            })
+            .await,
+            Received::File(staged) => {
+                tokio::task::spawn_blocking(move || staged.install())
+                    .await
+                    .map_err(|e| StoreError::Corrupt(format!("artifact file task: {e}")))?
+                    .map_err(StoreError::from)?;
+                self.store_dataset(NewDataset {
+                    info,
+                    bytes: Vec::new(),
+                    in_file: true,
+                })
+                .await
+            }
         }
-        self.store_dataset(new).await
     }
 
     /// Generates a dataset with the sepsis simulator (on a blocking thread) and stores it.
@@ -765,12 +948,12 @@ impl Coordinator {
             let id = spec.validation_dataset.clone();
             let table = match &spec.behavior_table {
                 None => None,
-                Some(t) => Some(self.store.get_artifact(t.clone()).await?.ok_or_else(|| {
+                Some(t) => Some(self.read_artifact(t.clone()).await?.ok_or_else(|| {
                     StoreError::invalid("behavior_table", format!("artifact {t} was not uploaded"))
                 })?),
             };
             // A missing dataset is reported by the store, with its field.
-            if let Some(bytes) = self.store.get_artifact(id.clone()).await? {
+            if let Some(bytes) = self.read_artifact(id.clone()).await? {
                 let checked = tokio::task::spawn_blocking(move || {
                     let data = ope::dataset::Dataset::from_json_slice(&bytes)
                         .map_err(|e| ("behavior", e.to_string()))?;
@@ -808,7 +991,7 @@ impl Coordinator {
         if let Some(v) = self.lock_values().get(id) {
             return Ok(Some(*v));
         }
-        let Some(bytes) = self.store.get_artifact(id.clone()).await? else {
+        let Some(bytes) = self.read_artifact(id.clone()).await? else {
             return Ok(None);
         };
         let value = tokio::task::spawn_blocking(move || {
@@ -857,7 +1040,7 @@ impl Coordinator {
         // ONNX candidates are run on every state of the validation dataset, read once.
         let mut states: Option<Arc<ope::dataset::Dataset>> = None;
         for (i, p) in policies.iter().enumerate() {
-            let Some(bytes) = self.store.get_artifact(p.policy.clone()).await? else {
+            let Some(bytes) = self.read_artifact(p.policy.clone()).await? else {
                 continue;
             };
             let refuse = |problem: String| {
@@ -880,8 +1063,7 @@ impl Coordinator {
                     Some(d) => d.clone(),
                     None => {
                         let Some(raw) = self
-                            .store
-                            .get_artifact(spec.validation_dataset.clone())
+                            .read_artifact(spec.validation_dataset.clone())
                             .await?
                         else {
                             return Ok(());
@@ -955,7 +1137,7 @@ impl Coordinator {
     }
 
     async fn store_dataset(&self, new: NewDataset) -> Result<DatasetInfo, DatasetRejection> {
-        Ok(self.store.put_dataset(new, self.now()).await?)
+        Ok(self.put_dataset(new).await?)
     }
 }
 
@@ -1015,20 +1197,106 @@ impl NewDataset {
     /// is their SHA-256, its summary read off `d` (creation time and `created` are the
     /// store's to fill).
     pub fn of(d: &ope::dataset::Dataset, bytes: Vec<u8>, origin: DatasetOrigin) -> NewDataset {
-        let info = DatasetInfo {
-            id: sha256_hex(&bytes),
-            episodes: d.episodes.len() as u64,
-            steps: d.n_steps() as u64,
-            // Validation bounds these far below u32::MAX; saturate rather than wrap regardless.
-            feature_dim: u32::try_from(d.feature_dim).unwrap_or(u32::MAX),
-            n_actions: u32::try_from(d.n_actions).unwrap_or(u32::MAX),
-            n_states: d.n_states.map(|n| u32::try_from(n).unwrap_or(u32::MAX)),
-            gamma: d.gamma,
-            bytes: bytes.len() as u64,
-            origin,
-            created_at: 0,
-            created: false,
-        };
-        NewDataset { info, bytes }
+        let info = dataset_info(d, sha256_hex(&bytes), bytes.len() as u64, origin);
+        NewDataset {
+            info,
+            bytes,
+            in_file: false,
+        }
     }
+}
+
+/// The summary of a validated dataset `d` whose canonical bytes hash to `id` and number
+/// `size` (creation time and `created` are the store's to fill).
+fn dataset_info(
+    d: &ope::dataset::Dataset,
+    id: ArtifactHash,
+    size: u64,
+    origin: DatasetOrigin,
+) -> DatasetInfo {
+    DatasetInfo {
+        id,
+        episodes: d.episodes.len() as u64,
+        steps: d.n_steps() as u64,
+        // Validation bounds these far below u32::MAX; saturate rather than wrap regardless.
+        feature_dim: u32::try_from(d.feature_dim).unwrap_or(u32::MAX),
+        n_actions: u32::try_from(d.n_actions).unwrap_or(u32::MAX),
+        n_states: d.n_states.map(|n| u32::try_from(n).unwrap_or(u32::MAX)),
+        gamma: d.gamma,
+        bytes: size,
+        origin,
+        created_at: 0,
+        created: false,
+    }
+}
+
+/// Opens the artifact directory `dir` (see [`Blobs::open`]).
+fn open_blobs(
+    dir: &Path,
+    config: &Config,
+    shared: bool,
+    metrics: &Arc<Metrics>,
+) -> StoreResult<Arc<Blobs>> {
+    Blobs::open(dir, config.inline_artifact_bytes, shared, metrics.clone())
+        .map(Arc::new)
+        .map_err(|e| {
+            StoreError::Open(format!(
+                "cannot use the artifact directory {}: {e}",
+                dir.display()
+            ))
+        })
+}
+
+/// Parses an uploaded dataset from its scratch file and writes its canonical form into
+/// `to` (on a blocking thread): its summary and the canonical bytes, or why it was refused.
+fn canonical_of_upload(
+    raw: &Staged,
+    to: SpillTo,
+    limit: u64,
+) -> Result<(DatasetInfo, Received), DatasetRejection> {
+    let path = raw.path();
+    let open = || {
+        std::fs::File::open(path).map(|f| std::io::BufReader::with_capacity(1 << 20, f))
+    };
+    let read_failed =
+        |e: std::io::Error| StoreError::Corrupt(format!("reading the uploaded dataset: {e}"));
+    let d = ope::dataset::Dataset::from_json_reader(open)
+        .map_err(read_failed)?
+        .map_err(|e| DatasetRejection::Invalid {
+            code: e.code(),
+            message: e.to_string(),
+            field: e.field(),
+        })?;
+    // The canonical form can be longer than what was sent (`1` becomes `1.0`); it is what
+    // is stored, so it is what the limit holds.
+    let mut spill = crate::store::blobs::Spill::new(to, limit);
+    let written = d.write_json(std::io::BufWriter::with_capacity(64 << 10, &mut spill));
+    if written.is_err() {
+        return Err(match spill.finish() {
+            Err(BlobError::TooLarge { limit }) => DatasetRejection::TooLarge {
+                limit: limit as usize,
+            },
+            Err(e) => StoreError::from(e).into(),
+            Ok(_) => StoreError::Corrupt("writing the canonical dataset failed".into()).into(),
+        });
+    }
+    let canonical = spill.finish().map_err(|e| match e {
+        BlobError::TooLarge { limit } => DatasetRejection::TooLarge {
+            limit: limit as usize,
+        },
+        e => StoreError::from(e).into(),
+    })?;
+    let (id, size) = match &canonical {
+        Received::Memory(bytes, hash) => (hash.clone(), bytes.len() as u64),
+        Received::File(staged) => (
+            staged
+                .hash
+                .clone()
+                .ok_or_else(|| StoreError::Corrupt("an unhashed canonical dataset".into()))?,
+            staged.size,
+        ),
+    };
+    let info = dataset_info(&d, id, size, DatasetOrigin::Uploaded);
+    drop(d);
+    Ok((info, canonical))
 }

@@ -119,6 +119,8 @@ pub struct Metrics {
     pub pruned_jobs: AtomicU64,
     /// Simulations stopped because their client left before they finished.
     pub simulations_abandoned: AtomicU64,
+    /// Artifact files whose bytes did not match their hash (or were missing) when read.
+    pub artifact_files_damaged: AtomicU64,
     /// Simulations computing now (a gauge).
     pub simulations_running: AtomicU64,
     /// How long the worker endpoints took to answer.
@@ -234,6 +236,13 @@ impl Collector for Scrape {
                 counter.metric_type(),
             )?)?;
         }
+        let damaged = ConstCounter::new(m.artifact_files_damaged.load(Ordering::Relaxed));
+        damaged.encode(encoder.encode_descriptor(
+            "opesel_artifact_files_damaged",
+            "Artifact files whose bytes did not match their hash (or were missing) when read.",
+            None,
+            damaged.metric_type(),
+        )?)?;
         let running = ConstGauge::new(gauge(m.simulations_running.load(Ordering::Relaxed)));
         running.encode(encoder.encode_descriptor(
             "opesel_simulations_running",

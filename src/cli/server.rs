@@ -52,10 +52,18 @@ pub struct ServerArgs {
     /// are refused with 503) while jobs are still running, before closing.
     #[arg(long, default_value_t = 10_000)]
     pub drain_timeout_ms: u64,
-    /// Largest dataset or artifact upload, in MiB (at most 953: every artifact is one SQLite
-    /// blob, whose limit is 10^9 bytes).
-    #[arg(long, default_value_t = 512)]
-    pub max_upload_mib: usize,
+    /// Largest dataset or artifact upload, in MiB. With artifact files (always on SQLite; on
+    /// PostgreSQL with --artifact-dir) the default is 2048 and the most 65536; without them
+    /// (PostgreSQL without --artifact-dir, every artifact one value of at most 10^9 bytes)
+    /// the default is 512 and the most 953. Over the limit, an upload gets 413 naming it.
+    #[arg(long)]
+    pub max_upload_mib: Option<usize>,
+    /// Directory of the artifact files: artifacts over 1 MiB are stored there, named by their
+    /// SHA-256 (fsynced, verified on every read), instead of in the database. SQLite default:
+    /// DB.artifacts beside the database file. PostgreSQL: none unless given (artifacts stay
+    /// in the database); every replica must then see the same directory (a shared volume).
+    #[arg(long)]
+    pub artifact_dir: Option<PathBuf>,
     /// Nice steps the request threads run below the database writer, which is the serial
     /// path every write takes (0 runs them at the same priority).
     #[arg(long, default_value_t = opesel_server::runtime::DEFAULT_REQUEST_THREAD_NICE,
@@ -127,16 +135,33 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
     if args.header_read_timeout_ms < 100 {
         return usage("--header-read-timeout-ms must be at least 100");
     }
-    if args.max_upload_mib == 0 || args.max_upload_mib > blob_mib {
-        return usage(&format!(
-            "--max-upload-mib must be in 1..={blob_mib} (SQLite stores each upload as one blob \
-             of at most 10^9 bytes)"
-        ));
-    }
     let db = match DbUrl::parse(&args.db) {
         Ok(db) => db,
         Err(e) => return usage(&e.to_string()),
     };
+    let files = matches!(db, DbUrl::Sqlite(_)) || args.artifact_dir.is_some();
+    let (default_mib, max_mib) = if files {
+        (
+            opesel_server::config::DEFAULT_FILE_UPLOAD_BYTES >> 20,
+            opesel_server::config::MAX_FILE_UPLOAD_BYTES >> 20,
+        )
+    } else {
+        (
+            opesel_server::config::DEFAULT_MAX_UPLOAD_BYTES >> 20,
+            blob_mib,
+        )
+    };
+    let max_upload_mib = args.max_upload_mib.unwrap_or(default_mib);
+    if max_upload_mib == 0 || max_upload_mib > max_mib {
+        return usage(&if files {
+            format!("--max-upload-mib must be in 1..={max_mib}")
+        } else {
+            format!(
+                "--max-upload-mib must be in 1..={max_mib} without --artifact-dir (PostgreSQL \
+                 then stores each upload as one value of at most 10^9 bytes)"
+            )
+        });
+    }
     if let DbUrl::Sqlite(path) = &db {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             if !dir.is_dir() {
@@ -155,7 +180,8 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
         heartbeat_interval_ms: (args.lease_ttl_ms / 4).max(250),
         default_max_attempts: args.max_attempts,
         startup_grace_ms: args.startup_grace_ms,
-        max_upload_bytes: args.max_upload_mib.saturating_mul(1 << 20),
+        max_upload_bytes: max_upload_mib.saturating_mul(1 << 20),
+        artifact_dir: args.artifact_dir.clone(),
         drain_timeout_ms: args.drain_timeout_ms,
         skip_quick_check: args.skip_quick_check,
         max_connections: connection_limit(args.max_connections),

@@ -18,6 +18,14 @@ struct VersionProbe {
 /// (well-formed JSON, wrong type or value, missing or unknown field) is parsed again, only now
 /// that it failed, with path tracking, so it names the JSON path of the offending value.
 fn locate(bytes: &[u8], err: serde_json::Error) -> DatasetError {
+    locate_in(serde_json::Deserializer::from_slice(bytes), err)
+}
+
+/// [`locate`] over any input: `de` reads the same bytes again from their start.
+fn locate_in<'de, R: serde_json::de::Read<'de>>(
+    mut de: serde_json::Deserializer<R>,
+    err: serde_json::Error,
+) -> DatasetError {
     let json_error = |err: &serde_json::Error| DatasetError::Json {
         line: err.line(),
         column: err.column(),
@@ -26,7 +34,6 @@ fn locate(bytes: &[u8], err: serde_json::Error) -> DatasetError {
     if err.is_syntax() || err.is_eof() {
         return json_error(&err);
     }
-    let mut de = serde_json::Deserializer::from_slice(bytes);
     match serde_path_to_error::deserialize::<_, Dataset>(&mut de) {
         Err(located) if located.inner().is_data() => {
             let message = located.inner().to_string();
@@ -79,6 +86,38 @@ impl Dataset {
         Ok(dataset)
     }
 
+    /// [`Dataset::from_json_slice`] on bytes read from `open()`, which is called again (to
+    /// read the bytes from their start) only to describe a parse error; a large upload is
+    /// parsed from a file this way rather than from a copy in memory. The outer error is a
+    /// failure to read, the inner one the input's.
+    pub fn from_json_reader<R: std::io::Read>(
+        mut open: impl FnMut() -> std::io::Result<R>,
+    ) -> std::io::Result<Result<Dataset, DatasetError>> {
+        let dataset: Dataset = match serde_json::from_reader(open()?) {
+            Ok(dataset) => dataset,
+            Err(err) if err.is_io() => return Err(std::io::Error::other(err)),
+            Err(err) => {
+                if let Ok(probe) = serde_json::from_reader::<_, VersionProbe>(open()?) {
+                    if probe.schema_version != u64::from(SCHEMA_VERSION) {
+                        return Ok(Err(DatasetError::UnsupportedSchemaVersion {
+                            found: probe.schema_version,
+                            supported: SCHEMA_VERSION,
+                        }));
+                    }
+                }
+                let de = serde_json::Deserializer::from_reader(open()?);
+                return Ok(Err(locate_in(de, err)));
+            }
+        };
+        Ok(dataset.validate().map(|()| dataset))
+    }
+
+    /// Writes the dataset in the canonical JSON format (compact) to `w`.
+    pub fn write_json<W: std::io::Write>(&self, mut w: W) -> std::io::Result<()> {
+        serde_json::to_writer(&mut w, self).map_err(std::io::Error::other)?;
+        w.flush()
+    }
+
     /// Writes the dataset in the canonical JSON format (compact).
     pub fn to_json_vec(&self) -> Vec<u8> {
         // Serializing plain structs, vectors and numbers into memory has no failure mode
@@ -100,6 +139,23 @@ mod tests {
         let back = Dataset::from_json_slice(&bytes).unwrap();
         assert_bit_identical(&original, &back);
         assert_eq!(back.to_json_vec(), bytes);
+    }
+
+    #[test]
+    fn reading_from_a_reader_is_reading_from_the_slice() {
+        let original = random_dataset(3, 500);
+        let bytes = original.to_json_vec();
+        let back = Dataset::from_json_reader(|| Ok(&bytes[..])).unwrap().unwrap();
+        assert_bit_identical(&original, &back);
+        let mut written = Vec::new();
+        back.write_json(&mut written).unwrap();
+        assert_eq!(written, bytes);
+        // Errors are the slice's, located the same way.
+        let bad = String::from_utf8(bytes).unwrap().replacen("\"action\":", "\"action\":-", 1);
+        let from_slice = Dataset::from_json_slice(bad.as_bytes()).unwrap_err();
+        let from_reader = Dataset::from_json_reader(|| Ok(bad.as_bytes())).unwrap().unwrap_err();
+        assert_eq!(from_reader.to_string(), from_slice.to_string());
+        assert_eq!(from_reader.field(), from_slice.field());
     }
 
     #[test]

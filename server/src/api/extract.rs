@@ -23,19 +23,8 @@ impl<T: DeserializeOwned> FromRequest<AppState> for AppJson<T> {
     }
 }
 
-/// The raw body of an upload (dataset, artifact), mapping its size limit to 413.
-pub struct AppBytes(pub Bytes);
-
-impl FromRequest<AppState> for AppBytes {
-    type Rejection = ApiError;
-
-    async fn from_request(req: Request, state: &AppState) -> Result<Self, Self::Rejection> {
-        let limit = state.config.max_upload_bytes;
-        body_bytes(req, state, limit).await.map(AppBytes)
-    }
-}
-
 /// The body; over `limit` (the one the route's layer enforces) is a 413 that names it.
+/// (Uploads are streamed instead: `streams::receive`.)
 async fn body_bytes(req: Request, state: &AppState, limit: usize) -> Result<Bytes, ApiError> {
     Bytes::from_request(req, state).await.map_err(|r| {
         if r.status() == StatusCode::PAYLOAD_TOO_LARGE {

@@ -2,7 +2,7 @@
 
 use std::time::Instant;
 
-use axum::extract::{RawQuery, State};
+use axum::extract::{RawQuery, Request, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -17,9 +17,10 @@ use opesel_protocol::studies::{StudyList, StudyReport, StudySpec, StudyStatus};
 use opesel_protocol::{ArtifactHash, JobId, StudyId};
 
 use super::error::ApiError;
-use super::extract::{AppBytes, AppJson, PathParam};
-use super::{openapi, AppState};
-use crate::coordinator::sha256_hex;
+use super::extract::{AppJson, PathParam};
+use super::{openapi, streams, AppState};
+use crate::coordinator::ArtifactBody;
+use crate::store::blobs::Received;
 use crate::metrics::Histogram;
 
 pub(super) fn study_id(s: &str) -> Result<StudyId, ApiError> {
@@ -117,9 +118,13 @@ pub(super) async fn metrics(State(c): State<AppState>) -> Result<Response, ApiEr
 
 pub(super) async fn upload_dataset(
     State(c): State<AppState>,
-    AppBytes(body): AppBytes,
+    req: Request,
 ) -> Result<(StatusCode, Json<DatasetInfo>), ApiError> {
-    let info = c.upload_dataset(body.to_vec()).await?;
+    // The raw body goes to a scratch file as it arrives and is parsed from there.
+    let Received::File(raw) = streams::receive(req, c.scratch_intake()).await? else {
+        return Err(ApiError::Internal("a dataset body was not staged".into()));
+    };
+    let info = c.upload_dataset(raw).await?;
     let status = if info.created {
         StatusCode::CREATED
     } else {
@@ -382,17 +387,24 @@ pub(super) async fn release(
 pub(super) async fn put_artifact(
     State(c): State<AppState>,
     PathParam { value: sha, .. }: PathParam,
-    AppBytes(body): AppBytes,
+    req: Request,
 ) -> Result<(StatusCode, Json<ArtifactInfo>), ApiError> {
     let expected = hash("sha256", &sha)?;
-    let actual = sha256_hex(&body);
-    if actual != expected {
+    // Streamed: hashed and counted as it arrives, to a file once over the inline threshold.
+    let received = streams::receive(req, c.artifact_intake()).await?;
+    let actual = match &received {
+        Received::Memory(_, h) => Some(h),
+        Received::File(staged) => staged.hash.as_ref(),
+    };
+    let actual = actual.ok_or_else(|| ApiError::Internal("an upload was not hashed".into()))?;
+    if *actual != expected {
+        // Dropping `received` removes its temporary file.
         return Err(ApiError::HashMismatch {
             expected: expected.to_string(),
             actual: actual.to_string(),
         });
     }
-    let info = c.put_artifact(expected, body.to_vec()).await?;
+    let info = c.put_received(received).await?;
     let status = if info.created {
         StatusCode::CREATED
     } else {
@@ -406,9 +418,24 @@ pub(super) async fn get_artifact(
     PathParam { value: sha, .. }: PathParam,
 ) -> Result<Response, ApiError> {
     let h = hash("sha256", &sha)?;
-    let bytes = c
-        .get_artifact(h.clone())
+    let body = c
+        .open_artifact(h.clone())
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("artifact {h} not found")))?;
-    Ok(([(header::CONTENT_TYPE, "application/octet-stream")], bytes).into_response())
+    let octets = [(header::CONTENT_TYPE, "application/octet-stream")];
+    Ok(match body {
+        ArtifactBody::Bytes(bytes) => (octets, bytes).into_response(),
+        ArtifactBody::Stream { size, chunks } => {
+            let body = streams::FileBody {
+                chunks,
+                remaining: size,
+            };
+            (
+                octets,
+                [(header::CONTENT_LENGTH, size.to_string())],
+                axum::body::Body::new(body),
+            )
+                .into_response()
+        }
+    })
 }

@@ -26,6 +26,7 @@ pub mod error;
 pub mod extract;
 mod handlers;
 pub mod openapi;
+mod streams;
 mod views;
 
 pub use error::{ApiError, RETRY_AFTER_SECONDS};

@@ -31,6 +31,7 @@ use opesel_protocol::{ArtifactHash, JobId, StudyId};
 use crate::report::ReportInputs;
 use crate::workflow::model::Applied;
 
+pub mod blobs;
 pub mod codec;
 pub mod postgres;
 pub(crate) mod schema;
@@ -112,8 +113,22 @@ pub type StoreFuture<'a, T> = Pin<Box<dyn Future<Output = StoreResult<T>> + Send
 pub struct NewDataset {
     /// Everything but `created`/`created_at`, which the store fills in.
     pub info: DatasetInfo,
-    /// Canonical JSON bytes (hash = `info.id`).
+    /// Canonical JSON bytes (hash = `info.id`); empty when `in_file`.
     pub bytes: Vec<u8>,
+    /// The bytes are the artifact file named `info.id` (already durable), not `bytes`.
+    pub in_file: bool,
+}
+
+/// An artifact as the database holds it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum StoredArtifact {
+    /// Its bytes, in the row.
+    Inline(Vec<u8>),
+    /// The row says its bytes are the file named by its hash ([`blobs`]), of this size.
+    File {
+        /// Its size in bytes.
+        size: u64,
+    },
 }
 
 /// A claim's parameters.
@@ -160,8 +175,16 @@ pub trait Store: Send + Sync + 'static {
         bytes: Vec<u8>,
         now: i64,
     ) -> StoreFuture<'_, ArtifactInfo>;
-    /// Reads an artifact's bytes.
-    fn get_artifact(&self, hash: ArtifactHash) -> StoreFuture<'_, Option<Vec<u8>>>;
+    /// Records an artifact whose bytes are a durable file named by its hash ([`blobs`]), of
+    /// `size` bytes; idempotent (an artifact already stored keeps its row).
+    fn put_artifact_file(
+        &self,
+        hash: ArtifactHash,
+        size: u64,
+        now: i64,
+    ) -> StoreFuture<'_, ArtifactInfo>;
+    /// Reads an artifact: its bytes, or where they are.
+    fn get_artifact(&self, hash: ArtifactHash) -> StoreFuture<'_, Option<StoredArtifact>>;
 
     /// Stores a validated dataset (and its bytes as an artifact); idempotent.
     fn put_dataset(&self, dataset: NewDataset, now: i64) -> StoreFuture<'_, DatasetInfo>;

@@ -93,6 +93,8 @@ pub fn test_config() -> Config {
         startup_grace_ms: 0,
         max_claim_wait_ms: 2_000,
         max_upload_bytes: 8 << 20,
+        artifact_dir: None,
+        inline_artifact_bytes: opesel_server::config::DEFAULT_INLINE_ARTIFACT_BYTES,
         max_body_bytes: 256 << 10,
         max_simulated_episodes: 10_000,
         max_simulation_cost: 100_000_000,

@@ -3,6 +3,7 @@
 
 mod helpers;
 
+mod artifact_files;
 mod byo;
 mod connections;
 mod dag;

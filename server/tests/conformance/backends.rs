@@ -154,6 +154,16 @@ impl Harness {
         }
     }
 
+    /// Restarts the coordinator with an artifact directory of its own (kept across restarts)
+    /// and artifacts above `inline_max` bytes stored there as files; returns the directory.
+    pub async fn use_artifact_files(&mut self, inline_max: usize) -> std::path::PathBuf {
+        let dir = self.dir.path().join("artifacts");
+        self.config.artifact_dir = Some(dir.clone());
+        self.config.inline_artifact_bytes = inline_max;
+        self.restart().await;
+        dir
+    }
+
     /// Closes the coordinator and opens a new one on the same data (a restart).
     pub async fn restart(&mut self) {
         self.c.close_store().await.expect("close");

@@ -7,6 +7,7 @@
 //! per backend of [`backends`]; adding a backend means adding it there. [`replicas`] holds
 //! what only a database shared by several coordinators (PostgreSQL) can show.
 
+mod artifact_files;
 mod backends;
 mod batches;
 mod fixtures;

@@ -71,6 +71,7 @@ use opesel_protocol::{ArtifactHash, JobId, StudyId};
 
 use super::{
     ClaimParams, LogStats, NewDataset, ReapStats, Store, StoreError, StoreFuture, StoreResult,
+    StoredArtifact,
 };
 use crate::metrics::Metrics;
 use crate::report::ReportInputs;
@@ -455,7 +456,22 @@ impl Store for PgStore {
         })
     }
 
-    fn get_artifact(&self, hash: ArtifactHash) -> StoreFuture<'_, Option<Vec<u8>>> {
+    fn put_artifact_file(
+        &self,
+        hash: ArtifactHash,
+        size: u64,
+        now: i64,
+    ) -> StoreFuture<'_, ArtifactInfo> {
+        Box::pin(async move {
+            let hash = &hash;
+            in_tx!(self, Isolation::Serializable, |tx| {
+                artifacts::put_artifact_file(tx.0, hash, size, now).await?
+            })
+            .await
+        })
+    }
+
+    fn get_artifact(&self, hash: ArtifactHash) -> StoreFuture<'_, Option<StoredArtifact>> {
         Box::pin(async move { read(artifacts::get_artifact(&self.pool, hash).await) })
     }
 

@@ -7,7 +7,7 @@ use opesel_protocol::jobs::ArtifactInfo;
 use opesel_protocol::ArtifactHash;
 
 use crate::store::codec::{from_json, to_json};
-use crate::store::{NewDataset, StoreResult};
+use crate::store::{NewDataset, StoreResult, StoredArtifact};
 
 pub(super) async fn put_artifact(
     conn: &mut SqliteConnection,
@@ -35,19 +35,50 @@ pub(super) async fn put_artifact(
     })
 }
 
+pub(super) async fn put_artifact_file(
+    conn: &mut SqliteConnection,
+    hash: &ArtifactHash,
+    size: u64,
+    now: i64,
+) -> StoreResult<ArtifactInfo> {
+    // The file is durable before this row is written; an artifact already stored (in a row
+    // or a file) keeps its row.
+    let r = sqlx::query(
+        "INSERT INTO artifacts (sha256, size, bytes, created_at, in_file)
+         VALUES (?1, ?2, ?3, ?4, ?5)
+         ON CONFLICT (sha256) DO NOTHING",
+    )
+    .bind(hash.as_str())
+    .bind(size as i64)
+    .bind(&[][..] as &[u8])
+    .bind(now)
+    .bind(true)
+    .execute(conn)
+    .await?;
+    Ok(ArtifactInfo {
+        sha256: hash.clone(),
+        bytes: size,
+        created: r.rows_affected() == 1,
+    })
+}
+
 pub(super) async fn get_artifact(
     reader: &SqlitePool,
     hash: ArtifactHash,
-) -> StoreResult<Option<Vec<u8>>> {
+) -> StoreResult<Option<StoredArtifact>> {
     // Reader pool; artifacts are immutable once written, any snapshot is good.
-    let row = sqlx::query("SELECT bytes FROM artifacts WHERE sha256 = ?1")
+    let row = sqlx::query("SELECT bytes, size, in_file FROM artifacts WHERE sha256 = ?1")
         .bind(hash.as_str())
         .fetch_optional(reader)
         .await?;
-    Ok(match row {
-        Some(r) => Some(r.try_get("bytes")?),
-        None => None,
-    })
+    let Some(r) = row else { return Ok(None) };
+    Ok(Some(if r.try_get::<bool, _>("in_file")? {
+        StoredArtifact::File {
+            size: r.try_get::<i64, _>("size")? as u64,
+        }
+    } else {
+        StoredArtifact::Inline(r.try_get("bytes")?)
+    }))
 }
 
 pub(super) async fn put_dataset(
@@ -58,13 +89,15 @@ pub(super) async fn put_dataset(
     let info = ds.info;
     // On the writer, inside BEGIN IMMEDIATE: the artifact and its dataset row appear together or not at all.
     sqlx::query(
-        "INSERT INTO artifacts (sha256, size, bytes, created_at) VALUES (?1, ?2, ?3, ?4)
+        "INSERT INTO artifacts (sha256, size, bytes, created_at, in_file)
+         VALUES (?1, ?2, ?3, ?4, ?5)
          ON CONFLICT (sha256) DO NOTHING",
     )
     .bind(info.id.as_str())
-    .bind(ds.bytes.len() as i64)
+    .bind(info.bytes as i64)
     .bind(ds.bytes)
     .bind(now)
+    .bind(ds.in_file)
     .execute(&mut *tx)
     .await?;
     // Same transaction; a dataset already stored keeps its first provenance.

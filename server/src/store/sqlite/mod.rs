@@ -49,6 +49,7 @@ use opesel_protocol::{ArtifactHash, JobId, StudyId};
 use super::schema::version_error_line;
 use super::{
     ClaimParams, LogStats, NewDataset, ReapStats, Store, StoreError, StoreFuture, StoreResult,
+    StoredArtifact,
 };
 use crate::config::Backoff;
 use crate::metrics::Metrics;
@@ -394,7 +395,18 @@ impl Store for SqliteStore {
         }))
     }
 
-    fn get_artifact(&self, hash: ArtifactHash) -> StoreFuture<'_, Option<Vec<u8>>> {
+    fn put_artifact_file(
+        &self,
+        hash: ArtifactHash,
+        size: u64,
+        now: i64,
+    ) -> StoreFuture<'_, ArtifactInfo> {
+        Box::pin(self.write(Atomicity::Savepoint, move |conn, _| {
+            Box::pin(async move { artifacts::put_artifact_file(conn, &hash, size, now).await })
+        }))
+    }
+
+    fn get_artifact(&self, hash: ArtifactHash) -> StoreFuture<'_, Option<StoredArtifact>> {
         Box::pin(async move { self.observe(artifacts::get_artifact(&self.reader, hash).await) })
     }
 
