@@ -315,7 +315,8 @@ fn a_full_artifact_disk_is_503_with_retry_after_and_stores_nothing() {
     // Space frees (an operator deletes a file nobody needs): the upload succeeds, ready again.
     std::fs::remove_file(seen.join(&first_hash)).unwrap();
     let (s, _, body) = put_second();
-    assert_eq!(s, 201, "{body}");
+    let log = std::fs::read_to_string(dir.path().join("server.log")).unwrap_or_default();
+    assert_eq!(s, 201, "{body}; left: {:?}; log:\n{log}", names());
     let (s, n, got) = get_hashed(&url, &second_hash);
     assert_eq!((s, n), (200, second as u64));
     assert_eq!(got, second_hash);

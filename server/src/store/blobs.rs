@@ -120,7 +120,13 @@ fn temp_in(dir: &Path) -> Result<TempFile, BlobError> {
             .create_new(true)
             .open(&path)
         {
-            Ok(file) => return Ok(TempFile { path, file }),
+            Ok(file) => {
+                return Ok(TempFile {
+                    path,
+                    file,
+                    installed: false,
+                })
+            }
             Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
             Err(e) => return Err(BlobError::io(&path, e)),
         }
@@ -239,11 +245,11 @@ impl Blobs {
 
     /// Renames a complete, fsynced temporary file to its hash and fsyncs the directory.
     /// Replacing an existing file is what repairs a damaged one.
-    fn install(&self, tmp: TempFile, hash: &ArtifactHash) -> Result<(), BlobError> {
+    fn install(&self, mut tmp: TempFile, hash: &ArtifactHash) -> Result<(), BlobError> {
         let target = self.path_of(hash);
-        let path = tmp.path.clone();
-        std::fs::rename(&path, &target).map_err(|e| BlobError::io(&target, e))?;
-        std::mem::forget(tmp);
+        std::fs::rename(&tmp.path, &target).map_err(|e| BlobError::io(&target, e))?;
+        tmp.installed = true;
+        drop(tmp);
         File::open(&self.dir)
             .and_then(|d| d.sync_all())
             .map_err(|e| BlobError::io(&self.dir, e))?;
@@ -354,6 +360,8 @@ impl Blobs {
 struct TempFile {
     path: PathBuf,
     file: File,
+    /// Renamed to its hash: nothing left to remove.
+    installed: bool,
 }
 
 impl TempFile {
@@ -372,7 +380,9 @@ impl TempFile {
 
 impl Drop for TempFile {
     fn drop(&mut self) {
-        let _ = std::fs::remove_file(&self.path);
+        if !self.installed {
+            let _ = std::fs::remove_file(&self.path);
+        }
     }
 }
 
