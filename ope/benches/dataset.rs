@@ -4,7 +4,7 @@
 //! ratio to a baseline measured in the same run — one plain pass that sums every feature and
 //! reward of the dataset (the least any full validation must do).
 //!
-//! Run: `cargo bench -p ope --bench dataset` (prints one JSON object).
+//! Run: `cargo bench --workspace --bench dataset` (prints one JSON object).
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -116,6 +116,20 @@ fn main() {
     let json_write = time(1, || dataset.to_json_vec());
     let json = dataset.to_json_vec();
     let json_read = time(1, || Dataset::from_json_slice(&json).map(|d| d.n_steps()));
+    // An upload is parsed from the file its body was streamed to: through a buffered reader
+    // (what the coordinator does), or read whole first (the speed a memory map would give,
+    // since the parse is then the same slice parse, but at the cost of the whole body).
+    let path = std::env::temp_dir().join(format!("opesel-bench-{}.json", std::process::id()));
+    std::fs::write(&path, &json).expect("a temporary file");
+    let open = || std::fs::File::open(&path).map(|f| std::io::BufReader::with_capacity(1 << 20, f));
+    let json_file_buffered = time(REPS, || {
+        Dataset::from_json_reader(open).map(|d| d.map(|d| d.n_steps()).ok())
+    });
+    let json_file_whole = time(REPS, || {
+        let bytes = std::fs::read(&path).expect("the file");
+        Dataset::from_json_slice(&bytes).map(|d| d.n_steps())
+    });
+    let _ = std::fs::remove_file(&path);
     let csv_write = time(1, || dataset.to_csv_vec());
     let csv = dataset.to_csv_vec();
     let options = CsvOptions {
@@ -144,6 +158,8 @@ fn main() {
                 "distinct_successors": distinct,
                 "json_write": json_write,
                 "json_read_validate": json_read,
+                "json_file_buffered_read_validate": json_file_buffered,
+                "json_file_whole_read_validate": json_file_whole,
                 "csv_write": csv_write,
                 "csv_read_validate": csv_read,
             },
@@ -154,6 +170,8 @@ fn main() {
                 "distinct_successors": ratio(distinct),
                 "json_write": ratio(json_write),
                 "json_read_validate": ratio(json_read),
+                "json_file_buffered_read_validate": ratio(json_file_buffered),
+                "json_file_whole_read_validate": ratio(json_file_whole),
                 "csv_write": ratio(csv_write),
                 "csv_read_validate": ratio(csv_read),
             },
