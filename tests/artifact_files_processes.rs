@@ -49,7 +49,9 @@ fn hex(d: &[u8]) -> String {
 }
 
 fn addr(url: &str) -> String {
-    url.trim_start_matches("http://").trim_end_matches('/').to_owned()
+    url.trim_start_matches("http://")
+        .trim_end_matches('/')
+        .to_owned()
 }
 
 /// Reads an HTTP/1.1 response head: the status and the headers (lowercase names).
@@ -168,7 +170,10 @@ fn a_large_upload_and_its_download_stream_through_in_bounded_memory() {
     assert_eq!(got, hash, "the download differs from the upload");
     let after_download = peak_kb(&server);
     let file = db.with_extension("db.artifacts").join(&hash);
-    assert_eq!(std::fs::metadata(&file).expect("the artifact's file").len(), total as u64);
+    assert_eq!(
+        std::fs::metadata(&file).expect("the artifact's file").len(),
+        total as u64
+    );
 
     let mib = |kb: f64| kb / 1024.0;
     println!(
@@ -213,7 +218,13 @@ fn server_on_small_disk(db: &Path, art: &Path, log: &Path) -> (Proc, String) {
         .arg(bin())
         .args(["server", "--db"])
         .arg(db)
-        .args(["--listen", "127.0.0.1:0", "--token", TOKEN, "--artifact-dir"])
+        .args([
+            "--listen",
+            "127.0.0.1:0",
+            "--token",
+            TOKEN,
+            "--artifact-dir",
+        ])
         .arg(art)
         .env_remove("OPESEL_TOKENS")
         .env("RUST_LOG", "info")
@@ -256,10 +267,14 @@ fn a_full_artifact_disk_is_503_with_retry_after_and_stores_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let art = dir.path().join("artifacts");
     std::fs::create_dir(&art).unwrap();
-    let (server, url) =
-        server_on_small_disk(&dir.path().join("c.db"), &art, &dir.path().join("server.log"));
+    let (server, url) = server_on_small_disk(
+        &dir.path().join("c.db"),
+        &art,
+        &dir.path().join("server.log"),
+    );
     // The server's own view of its artifact directory (inside its mount namespace).
-    let seen = Path::new(&format!("/proc/{}/root", server.0.id())).join(art.strip_prefix("/").unwrap());
+    let seen =
+        Path::new(&format!("/proc/{}/root", server.0.id())).join(art.strip_prefix("/").unwrap());
     let names = || -> Vec<String> {
         let mut v: Vec<String> = std::fs::read_dir(&seen)
             .expect("the server's artifact directory")
@@ -273,7 +288,7 @@ fn a_full_artifact_disk_is_503_with_retry_after_and_stores_nothing() {
     let first_hash = hash_of(first);
     let (s, _, body) = put_generated(&url, &first_hash, first);
     assert_eq!(s, 201, "{body}");
-    assert_eq!(names(), [first_hash.clone()]);
+    assert_eq!(names(), std::slice::from_ref(&first_hash));
     assert_eq!(readyz(&url), 200);
 
     // 2 MiB more do not fit on the 4 MiB disk.
@@ -308,7 +323,7 @@ fn a_full_artifact_disk_is_503_with_retry_after_and_stores_nothing() {
     assert_eq!(retry.as_deref(), Some("30"));
     assert!(body.contains("\"unavailable\""), "{body}");
     // No temporary file, no row, not ready.
-    assert_eq!(names(), [first_hash.clone()]);
+    assert_eq!(names(), std::slice::from_ref(&first_hash));
     assert_eq!(get_hashed(&url, &second_hash).0, 404);
     assert_eq!(readyz(&url), 503);
 

@@ -26,9 +26,9 @@ use opesel_protocol::{Approximator, ArtifactHash, Convention, StudyId};
 use crate::clock::Clock;
 use crate::config::Config;
 use crate::metrics::Metrics;
+use crate::store::blobs::{BlobError, Blobs, Intake, Received, SpillTo, Staged};
 use crate::store::postgres::PgStore;
 use crate::store::sqlite::{SqliteStore, StoreSettings};
-use crate::store::blobs::{BlobError, Blobs, Intake, Received, SpillTo, Staged};
 use crate::store::{
     ClaimParams, LogStats, NewDataset, ReapStats, Store, StoreError, StoreResult, StoredArtifact,
 };
@@ -512,9 +512,7 @@ impl Coordinator {
     /// has checked: a file is installed under its hash (durable) before its row is written.
     pub async fn put_received(&self, received: Received) -> StoreResult<ArtifactInfo> {
         match received {
-            Received::Memory(bytes, hash) => {
-                self.store.put_artifact(hash, bytes, self.now()).await
-            }
+            Received::Memory(bytes, hash) => self.store.put_artifact(hash, bytes, self.now()).await,
             Received::File(staged) => {
                 let size = staged.size;
                 let hash = tokio::task::spawn_blocking(move || staged.install())
@@ -792,12 +790,14 @@ impl Coordinator {
             .map_err(|e| StoreError::Corrupt(format!("validation task failed: {e}")))??;
         let (info, canonical) = parsed;
         match canonical {
-            Received::Memory(bytes, _) => self.store_dataset(NewDataset {
-                info,
-                bytes,
-                in_file: false,
-            })
-            .await,
+            Received::Memory(bytes, _) => {
+                self.store_dataset(NewDataset {
+                    info,
+                    bytes,
+                    in_file: false,
+                })
+                .await
+            }
             Received::File(staged) => {
                 tokio::task::spawn_blocking(move || staged.install())
                     .await
@@ -1062,9 +1062,7 @@ impl Coordinator {
                 let data = match &states {
                     Some(d) => d.clone(),
                     None => {
-                        let Some(raw) = self
-                            .read_artifact(spec.validation_dataset.clone())
-                            .await?
+                        let Some(raw) = self.read_artifact(spec.validation_dataset.clone()).await?
                         else {
                             return Ok(());
                         };
@@ -1255,9 +1253,7 @@ fn canonical_of_upload(
     limit: u64,
 ) -> Result<(DatasetInfo, Received), DatasetRejection> {
     let path = raw.path();
-    let open = || {
-        std::fs::File::open(path).map(|f| std::io::BufReader::with_capacity(1 << 20, f))
-    };
+    let open = || std::fs::File::open(path).map(|f| std::io::BufReader::with_capacity(1 << 20, f));
     let read_failed =
         |e: std::io::Error| StoreError::Corrupt(format!("reading the uploaded dataset: {e}"));
     let d = ope::dataset::Dataset::from_json_reader(open)

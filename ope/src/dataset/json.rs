@@ -145,15 +145,21 @@ mod tests {
     fn reading_from_a_reader_is_reading_from_the_slice() {
         let original = random_dataset(3, 500);
         let bytes = original.to_json_vec();
-        let back = Dataset::from_json_reader(|| Ok(&bytes[..])).unwrap().unwrap();
+        let back = Dataset::from_json_reader(|| Ok(&bytes[..]))
+            .unwrap()
+            .unwrap();
         assert_bit_identical(&original, &back);
         let mut written = Vec::new();
         back.write_json(&mut written).unwrap();
         assert_eq!(written, bytes);
         // Errors are the slice's, located the same way.
-        let bad = String::from_utf8(bytes).unwrap().replacen("\"action\":", "\"action\":-", 1);
+        let bad = String::from_utf8(bytes)
+            .unwrap()
+            .replacen("\"action\":", "\"action\":-", 1);
         let from_slice = Dataset::from_json_slice(bad.as_bytes()).unwrap_err();
-        let from_reader = Dataset::from_json_reader(|| Ok(bad.as_bytes())).unwrap().unwrap_err();
+        let from_reader = Dataset::from_json_reader(|| Ok(bad.as_bytes()))
+            .unwrap()
+            .unwrap_err();
         assert_eq!(from_reader.to_string(), from_slice.to_string());
         assert_eq!(from_reader.field(), from_slice.field());
     }

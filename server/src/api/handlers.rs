@@ -20,8 +20,8 @@ use super::error::ApiError;
 use super::extract::{AppJson, PathParam};
 use super::{openapi, streams, AppState};
 use crate::coordinator::ArtifactBody;
-use crate::store::blobs::Received;
 use crate::metrics::Histogram;
+use crate::store::blobs::Received;
 
 pub(super) fn study_id(s: &str) -> Result<StudyId, ApiError> {
     // The one spelling the coordinator writes: hyphenated lowercase (the uuid crate also

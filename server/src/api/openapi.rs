@@ -97,7 +97,8 @@ pub const ROUTES: &[RouteDoc] = &[
     r(
         "post",
         paths::DATASETS,
-        "Upload a dataset in the canonical JSON format; validated and stored by content hash",
+        "Upload a dataset in the canonical JSON format; validated and stored by content hash \
+         (over the upload limit, --max-upload-mib: 413 naming it)",
         Some("Dataset"),
         "DatasetInfo",
         true,
@@ -241,7 +242,7 @@ pub const ROUTES: &[RouteDoc] = &[
     r(
         "put",
         paths::ARTIFACT,
-        "Store bytes under their SHA-256 (verified)",
+        "Store bytes under their SHA-256 (verified; streamed, over the upload limit 413 naming it)",
         Some("application/octet-stream"),
         "ArtifactInfo",
         true,
@@ -249,7 +250,7 @@ pub const ROUTES: &[RouteDoc] = &[
     r(
         "get",
         paths::ARTIFACT,
-        "Fetch bytes by SHA-256",
+        "Fetch bytes by SHA-256 (verified on the way: a damaged file ends the body early)",
         None,
         "application/octet-stream",
         true,

@@ -273,10 +273,9 @@ impl Blobs {
             .map_err(|e| BlobError::io(&path, e))?;
         let actual = ArtifactHash::from_digest(&Sha256::digest(&bytes).into());
         if actual != *hash || bytes.len() as u64 != size {
-            return Err(self.found_damaged(
-                hash,
-                &format!("{} bytes hashing to {actual}", bytes.len()),
-            ));
+            return Err(
+                self.found_damaged(hash, &format!("{} bytes hashing to {actual}", bytes.len()))
+            );
         }
         Ok(bytes)
     }

@@ -123,7 +123,10 @@ async fn a_file_backed_artifact_round_trips_and_survives_a_restart() {
     assert!(on_disk == bytes, "the file holds other bytes");
     let (s, got) = download(&app, h.as_str()).await;
     assert_eq!(s, StatusCode::OK);
-    assert!(got.unwrap() == bytes, "the download differs from the upload");
+    assert!(
+        got.unwrap() == bytes,
+        "the download differs from the upload"
+    );
     // Uploading it again is idempotent.
     let (s, v) = upload(&app, h.as_str(), bytes.clone().into()).await;
     assert_eq!(s, StatusCode::OK, "{v}");
@@ -135,7 +138,10 @@ async fn a_file_backed_artifact_round_trips_and_survives_a_restart() {
     let app = app.crash_and_restart(1_000, 0).await;
     let (s, got) = download(&app, h.as_str()).await;
     assert_eq!(s, StatusCode::OK);
-    assert!(got.unwrap() == bytes, "the download after a restart differs");
+    assert!(
+        got.unwrap() == bytes,
+        "the download after a restart differs"
+    );
     let (_, got) = download(&app, small.as_str()).await;
     assert_eq!(got.unwrap(), b"a small model");
     assert_eq!(readyz(&app).await, StatusCode::OK);
@@ -256,7 +262,10 @@ async fn a_dataset_stored_as_a_file_keeps_its_id_and_summary() {
     assert_eq!(files(&app), [info.id.to_string()]);
     let (s, got) = download(&app, info.id.as_str()).await;
     assert_eq!(s, StatusCode::OK);
-    assert!(got.unwrap() == dataset.bytes, "the stored form is not canonical");
+    assert!(
+        got.unwrap() == dataset.bytes,
+        "the stored form is not canonical"
+    );
     // The coordinator reads it back for its statistics.
     let (s, stats) = app.get(&format!("/v1/datasets/{}/stats", info.id)).await;
     assert_eq!(s, StatusCode::OK, "{stats}");
@@ -271,11 +280,17 @@ async fn a_dataset_stored_as_a_file_keeps_its_id_and_summary() {
     assert_eq!(s, StatusCode::OK, "{again}");
     assert_eq!(again["id"], v["id"]);
     // A bad one is refused as before, naming the field, and leaves no file.
-    let bad = String::from_utf8(dataset.bytes.clone())
-        .unwrap()
-        .replacen("\"action\":", "\"action\":-", 1);
+    let bad = String::from_utf8(dataset.bytes.clone()).unwrap().replacen(
+        "\"action\":",
+        "\"action\":-",
+        1,
+    );
     let (s, v) = app
-        .send(reqwest::Method::POST, "/v1/datasets", Some(bad.into_bytes()))
+        .send(
+            reqwest::Method::POST,
+            "/v1/datasets",
+            Some(bad.into_bytes()),
+        )
         .await;
     assert_eq!(s.as_u16() / 100, 4, "{v}");
     assert!(v["error"]["field"].is_string(), "{v}");
