@@ -41,6 +41,38 @@ fn usage_errors_exit_2_with_one_line() {
     }
 }
 
+#[test]
+fn the_upload_limit_is_bounded_by_where_artifacts_are_stored() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("c.db");
+    let db = db.to_str().unwrap();
+    // Artifact files (always on SQLite): up to 64 GiB; without them (PostgreSQL without
+    // --artifact-dir) each artifact is one database value, so at most 953 MiB.
+    for (args, says) in [
+        (vec!["--db", db, "--max-upload-mib", "65537"], "1..=65536"),
+        (
+            vec!["--db", "postgres://u@127.0.0.1:1/x", "--max-upload-mib", "954"],
+            "without --artifact-dir",
+        ),
+    ] {
+        let out = opesel_server(&args);
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.starts_with("error: --max-upload-mib") && err.contains(says), "{err}");
+    }
+}
+
+fn opesel_server(args: &[&str]) -> std::process::Output {
+    opesel()
+        .arg("server")
+        .args(args)
+        .args(["--token", "t"])
+        .env_remove("OPESEL_TOKENS")
+        .env_remove("OPESEL_DB")
+        .output()
+        .unwrap()
+}
+
 /// Starts the server on port 0 and returns it with its base URL.
 fn start(db: &str) -> (Proc, String) {
     start_server_quiet(db, "secret")
