@@ -8,6 +8,7 @@ use std::time::Duration;
 use clap::Args;
 use opesel_protocol::datasets::{DatasetInfo, SimulateRequest};
 use opesel_protocol::jobs::ArtifactInfo;
+use opesel_protocol::simulations::{Simulation, SimulationId, SimulationState};
 use opesel_protocol::studies::{StudyList, StudyReport, StudySpec, StudyStatus};
 use opesel_protocol::{ArtifactHash, ErrorBody, StudyId};
 use serde::de::DeserializeOwned;
@@ -60,6 +61,13 @@ pub enum ClientError {
     },
     /// A 2xx whose body is not what the protocol says.
     Decode(String),
+    /// A simulation run as a job failed (or was not done within the wait asked for).
+    Simulation {
+        /// The simulation.
+        id: SimulationId,
+        /// Why.
+        reason: String,
+    },
 }
 
 impl fmt::Display for ClientError {
@@ -92,11 +100,34 @@ impl fmt::Display for ClientError {
                 Ok(())
             }
             ClientError::Decode(m) => write!(f, "unexpected answer from the coordinator: {m}"),
+            ClientError::Simulation { id, reason } => write!(f, "simulation {id}: {reason}"),
         }
     }
 }
 
 impl std::error::Error for ClientError {}
+
+/// What `POST /v1/datasets/simulate` answered.
+#[derive(Debug, Clone)]
+pub enum Simulated {
+    /// Simulated at once.
+    Inline(DatasetInfo),
+    /// Run as a job: follow it with [`Client::simulation`].
+    Job(Simulation),
+}
+
+/// How often a simulation run as a job is read while waiting for it.
+const SIMULATION_POLL: Duration = Duration::from_millis(500);
+
+/// A simulation state as the wire spells it.
+pub fn state_name(state: SimulationState) -> &'static str {
+    match state {
+        SimulationState::Pending => "pending",
+        SimulationState::Running => "running",
+        SimulationState::Done => "done",
+        SimulationState::Failed => "failed",
+    }
+}
 
 /// A connection to one coordinator.
 #[derive(Debug, Clone)]
@@ -161,6 +192,14 @@ impl Client {
 
     /// Sends `req` and returns the body of a 2xx response; any other status is an error.
     async fn send_raw(&self, req: reqwest::RequestBuilder) -> Result<Vec<u8>, ClientError> {
+        self.send_status(req).await.map(|(_, body)| body)
+    }
+
+    /// [`Client::send_raw`] with the success status.
+    async fn send_status(
+        &self,
+        req: reqwest::RequestBuilder,
+    ) -> Result<(u16, Vec<u8>), ClientError> {
         let unreachable = |e: reqwest::Error| ClientError::Unreachable {
             url: self.base.clone(),
             reason: root_cause(&e),
@@ -173,7 +212,7 @@ impl Client {
         let status = resp.status();
         let bytes = resp.bytes().await.map_err(unreachable)?;
         if status.is_success() {
-            return Ok(bytes.to_vec());
+            return Ok((status.as_u16(), bytes.to_vec()));
         }
         if status == reqwest::StatusCode::UNAUTHORIZED {
             return Err(ClientError::Unauthorized {
@@ -239,14 +278,92 @@ impl Client {
         self.send(req).await
     }
 
-    /// `POST /v1/datasets/simulate`.
+    /// `POST /v1/datasets/simulate`: the dataset when it was simulated at once (201/200), or
+    /// the simulation a worker runs (202).
+    pub async fn start_simulation(
+        &self,
+        request: &SimulateRequest,
+    ) -> Result<Simulated, ClientError> {
+        let req = self
+            .http
+            .post(self.url("/v1/datasets/simulate"))
+            .json(request);
+        let (status, body) = self.send_status(req).await?;
+        let decode = |e: serde_json::Error| ClientError::Decode(e.to_string());
+        if status == 202 {
+            serde_json::from_slice(&body)
+                .map(Simulated::Job)
+                .map_err(decode)
+        } else {
+            serde_json::from_slice(&body)
+                .map(Simulated::Inline)
+                .map_err(decode)
+        }
+    }
+
+    /// `GET /v1/simulations/{id}`.
+    pub async fn simulation(&self, id: &SimulationId) -> Result<Simulation, ClientError> {
+        self.send(self.http.get(self.url(&format!("/v1/simulations/{id}"))))
+            .await
+    }
+
+    /// `POST /v1/datasets/simulate`, waiting until a simulation run as a job is done: the
+    /// dataset either way. `progress` sees the simulation each time its state changes;
+    /// `timeout` bounds the wait (none: until it is done or failed).
+    pub async fn simulate_with(
+        &self,
+        request: &SimulateRequest,
+        timeout: Option<Duration>,
+        mut progress: impl FnMut(&Simulation),
+    ) -> Result<DatasetInfo, ClientError> {
+        let mut simulation = match self.start_simulation(request).await? {
+            Simulated::Inline(info) => return Ok(info),
+            Simulated::Job(s) => s,
+        };
+        let started = std::time::Instant::now();
+        progress(&simulation);
+        loop {
+            match simulation.state {
+                SimulationState::Done => {
+                    return simulation.dataset.ok_or_else(|| {
+                        ClientError::Decode(format!("simulation {} is done without its dataset", simulation.id))
+                    })
+                }
+                SimulationState::Failed => {
+                    return Err(ClientError::Simulation {
+                        reason: format!(
+                            "failed: {}",
+                            simulation.error.as_deref().unwrap_or("no reason given")
+                        ),
+                        id: simulation.id,
+                    })
+                }
+                SimulationState::Pending | SimulationState::Running => {}
+            }
+            if timeout.is_some_and(|t| started.elapsed() >= t) {
+                return Err(ClientError::Simulation {
+                    reason: format!(
+                        "still {} after {:.0} s (read it with GET /v1/simulations/{})",
+                        state_name(simulation.state),
+                        started.elapsed().as_secs_f64(),
+                        simulation.id
+                    ),
+                    id: simulation.id,
+                });
+            }
+            tokio::time::sleep(SIMULATION_POLL).await;
+            let next = self.simulation(&simulation.id).await?;
+            if next.state != simulation.state {
+                progress(&next);
+            }
+            simulation = next;
+        }
+    }
+
+    /// `POST /v1/datasets/simulate`, waiting for a simulation run as a job (see
+    /// [`Client::simulate_with`]).
     pub async fn simulate(&self, request: &SimulateRequest) -> Result<DatasetInfo, ClientError> {
-        self.send(
-            self.http
-                .post(self.url("/v1/datasets/simulate"))
-                .json(request),
-        )
-        .await
+        self.simulate_with(request, None, |_| {}).await
     }
 
     /// `POST /v1/studies`.

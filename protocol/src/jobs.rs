@@ -495,8 +495,8 @@ impl JobSpec {
 }
 
 /// Simulate a sepsis dataset and upload it as an artifact (canonical dataset JSON). The
-/// coordinator simulates `POST /v1/datasets/simulate` requests itself; this kind exists for
-/// batch generation on workers (e.g. many replications) and is not planned by studies.
+/// coordinator simulates small `POST /v1/datasets/simulate` requests itself and plans this
+/// kind, outside any study, for larger ones (see [`crate::simulations`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct GenerateDatasetSpec {
@@ -774,6 +774,11 @@ pub enum JobResult {
     GenerateDataset {
         /// Its id (hash of the canonical JSON).
         dataset: ArtifactHash,
+        /// Its summary, computed by the worker: the coordinator registers the dataset from
+        /// it (checking the artifact's size) without reading the file. Required for a
+        /// simulation's job; absent from results of workers that predate it.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        summary: Option<crate::simulations::DatasetSummary>,
     },
     /// One policy per snapshot, in the spec's order.
     TrainCandidates {

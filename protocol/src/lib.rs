@@ -19,6 +19,7 @@
 //! - [`networks`]: the neural network settings a study carries into its jobs;
 //! - [`studies`]: the study spec, status, gate decision and report;
 //! - [`datasets`]: dataset upload and simulation requests and the dataset summary;
+//! - [`simulations`]: simulations run as jobs, and the summary a worker reports of one;
 //! - [`uncertainty`]: bootstrap settings, score intervals and diagnostics, selection and gate
 //!   rules.
 //! - [`views`]: read-only views for the dashboard (dataset statistics, workers, figures).
@@ -28,7 +29,8 @@
 //! | method & path | request | response |
 //! |---|---|---|
 //! | `POST /v1/datasets` | canonical dataset JSON (`ope::dataset::Dataset`) | [`datasets::DatasetInfo`] |
-//! | `POST /v1/datasets/simulate` | [`datasets::SimulateRequest`] | [`datasets::DatasetInfo`] |
+//! | `POST /v1/datasets/simulate` | [`datasets::SimulateRequest`] | [`datasets::DatasetInfo`] (201, simulated at once) or [`simulations::Simulation`] (202, run as a job) |
+//! | `GET /v1/simulations/{id}` | | [`simulations::Simulation`] |
 //! | `GET /v1/datasets/{id}` | | [`datasets::DatasetInfo`] |
 //! | `GET /v1/datasets/{id}/stats` | | [`views::DatasetStats`] |
 //! | `POST /v1/studies` | [`studies::StudySpec`] | [`studies::StudyStatus`] (201) |
@@ -53,6 +55,7 @@ pub mod error;
 pub mod ids;
 pub mod jobs;
 pub mod networks;
+pub mod simulations;
 pub mod studies;
 pub mod uncertainty;
 pub mod views;

@@ -33,6 +33,11 @@ pub const SQLITE_MAX_BLOB_BYTES: usize = 1_000_000_000;
 /// The default upload limit: 512 MiB, well below [`SQLITE_MAX_BLOB_BYTES`].
 pub const DEFAULT_MAX_UPLOAD_BYTES: usize = 512 << 20;
 
+/// The default [`Config::max_inline_simulated_episodes`]: a simulation of this size takes the
+/// coordinator about half a second and 100 MB at its peak (see the README's simulate section);
+/// larger ones run on workers.
+pub const DEFAULT_MAX_INLINE_SIMULATED_EPISODES: u32 = 20_000;
+
 /// Everything the coordinator needs to know besides its database and clock.
 #[derive(Debug, Clone)]
 pub struct Config {
@@ -74,6 +79,9 @@ pub struct Config {
     pub max_body_bytes: usize,
     /// Largest simulation a `POST /v1/datasets/simulate` may ask for.
     pub max_simulated_episodes: u32,
+    /// Largest simulation the coordinator runs itself, answering with the dataset at once;
+    /// a larger one is planned as a `generate_dataset` job a worker runs (202).
+    pub max_inline_simulated_episodes: u32,
     /// Largest cost of one simulation, `skip + 4 · episodes` (see
     /// [`crate::coordinator::simulation_cost`]): about 1.5 µs of coordinator CPU per unit.
     pub max_simulation_cost: u64,
@@ -137,6 +145,7 @@ impl Default for Config {
             max_upload_bytes: DEFAULT_MAX_UPLOAD_BYTES,
             max_body_bytes: 4 << 20,
             max_simulated_episodes: 1_000_000,
+            max_inline_simulated_episodes: DEFAULT_MAX_INLINE_SIMULATED_EPISODES,
             max_simulation_cost: 4_000_000,
             max_write_batch: 64,
             flush_claims: false,

@@ -34,6 +34,9 @@ use crate::views::sightings::Sightings;
 use crate::workflow::claims::retry_due_spans;
 use crate::workflow::Rules;
 
+mod simulate;
+pub use simulate::Simulated;
+
 /// Why a dataset upload or simulation was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetRejection {
@@ -630,18 +633,16 @@ impl Coordinator {
         self.store_dataset(new).await
     }
 
-    /// Generates a dataset with the sepsis simulator (on a blocking thread) and stores it.
-    ///
-    /// Simulation runs here rather than as a `generate_dataset` job because a client needs the
-    /// dataset id (its content hash) synchronously to reference it in a study, and generating
-    /// even 100,000 episodes takes well under a second. What it may cost is bounded before
-    /// anything runs: the dataset's worst-case size
-    /// ([`ope::sepsis::convert::json_size_bound`]) against the upload limit, and the stream
-    /// it walks against `max_simulation_cost`.
-    pub async fn simulate_dataset(
+    /// Checks a simulation request and turns it into the simulator's options: episodes within
+    /// `max_simulated_episodes`, the dataset's worst-case size
+    /// ([`ope::sepsis::convert::json_size_bound`]) within the largest artifact the store holds
+    /// ([`Coordinator::largest_artifact_bytes`]), the stream it walks within
+    /// `max_simulation_cost`, and a valid behaviour. Whether it then runs here or on a worker,
+    /// a request refused here is refused with a 422 naming the field.
+    pub fn simulation_options(
         &self,
-        req: SimulateRequest,
-    ) -> Result<DatasetInfo, DatasetRejection> {
+        req: &SimulateRequest,
+    ) -> Result<ope::sepsis::convert::GenerateOptions, DatasetRejection> {
         let invalid = |field: &str, message: String| DatasetRejection::Invalid {
             code: opesel_protocol::error::codes::INVALID_INPUT,
             message,
@@ -658,7 +659,7 @@ impl Coordinator {
             Convention::TangWiens2021 => ope::dataset::Convention::TangWiens2021,
         };
         // Refused before anything is simulated: the bound holds whatever the stream gives.
-        let limit = self.config.max_upload_bytes as u64;
+        let limit = self.largest_artifact_bytes();
         let bound = ope::sepsis::convert::json_size_bound(u64::from(req.episodes), convention);
         if bound > limit {
             return Err(invalid(
@@ -673,7 +674,7 @@ impl Coordinator {
                 ),
             ));
         }
-        let cost = simulation_cost(&req);
+        let cost = simulation_cost(req);
         if cost > self.config.max_simulation_cost {
             return Err(invalid(
                 "skip",
@@ -702,12 +703,28 @@ impl Coordinator {
                 ope::sepsis::Behavior::Constant(action)
             }
         };
-        let options = ope::sepsis::convert::GenerateOptions {
+        Ok(ope::sepsis::convert::GenerateOptions {
             behavior,
             episodes: req.episodes as u64,
             seed: req.seed,
             skip: req.skip,
             convention,
+        })
+    }
+
+    /// Generates a dataset with the sepsis simulator (on a blocking thread) and stores it,
+    /// inside the coordinator whatever its size: [`Coordinator::simulate`] does so only up to
+    /// `max_inline_simulated_episodes` and plans a job beyond. What it may cost is bounded
+    /// before anything runs ([`Coordinator::simulation_options`]).
+    pub async fn simulate_dataset(
+        &self,
+        req: SimulateRequest,
+    ) -> Result<DatasetInfo, DatasetRejection> {
+        let options = self.simulation_options(&req)?;
+        let invalid = |field: &str, message: String| DatasetRejection::Invalid {
+            code: opesel_protocol::error::codes::INVALID_INPUT,
+            message,
+            field: Some(field.to_owned()),
         };
         let mdp = self
             .sepsis
@@ -738,14 +755,14 @@ impl Coordinator {
         drop(cancel);
         let new = generated.map_err(|e| invalid("behavior", e.to_string()))?;
         // The bound checked above makes this unreachable; kept as the store's own guard.
-        if new.bytes.len() > self.config.max_upload_bytes {
+        if new.bytes.len() as u64 > self.largest_artifact_bytes() {
             return Err(invalid(
                 "episodes",
                 format!(
                     "the dataset is {} bytes, over the limit of {} bytes; simulate fewer \
                      episodes",
                     new.bytes.len(),
-                    self.config.max_upload_bytes
+                    self.largest_artifact_bytes()
                 ),
             ));
         }

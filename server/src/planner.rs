@@ -1075,7 +1075,8 @@ pub fn build_spec(
             approximator: spec.approximator,
             candidates: all_policies()?,
         }),
-        JobKind::GenerateDataset => return Err(miss("a planner for generate_dataset")),
+        // Simulations are planned outside studies (crate::workflow::simulation).
+        JobKind::GenerateDataset => return Err(miss("a study job of kind generate_dataset")),
     })
 }
 

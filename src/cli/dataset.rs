@@ -209,6 +209,10 @@ pub struct SimulateArgs {
     /// How episodes become steps.
     #[arg(long, value_enum, default_value = "native")]
     pub convention: ConventionArg,
+    /// Longest wait, in seconds, for a simulation the coordinator runs as a job (too large
+    /// to simulate at once); without it, wait until it is done or failed.
+    #[arg(long)]
+    pub timeout: Option<u64>,
     #[command(flatten)]
     pub connect: ConnectArgs,
     /// Print the coordinator's dataset summary as JSON instead of the id.
@@ -489,7 +493,19 @@ fn simulate(args: SimulateArgs) -> anyhow::Result<ExitCode> {
             ConventionArg::TangWiens2021 => Convention::TangWiens2021,
         },
     };
-    let info = block_on(async { Ok(client.simulate(&request).await?) })?;
+    let timeout = args.timeout.map(std::time::Duration::from_secs);
+    // A large simulation runs as a job on a worker: say where it is on stderr while waiting,
+    // so stdout stays the id (or the JSON) alone.
+    let progress = |s: &opesel_protocol::simulations::Simulation| {
+        eprintln!(
+            "simulation {} {} (job {}, {} episodes on a worker)",
+            s.id,
+            crate::client::state_name(s.state),
+            s.job_id,
+            s.request.episodes
+        );
+    };
+    let info = block_on(async { Ok(client.simulate_with(&request, timeout, progress).await?) })?;
     print_info(&info, args.json)?;
     Ok(ExitCode::SUCCESS)
 }

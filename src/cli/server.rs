@@ -56,6 +56,10 @@ pub struct ServerArgs {
     /// blob, whose limit is 10^9 bytes).
     #[arg(long, default_value_t = 512)]
     pub max_upload_mib: usize,
+    /// Largest simulation the coordinator runs itself, in episodes (answered at once with
+    /// the dataset); a larger `POST /v1/datasets/simulate` becomes a job a worker runs.
+    #[arg(long, default_value_t = opesel_server::config::DEFAULT_MAX_INLINE_SIMULATED_EPISODES)]
+    pub max_inline_simulated_episodes: u32,
     /// Nice steps the request threads run below the database writer, which is the serial
     /// path every write takes (0 runs them at the same priority).
     #[arg(long, default_value_t = opesel_server::runtime::DEFAULT_REQUEST_THREAD_NICE,
@@ -156,6 +160,7 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
         default_max_attempts: args.max_attempts,
         startup_grace_ms: args.startup_grace_ms,
         max_upload_bytes: args.max_upload_mib.saturating_mul(1 << 20),
+        max_inline_simulated_episodes: args.max_inline_simulated_episodes,
         drain_timeout_ms: args.drain_timeout_ms,
         skip_quick_check: args.skip_quick_check,
         max_connections: connection_limit(args.max_connections),

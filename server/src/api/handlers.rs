@@ -8,7 +8,7 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 use tracing::Instrument;
 
-use opesel_protocol::datasets::{DatasetInfo, SimulateRequest};
+use opesel_protocol::datasets::DatasetInfo;
 use opesel_protocol::jobs::{
     ArtifactInfo, ClaimRequest, ClaimResponse, CompleteRequest, CompleteResponse, FailRequest,
     FailResponse, HeartbeatRequest, HeartbeatResponse, JobInfo, ReleaseRequest, ReleaseResponse,
@@ -120,19 +120,6 @@ pub(super) async fn upload_dataset(
     AppBytes(body): AppBytes,
 ) -> Result<(StatusCode, Json<DatasetInfo>), ApiError> {
     let info = c.upload_dataset(body.to_vec()).await?;
-    let status = if info.created {
-        StatusCode::CREATED
-    } else {
-        StatusCode::OK
-    };
-    Ok((status, Json(info)))
-}
-
-pub(super) async fn simulate_dataset(
-    State(c): State<AppState>,
-    AppJson(req): AppJson<SimulateRequest>,
-) -> Result<(StatusCode, Json<DatasetInfo>), ApiError> {
-    let info = c.simulate_dataset(req).await?;
     let status = if info.created {
         StatusCode::CREATED
     } else {

@@ -26,6 +26,7 @@ pub mod error;
 pub mod extract;
 mod handlers;
 pub mod openapi;
+mod simulations;
 mod views;
 
 pub use error::{ApiError, RETRY_AFTER_SECONDS};
@@ -64,8 +65,9 @@ fn operations(upload_limit: DefaultBodyLimit) -> Vec<Operation> {
             "post",
             p::DATASETS_SIMULATE,
             Client,
-            post(handlers::simulate_dataset),
+            post(simulations::simulate_dataset),
         ),
+        op("get", p::SIMULATION, Client, get(simulations::get_simulation)),
         op("get", p::DATASET, Any, get(handlers::get_dataset)),
         op("get", p::DATASET_STATS, Client, get(views::dataset_stats)),
         op("post", p::STUDIES, Client, post(handlers::create_study)),

@@ -6,7 +6,7 @@
 use serde_json::{json, Map, Value};
 use utoipa::OpenApi;
 
-use opesel_protocol::{datasets, error, jobs, studies, views};
+use opesel_protocol::{datasets, error, jobs, simulations, studies, views};
 
 /// Every path the API serves (the router is built from these constants).
 pub mod paths {
@@ -16,6 +16,8 @@ pub mod paths {
     pub const DATASETS_SIMULATE: &str = "/v1/datasets/simulate";
     /// One dataset.
     pub const DATASET: &str = "/v1/datasets/{id}";
+    /// A simulation run as a job.
+    pub const SIMULATION: &str = "/v1/simulations/{id}";
     /// A dataset's statistics.
     pub const DATASET_STATS: &str = "/v1/datasets/{id}/stats";
     /// Create / list studies.
@@ -105,9 +107,17 @@ pub const ROUTES: &[RouteDoc] = &[
     r(
         "post",
         paths::DATASETS_SIMULATE,
-        "Generate a dataset with the sepsis simulator",
+        "Generate a dataset with the sepsis simulator: a small one at once (201 with the dataset), a larger one as a job a worker runs (202 with the simulation; the same request gives the same simulation)",
         Some("SimulateRequest"),
         "DatasetInfo",
+        true,
+    ),
+    r(
+        "get",
+        paths::SIMULATION,
+        "A simulation run as a job: pending, running, done (with its dataset) or failed (with the reason)",
+        None,
+        "Simulation",
         true,
     ),
     r(
@@ -287,6 +297,7 @@ pub const ROUTES: &[RouteDoc] = &[
 #[openapi(components(schemas(
     datasets::SimulateRequest,
     datasets::DatasetInfo,
+    simulations::Simulation,
     studies::StudySpec,
     studies::StudyStatus,
     studies::StudyList,
@@ -539,6 +550,14 @@ fn creates(route: &RouteDoc) -> bool {
     )
 }
 
+/// The body of an operation's 202 (accepted: it runs as a job), when it has one.
+fn accepts(route: &RouteDoc) -> Option<&'static str> {
+    match (route.method, route.path) {
+        ("post", paths::DATASETS_SIMULATE) => Some("Simulation"),
+        _ => None,
+    }
+}
+
 /// The one spelling of a path's id (anything else is a 400): a job number without sign or
 /// leading zero, a hyphenated lowercase UUID, or a lowercase SHA-256.
 fn param_pattern(path: &str) -> &'static str {
@@ -558,6 +577,7 @@ pub fn operation_id(method: &str, path: &str) -> &'static str {
         ("post", paths::DATASETS_SIMULATE) => "simulateDataset",
         ("get", paths::DATASET) => "getDataset",
         ("get", paths::DATASET_STATS) => "getDatasetStats",
+        ("get", paths::SIMULATION) => "getSimulation",
         ("post", paths::STUDIES) => "createStudy",
         ("get", paths::STUDIES) => "listStudies",
         ("get", paths::STUDY) => "getStudy",
@@ -771,6 +791,10 @@ pub fn document() -> Value {
         if creates(route) {
             op["responses"]["201"] =
                 json!({ "description": "created", "content": content(route.response) });
+        }
+        if let Some(accepted) = accepts(route) {
+            op["responses"]["202"] =
+                json!({ "description": "accepted: running as a job", "content": content(accepted) });
         }
         let id = operation_id(route.method, route.path);
         op["operationId"] = json!(id);

@@ -18,7 +18,8 @@
 use std::future::Future;
 use std::pin::Pin;
 
-use opesel_protocol::datasets::DatasetInfo;
+use opesel_protocol::datasets::{DatasetInfo, SimulateRequest};
+use opesel_protocol::simulations::{Simulation, SimulationId};
 use opesel_protocol::jobs::{
     ArtifactInfo, ClaimedJob, CompleteRequest, CompleteResponse, FailRequest, FailResponse,
     HeartbeatRequest, HeartbeatResponse, JobInfo, JobKind, JobState, ReleaseRequest,
@@ -255,4 +256,15 @@ pub trait Store: Send + Sync + 'static {
     /// Lets queued writes commit, then closes every connection (at shutdown, so the next
     /// start finds a checkpointed file). Later calls fail.
     fn close(&self) -> StoreFuture<'_, ()>;
+
+    /// Gives simulation `id` of `req` a `generate_dataset` job unless it has a live or
+    /// completed one ([`crate::workflow::simulation::start`]); true when a job was planned.
+    fn start_simulation(
+        &self,
+        id: SimulationId,
+        req: SimulateRequest,
+        now: i64,
+    ) -> StoreFuture<'_, bool>;
+    /// A simulation as the API shows it ([`crate::workflow::simulation::view`]).
+    fn simulation(&self, id: SimulationId) -> StoreFuture<'_, Option<Simulation>>;
 }

@@ -449,8 +449,8 @@ async fn record_result<T: Tx>(
             .ok_or_else(|| StoreError::Corrupt(format!("job {} has no candidate", job.id)))
     };
     match result {
-        JobResult::GenerateDataset { dataset } => {
-            require_artifact(tx, "result.dataset", dataset).await?;
+        JobResult::GenerateDataset { dataset, summary } => {
+            super::simulation::record_dataset(tx, job, dataset, summary.as_ref(), now).await?;
         }
         JobResult::TrainCandidates { policies } => {
             let want = spec_of(job, |s| match s {

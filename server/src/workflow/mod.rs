@@ -20,7 +20,8 @@
 //! - [`gate`]: the two-stage gate and the study's final choice;
 //! - [`cascade`]: a dead job's dependents, cancellation and the end of a study;
 //! - [`creation`]: a study planned and stored with its jobs, and a ready job's spec;
-//! - [`retry`]: a failed study's dead and cancelled jobs run again.
+//! - [`retry`]: a failed study's dead and cancelled jobs run again;
+//! - [`simulation`]: a simulation run as a job of no study, and the dataset its result registers.
 
 pub mod cascade;
 pub mod claims;
@@ -30,6 +31,7 @@ pub mod gate;
 pub mod leases;
 pub mod model;
 pub mod retry;
+pub mod simulation;
 mod tx;
 
 pub use model::{Effects, Rules};

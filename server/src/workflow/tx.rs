@@ -9,7 +9,7 @@
 use std::future::Future;
 
 use opesel_protocol::datasets::DatasetInfo;
-use opesel_protocol::jobs::JobKind;
+use opesel_protocol::jobs::{JobKind, JobState};
 use opesel_protocol::studies::{Estimator, StudyState};
 use opesel_protocol::ArtifactHash;
 use uuid::Uuid;
@@ -437,4 +437,41 @@ pub trait Tx: Send {
     ) -> impl Future<Output = StoreResult<Vec<ReadyJob>>> + Send;
     /// `failed → running`, its error and end cleared.
     fn reopen_study(&mut self, study: &str) -> impl Future<Output = StoreResult<()>> + Send;
+
+    // ----- simulations (jobs of no study; see crate::workflow::simulation) -----------------
+
+    /// A simulation's latest job and that job's state.
+    fn simulation_job(
+        &mut self,
+        id: &str,
+    ) -> impl Future<Output = StoreResult<Option<(i64, JobState)>>> + Send;
+    /// Inserts an available job of no study (stage `aux`) with its spec; returns its id.
+    fn insert_free_job(
+        &mut self,
+        kind: JobKind,
+        key: &str,
+        spec: &str,
+        max_attempts: u32,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<i64>> + Send;
+    /// Inserts a simulation with its job, or points an existing one at a new job.
+    fn put_simulation(
+        &mut self,
+        id: &str,
+        request: &str,
+        job: i64,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+    /// An artifact's stored size in bytes, `None` when it is not stored.
+    fn artifact_size(
+        &mut self,
+        hash: &ArtifactHash,
+    ) -> impl Future<Output = StoreResult<Option<u64>>> + Send;
+    /// Inserts a dataset row for a stored artifact (`info.id`) unless one exists (a dataset
+    /// keeps its first provenance); true when inserted.
+    fn insert_dataset(
+        &mut self,
+        info: &DatasetInfo,
+        now: i64,
+    ) -> impl Future<Output = StoreResult<bool>> + Send;
 }

@@ -95,6 +95,8 @@ pub fn test_config() -> Config {
         max_upload_bytes: 8 << 20,
         max_body_bytes: 256 << 10,
         max_simulated_episodes: 10_000,
+        // Every simulation of these tests runs inside the coordinator; simulate.rs plans jobs.
+        max_inline_simulated_episodes: 10_000,
         max_simulation_cost: 100_000_000,
         max_write_batch: 64,
         flush_claims: false,

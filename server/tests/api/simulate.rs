@@ -128,3 +128,96 @@ async fn a_simulation_too_big_to_store_is_refused_before_it_runs() {
     assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
     assert_eq!(v["error"]["field"], "episodes", "{v}");
 }
+
+/// A simulation over the inline cap is a job of no study; its completion registers the
+/// dataset from the worker's summary only when the summary and the uploaded artifact agree
+/// (each refusal a 422 naming the field, the job still leased), then the simulation is done.
+#[tokio::test]
+async fn a_simulation_job_registers_its_dataset_from_a_checked_summary() {
+    use opesel_protocol::jobs::{JobResult, JobSpec};
+    use opesel_protocol::simulations::DatasetSummary;
+
+    let app = TestApp::spawn_with(Config {
+        max_inline_simulated_episodes: 5,
+        ..test_config()
+    })
+    .await;
+    let body = json!({"behavior": {"type": "uniform"}, "episodes": 30, "seed": 4});
+    let (s, sim) = app.post("/v1/datasets/simulate", &body).await;
+    assert_eq!(s, StatusCode::ACCEPTED, "{sim}");
+    assert_eq!(sim["state"], "pending", "{sim}");
+    let id = sim["id"].as_str().unwrap().to_owned();
+    let job = app.claim("w").await.expect("the simulation's job");
+    assert!(job.study_id.is_none());
+    let JobSpec::GenerateDataset(spec) = &job.spec else {
+        panic!("{:?}", job.spec)
+    };
+    assert_eq!(spec.simulate.episodes, 30);
+    let (s, v) = app.get(&format!("/v1/simulations/{id}")).await;
+    assert_eq!((s, v["state"].as_str()), (StatusCode::OK, Some("running")));
+
+    // What the worker computes: the same dataset the coordinator would simulate.
+    let data = ope::sepsis::convert::generate(
+        &ope::sepsis::SepsisMdp::new(),
+        &ope::sepsis::convert::GenerateOptions {
+            behavior: ope::sepsis::Behavior::Uniform,
+            episodes: 30,
+            seed: 4,
+            skip: 0,
+            convention: ope::dataset::Convention::Native,
+        },
+    )
+    .unwrap();
+    let bytes = data.to_json_vec();
+    let hash = app.put_artifact(&bytes).await;
+    let summary = DatasetSummary {
+        episodes: 30,
+        steps: data.n_steps() as u64,
+        feature_dim: data.feature_dim as u32,
+        n_actions: data.n_actions as u32,
+        n_states: data.n_states.map(|n| n as u32),
+        gamma: data.gamma,
+        bytes: bytes.len() as u64,
+    };
+    let result = |summary: Option<DatasetSummary>| JobResult::GenerateDataset {
+        dataset: hash.clone(),
+        summary,
+    };
+    let wrong = |f: &dyn Fn(&mut DatasetSummary)| {
+        let mut s = summary.clone();
+        f(&mut s);
+        Some(s)
+    };
+    for (bad, field) in [
+        (None, "result.summary"),
+        (wrong(&|s| s.bytes += 1), "result.summary.bytes"),
+        (wrong(&|s| s.episodes = 29), "result.summary.episodes"),
+        (wrong(&|s| s.n_actions = 9), "result.summary.n_actions"),
+        (wrong(&|s| s.gamma = 0.9), "result.summary.gamma"),
+        (wrong(&|s| s.steps = 30 * 22), "result.summary.steps"),
+    ] {
+        let (s, v) = app.complete(&job, result(bad), vec![]).await;
+        assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{field}: {v}");
+        assert_eq!(v["error"]["field"], field, "{v}");
+    }
+    let (s, v) = app.get(&format!("/v1/simulations/{id}")).await;
+    assert_eq!((s, v["state"].as_str()), (StatusCode::OK, Some("running")));
+
+    let (s, v) = app.complete(&job, result(Some(summary)), vec![]).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let (s, v) = app.get(&format!("/v1/simulations/{id}")).await;
+    assert_eq!(s, StatusCode::OK);
+    assert_eq!(v["state"], "done", "{v}");
+    assert_eq!(v["dataset"]["id"], hash.as_str());
+    assert_eq!(v["dataset"]["origin"]["type"], "simulated");
+    // The dataset is the one the coordinator itself would store for this request.
+    let (s, d) = app.get(&format!("/v1/datasets/{hash}")).await;
+    assert_eq!(s, StatusCode::OK);
+    assert_eq!(d["episodes"], 30);
+    assert_eq!(d["steps"], data.n_steps() as u64);
+    // Posting it again: the same simulation, done.
+    let (s, again) = app.post("/v1/datasets/simulate", &body).await;
+    assert_eq!(s, StatusCode::ACCEPTED);
+    assert_eq!((again["id"].as_str(), again["created"].as_bool()), (Some(id.as_str()), Some(false)));
+    assert_eq!(again["dataset"]["id"], hash.as_str());
+}

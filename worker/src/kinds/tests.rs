@@ -80,7 +80,7 @@ fn simulate(store: &mut JobInputs, seed: u32, episodes: u32) -> ArtifactHash {
         },
     });
     match run(store, spec).unwrap() {
-        JobResult::GenerateDataset { dataset } => dataset,
+        JobResult::GenerateDataset { dataset, .. } => dataset,
         other => panic!("unexpected {other:?}"),
     }
 }

@@ -60,7 +60,8 @@ use std::time::Duration;
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
 use sqlx::{Connection, PgConnection, Postgres, Transaction};
 
-use opesel_protocol::datasets::DatasetInfo;
+use opesel_protocol::datasets::{DatasetInfo, SimulateRequest};
+use opesel_protocol::simulations::{Simulation, SimulationId};
 use opesel_protocol::jobs::{
     ArtifactInfo, ClaimedJob, CompleteRequest, CompleteResponse, FailRequest, FailResponse,
     HeartbeatRequest, HeartbeatResponse, JobInfo, JobState, ReleaseRequest, ReleaseResponse,
@@ -83,6 +84,7 @@ mod errors;
 mod maintenance;
 mod reads;
 mod rows;
+mod simulations;
 mod tx;
 mod views;
 
@@ -723,6 +725,26 @@ impl Store for PgStore {
             PgStore::close(self).await;
             Ok(())
         })
+    }
+
+    fn start_simulation(
+        &self,
+        id: SimulationId,
+        req: SimulateRequest,
+        now: i64,
+    ) -> StoreFuture<'_, bool> {
+        Box::pin(async move {
+            let (id, req) = (&id, &req);
+            let attempts = self.rules.default_max_attempts;
+            in_tx!(self, Isolation::Serializable, |tx| {
+                workflow::simulation::start(tx, attempts, id, req, now).await?
+            })
+            .await
+        })
+    }
+
+    fn simulation(&self, id: SimulationId) -> StoreFuture<'_, Option<Simulation>> {
+        Box::pin(async move { read(simulations::simulation(&self.pool, &id).await) })
     }
 }
 

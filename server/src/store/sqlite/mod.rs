@@ -37,7 +37,8 @@ use sqlx::sqlite::{
 };
 use sqlx::{ConnectOptions, Connection, Row, SqliteConnection};
 
-use opesel_protocol::datasets::DatasetInfo;
+use opesel_protocol::datasets::{DatasetInfo, SimulateRequest};
+use opesel_protocol::simulations::{Simulation, SimulationId};
 use opesel_protocol::jobs::{
     ArtifactInfo, ClaimedJob, CompleteRequest, CompleteResponse, FailRequest, FailResponse,
     HeartbeatRequest, HeartbeatResponse, JobInfo, JobState, ReleaseRequest, ReleaseResponse,
@@ -62,6 +63,7 @@ mod maintenance;
 mod planning;
 mod reads;
 mod rows;
+mod simulations;
 mod tx;
 mod views;
 mod writer;
@@ -622,5 +624,23 @@ impl Store for SqliteStore {
             SqliteStore::close(self).await;
             Ok(())
         })
+    }
+
+    fn start_simulation(
+        &self,
+        id: SimulationId,
+        req: SimulateRequest,
+        now: i64,
+    ) -> StoreFuture<'_, bool> {
+        Box::pin(self.write(Atomicity::Savepoint, move |conn, ctx| {
+            Box::pin(async move {
+                let attempts = ctx.rules.default_max_attempts;
+                workflow::simulation::start(&mut SqliteTx(conn), attempts, &id, &req, now).await
+            })
+        }))
+    }
+
+    fn simulation(&self, id: SimulationId) -> StoreFuture<'_, Option<Simulation>> {
+        Box::pin(async move { self.observe(simulations::simulation(&self.reader, &id).await) })
     }
 }

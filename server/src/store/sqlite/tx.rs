@@ -8,7 +8,7 @@ use sqlx::{Row, SqliteConnection};
 use uuid::Uuid;
 
 use opesel_protocol::datasets::DatasetInfo;
-use opesel_protocol::jobs::JobKind;
+use opesel_protocol::jobs::{JobKind, JobState};
 use opesel_protocol::studies::{Estimator, StudyState};
 use opesel_protocol::ArtifactHash;
 
@@ -1127,4 +1127,38 @@ impl Tx for SqliteTx<'_> {
         .await?;
         Ok(())
     }
+
+    async fn simulation_job(&mut self, id: &str) -> StoreResult<Option<(i64, JobState)>> {
+        super::simulations::simulation_job(self.0, id).await
+    }
+
+    async fn insert_free_job(
+        &mut self,
+        kind: JobKind,
+        key: &str,
+        spec: &str,
+        max_attempts: u32,
+        now: i64,
+    ) -> StoreResult<i64> {
+        super::simulations::insert_free_job(self.0, kind, key, spec, max_attempts, now).await
+    }
+
+    async fn put_simulation(
+        &mut self,
+        id: &str,
+        request: &str,
+        job: i64,
+        now: i64,
+    ) -> StoreResult<()> {
+        super::simulations::put_simulation(self.0, id, request, job, now).await
+    }
+
+    async fn artifact_size(&mut self, hash: &ArtifactHash) -> StoreResult<Option<u64>> {
+        super::simulations::artifact_size(self.0, hash).await
+    }
+
+    async fn insert_dataset(&mut self, info: &DatasetInfo, now: i64) -> StoreResult<bool> {
+        super::simulations::insert_dataset(self.0, info, now).await
+    }
+
 }
