@@ -269,8 +269,10 @@ async fn a_worker_lost_mid_simulation_fails_it_with_the_reason() {
     let dir = tempfile::tempdir().unwrap();
     let config = Config {
         tokens: vec![TOKEN.into()],
-        lease_ttl_ms: 2_000,
-        heartbeat_interval_ms: 500,
+        // Long enough to outlast the store's write of the uploaded dataset (one blob on
+        // SQLite's single writer, which heartbeats queue behind), short enough to expire soon.
+        lease_ttl_ms: 10_000,
+        heartbeat_interval_ms: 1_000,
         reaper_interval_ms: 200,
         startup_grace_ms: 0,
         max_lease_expiries: 0,
