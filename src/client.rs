@@ -326,7 +326,10 @@ impl Client {
             match simulation.state {
                 SimulationState::Done => {
                     return simulation.dataset.ok_or_else(|| {
-                        ClientError::Decode(format!("simulation {} is done without its dataset", simulation.id))
+                        ClientError::Decode(format!(
+                            "simulation {} is done without its dataset",
+                            simulation.id
+                        ))
                     })
                 }
                 SimulationState::Failed => {

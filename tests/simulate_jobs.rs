@@ -86,7 +86,9 @@ fn rss_kb(pid: u32, field: &str) -> f64 {
 fn start_server(dir: &Path, name: &str, cap: u32) -> (opesel_testkit::processes::Proc, String) {
     let cap = cap.to_string();
     start_server_at(
-        dir.join(format!("{name}.db")).to_str().expect("a UTF-8 path"),
+        dir.join(format!("{name}.db"))
+            .to_str()
+            .expect("a UTF-8 path"),
         "127.0.0.1:0",
         TOKEN,
         &["--max-inline-simulated-episodes", &cap],
@@ -105,7 +107,10 @@ async fn a_large_simulation_runs_on_a_worker_and_gives_the_inline_dataset() {
 
     let before = rss_kb(pid, "VmRSS");
     let (status, first) = post_simulate(&url, &body).await;
-    assert_eq!(status, 202, "a simulation above the inline cap is a job: {first}");
+    assert_eq!(
+        status, 202,
+        "a simulation above the inline cap is a job: {first}"
+    );
     let first: Simulation = serde_json::from_value(first).unwrap();
     assert!(first.created, "{first:?}");
     assert!(
@@ -118,7 +123,10 @@ async fn a_large_simulation_runs_on_a_worker_and_gives_the_inline_dataset() {
     assert_eq!(first.request, req);
     let id = first.id.to_string();
     let done = wait_for(&url, &id, SimulationState::Done, Duration::from_secs(300)).await;
-    let dataset = done.dataset.clone().expect("a done simulation has its dataset");
+    let dataset = done
+        .dataset
+        .clone()
+        .expect("a done simulation has its dataset");
     assert_eq!(dataset.episodes, 40_000);
     assert_eq!(
         dataset.origin,
@@ -180,7 +188,10 @@ async fn a_large_simulation_runs_on_a_worker_and_gives_the_inline_dataset() {
     );
     assert_eq!(stdout_of(&out), dataset.id.to_string());
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains(&format!("simulation {id} done")), "{stderr}");
+    assert!(
+        stderr.contains(&format!("simulation {id} done")),
+        "{stderr}"
+    );
 
     // The same request simulated inside a coordinator whose cap is raised: the same dataset.
     let (_inline, inline_url) = start_server(dir.path(), "inline", 1_000_000);

@@ -176,7 +176,7 @@ def test_every_schema_a_response_reaches_has_a_class(schema):
     named = {c.SCHEMA for c in WIRE_CLASSES} | {c.__name__ for c in WIRE_CLASSES}
     plain = {"ArtifactHash", "StudyId", "Convention", "Approximator", "Estimator", "Stage1", "Stage2", "BehaviorSource",
              "GateRule", "SelectionRule", "UncertaintyMethod",
-             "StudyState", "Stage", "JobState", "JobKind"}
+             "StudyState", "Stage", "JobState", "JobKind", "JobId", "SimulationId", "SimulationState"}
     seen, todo = set(), [r[3].SCHEMA for r in ROUTES if not isinstance(r[3], str)] + ["ErrorBody"]
     while todo:
         name = todo.pop()

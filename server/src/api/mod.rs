@@ -67,7 +67,12 @@ fn operations(upload_limit: DefaultBodyLimit) -> Vec<Operation> {
             Client,
             post(simulations::simulate_dataset),
         ),
-        op("get", p::SIMULATION, Client, get(simulations::get_simulation)),
+        op(
+            "get",
+            p::SIMULATION,
+            Client,
+            get(simulations::get_simulation),
+        ),
         op("get", p::DATASET, Any, get(handlers::get_dataset)),
         op("get", p::DATASET_STATS, Client, get(views::dataset_stats)),
         op("post", p::STUDIES, Client, post(handlers::create_study)),

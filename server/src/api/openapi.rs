@@ -793,8 +793,7 @@ pub fn document() -> Value {
                 json!({ "description": "created", "content": content(route.response) });
         }
         if let Some(accepted) = accepts(route) {
-            op["responses"]["202"] =
-                json!({ "description": "accepted: running as a job", "content": content(accepted) });
+            op["responses"]["202"] = json!({ "description": "accepted: running as a job", "content": content(accepted) });
         }
         let id = operation_id(route.method, route.path);
         op["operationId"] = json!(id);

@@ -19,12 +19,12 @@ use std::future::Future;
 use std::pin::Pin;
 
 use opesel_protocol::datasets::{DatasetInfo, SimulateRequest};
-use opesel_protocol::simulations::{Simulation, SimulationId};
 use opesel_protocol::jobs::{
     ArtifactInfo, ClaimedJob, CompleteRequest, CompleteResponse, FailRequest, FailResponse,
     HeartbeatRequest, HeartbeatResponse, JobInfo, JobKind, JobState, ReleaseRequest,
     ReleaseResponse,
 };
+use opesel_protocol::simulations::{Simulation, SimulationId};
 use opesel_protocol::studies::{StudyList, StudySpec, StudyStatus};
 use opesel_protocol::views::WorkerView;
 use opesel_protocol::{ArtifactHash, JobId, StudyId};

@@ -107,7 +107,10 @@ pub async fn record_dataset<T: Tx>(
 /// The summary's own rules against the request and the stored size (`result.summary.*`).
 fn check_summary(req: &SimulateRequest, s: &DatasetSummary, size: u64) -> StoreResult<()> {
     let bad = |field: &str, message: String| {
-        Err(StoreError::invalid(format!("result.summary.{field}"), message))
+        Err(StoreError::invalid(
+            format!("result.summary.{field}"),
+            message,
+        ))
     };
     if s.bytes != size {
         return bad(
@@ -118,31 +121,47 @@ fn check_summary(req: &SimulateRequest, s: &DatasetSummary, size: u64) -> StoreR
     if s.episodes != u64::from(req.episodes) {
         return bad(
             "episodes",
-            format!("the job simulates {} episodes, not {}", req.episodes, s.episodes),
+            format!(
+                "the job simulates {} episodes, not {}",
+                req.episodes, s.episodes
+            ),
         );
     }
     // The simulator's header: every dataset it writes has this shape and discount.
     let header = ope::sepsis::convert::empty_dataset();
     let shape = [
-        ("feature_dim", header.feature_dim as u64, u64::from(s.feature_dim)),
+        (
+            "feature_dim",
+            header.feature_dim as u64,
+            u64::from(s.feature_dim),
+        ),
         ("n_actions", header.n_actions as u64, u64::from(s.n_actions)),
     ];
     for (field, want, got) in shape {
         if want != got {
-            return bad(field, format!("the simulator's datasets have {want}, not {got}"));
+            return bad(
+                field,
+                format!("the simulator's datasets have {want}, not {got}"),
+            );
         }
     }
     let want_states = header.n_states.map(|n| n as u64);
     if s.n_states.map(u64::from) != want_states {
         return bad(
             "n_states",
-            format!("the simulator's datasets have {want_states:?}, not {:?}", s.n_states),
+            format!(
+                "the simulator's datasets have {want_states:?}, not {:?}",
+                s.n_states
+            ),
         );
     }
     if s.gamma.to_bits() != header.gamma.to_bits() {
         return bad(
             "gamma",
-            format!("the simulator's datasets have {}, not {}", header.gamma, s.gamma),
+            format!(
+                "the simulator's datasets have {}, not {}",
+                header.gamma, s.gamma
+            ),
         );
     }
     let convention = match req.convention {

@@ -218,6 +218,9 @@ async fn a_simulation_job_registers_its_dataset_from_a_checked_summary() {
     // Posting it again: the same simulation, done.
     let (s, again) = app.post("/v1/datasets/simulate", &body).await;
     assert_eq!(s, StatusCode::ACCEPTED);
-    assert_eq!((again["id"].as_str(), again["created"].as_bool()), (Some(id.as_str()), Some(false)));
+    assert_eq!(
+        (again["id"].as_str(), again["created"].as_bool()),
+        (Some(id.as_str()), Some(false))
+    );
     assert_eq!(again["dataset"]["id"], hash.as_str());
 }

@@ -30,6 +30,7 @@ from .models import (
     EpsilonGreedyBehavior,
     SimBehavior,
     SimulateRequest,
+    Simulation,
     StudyList,
     StudyReport,
     StudySpec,
@@ -64,6 +65,7 @@ ROUTES = [
     ("post", "/v1/datasets", "Dataset", DatasetInfo),
     ("post", "/v1/datasets/simulate", SimulateRequest, DatasetInfo),
     ("get", "/v1/datasets/{id}", None, DatasetInfo),
+    ("get", "/v1/simulations/{id}", None, Simulation),
     ("put", "/v1/artifacts/{sha256}", "bytes", ArtifactInfo),
     ("get", "/v1/artifacts/{sha256}", None, "bytes"),
     ("post", "/v1/studies", StudySpec, StudyStatus),
@@ -225,15 +227,45 @@ class Client:
         behavior: Union[str, SimBehavior] = "uniform",
         skip: int = 0,
         convention: str = "native",
+        timeout: Optional[float] = None,
+        interval: float = 0.5,
     ) -> DatasetInfo:
         """Episodes of the built-in sepsis simulator (``behavior``: ``uniform``,
-        ``epsilon-greedy:EPS``, ``constant:A`` or a behaviour dataclass)."""
+        ``epsilon-greedy:EPS``, ``constant:A`` or a behaviour dataclass); a large simulation runs
+        on a worker and is waited for (see ``simulate``)."""
         req = SimulateRequest(behavior=_behavior(behavior), episodes=episodes, seed=seed, skip=skip, convention=convention)
-        return self.simulate(req)
+        return self.simulate(req, timeout=timeout, interval=interval)
 
-    def simulate(self, request: SimulateRequest) -> DatasetInfo:
-        """``POST /v1/datasets/simulate`` with a prepared request."""
-        return _wire.decode(DatasetInfo, self._request("POST", "/v1/datasets/simulate", json_body=_wire.encode(request)))
+    def simulate(
+        self, request: SimulateRequest, *, timeout: Optional[float] = None, interval: float = 0.5
+    ) -> DatasetInfo:
+        """``POST /v1/datasets/simulate`` with a prepared request. A small simulation is answered
+        with its dataset at once; a larger one runs as a job on a worker (202), which this waits
+        for (``wait_simulation``) and returns the dataset of."""
+        raw = self._request("POST", "/v1/datasets/simulate", json_body=_wire.encode(request))
+        if isinstance(raw, dict) and "state" in raw:
+            return self.wait_simulation(_wire.decode(Simulation, raw), timeout=timeout, interval=interval)
+        return _wire.decode(DatasetInfo, raw)
+
+    def simulation(self, simulation_id: str) -> Simulation:
+        """A simulation run as a job (``GET /v1/simulations/{id}``)."""
+        return self._get(Simulation, "/v1/simulations/{id}", {"id": simulation_id})
+
+    def wait_simulation(
+        self, simulation: Simulation, *, timeout: Optional[float] = None, interval: float = 0.5
+    ) -> DatasetInfo:
+        """Reads a simulation until it is done and returns its dataset; raises OpeselError when
+        it failed (with the reason) and TimeoutError after ``timeout`` seconds."""
+        start = time.monotonic()
+        while True:
+            if simulation.state == "done" and simulation.dataset is not None:
+                return simulation.dataset
+            if simulation.state == "failed":
+                raise OpeselError(f"simulation {simulation.id} failed: {simulation.error}")
+            if timeout is not None and time.monotonic() - start >= timeout:
+                raise TimeoutError(f"simulation {simulation.id} still {simulation.state} after {timeout} s")
+            time.sleep(interval)
+            simulation = self.simulation(simulation.id)
 
     def dataset(self, dataset_id: str) -> DatasetInfo:
         """A stored dataset's summary."""

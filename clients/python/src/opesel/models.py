@@ -120,6 +120,27 @@ class DatasetInfo:
     SCHEMA: ClassVar[str] = "DatasetInfo"
 
 
+SimulationState = Literal["pending", "running", "done", "failed"]
+
+
+@dataclass
+class Simulation:
+    """A simulation too large for the coordinator, run as a job on a worker: ``POST
+    /v1/datasets/simulate`` answers 202 with it, ``GET /v1/simulations/{id}`` reads it. ``id`` is
+    the SHA-256 of the canonical request, so the same request names the same simulation;
+    ``dataset`` is set once done, ``error`` says why it failed."""
+
+    id: str
+    state: SimulationState
+    request: SimulateRequest
+    job_id: int
+    created_at: int
+    created: bool
+    dataset: Optional[DatasetInfo] = None
+    error: Optional[str] = None
+    SCHEMA: ClassVar[str] = "Simulation"
+
+
 @dataclass
 class ArtifactInfo:
     """A stored artifact (``PUT /v1/artifacts/{sha256}``)."""
@@ -509,6 +530,7 @@ WIRE_CLASSES = (
     UploadedOrigin,
     SimulatedOrigin,
     DatasetInfo,
+    Simulation,
     ArtifactInfo,
     FqiGrid,
     UploadedPolicy,

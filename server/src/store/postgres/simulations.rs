@@ -1,7 +1,7 @@
 //! Simulations run as jobs, in PostgreSQL: the primitives [`crate::workflow::simulation`] uses
 //! inside the writer's transaction, and the read of one simulation with its job and dataset.
 
-use sqlx::{Row, PgConnection, PgPool};
+use sqlx::{PgConnection, PgPool, Row};
 
 use opesel_protocol::datasets::DatasetInfo;
 use opesel_protocol::jobs::{JobKind, JobState};

@@ -38,11 +38,11 @@ use sqlx::sqlite::{
 use sqlx::{ConnectOptions, Connection, Row, SqliteConnection};
 
 use opesel_protocol::datasets::{DatasetInfo, SimulateRequest};
-use opesel_protocol::simulations::{Simulation, SimulationId};
 use opesel_protocol::jobs::{
     ArtifactInfo, ClaimedJob, CompleteRequest, CompleteResponse, FailRequest, FailResponse,
     HeartbeatRequest, HeartbeatResponse, JobInfo, JobState, ReleaseRequest, ReleaseResponse,
 };
+use opesel_protocol::simulations::{Simulation, SimulationId};
 use opesel_protocol::studies::{StudyList, StudySpec, StudyStatus};
 use opesel_protocol::views::WorkerView;
 use opesel_protocol::{ArtifactHash, JobId, StudyId};
