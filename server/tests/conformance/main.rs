@@ -12,5 +12,6 @@ mod batches;
 mod fixtures;
 mod guarantees;
 mod replicas;
+mod simulations;
 mod undefined;
 mod waits;
