@@ -11,7 +11,6 @@ use opesel_server::coordinator::{sha256_hex, Simulated};
 use opesel_server::store::StoreError;
 use opesel_server::Coordinator;
 
-use crate::backends::Harness;
 use crate::conformance;
 use crate::fixtures::claim;
 
