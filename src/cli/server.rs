@@ -64,6 +64,10 @@ pub struct ServerArgs {
     /// in the database); every replica must then see the same directory (a shared volume).
     #[arg(long)]
     pub artifact_dir: Option<PathBuf>,
+    /// Largest simulation the coordinator runs itself, in episodes (answered at once with
+    /// the dataset); a larger `POST /v1/datasets/simulate` becomes a job a worker runs.
+    #[arg(long, default_value_t = opesel_server::config::DEFAULT_MAX_INLINE_SIMULATED_EPISODES)]
+    pub max_inline_simulated_episodes: u32,
     /// Nice steps the request threads run below the database writer, which is the serial
     /// path every write takes (0 runs them at the same priority).
     #[arg(long, default_value_t = opesel_server::runtime::DEFAULT_REQUEST_THREAD_NICE,
@@ -182,6 +186,7 @@ pub fn run(args: ServerArgs) -> anyhow::Result<ExitCode> {
         startup_grace_ms: args.startup_grace_ms,
         max_upload_bytes: max_upload_mib.saturating_mul(1 << 20),
         artifact_dir: args.artifact_dir.clone(),
+        max_inline_simulated_episodes: args.max_inline_simulated_episodes,
         drain_timeout_ms: args.drain_timeout_ms,
         skip_quick_check: args.skip_quick_check,
         max_connections: connection_limit(args.max_connections),
