@@ -51,14 +51,22 @@ fn the_upload_limit_is_bounded_by_where_artifacts_are_stored() {
     for (args, says) in [
         (vec!["--db", db, "--max-upload-mib", "65537"], "1..=65536"),
         (
-            vec!["--db", "postgres://u@127.0.0.1:1/x", "--max-upload-mib", "954"],
+            vec![
+                "--db",
+                "postgres://u@127.0.0.1:1/x",
+                "--max-upload-mib",
+                "954",
+            ],
             "without --artifact-dir",
         ),
     ] {
         let out = opesel_server(&args);
         assert_eq!(out.status.code(), Some(2), "{args:?}");
         let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.starts_with("error: --max-upload-mib") && err.contains(says), "{err}");
+        assert!(
+            err.starts_with("error: --max-upload-mib") && err.contains(says),
+            "{err}"
+        );
     }
 }
 

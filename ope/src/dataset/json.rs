@@ -152,7 +152,8 @@ mod tests {
         let mut written = Vec::new();
         back.write_json(&mut written).unwrap();
         assert_eq!(written, bytes);
-        // Errors are the slice's, located the same way.
+        // Errors are the slice's, located at the same field (serde's column may differ by
+        // one between a reader and a slice).
         let bad = String::from_utf8(bytes)
             .unwrap()
             .replacen("\"action\":", "\"action\":-", 1);
@@ -160,8 +161,12 @@ mod tests {
         let from_reader = Dataset::from_json_reader(|| Ok(bad.as_bytes()))
             .unwrap()
             .unwrap_err();
-        assert_eq!(from_reader.to_string(), from_slice.to_string());
+        let before_column =
+            |e: &DatasetError| e.to_string().split(" at line").next().map(str::to_owned);
+        assert_eq!(before_column(&from_reader), before_column(&from_slice));
         assert_eq!(from_reader.field(), from_slice.field());
+        assert!(from_reader.field().is_some());
+        assert_eq!(from_reader.code(), from_slice.code());
     }
 
     #[test]
