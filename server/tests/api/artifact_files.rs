@@ -232,6 +232,19 @@ async fn an_upload_over_the_limit_is_a_json_413_naming_it_and_leaves_no_file() {
         let (s, _) = download(&app, h.as_str()).await;
         assert_eq!(s, StatusCode::NOT_FOUND, "{how}");
     }
+    // A dataset over the limit: the same 413, and its scratch file is gone.
+    let (s, v) = app
+        .send(reqwest::Method::POST, "/v1/datasets", Some(over.clone()))
+        .await;
+    assert_eq!(s, StatusCode::PAYLOAD_TOO_LARGE, "{v}");
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap_or_default()
+            .contains("limit of 2097152 bytes"),
+        "{v}"
+    );
+    assert_eq!(files(&app), [kept.to_string()]);
     // A body that does not match its hash leaves nothing either.
     let (s, v) = upload(&app, sha256_hex(b"other").as_str(), fits.clone().into()).await;
     assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
