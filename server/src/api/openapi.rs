@@ -539,6 +539,12 @@ fn creates(route: &RouteDoc) -> bool {
     )
 }
 
+/// Whether an operation's success is always 201, never 200: every study created is a new one
+/// (so no 200 is documented for it, nor any link from one).
+fn only_creates(route: &RouteDoc) -> bool {
+    matches!((route.method, route.path), ("post", paths::STUDIES))
+}
+
 /// The one spelling of a path's id (anything else is a 400): a job number without sign or
 /// leading zero, a hyphenated lowercase UUID, or a lowercase SHA-256.
 fn param_pattern(path: &str) -> &'static str {
@@ -584,20 +590,31 @@ pub fn operation_id(method: &str, path: &str) -> &'static str {
 
 /// How one operation's answer feeds the next: an OpenAPI link from a source operation's
 /// success response to a target operation, with runtime expressions for the target's path
-/// parameters and for fields of its request body. Stateful fuzzing follows these, so a
-/// created dataset's id reaches study creation and the dataset reads, a study's id its reads,
-/// cancel and retry, and a claimed job's fencing pair its heartbeat and reports.
+/// parameters and for its request body. Stateful fuzzing follows these, so a created dataset's
+/// id reaches study creation and the dataset reads, a study's id its reads, cancel and retry,
+/// and a claimed job's fencing pair its heartbeat and reports.
 struct LinkDoc {
     source: &'static str,
     target: &'static str,
     parameters: &'static [(&'static str, &'static str)],
-    body: &'static [(&'static str, &'static str)],
+    body: LinkBody,
+}
+
+/// What a link puts in the target's request body.
+#[derive(Clone, Copy)]
+enum LinkBody {
+    /// Fields (runtime expressions) merged into a generated body.
+    Fields(&'static [(&'static str, &'static str)]),
+    /// A whole body that replaces the generated one (`x-schemathesis.merge_body: false`).
+    Whole(fn() -> Value),
+    /// These bytes under their own SHA-256 (path parameter `sha256`), whole.
+    Artifact(&'static str),
 }
 
 /// The body a created dataset's link gives study creation: a small tabular study on that
-/// dataset, whole (it replaces the generated body, `x-schemathesis.merge_body: false`), so
-/// that stateful fuzzing creates real studies and reaches their reads, jobs, cancel and retry;
-/// the fuzzing phase covers every other spec.
+/// dataset, whole (it replaces the generated body), so that stateful fuzzing creates real
+/// studies and reaches their reads, jobs, cancel and retry; the fuzzing phase covers every
+/// other spec.
 fn linked_study() -> Value {
     json!({
         "name": "linked",
@@ -610,23 +627,94 @@ fn linked_study() -> Value {
     })
 }
 
+/// A small valid dataset (two discrete states, two episodes), which a client that found the
+/// coordinator up uploads. A generated body cannot be one: the format's rules across fields
+/// (`features` of `feature_dim` values, `action < n_actions`, only the last step without an
+/// action) are not in the schema, so without this upload's links were never taken. The same
+/// bytes each time: stored once (201), then found (200).
+fn seed_dataset() -> Value {
+    json!({
+        "schema_version": 1,
+        "feature_dim": 1,
+        "n_actions": 2,
+        "gamma": 0.9,
+        "n_states": 2,
+        "episodes": [
+            { "id": 1, "end": "terminated", "steps": [
+                { "features": [0.0], "state": 0, "action": 1, "reward": 0.0 },
+                { "features": [1.0], "state": 1, "reward": 1.0 },
+            ] },
+            { "id": 2, "end": "truncated", "steps": [
+                { "features": [0.0], "state": 0, "action": 0, "reward": 0.5 },
+                { "features": [0.0], "state": 0, "reward": 0.0 },
+            ] },
+        ],
+    })
+}
+
+/// [`seed_dataset`] with its feature named after the request that found the coordinator
+/// ready, so each is new (201) and takes the links of a created dataset.
+fn fresh_dataset() -> Value {
+    let mut dataset = seed_dataset();
+    dataset["feature_names"] = json!(["seed {$response.header.x-request-id}"]);
+    dataset
+}
+
+/// The claim a worker makes after a study was created, retried or one of its jobs ended: any
+/// kind, answered at once (a generated claim may long-poll up to 30 s for nothing).
+fn claim_now() -> Value {
+    json!({ "worker_id": "schema-fuzz", "wait_ms": 0 })
+}
+
+/// A claimed job's failure that no retry can mend (a dead job, so a failed study, which is
+/// what `retryStudy` runs again).
+fn fatal_failure() -> Value {
+    json!({
+        "attempt": "$response.body#/job/attempt",
+        "lease_token": "$response.body#/job/lease_token",
+        "message": "schema-fuzz: a failure no retry mends",
+        "retryable": false,
+    })
+}
+
+/// A small simulation, within the cost bound (a generated one mostly is not: the bound on
+/// episodes × skip and the integer fields' spelling are refused, see `.ci/schema-fuzz`).
+fn seed_simulation() -> Value {
+    json!({ "behavior": { "type": "uniform" }, "episodes": 20, "seed": 1 })
+}
+
+/// Bytes a client stores under their hash: a generated body never matches the generated hash
+/// in the path, so without these the stored-artifact answers (200 and 201) were never reached.
+/// Each is new once per coordinator (201), then found (200).
+pub const SEED_ARTIFACTS: [&str; 2] = [
+    "opesel schema-fuzz seed artifact",
+    "opesel schema-fuzz second seed artifact",
+];
+
 const DATASET_ID: &[(&str, &str)] = &[("id", "$response.body#/id")];
+const DATASET_HASH: &[(&str, &str)] = &[("sha256", "$response.body#/id")];
 const STUDY_ID: &[(&str, &str)] = &[("id", "$response.body#/id")];
 const CLAIMED_JOB: &[(&str, &str)] = &[("id", "$response.body#/job/job_id")];
+const CLAIMED_STUDY: &[(&str, &str)] = &[("id", "$response.body#/job/study_id")];
+const JOB_STUDY: &[(&str, &str)] = &[("id", "$response.body#/study_id")];
+const ANSWERED_JOB: &[(&str, &str)] = &[("id", "$response.body#/job_id")];
 const FENCING: &[(&str, &str)] = &[
     ("attempt", "$response.body#/job/attempt"),
     ("lease_token", "$response.body#/job/lease_token"),
 ];
-const DATASETS_OF_STUDY: &[(&str, &str)] = &[
-    ("training_dataset", "$response.body#/id"),
-    ("validation_dataset", "$response.body#/id"),
+/// After a heartbeat, the same job and lease: the path and body of the heartbeat itself.
+const HEARTBEAT_JOB: &[(&str, &str)] = &[("id", "$request.path.id")];
+const HEARTBEAT_FENCING: &[(&str, &str)] = &[
+    ("attempt", "$request.body#/attempt"),
+    ("lease_token", "$request.body#/lease_token"),
 ];
+const NOTHING: LinkBody = LinkBody::Fields(&[]);
 
 const fn link(
     source: &'static str,
     target: &'static str,
     parameters: &'static [(&'static str, &'static str)],
-    body: &'static [(&'static str, &'static str)],
+    body: LinkBody,
 ) -> LinkDoc {
     LinkDoc {
         source,
@@ -636,80 +724,162 @@ const fn link(
     }
 }
 
-/// Every link of the document.
+/// Every link of the document: each a step a client or worker really takes.
+///
+/// Transitions that cannot be reached by construction, so none is documented:
+/// - any from `createStudy`'s 200, which it never answers (every study created is new);
+/// - a dataset or artifact read into an upload of its bytes: reads answer
+///   `application/octet-stream`, which a link cannot carry into a JSON or hashed body
+///   (the seed links from `getReadiness` upload and store instead);
+/// - `retryStudy` is taken from every study reached, but succeeds (200, and on to `getStudy`
+///   and `claimJob`) only for a failed one, whose job's failures used up its attempts: the
+///   claim → fail links reach that only when a scenario fails the same job often enough;
+/// - none leaves a 503 or a 4XX: they carry no new resource.
 const LINKS: &[LinkDoc] = &[
-    link("uploadDataset", "getDataset", DATASET_ID, &[]),
-    link("uploadDataset", "getDatasetStats", DATASET_ID, &[]),
+    // Seeds: what a client does once the coordinator is up or ready.
+    link(
+        "getHealth",
+        "uploadDataset",
+        &[],
+        LinkBody::Whole(seed_dataset),
+    ),
+    link(
+        "getHealth",
+        "simulateDataset",
+        &[],
+        LinkBody::Whole(seed_simulation),
+    ),
+    link(
+        "getHealth",
+        "putArtifact",
+        &[],
+        LinkBody::Artifact(SEED_ARTIFACTS[0]),
+    ),
+    link(
+        "getReadiness",
+        "uploadDataset",
+        &[],
+        LinkBody::Whole(fresh_dataset),
+    ),
+    link(
+        "getReadiness",
+        "putArtifact",
+        &[],
+        LinkBody::Artifact(SEED_ARTIFACTS[1]),
+    ),
+    // A dataset into its reads and a study on it.
+    link("uploadDataset", "getDataset", DATASET_ID, NOTHING),
+    link("uploadDataset", "getDatasetStats", DATASET_ID, NOTHING),
+    link("uploadDataset", "getArtifact", DATASET_HASH, NOTHING),
     link(
         "uploadDataset",
-        "getArtifact",
-        &[("sha256", "$response.body#/id")],
+        "createStudy",
         &[],
+        LinkBody::Whole(linked_study),
     ),
-    link("uploadDataset", "createStudy", &[], DATASETS_OF_STUDY),
-    link("simulateDataset", "getDataset", DATASET_ID, &[]),
-    link("simulateDataset", "getDatasetStats", DATASET_ID, &[]),
+    link("simulateDataset", "getDataset", DATASET_ID, NOTHING),
+    link("simulateDataset", "getDatasetStats", DATASET_ID, NOTHING),
+    link("simulateDataset", "getArtifact", DATASET_HASH, NOTHING),
     link(
         "simulateDataset",
-        "getArtifact",
-        &[("sha256", "$response.body#/id")],
+        "createStudy",
         &[],
+        LinkBody::Whole(linked_study),
     ),
-    link("simulateDataset", "createStudy", &[], DATASETS_OF_STUDY),
-    link("createStudy", "getStudy", STUDY_ID, &[]),
-    link("createStudy", "getStudyReport", STUDY_ID, &[]),
-    link("createStudy", "getStudyFigures", STUDY_ID, &[]),
-    link("createStudy", "cancelStudy", STUDY_ID, &[]),
-    link("createStudy", "retryStudy", STUDY_ID, &[]),
-    link("createStudy", "claimJob", &[], &[]),
-    link("getStudy", "getStudyReport", STUDY_ID, &[]),
-    link("getStudy", "cancelStudy", STUDY_ID, &[]),
-    link("getStudy", "retryStudy", STUDY_ID, &[]),
-    link("cancelStudy", "getStudy", STUDY_ID, &[]),
-    link("cancelStudy", "retryStudy", STUDY_ID, &[]),
-    link("retryStudy", "getStudy", STUDY_ID, &[]),
+    // A study into its reads, cancel, retry and its jobs.
+    link("createStudy", "getStudy", STUDY_ID, NOTHING),
+    link("createStudy", "getStudyReport", STUDY_ID, NOTHING),
+    link("createStudy", "getStudyFigures", STUDY_ID, NOTHING),
+    link("createStudy", "cancelStudy", STUDY_ID, NOTHING),
+    link("createStudy", "retryStudy", STUDY_ID, NOTHING),
+    link("createStudy", "listStudies", &[], NOTHING),
+    link("createStudy", "claimJob", &[], LinkBody::Whole(claim_now)),
+    link("getStudy", "getStudyReport", STUDY_ID, NOTHING),
+    link("getStudy", "getStudyFigures", STUDY_ID, NOTHING),
+    link("getStudy", "cancelStudy", STUDY_ID, NOTHING),
+    link("getStudy", "retryStudy", STUDY_ID, NOTHING),
+    link("cancelStudy", "getStudy", STUDY_ID, NOTHING),
+    link("cancelStudy", "retryStudy", STUDY_ID, NOTHING),
+    link("retryStudy", "getStudy", STUDY_ID, NOTHING),
+    link("retryStudy", "claimJob", &[], LinkBody::Whole(claim_now)),
     link(
         "listStudies",
         "getStudy",
         &[("id", "$response.body#/studies/0/id")],
-        &[],
+        NOTHING,
     ),
-    link("claimJob", "getJob", CLAIMED_JOB, &[]),
-    link("claimJob", "heartbeatJob", CLAIMED_JOB, FENCING),
-    link("claimJob", "completeJob", CLAIMED_JOB, FENCING),
-    link("claimJob", "failJob", CLAIMED_JOB, FENCING),
-    link("claimJob", "releaseJob", CLAIMED_JOB, FENCING),
+    // A claimed job into its lease's calls, its study and the worker list that shows it.
+    link("claimJob", "getJob", CLAIMED_JOB, NOTHING),
+    link(
+        "claimJob",
+        "heartbeatJob",
+        CLAIMED_JOB,
+        LinkBody::Fields(FENCING),
+    ),
+    link(
+        "claimJob",
+        "completeJob",
+        CLAIMED_JOB,
+        LinkBody::Fields(FENCING),
+    ),
+    link(
+        "claimJob",
+        "failJob",
+        CLAIMED_JOB,
+        LinkBody::Whole(fatal_failure),
+    ),
+    link(
+        "claimJob",
+        "releaseJob",
+        CLAIMED_JOB,
+        LinkBody::Fields(FENCING),
+    ),
     link(
         "claimJob",
         "getArtifact",
         &[("sha256", "$response.body#/job/spec/dataset")],
-        &[],
+        NOTHING,
+    ),
+    link("claimJob", "getStudy", CLAIMED_STUDY, NOTHING),
+    link("claimJob", "retryStudy", CLAIMED_STUDY, NOTHING),
+    link("claimJob", "listWorkers", &[], NOTHING),
+    link(
+        "heartbeatJob",
+        "heartbeatJob",
+        HEARTBEAT_JOB,
+        LinkBody::Fields(HEARTBEAT_FENCING),
     ),
     link(
-        "failJob",
-        "getJob",
-        &[("id", "$response.body#/job_id")],
-        &[],
-    ),
-    link("failJob", "claimJob", &[], &[]),
-    link("releaseJob", "claimJob", &[], &[]),
-    link(
-        "releaseJob",
-        "getJob",
-        &[("id", "$response.body#/job_id")],
-        &[],
-    ),
-    link(
+        "heartbeatJob",
         "completeJob",
-        "getJob",
-        &[("id", "$response.body#/job_id")],
-        &[],
+        HEARTBEAT_JOB,
+        LinkBody::Fields(HEARTBEAT_FENCING),
     ),
+    link(
+        "heartbeatJob",
+        "failJob",
+        HEARTBEAT_JOB,
+        LinkBody::Fields(HEARTBEAT_FENCING),
+    ),
+    link(
+        "heartbeatJob",
+        "releaseJob",
+        HEARTBEAT_JOB,
+        LinkBody::Fields(HEARTBEAT_FENCING),
+    ),
+    link("getJob", "getStudy", JOB_STUDY, NOTHING),
+    link("getJob", "retryStudy", JOB_STUDY, NOTHING),
+    link("failJob", "getJob", ANSWERED_JOB, NOTHING),
+    link("failJob", "claimJob", &[], LinkBody::Whole(claim_now)),
+    link("releaseJob", "claimJob", &[], LinkBody::Whole(claim_now)),
+    link("releaseJob", "getJob", ANSWERED_JOB, NOTHING),
+    link("completeJob", "getJob", ANSWERED_JOB, NOTHING),
+    link("completeJob", "claimJob", &[], LinkBody::Whole(claim_now)),
     link(
         "putArtifact",
         "getArtifact",
         &[("sha256", "$response.body#/sha256")],
-        &[],
+        NOTHING,
     ),
 ];
 
@@ -718,24 +888,33 @@ fn links_from(operation: &str) -> Option<Value> {
     let mut links = Map::new();
     for l in LINKS.iter().filter(|l| l.source == operation) {
         let mut entry = json!({ "operationId": l.target });
-        if !l.parameters.is_empty() {
-            let params: Map<String, Value> = l
-                .parameters
-                .iter()
-                .map(|(k, v)| ((*k).to_owned(), json!(v)))
-                .collect();
-            entry["parameters"] = Value::Object(params);
+        let mut params: Map<String, Value> = l
+            .parameters
+            .iter()
+            .map(|(k, v)| ((*k).to_owned(), json!(v)))
+            .collect();
+        match l.body {
+            LinkBody::Fields(fields) if !fields.is_empty() => {
+                let body: Map<String, Value> = fields
+                    .iter()
+                    .map(|(k, v)| ((*k).to_owned(), json!(v)))
+                    .collect();
+                entry["requestBody"] = Value::Object(body);
+            }
+            LinkBody::Fields(_) => {}
+            LinkBody::Whole(body) => {
+                entry["requestBody"] = body();
+                entry["x-schemathesis"] = json!({ "merge_body": false });
+            }
+            LinkBody::Artifact(bytes) => {
+                let hash = crate::coordinator::sha256_hex(bytes.as_bytes());
+                params.insert("sha256".into(), json!(hash.to_string()));
+                entry["requestBody"] = json!(bytes);
+                entry["x-schemathesis"] = json!({ "merge_body": false });
+            }
         }
-        if l.target == "createStudy" {
-            entry["requestBody"] = linked_study();
-            entry["x-schemathesis"] = json!({ "merge_body": false });
-        } else if !l.body.is_empty() {
-            let body: Map<String, Value> = l
-                .body
-                .iter()
-                .map(|(k, v)| ((*k).to_owned(), json!(v)))
-                .collect();
-            entry["requestBody"] = Value::Object(body);
+        if !params.is_empty() {
+            entry["parameters"] = Value::Object(params);
         }
         let name = format!("{}To{}", operation, capitalised(l.target));
         links.insert(name, entry);
@@ -771,6 +950,11 @@ pub fn document() -> Value {
         if creates(route) {
             op["responses"]["201"] =
                 json!({ "description": "created", "content": content(route.response) });
+        }
+        if only_creates(route) {
+            if let Some(responses) = op["responses"].as_object_mut() {
+                responses.remove("200");
+            }
         }
         let id = operation_id(route.method, route.path);
         op["operationId"] = json!(id);
