@@ -726,15 +726,21 @@ const fn link(
 
 /// Every link of the document: each a step a client or worker really takes.
 ///
-/// Transitions that cannot be reached by construction, so none is documented:
+/// Transitions that cannot be made, so none is documented:
 /// - any from `createStudy`'s 200, which it never answers (every study created is new);
 /// - a dataset or artifact read into an upload of its bytes: reads answer
 ///   `application/octet-stream`, which a link cannot carry into a JSON or hashed body
-///   (the seed links from `getReadiness` upload and store instead);
-/// - `retryStudy` is taken from every study reached, but succeeds (200, and on to `getStudy`
-///   and `claimJob`) only for a failed one, whose job's failures used up its attempts: the
-///   claim → fail links reach that only when a scenario fails the same job often enough;
+///   (the seed links from `getHealth` and `getReadiness` upload and store instead);
 /// - none leaves a 503 or a 4XX: they carry no new resource.
+///
+/// Documented, but out of a schema fuzzer's reach by construction:
+/// - `completeJob`'s 200 and on (to `getJob`, `claimJob`, and the job calls a fuzzer infers
+///   from its `job_id`): a result is what a worker computed from the job's inputs (its kind's
+///   result, the artifacts it names, stored first); a generated one is refused (409 or 422).
+///
+/// The stateful phase's coverage (`.ci/schema-fuzz` lists what it did not reach) is best
+/// effort past that: a transition from a response that needs a long chain (a heartbeat's 200
+/// needs a dataset, a study, a claim) is reached in most runs, not all.
 const LINKS: &[LinkDoc] = &[
     // Seeds: what a client does once the coordinator is up or ready.
     link(
@@ -1057,6 +1063,93 @@ mod tests {
             episodes["maximum"], 1_000_000,
             "a bound set on purpose stays"
         );
+    }
+
+    /// Every link names operations that exist, fills only parameters its target's path has
+    /// and body fields its target's request schema has, and leaves only statuses its source
+    /// documents (none from a study creation's 200, which the server never answers).
+    #[test]
+    fn every_link_names_real_operations_parameters_and_fields() {
+        let doc = document();
+        let route = |id: &str| {
+            ROUTES
+                .iter()
+                .find(|r| operation_id(r.method, r.path) == id)
+                .unwrap_or_else(|| panic!("no operation {id}"))
+        };
+        for l in LINKS {
+            let (source, target) = (route(l.source), route(l.target));
+            for (p, _) in l.parameters {
+                assert!(
+                    target.path.contains(&format!("{{{p}}}")),
+                    "{} -> {}: no parameter {p}",
+                    l.source,
+                    l.target
+                );
+            }
+            if let LinkBody::Fields(fields) = l.body {
+                let schema = target.request.expect("a link body needs a request body");
+                for (f, _) in fields {
+                    assert!(
+                        doc["components"]["schemas"][schema]["properties"][f].is_object(),
+                        "{} -> {}: no field {f} in {schema}",
+                        l.source,
+                        l.target
+                    );
+                }
+            }
+            if let LinkBody::Artifact(_) = l.body {
+                assert_eq!(l.target, "putArtifact");
+            }
+            let responses = &doc["paths"][source.path][source.method]["responses"];
+            let mut attached = 0;
+            for status in ["200", "201"] {
+                let name = format!("{}To{}", l.source, capitalised(l.target));
+                if responses[status]["links"][&name].is_object() {
+                    attached += 1;
+                }
+            }
+            assert!(
+                attached > 0,
+                "{} -> {} is in no response",
+                l.source,
+                l.target
+            );
+        }
+        let create = &doc["paths"][paths::STUDIES]["post"]["responses"];
+        assert!(create["200"].is_null() && create["201"]["links"].is_object());
+    }
+
+    /// The seeds are valid: the datasets pass the format's validation (the fresh one with its
+    /// expression filled in), the simulation is a request the server parses, and each stored
+    /// artifact's path is the hash of its body.
+    #[test]
+    fn the_seed_bodies_are_valid() {
+        for dataset in [seed_dataset(), fresh_dataset()] {
+            let text = dataset
+                .to_string()
+                .replace("{$response.header.x-request-id}", "0f0e");
+            let parsed = ope::dataset::Dataset::from_json_slice(text.as_bytes()).expect("parses");
+            parsed.validate().expect("valid");
+        }
+        let _: opesel_protocol::datasets::SimulateRequest =
+            serde_json::from_value(seed_simulation()).expect("a simulation request");
+        let _: opesel_protocol::jobs::ClaimRequest =
+            serde_json::from_value(claim_now()).expect("a claim");
+        let doc = document();
+        let mut seeded = 0;
+        for source in [paths::HEALTHZ, paths::READYZ] {
+            let links = &doc["paths"][source]["get"]["responses"]["200"]["links"];
+            for link in links.as_object().unwrap().values() {
+                if link["operationId"] == "putArtifact" {
+                    let body = link["requestBody"].as_str().unwrap();
+                    let hash = crate::coordinator::sha256_hex(body.as_bytes()).to_string();
+                    assert_eq!(link["parameters"]["sha256"], json!(hash));
+                    seeded += 1;
+                }
+            }
+        }
+        assert_eq!(seeded, SEED_ARTIFACTS.len());
     }
 
     #[test]

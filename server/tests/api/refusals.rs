@@ -358,11 +358,45 @@ async fn the_openapi_document_links_operations_that_feed_each_other() {
                     .flatten()
                     .map(|p| p["name"].as_str().unwrap())
                     .collect();
+                let source_params: Vec<&str> = op["parameters"]
+                    .as_array()
+                    .into_iter()
+                    .flatten()
+                    .map(|p| p["name"].as_str().unwrap())
+                    .collect();
                 for (p, expr) in link["parameters"].as_object().into_iter().flatten() {
                     assert!(params.contains(&p.as_str()), "{name}: {p} not in {target}");
-                    assert!(expr.as_str().unwrap().starts_with("$response.body#/"));
+                    let expr = expr.as_str().unwrap();
+                    // A value from the source's answer, a parameter of the source's own request,
+                    // or a constant the target's pattern admits.
+                    let from_request = expr
+                        .strip_prefix("$request.path.")
+                        .is_some_and(|q| source_params.contains(&q));
+                    let constant = !expr.starts_with('$') && {
+                        let t_param = t["parameters"]
+                            .as_array()
+                            .unwrap()
+                            .iter()
+                            .find(|x| x["name"] == p.as_str())
+                            .unwrap();
+                        let pattern = t_param["schema"]["pattern"].as_str().unwrap();
+                        pattern == "^[0-9a-f]{64}$"
+                            && expr.len() == 64
+                            && expr
+                                .bytes()
+                                .all(|b| b.is_ascii_hexdigit() && !b.is_ascii_uppercase())
+                    };
+                    assert!(
+                        expr.starts_with("$response.body#/") || from_request || constant,
+                        "{name}: {p} = {expr}"
+                    );
                 }
-                if let Some(body) = link["requestBody"].as_object() {
+                assert!(
+                    op["responses"][status.as_str()]["content"].is_object(),
+                    "{name} leaves {status}, which answers no body"
+                );
+                let whole = link["x-schemathesis"]["merge_body"] == false;
+                if let (false, Some(body)) = (whole, link["requestBody"].as_object()) {
                     let schema = t["requestBody"]["content"]["application/json"]["schema"]["$ref"]
                         .as_str()
                         .unwrap()
@@ -393,6 +427,24 @@ async fn the_openapi_document_links_operations_that_feed_each_other() {
             "no link {source} {status} -> {target}"
         );
     }
+    // A study is always new: no 200 is documented for its creation, so no link leaves one.
+    assert!(ops["createStudy"].2["responses"]["200"].is_null());
+    assert!(!edges
+        .iter()
+        .any(|(s, st, _)| s == "createStudy" && st == "200"));
+    for (source, status, target) in [
+        ("getHealth", "200", "uploadDataset"),
+        ("getReadiness", "200", "uploadDataset"),
+        ("getHealth", "200", "putArtifact"),
+        ("claimJob", "200", "retryStudy"),
+        ("getJob", "200", "getStudy"),
+        ("heartbeatJob", "200", "completeJob"),
+    ] {
+        assert!(
+            edges.contains(&(source.into(), status.into(), target.into())),
+            "no link {source} {status} -> {target}"
+        );
+    }
     let claim = &ops["claimJob"].2["responses"]["200"]["links"]["claimJobToHeartbeatJob"];
     assert_eq!(
         claim["requestBody"]["lease_token"],
@@ -405,6 +457,182 @@ async fn the_openapi_document_links_operations_that_feed_each_other() {
         schemas["SimulateRequest"]["properties"]["episodes"]["minimum"],
         1
     );
+}
+
+/// The value of a link's runtime expression (or of each one inside a whole body) after a
+/// response: `$response.body#/pointer`, and `{$response.header.NAME}` inside a string.
+fn resolve(expr: &Value, body: &Value, headers: &reqwest::header::HeaderMap) -> Value {
+    match expr {
+        Value::String(s) => {
+            if let Some(pointer) = s.strip_prefix("$response.body#") {
+                return body.pointer(pointer).cloned().unwrap_or(Value::Null);
+            }
+            let mut out = s.clone();
+            while let Some(start) = out.find("{$response.header.") {
+                let end = start + out[start..].find('}').expect("a closed expression");
+                let name = &out[start + "{$response.header.".len()..end];
+                let value = headers[name].to_str().unwrap().to_owned();
+                out.replace_range(start..=end, &value);
+            }
+            Value::String(out)
+        }
+        Value::Array(a) => Value::Array(a.iter().map(|x| resolve(x, body, headers)).collect()),
+        Value::Object(m) => Value::Object(
+            m.iter()
+                .map(|(k, v)| (k.clone(), resolve(v, body, headers)))
+                .collect(),
+        ),
+        other => other.clone(),
+    }
+}
+
+/// The seed links and the whole bodies in the document are requests the server accepts, so
+/// stateful fuzzing that follows them reaches a created dataset, a stored artifact, a study,
+/// a claimed job, its fatal failure and the retry of the failed study: each step is taken
+/// here as the document says, against the server.
+#[tokio::test]
+async fn the_documented_links_lead_a_client_through_the_api() {
+    let app = TestApp::spawn().await;
+    let (_, doc) = app.get("/openapi.json").await;
+    let links = |path: &str, method: &str, status: &str| {
+        doc["paths"][path][method]["responses"][status]["links"].clone()
+    };
+    let send = |method: Method, path: String, body: Vec<u8>, json: bool| {
+        let mut rb = app
+            .client
+            .request(method, app.url(&path))
+            .bearer_auth(TOKEN)
+            .body(body);
+        if json {
+            rb = rb.header("content-type", "application/json");
+        }
+        async move {
+            let r = rb.send().await.unwrap();
+            let status = r.status();
+            let headers = r.headers().clone();
+            let v: Value = serde_json::from_slice(&r.bytes().await.unwrap()).unwrap_or(Value::Null);
+            (status, headers, v)
+        }
+    };
+    // Up and ready: the seeds. Each stores once, then finds what it stored; the fresh dataset
+    // is new each time the coordinator is found ready.
+    for path in ["/healthz", "/readyz"] {
+        let (s, headers, source) = send(Method::GET, path.into(), vec![], false).await;
+        assert_eq!(s, StatusCode::OK);
+        let seeds = links(path, "get", "200");
+        let mut seen = 0;
+        for (name, link) in seeds.as_object().unwrap() {
+            let body = resolve(&link["requestBody"], &source, &headers);
+            let (method, target, bytes, json) = match link["operationId"].as_str().unwrap() {
+                "uploadDataset" => (
+                    Method::POST,
+                    "/v1/datasets".to_owned(),
+                    body.to_string(),
+                    true,
+                ),
+                "simulateDataset" => (
+                    Method::POST,
+                    "/v1/datasets/simulate".to_owned(),
+                    body.to_string(),
+                    true,
+                ),
+                "putArtifact" => (
+                    Method::PUT,
+                    format!(
+                        "/v1/artifacts/{}",
+                        link["parameters"]["sha256"].as_str().unwrap()
+                    ),
+                    body.as_str().unwrap().to_owned(),
+                    false,
+                ),
+                other => panic!("{name}: an unexpected seed target {other}"),
+            };
+            let (first, _, v) =
+                send(method.clone(), target.clone(), bytes.clone().into(), json).await;
+            assert_eq!(first, StatusCode::CREATED, "{name}: {v}");
+            let (again, _, v) = send(method, target, bytes.into(), json).await;
+            assert_eq!(again, StatusCode::OK, "{name}, the same again: {v}");
+            seen += 1;
+        }
+        assert!(seen >= 2, "{path}: {seeds}");
+        if path == "/readyz" {
+            // A second readiness answer (a new request id) makes a new dataset.
+            let (_, headers, source) = send(Method::GET, path.into(), vec![], false).await;
+            let link = &seeds["getReadinessToUploadDataset"];
+            let body = resolve(&link["requestBody"], &source, &headers);
+            let (s, _, v) = send(
+                Method::POST,
+                "/v1/datasets".into(),
+                body.to_string().into(),
+                true,
+            )
+            .await;
+            assert_eq!(s, StatusCode::CREATED, "{v}");
+        }
+    }
+    // A simulated dataset into a study, the study into a claim, the claim into a fatal
+    // failure, and the failed study into its retry.
+    let (s, headers, dataset) = send(
+        Method::POST,
+        "/v1/datasets/simulate".into(),
+        json!({"behavior": {"type": "uniform"}, "episodes": 20, "seed": 7})
+            .to_string()
+            .into(),
+        true,
+    )
+    .await;
+    assert_eq!(s, StatusCode::CREATED, "{dataset}");
+    let link = &links("/v1/datasets/simulate", "post", "201")["simulateDatasetToCreateStudy"];
+    let spec = resolve(&link["requestBody"], &dataset, &headers);
+    let (s, headers, study) = send(
+        Method::POST,
+        "/v1/studies".into(),
+        spec.to_string().into(),
+        true,
+    )
+    .await;
+    assert_eq!(s, StatusCode::CREATED, "{study}");
+    let link = &links("/v1/studies", "post", "201")["createStudyToClaimJob"];
+    let claim_body = resolve(&link["requestBody"], &study, &headers);
+    let (s, headers, claim) = send(
+        Method::POST,
+        "/v1/jobs/claim".into(),
+        claim_body.to_string().into(),
+        true,
+    )
+    .await;
+    assert_eq!(s, StatusCode::OK, "{claim}");
+    assert_eq!(claim["job"]["study_id"], study["id"], "{claim}");
+    let claimed = links("/v1/jobs/claim", "post", "200");
+    let job = claim["job"]["job_id"].as_i64().unwrap();
+    let fail = resolve(
+        &claimed["claimJobToFailJob"]["requestBody"],
+        &claim,
+        &headers,
+    );
+    let (s, _, failed) = send(
+        Method::POST,
+        format!("/v1/jobs/{job}/fail"),
+        fail.to_string().into(),
+        true,
+    )
+    .await;
+    assert_eq!(s, StatusCode::OK, "{failed}");
+    assert_eq!(failed["state"], "dead", "{failed}");
+    let retry = resolve(
+        &claimed["claimJobToRetryStudy"]["parameters"]["id"],
+        &claim,
+        &headers,
+    );
+    let (s, _, retried) = send(
+        Method::POST,
+        format!("/v1/studies/{}/retry", retry.as_str().unwrap()),
+        vec![],
+        false,
+    )
+    .await;
+    assert_eq!(s, StatusCode::OK, "{retried}");
+    assert_eq!(retried["id"], study["id"]);
 }
 
 #[tokio::test]
