@@ -1087,7 +1087,7 @@ mod tests {
                     l.target
                 );
             }
-            if let LinkBody::Fields(fields) = l.body {
+            if let LinkBody::Fields(fields @ [_, ..]) = l.body {
                 let schema = target.request.expect("a link body needs a request body");
                 for (f, _) in fields {
                     assert!(
