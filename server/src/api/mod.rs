@@ -26,8 +26,8 @@ pub mod error;
 pub mod extract;
 mod handlers;
 pub mod openapi;
-mod streams;
 mod simulations;
+mod streams;
 mod views;
 
 pub use error::{ApiError, RETRY_AFTER_SECONDS};
