@@ -149,6 +149,12 @@ async fn a_large_simulation_runs_on_a_worker_and_gives_the_inline_dataset() {
         "RSS grew {:.0} kB for a {bytes_kb:.0} kB dataset",
         after - before
     );
+    // The upload streams to the artifact file, so even the peak stays well below the JSON.
+    assert!(
+        peak - before < bytes_kb / 4.0,
+        "RSS peaked {:.0} kB above its start for a {bytes_kb:.0} kB dataset",
+        peak - before
+    );
 
     // The same request again: the same simulation and dataset, nothing planned.
     let (status, again) = post_simulate(&url, &body).await;
