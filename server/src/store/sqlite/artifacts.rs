@@ -101,25 +101,7 @@ pub(super) async fn put_dataset(
     .execute(&mut *tx)
     .await?;
     // Same transaction; a dataset already stored keeps its first provenance.
-    let r = sqlx::query(
-        "INSERT INTO datasets (id, episodes, steps, feature_dim, n_actions, n_states, gamma, size,
-                               origin, created_at)
-         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10)
-         ON CONFLICT (id) DO NOTHING",
-    )
-    .bind(info.id.as_str())
-    .bind(info.episodes as i64)
-    .bind(info.steps as i64)
-    .bind(info.feature_dim as i64)
-    .bind(info.n_actions as i64)
-    .bind(info.n_states.map(|n| n as i64))
-    .bind(info.gamma)
-    .bind(info.bytes as i64)
-    .bind(to_json(&info.origin)?)
-    .bind(now)
-    .execute(&mut *tx)
-    .await?;
-    let created = r.rows_affected() == 1;
+    let created = insert_dataset(&mut *tx, &info, now).await?;
     let stored = read_dataset(tx, &info.id).await?;
     let mut stored =
         stored.ok_or_else(|| crate::store::StoreError::Corrupt("dataset vanished".into()))?;
@@ -162,4 +144,34 @@ pub(super) async fn read_dataset(
         created_at: r.try_get("created_at")?,
         created: false,
     }))
+}
+
+/// Inserts a dataset's row (its summary and provenance) unless one with its id exists;
+/// true when this call inserted it.
+pub(super) async fn insert_dataset(
+    conn: &mut SqliteConnection,
+    info: &DatasetInfo,
+    now: i64,
+) -> StoreResult<bool> {
+    // In the caller's transaction (an upload's, or the completion of a simulation job); a
+    // dataset already stored keeps its first row.
+    let r = sqlx::query(
+        "INSERT INTO datasets (id, episodes, steps, feature_dim, n_actions, n_states, gamma, size,
+                               origin, created_at)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10)
+         ON CONFLICT (id) DO NOTHING",
+    )
+    .bind(info.id.as_str())
+    .bind(info.episodes as i64)
+    .bind(info.steps as i64)
+    .bind(info.feature_dim as i64)
+    .bind(info.n_actions as i64)
+    .bind(info.n_states.map(|n| n as i64))
+    .bind(info.gamma)
+    .bind(info.bytes as i64)
+    .bind(to_json(&info.origin)?)
+    .bind(now)
+    .execute(conn)
+    .await?;
+    Ok(r.rows_affected() == 1)
 }

@@ -3,13 +3,12 @@
 
 use sqlx::{Row, SqliteConnection, SqlitePool};
 
-use opesel_protocol::datasets::DatasetInfo;
 use opesel_protocol::jobs::{JobKind, JobState};
 use opesel_protocol::simulations::{Simulation, SimulationId};
 use opesel_protocol::ArtifactHash;
 
 use super::artifacts::read_dataset;
-use crate::store::codec::{parse_state, stage_str, to_json};
+use crate::store::codec::{parse_state, stage_str};
 use crate::store::StoreResult;
 use crate::workflow::simulation::{view, SimulationRow};
 
@@ -97,33 +96,6 @@ pub(super) async fn artifact_size(
         Some(r) => Some(r.try_get::<i64, _>("size")? as u64),
         None => None,
     })
-}
-
-pub(super) async fn insert_dataset(
-    conn: &mut SqliteConnection,
-    info: &DatasetInfo,
-    now: i64,
-) -> StoreResult<bool> {
-    // Same transaction as the completion; a dataset already stored keeps its first row.
-    let r = sqlx::query(
-        "INSERT INTO datasets (id, episodes, steps, feature_dim, n_actions, n_states, gamma, size,
-                               origin, created_at)
-         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10)
-         ON CONFLICT (id) DO NOTHING",
-    )
-    .bind(info.id.as_str())
-    .bind(info.episodes as i64)
-    .bind(info.steps as i64)
-    .bind(info.feature_dim as i64)
-    .bind(info.n_actions as i64)
-    .bind(info.n_states.map(|n| n as i64))
-    .bind(info.gamma)
-    .bind(info.bytes as i64)
-    .bind(to_json(&info.origin)?)
-    .bind(now)
-    .execute(conn)
-    .await?;
-    Ok(r.rows_affected() == 1)
 }
 
 pub(super) async fn simulation(

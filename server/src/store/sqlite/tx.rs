@@ -1158,6 +1158,6 @@ impl Tx for SqliteTx<'_> {
     }
 
     async fn insert_dataset(&mut self, info: &DatasetInfo, now: i64) -> StoreResult<bool> {
-        super::simulations::insert_dataset(self.0, info, now).await
+        super::artifacts::insert_dataset(self.0, info, now).await
     }
 }
