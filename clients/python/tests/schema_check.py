@@ -97,8 +97,10 @@ class SchemaCheck:
             assert "application/json" in content, f"{name} sends JSON where the schema wants {list(content)}"
             self.validate(content["application/json"]["schema"], ex.request_json, f"the request of {name}")
         if ex.status < 300:
-            # A 202 (a simulation run as a job) has a body of its own; 201 is documented as 200's.
-            content = op["responses"].get(str(ex.status), op["responses"]["200"])["content"]
+            # A 202 (a simulation run as a job) has a body of its own; a 201 is documented with
+            # the 200's body, or alone where the operation never answers 200 (study creation).
+            responses = op["responses"]
+            content = (responses.get(str(ex.status)) or responses["200"])["content"]
             if "application/json" in content:
                 self.validate(content["application/json"]["schema"], ex.response_json, f"the answer to {name}")
         else:

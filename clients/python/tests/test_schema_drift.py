@@ -161,7 +161,9 @@ def test_every_route_matches_the_document(schema):
             else:
                 name = request if isinstance(request, str) else request.SCHEMA
                 assert ref_name(content["application/json"]["schema"]) == name, where
-        content = op["responses"]["200"]["content"]
+        # The success body: the 200's, or the 201's where the operation only creates.
+        success = op["responses"].get("200") or op["responses"]["201"]
+        content = success["content"]
         if response == "bytes":
             assert "application/octet-stream" in content, where
         else:
