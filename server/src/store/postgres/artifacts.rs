@@ -101,7 +101,7 @@ pub(super) async fn put_dataset(
     .execute(&mut *tx)
     .await?;
     // Same transaction; a dataset already stored keeps its first provenance.
-    let created = insert_dataset(&mut *tx, &info, now).await?;
+    let created = insert_dataset(&mut *tx, info, now).await?;
     let stored = read_dataset(tx, &info.id).await?;
     let mut stored =
         stored.ok_or_else(|| crate::store::StoreError::Corrupt("dataset vanished".into()))?;
