@@ -6,6 +6,7 @@
 //! the output layer is linear. Keeping every parameter in one buffer makes Adam a single
 //! vectorised loop and serialisation a straight copy.
 
+use super::aligned::Aligned;
 use super::gemm::{matmul, Operand};
 use super::rng::Rng;
 
@@ -92,7 +93,7 @@ fn spans(shape: &MlpShape) -> Vec<LayerSpan> {
 pub struct Mlp {
     shape: MlpShape,
     spans: Vec<LayerSpan>,
-    params: Vec<f32>,
+    params: Aligned,
 }
 
 impl Mlp {
@@ -100,7 +101,7 @@ impl Mlp {
     /// the Keras `Dense` defaults the reference study trained with.
     pub fn glorot(shape: MlpShape, seed: u64) -> Self {
         let spans = spans(&shape);
-        let mut params = vec![0.0f32; shape.n_params()];
+        let mut params = Aligned::zeros(shape.n_params());
         let mut rng = Rng::new(seed);
         for s in &spans {
             let limit = (6.0 / (s.n_in + s.n_out) as f64).sqrt();
@@ -124,7 +125,7 @@ impl Mlp {
         Some(Mlp {
             shape,
             spans,
-            params,
+            params: Aligned::from_slice(&params),
         })
     }
 
@@ -309,9 +310,9 @@ const PREDICT_BLOCK: usize = 1024;
 #[derive(Debug, Clone, Default)]
 pub(crate) struct Tape {
     /// `acts[l + 1]` = output of layer `l` (`acts[0]` unused: the input is borrowed).
-    pub acts: Vec<Vec<f32>>,
+    pub acts: Vec<Aligned>,
     /// `deltas[l]` = ∂loss/∂(pre-activation output of layer `l`).
-    pub deltas: Vec<Vec<f32>>,
+    pub deltas: Vec<Aligned>,
     rows: usize,
 }
 
@@ -326,10 +327,13 @@ impl Tape {
         let widths = shape.widths();
         if self.acts.len() != widths.len() || self.rows < rows {
             self.rows = rows.max(self.rows);
-            self.acts = widths.iter().map(|w| vec![0.0; self.rows * w]).collect();
+            self.acts = widths
+                .iter()
+                .map(|w| Aligned::zeros(self.rows * w))
+                .collect();
             self.deltas = widths[1..]
                 .iter()
-                .map(|w| vec![0.0; self.rows * w])
+                .map(|w| Aligned::zeros(self.rows * w))
                 .collect();
         }
     }

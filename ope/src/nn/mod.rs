@@ -12,6 +12,7 @@
 //! - [`Mlp::to_bytes`], [`Mlp::from_bytes`]: compact versioned bytes for storage and shipping;
 //! - [`rng`]: the seeded generator used for initialisation and shuffles.
 
+mod aligned;
 mod bytes;
 mod cancel;
 pub mod gemm;

@@ -82,6 +82,15 @@ pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
     dispatch!(dot(a, b))
 }
 
+/// Four [`dot`]s at once, `out[q] = dot(a[q], b[q])`, each bit for bit what [`dot`] gives: the
+/// same lanes summed in the same order. A single dot is one chain of dependent adds (its eight
+/// lanes share one register), so it runs at the adds' latency; four independent chains
+/// interleaved run at their throughput.
+#[inline]
+pub(crate) fn dot4(a: [&[f32]; 4], b: [&[f32]; 4]) -> [f32; 4] {
+    dispatch!(dot4(a, b))
+}
+
 /// `dst[i] = init[i] + Σ_(r, v) v·src[r·w + i]` with `w = dst.len()` (`init` absent: 0), then
 /// `post`. The sum runs over `terms` in order for every `i`, reading each source row once per
 /// strip of `dst`, so `dst` is written once instead of once per term.
@@ -135,6 +144,11 @@ macro_rules! wide_build {
             #[target_feature(enable = $features)]
             pub(super) fn dot(a: &[f32], b: &[f32]) -> f32 {
                 portable::dot(a, b)
+            }
+
+            #[target_feature(enable = $features)]
+            pub(super) fn dot4(a: [&[f32]; 4], b: [&[f32]; 4]) -> [f32; 4] {
+                portable::dot4(a, b)
             }
 
             #[target_feature(enable = $features)]
@@ -355,6 +369,43 @@ pub(crate) mod portable {
     }
 
     #[inline(always)]
+    pub(crate) fn dot4(a: [&[f32]; 4], b: [&[f32]; 4]) -> [f32; 4] {
+        let n = a[0].len();
+        if a.iter().chain(&b).any(|v| v.len() != n) {
+            // Unequal lengths: one plain dot each (never on the training path).
+            return [0, 1, 2, 3].map(|q| dot(a[q], b[q]));
+        }
+        let body = n - n % 8;
+        let (mut s0, mut s1, mut s2, mut s3) = ([0.0f32; 8], [0.0f32; 8], [0.0f32; 8], [0.0f32; 8]);
+        fn chunks(v: &[f32], body: usize) -> std::slice::ChunksExact<'_, f32> {
+            v[..body].chunks_exact(8)
+        }
+        let a4 = chunks(a[0], body)
+            .zip(chunks(a[1], body))
+            .zip(chunks(a[2], body).zip(chunks(a[3], body)));
+        let b4 = chunks(b[0], body)
+            .zip(chunks(b[1], body))
+            .zip(chunks(b[2], body).zip(chunks(b[3], body)));
+        for (((x0, x1), (x2, x3)), ((y0, y1), (y2, y3))) in a4.zip(b4) {
+            // One loop per dot: each is one eight-lane register, which the vectoriser keeps.
+            for k in 0..8 {
+                s0[k] += x0[k] * y0[k];
+            }
+            for k in 0..8 {
+                s1[k] += x1[k] * y1[k];
+            }
+            for k in 0..8 {
+                s2[k] += x2[k] * y2[k];
+            }
+            for k in 0..8 {
+                s3[k] += x3[k] * y3[k];
+            }
+        }
+        let acc = [s0, s1, s2, s3];
+        [0, 1, 2, 3].map(|q| dot_finish(&acc[q], &a[q][body..], &b[q][body..]))
+    }
+
+    #[inline(always)]
     pub(crate) fn adam_update(
         params: &mut [f32],
         grad: &[f32],
@@ -394,6 +445,21 @@ mod tests {
             let x = random(n, &mut rng);
             let y0 = random(n, &mut rng);
             assert_eq!(dot(&x, &y0).to_bits(), portable::dot(&x, &y0).to_bits());
+            let (x1, x2) = (random(n, &mut rng), random(n, &mut rng));
+            let short = &x2[..n / 2];
+            let four = dot4([&x, &x1, &x2, short], [&y0, &x, &y0, &x1[..n / 2]]);
+            let one = [
+                dot(&x, &y0),
+                dot(&x1, &x),
+                dot(&x2, &y0),
+                dot(short, &x1[..n / 2]),
+            ];
+            assert_eq!(four.map(f32::to_bits), one.map(f32::to_bits), "n = {n}");
+            assert_eq!(
+                portable::dot4([&x, &x1, &x2, short], [&y0, &x, &y0, &x1[..n / 2]])
+                    .map(f32::to_bits),
+                one.map(f32::to_bits)
+            );
             let exact: f64 = x.iter().zip(&y0).map(|(a, b)| *a as f64 * *b as f64).sum();
             assert!((dot(&x, &y0) as f64 - exact).abs() <= 1e-6);
 

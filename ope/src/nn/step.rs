@@ -18,7 +18,7 @@
 //! operations in the same order from both, and the tests compare them bit for bit.
 
 use super::mlp::{bias_gradient, dense_backward, dense_forward, LayerSpan, Mlp, MlpShape, Tape};
-use super::simd::{combine_batch, dot, Post};
+use super::simd::{combine_batch, dot, dot4, Post};
 
 /// Input density at or below which the first layer runs sparse (sepsis features: 0.38). Above
 /// it the dense product's better arithmetic intensity wins.
@@ -224,15 +224,31 @@ pub(crate) fn forward(
                 let bias = &params[s.b_range()];
                 let input = &before[l][..n * s.n_in];
                 out.fill(0.0);
-                for ((o, h), &r) in out
-                    .chunks_exact_mut(s.n_out)
-                    .zip(input.chunks_exact(s.n_in))
-                    .zip(idx)
-                {
+                // Every (row, selected output) pair, four dots at a time.
+                let wt = &scratch.wt;
+                let pairs = idx.iter().enumerate().flat_map(|(k, &r)| {
                     let b0 = select[r] as usize * block;
-                    for c in b0..b0 + block {
-                        o[c] = bias[c] + dot(h, &scratch.wt[c * s.n_in..(c + 1) * s.n_in]);
+                    (b0..b0 + block).map(move |c| (k, c))
+                });
+                let (h, w) = (
+                    |k: usize| &input[k * s.n_in..(k + 1) * s.n_in],
+                    |c: usize| &wt[c * s.n_in..(c + 1) * s.n_in],
+                );
+                let mut quad = [(0usize, 0usize); 4];
+                let mut filled = 0;
+                for pair in pairs {
+                    quad[filled] = pair;
+                    filled += 1;
+                    if filled == 4 {
+                        let d = dot4(quad.map(|(k, _)| h(k)), quad.map(|(_, c)| w(c)));
+                        for ((k, c), d) in quad.into_iter().zip(d) {
+                            out[k * s.n_out + c] = bias[c] + d;
+                        }
+                        filled = 0;
                     }
+                }
+                for &(k, c) in &quad[..filled] {
+                    out[k * s.n_out + c] = bias[c] + dot(h(k), w(c));
                 }
             }
             _ => {

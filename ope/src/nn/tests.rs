@@ -649,71 +649,97 @@ fn batch_kernels_fit_bit_for_bit_like_the_reference_kernels() {
     // Widths off the strip and lane multiples (64, 8), one and two hidden layers, a selected
     // output, an AM-like 3-wide block, weighted rows, plain regression and classes; several
     // epochs with a hold-out, so any changed rounding would compound and show.
+    // The other data sets repeat 12 feature rows (like the sepsis states), so the hold-out loss
+    // runs once per distinct row: 70 hold-out rows (one block, padded), and 1,054 (a full
+    // block and a last one of 30 rows, which gemm computes by its small-block path).
     let rows = 700;
     let (x, _) = one_hot_rows(rows, 31);
-    let mut rng = Rng::new(32);
-    let actions: Vec<u32> = (0..rows).map(|_| rng.below(8) as u32).collect();
-    let y1: Vec<f64> = (0..rows).map(|_| rng.next_f64() * 2.0 - 1.0).collect();
-    let y3: Vec<f64> = (0..rows * 3).map(|_| rng.next_f64()).collect();
-    let w: Vec<f64> = (0..rows).map(|_| 1.0 + rng.below(5) as f64).collect();
-    let labels: Vec<u32> = (0..rows).map(|_| rng.below(8) as u32).collect();
-    let q = |y| Targets::BlockMse {
-        block: 1,
-        select: Some(&actions),
-        y,
+    let repeat = |n: usize| -> Vec<f32> {
+        (0..n)
+            .flat_map(|r| {
+                let k = (r * 7 + r / 3) % 12;
+                x[k * 21..(k + 1) * 21].to_vec()
+            })
+            .collect()
     };
+    let long_rows = 10_540;
+    let (repeated, long) = (repeat(rows), repeat(long_rows));
+    let mut rng = Rng::new(32);
+    let actions: Vec<u32> = (0..long_rows).map(|_| rng.below(8) as u32).collect();
+    let y1: Vec<f64> = (0..long_rows).map(|_| rng.next_f64() * 2.0 - 1.0).collect();
+    let y3: Vec<f64> = (0..long_rows * 3).map(|_| rng.next_f64()).collect();
+    let w: Vec<f64> = (0..long_rows).map(|_| 1.0 + rng.below(5) as f64).collect();
+    let labels: Vec<u32> = (0..long_rows).map(|_| rng.below(8) as u32).collect();
     /// Hidden widths, outputs, targets, row weights.
     type Case<'a> = (Vec<usize>, usize, Targets<'a>, Option<&'a [f64]>);
-    let cases: Vec<Case<'_>> = vec![
-        (vec![137], 8, q(&y1), Some(&w)),
-        (vec![1000], 8, q(&y1), None),
-        (vec![75, 19], 8, q(&y1), None),
-        (
-            vec![70],
-            24,
-            Targets::BlockMse {
-                block: 3,
-                select: Some(&actions),
-                y: &y3,
-            },
-            None,
-        ),
-        (
-            vec![33],
-            3,
-            Targets::BlockMse {
-                block: 3,
-                select: None,
-                y: &y3,
-            },
-            None,
-        ),
-        (vec![65], 8, Targets::Classes { labels: &labels }, None),
-    ];
-    for (hidden, outputs, targets, weights) in cases {
-        let data = TrainSet {
-            x: &x,
-            targets,
-            weights,
+    // The cases on the first `n` rows of the targets.
+    let cases = |n: usize| -> Vec<Case<'_>> {
+        let q = Targets::BlockMse {
+            block: 1,
+            select: Some(&actions[..n]),
+            y: &y1[..n],
         };
-        let run = |reference_kernels: bool| {
-            let mut m = Mlp::glorot(MlpShape::new(21, &hidden, outputs), 3);
-            let cfg = FitConfig {
-                max_epochs: 3,
-                reference_kernels,
-                ..FitConfig::default()
+        vec![
+            (vec![137], 8, q, Some(&w[..n])),
+            (vec![1000], 8, q, None),
+            (vec![75, 19], 8, q, None),
+            (
+                vec![70],
+                24,
+                Targets::BlockMse {
+                    block: 3,
+                    select: Some(&actions[..n]),
+                    y: &y3[..n * 3],
+                },
+                None,
+            ),
+            (
+                vec![33],
+                3,
+                Targets::BlockMse {
+                    block: 3,
+                    select: None,
+                    y: &y3[..n * 3],
+                },
+                None,
+            ),
+            (
+                vec![65],
+                8,
+                Targets::Classes {
+                    labels: &labels[..n],
+                },
+                None,
+            ),
+        ]
+    };
+    let sets = [(&x, rows), (&repeated, rows), (&long, long_rows)];
+    for (x, n) in sets {
+        for (hidden, outputs, targets, weights) in cases(n) {
+            let data = TrainSet {
+                x,
+                targets,
+                weights,
             };
-            let report = fit(&mut m, data, &cfg).unwrap();
-            (m, report)
-        };
-        let (fast, fr) = run(false);
-        let (reference, rr) = run(true);
-        assert_eq!(fr, rr, "{hidden:?}→{outputs}: loss curves differ");
-        let bits = |m: &Mlp| m.params().iter().map(|p| p.to_bits()).collect::<Vec<_>>();
-        assert_eq!(
-            bits(&fast),
-            bits(&reference),
-            "{hidden:?}→{outputs}: weights differ"
-        );
+            let run = |reference_kernels: bool| {
+                let mut m = Mlp::glorot(MlpShape::new(21, &hidden, outputs), 3);
+                let cfg = FitConfig {
+                    max_epochs: 3,
+                    reference_kernels,
+                    ..FitConfig::default()
+                };
+                let report = fit(&mut m, data, &cfg).unwrap();
+                (m, report)
+            };
+            let (fast, fr) = run(false);
+            let (reference, rr) = run(true);
+            assert_eq!(fr, rr, "{hidden:?}→{outputs}, {n} rows: loss curves differ");
+            let bits = |m: &Mlp| m.params().iter().map(|p| p.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&fast),
+                bits(&reference),
+                "{hidden:?}→{outputs}, {n} rows: weights differ"
+            );
+        }
     }
 }

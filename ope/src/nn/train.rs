@@ -19,6 +19,7 @@
 //! after about one epoch, making every later step ~10 % slower (changing the CPU's
 //! flush-to-zero mode would need `unsafe`; this explicit flush is portable and deterministic).
 
+use super::aligned::Aligned;
 use super::mlp::{Mlp, MlpShape, Tape};
 use super::rng::{derive_seed, Rng};
 use super::simd::{adam_update, AdamStep};
@@ -90,9 +91,10 @@ pub struct FitConfig {
     pub structured_step: bool,
     /// Checked once per minibatch: when set, the fit stops with [`FitError::Cancelled`].
     pub cancel: Option<super::CancelToken>,
-    /// Run the structured step's previous, row-by-row loops: the same operations in the same
-    /// order (so the same bits) as the default batch-wide ones, only slower. Kept as the
-    /// reference the tests compare with and the `kernels` bench measures against.
+    /// Run the structured step's previous, row-by-row loops, and the hold-out loss on every
+    /// row rather than once per distinct row: the same operations in the same order (so the
+    /// same bits) as the default ones, only slower. Kept as the reference the tests compare
+    /// with and the `kernels` bench measures against.
     pub reference_kernels: bool,
 }
 
@@ -363,8 +365,8 @@ impl EarlyStopping {
 
 /// Adam state for one parameter buffer.
 struct Adam {
-    m: Vec<f32>,
-    v: Vec<f32>,
+    m: Aligned,
+    v: Aligned,
     t: u64,
     lr: f64,
     beta1: f64,
@@ -375,8 +377,8 @@ struct Adam {
 impl Adam {
     fn new(n: usize, cfg: &FitConfig) -> Self {
         Adam {
-            m: vec![0.0; n],
-            v: vec![0.0; n],
+            m: Aligned::zeros(n),
+            v: Aligned::zeros(n),
             t: 0,
             lr: cfg.learning_rate,
             beta1: cfg.beta1,
@@ -568,8 +570,13 @@ fn fit_with(
 
     let mut tape = Tape::new(&shape, batch);
     let mut val_tape = Tape::new(&shape, 0);
+    let mut distinct = if has_val && !cfg.reference_kernels {
+        DistinctRows::of(data.x, inputs, split, rows)
+    } else {
+        None
+    };
     let mut xb = vec![0.0f32; batch * inputs];
-    let mut grad = vec![0.0f32; shape.n_params()];
+    let mut grad = Aligned::zeros(shape.n_params());
     let mut adam = Adam::new(shape.n_params(), cfg);
     let mut order: Vec<usize> = (0..split).collect();
     let mut rng = Rng::new(derive_seed(cfg.shuffle_seed, 0x5348_5546));
@@ -633,7 +640,15 @@ fn fit_with(
         if !has_val {
             continue;
         }
-        let val = holdout_loss(model, &data, &loss, split, rows, &mut val_tape);
+        let val = holdout_loss(
+            model,
+            &data,
+            &loss,
+            split,
+            rows,
+            &mut val_tape,
+            distinct.as_mut(),
+        );
         report.val_loss.push(val);
         match stopper.on_epoch_end(val) {
             Epoch::Improved => {
@@ -667,8 +682,95 @@ fn fit_with(
     Ok(report)
 }
 
+/// Rows of the forward passes over the hold-out.
+const HOLDOUT_BLOCK: usize = 1024;
+
+/// Blocks of at most this many rows take another path inside `gemm`, whose sums differ in the
+/// last bits from the path of larger blocks; above it, a row's outputs do not depend on the
+/// other rows of its block or on its place there. (A property of the `gemm` crate that the
+/// bit-for-bit tests below check, not a documented promise.)
+const GEMM_SMALL_ROWS: usize = 64;
+
+/// The hold-out's distinct feature rows, when they are few enough to pay: per-row data repeat
+/// the same states (run 0's 14,650 hold-out rows of the sepsis study have about 1,000 distinct
+/// feature rows), and every epoch's hold-out loss would otherwise run the network on each copy.
+///
+/// The loss must stay the same bit for bit, so the distinct rows reproduce exactly the blocks
+/// the plain pass computes by the large-block path: they are run in blocks of more than
+/// [`GEMM_SMALL_ROWS`] rows (padded with copies of the first row when fewer), and a last
+/// hold-out block small enough for the other path (`tail` rows) is run as the plain pass runs
+/// it. The tests compare the loss curves with the plain pass.
+struct DistinctRows {
+    /// The distinct rows' features, in order of first appearance, then the padding.
+    x: Vec<f32>,
+    /// For each hold-out row before the tail, the index of its distinct row.
+    of_row: Vec<u32>,
+    /// The network's outputs on `x`, refilled each epoch.
+    out: Vec<f32>,
+}
+
+impl DistinctRows {
+    /// The distinct rows of `x[split..rows]`, or `None` when more than half of them are distinct
+    /// (merged data: nothing to gain).
+    fn of(x: &[f32], inputs: usize, split: usize, rows: usize) -> Option<Self> {
+        let tail = Self::tail(rows - split);
+        let end = rows - tail;
+        let bits: &[f32] = &x[split * inputs..end * inputs];
+        let keys: Vec<u32> = bits.iter().map(|v| v.to_bits()).collect();
+        let mut index: std::collections::HashMap<&[u32], u32> = std::collections::HashMap::new();
+        let mut distinct = Vec::new();
+        let mut of_row = Vec::with_capacity(end - split);
+        for (r, key) in keys.chunks_exact(inputs).enumerate() {
+            let next = index.len() as u32;
+            let id = *index.entry(key).or_insert_with(|| {
+                distinct.extend_from_slice(&bits[r * inputs..(r + 1) * inputs]);
+                next
+            });
+            of_row.push(id);
+            if index.len() * 2 > rows - split {
+                return None;
+            }
+        }
+        let last = index.len() % HOLDOUT_BLOCK;
+        if (1..=GEMM_SMALL_ROWS).contains(&last) {
+            for _ in last..=GEMM_SMALL_ROWS {
+                distinct.extend_from_slice(&bits[..inputs]);
+            }
+        }
+        Some(DistinctRows {
+            x: distinct,
+            of_row,
+            out: Vec::new(),
+        })
+    }
+
+    /// Rows of the plain pass's last block when it takes gemm's small-block path (else 0).
+    fn tail(holdout: usize) -> usize {
+        match holdout % HOLDOUT_BLOCK {
+            t if t <= GEMM_SMALL_ROWS => t,
+            _ => 0,
+        }
+    }
+}
+
+/// Runs `model` over `x` (`rows × inputs`) block by block, handing each block's outputs to
+/// `each(first_row, outputs)`.
+fn forward_blocks(model: &Mlp, x: &[f32], tape: &mut Tape, mut each: impl FnMut(usize, &[f32])) {
+    let inputs = model.shape().inputs;
+    let rows = x.len() / inputs;
+    let mut start = 0;
+    while start < rows {
+        let end = (start + HOLDOUT_BLOCK).min(rows);
+        let n = end - start;
+        model.forward(&x[start * inputs..end * inputs], n, tape);
+        each(start, tape.output(n));
+        start = end;
+    }
+}
+
 /// Mean loss over the hold-out rows `split..rows` (weighted rows count with their weight, the
-/// sum divided by the number of rows, as Keras' evaluation does).
+/// sum divided by the number of rows, as Keras' evaluation does). With `distinct` the network
+/// runs once per distinct feature row; the per-row losses are summed in row order either way.
 fn holdout_loss(
     model: &Mlp,
     data: &TrainSet<'_>,
@@ -676,21 +778,46 @@ fn holdout_loss(
     split: usize,
     rows: usize,
     tape: &mut Tape,
+    distinct: Option<&mut DistinctRows>,
 ) -> f64 {
-    const BLOCK: usize = 1024;
     let inputs = model.shape().inputs;
     let outputs = model.shape().outputs;
     let mut total = 0.0;
-    let mut start = split;
-    while start < rows {
-        let end = (start + BLOCK).min(rows);
-        let n = end - start;
-        model.forward(&data.x[start * inputs..end * inputs], n, tape);
-        let out = tape.output(n);
-        for k in 0..n {
-            total += loss.eval(start + k, &out[k * outputs..(k + 1) * outputs], None);
+    match distinct {
+        Some(d) => {
+            d.out.resize(d.x.len() / inputs * outputs, 0.0);
+            let out = &mut d.out;
+            forward_blocks(model, &d.x, tape, |start, o| {
+                out[start * outputs..start * outputs + o.len()].copy_from_slice(o);
+            });
+            for (k, &id) in d.of_row.iter().enumerate() {
+                let o = &d.out[id as usize * outputs..(id as usize + 1) * outputs];
+                total += loss.eval(split + k, o, None);
+            }
+            let tail_start = split + d.of_row.len();
+            forward_blocks(
+                model,
+                &data.x[tail_start * inputs..rows * inputs],
+                tape,
+                |_, out| {
+                    for (k, o) in out.chunks_exact(outputs).enumerate() {
+                        total += loss.eval(tail_start + k, o, None);
+                    }
+                },
+            );
         }
-        start = end;
+        None => {
+            forward_blocks(
+                model,
+                &data.x[split * inputs..rows * inputs],
+                tape,
+                |start, out| {
+                    for (k, o) in out.chunks_exact(outputs).enumerate() {
+                        total += loss.eval(split + start + k, o, None);
+                    }
+                },
+            );
+        }
     }
     total / (rows - split) as f64
 }
@@ -711,7 +838,7 @@ pub fn mean_loss(model: &Mlp, data: TrainSet<'_>) -> Result<f64, FitError> {
         return Ok(0.0);
     }
     let mut tape = Tape::new(model.shape(), 0);
-    Ok(holdout_loss(model, &data, &loss, 0, rows, &mut tape))
+    Ok(holdout_loss(model, &data, &loss, 0, rows, &mut tape, None))
 }
 
 /// ∂(mean loss)/∂params over all rows of `data` in one batch: exposed for gradient checks.
@@ -740,4 +867,44 @@ pub fn full_gradient(model: &Mlp, data: TrainSet<'_>) -> Result<Vec<f32>, FitErr
     let mut grad = vec![0.0f32; shape.n_params()];
     model.backward(data.x, rows, &mut tape, &mut grad);
     Ok(grad)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{DistinctRows, GEMM_SMALL_ROWS};
+
+    #[test]
+    fn the_holdout_is_run_once_per_distinct_row_only_when_rows_repeat() {
+        // Rows 0..4 are training rows; the hold-out 4..10 holds 2 distinct rows of width 2.
+        let x = [
+            9.0, 9.0, 8.0, 8.0, 7.0, 7.0, 6.0, 6.0, 1.0, 2.0, 3.0, 4.0, 1.0, 2.0, 1.0, 2.0,
+        ]
+        .iter()
+        .chain(&[3.0, 4.0, 1.0, 2.0])
+        .copied()
+        .collect::<Vec<f32>>();
+        // A hold-out of 6 rows is one block small enough for gemm's other path: run as is.
+        let d = DistinctRows::of(&x, 2, 4, 10).expect("nothing to deduplicate");
+        assert!(d.of_row.is_empty() && d.x.is_empty());
+        assert_eq!(DistinctRows::tail(6), 6);
+        assert_eq!(DistinctRows::tail(65), 0);
+        assert_eq!(DistinctRows::tail(1024 + 64), 64);
+        // 200 hold-out rows of 2 distinct ones: padded to a block of 65 rows.
+        let mut big = vec![5.0f32; 4 * 2];
+        for r in 0..200 {
+            big.extend_from_slice(if r % 3 == 0 { &[1.0, 2.0] } else { &[3.0, 4.0] });
+        }
+        let d = DistinctRows::of(&big, 2, 4, 204).expect("2 of 200 rows distinct");
+        assert_eq!(&d.x[..4], &[1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(d.x.len(), 2 * (GEMM_SMALL_ROWS + 1));
+        assert_eq!(&d.of_row[..4], &[0, 1, 1, 0]);
+        assert_eq!(d.of_row.len(), 200);
+        // 100 distinct rows: nothing to gain.
+        let all: Vec<f32> = (0..100).map(|r| r as f32).collect();
+        assert!(DistinctRows::of(&all, 1, 0, 100).is_none());
+        // -0.0 and 0.0 are different rows (bits, not values, are compared).
+        let z: Vec<f32> = (0..100).map(|r| if r == 1 { -0.0 } else { 0.0 }).collect();
+        let d = DistinctRows::of(&z, 1, 0, 100).expect("2 of 100 distinct");
+        assert_eq!(&d.of_row[..3], &[0, 1, 0]);
+    }
 }
