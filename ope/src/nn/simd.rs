@@ -122,6 +122,20 @@ pub(crate) fn combine_batch(
     dispatch!(combine_batch(dst, w, src, starts, terms, init, post))
 }
 
+/// [`combine_batch`] with one term per row, no `init` and `Post::MaskBy(mask)`: row `i` of
+/// `dst` is `0 + v_i·src[r_i]` where `mask` row `i` is positive, else 0 — the same operations
+/// `combine_batch` gives each element (`1·x` is `x`), in a plain element-wise loop instead of
+/// its term loop, which for one term per row spent more on bookkeeping than on sums.
+pub(crate) fn scale_rows_masked(
+    dst: &mut [f32],
+    w: usize,
+    src: &[f32],
+    picks: &[(u32, f32)],
+    mask: &[f32],
+) {
+    dispatch!(scale_rows_masked(dst, w, src, picks, mask))
+}
+
 /// One Adam update of every parameter, with moments below the smallest normal `f32` flushed to
 /// zero.
 pub(crate) fn adam_update(
@@ -173,6 +187,17 @@ macro_rules! wide_build {
                 post: Post<'_>,
             ) {
                 portable::combine_batch(dst, w, src, starts, terms, init, post)
+            }
+
+            #[target_feature(enable = $features)]
+            pub(super) fn scale_rows_masked(
+                dst: &mut [f32],
+                w: usize,
+                src: &[f32],
+                picks: &[(u32, f32)],
+                mask: &[f32],
+            ) {
+                portable::scale_rows_masked(dst, w, src, picks, mask)
             }
 
             #[target_feature(enable = $features)]
@@ -406,6 +431,27 @@ pub(crate) mod portable {
     }
 
     #[inline(always)]
+    pub(crate) fn scale_rows_masked(
+        dst: &mut [f32],
+        w: usize,
+        src: &[f32],
+        picks: &[(u32, f32)],
+        mask: &[f32],
+    ) {
+        if w == 0 {
+            return;
+        }
+        let rows = dst.chunks_exact_mut(w).zip(mask.chunks_exact(w)).zip(picks);
+        for ((d, m), &(r, v)) in rows {
+            let x = &src[r as usize * w..(r as usize + 1) * w];
+            for ((d, m), x) in d.iter_mut().zip(m).zip(x) {
+                let a = 0.0 + v * x;
+                *d = if *m > 0.0 { a } else { 0.0 };
+            }
+        }
+    }
+
+    #[inline(always)]
     pub(crate) fn adam_update(
         params: &mut [f32],
         grad: &[f32],
@@ -508,6 +554,43 @@ mod tests {
             adam_update(&mut p1, &g, &mut m1, &mut v1, k);
             portable::adam_update(&mut p2, &g, &mut m2, &mut v2, k);
             assert_eq!((p1, m1, v1), (p2, m2, v2));
+        }
+    }
+
+    #[test]
+    fn one_term_masked_rows_equal_combine_batch_bit_for_bit() {
+        let mut rng = Rng::new(21);
+        for w in [1usize, 7, 8, 64, 71, 1000] {
+            let rows = 6;
+            let src = random(8 * w, &mut rng);
+            let mut mask = random(rows * w, &mut rng);
+            mask[0] = 0.0;
+            // Values of both signs, 1, 0 and -0 (0 + -0 is +0 in both).
+            let vals = [0.5f32, -2.0, 1.0, 0.0, -0.0, 3e-3];
+            let picks: Vec<(u32, f32)> = (0..rows)
+                .map(|i| (((i * 5 + 3) % 8) as u32, vals[i]))
+                .collect();
+            let starts: Vec<u32> = (0..=rows as u32).collect();
+            let mut want = vec![7.0; rows * w];
+            combine_batch(
+                &mut want,
+                w,
+                &src,
+                &starts,
+                &picks,
+                None,
+                Post::MaskBy(&mask),
+            );
+            for fast in [true, false] {
+                let mut got = vec![7.0; rows * w];
+                if fast {
+                    scale_rows_masked(&mut got, w, &src, &picks, &mask);
+                } else {
+                    portable::scale_rows_masked(&mut got, w, &src, &picks, &mask);
+                }
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&got), bits(&want), "w = {w}");
+            }
         }
     }
 

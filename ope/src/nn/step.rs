@@ -18,7 +18,7 @@
 //! operations in the same order from both, and the tests compare them bit for bit.
 
 use super::mlp::{bias_gradient, dense_backward, dense_forward, LayerSpan, Mlp, MlpShape, Tape};
-use super::simd::{combine_batch, dot, dot4, Post};
+use super::simd::{combine_batch, dot, dot4, scale_rows_masked, Post};
 
 /// Input density at or below which the first layer runs sparse (sepsis features: 0.38). Above
 /// it the dense product's better arithmetic intensity wins.
@@ -326,15 +326,20 @@ pub(crate) fn backward(
                     }
                     scratch.starts.push(scratch.entries.len() as u32);
                 }
-                combine_batch(
-                    prev,
-                    s.n_in,
-                    &scratch.wt,
-                    &scratch.starts,
-                    &scratch.entries,
-                    None,
-                    Post::MaskBy(input),
-                );
+                if block == 1 {
+                    // One term per row (a Q-network's taken action).
+                    scale_rows_masked(prev, s.n_in, &scratch.wt, &scratch.entries, input);
+                } else {
+                    combine_batch(
+                        prev,
+                        s.n_in,
+                        &scratch.wt,
+                        &scratch.starts,
+                        &scratch.entries,
+                        None,
+                        Post::MaskBy(input),
+                    );
+                }
                 // dWᵀ[c, :] = Σ_rows δ_c·h_row, per output column.
                 let StepScratch {
                     starts,
