@@ -126,6 +126,45 @@ fn read(path: &std::path::Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(path).expect("read")).expect("JSON")
 }
 
+/// A run file names the commit its binary was built from, also when the command runs outside
+/// any checkout (the working directory's commit, `source_commit`, is then absent).
+#[test]
+fn a_run_file_names_the_commit_its_binary_was_built_from() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let out = Command::new(env!("CARGO_BIN_EXE_opesel"))
+        .args(["experiment", "main", "--scale", "smoke", "--runs", "0..1"])
+        .args(["--threads", "1", "--out", "runs"])
+        .current_dir(tmp.path())
+        .output()
+        .expect("run opesel");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let run = read(&tmp.path().join("runs").join("run-0.json"));
+    let head = Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
+    match head {
+        Some(head) => assert_eq!(run["provenance"]["build_commit"], head.as_str()),
+        // Built from a source tree that is no checkout: nothing to name.
+        None => assert!(run["provenance"].get("build_commit").is_none()),
+    }
+    if !std::process::Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .current_dir(tmp.path())
+        .output()
+        .is_ok_and(|o| o.status.success())
+    {
+        assert!(run["provenance"]["source_commit"].is_null());
+    }
+}
+
 /// `--out` keeps each run with its provenance, a kept run is read instead of recomputed, a run
 /// interrupted after some FQI settings resumes from them to the same numbers, results of other
 /// numerics are refused, and `summarize` prints the paper's table and writes its figures.

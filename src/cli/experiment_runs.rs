@@ -98,8 +98,13 @@ pub struct Provenance {
     pub command: String,
     /// The binary's version.
     pub version: String,
-    /// `git rev-parse HEAD` of the working directory when it ran, if any.
+    /// `git rev-parse HEAD` of the working directory when it ran, if any (not necessarily the
+    /// source of the binary: see `build_commit`).
     pub source_commit: Option<String>,
+    /// The commit the binary was built from, when it was built in a git checkout (absent from
+    /// files written before it was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub build_commit: Option<String>,
     /// Threads of the computation.
     pub threads: usize,
     /// The clock of every `seconds` figure.
@@ -292,6 +297,7 @@ impl RunStore {
             command: self.command.clone(),
             version: env!("CARGO_PKG_VERSION").to_string(),
             source_commit: source_commit(),
+            build_commit: option_env!("OPESEL_BUILD_COMMIT").map(str::to_string),
             threads: cfg.threads,
             clock: "thread CPU seconds".into(),
             shared_models: format!("{fingerprint:016x}"),
