@@ -783,7 +783,8 @@ fn holdout_loss(
     let inputs = model.shape().inputs;
     let outputs = model.shape().outputs;
     let mut total = 0.0;
-    match distinct {
+    // The rows from `plain` on run as they are (all of them without `distinct`).
+    let plain = match distinct {
         Some(d) => {
             d.out.resize(d.x.len() / inputs * outputs, 0.0);
             let out = &mut d.out;
@@ -794,31 +795,16 @@ fn holdout_loss(
                 let o = &d.out[id as usize * outputs..(id as usize + 1) * outputs];
                 total += loss.eval(split + k, o, None);
             }
-            let tail_start = split + d.of_row.len();
-            forward_blocks(
-                model,
-                &data.x[tail_start * inputs..rows * inputs],
-                tape,
-                |_, out| {
-                    for (k, o) in out.chunks_exact(outputs).enumerate() {
-                        total += loss.eval(tail_start + k, o, None);
-                    }
-                },
-            );
+            split + d.of_row.len()
         }
-        None => {
-            forward_blocks(
-                model,
-                &data.x[split * inputs..rows * inputs],
-                tape,
-                |start, out| {
-                    for (k, o) in out.chunks_exact(outputs).enumerate() {
-                        total += loss.eval(split + start + k, o, None);
-                    }
-                },
-            );
+        None => split,
+    };
+    let x = &data.x[plain * inputs..rows * inputs];
+    forward_blocks(model, x, tape, |start, out| {
+        for (k, o) in out.chunks_exact(outputs).enumerate() {
+            total += loss.eval(plain + start + k, o, None);
         }
-    }
+    });
     total / (rows - split) as f64
 }
 
