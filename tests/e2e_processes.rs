@@ -151,16 +151,27 @@ fn study_survives_killed_workers_and_two_coordinator_restarts() {
     let mut kills = 0;
     let mut incarnation = 0;
     let mut finished = None;
-    // Every 0.5-1.5 s: kill a random worker (and start a new one on its cache), and twice restart
-    // the coordinator; stop as soon as the study is no longer running.
+    let mut running_at_restart = Vec::new();
+    // Every 0.5-1.5 s: kill a random worker (and start a new one on its cache); in the first two
+    // rounds restart the coordinator too; after both restarts, stop as soon as the study is no
+    // longer running. (The restarts do not wait on the study: on a fast machine it can finish
+    // within three seconds, and a restart gated on a later round was then skipped.)
     for round in 0..200 {
         assert!(
             start.elapsed() < limit,
             "study not finished after {limit:?}"
         );
-        std::thread::sleep(Duration::from_millis(500 + rng.below(1000)));
-        if let Ok(s) = rt.block_on(api.status(study.id)) {
-            if s.state != StudyState::Running {
+        // The first pause is short, so the first restart lands early in the study.
+        let pause = if round == 0 {
+            200
+        } else {
+            500 + rng.below(1000)
+        };
+        std::thread::sleep(Duration::from_millis(pause));
+        let status = rt.block_on(api.status(study.id)).ok();
+        let running = matches!(&status, Some(s) if s.state == StudyState::Running);
+        if restarts == 2 && !running {
+            if let Some(s) = status {
                 finished = Some(s);
                 break;
             }
@@ -174,7 +185,8 @@ fn study_survives_killed_workers_and_two_coordinator_restarts() {
             &caches[victim],
             &format!("w{victim}-{incarnation}"),
         ));
-        if restarts < 2 && (round == 0 || round == 2) {
+        if restarts < 2 && round < 2 {
+            running_at_restart.push(running);
             drop(server.take()); // SIGKILL the coordinator too
             let (s, u) = start_server(
                 &db,
@@ -192,7 +204,17 @@ fn study_survives_killed_workers_and_two_coordinator_restarts() {
         None => rt.block_on(api.wait(study.id, Duration::from_secs(30))),
     };
     assert_eq!(restarts, 2, "the coordinator was restarted twice");
+    // The first restart lands 0.2 s after the submission, while the study runs (it has over 120
+    // jobs); the second may find it finished, which must change nothing below.
+    assert!(
+        running_at_restart[0],
+        "the first restart hit a running study: {running_at_restart:?}"
+    );
     assert!(kills >= 2, "workers were killed ({kills})");
+    eprintln!(
+        "chaos: {kills} worker kills, 2 restarts, finished after {:?}",
+        start.elapsed()
+    );
     assert_eq!(status.state, StudyState::Completed, "{:?}", status.error);
     let report = rt.block_on(api.report(study.id)).unwrap();
     assert_eq!(report.compute.stage2_candidates, 24);
