@@ -400,3 +400,99 @@ fn compare_reports_each_paths_rho_and_their_agreement() {
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("compare one run's two paths"));
 }
+
+/// `experiment am-sensitivity` builds the main experiment's candidates: its seed-0 cell at the
+/// scale's AM horizon is the run file's AM column, bit for bit, and its candidates carry the
+/// run file's true values; another seed fits other models; bad seeds and horizons are refused.
+#[test]
+fn am_sensitivity_reproduces_the_runs_am_and_varies_its_models() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let dir = tmp.path().join("runs");
+    let file = tmp.path().join("am.json");
+    let common = [
+        "--scale",
+        "smoke",
+        "--convention",
+        "tang-wiens-2021",
+        "--merge-rows",
+    ];
+    let mut args = vec![
+        "experiment",
+        "main",
+        "--runs",
+        "1",
+        "--out",
+        dir.to_str().unwrap(),
+    ];
+    args.extend(common);
+    run_ok(&args);
+    let mut args = vec![
+        "experiment",
+        "am-sensitivity",
+        "--run",
+        "1",
+        "--seeds",
+        "0,7",
+        "--horizons",
+        "3,1",
+        "--out",
+        file.to_str().unwrap(),
+    ];
+    args.extend(common);
+    let out = run_ok(&args);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("H = 3") && text.contains("mean±sd"), "{text}");
+
+    let run = read(&dir.join("run-1.json"));
+    let am = read(&file);
+    assert_eq!(am["format"], "opesel-am-sensitivity/1");
+    assert!(am["command"]
+        .as_str()
+        .unwrap()
+        .contains("am-sensitivity --run 1"));
+    let run_cands: Vec<&serde_json::Value> = run["settings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|s| s["candidates"].as_array().unwrap())
+        .collect();
+    let cands = am["study"]["candidates"].as_array().unwrap();
+    assert_eq!(cands.len(), run_cands.len());
+    for (c, r) in cands.iter().zip(&run_cands) {
+        assert_eq!(c["index"], r["index"]);
+        assert_eq!(c["true_value"], r["true_value"]);
+    }
+    let cells = am["study"]["cells"].as_array().unwrap();
+    let order: Vec<(u64, u64)> = cells
+        .iter()
+        .map(|c| (c["seed"].as_u64().unwrap(), c["horizon"].as_u64().unwrap()))
+        .collect();
+    assert_eq!(order, [(0, 3), (0, 1), (7, 3), (7, 1)]);
+    let run_am: Vec<&serde_json::Value> = run_cands.iter().map(|c| &c["scores"][2]).collect();
+    let seed0: Vec<&serde_json::Value> = cells[0]["scores"].as_array().unwrap().iter().collect();
+    assert_eq!(seed0, run_am, "seed 0 at H = 3 is the run's AM");
+    assert_ne!(
+        cells[2]["scores"], cells[0]["scores"],
+        "seed 7 fits other models"
+    );
+
+    for (flag, bad, says) in [
+        ("--horizons", "0", "--horizons: 0 is not a horizon"),
+        ("--seeds", "x", "--seeds"),
+        ("--layers", "3", "--layers"),
+    ] {
+        let out = opesel(&[
+            "experiment",
+            "am-sensitivity",
+            "--run",
+            "0",
+            "--scale",
+            "smoke",
+            flag,
+            bad,
+        ]);
+        assert!(!out.status.success(), "{flag} {bad}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(says), "{flag} {bad}: {err}");
+    }
+}

@@ -31,6 +31,9 @@ pub enum ExperimentCommand {
     /// One run computed by two paths (per-row fits and merged rows, say), candidate by
     /// candidate: how alike each estimator's scores are, and each path's ρ against the truth.
     Compare(super::experiment_compare::CompareArgs),
+    /// AM on one run's candidates with other seeds of its own models and other rollout
+    /// horizons: how much of AM's ρ is one model seed's luck, and whether it depends on H.
+    AmSensitivity(super::experiment_am::AmSensitivityArgs),
     /// Calibration of the bootstrap intervals: over many independent simulated datasets, how
     /// often each estimator's nominal interval covers the exact true value, and how often
     /// argmax, lower_bound and p_best pick a near-best candidate (tabular approximator).
@@ -97,6 +100,7 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<ExitCode> {
         ExperimentCommand::Summarize(a) => super::experiment_summary::run(a),
         ExperimentCommand::Compare(a) => super::experiment_compare::run(a),
         ExperimentCommand::Calibration(a) => super::experiment_calibration::run(a),
+        ExperimentCommand::AmSensitivity(a) => super::experiment_am::run(a),
     }
 }
 

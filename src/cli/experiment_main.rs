@@ -25,12 +25,10 @@ pub enum ScaleArg {
     Smoke,
 }
 
-/// Arguments of `opesel experiment main`.
+/// How one run's candidates are made: the scale, convention, FQI path and grid (shared by
+/// `experiment main` and `experiment am-sensitivity`, so both build the same candidates).
 #[derive(Debug, Args)]
-pub struct MainArgs {
-    /// Replication runs `A..B` (half-open, within 0..10), or a single run `A`.
-    #[arg(long, value_parser = parse_runs)]
-    pub runs: (u32, u32),
+pub struct GridArgs {
     /// Study sizes.
     #[arg(long, value_enum, default_value = "paper")]
     pub scale: ScaleArg,
@@ -52,6 +50,47 @@ pub struct MainArgs {
     /// (per-row fits) computed for part of the grid, to compare with the whole grid's run.
     #[arg(long, value_delimiter = ',', value_name = "N,...")]
     pub layers: Option<Vec<usize>>,
+}
+
+impl GridArgs {
+    /// The run settings these arguments name.
+    pub fn config(&self) -> anyhow::Result<MainConfig> {
+        let mut sizes = match self.scale {
+            ScaleArg::Paper => ScaleSizes::paper(),
+            ScaleArg::Quick => ScaleSizes::quick(),
+            ScaleArg::Smoke => ScaleSizes::smoke(),
+        };
+        if let Some(layers) = &self.layers {
+            sizes = sizes
+                .restricted_to_layers(layers)
+                .map_err(|e| anyhow::anyhow!("--layers: {e}"))?;
+        }
+        Ok(MainConfig {
+            sizes,
+            convention: convention_of(self.scale, self.convention),
+            speedups: Speedups {
+                merge_rows: self.merge_rows,
+                warm_start: self.warm_start,
+                ..Speedups::exact()
+            },
+            threads: self
+                .threads
+                .map(|t| t as usize)
+                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+            eps: 0.01,
+        })
+    }
+}
+
+/// Arguments of `opesel experiment main`.
+#[derive(Debug, Args)]
+pub struct MainArgs {
+    /// Replication runs `A..B` (half-open, within 0..10), or a single run `A`.
+    #[arg(long, value_parser = parse_runs)]
+    pub runs: (u32, u32),
+    /// The candidates' scale, convention, path and grid.
+    #[command(flatten)]
+    pub grid: GridArgs,
     /// Print JSON instead of tables.
     #[arg(long)]
     pub json: bool,
@@ -127,33 +166,9 @@ fn convention_of(scale: ScaleArg, asked: Option<ConventionArg>) -> Convention {
 
 /// Runs `opesel experiment main`.
 pub fn run(args: MainArgs) -> anyhow::Result<ExitCode> {
-    let mut sizes = match args.scale {
-        ScaleArg::Paper => ScaleSizes::paper(),
-        ScaleArg::Quick => ScaleSizes::quick(),
-        ScaleArg::Smoke => ScaleSizes::smoke(),
-    };
-    if let Some(layers) = &args.layers {
-        sizes = sizes
-            .restricted_to_layers(layers)
-            .map_err(|e| anyhow::anyhow!("--layers: {e}"))?;
-    }
-    let convention = convention_of(args.scale, args.convention);
-    let threads = args
-        .threads
-        .map(|t| t as usize)
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    let speedups = Speedups {
-        merge_rows: args.merge_rows,
-        warm_start: args.warm_start,
-        ..Speedups::exact()
-    };
-    let cfg = MainConfig {
-        sizes: sizes.clone(),
-        convention,
-        speedups,
-        threads,
-        eps: 0.01,
-    };
+    let cfg = args.grid.config()?;
+    let (sizes, convention, speedups, threads) =
+        (cfg.sizes.clone(), cfg.convention, cfg.speedups, cfg.threads);
     eprintln!(
         "{}; convention {}; {}",
         sizes.describe(),

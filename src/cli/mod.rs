@@ -40,6 +40,7 @@ mod demo;
 #[cfg(test)]
 mod deploy_tests;
 mod experiment;
+mod experiment_am;
 mod experiment_calibration;
 mod experiment_compare;
 mod experiment_main;

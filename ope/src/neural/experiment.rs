@@ -17,8 +17,10 @@ use super::{
 };
 use crate::dataset::{Convention, Transitions};
 use crate::metrics::{self, MetricError};
-use crate::nn::FitConfig;
+use crate::nn::{FitConfig, Mlp};
 use crate::sepsis::{self, Behavior, GenerateOptions, SepsisError, SepsisMdp};
+
+pub mod am_sensitivity;
 
 /// Episodes per replication block (spec §2.2).
 pub const BLOCK_EPISODES: u64 = 10_000;
@@ -490,6 +492,27 @@ pub struct SettingResult {
     pub candidates: Vec<CandidateResult>,
 }
 
+/// Trains FQI setting `index` of the grid on the context's training block: its snapshots
+/// `(iteration, Q-network)`, the candidates of that setting.
+pub fn fqi_snapshots(
+    ctx: &RunContext,
+    cfg: &MainConfig,
+    index: usize,
+) -> Result<Vec<(usize, Mlp)>, ExperimentError> {
+    let sizes = &cfg.sizes;
+    let setting = sizes.fqi_settings()[index];
+    let mut c = FqiConfig::paper(
+        vec![setting.units; setting.layers],
+        setting.learning_rate,
+        cfg.convention,
+    );
+    c.net.fit.max_epochs = sizes.max_epochs;
+    c.iterations = sizes.snapshots.iter().copied().max().unwrap_or(0);
+    c.snapshots = sizes.snapshots.clone();
+    c.speedups = cfg.speedups;
+    Ok(fqi(&ctx.train, &c)?.snapshots)
+}
+
 /// Trains FQI setting `index` of the grid on the context's training block and scores each
 /// snapshot with every estimator on one thread. `clock` gives the seconds the caller wants
 /// costs in (thread CPU time in the CLI; wall time in [`run_main`]).
@@ -501,19 +524,9 @@ pub fn run_setting(
 ) -> Result<SettingResult, ExperimentError> {
     let sizes = &cfg.sizes;
     let conv = cfg.convention;
-    let settings = sizes.fqi_settings();
-    let setting = settings[index];
+    let setting = sizes.fqi_settings()[index];
     let t = clock();
-    let mut c = FqiConfig::paper(
-        vec![setting.units; setting.layers],
-        setting.learning_rate,
-        conv,
-    );
-    c.net.fit.max_epochs = sizes.max_epochs;
-    c.iterations = sizes.snapshots.iter().copied().max().unwrap_or(0);
-    c.snapshots = sizes.snapshots.clone();
-    c.speedups = cfg.speedups;
-    let snapshots = fqi(&ctx.train, &c)?.snapshots;
+    let snapshots = fqi_snapshots(ctx, cfg, index)?;
     let fqi_seconds = clock() - t;
     let val = &ctx.val;
     let mut truth_seconds = 0.0;
