@@ -435,6 +435,8 @@ fn am_sensitivity_reproduces_the_runs_am_and_varies_its_models() {
         "0,7",
         "--horizons",
         "3,1",
+        "--actions-at",
+        "network,nearest-state",
         "--out",
         file.to_str().unwrap(),
     ];
@@ -463,11 +465,31 @@ fn am_sensitivity_reproduces_the_runs_am_and_varies_its_models() {
         assert_eq!(c["true_value"], r["true_value"]);
     }
     let cells = am["study"]["cells"].as_array().unwrap();
-    let order: Vec<(u64, u64)> = cells
+    let order: Vec<(u64, &str, u64)> = cells
         .iter()
-        .map(|c| (c["seed"].as_u64().unwrap(), c["horizon"].as_u64().unwrap()))
+        .map(|c| {
+            (
+                c["seed"].as_u64().unwrap(),
+                c["actions_at"].as_str().unwrap(),
+                c["horizon"].as_u64().unwrap(),
+            )
+        })
         .collect();
-    assert_eq!(order, [(0, 3), (0, 1), (7, 3), (7, 1)]);
+    let (n, s) = ("network", "nearest-state");
+    assert_eq!(
+        order,
+        [
+            (0, n, 3),
+            (0, n, 1),
+            (0, s, 3),
+            (0, s, 1),
+            (7, n, 3),
+            (7, n, 1),
+            (7, s, 3),
+            (7, s, 1)
+        ]
+    );
+    assert!(text.contains("nearest real state"), "{text}");
     let run_am: Vec<&serde_json::Value> = run_cands.iter().map(|c| &c["scores"][2]).collect();
     let seed0: Vec<&serde_json::Value> = cells[0]["scores"].as_array().unwrap().iter().collect();
     assert_eq!(seed0, run_am, "seed 0 at H = 3 is the run's AM");
@@ -480,6 +502,7 @@ fn am_sensitivity_reproduces_the_runs_am_and_varies_its_models() {
         ("--horizons", "0", "--horizons: 0 is not a horizon"),
         ("--seeds", "x", "--seeds"),
         ("--layers", "3", "--layers"),
+        ("--actions-at", "anywhere", "--actions-at"),
     ] {
         let out = opesel(&[
             "experiment",

@@ -8,10 +8,10 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{bail, Context};
-use clap::Args;
+use clap::{Args, ValueEnum};
 use serde::Serialize;
 
-use ope::neural::experiment::am_sensitivity::{am_sensitivity, AmSensitivity};
+use ope::neural::experiment::am_sensitivity::{am_sensitivity, ActionsAt, AmSensitivity};
 use ope::neural::experiment::{mean_std, prepare_run, ScaleSizes};
 
 use super::experiment_main::GridArgs;
@@ -34,6 +34,17 @@ pub struct AmSensitivityArgs {
         value_name = "S,..."
     )]
     pub seeds: Vec<u64>,
+    /// Where rollouts take the candidate's action (comma-separated): `network`, the paper's
+    /// greedy action at the continuous state; `nearest-state`, its action at the nearest real
+    /// state (the policy the true value evaluates).
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "network",
+        value_name = "AT,..."
+    )]
+    pub actions_at: Vec<ActionsAtArg>,
     /// Rollout horizons [default: the paper's sensitivity grid 1,5,10,20,50].
     #[arg(long, value_delimiter = ',', value_name = "H,...")]
     pub horizons: Option<Vec<usize>>,
@@ -43,6 +54,24 @@ pub struct AmSensitivityArgs {
     /// Print JSON instead of tables.
     #[arg(long)]
     pub json: bool,
+}
+
+/// Where rollouts take the candidate's action.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ActionsAtArg {
+    /// The network's greedy action at the continuous rollout state (the paper's).
+    Network,
+    /// The greedy action at the nearest real state.
+    NearestState,
+}
+
+impl From<ActionsAtArg> for ActionsAt {
+    fn from(a: ActionsAtArg) -> Self {
+        match a {
+            ActionsAtArg::Network => ActionsAt::Network,
+            ActionsAtArg::NearestState => ActionsAt::NearestState,
+        }
+    }
 }
 
 #[derive(Debug, Serialize)]
@@ -80,7 +109,13 @@ pub fn run(args: AmSensitivityArgs) -> anyhow::Result<ExitCode> {
     );
     let t = std::time::Instant::now();
     let ctx = prepare_run(args.run as usize, &cfg).context("preparing the run")?;
-    let study = am_sensitivity(&ctx, &cfg, &args.seeds, &horizons)
+    let mut actions_at: Vec<ActionsAt> = Vec::new();
+    for a in &args.actions_at {
+        if !actions_at.contains(&(*a).into()) {
+            actions_at.push((*a).into());
+        }
+    }
+    let study = am_sensitivity(&ctx, &cfg, &args.seeds, &actions_at, &horizons)
         .context("the AM sensitivity study failed")?;
     let out = Output {
         format: "opesel-am-sensitivity/1",
@@ -103,14 +138,20 @@ pub fn run(args: AmSensitivityArgs) -> anyhow::Result<ExitCode> {
     if args.json {
         println!("{json}");
     } else {
-        print_table(&study, &args.seeds, &horizons);
+        for at in &actions_at {
+            print_table(&study, &args.seeds, *at, &horizons);
+        }
     }
     Ok(ExitCode::SUCCESS)
 }
 
-fn print_table(study: &AmSensitivity, seeds: &[u64], horizons: &[usize]) {
+fn print_table(study: &AmSensitivity, seeds: &[u64], at: ActionsAt, horizons: &[usize]) {
+    let where_ = match at {
+        ActionsAt::Network => "the network's action at each rollout state",
+        ActionsAt::NearestState => "the action at the nearest real state",
+    };
     println!(
-        "AM on run {}'s {} candidates: Spearman ρ (regret@1) per model seed and horizon",
+        "AM on run {}'s {} candidates, {where_}: Spearman ρ (regret@1) per model seed and horizon",
         study.run,
         study.candidates.len()
     );
@@ -119,7 +160,12 @@ fn print_table(study: &AmSensitivity, seeds: &[u64], horizons: &[usize]) {
         print!("{:>18}", format!("H = {h}"));
     }
     println!();
-    let cell = |s: u64, h: usize| study.cells.iter().find(|c| c.seed == s && c.horizon == h);
+    let cell = |s: u64, h: usize| {
+        study
+            .cells
+            .iter()
+            .find(|c| c.seed == s && c.horizon == h && c.actions_at == at)
+    };
     for &s in seeds {
         print!("{s:<8}");
         for &h in horizons {
