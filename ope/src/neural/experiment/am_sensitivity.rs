@@ -74,7 +74,7 @@ pub struct AmCell {
     pub scores: Vec<f64>,
 }
 
-/// The study: every candidate, and one cell per (seed, horizon).
+/// The study: every candidate, and one cell per (seed, action variant, horizon).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AmSensitivity {
     /// The replication.
